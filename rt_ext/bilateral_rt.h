@@ -1,0 +1,202 @@
+/* bilateral_rt.h - plain-data structs shared by the real-time core of `bilateral`.
+ *
+ * Nothing here includes Python.h: the core compiles and runs without an interpreter, so
+ * it can run on a thread that never takes the GIL.  Only module.c binds it to Python.
+ *
+ * Ownership of fields (in the spirit of LinuxCNC HAL): every params struct is written by the
+ * non-real-time side before the loop starts and is read-only afterwards; every state struct
+ * is written only by the thread that runs bl_loop_period().
+ *
+ * The pure-Python twin, src/bilateral/reference.py, mirrors every function here operation
+ * for operation (same order of floating-point operations), which is why the conformance
+ * suite can demand agreement to 1e-9 and in practice sees bit-identical rows.
+ */
+#ifndef BILATERAL_RT_H
+#define BILATERAL_RT_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define BL_MAX_JOINTS 16
+#define BL_MAX_SUBSTEPS 1000
+#define BL_MASTER 0
+#define BL_SLAVE 1
+
+/* ---- sample record layout (must match src/bilateral/record.py) ------------------------- */
+enum bl_header_field {
+    BL_F_K, BL_F_T, BL_F_WAKE_LATENCY_NS, BL_F_COMPUTE_NS, BL_F_OVERRUNS, BL_F_FAULT,
+    BL_F_STATE, BL_F_COUNT
+};
+enum bl_joint_field {
+    BL_J_Q, BL_J_V, BL_J_Q_MEAS, BL_J_V_EST, BL_J_ENC_REG, BL_J_TAU, BL_J_COMMAND,
+    BL_J_APPLIED, BL_J_F_EXT, BL_J_F_MEAS, BL_J_F_STAR, BL_J_COUNT
+};
+#define BL_STRIDE(n) (BL_F_COUNT + 2 * (n) * BL_J_COUNT)
+#define BL_JCOL(side, joint, n, field) (BL_F_COUNT + ((side) * (n) + (joint)) * BL_J_COUNT + (field))
+
+enum bl_velocity { BL_VEL_EXACT = 0, BL_VEL_DIFFERENCE = 1, BL_VEL_FILTERED = 2 };
+enum bl_actuation { BL_ACT_IMMEDIATE = 0, BL_ACT_NEXT_SAMPLE = 1 };
+enum bl_mode { BL_MODE_FREE = 0, BL_MODE_CONTACT = 1 };
+
+/* ---- parameters ------------------------------------------------------------------------- */
+
+/* Exact ZOH transition of one side over a time step: x+ = phi x + gam u, x = (q, v). */
+typedef struct {
+    double phi[4]; /* row-major 2x2 */
+    double gam[2];
+} bl_zoh;
+
+/* One side's plant and what touches it: m q'' + b q' = u + f_ext with
+ * f_ext = f*(t) - ground_k q - ground_b v + wall force.  The grounded spring-damper is the
+ * operator's hand on the master (zero on the slave); it is linear, so it lives inside the
+ * ZOH matrices.  The wall is one-sided and so is handled by switching matrices. */
+typedef struct {
+    double mass, damping;
+    double ground_k, ground_b;
+    int has_wall;
+    double wall_q, wall_k, wall_b;
+    int has_profile;        /* the exogenous force table applies to this side */
+    double q0, v0;
+    bl_zoh step[2];         /* [mode] over the whole period T */
+    bl_zoh sub[2];          /* [mode] over one sub-step h = T / substeps */
+} bl_plant_params;
+
+/* Piecewise-linear exogenous force table; constant outside [t_0, t_last].
+ * Equal consecutive times make a jump.  Storage is owned by the loop. */
+typedef struct {
+    int n;
+    const double *t;
+    const double *f;
+} bl_profile;
+
+typedef struct {
+    int has_encoder;
+    double rad_per_count;
+    int register_bits;      /* 2..32 */
+    int has_force;
+    double sensitivity;     /* V per N at the handle */
+    double arm;             /* m, lever from joint to sensor */
+    double noise_std;       /* V */
+} bl_sensor_params;
+
+typedef struct {
+    double kp, kv, kd, pe, alpha;
+    int d1, d2;             /* delays in samples: master->slave, slave->master */
+    int velocity;           /* enum bl_velocity */
+    double filter_a;        /* pole of the one-pole smoother, see controller.c */
+    int actuation;          /* enum bl_actuation */
+    double u_max;           /* saturation; <= 0 means none */
+} bl_controller_params;
+
+typedef struct {
+    int n_joints;
+    double period;
+    int substeps;
+    uint64_t seed;
+    bl_controller_params ctl;
+    bl_plant_params plant[2];
+    bl_sensor_params sensor;
+    bl_profile profile;
+} bl_params;
+
+/* ---- state ------------------------------------------------------------------------------ */
+
+typedef struct {
+    uint64_t state;
+} bl_rng;
+
+/* One joint of one side: the simulated plant and its sensors (the drive's half). */
+typedef struct {
+    double q, v;
+    bl_rng rng;             /* force-sensor noise stream */
+} bl_plant_joint;
+
+/* What a driver delivers for one joint each period: the drive's view of the world. */
+typedef struct {
+    uint32_t enc_reg;       /* raw counter register */
+    double q_ideal;         /* used when there is no encoder */
+    double v_true;          /* only a simulated plant can give it (velocity `exact`) */
+    double force_v;         /* force sensor output, V (or plant units when ideal) */
+    double f_ext, f_star;   /* truth, for the trace only */
+    double q_true;
+} bl_measurement;
+
+/* Controller's per-joint, per-side memory. */
+typedef struct {
+    int started;
+    uint32_t reg_prev;
+    int64_t count;          /* unwrapped encoder count */
+    double q_prev;          /* previous measured position, for the backward difference */
+    double v_filt;
+    double u_prev;          /* last command, for next-sample actuation */
+} bl_ctl_joint;
+
+/* Delay line of (position, velocity) samples sent across the channel. */
+typedef struct {
+    int len;                /* d + 1 */
+    int head;               /* slot of the newest sample */
+    double *q;              /* [len * n_joints] */
+    double *v;
+} bl_delay_line;
+
+struct bl_loop;
+
+/* A bus driver, the loop's only view of the drives (python-can's BusABC in spirit):
+ * read fills loop->meas for the sample at time t, write sends loop->applied, safe_stop
+ * commands zero on every axis.  All three must be real-time safe.  Return 0 on success,
+ * a nonzero fault code otherwise; the loop acts on it, nothing is thrown. */
+typedef struct bl_driver {
+    void *ctx;
+    int (*read)(struct bl_driver *d, struct bl_loop *L, double t);
+    int (*write)(struct bl_driver *d, struct bl_loop *L, double t);
+    void (*safe_stop)(struct bl_driver *d, struct bl_loop *L);
+} bl_driver;
+
+typedef struct bl_loop {
+    bl_params p;
+    bl_driver drv;
+    uint64_t k;             /* periods done */
+    double f_star_now;      /* exogenous force at the current sample */
+    int profile_cursor;
+    bl_plant_joint plant[2][BL_MAX_JOINTS];
+    bl_ctl_joint ctl[2][BL_MAX_JOINTS];
+    bl_delay_line line[2];  /* [BL_MASTER] carries master data to the slave, and vice versa */
+    double applied[2][BL_MAX_JOINTS];
+    bl_measurement meas[2][BL_MAX_JOINTS];
+    double command[2][BL_MAX_JOINTS];
+    double fsub[BL_MAX_SUBSTEPS]; /* exogenous force at each sub-step midpoint of a period */
+    double *storage;        /* one allocation for the delay lines and the profile copy */
+} bl_loop;
+
+/* ---- functions -------------------------------------------------------------------------- */
+
+/* rng.c-like helpers live in plant.c. RT-safe. */
+void bl_rng_seed(bl_rng *r, uint64_t seed, uint64_t stream);
+uint64_t bl_rng_next(bl_rng *r);
+double bl_rng_gauss(bl_rng *r);
+
+/* plant.c */
+double bl_profile_eval(const bl_profile *pr, int *cursor, double t);
+int bl_profile_constant_on(const bl_profile *pr, int cursor, double t0, double t1, double v0);
+double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star);
+void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
+                    bl_measurement *m);
+void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force_constant,
+                      const double *fsub, double u);
+
+/* controller.c */
+void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
+void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
+                        bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
+                        double command[2][BL_MAX_JOINTS], double *rec);
+
+/* loop.c */
+int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
+                 const double *profile_f);
+void bl_loop_reset(bl_loop *L);
+void bl_loop_free(bl_loop *L);
+void bl_loop_period(bl_loop *L, double *rec);
+void bl_loop_run_lockstep(bl_loop *L, uint64_t n, double *out);
+void bl_loop_run_lockstep_ex(bl_loop *L, uint64_t n, double *out, int flush);
+
+#endif

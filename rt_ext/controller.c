@@ -1,0 +1,154 @@
+/* controller.c - the paper's eq. 18 step: PD-like + dissipation across a delayed channel.
+ *
+ *   tau_m[k] = -Kv (v_m[k] - v_s[k-d2]/a) - (Kd + Pe) v_m[k] - Kp (q_m[k] - q_s[k-d2]/a)
+ *   tau_s[k] = -Kv (v_s[k] - a v_m[k-d1]) - (Kd + Pe) v_s[k] - Kp (q_s[k] - a q_m[k-d1])
+ *
+ * (a = position scaling alpha; the slave tracks a q_m, the master q_s / a.)  The torque is
+ * the force *added* to each plant; see DESIGN.md for why that is the stabilising reading of
+ * the paper's signs.
+ *
+ * Every function here is real-time safe: no allocation, no locks, no I/O, fixed work.
+ */
+#include <math.h>
+
+#include "bilateral_rt.h"
+
+/* One-pole smoother y <- a y + (1 - a) x.  The pole comes from the Python side (model.py),
+ * placed so the -3 dB point sits exactly at the configured cutoff.  RT-safe. */
+static inline double filter_update(double a, double y, double x)
+{
+    return a * y + (1.0 - a) * x;
+}
+
+/* Run the smoother over a buffer: the same arithmetic as the controller's, exposed so the
+ * filter's frequency response can be measured on the real code.  RT-safe. */
+void bl_filter_run(double a, const double *x, double *y, size_t n, double y0)
+{
+    size_t i;
+    for (i = 0; i < n; i++) {
+        y0 = filter_update(a, y0, x[i]);
+        y[i] = y0;
+    }
+}
+
+/* Position from the counter register, unwrapping across register overflow: the register
+ * moves by less than half its range per period, so the signed difference is the motion.
+ * RT-safe. */
+static double measured_position(const bl_sensor_params *s, bl_ctl_joint *c,
+                                const bl_measurement *m)
+{
+    if (!s->has_encoder)
+        return m->q_ideal;
+    {
+        int64_t full = (int64_t)1 << s->register_bits;
+        int64_t half = full >> 1;
+        uint64_t mask = (uint64_t)full - 1ULL;
+        if (!c->started) {
+            int64_t r = (int64_t)m->enc_reg;
+            c->count = r >= half ? r - full : r;
+        } else {
+            int64_t d = (int64_t)(((uint64_t)m->enc_reg - (uint64_t)c->reg_prev) & mask);
+            if (d >= half)
+                d -= full;
+            c->count += d;
+        }
+        c->reg_prev = m->enc_reg;
+        return (double)c->count * s->rad_per_count;
+    }
+}
+
+static double velocity_estimate(const bl_params *p, bl_ctl_joint *c, const bl_measurement *m,
+                                double q)
+{
+    double vd = c->started ? (q - c->q_prev) / p->period : 0.0;
+    switch (p->ctl.velocity) {
+    case BL_VEL_EXACT:
+        return m->v_true;
+    case BL_VEL_FILTERED:
+        c->v_filt = filter_update(p->ctl.filter_a, c->v_filt, vd);
+        return c->v_filt;
+    default:
+        return vd;
+    }
+}
+
+static void line_push(bl_delay_line *l, int n, int j, int first, double q, double v)
+{
+    if (first) {
+        /* Prime the channel with the first sample, so the far side starts from where this
+         * side really is rather than from zero. */
+        int s;
+        for (s = 0; s < l->len; s++) {
+            l->q[s * n + j] = q;
+            l->v[s * n + j] = v;
+        }
+        return;
+    }
+    l->q[l->head * n + j] = q;
+    l->v[l->head * n + j] = v;
+}
+
+static double saturate(double u, double u_max)
+{
+    if (u_max <= 0.0)
+        return u;
+    if (u > u_max)
+        return u_max;
+    if (u < -u_max)
+        return -u_max;
+    return u;
+}
+
+/* One controller update for every joint of both sides: read the measurements, send this
+ * sample over the channel, compute eq. 18 against the delayed far side, saturate.  Writes the
+ * controller's columns of the record and the commands.  RT-safe. */
+void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
+                        bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
+                        double command[2][BL_MAX_JOINTS], double *rec)
+{
+    const bl_controller_params *g = &p->ctl;
+    const int n = p->n_joints;
+    double q[2][BL_MAX_JOINTS], v[2][BL_MAX_JOINTS];
+    int side, j, first = !ctl[0][0].started;
+
+    for (side = 0; side < 2; side++) {
+        bl_delay_line *l = &line[side];
+        if (!first)
+            l->head = (l->head + 1) % l->len;
+        for (j = 0; j < n; j++) {
+            bl_ctl_joint *c = &ctl[side][j];
+            const bl_measurement *m = &meas[side][j];
+            double *r = rec + BL_JCOL(side, j, n, 0);
+            q[side][j] = measured_position(&p->sensor, c, m);
+            v[side][j] = velocity_estimate(p, c, m, q[side][j]);
+            c->q_prev = q[side][j];
+            c->started = 1;
+            line_push(l, n, j, first, q[side][j], v[side][j]);
+            r[BL_J_Q_MEAS] = q[side][j];
+            r[BL_J_V_EST] = v[side][j];
+            r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v / p->sensor.sensitivity * p->sensor.arm
+                                                 : m->force_v;
+        }
+    }
+    for (j = 0; j < n; j++) {
+        /* slot of the sample sent d periods ago */
+        int sm = (line[BL_MASTER].head - g->d1 % line[BL_MASTER].len + line[BL_MASTER].len) %
+                 line[BL_MASTER].len;
+        int ss = (line[BL_SLAVE].head - g->d2 % line[BL_SLAVE].len + line[BL_SLAVE].len) %
+                 line[BL_SLAVE].len;
+        double qm_d = line[BL_MASTER].q[sm * n + j], vm_d = line[BL_MASTER].v[sm * n + j];
+        double qs_d = line[BL_SLAVE].q[ss * n + j], vs_d = line[BL_SLAVE].v[ss * n + j];
+        double qm = q[BL_MASTER][j], vm = v[BL_MASTER][j];
+        double qs = q[BL_SLAVE][j], vs = v[BL_SLAVE][j];
+        double tau_m = -g->kv * (vm - vs_d / g->alpha) - (g->kd + g->pe) * vm -
+                       g->kp * (qm - qs_d / g->alpha);
+        double tau_s = -g->kv * (vs - g->alpha * vm_d) - (g->kd + g->pe) * vs -
+                       g->kp * (qs - g->alpha * qm_d);
+        command[BL_MASTER][j] = saturate(tau_m, g->u_max);
+        command[BL_SLAVE][j] = saturate(tau_s, g->u_max);
+        rec[BL_JCOL(BL_MASTER, j, n, BL_J_TAU)] = tau_m;
+        rec[BL_JCOL(BL_SLAVE, j, n, BL_J_TAU)] = tau_s;
+        rec[BL_JCOL(BL_MASTER, j, n, BL_J_COMMAND)] = command[BL_MASTER][j];
+        rec[BL_JCOL(BL_SLAVE, j, n, BL_J_COMMAND)] = command[BL_SLAVE][j];
+    }
+}

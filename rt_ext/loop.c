@@ -1,0 +1,227 @@
+/* loop.c - one period of the loop (read -> update -> write -> record), and the drivers.
+ *
+ * bl_loop_period() is the only period body there is: the lock-step runner below calls it
+ * back to back on a virtual clock (`bilateral simulate`, bit-identical every run), and the
+ * real-time thread calls it at absolute deadlines.
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+#if defined(__x86_64__) || defined(__i386__)
+#include <xmmintrin.h>
+#endif
+
+#include "bilateral_rt.h"
+
+/* ---- the simulated-plant driver --------------------------------------------------------- */
+
+/* RT-safe. */
+static int sim_read(bl_driver *d, bl_loop *L, double t)
+{
+    const bl_params *p = &L->p;
+    int side, j;
+    (void)d;
+    L->f_star_now = bl_profile_eval(&p->profile, &L->profile_cursor, t);
+    for (side = 0; side < 2; side++) {
+        double fs = p->plant[side].has_profile ? L->f_star_now : 0.0;
+        for (j = 0; j < p->n_joints; j++)
+            bl_plant_sense(p, side, &L->plant[side][j], fs, &L->meas[side][j]);
+    }
+    return 0;
+}
+
+/* Hold the applied command over the period and integrate the plant exactly.  RT-safe. */
+static int sim_write(bl_driver *d, bl_loop *L, double t)
+{
+    const bl_params *p = &L->p;
+    int side, j, s;
+    int constant = bl_profile_constant_on(&p->profile, L->profile_cursor, t, t + p->period,
+                                          L->f_star_now);
+    (void)d;
+    if (constant) {
+        L->fsub[0] = L->f_star_now;
+    } else {
+        double h = p->period / (double)p->substeps;
+        for (s = 0; s < p->substeps; s++)
+            L->fsub[s] = bl_profile_eval(&p->profile, &L->profile_cursor,
+                                         t + ((double)s + 0.5) * h);
+    }
+    for (side = 0; side < 2; side++)
+        for (j = 0; j < p->n_joints; j++)
+            bl_plant_advance(p, side, &L->plant[side][j], constant, L->fsub,
+                             L->applied[side][j]);
+    return 0;
+}
+
+/* RT-safe. */
+static void sim_safe_stop(bl_driver *d, bl_loop *L)
+{
+    int side, j;
+    (void)d;
+    for (side = 0; side < 2; side++)
+        for (j = 0; j < L->p.n_joints; j++)
+            L->applied[side][j] = 0.0;
+}
+
+/* ---- lifecycle (not real-time: allocates) ---------------------------------------------- */
+
+/* Copy the params, allocate the delay lines and the profile table, reset the state.
+ * Returns 0, or -1 when out of memory or the params are out of range.  Not RT-safe. */
+int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
+                 const double *profile_f)
+{
+    size_t n = (size_t)p->n_joints, need;
+    double *m;
+    memset(L, 0, sizeof *L);
+    if (p->n_joints < 1 || p->n_joints > BL_MAX_JOINTS || p->substeps < 1 ||
+        p->substeps > BL_MAX_SUBSTEPS || p->ctl.d1 < 0 || p->ctl.d2 < 0 || p->profile.n < 0)
+        return -1;
+    L->p = *p;
+    need = 2 * n * (size_t)(p->ctl.d1 + 1) + 2 * n * (size_t)(p->ctl.d2 + 1) +
+           2 * (size_t)p->profile.n;
+    m = (double *)calloc(need ? need : 1, sizeof(double));
+    if (!m)
+        return -1;
+    L->storage = m;
+    L->line[BL_MASTER].len = p->ctl.d1 + 1;
+    L->line[BL_MASTER].q = m;
+    m += n * (size_t)(p->ctl.d1 + 1);
+    L->line[BL_MASTER].v = m;
+    m += n * (size_t)(p->ctl.d1 + 1);
+    L->line[BL_SLAVE].len = p->ctl.d2 + 1;
+    L->line[BL_SLAVE].q = m;
+    m += n * (size_t)(p->ctl.d2 + 1);
+    L->line[BL_SLAVE].v = m;
+    m += n * (size_t)(p->ctl.d2 + 1);
+    if (p->profile.n > 0) {
+        memcpy(m, profile_t, (size_t)p->profile.n * sizeof(double));
+        memcpy(m + p->profile.n, profile_f, (size_t)p->profile.n * sizeof(double));
+        L->p.profile.t = m;
+        L->p.profile.f = m + p->profile.n;
+    }
+    L->drv.read = sim_read;
+    L->drv.write = sim_write;
+    L->drv.safe_stop = sim_safe_stop;
+    bl_loop_reset(L);
+    return 0;
+}
+
+/* Back to the initial state of a run (plant at q0, v0; empty channel; k = 0).  Not RT-safe
+ * only in that it touches every state byte; it does not allocate. */
+void bl_loop_reset(bl_loop *L)
+{
+    const bl_params *p = &L->p;
+    int side, j;
+    L->k = 0;
+    L->profile_cursor = 0;
+    memset(L->ctl, 0, sizeof L->ctl);
+    memset(L->applied, 0, sizeof L->applied);
+    memset(L->command, 0, sizeof L->command);
+    for (side = 0; side < 2; side++) {
+        L->line[side].head = 0;
+        for (j = 0; j < p->n_joints; j++) {
+            L->plant[side][j].q = p->plant[side].q0;
+            L->plant[side][j].v = p->plant[side].v0;
+            bl_rng_seed(&L->plant[side][j].rng, p->seed, (uint64_t)(side * BL_MAX_JOINTS + j));
+        }
+    }
+}
+
+/* Not RT-safe. */
+void bl_loop_free(bl_loop *L)
+{
+    free(L->storage);
+    L->storage = NULL;
+}
+
+/* ---- the period ------------------------------------------------------------------------- */
+
+/* read -> update -> write, and the sample record.  rec must hold BL_STRIDE(n) doubles.
+ * RT-safe: fixed work, no allocation, no system call beyond what the driver does. */
+void bl_loop_period(bl_loop *L, double *rec)
+{
+    const bl_params *p = &L->p;
+    const int n = p->n_joints;
+    double t = (double)L->k * p->period;
+    int side, j;
+
+    rec[BL_F_K] = (double)L->k;
+    rec[BL_F_T] = t;
+    rec[BL_F_WAKE_LATENCY_NS] = 0.0;
+    rec[BL_F_COMPUTE_NS] = 0.0;
+    rec[BL_F_OVERRUNS] = 0.0;
+    rec[BL_F_FAULT] = 0.0;
+    rec[BL_F_STATE] = 0.0;
+
+    L->drv.read(&L->drv, L, t);
+    bl_controller_step(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
+                       L->command, rec);
+    for (side = 0; side < 2; side++) {
+        for (j = 0; j < n; j++) {
+            bl_ctl_joint *c = &L->ctl[side][j];
+            const bl_measurement *m = &L->meas[side][j];
+            double *r = rec + BL_JCOL(side, j, n, 0);
+            /* next_sample: what a drive in synchronous mode does, applying at the next SYNC
+             * the command it received in this period. */
+            L->applied[side][j] =
+                p->ctl.actuation == BL_ACT_NEXT_SAMPLE ? c->u_prev : L->command[side][j];
+            c->u_prev = L->command[side][j];
+            r[BL_J_Q] = m->q_true;
+            r[BL_J_V] = m->v_true;
+            r[BL_J_ENC_REG] = (double)m->enc_reg;
+            r[BL_J_APPLIED] = L->applied[side][j];
+            r[BL_J_F_EXT] = m->f_ext;
+            r[BL_J_F_STAR] = m->f_star;
+        }
+    }
+    L->drv.write(&L->drv, L, t);
+    L->k++;
+}
+
+/* Subnormal operands cost ~100 cycles each on x86; a decaying filter or velocity state
+ * walks into them and made a step 4x slower here.  Flush them for the duration of a run. */
+static unsigned flush_denormals_begin(void)
+{
+#if defined(__x86_64__) || defined(__i386__)
+    unsigned old = _mm_getcsr();
+    _mm_setcsr(old | 0x8040u); /* FTZ | DAZ */
+    return old;
+#elif defined(__aarch64__)
+    uint64_t old;
+    __asm__ volatile("mrs %0, fpcr" : "=r"(old));
+    __asm__ volatile("msr fpcr, %0" : : "r"(old | (1ULL << 24)));
+    return (unsigned)old;
+#else
+    return 0;
+#endif
+}
+
+static void flush_denormals_end(unsigned old)
+{
+#if defined(__x86_64__) || defined(__i386__)
+    _mm_setcsr(old);
+#elif defined(__aarch64__)
+    uint64_t v = old;
+    __asm__ volatile("msr fpcr, %0" : : "r"(v));
+#else
+    (void)old;
+#endif
+}
+
+/* n periods back to back on the virtual clock, records into out[n * stride].  RT-safe
+ * (called without the GIL); flush selects the subnormal flushing described above. */
+void bl_loop_run_lockstep_ex(bl_loop *L, uint64_t n, double *out, int flush)
+{
+    const size_t stride = (size_t)BL_STRIDE(L->p.n_joints);
+    unsigned old = flush ? flush_denormals_begin() : 0;
+    uint64_t i;
+    for (i = 0; i < n; i++)
+        bl_loop_period(L, out + i * stride);
+    if (flush)
+        flush_denormals_end(old);
+}
+
+void bl_loop_run_lockstep(bl_loop *L, uint64_t n, double *out)
+{
+    bl_loop_run_lockstep_ex(L, n, out, 1);
+}

@@ -1,0 +1,376 @@
+/* module.c - the CPython binding of the real-time core; the only file that sees Python.h.
+ *
+ * Nothing here runs in the real-time path: it converts a params dict into plain structs
+ * once, and the run methods release the GIL around the C loop.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include "bilateral_rt.h"
+
+typedef struct {
+    PyObject_HEAD
+    bl_loop loop;
+    int ready;
+} LoopObject;
+
+/* ---- dict helpers: every failure names the key, so a bad spec is easy to trace ---------- */
+
+static int get_double(PyObject *d, const char *key, double *out)
+{
+    PyObject *v = PyDict_GetItemString(d, key);
+    if (!v) {
+        PyErr_Format(PyExc_KeyError, "loop spec: missing key '%s'", key);
+        return -1;
+    }
+    *out = PyFloat_AsDouble(v);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "loop spec: '%s' must be a number", key);
+        return -1;
+    }
+    return 0;
+}
+
+static int get_int(PyObject *d, const char *key, long long *out)
+{
+    PyObject *v = PyDict_GetItemString(d, key);
+    if (!v) {
+        PyErr_Format(PyExc_KeyError, "loop spec: missing key '%s'", key);
+        return -1;
+    }
+    *out = PyLong_AsLongLong(v);
+    if (*out == -1 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "loop spec: '%s' must be an integer", key);
+        return -1;
+    }
+    return 0;
+}
+
+static int get_doubles(PyObject *d, const char *key, double *out, Py_ssize_t n)
+{
+    PyObject *v = PyDict_GetItemString(d, key), *seq;
+    Py_ssize_t i;
+    if (!v) {
+        PyErr_Format(PyExc_KeyError, "loop spec: missing key '%s'", key);
+        return -1;
+    }
+    seq = PySequence_Fast(v, "sequence expected");
+    if (!seq)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(seq) != n) {
+        Py_DECREF(seq);
+        PyErr_Format(PyExc_ValueError, "loop spec: '%s' must have %zd numbers", key, n);
+        return -1;
+    }
+    for (i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (out[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    return 0;
+}
+
+static int get_zoh(PyObject *d, const char *key, bl_zoh z[2])
+{
+    double v[12];
+    int m;
+    if (get_doubles(d, key, v, 12) < 0)
+        return -1;
+    for (m = 0; m < 2; m++) {
+        memcpy(z[m].phi, v + 6 * m, 4 * sizeof(double));
+        memcpy(z[m].gam, v + 6 * m + 4, 2 * sizeof(double));
+    }
+    return 0;
+}
+
+static int parse_plant(PyObject *d, bl_plant_params *pp)
+{
+    long long has_wall, has_profile;
+    if (!PyDict_Check(d)) {
+        PyErr_SetString(PyExc_TypeError, "loop spec: plant entries must be dicts");
+        return -1;
+    }
+    if (get_double(d, "mass", &pp->mass) || get_double(d, "damping", &pp->damping) ||
+        get_double(d, "ground_k", &pp->ground_k) || get_double(d, "ground_b", &pp->ground_b) ||
+        get_int(d, "has_wall", &has_wall) || get_double(d, "wall_q", &pp->wall_q) ||
+        get_double(d, "wall_k", &pp->wall_k) || get_double(d, "wall_b", &pp->wall_b) ||
+        get_int(d, "has_profile", &has_profile) || get_double(d, "q0", &pp->q0) ||
+        get_double(d, "v0", &pp->v0) || get_zoh(d, "step", pp->step) ||
+        get_zoh(d, "sub", pp->sub))
+        return -1;
+    pp->has_wall = (int)has_wall;
+    pp->has_profile = (int)has_profile;
+    return 0;
+}
+
+static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"spec", NULL};
+    PyObject *spec, *plants, *pt = NULL, *pf = NULL;
+    bl_params p;
+    long long n_joints, substeps, seed_lo, seed_hi, d1, d2, velocity, actuation, has_enc,
+        bits, has_force;
+    double *tbuf = NULL, *fbuf = NULL;
+    Py_ssize_t np_ = 0;
+    int rc;
+
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "O!", kwlist, &PyDict_Type, &spec))
+        return -1;
+    if (self->ready) {
+        bl_loop_free(&self->loop);
+        self->ready = 0;
+    }
+    memset(&p, 0, sizeof p);
+    if (get_int(spec, "n_joints", &n_joints) || get_double(spec, "period", &p.period) ||
+        get_int(spec, "substeps", &substeps) || get_int(spec, "seed_lo", &seed_lo) ||
+        get_int(spec, "seed_hi", &seed_hi) || get_double(spec, "kp", &p.ctl.kp) ||
+        get_double(spec, "kv", &p.ctl.kv) || get_double(spec, "kd", &p.ctl.kd) ||
+        get_double(spec, "pe", &p.ctl.pe) || get_double(spec, "alpha", &p.ctl.alpha) ||
+        get_int(spec, "d1", &d1) || get_int(spec, "d2", &d2) ||
+        get_int(spec, "velocity", &velocity) || get_double(spec, "filter_a", &p.ctl.filter_a) ||
+        get_int(spec, "actuation", &actuation) || get_double(spec, "u_max", &p.ctl.u_max) ||
+        get_int(spec, "has_encoder", &has_enc) ||
+        get_double(spec, "rad_per_count", &p.sensor.rad_per_count) ||
+        get_int(spec, "register_bits", &bits) || get_int(spec, "has_force", &has_force) ||
+        get_double(spec, "sensitivity", &p.sensor.sensitivity) ||
+        get_double(spec, "arm", &p.sensor.arm) ||
+        get_double(spec, "noise_std", &p.sensor.noise_std))
+        return -1;
+    p.n_joints = (int)n_joints;
+    p.substeps = (int)substeps;
+    p.seed = ((uint64_t)seed_hi << 32) | (uint64_t)(uint32_t)seed_lo;
+    p.ctl.d1 = (int)d1;
+    p.ctl.d2 = (int)d2;
+    p.ctl.velocity = (int)velocity;
+    p.ctl.actuation = (int)actuation;
+    p.sensor.has_encoder = (int)has_enc;
+    p.sensor.register_bits = (int)bits;
+    p.sensor.has_force = (int)has_force;
+    if (bits < 2 || bits > 32) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: register_bits must be 2..32");
+        return -1;
+    }
+
+    plants = PyDict_GetItemString(spec, "plant");
+    if (!plants || !PyList_Check(plants) || PyList_GET_SIZE(plants) != 2) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: 'plant' must be a list [master, slave]");
+        return -1;
+    }
+    if (parse_plant(PyList_GET_ITEM(plants, 0), &p.plant[0]) ||
+        parse_plant(PyList_GET_ITEM(plants, 1), &p.plant[1]))
+        return -1;
+
+    pt = PyDict_GetItemString(spec, "profile_t");
+    pf = PyDict_GetItemString(spec, "profile_f");
+    if (!pt || !pf) {
+        PyErr_SetString(PyExc_KeyError, "loop spec: missing 'profile_t'/'profile_f'");
+        return -1;
+    }
+    np_ = PySequence_Size(pt);
+    if (np_ < 0 || PySequence_Size(pf) != np_) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: profile_t and profile_f differ in length");
+        return -1;
+    }
+    tbuf = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
+    fbuf = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
+    if (!tbuf || !fbuf) {
+        PyMem_Free(tbuf);
+        PyMem_Free(fbuf);
+        PyErr_NoMemory();
+        return -1;
+    }
+    if (get_doubles(spec, "profile_t", tbuf, np_) || get_doubles(spec, "profile_f", fbuf, np_)) {
+        PyMem_Free(tbuf);
+        PyMem_Free(fbuf);
+        return -1;
+    }
+    p.profile.n = (int)np_;
+    rc = bl_loop_init(&self->loop, &p, tbuf, fbuf);
+    PyMem_Free(tbuf);
+    PyMem_Free(fbuf);
+    if (rc) {
+        PyErr_SetString(PyExc_ValueError,
+                        "loop spec: out of range (joints 1..16, substeps 1..1000, delays >= 0)");
+        return -1;
+    }
+    self->ready = 1;
+    return 0;
+}
+
+static void Loop_dealloc(LoopObject *self)
+{
+    if (self->ready)
+        bl_loop_free(&self->loop);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int check_ready(LoopObject *self)
+{
+    if (!self->ready) {
+        PyErr_SetString(PyExc_RuntimeError, "Loop is not initialised");
+        return -1;
+    }
+    return 0;
+}
+
+/* run(out, n, flush_denormals=True): n lock-step periods into the writable float64 buffer. */
+static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"out", "n", "flush_denormals", NULL};
+    Py_buffer buf;
+    unsigned long long n;
+    int flush = 1;
+    size_t stride;
+    if (check_ready(self))
+        return NULL;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K|p", kwlist, &buf, &n, &flush))
+        return NULL;
+    stride = (size_t)BL_STRIDE(self->loop.p.n_joints);
+    if ((size_t)buf.len < n * stride * sizeof(double)) {
+        PyBuffer_Release(&buf);
+        PyErr_Format(PyExc_ValueError, "out holds %zd bytes, %zu periods need %zu", buf.len,
+                     (size_t)n, (size_t)(n * stride * sizeof(double)));
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    bl_loop_run_lockstep_ex(&self->loop, n, (double *)buf.buf, flush);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&buf);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Loop_reset(LoopObject *self, PyObject *unused)
+{
+    (void)unused;
+    if (check_ready(self))
+        return NULL;
+    bl_loop_reset(&self->loop);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Loop_get_k(LoopObject *self, void *c)
+{
+    (void)c;
+    return PyLong_FromUnsignedLongLong(self->loop.k);
+}
+
+static PyObject *Loop_get_stride(LoopObject *self, void *c)
+{
+    (void)c;
+    return PyLong_FromLong(BL_STRIDE(self->loop.p.n_joints));
+}
+
+static PyMethodDef Loop_methods[] = {
+    {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
+     "run(out, n, flush_denormals=True): n lock-step periods, records into out."},
+    {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},
+    {NULL, NULL, 0, NULL}};
+
+static PyGetSetDef Loop_getset[] = {
+    {"k", (getter)Loop_get_k, NULL, "periods done", NULL},
+    {"stride", (getter)Loop_get_stride, NULL, "float64 values per record", NULL},
+    {NULL, NULL, NULL, NULL, NULL}};
+
+static PyTypeObject LoopType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bilateral._rt.Loop",
+    .tp_basicsize = sizeof(LoopObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The C loop: Loop(spec) with the dict built by bilateral.model.loop_spec().",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Loop_init,
+    .tp_dealloc = (destructor)Loop_dealloc,
+    .tp_methods = Loop_methods,
+    .tp_getset = Loop_getset,
+};
+
+/* filter_run(a, x, y, y0): the controller's velocity smoother over a buffer. */
+static PyObject *mod_filter_run(PyObject *m, PyObject *args)
+{
+    Py_buffer x, y;
+    double a, y0;
+    (void)m;
+    if (!PyArg_ParseTuple(args, "dy*w*d", &a, &x, &y, &y0))
+        return NULL;
+    if (x.len != y.len || x.len % (Py_ssize_t)sizeof(double)) {
+        PyBuffer_Release(&x);
+        PyBuffer_Release(&y);
+        PyErr_SetString(PyExc_ValueError, "x and y must be float64 buffers of equal length");
+        return NULL;
+    }
+    bl_filter_run(a, (const double *)x.buf, (double *)y.buf, (size_t)x.len / sizeof(double), y0);
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&y);
+    Py_RETURN_NONE;
+}
+
+/* gauss(seed, stream, out): the sensor noise stream, for conformance tests. */
+static PyObject *mod_gauss(PyObject *m, PyObject *args)
+{
+    unsigned long long seed, stream;
+    Py_buffer out;
+    bl_rng r;
+    size_t i, n;
+    (void)m;
+    if (!PyArg_ParseTuple(args, "KKw*", &seed, &stream, &out))
+        return NULL;
+    bl_rng_seed(&r, seed, stream);
+    n = (size_t)out.len / sizeof(double);
+    for (i = 0; i < n; i++)
+        ((double *)out.buf)[i] = bl_rng_gauss(&r);
+    PyBuffer_Release(&out);
+    Py_RETURN_NONE;
+}
+
+static PyObject *names_tuple(const char *const *names, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    int i;
+    if (!t)
+        return NULL;
+    for (i = 0; i < n; i++) {
+        PyObject *s = PyUnicode_FromString(names[i]);
+        if (!s) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, s);
+    }
+    return t;
+}
+
+static PyMethodDef mod_methods[] = {
+    {"filter_run", mod_filter_run, METH_VARARGS, "filter_run(a, x, y, y0)"},
+    {"gauss", mod_gauss, METH_VARARGS, "gauss(seed, stream, out)"},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef rt_module = {PyModuleDef_HEAD_INIT, "_rt",
+                                       "bilateral's real-time core (C).", -1, mod_methods};
+
+PyMODINIT_FUNC PyInit__rt(void)
+{
+    /* Field names in the order of the enums in bilateral_rt.h; record.py must agree. */
+    static const char *const header[BL_F_COUNT] = {
+        "k", "t", "wake_latency_ns", "compute_ns", "overruns", "fault", "state"};
+    static const char *const joint[BL_J_COUNT] = {"q",       "v",       "q_meas", "v_est",
+                                                  "enc_reg", "tau",     "command", "applied",
+                                                  "f_ext",   "f_meas",  "f_star"};
+    PyObject *m;
+    if (PyType_Ready(&LoopType) < 0)
+        return NULL;
+    m = PyModule_Create(&rt_module);
+    if (!m)
+        return NULL;
+    Py_INCREF(&LoopType);
+    if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0 ||
+        PyModule_AddObject(m, "HEADER_FIELDS", names_tuple(header, BL_F_COUNT)) < 0 ||
+        PyModule_AddObject(m, "JOINT_FIELDS", names_tuple(joint, BL_J_COUNT)) < 0 ||
+        PyModule_AddIntConstant(m, "MAX_JOINTS", BL_MAX_JOINTS) < 0 ||
+        PyModule_AddIntConstant(m, "MAX_SUBSTEPS", BL_MAX_SUBSTEPS) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

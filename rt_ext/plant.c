@@ -1,0 +1,169 @@
+/* plant.c - the simulated rig: exact-ZOH motor, operator hand, one-sided wall, sensor chain.
+ *
+ * Every function here is real-time safe: no allocation, no locks, no system calls, bounded
+ * time (the sub-step count is bounded by BL_MAX_SUBSTEPS).  The ZOH matrices are computed
+ * by the non-real-time side with scipy's matrix exponential and handed in with the params.
+ */
+#include <math.h>
+
+#include "bilateral_rt.h"
+
+/* ---- noise ------------------------------------------------------------------------------
+ * splitmix64: tiny, passes BigCrush, and trivially reproducible in Python with 64-bit masks,
+ * which is what lets the twin reproduce the noise bit for bit.  RT-safe. */
+static uint64_t splitmix64_mix(uint64_t z)
+{
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+    return z ^ (z >> 31);
+}
+
+void bl_rng_seed(bl_rng *r, uint64_t seed, uint64_t stream)
+{
+    /* Streams are separated by hashing, so joint i's noise does not shift when joint j's
+     * sensor is switched off. */
+    r->state = splitmix64_mix(seed ^ splitmix64_mix(stream + 1));
+}
+
+uint64_t bl_rng_next(bl_rng *r)
+{
+    r->state += 0x9E3779B97F4A7C15ULL;
+    return splitmix64_mix(r->state);
+}
+
+/* Box-Muller, cosine branch only: one draw per sensor read keeps the stream position a pure
+ * function of the period index.  RT-safe. */
+double bl_rng_gauss(bl_rng *r)
+{
+    double u1 = (double)((bl_rng_next(r) >> 11) + 1) * 0x1.0p-53; /* (0, 1]: log is finite */
+    double u2 = (double)(bl_rng_next(r) >> 11) * 0x1.0p-53;
+    return sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+}
+
+/* ---- exogenous force profile ------------------------------------------------------------ */
+
+/* Value of the piecewise-linear table at t.  The cursor only moves forward, so a run costs
+ * O(1) per call; callers must ask for non-decreasing t.  RT-safe. */
+double bl_profile_eval(const bl_profile *pr, int *cursor, double t)
+{
+    int c = *cursor;
+    if (pr->n == 0)
+        return 0.0;
+    if (t < pr->t[0])
+        return pr->f[0];
+    while (c + 1 < pr->n && pr->t[c + 1] <= t)
+        c++;
+    *cursor = c;
+    if (c == pr->n - 1)
+        return pr->f[c];
+    return pr->f[c] + (pr->f[c + 1] - pr->f[c]) * ((t - pr->t[c]) / (pr->t[c + 1] - pr->t[c]));
+}
+
+/* Whether the profile keeps the value v0 (its value at t0) on all of [t0, t1).  When it
+ * does, a period can be integrated in one exact step instead of sub-steps.  RT-safe. */
+int bl_profile_constant_on(const bl_profile *pr, int cursor, double t0, double t1, double v0)
+{
+    int j = (pr->n > 0 && t0 < pr->t[0]) ? 0 : cursor + 1;
+    for (; j < pr->n; j++) {
+        if (pr->f[j] != v0)
+            return 0;
+        if (pr->t[j] >= t1)
+            return 1;
+    }
+    return 1;
+}
+
+/* ---- plant ------------------------------------------------------------------------------ */
+
+static int in_contact(const bl_plant_params *pp, double q)
+{
+    return pp->has_wall && q > pp->wall_q;
+}
+
+/* f_ext = f* - K_h q - B_h q' + wall force, the force the world applies to the joint.
+ * RT-safe. */
+double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star)
+{
+    double fw = 0.0;
+    if (in_contact(pp, j->q))
+        fw = -pp->wall_k * (j->q - pp->wall_q) - pp->wall_b * j->v;
+    return f_star - pp->ground_k * j->q - pp->ground_b * j->v + fw;
+}
+
+/* What the drive reports at the sample instant: encoder register, force sensor voltage, and
+ * (sim only) the truth.  RT-safe. */
+void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
+                    bl_measurement *m)
+{
+    const bl_plant_params *pp = &p->plant[side];
+    const bl_sensor_params *s = &p->sensor;
+    double f_ext = bl_plant_external_force(pp, j, f_star);
+
+    m->q_true = j->q;
+    m->v_true = j->v;
+    m->f_ext = f_ext;
+    m->f_star = f_star;
+    m->q_ideal = j->q;
+    m->enc_reg = 0;
+    if (s->has_encoder) {
+        /* An incremental encoder counts edges: floor, not round. */
+        int64_t count = (int64_t)floor(j->q / s->rad_per_count);
+        uint64_t mask = (s->register_bits >= 64) ? ~0ULL : ((1ULL << s->register_bits) - 1ULL);
+        m->enc_reg = (uint32_t)((uint64_t)count & mask);
+    }
+    if (s->has_force) {
+        double v = s->sensitivity * (f_ext / s->arm);
+        if (s->noise_std > 0.0)
+            v = v + s->noise_std * bl_rng_gauss(&j->rng);
+        m->force_v = v;
+    } else {
+        m->force_v = f_ext;
+    }
+}
+
+static void zoh_apply(const bl_zoh *z, bl_plant_joint *j, double u)
+{
+    double q = z->phi[0] * j->q + z->phi[1] * j->v + z->gam[0] * u;
+    double v = z->phi[2] * j->q + z->phi[3] * j->v + z->gam[1] * u;
+    j->q = q;
+    j->v = v;
+}
+
+/* The wall enters as an affine input: -K_e (q - q_w) = -K_e q + K_e q_w, the -K_e q part
+ * being inside the contact-mode matrices. */
+static double total_input(const bl_plant_params *pp, int mode, double u, double f)
+{
+    return mode == BL_MODE_CONTACT ? u + f + pp->wall_k * pp->wall_q : u + f;
+}
+
+/* Advance one joint by one period T with command u held (ZOH).  When force_constant, the
+ * exogenous force is fsub[0] for the whole period; otherwise fsub[s] is its value at the
+ * midpoint of sub-step s.
+ *
+ * Exact for a piecewise-constant input: when nothing changes within the period (the force
+ * stays constant and the wall contact state is the same at both ends) one whole-period
+ * step is taken; otherwise the period is sub-stepped and the contact state re-read at each
+ * sub-step start.  RT-safe: at most BL_MAX_SUBSTEPS iterations. */
+void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force_constant,
+                      const double *fsub, double u)
+{
+    const bl_plant_params *pp = &p->plant[side];
+    double f0 = pp->has_profile ? fsub[0] : 0.0;
+    int s;
+
+    if (force_constant || !pp->has_profile) {
+        bl_plant_joint trial = *j;
+        int mode = in_contact(pp, j->q);
+        zoh_apply(&pp->step[mode], &trial, total_input(pp, mode, u, f0));
+        if (in_contact(pp, trial.q) == mode) {
+            j->q = trial.q;
+            j->v = trial.v;
+            return;
+        }
+    }
+    for (s = 0; s < p->substeps; s++) {
+        int mode = in_contact(pp, j->q);
+        double f = pp->has_profile ? (force_constant ? f0 : fsub[s]) : 0.0;
+        zoh_apply(&pp->sub[mode], j, total_input(pp, mode, u, f));
+    }
+}

@@ -1,0 +1,17 @@
+# The C extension is declared here because pyproject.toml has no table for it yet.
+from setuptools import Extension, setup
+
+setup(
+    ext_modules=[
+        Extension(
+            "bilateral._rt",
+            sources=["rt_ext/module.c", "rt_ext/controller.c", "rt_ext/plant.c", "rt_ext/loop.c"],
+            include_dirs=["rt_ext"],
+            depends=["rt_ext/bilateral_rt.h"],
+            # Same IEEE arithmetic as the Python twin: no fused multiply-add, no fast-math.
+            extra_compile_args=["-std=c99", "-O2", "-ffp-contract=off", "-fno-fast-math",
+                                "-Wall", "-Wextra", "-Wno-missing-field-initializers"],
+            libraries=["m"],
+        )
+    ]
+)

@@ -1,0 +1,29 @@
+"""The exceptions bilateral raises on purpose: catch BilateralError to catch them all."""
+
+from __future__ import annotations
+
+
+class BilateralError(Exception):
+    """Base of every error bilateral raises deliberately (as opposed to a bug)."""
+
+
+class ConfigError(BilateralError):
+    """A configuration problem, located as ``file:line: key.path: problem``.
+
+    ``file`` is the path as the user gave it, ``"--set"`` for a command-line override (then
+    ``line`` is the override's 1-based position) or the spec of an unknown preset. ``line`` is
+    1-based; 0 means the value had no line (it came from a dict).
+    """
+
+    def __init__(self, file: str, line: int, key: str, problem: str):
+        # One line, always: the message goes to terminals, logs and editors' quickfix lists.
+        file, key = (s if s.isprintable() else repr(s) for s in (str(file), str(key)))
+        problem = " ".join(str(problem).split())
+        super().__init__(file, line, key, problem)
+        self.file = file
+        self.line = line
+        self.key = key
+        self.problem = problem
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.line}: {self.key}: {self.problem}"

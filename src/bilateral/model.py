@@ -1,0 +1,124 @@
+"""From a Config to the numbers the loop runs on.
+
+This is the one place where the continuous model of DESIGN.md becomes discrete: the exact
+zero-order-hold matrices (scipy's matrix exponential), the velocity filter's pole, and the
+operator's force profile as a breakpoint table.  The C core and the Python twin both take the
+dict that :func:`loop_spec` returns, so they cannot disagree about the model, only about the
+arithmetic, which is what the conformance suite checks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+from .config import Config
+
+VELOCITY_CODES = {"exact": 0, "difference": 1, "filtered": 2}
+ACTUATION_CODES = {"immediate": 0, "next_sample": 1}
+
+
+def side_matrices(mass: float, damping: float, k: float, b: float) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous (A, B) of m q'' + (damping + b) q' + k q = u, state x = (q, q')."""
+    a = np.array([[0.0, 1.0], [-k / mass, -(damping + b) / mass]])
+    bb = np.array([0.0, 1.0 / mass])
+    return a, bb
+
+
+def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation of x' = A x + B u with u held over dt.
+
+    Uses the block-matrix exponential expm([[A, B], [0, 0]] dt) = [[Phi, Gamma], [0, 1]],
+    which stays exact when A is singular (a free mass), unlike A^-1 (Phi - I) B.
+    """
+    n = a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = a
+    m[:n, n] = b
+    e = expm(m * dt)
+    return e[:n, :n], e[:n, n]
+
+
+def filter_pole(cutoff_hz: float, period: float) -> float:
+    """Pole a of y[k] = a y[k-1] + (1 - a) x[k] whose -3 dB point is exactly cutoff_hz.
+
+    The usual a = exp(-2 pi fc T) puts the corner 8% high at the rig's 50 Hz and 3 ms
+    (fc T = 0.15); solving |H(e^{j w_c T})|^2 = 1/2 for a instead gives
+    a^2 - 2 (2 - cos w_c T) a + 1 = 0, whose root inside the unit circle is taken.
+    """
+    c = 2.0 - math.cos(2.0 * math.pi * cutoff_hz * period)
+    return c - math.sqrt(c * c - 1.0)
+
+
+def _zoh_pair(mass, damping, k, b, wall, dt) -> list[float]:
+    """[phi(4), gam(2)] for free space then for wall contact, flattened for the C spec."""
+    out: list[float] = []
+    for extra_k, extra_b in ((0.0, 0.0), (wall.stiffness, wall.damping) if wall else (0.0, 0.0)):
+        phi, gam = zoh(*side_matrices(mass, damping, k + extra_k, b + extra_b), dt)
+        out.extend(float(x) for x in phi.ravel())
+        out.extend(float(x) for x in gam)
+    return out
+
+
+def loop_spec(cfg: Config) -> dict:
+    """The flat parameter dict taken by both ``_rt.Loop`` and ``reference.Loop``."""
+    c = cfg.controller
+    T = cfg.period
+    h = T / cfg.environment.substeps
+    wall = cfg.environment.wall
+    op = cfg.operator
+
+    def side(plant, ground_k, ground_b, wall_cfg, has_profile):
+        return {
+            "mass": plant.mass,
+            "damping": plant.damping,
+            "ground_k": ground_k,
+            "ground_b": ground_b,
+            "has_wall": int(wall_cfg is not None),
+            "wall_q": wall_cfg.position if wall_cfg else 0.0,
+            "wall_k": wall_cfg.stiffness if wall_cfg else 0.0,
+            "wall_b": wall_cfg.damping if wall_cfg else 0.0,
+            "has_profile": int(has_profile),
+            "q0": plant.q0,
+            "v0": plant.v0,
+            "step": _zoh_pair(plant.mass, plant.damping, ground_k, ground_b, wall_cfg, T),
+            "sub": _zoh_pair(plant.mass, plant.damping, ground_k, ground_b, wall_cfg, h),
+        }
+
+    bp = op.force.breakpoints()
+    enc = cfg.sensors.encoder
+    fs = cfg.sensors.force
+    return {
+        "n_joints": cfg.joints,
+        "period": T,
+        "substeps": cfg.environment.substeps,
+        "seed_lo": cfg.seed & 0xFFFFFFFF,
+        "seed_hi": cfg.seed >> 32,
+        "kp": c.kp,
+        "kv": c.kv,
+        "kd": c.kd,
+        "pe": c.pe,
+        "alpha": c.alpha,
+        "d1": c.delay.forward,
+        "d2": c.delay.backward,
+        "velocity": VELOCITY_CODES[c.velocity],
+        "filter_a": filter_pole(c.filter_cutoff, T) if c.velocity == "filtered" else 0.0,
+        "actuation": ACTUATION_CODES[c.actuation],
+        "u_max": c.saturation if c.saturation is not None else 0.0,
+        "has_encoder": int(enc is not None),
+        "rad_per_count": 2.0 * math.pi / enc.counts_per_rev if enc else 0.0,
+        "register_bits": enc.register_bits if enc else 32,
+        "has_force": int(fs is not None),
+        "sensitivity": fs.sensitivity if fs else 1.0,
+        "arm": fs.arm if fs else 1.0,
+        "noise_std": fs.noise_std if fs else 0.0,
+        # The operator holds the master; the wall stands in front of the slave.
+        "plant": [
+            side(cfg.plant.master, op.stiffness, op.damping, None, True),
+            side(cfg.plant.slave, 0.0, 0.0, wall, False),
+        ],
+        "profile_t": [float(t) for t, _ in bp],
+        "profile_f": [float(f) for _, f in bp],
+    }

@@ -1,0 +1,59 @@
+# Section V of the paper: the two-motor rig.
+# M(s) = 19.34/(1.217 s + 1) (rad/s per V), 4096-count encoders, +-5 V drives, 50 Hz velocity
+# filters, 4.054 V/N force sensors on a 0.1 m lever. The operator pushes the slave onto the
+# wall at 3.5 rad three times, each time faster (the paper's Fig. 7-8).
+name: paper-experiment
+period: 0.003
+duration: 30.0
+joints: 1
+seed: 1
+controller:
+  kp: 8.4
+  kv: 0.0
+  kd: 0.0005
+  pe: 0.0
+  alpha: 1.0
+  delay:
+    forward: 0         # both drives on one PC: no network delay
+    backward: 0
+  velocity: filtered
+  filter_cutoff: 50.0  # Hz
+  actuation: immediate
+  saturation: 5.0      # V
+plant:
+  master: {gain: 19.34, time_constant: 1.217}
+  slave: {gain: 19.34, time_constant: 1.217}
+operator:
+  stiffness: 0.5       # V/rad: the hand's grip
+  damping: 0.05        # V s/rad
+  force:
+    type: table        # [time s, force V]: three pushes, each harder, then let the arm drift back
+    points:
+      - [0.0, 0.0]
+      - [2.0, 0.0]
+      - [3.0, 2.2]
+      - [6.0, 2.2]
+      - [7.0, 0.0]
+      - [11.0, 0.0]
+      - [11.5, 3.0]
+      - [14.0, 3.0]
+      - [15.0, 0.0]
+      - [19.0, 0.0]
+      - [19.2, 4.5]
+      - [22.0, 4.5]
+      - [23.0, 0.0]
+      - [30.0, 0.0]
+environment:
+  wall:
+    position: 3.5
+    stiffness: 20.0    # V/rad
+    damping: 0.05
+  substeps: 10
+sensors:
+  encoder:
+    counts_per_rev: 4096
+    register_bits: 18  # the rig's counter wraps after 64 turns
+  force:
+    sensitivity: 4.054 # V/N
+    arm: 0.1           # m
+    noise_std: 0.01    # V

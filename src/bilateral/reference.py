@@ -1,0 +1,337 @@
+"""Pure-Python twin of the C core (rt_ext/): the same loop, readable next to the paper.
+
+``reference.Loop`` has the signature of ``bilateral._rt.Loop`` (markupsafe-style: a C module
+and a Python twin of the same interface), takes the same spec from ``model.loop_spec`` and
+writes the same record rows.  Each function performs the floating-point operations of its C
+counterpart in the same order, so the conformance suite (tests/test_conformance.py) can
+require agreement to 1e-9 and in practice sees identical bits; the one intended difference is
+that C flushes subnormals to zero, which moves results by less than 1e-300.
+
+Not real-time: it allocates freely and runs about 50x slower than C.
+"""
+
+from __future__ import annotations
+
+import math
+
+from . import record
+
+MASK64 = (1 << 64) - 1
+VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = 0, 1, 2
+ACT_IMMEDIATE, ACT_NEXT_SAMPLE = 0, 1
+MAX_JOINTS = 16
+
+
+# ---- noise: splitmix64 + Box-Muller (rt_ext/plant.c) ---------------------------------------
+
+def _mix(z: int) -> int:
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    return z ^ (z >> 31)
+
+
+class Rng:
+    def __init__(self, seed: int, stream: int):
+        self.state = _mix(seed ^ _mix((stream + 1) & MASK64))
+
+    def next(self) -> int:
+        self.state = (self.state + 0x9E3779B97F4A7C15) & MASK64
+        return _mix(self.state)
+
+    def gauss(self) -> float:
+        u1 = float((self.next() >> 11) + 1) * 2.0**-53
+        u2 = float(self.next() >> 11) * 2.0**-53
+        return math.sqrt(-2.0 * math.log(u1)) * math.cos(6.283185307179586 * u2)
+
+
+# ---- operator force profile ------------------------------------------------------------------
+
+class Profile:
+    """Piecewise-linear F*(t), constant outside the table; equal times make a jump."""
+
+    def __init__(self, t: list[float], f: list[float]):
+        self.t, self.f = list(t), list(f)
+        self.cursor = 0
+
+    def __call__(self, t: float) -> float:
+        ts, fs = self.t, self.f
+        if not ts:
+            return 0.0
+        if t < ts[0]:
+            return fs[0]
+        c = self.cursor
+        while c + 1 < len(ts) and ts[c + 1] <= t:
+            c += 1
+        self.cursor = c
+        if c == len(ts) - 1:
+            return fs[c]
+        return fs[c] + (fs[c + 1] - fs[c]) * ((t - ts[c]) / (ts[c + 1] - ts[c]))
+
+    def constant_on(self, t0: float, t1: float, v0: float) -> bool:
+        """Whether F* stays at v0 over [t0, t1), so one exact step covers the period."""
+        j = 0 if (self.t and t0 < self.t[0]) else self.cursor + 1
+        while j < len(self.t):
+            if self.f[j] != v0:
+                return False
+            if self.t[j] >= t1:
+                return True
+            j += 1
+        return True
+
+
+# ---- plant and sensor chain (the drive's side) ----------------------------------------------
+
+class Side:
+    """One side's plant m q'' + b q' = u + f_ext, its world, and its sensors."""
+
+    def __init__(self, sp: dict, spec: dict, index: int):
+        self.sp = spec
+        self.p = sp
+        self.has_wall = bool(sp["has_wall"])
+        self.step = _zoh_modes(sp["step"])
+        self.sub = _zoh_modes(sp["sub"])
+        n = spec["n_joints"]
+        seed = spec["seed_lo"] | (spec["seed_hi"] << 32)
+        self.q = [sp["q0"]] * n
+        self.v = [sp["v0"]] * n
+        self.rng = [Rng(seed, index * MAX_JOINTS + j) for j in range(n)]
+
+    def in_contact(self, q: float) -> bool:
+        return self.has_wall and q > self.p["wall_q"]
+
+    def external_force(self, q: float, v: float, f_star: float) -> float:
+        """f_ext = F*(t) - K_h q - B_h q' + one-sided wall force."""
+        p = self.p
+        fw = 0.0
+        if self.in_contact(q):
+            fw = -p["wall_k"] * (q - p["wall_q"]) - p["wall_b"] * v
+        return f_star - p["ground_k"] * q - p["ground_b"] * v + fw
+
+    def sense(self, j: int, f_star: float) -> dict:
+        """What the drive reports at the sample: encoder register, force sensor, truth."""
+        s = self.sp
+        q, v = self.q[j], self.v[j]
+        f_ext = self.external_force(q, v, f_star)
+        m = {"q_true": q, "v_true": v, "f_ext": f_ext, "f_star": f_star, "q_ideal": q,
+             "enc_reg": 0}
+        if s["has_encoder"]:
+            count = math.floor(q / s["rad_per_count"])  # an encoder counts edges: floor
+            m["enc_reg"] = count & ((1 << s["register_bits"]) - 1)
+        if s["has_force"]:
+            volts = s["sensitivity"] * (f_ext / s["arm"])
+            if s["noise_std"] > 0.0:
+                volts = volts + s["noise_std"] * self.rng[j].gauss()
+            m["force_v"] = volts
+        else:
+            m["force_v"] = f_ext
+        return m
+
+    def _input(self, mode: int, u: float, f: float) -> float:
+        # in contact the wall adds K_e q_w; its -K_e q part sits in the contact matrices
+        return u + f + self.p["wall_k"] * self.p["wall_q"] if mode else u + f
+
+    def advance(self, j: int, constant: bool, fsub: list[float], u: float, substeps: int):
+        """Hold u for one period; one exact step when nothing changes inside it."""
+        has_profile = bool(self.p["has_profile"])
+        f0 = fsub[0] if has_profile else 0.0
+        q, v = self.q[j], self.v[j]
+        if constant or not has_profile:
+            mode = int(self.in_contact(q))
+            tq, tv = _apply(self.step[mode], q, v, self._input(mode, u, f0))
+            if int(self.in_contact(tq)) == mode:
+                self.q[j], self.v[j] = tq, tv
+                return
+        for s in range(substeps):
+            mode = int(self.in_contact(q))
+            f = (f0 if constant else fsub[s]) if has_profile else 0.0
+            q, v = _apply(self.sub[mode], q, v, self._input(mode, u, f))
+        self.q[j], self.v[j] = q, v
+
+
+def _zoh_modes(flat: list[float]):
+    return [(flat[6 * m: 6 * m + 4], flat[6 * m + 4: 6 * m + 6]) for m in range(2)]
+
+
+def _apply(z, q: float, v: float, u: float) -> tuple[float, float]:
+    phi, gam = z
+    return (phi[0] * q + phi[1] * v + gam[0] * u,
+            phi[2] * q + phi[3] * v + gam[1] * u)
+
+
+# ---- controller (rt_ext/controller.c) --------------------------------------------------------
+
+class JointController:
+    """Per-joint memory of one side: unwrapping, velocity estimate, last command."""
+
+    def __init__(self):
+        self.started = False
+        self.reg_prev = 0
+        self.count = 0
+        self.q_prev = 0.0
+        self.v_filt = 0.0
+        self.u_prev = 0.0
+
+    def position(self, s: dict, m: dict) -> float:
+        if not s["has_encoder"]:
+            return m["q_ideal"]
+        full = 1 << s["register_bits"]
+        half = full >> 1
+        if not self.started:
+            r = m["enc_reg"]
+            self.count = r - full if r >= half else r
+        else:
+            d = (m["enc_reg"] - self.reg_prev) & (full - 1)
+            if d >= half:  # the register moves less than half its range per period
+                d -= full
+            self.count += d
+        self.reg_prev = m["enc_reg"]
+        return float(self.count) * s["rad_per_count"]
+
+    def velocity(self, s: dict, m: dict, q: float) -> float:
+        vd = (q - self.q_prev) / s["period"] if self.started else 0.0
+        if s["velocity"] == VEL_EXACT:
+            return m["v_true"]
+        if s["velocity"] == VEL_FILTERED:
+            a = s["filter_a"]
+            self.v_filt = a * self.v_filt + (1.0 - a) * vd
+            return self.v_filt
+        return vd
+
+
+class DelayLine:
+    """The channel: what one side sent d samples ago (primed with the first sample)."""
+
+    def __init__(self, d: int, n: int):
+        self.d = d
+        self.q = [[0.0] * n for _ in range(d + 1)]
+        self.v = [[0.0] * n for _ in range(d + 1)]
+        self.head = 0
+
+    def push(self, first: bool, q: list[float], v: list[float]):
+        if first:
+            for s in range(self.d + 1):
+                self.q[s], self.v[s] = list(q), list(v)
+            return
+        self.head = (self.head + 1) % (self.d + 1)
+        self.q[self.head], self.v[self.head] = list(q), list(v)
+
+    def delayed(self, j: int) -> tuple[float, float]:
+        slot = (self.head - self.d) % (self.d + 1)
+        return self.q[slot][j], self.v[slot][j]
+
+
+def saturate(u: float, u_max: float) -> float:
+    if u_max <= 0.0:
+        return u
+    return u_max if u > u_max else (-u_max if u < -u_max else u)
+
+
+def eq18(s: dict, qm, vm, qs, vs, qm_d, vm_d, qs_d, vs_d) -> tuple[float, float]:
+    """The paper's eq. 18 with position scaling alpha, as forces added to each plant."""
+    kp, kv, kd, pe, a = s["kp"], s["kv"], s["kd"], s["pe"], s["alpha"]
+    tau_m = -kv * (vm - vs_d / a) - (kd + pe) * vm - kp * (qm - qs_d / a)
+    tau_s = -kv * (vs - a * vm_d) - (kd + pe) * vs - kp * (qs - a * qm_d)
+    return tau_m, tau_s
+
+
+# ---- the loop --------------------------------------------------------------------------------
+
+class Loop:
+    """Same interface as ``bilateral._rt.Loop``: ``Loop(spec)``, ``run(out, n)``, ``reset()``."""
+
+    def __init__(self, spec: dict):
+        self.spec = dict(spec)
+        self.n = spec["n_joints"]
+        self.stride = record.stride(self.n)
+        self.reset()
+
+    def reset(self):
+        s, n = self.spec, self.n
+        self.k = 0
+        self.sides = [Side(s["plant"][i], s, i) for i in range(2)]
+        self.ctl = [[JointController() for _ in range(n)] for _ in range(2)]
+        self.lines = [DelayLine(s["d1"], n), DelayLine(s["d2"], n)]
+        self.profile = Profile(s["profile_t"], s["profile_f"])
+
+    def period(self, rec) -> None:
+        """read -> update -> write for one sample, filling one record row."""
+        s, n = self.spec, self.n
+        T = s["period"]
+        t = float(self.k) * T
+        H = len(record.HEADER)
+        J = len(record.JOINT)
+        col = {f: i for i, f in enumerate(record.JOINT)}
+        for i in range(H):
+            rec[i] = 0.0
+        rec[0], rec[1] = float(self.k), t
+
+        # read: the drives report
+        f_now = self.profile(t)
+        meas = [[side.sense(j, f_now if side.p["has_profile"] else 0.0) for j in range(n)]
+                for side in self.sides]
+
+        # update: measurements -> channel -> eq. 18 -> saturation
+        first = not self.ctl[0][0].started
+        q = [[0.0] * n for _ in range(2)]
+        v = [[0.0] * n for _ in range(2)]
+        for i in range(2):
+            for j in range(n):
+                c, m = self.ctl[i][j], meas[i][j]
+                q[i][j] = c.position(s, m)
+                v[i][j] = c.velocity(s, m, q[i][j])
+                c.q_prev = q[i][j]
+                c.started = True
+            self.lines[i].push(first, q[i], v[i])
+        command = [[0.0] * n for _ in range(2)]
+        tau = [[0.0] * n for _ in range(2)]
+        for j in range(n):
+            qm_d, vm_d = self.lines[0].delayed(j)
+            qs_d, vs_d = self.lines[1].delayed(j)
+            tau[0][j], tau[1][j] = eq18(s, q[0][j], v[0][j], q[1][j], v[1][j],
+                                        qm_d, vm_d, qs_d, vs_d)
+            for i in range(2):
+                command[i][j] = saturate(tau[i][j], s["u_max"])
+
+        # write: what each drive applies this period
+        applied = [[0.0] * n for _ in range(2)]
+        for i in range(2):
+            for j in range(n):
+                c, m = self.ctl[i][j], meas[i][j]
+                applied[i][j] = c.u_prev if s["actuation"] == ACT_NEXT_SAMPLE else command[i][j]
+                c.u_prev = command[i][j]
+                base = H + (i * n + j) * J
+                rec[base + col["q"]] = m["q_true"]
+                rec[base + col["v"]] = m["v_true"]
+                rec[base + col["q_meas"]] = q[i][j]
+                rec[base + col["v_est"]] = v[i][j]
+                rec[base + col["enc_reg"]] = float(m["enc_reg"])
+                rec[base + col["tau"]] = tau[i][j]
+                rec[base + col["command"]] = command[i][j]
+                rec[base + col["applied"]] = applied[i][j]
+                rec[base + col["f_ext"]] = m["f_ext"]
+                rec[base + col["f_meas"]] = (m["force_v"] / s["sensitivity"] * s["arm"]
+                                             if s["has_force"] else m["force_v"])
+                rec[base + col["f_star"]] = m["f_star"]
+
+        # the simulated plant integrates over the period
+        substeps = s["substeps"]
+        constant = self.profile.constant_on(t, t + T, f_now)
+        if constant:
+            fsub = [f_now]
+        else:
+            h = T / float(substeps)
+            fsub = [self.profile(t + (float(k) + 0.5) * h) for k in range(substeps)]
+        for i, side in enumerate(self.sides):
+            for j in range(n):
+                side.advance(j, constant, fsub, applied[i][j], substeps)
+        self.k += 1
+
+    def run(self, out, n: int, flush_denormals: bool = True) -> None:
+        """n periods into ``out`` (a float64 buffer of n * stride values, e.g. numpy)."""
+        import numpy as np
+
+        rows = np.asarray(out).reshape(-1)[: n * self.stride].reshape(n, self.stride)
+        row = [0.0] * self.stride
+        for i in range(n):
+            self.period(row)
+            rows[i, :] = row

@@ -1,0 +1,227 @@
+"""What a run did, computed while the rows stream past: positions, tracking, contact, verdict.
+
+Streaming (constant memory in the run length) because the same accumulator summarises
+an hour-long trace as well as a 30 s simulation.  The verdict is deliberately simple and
+explained in words, so a user can check it against the plots:
+
+* **unstable** when any state is non-finite, when a position leaves the bound, or when the
+  motion has not died out by the end of the run although the operator's force was constant
+  over its final stretch (velocity RMS over the final window above ``SETTLE_FRACTION`` of
+  its largest window value, and above an absolute floor that quantisation alone reaches);
+* **stable** when the state stayed finite and bounded and the motion settled;
+* **inconclusive** when the operator's force still changes in the final window, so settling
+  cannot be expected.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import record
+
+WINDOW_S = 0.5           # velocity-RMS window
+FINAL_FRACTION = 0.1     # the final stretch judged for settling (at least one window)
+SETTLE_FRACTION = 0.05
+POSITION_BOUND = 1.0e3   # rad; nothing on a teleoperator legitimately goes that far
+
+
+@dataclass
+class _Window:
+    sumsq: float = 0.0
+    n: int = 0
+    f_lo: float = math.inf
+    f_hi: float = -math.inf
+
+
+@dataclass
+class RunSummary:
+    """Feed rows with :meth:`update`; read the result with :meth:`result`."""
+
+    n_joints: int
+    period: float
+    alpha: float = 1.0
+    d1: int = 0
+    wall: float | None = None
+    encoder_step: float | None = None
+    rows_seen: int = 0
+    last: np.ndarray | None = None
+    peak_q: list[float] = field(default_factory=lambda: [-math.inf, -math.inf])
+    min_q: list[float] = field(default_factory=lambda: [math.inf, math.inf])
+    max_abs_q: float = 0.0
+    nonfinite_t: float | None = None
+    err_sumsq: float = 0.0
+    err_n: int = 0
+    err_max: float = 0.0
+    err_max_t: float = 0.0
+    contact_periods: int = 0
+    contacts: int = 0
+    peak_wall_force: float = 0.0
+    impact_speeds: list[float] = field(default_factory=list)
+    windows: list[_Window] = field(default_factory=list)
+    _tail_qm: np.ndarray | None = None
+    _in_contact: bool = False
+
+    def __post_init__(self):
+        self.win_len = max(1, int(round(WINDOW_S / self.period)))
+
+    def _col(self, f, side=None, j=0):
+        return record.index(f, side, j, self.n_joints)
+
+    def update(self, rows: np.ndarray) -> None:
+        if len(rows) == 0:
+            return
+        c = self._col
+        t = rows[:, c("t")]
+        bad = ~np.isfinite(rows).all(axis=1)
+        if self.nonfinite_t is None and bad.any():
+            self.nonfinite_t = float(t[np.argmax(bad)])
+        ok = rows[~bad]
+        for s, side in enumerate(record.SIDES):
+            for j in range(self.n_joints):
+                q = ok[:, c("q", side, j)]
+                if len(q):
+                    self.peak_q[s] = max(self.peak_q[s], float(q.max()))
+                    self.min_q[s] = min(self.min_q[s], float(q.min()))
+                    self.max_abs_q = max(self.max_abs_q, float(np.abs(q).max()))
+        self._tracking(rows)
+        self._contact(rows)
+        self._velocity_windows(rows)
+        self.last = rows[-1].copy()
+        self.rows_seen += len(rows)
+
+    def _tracking(self, rows):
+        # e[k] = alpha q_m[k - d1] - q_s[k]: the slave is judged against what it was sent.
+        # The channel is primed with the first sample, and so is this history.
+        c, d = self._col, self.d1
+        if self._tail_qm is None:
+            self._tail_qm = [np.full(d, rows[0, c("q", "master", j)]) for j in range(self.n_joints)]
+        for j in range(self.n_joints):
+            qm = rows[:, c("q", "master", j)]
+            hist = np.concatenate([self._tail_qm[j], qm])
+            e = self.alpha * hist[: len(qm)] - rows[:, c("q", "slave", j)]
+            good = np.isfinite(e)
+            if good.any():
+                eg = np.where(good, e, 0.0)
+                self.err_sumsq += float(np.dot(eg, eg))
+                self.err_n += int(good.sum())
+                i = int(np.argmax(np.abs(eg)))
+                if abs(eg[i]) > self.err_max:
+                    self.err_max = float(abs(eg[i]))
+                    self.err_max_t = float(rows[i, c("t")])
+            self._tail_qm[j] = hist[len(hist) - d:] if d else hist[:0]
+
+    def _contact(self, rows):
+        if self.wall is None:
+            return
+        c = self._col
+        for j in range(self.n_joints):
+            qs = rows[:, c("q", "slave", j)]
+            vs = rows[:, c("v", "slave", j)]
+            fw = rows[:, c("f_ext", "slave", j)]
+            inside = qs > self.wall
+            self.contact_periods += int(inside.sum())
+            if inside.any():
+                self.peak_wall_force = max(self.peak_wall_force, float(np.abs(fw[inside]).max()))
+            prev = np.concatenate([[self._in_contact], inside[:-1]])
+            entries = np.flatnonzero(inside & ~prev)
+            self.contacts += len(entries)
+            # impact speed: the speed just before the wall was met
+            self.impact_speeds.extend(float(abs(vs[max(i - 1, 0)])) for i in entries)
+            self._in_contact = bool(inside[-1])
+
+    def _velocity_windows(self, rows):
+        c = self._col
+        v2 = np.zeros(len(rows))
+        for side in record.SIDES:
+            for j in range(self.n_joints):
+                v = rows[:, c("v", side, j)]
+                v2 += np.where(np.isfinite(v), v * v, 0.0)
+        fstar = rows[:, c("f_star", "master", 0)]
+        k0 = self.rows_seen
+        w = self.win_len
+        i = 0
+        while i < len(rows):
+            widx = (k0 + i) // w
+            end = min(len(rows), (widx + 1) * w - k0)
+            while len(self.windows) <= widx:
+                self.windows.append(_Window())
+            win = self.windows[widx]
+            win.sumsq += float(v2[i:end].sum())
+            win.n += end - i
+            f = fstar[i:end]
+            win.f_lo = min(win.f_lo, float(f.min()))
+            win.f_hi = max(win.f_hi, float(f.max()))
+            i = end
+
+    def result(self) -> dict:
+        n = self.rows_seen
+        out: dict = {
+            "periods": n,
+            "duration": n * self.period,
+            "final_position": {},
+            "peak_position": {},
+            "tracking_error_rms": math.sqrt(self.err_sumsq / self.err_n) if self.err_n else None,
+            "tracking_error_max": self.err_max,
+            "tracking_error_max_t": self.err_max_t,
+        }
+        if self.last is not None:
+            for side in record.SIDES:
+                out["final_position"][side] = float(self.last[self._col("q", side, 0)])
+        for s, side in enumerate(record.SIDES):
+            out["peak_position"][side] = self.peak_q[s]
+        if self.wall is not None:
+            out["contact"] = {
+                "wall": self.wall,
+                "contacts": self.contacts,
+                "time_in_contact": self.contact_periods * self.period,
+                "peak_force": self.peak_wall_force,
+                "impact_speeds": self.impact_speeds,
+            }
+        out["verdict"], out["reason"] = self._verdict()
+        return out
+
+    def _verdict(self) -> tuple[str, str]:
+        if self.nonfinite_t is not None:
+            return "unstable", f"the state became non-finite at t = {self.nonfinite_t:.3f} s"
+        if self.max_abs_q > POSITION_BOUND:
+            return "unstable", (f"a position reached {self.max_abs_q:.3g} rad, beyond the "
+                                f"{POSITION_BOUND:g} rad bound")
+        full = [w for w in self.windows if w.n > 0]
+        if not full:
+            return "inconclusive", "no samples"
+        rms = [math.sqrt(w.sumsq / w.n) for w in full]
+        n_final = max(1, int(round(len(full) * FINAL_FRACTION)))
+        final = full[-n_final:]
+        final_rms = max(rms[-n_final:])
+        peak = max(rms)
+        floor = self._floor()
+        span = f"the last {n_final * self.win_len * self.period:.2g} s"
+        if any(w.f_hi - w.f_lo > 0 for w in final):
+            return "inconclusive", (f"the operator force still changes in {span}, so the run "
+                                    "cannot show whether the motion settles")
+        if final_rms <= max(SETTLE_FRACTION * peak, floor):
+            pct = 100.0 * final_rms / peak if peak > 0 else 0.0
+            return "stable", (f"finite and bounded (|q| <= {self.max_abs_q:.3g} rad), and the "
+                              f"motion settled: velocity RMS in {span} is {final_rms:.3g} rad/s, "
+                              f"{pct:.2g}% of its peak {peak:.3g} rad/s")
+        return "unstable", (f"the motion did not settle: velocity RMS in {span} is "
+                            f"{final_rms:.3g} rad/s, {100.0 * final_rms / peak:.3g}% of its peak "
+                            f"{peak:.3g} rad/s (threshold {100 * SETTLE_FRACTION:g}%)")
+
+    def _floor(self) -> float:
+        # A one-count dither of the encoder at the sampling rate is not instability.
+        if self.encoder_step:
+            return self.encoder_step / self.period * 0.5
+        return 1e-9
+
+
+def for_config(cfg) -> RunSummary:
+    wall = cfg.environment.wall
+    enc = cfg.sensors.encoder
+    return RunSummary(
+        n_joints=cfg.joints, period=cfg.period, alpha=cfg.controller.alpha,
+        d1=cfg.controller.delay.forward, wall=wall.position if wall else None,
+        encoder_step=(2 * math.pi / enc.counts_per_rev) if enc else None)
