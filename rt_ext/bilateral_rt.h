@@ -88,10 +88,22 @@ typedef struct {
     double u_max;           /* saturation; <= 0 means none */
 } bl_controller_params;
 
+/* States smaller than this are set to zero.  A decaying filter or velocity state otherwise
+ * walks into subnormal numbers, each operation on which costs ~100 cycles on x86 (it made a
+ * step 4x slower here).  Flushing in software rather than with the FTZ/DAZ flags keeps the
+ * result independent of the CPU and reproducible by the Python twin.  Nothing physical is
+ * lost: 1e-200 of anything this loop measures is zero. */
+#define BL_TINY 1e-200
+static inline double bl_flush(double x, int on)
+{
+    return (on && x < BL_TINY && x > -BL_TINY) ? 0.0 : x;
+}
+
 typedef struct {
     int n_joints;
     double period;
     int substeps;
+    int flush_tiny;         /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
     bl_controller_params ctl;
     bl_plant_params plant[2];
@@ -197,6 +209,5 @@ void bl_loop_reset(bl_loop *L);
 void bl_loop_free(bl_loop *L);
 void bl_loop_period(bl_loop *L, double *rec);
 void bl_loop_run_lockstep(bl_loop *L, uint64_t n, double *out);
-void bl_loop_run_lockstep_ex(bl_loop *L, uint64_t n, double *out, int flush);
 
 #endif

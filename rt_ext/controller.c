@@ -65,7 +65,7 @@ static double velocity_estimate(const bl_params *p, bl_ctl_joint *c, const bl_me
     case BL_VEL_EXACT:
         return m->v_true;
     case BL_VEL_FILTERED:
-        c->v_filt = filter_update(p->ctl.filter_a, c->v_filt, vd);
+        c->v_filt = bl_flush(filter_update(p->ctl.filter_a, c->v_filt, vd), p->flush_tiny);
         return c->v_filt;
     default:
         return vd;

@@ -7,9 +7,6 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
-#if defined(__x86_64__) || defined(__i386__)
-#include <xmmintrin.h>
-#endif
 
 #include "bilateral_rt.h"
 
@@ -120,8 +117,8 @@ void bl_loop_reset(bl_loop *L)
     for (side = 0; side < 2; side++) {
         L->line[side].head = 0;
         for (j = 0; j < p->n_joints; j++) {
-            L->plant[side][j].q = p->plant[side].q0;
-            L->plant[side][j].v = p->plant[side].v0;
+            L->plant[side][j].q = bl_flush(p->plant[side].q0, p->flush_tiny);
+            L->plant[side][j].v = bl_flush(p->plant[side].v0, p->flush_tiny);
             bl_rng_seed(&L->plant[side][j].rng, p->seed, (uint64_t)(side * BL_MAX_JOINTS + j));
         }
     }
@@ -178,50 +175,12 @@ void bl_loop_period(bl_loop *L, double *rec)
     L->k++;
 }
 
-/* Subnormal operands cost ~100 cycles each on x86; a decaying filter or velocity state
- * walks into them and made a step 4x slower here.  Flush them for the duration of a run. */
-static unsigned flush_denormals_begin(void)
-{
-#if defined(__x86_64__) || defined(__i386__)
-    unsigned old = _mm_getcsr();
-    _mm_setcsr(old | 0x8040u); /* FTZ | DAZ */
-    return old;
-#elif defined(__aarch64__)
-    uint64_t old;
-    __asm__ volatile("mrs %0, fpcr" : "=r"(old));
-    __asm__ volatile("msr fpcr, %0" : : "r"(old | (1ULL << 24)));
-    return (unsigned)old;
-#else
-    return 0;
-#endif
-}
-
-static void flush_denormals_end(unsigned old)
-{
-#if defined(__x86_64__) || defined(__i386__)
-    _mm_setcsr(old);
-#elif defined(__aarch64__)
-    uint64_t v = old;
-    __asm__ volatile("msr fpcr, %0" : : "r"(v));
-#else
-    (void)old;
-#endif
-}
-
 /* n periods back to back on the virtual clock, records into out[n * stride].  RT-safe
- * (called without the GIL); flush selects the subnormal flushing described above. */
-void bl_loop_run_lockstep_ex(bl_loop *L, uint64_t n, double *out, int flush)
+ * (called without the GIL). */
+void bl_loop_run_lockstep(bl_loop *L, uint64_t n, double *out)
 {
     const size_t stride = (size_t)BL_STRIDE(L->p.n_joints);
-    unsigned old = flush ? flush_denormals_begin() : 0;
     uint64_t i;
     for (i = 0; i < n; i++)
         bl_loop_period(L, out + i * stride);
-    if (flush)
-        flush_denormals_end(old);
-}
-
-void bl_loop_run_lockstep(bl_loop *L, uint64_t n, double *out)
-{
-    bl_loop_run_lockstep_ex(L, n, out, 1);
 }

@@ -112,7 +112,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     PyObject *spec, *plants, *pt = NULL, *pf = NULL;
     bl_params p;
     long long n_joints, substeps, seed_lo, seed_hi, d1, d2, velocity, actuation, has_enc,
-        bits, has_force;
+        bits, has_force, flush_tiny;
     double *tbuf = NULL, *fbuf = NULL;
     Py_ssize_t np_ = 0;
     int rc;
@@ -125,7 +125,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     }
     memset(&p, 0, sizeof p);
     if (get_int(spec, "n_joints", &n_joints) || get_double(spec, "period", &p.period) ||
-        get_int(spec, "substeps", &substeps) || get_int(spec, "seed_lo", &seed_lo) ||
+        get_int(spec, "substeps", &substeps) || get_int(spec, "flush_tiny", &flush_tiny) || get_int(spec, "seed_lo", &seed_lo) ||
         get_int(spec, "seed_hi", &seed_hi) || get_double(spec, "kp", &p.ctl.kp) ||
         get_double(spec, "kv", &p.ctl.kv) || get_double(spec, "kd", &p.ctl.kd) ||
         get_double(spec, "pe", &p.ctl.pe) || get_double(spec, "alpha", &p.ctl.alpha) ||
@@ -141,6 +141,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
         return -1;
     p.n_joints = (int)n_joints;
     p.substeps = (int)substeps;
+    p.flush_tiny = (int)flush_tiny;
     p.seed = ((uint64_t)seed_hi << 32) | (uint64_t)(uint32_t)seed_lo;
     p.ctl.d1 = (int)d1;
     p.ctl.d2 = (int)d2;
@@ -216,17 +217,16 @@ static int check_ready(LoopObject *self)
     return 0;
 }
 
-/* run(out, n, flush_denormals=True): n lock-step periods into the writable float64 buffer. */
+/* run(out, n): n lock-step periods into the writable float64 buffer. */
 static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
 {
-    static char *kwlist[] = {"out", "n", "flush_denormals", NULL};
+    static char *kwlist[] = {"out", "n", NULL};
     Py_buffer buf;
     unsigned long long n;
-    int flush = 1;
     size_t stride;
     if (check_ready(self))
         return NULL;
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K|p", kwlist, &buf, &n, &flush))
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K", kwlist, &buf, &n))
         return NULL;
     stride = (size_t)BL_STRIDE(self->loop.p.n_joints);
     if ((size_t)buf.len < n * stride * sizeof(double)) {
@@ -236,7 +236,7 @@ static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
         return NULL;
     }
     Py_BEGIN_ALLOW_THREADS
-    bl_loop_run_lockstep_ex(&self->loop, n, (double *)buf.buf, flush);
+    bl_loop_run_lockstep(&self->loop, n, (double *)buf.buf);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&buf);
     Py_RETURN_NONE;
@@ -265,7 +265,7 @@ static PyObject *Loop_get_stride(LoopObject *self, void *c)
 
 static PyMethodDef Loop_methods[] = {
     {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
-     "run(out, n, flush_denormals=True): n lock-step periods, records into out."},
+     "run(out, n): n lock-step periods, records into out."},
     {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},
     {NULL, NULL, 0, NULL}};
 

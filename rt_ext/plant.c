@@ -106,10 +106,14 @@ void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_st
     m->q_ideal = j->q;
     m->enc_reg = 0;
     if (s->has_encoder) {
-        /* An incremental encoder counts edges: floor, not round. */
-        int64_t count = (int64_t)floor(j->q / s->rad_per_count);
-        uint64_t mask = (s->register_bits >= 64) ? ~0ULL : ((1ULL << s->register_bits) - 1ULL);
-        m->enc_reg = (uint32_t)((uint64_t)count & mask);
+        /* An incremental encoder counts edges: floor, not round.  The register keeps the
+         * count modulo 2^bits; fmod is exact, so this stays defined however far a diverging
+         * simulation runs (a cast of a huge double to an integer would not be). */
+        double full = (double)((uint64_t)1 << s->register_bits);
+        double r = fmod(floor(j->q / s->rad_per_count), full);
+        if (r < 0.0)
+            r += full;
+        m->enc_reg = isfinite(r) ? (uint32_t)r : 0u;
     }
     if (s->has_force) {
         double v = s->sensitivity * (f_ext / s->arm);
@@ -121,12 +125,12 @@ void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_st
     }
 }
 
-static void zoh_apply(const bl_zoh *z, bl_plant_joint *j, double u)
+static void zoh_apply(const bl_zoh *z, bl_plant_joint *j, double u, int flush)
 {
     double q = z->phi[0] * j->q + z->phi[1] * j->v + z->gam[0] * u;
     double v = z->phi[2] * j->q + z->phi[3] * j->v + z->gam[1] * u;
-    j->q = q;
-    j->v = v;
+    j->q = bl_flush(q, flush);
+    j->v = bl_flush(v, flush);
 }
 
 /* The wall enters as an affine input: -K_e (q - q_w) = -K_e q + K_e q_w, the -K_e q part
@@ -154,7 +158,7 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force
     if (force_constant || !pp->has_profile) {
         bl_plant_joint trial = *j;
         int mode = in_contact(pp, j->q);
-        zoh_apply(&pp->step[mode], &trial, total_input(pp, mode, u, f0));
+        zoh_apply(&pp->step[mode], &trial, total_input(pp, mode, u, f0), p->flush_tiny);
         if (in_contact(pp, trial.q) == mode) {
             j->q = trial.q;
             j->v = trial.v;
@@ -164,6 +168,6 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force
     for (s = 0; s < p->substeps; s++) {
         int mode = in_contact(pp, j->q);
         double f = pp->has_profile ? (force_constant ? f0 : fsub[s]) : 0.0;
-        zoh_apply(&pp->sub[mode], j, total_input(pp, mode, u, f));
+        zoh_apply(&pp->sub[mode], j, total_input(pp, mode, u, f), p->flush_tiny);
     }
 }

@@ -94,6 +94,7 @@ def loop_spec(cfg: Config) -> dict:
         "n_joints": cfg.joints,
         "period": T,
         "substeps": cfg.environment.substeps,
+        "flush_tiny": 1,
         "seed_lo": cfg.seed & 0xFFFFFFFF,
         "seed_hi": cfg.seed >> 32,
         "kp": c.kp,

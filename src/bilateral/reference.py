@@ -5,7 +5,7 @@ and a Python twin of the same interface), takes the same spec from ``model.loop_
 writes the same record rows.  Each function performs the floating-point operations of its C
 counterpart in the same order, so the conformance suite (tests/test_conformance.py) can
 require agreement to 1e-9 and in practice sees identical bits; the one intended difference is
-that C flushes subnormals to zero, which moves results by less than 1e-300.
+none: both set states below 1e-200 to zero the same way (``flush``).
 
 Not real-time: it allocates freely and runs about 50x slower than C.
 """
@@ -20,6 +20,12 @@ MASK64 = (1 << 64) - 1
 VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = 0, 1, 2
 ACT_IMMEDIATE, ACT_NEXT_SAMPLE = 0, 1
 MAX_JOINTS = 16
+TINY = 1e-200
+
+
+def flush(x: float, on) -> float:
+    """States below 1e-200 are zero (rt_ext/bilateral_rt.h: the C loop avoids subnormals)."""
+    return 0.0 if (on and -TINY < x < TINY) else x
 
 
 # ---- noise: splitmix64 + Box-Muller (rt_ext/plant.c) ---------------------------------------
@@ -92,8 +98,8 @@ class Side:
         self.sub = _zoh_modes(sp["sub"])
         n = spec["n_joints"]
         seed = spec["seed_lo"] | (spec["seed_hi"] << 32)
-        self.q = [sp["q0"]] * n
-        self.v = [sp["v0"]] * n
+        self.q = [flush(sp["q0"], spec["flush_tiny"])] * n
+        self.v = [flush(sp["v0"], spec["flush_tiny"])] * n
         self.rng = [Rng(seed, index * MAX_JOINTS + j) for j in range(n)]
 
     def in_contact(self, q: float) -> bool:
@@ -115,8 +121,12 @@ class Side:
         m = {"q_true": q, "v_true": v, "f_ext": f_ext, "f_star": f_star, "q_ideal": q,
              "enc_reg": 0}
         if s["has_encoder"]:
-            count = math.floor(q / s["rad_per_count"])  # an encoder counts edges: floor
-            m["enc_reg"] = count & ((1 << s["register_bits"]) - 1)
+            # an encoder counts edges (floor); the register keeps the count modulo 2^bits
+            x = q / s["rad_per_count"]
+            if math.isfinite(x):
+                full = float(1 << s["register_bits"])
+                r = math.fmod(float(math.floor(x)), full)
+                m["enc_reg"] = int(r + full if r < 0.0 else r)
         if s["has_force"]:
             volts = s["sensitivity"] * (f_ext / s["arm"])
             if s["noise_std"] > 0.0:
@@ -137,14 +147,14 @@ class Side:
         q, v = self.q[j], self.v[j]
         if constant or not has_profile:
             mode = int(self.in_contact(q))
-            tq, tv = _apply(self.step[mode], q, v, self._input(mode, u, f0))
+            tq, tv = _apply(self.step[mode], q, v, self._input(mode, u, f0), self.sp["flush_tiny"])
             if int(self.in_contact(tq)) == mode:
                 self.q[j], self.v[j] = tq, tv
                 return
         for s in range(substeps):
             mode = int(self.in_contact(q))
             f = (f0 if constant else fsub[s]) if has_profile else 0.0
-            q, v = _apply(self.sub[mode], q, v, self._input(mode, u, f))
+            q, v = _apply(self.sub[mode], q, v, self._input(mode, u, f), self.sp["flush_tiny"])
         self.q[j], self.v[j] = q, v
 
 
@@ -152,10 +162,10 @@ def _zoh_modes(flat: list[float]):
     return [(flat[6 * m: 6 * m + 4], flat[6 * m + 4: 6 * m + 6]) for m in range(2)]
 
 
-def _apply(z, q: float, v: float, u: float) -> tuple[float, float]:
+def _apply(z, q: float, v: float, u: float, on) -> tuple[float, float]:
     phi, gam = z
-    return (phi[0] * q + phi[1] * v + gam[0] * u,
-            phi[2] * q + phi[3] * v + gam[1] * u)
+    return (flush(phi[0] * q + phi[1] * v + gam[0] * u, on),
+            flush(phi[2] * q + phi[3] * v + gam[1] * u, on))
 
 
 # ---- controller (rt_ext/controller.c) --------------------------------------------------------
@@ -193,7 +203,7 @@ class JointController:
             return m["v_true"]
         if s["velocity"] == VEL_FILTERED:
             a = s["filter_a"]
-            self.v_filt = a * self.v_filt + (1.0 - a) * vd
+            self.v_filt = flush(a * self.v_filt + (1.0 - a) * vd, s.get("flush_tiny", 1))
             return self.v_filt
         return vd
 
@@ -326,7 +336,7 @@ class Loop:
                 side.advance(j, constant, fsub, applied[i][j], substeps)
         self.k += 1
 
-    def run(self, out, n: int, flush_denormals: bool = True) -> None:
+    def run(self, out, n: int) -> None:
         """n periods into ``out`` (a float64 buffer of n * stride values, e.g. numpy)."""
         import numpy as np
 

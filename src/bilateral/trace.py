@@ -155,6 +155,7 @@ _MSG_HEADER = [("op", "u1"), ("len", "<u8"), ("chan", "<u2"), ("seq", "<u4"),
                ("log_time", "<u8"), ("publish_time", "<u8")]
 _MSG_HEADER_SIZE = 31
 _INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
+_LEN_BYTES = np.arange(1, 9)  # where a record's u64 length sits after its opcode
 
 
 # ----------------------------------------------------------------------------------- schemas
@@ -663,7 +664,8 @@ class TraceWriter:
                          f"trace ended by exception: {exc_type.__name__}: {exc}")
             self.close()
         except Exception as close_exc:  # noqa: BLE001
-            exc.add_note(f"bilateral.trace: closing the trace also failed: {close_exc!r}")
+            if hasattr(exc, "add_note"):  # Python >= 3.11
+                exc.add_note(f"bilateral.trace: closing the trace also failed: {close_exc!r}")
         return False
 
 
@@ -850,12 +852,9 @@ class _Scanner:
             offs = np.sort(entries["offset"].astype(np.int64))
             if len(offs) and (offs[0] < 0 or offs[-1] + 9 > len(buf)):
                 return None
-            op = buf[offs]
-            lens = np.zeros(len(offs), np.int64)
-            for b in range(8):
-                lens |= buf[offs + 1 + b].astype(np.int64) << (8 * b)
-            if np.any(op != Opcode.MESSAGE):
+            if np.any(buf[offs] != Opcode.MESSAGE):
                 return None
+            lens = buf[offs[:, None] + _LEN_BYTES].view("<u8")
             covered += int(lens.sum()) + 9 * len(offs)
             out[cid] = offs
         return out if covered == len(buf) else None

@@ -25,7 +25,7 @@ plant:
   slave: {gain: 19.34, time_constant: 1.217}
 operator:
   stiffness: 0.5       # V/rad: the hand's grip
-  damping: 0.05        # V s/rad
+  damping: 0.3         # V s/rad: a hand damps more than the motor's own friction
   force:
     type: table        # [time s, force V]: three pushes, each harder, then let the arm drift back
     points:
@@ -47,7 +47,7 @@ environment:
   wall:
     position: 3.5
     stiffness: 20.0    # V/rad
-    damping: 0.05
+    damping: 0.2
   substeps: 10
 sensors:
   encoder:

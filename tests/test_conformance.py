@@ -1,0 +1,85 @@
+"""The C core against its pure-Python twin: same spec in, same rows out (to 1e-9 relative),
+noise, quantisation, wrap and saturation included."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bilateral import config, sim
+
+
+def assert_rows_agree(a, b):
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a, b, rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize("preset", ["paper-simulation", "paper-experiment"])
+def test_presets_agree_over_the_whole_run(preset):
+    cfg = config.load(preset)
+    assert_rows_agree(sim.run(cfg, "c"), sim.run(cfg, "python"))
+
+
+def _finite(lo, hi):
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def configs(draw):
+    period = draw(_finite(2e-4, 0.02))
+    velocity = draw(st.sampled_from(["exact", "difference", "filtered"]))
+    ctl = {
+        "kp": draw(_finite(0, 30)), "kv": draw(_finite(0, 5)), "kd": draw(_finite(0, 2)),
+        "pe": draw(_finite(0, 0.5)), "alpha": draw(_finite(0.2, 5)),
+        "delay": {"forward": draw(st.integers(0, 6)), "backward": draw(st.integers(0, 6))},
+        "velocity": velocity,
+        "actuation": draw(st.sampled_from(["immediate", "next_sample"])),
+        "saturation": draw(st.one_of(st.none(), _finite(0.1, 10))),
+    }
+    if velocity == "filtered":
+        ctl["filter_cutoff"] = draw(_finite(0.5, 0.45 / period))
+
+    def plant():
+        if draw(st.booleans()):
+            return {"gain": draw(_finite(0.5, 50)), "time_constant": draw(_finite(0.05, 3)),
+                    "q0": draw(_finite(-3, 3))}
+        return {"mass": draw(_finite(0.01, 3)), "damping": draw(_finite(0, 3)),
+                "v0": draw(_finite(-5, 5))}
+
+    kind = draw(st.sampled_from(["none", "step", "ramp", "table"]))
+    force = {"type": kind}
+    if kind == "step":
+        force.update(start=draw(_finite(0, 0.5)), amplitude=draw(_finite(-20, 20)),
+                     end=draw(st.one_of(st.none(), _finite(0.6, 2))))
+    elif kind == "ramp":
+        force.update(start=draw(_finite(0, 0.5)), end=draw(_finite(0.6, 2)),
+                     amplitude=draw(_finite(-20, 20)))
+    elif kind == "table":
+        ts = sorted(draw(st.lists(_finite(0, 2), min_size=1, max_size=6)))
+        force["points"] = [[t, draw(_finite(-20, 20))] for t in ts]
+    wall = draw(st.one_of(st.none(), st.fixed_dictionaries({
+        "position": _finite(-0.5, 2), "stiffness": _finite(0, 2000), "damping": _finite(0, 5)})))
+    enc = draw(st.one_of(st.none(), st.fixed_dictionaries({
+        "counts_per_rev": st.integers(16, 20000), "register_bits": st.integers(8, 32)})))
+    fs = draw(st.one_of(st.none(), st.fixed_dictionaries({
+        "sensitivity": _finite(0.1, 10), "arm": _finite(0.01, 1), "noise_std": _finite(0, 0.5)})))
+    return config.load_dict({
+        "name": "random", "period": period, "duration": 300 * period,
+        "joints": draw(st.integers(1, 3)), "seed": draw(st.integers(0, 2**64 - 1)),
+        "controller": ctl, "plant": {"master": plant(), "slave": plant()},
+        "operator": {"stiffness": draw(_finite(0, 50)), "damping": draw(_finite(0, 5)),
+                     "force": force},
+        "environment": {"wall": wall, "substeps": draw(st.integers(1, 30))},
+        "sensors": {"encoder": enc, "force": fs},
+    })
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cfg=configs())
+def test_random_configs_agree(cfg):
+    c = sim.run(cfg, "c")
+    py = sim.run(cfg, "python")
+    # an unstable random config may overflow to inf/nan: both must do so at the same places
+    np.testing.assert_array_equal(np.isfinite(c), np.isfinite(py))
+    fin = np.isfinite(c)
+    assert_rows_agree(np.where(fin, c, 0.0), np.where(fin, py, 0.0))
