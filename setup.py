@@ -9,8 +9,12 @@ setup(
             include_dirs=["rt_ext"],
             depends=["rt_ext/bilateral_rt.h"],
             # Same IEEE arithmetic as the Python twin: no fused multiply-add, no fast-math.
-            extra_compile_args=["-std=c99", "-O2", "-ffp-contract=off", "-fno-fast-math",
-                                "-Wall", "-Wextra", "-Wno-missing-field-initializers"],
+            extra_compile_args=["-std=c99", "-O3", "-ffp-contract=off", "-fno-fast-math",
+                                "-Wall", "-Wextra", "-Wno-missing-field-initializers",
+                                # only PyInit__rt is exported: calls between the core's
+                                # files stay direct instead of going through the PLT
+                                "-fvisibility=hidden", "-flto"],
+            extra_link_args=["-flto", "-O3"],
             libraries=["m"],
         )
     ]

@@ -109,12 +109,17 @@ typedef struct {
     bl_plant_params plant[2];
     bl_sensor_params sensor;
     bl_profile profile;
+    /* Reciprocals, derived by bl_loop_init: a division costs ~15 cycles of latency on the
+     * critical path, a multiplication 4.  The twin derives the same values the same way. */
+    double inv_period, inv_alpha, counts_per_rad, inv_arm, volts_to_force;
 } bl_params;
 
 /* ---- state ------------------------------------------------------------------------------ */
 
 typedef struct {
     uint64_t state;
+    int has_spare;          /* Box-Muller's second normal, kept for the next draw */
+    double spare;
 } bl_rng;
 
 /* One joint of one side: the simulated plant and its sensors (the drive's half). */
@@ -169,6 +174,7 @@ typedef struct bl_loop {
     bl_driver drv;
     uint64_t k;             /* periods done */
     double f_star_now;      /* exogenous force at the current sample */
+    double const_value, const_from, const_until; /* F* = const_value on [from, until) */
     int profile_cursor;
     bl_plant_joint plant[2][BL_MAX_JOINTS];
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
@@ -189,7 +195,7 @@ double bl_rng_gauss(bl_rng *r);
 
 /* plant.c */
 double bl_profile_eval(const bl_profile *pr, int *cursor, double t);
-int bl_profile_constant_on(const bl_profile *pr, int cursor, double t0, double t1, double v0);
+double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, double v0);
 double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star);
 void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
                     bl_measurement *m);

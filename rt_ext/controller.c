@@ -60,7 +60,7 @@ static double measured_position(const bl_sensor_params *s, bl_ctl_joint *c,
 static double velocity_estimate(const bl_params *p, bl_ctl_joint *c, const bl_measurement *m,
                                 double q)
 {
-    double vd = c->started ? (q - c->q_prev) / p->period : 0.0;
+    double vd = c->started ? (q - c->q_prev) * p->inv_period : 0.0;
     switch (p->ctl.velocity) {
     case BL_VEL_EXACT:
         return m->v_true;
@@ -113,8 +113,8 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
 
     for (side = 0; side < 2; side++) {
         bl_delay_line *l = &line[side];
-        if (!first)
-            l->head = (l->head + 1) % l->len;
+        if (!first && ++l->head == l->len) /* no integer division: it costs ~25 cycles */
+            l->head = 0;
         for (j = 0; j < n; j++) {
             bl_ctl_joint *c = &ctl[side][j];
             const bl_measurement *m = &meas[side][j];
@@ -126,22 +126,23 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
             line_push(l, n, j, first, q[side][j], v[side][j]);
             r[BL_J_Q_MEAS] = q[side][j];
             r[BL_J_V_EST] = v[side][j];
-            r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v / p->sensor.sensitivity * p->sensor.arm
-                                                 : m->force_v;
+            r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v * p->volts_to_force : m->force_v;
         }
     }
     for (j = 0; j < n; j++) {
-        /* slot of the sample sent d periods ago */
-        int sm = (line[BL_MASTER].head - g->d1 % line[BL_MASTER].len + line[BL_MASTER].len) %
-                 line[BL_MASTER].len;
-        int ss = (line[BL_SLAVE].head - g->d2 % line[BL_SLAVE].len + line[BL_SLAVE].len) %
-                 line[BL_SLAVE].len;
+        /* slot of the sample sent d periods ago: head - d, wrapped (d < len) */
+        int sm = line[BL_MASTER].head - g->d1;
+        int ss = line[BL_SLAVE].head - g->d2;
+        if (sm < 0)
+            sm += line[BL_MASTER].len;
+        if (ss < 0)
+            ss += line[BL_SLAVE].len;
         double qm_d = line[BL_MASTER].q[sm * n + j], vm_d = line[BL_MASTER].v[sm * n + j];
         double qs_d = line[BL_SLAVE].q[ss * n + j], vs_d = line[BL_SLAVE].v[ss * n + j];
         double qm = q[BL_MASTER][j], vm = v[BL_MASTER][j];
         double qs = q[BL_SLAVE][j], vs = v[BL_SLAVE][j];
-        double tau_m = -g->kv * (vm - vs_d / g->alpha) - (g->kd + g->pe) * vm -
-                       g->kp * (qm - qs_d / g->alpha);
+        double tau_m = -g->kv * (vm - vs_d * p->inv_alpha) - (g->kd + g->pe) * vm -
+                       g->kp * (qm - qs_d * p->inv_alpha);
         double tau_s = -g->kv * (vs - g->alpha * vm_d) - (g->kd + g->pe) * vs -
                        g->kp * (qs - g->alpha * qm_d);
         command[BL_MASTER][j] = saturate(tau_m, g->u_max);

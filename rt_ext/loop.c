@@ -12,8 +12,8 @@
 
 /* ---- the simulated-plant driver --------------------------------------------------------- */
 
-/* RT-safe. */
-static int sim_read(bl_driver *d, bl_loop *L, double t)
+/* RT-safe.  Always inlined at the loop's direct call (see bl_loop_period). */
+static inline __attribute__((always_inline)) int sim_read(bl_driver *d, bl_loop *L, double t)
 {
     const bl_params *p = &L->p;
     int side, j;
@@ -28,13 +28,20 @@ static int sim_read(bl_driver *d, bl_loop *L, double t)
 }
 
 /* Hold the applied command over the period and integrate the plant exactly.  RT-safe. */
-static int sim_write(bl_driver *d, bl_loop *L, double t)
+static inline __attribute__((always_inline)) int sim_write(bl_driver *d, bl_loop *L, double t)
 {
     const bl_params *p = &L->p;
     int side, j, s;
-    int constant = bl_profile_constant_on(&p->profile, L->profile_cursor, t, t + p->period,
-                                          L->f_star_now);
+    int constant;
     (void)d;
+    /* F* = v0 on [t, until): remembered, since it usually holds for thousands of periods */
+    if (!(L->f_star_now == L->const_value && t >= L->const_from && t < L->const_until)) {
+        L->const_value = L->f_star_now;
+        L->const_from = t;
+        L->const_until = bl_profile_constant_until(&p->profile, L->profile_cursor, t,
+                                                   L->f_star_now);
+    }
+    constant = t + p->period <= L->const_until;
     if (constant) {
         L->fsub[0] = L->f_star_now;
     } else {
@@ -74,6 +81,11 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
         p->substeps > BL_MAX_SUBSTEPS || p->ctl.d1 < 0 || p->ctl.d2 < 0 || p->profile.n < 0)
         return -1;
     L->p = *p;
+    L->p.inv_period = 1.0 / p->period;
+    L->p.inv_alpha = 1.0 / p->ctl.alpha;
+    L->p.counts_per_rad = p->sensor.has_encoder ? 1.0 / p->sensor.rad_per_count : 0.0;
+    L->p.inv_arm = 1.0 / p->sensor.arm;
+    L->p.volts_to_force = p->sensor.arm / p->sensor.sensitivity;
     need = 2 * n * (size_t)(p->ctl.d1 + 1) + 2 * n * (size_t)(p->ctl.d2 + 1) +
            2 * (size_t)p->profile.n;
     m = (double *)calloc(need ? need : 1, sizeof(double));
@@ -111,6 +123,8 @@ void bl_loop_reset(bl_loop *L)
     int side, j;
     L->k = 0;
     L->profile_cursor = 0;
+    L->const_value = NAN;
+    L->const_from = L->const_until = 0.0;
     memset(L->ctl, 0, sizeof L->ctl);
     memset(L->applied, 0, sizeof L->applied);
     memset(L->command, 0, sizeof L->command);
@@ -150,7 +164,12 @@ void bl_loop_period(bl_loop *L, double *rec)
     rec[BL_F_FAULT] = 0.0;
     rec[BL_F_STATE] = 0.0;
 
-    L->drv.read(&L->drv, L, t);
+    /* The sim driver is called directly so the compiler can inline it: an indirect call
+     * costs little, but it hides the whole plant from the optimiser. */
+    if (L->drv.read == sim_read)
+        sim_read(&L->drv, L, t);
+    else
+        L->drv.read(&L->drv, L, t);
     bl_controller_step(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
                        L->command, rec);
     for (side = 0; side < 2; side++) {
@@ -171,7 +190,10 @@ void bl_loop_period(bl_loop *L, double *rec)
             r[BL_J_F_STAR] = m->f_star;
         }
     }
-    L->drv.write(&L->drv, L, t);
+    if (L->drv.write == sim_write)
+        sim_write(&L->drv, L, t);
+    else
+        L->drv.write(&L->drv, L, t);
     L->k++;
 }
 

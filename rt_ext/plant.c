@@ -23,6 +23,8 @@ void bl_rng_seed(bl_rng *r, uint64_t seed, uint64_t stream)
     /* Streams are separated by hashing, so joint i's noise does not shift when joint j's
      * sensor is switched off. */
     r->state = splitmix64_mix(seed ^ splitmix64_mix(stream + 1));
+    r->has_spare = 0;
+    r->spare = 0.0;
 }
 
 uint64_t bl_rng_next(bl_rng *r)
@@ -31,13 +33,21 @@ uint64_t bl_rng_next(bl_rng *r)
     return splitmix64_mix(r->state);
 }
 
-/* Box-Muller, cosine branch only: one draw per sensor read keeps the stream position a pure
- * function of the period index.  RT-safe. */
+/* Box-Muller: each pair of uniforms gives two normals, the cosine one now and the sine
+ * one at the next call, which halves the cost of the transcendental functions.  RT-safe. */
 double bl_rng_gauss(bl_rng *r)
 {
-    double u1 = (double)((bl_rng_next(r) >> 11) + 1) * 0x1.0p-53; /* (0, 1]: log is finite */
-    double u2 = (double)(bl_rng_next(r) >> 11) * 0x1.0p-53;
-    return sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+    double u1, u2, rad;
+    if (r->has_spare) {
+        r->has_spare = 0;
+        return r->spare;
+    }
+    u1 = (double)((bl_rng_next(r) >> 11) + 1) * 0x1.0p-53; /* (0, 1]: log is finite */
+    u2 = (double)(bl_rng_next(r) >> 11) * 0x1.0p-53;
+    rad = sqrt(-2.0 * log(u1));
+    r->spare = rad * sin(6.283185307179586 * u2);
+    r->has_spare = 1;
+    return rad * cos(6.283185307179586 * u2);
 }
 
 /* ---- exogenous force profile ------------------------------------------------------------ */
@@ -59,23 +69,20 @@ double bl_profile_eval(const bl_profile *pr, int *cursor, double t)
     return pr->f[c] + (pr->f[c + 1] - pr->f[c]) * ((t - pr->t[c]) / (pr->t[c + 1] - pr->t[c]));
 }
 
-/* Whether the profile keeps the value v0 (its value at t0) on all of [t0, t1).  When it
- * does, a period can be integrated in one exact step instead of sub-steps.  RT-safe. */
-int bl_profile_constant_on(const bl_profile *pr, int cursor, double t0, double t1, double v0)
+/* The end of the stretch [t0, until) over which the profile keeps the value v0 (its value
+ * at t0).  Over a period inside it, one exact step replaces the sub-steps.  RT-safe. */
+double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, double v0)
 {
     int j = (pr->n > 0 && t0 < pr->t[0]) ? 0 : cursor + 1;
-    for (; j < pr->n; j++) {
+    for (; j < pr->n; j++)
         if (pr->f[j] != v0)
-            return 0;
-        if (pr->t[j] >= t1)
-            return 1;
-    }
-    return 1;
+            return j > 0 ? pr->t[j - 1] : pr->t[0]; /* the value leaves v0 at breakpoint j-1 */
+    return INFINITY;
 }
 
 /* ---- plant ------------------------------------------------------------------------------ */
 
-static int in_contact(const bl_plant_params *pp, double q)
+static inline int in_contact(const bl_plant_params *pp, double q)
 {
     return pp->has_wall && q > pp->wall_q;
 }
@@ -92,7 +99,7 @@ double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *
 
 /* What the drive reports at the sample instant: encoder register, force sensor voltage, and
  * (sim only) the truth.  RT-safe. */
-void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
+__attribute__((hot)) void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
                     bl_measurement *m)
 {
     const bl_plant_params *pp = &p->plant[side];
@@ -109,14 +116,20 @@ void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_st
         /* An incremental encoder counts edges: floor, not round.  The register keeps the
          * count modulo 2^bits; fmod is exact, so this stays defined however far a diverging
          * simulation runs (a cast of a huge double to an integer would not be). */
-        double full = (double)((uint64_t)1 << s->register_bits);
-        double r = fmod(floor(j->q / s->rad_per_count), full);
-        if (r < 0.0)
-            r += full;
-        m->enc_reg = isfinite(r) ? (uint32_t)r : 0u;
+        double c = floor(j->q * p->counts_per_rad);
+        if (c > -4.0e18 && c < 4.0e18) {
+            uint64_t mask = ((uint64_t)1 << s->register_bits) - 1u;
+            m->enc_reg = (uint32_t)((uint64_t)(int64_t)c & mask);
+        } else {
+            double full = (double)((uint64_t)1 << s->register_bits);
+            double r = fmod(c, full); /* same value as the mask, for any double */
+            if (r < 0.0)
+                r += full;
+            m->enc_reg = isfinite(r) ? (uint32_t)r : 0u;
+        }
     }
     if (s->has_force) {
-        double v = s->sensitivity * (f_ext / s->arm);
+        double v = s->sensitivity * (f_ext * p->inv_arm);
         if (s->noise_std > 0.0)
             v = v + s->noise_std * bl_rng_gauss(&j->rng);
         m->force_v = v;
@@ -125,17 +138,17 @@ void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_st
     }
 }
 
-static void zoh_apply(const bl_zoh *z, bl_plant_joint *j, double u, int flush)
+static inline void zoh_apply(const bl_zoh *z, double *q, double *v, double u, int flush)
 {
-    double q = z->phi[0] * j->q + z->phi[1] * j->v + z->gam[0] * u;
-    double v = z->phi[2] * j->q + z->phi[3] * j->v + z->gam[1] * u;
-    j->q = bl_flush(q, flush);
-    j->v = bl_flush(v, flush);
+    double qn = z->phi[0] * *q + z->phi[1] * *v + z->gam[0] * u;
+    double vn = z->phi[2] * *q + z->phi[3] * *v + z->gam[1] * u;
+    *q = bl_flush(qn, flush);
+    *v = bl_flush(vn, flush);
 }
 
 /* The wall enters as an affine input: -K_e (q - q_w) = -K_e q + K_e q_w, the -K_e q part
  * being inside the contact-mode matrices. */
-static double total_input(const bl_plant_params *pp, int mode, double u, double f)
+static inline double total_input(const bl_plant_params *pp, int mode, double u, double f)
 {
     return mode == BL_MODE_CONTACT ? u + f + pp->wall_k * pp->wall_q : u + f;
 }
@@ -156,18 +169,18 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force
     int s;
 
     if (force_constant || !pp->has_profile) {
-        bl_plant_joint trial = *j;
-        int mode = in_contact(pp, j->q);
-        zoh_apply(&pp->step[mode], &trial, total_input(pp, mode, u, f0), p->flush_tiny);
-        if (in_contact(pp, trial.q) == mode) {
-            j->q = trial.q;
-            j->v = trial.v;
+        double q = j->q, v = j->v;
+        int mode = in_contact(pp, q);
+        zoh_apply(&pp->step[mode], &q, &v, total_input(pp, mode, u, f0), p->flush_tiny);
+        if (in_contact(pp, q) == mode) {
+            j->q = q;
+            j->v = v;
             return;
         }
     }
     for (s = 0; s < p->substeps; s++) {
         int mode = in_contact(pp, j->q);
         double f = pp->has_profile ? (force_constant ? f0 : fsub[s]) : 0.0;
-        zoh_apply(&pp->sub[mode], j, total_input(pp, mode, u, f), p->flush_tiny);
+        zoh_apply(&pp->sub[mode], &j->q, &j->v, total_input(pp, mode, u, f), p->flush_tiny);
     }
 }

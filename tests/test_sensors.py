@@ -99,7 +99,7 @@ def _twin_filter(a, x):
     # the twin's estimator: one JointController fed an exact position whose backward
     # difference is x, so only the smoother shapes the result
     jc = reference.JointController()
-    spec = {"period": 1.0, "velocity": reference.VEL_FILTERED, "filter_a": a}
+    spec = {"period": 1.0, "inv_period": 1.0, "velocity": reference.VEL_FILTERED, "filter_a": a}
     jc.started = True
     out = []
     q = 0.0

@@ -39,15 +39,22 @@ def _mix(z: int) -> int:
 class Rng:
     def __init__(self, seed: int, stream: int):
         self.state = _mix(seed ^ _mix((stream + 1) & MASK64))
+        self.spare = None
 
     def next(self) -> int:
         self.state = (self.state + 0x9E3779B97F4A7C15) & MASK64
         return _mix(self.state)
 
     def gauss(self) -> float:
+        """Box-Muller; the sine normal of each pair is returned by the next call."""
+        if self.spare is not None:
+            z, self.spare = self.spare, None
+            return z
         u1 = float((self.next() >> 11) + 1) * 2.0**-53
         u2 = float(self.next() >> 11) * 2.0**-53
-        return math.sqrt(-2.0 * math.log(u1)) * math.cos(6.283185307179586 * u2)
+        rad = math.sqrt(-2.0 * math.log(u1))
+        self.spare = rad * math.sin(6.283185307179586 * u2)
+        return rad * math.cos(6.283185307179586 * u2)
 
 
 # ---- operator force profile ------------------------------------------------------------------
@@ -122,13 +129,13 @@ class Side:
              "enc_reg": 0}
         if s["has_encoder"]:
             # an encoder counts edges (floor); the register keeps the count modulo 2^bits
-            x = q / s["rad_per_count"]
+            x = q * s["counts_per_rad"]
             if math.isfinite(x):
                 full = float(1 << s["register_bits"])
                 r = math.fmod(float(math.floor(x)), full)
                 m["enc_reg"] = int(r + full if r < 0.0 else r)
         if s["has_force"]:
-            volts = s["sensitivity"] * (f_ext / s["arm"])
+            volts = s["sensitivity"] * (f_ext * s["inv_arm"])
             if s["noise_std"] > 0.0:
                 volts = volts + s["noise_std"] * self.rng[j].gauss()
             m["force_v"] = volts
@@ -198,7 +205,7 @@ class JointController:
         return float(self.count) * s["rad_per_count"]
 
     def velocity(self, s: dict, m: dict, q: float) -> float:
-        vd = (q - self.q_prev) / s["period"] if self.started else 0.0
+        vd = (q - self.q_prev) * s["inv_period"] if self.started else 0.0
         if s["velocity"] == VEL_EXACT:
             return m["v_true"]
         if s["velocity"] == VEL_FILTERED:
@@ -239,7 +246,8 @@ def saturate(u: float, u_max: float) -> float:
 def eq18(s: dict, qm, vm, qs, vs, qm_d, vm_d, qs_d, vs_d) -> tuple[float, float]:
     """The paper's eq. 18 with position scaling alpha, as forces added to each plant."""
     kp, kv, kd, pe, a = s["kp"], s["kv"], s["kd"], s["pe"], s["alpha"]
-    tau_m = -kv * (vm - vs_d / a) - (kd + pe) * vm - kp * (qm - qs_d / a)
+    inv_a = s["inv_alpha"]  # 1/alpha, as C multiplies rather than divides
+    tau_m = -kv * (vm - vs_d * inv_a) - (kd + pe) * vm - kp * (qm - qs_d * inv_a)
     tau_s = -kv * (vs - a * vm_d) - (kd + pe) * vs - kp * (qs - a * qm_d)
     return tau_m, tau_s
 
@@ -251,6 +259,12 @@ class Loop:
 
     def __init__(self, spec: dict):
         self.spec = dict(spec)
+        # the reciprocals bl_loop_init derives (C multiplies instead of dividing)
+        self.spec["inv_period"] = 1.0 / spec["period"]
+        self.spec["inv_alpha"] = 1.0 / spec["alpha"]
+        self.spec["counts_per_rad"] = 1.0 / spec["rad_per_count"] if spec["has_encoder"] else 0.0
+        self.spec["inv_arm"] = 1.0 / spec["arm"]
+        self.spec["volts_to_force"] = spec["arm"] / spec["sensitivity"]
         self.n = spec["n_joints"]
         self.stride = record.stride(self.n)
         self.reset()
@@ -319,7 +333,7 @@ class Loop:
                 rec[base + col["command"]] = command[i][j]
                 rec[base + col["applied"]] = applied[i][j]
                 rec[base + col["f_ext"]] = m["f_ext"]
-                rec[base + col["f_meas"]] = (m["force_v"] / s["sensitivity"] * s["arm"]
+                rec[base + col["f_meas"]] = (m["force_v"] * s["volts_to_force"]
                                              if s["has_force"] else m["force_v"])
                 rec[base + col["f_star"]] = m["f_star"]
 
