@@ -56,9 +56,13 @@ typedef struct {
     int has_wall;
     double wall_q, wall_k, wall_b;
     int has_profile;        /* the exogenous force table applies to this side */
+    int has_release;        /* the hand lets go at release_t: ground and profile vanish */
+    double release_t;
     double q0, v0;
     bl_zoh step[2];         /* [mode] over the whole period T */
     bl_zoh sub[2];          /* [mode] over one sub-step h = T / substeps */
+    bl_zoh step_rel[2];     /* the same with the grounded spring-damper released */
+    bl_zoh sub_rel[2];
 } bl_plant_params;
 
 /* Piecewise-linear exogenous force table; constant outside [t_0, t_last].
@@ -175,6 +179,7 @@ typedef struct bl_loop {
     uint64_t k;             /* periods done */
     double f_star_now;      /* exogenous force at the current sample */
     double const_value, const_from, const_until; /* F* = const_value on [from, until) */
+    int released[2];        /* the operator has let go of this side (from the sample on) */
     int profile_cursor;
     bl_plant_joint plant[2][BL_MAX_JOINTS];
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
@@ -196,11 +201,12 @@ double bl_rng_gauss(bl_rng *r);
 /* plant.c */
 double bl_profile_eval(const bl_profile *pr, int *cursor, double t);
 double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, double v0);
-double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star);
+double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star,
+                               int released);
 void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
-                    bl_measurement *m);
-void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force_constant,
-                      const double *fsub, double u);
+                    int released, bl_measurement *m);
+void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int released,
+                      int force_constant, const double *fsub, double u);
 
 /* controller.c */
 void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);

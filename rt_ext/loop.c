@@ -20,9 +20,12 @@ static inline __attribute__((always_inline)) int sim_read(bl_driver *d, bl_loop 
     (void)d;
     L->f_star_now = bl_profile_eval(&p->profile, &L->profile_cursor, t);
     for (side = 0; side < 2; side++) {
-        double fs = p->plant[side].has_profile ? L->f_star_now : 0.0;
+        const bl_plant_params *pp = &p->plant[side];
+        int rel = pp->has_release && t >= pp->release_t;
+        double fs = (pp->has_profile && !rel) ? L->f_star_now : 0.0;
+        L->released[side] = rel;
         for (j = 0; j < p->n_joints; j++)
-            bl_plant_sense(p, side, &L->plant[side][j], fs, &L->meas[side][j]);
+            bl_plant_sense(p, side, &L->plant[side][j], fs, rel, &L->meas[side][j]);
     }
     return 0;
 }
@@ -52,7 +55,7 @@ static inline __attribute__((always_inline)) int sim_write(bl_driver *d, bl_loop
     }
     for (side = 0; side < 2; side++)
         for (j = 0; j < p->n_joints; j++)
-            bl_plant_advance(p, side, &L->plant[side][j], constant, L->fsub,
+            bl_plant_advance(p, side, &L->plant[side][j], L->released[side], constant, L->fsub,
                              L->applied[side][j]);
     return 0;
 }

@@ -88,7 +88,7 @@ static int get_zoh(PyObject *d, const char *key, bl_zoh z[2])
 
 static int parse_plant(PyObject *d, bl_plant_params *pp)
 {
-    long long has_wall, has_profile;
+    long long has_wall, has_profile, has_release;
     if (!PyDict_Check(d)) {
         PyErr_SetString(PyExc_TypeError, "loop spec: plant entries must be dicts");
         return -1;
@@ -99,10 +99,13 @@ static int parse_plant(PyObject *d, bl_plant_params *pp)
         get_double(d, "wall_k", &pp->wall_k) || get_double(d, "wall_b", &pp->wall_b) ||
         get_int(d, "has_profile", &has_profile) || get_double(d, "q0", &pp->q0) ||
         get_double(d, "v0", &pp->v0) || get_zoh(d, "step", pp->step) ||
-        get_zoh(d, "sub", pp->sub))
+        get_zoh(d, "sub", pp->sub) || get_int(d, "has_release", &has_release) ||
+        get_double(d, "release_t", &pp->release_t) || get_zoh(d, "step_rel", pp->step_rel) ||
+        get_zoh(d, "sub_rel", pp->sub_rel))
         return -1;
     pp->has_wall = (int)has_wall;
     pp->has_profile = (int)has_profile;
+    pp->has_release = (int)has_release;
     return 0;
 }
 

@@ -89,22 +89,24 @@ static inline int in_contact(const bl_plant_params *pp, double q)
 
 /* f_ext = f* - K_h q - B_h q' + wall force, the force the world applies to the joint.
  * RT-safe. */
-double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star)
+double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star,
+                               int released)
 {
     double fw = 0.0;
+    double gk = released ? 0.0 : pp->ground_k, gb = released ? 0.0 : pp->ground_b;
     if (in_contact(pp, j->q))
         fw = -pp->wall_k * (j->q - pp->wall_q) - pp->wall_b * j->v;
-    return f_star - pp->ground_k * j->q - pp->ground_b * j->v + fw;
+    return f_star - gk * j->q - gb * j->v + fw;
 }
 
 /* What the drive reports at the sample instant: encoder register, force sensor voltage, and
  * (sim only) the truth.  RT-safe. */
-__attribute__((hot)) void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
-                    bl_measurement *m)
+__attribute__((hot)) void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j,
+                                         double f_star, int released, bl_measurement *m)
 {
     const bl_plant_params *pp = &p->plant[side];
     const bl_sensor_params *s = &p->sensor;
-    double f_ext = bl_plant_external_force(pp, j, f_star);
+    double f_ext = bl_plant_external_force(pp, j, f_star, released);
 
     m->q_true = j->q;
     m->v_true = j->v;
@@ -161,17 +163,20 @@ static inline double total_input(const bl_plant_params *pp, int mode, double u, 
  * stays constant and the wall contact state is the same at both ends) one whole-period
  * step is taken; otherwise the period is sub-stepped and the contact state re-read at each
  * sub-step start.  RT-safe: at most BL_MAX_SUBSTEPS iterations. */
-void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force_constant,
-                      const double *fsub, double u)
+void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int released,
+                      int force_constant, const double *fsub, double u)
 {
     const bl_plant_params *pp = &p->plant[side];
-    double f0 = pp->has_profile ? fsub[0] : 0.0;
+    const bl_zoh *step = released ? pp->step_rel : pp->step;
+    const bl_zoh *sub = released ? pp->sub_rel : pp->sub;
+    int has_profile = pp->has_profile && !released;
+    double f0 = has_profile ? fsub[0] : 0.0;
     int s;
 
-    if (force_constant || !pp->has_profile) {
+    if (force_constant || !has_profile) {
         double q = j->q, v = j->v;
         int mode = in_contact(pp, q);
-        zoh_apply(&pp->step[mode], &q, &v, total_input(pp, mode, u, f0), p->flush_tiny);
+        zoh_apply(&step[mode], &q, &v, total_input(pp, mode, u, f0), p->flush_tiny);
         if (in_contact(pp, q) == mode) {
             j->q = q;
             j->v = v;
@@ -180,7 +185,7 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int force
     }
     for (s = 0; s < p->substeps; s++) {
         int mode = in_contact(pp, j->q);
-        double f = pp->has_profile ? (force_constant ? f0 : fsub[s]) : 0.0;
-        zoh_apply(&pp->sub[mode], &j->q, &j->v, total_input(pp, mode, u, f), p->flush_tiny);
+        double f = has_profile ? (force_constant ? f0 : fsub[s]) : 0.0;
+        zoh_apply(&sub[mode], &j->q, &j->v, total_input(pp, mode, u, f), p->flush_tiny);
     }
 }

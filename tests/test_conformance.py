@@ -68,7 +68,8 @@ def configs(draw):
         "joints": draw(st.integers(1, 3)), "seed": draw(st.integers(0, 2**64 - 1)),
         "controller": ctl, "plant": {"master": plant(), "slave": plant()},
         "operator": {"stiffness": draw(_finite(0, 50)), "damping": draw(_finite(0, 5)),
-                     "force": force},
+                     "force": force,
+                     "release": draw(st.one_of(st.none(), _finite(0, 300 * period)))},
         "environment": {"wall": wall, "substeps": draw(st.integers(1, 30))},
         "sensors": {"encoder": enc, "force": fs},
     })

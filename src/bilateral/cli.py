@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import os
+
+import numpy as np
 import sys
 import time
 from pathlib import Path
@@ -74,6 +76,7 @@ def cmd_simulate(args) -> int:
 
     cfg = config_mod.load(args.config, args.overrides)
     out = Path(args.out) if args.out else Path(f"{cfg.name}.mcap")
+    gate = _stability_gate(cfg, args.allow_unstable)
     if args.n_periods is not None and args.n_periods < 1:
         raise ConfigError("--periods", 1, "periods", "must be at least 1")
     n_total = cfg.n_periods if args.n_periods is None else args.n_periods
@@ -91,6 +94,9 @@ def cmd_simulate(args) -> int:
         if writer:
             writer.log(0.0, "info", f"simulation of {cfg.name} ({cfg.hash()}) started: "
                        f"{n_total} periods of {cfg.period * 1e3:g} ms")
+            writer.log(0.0, "info" if gate.ok else "warning",
+                       f"stability gate: {gate.message}"
+                       + ("" if gate.ok else "; overridden by --allow-unstable"))
         done = 0
         for rows in sim.batches(cfg, args.impl, n_total):
             acc.update(rows)
@@ -118,14 +124,30 @@ def cmd_simulate(args) -> int:
         wall = cfg.environment.wall
         plots.paper_figures(np.concatenate(keep_rows), cfg.joints, args.plot, title=cfg.name,
                             wall=wall.position if wall else None)
-    _print_summary(cfg, result, out if writer else None, args.plot)
+    _print_summary(cfg, result, out if writer else None, args.plot, gate)
     return EXIT_OK
 
 
-def _print_summary(cfg, r: dict, trace_path, plot_path) -> None:
+class Refused(BilateralError):
+    exit_code = EXIT_REFUSED
+
+
+def _stability_gate(cfg, allow_unstable: bool):
+    """The exact analysis decides before anything moves (bilateral analyze explains it)."""
+    from . import stability
+
+    g = stability.gate(cfg)
+    if not g.ok and not allow_unstable:
+        raise Refused(f"refused: {g.message}; see `bilateral analyze`, or pass "
+                      "--allow-unstable to run it anyway")
+    return g
+
+
+def _print_summary(cfg, r: dict, trace_path, plot_path, gate) -> None:
     p = print
     p(f"{cfg.name}: {r['periods']} periods of {cfg.period * 1e3:g} ms ({r['duration']:g} s), "
       f"config {cfg.hash()}")
+    p(f"  gate      {'passed' if gate.ok else 'OVERRIDDEN (--allow-unstable)'}: {gate.message}")
     fp, pk = r["final_position"], r["peak_position"]
     p(f"  position  final  master {fp['master']:+.4f}  slave {fp['slave']:+.4f} rad")
     p(f"            peak   master {pk['master']:+.4f}  slave {pk['slave']:+.4f} rad")
@@ -146,6 +168,121 @@ def _print_summary(cfg, r: dict, trace_path, plot_path) -> None:
         p(f"  plot      {plot_path}")
 
 
+# ---- analyze --------------------------------------------------------------------------------
+
+def cmd_analyze(args) -> int:
+    import json
+
+    from . import config as config_mod
+    from . import stability, stability_map
+
+    cfg = config_mod.load(args.config, args.overrides)
+    if not 0 < args.margin <= 1:
+        raise ConfigError("--margin", 1, "margin", f"must be in (0, 1], got {args.margin:g}")
+    axes = [stability_map.Axis.parse(m, i + 1) for i, m in enumerate(args.maps)]
+    if len(axes) > 2:
+        raise ConfigError("--map", 3, axes[2].key, "at most two --map axes")
+    for i, ax in enumerate(axes):
+        if ax.key != "period" and not isinstance(stability_map.getattr_path(cfg, ax.key), float):
+            if stability_map.getattr_path(cfg, ax.key) != stability_map.getattr_path(cfg, ax.key):
+                raise ConfigError("--map", i + 1, ax.key, "not a numeric key of the config")
+
+    report = stability.analyze(cfg, validate=not args.no_validate)
+    if args.suggest:
+        report["suggest"] = stability_map.suggest(cfg, args.margin)
+    if axes:
+        report["map"] = _run_maps(cfg, axes, args.plot or "map.png", quiet=args.json)
+    if args.json:
+        print(json.dumps(_jsonable(report), indent=2))
+    else:
+        _print_analysis(cfg, report)
+    return EXIT_OK if report["stable"] else EXIT_REFUSED
+
+
+def _run_maps(cfg, axes, plot_path, quiet=False) -> dict:
+    from . import stability_map as sm
+
+    total = axes[0].n * (axes[1].n if len(axes) == 2 else 1)
+    bar = Progress(total, "map", enabled=not quiet, after_s=0.0)
+    if len(axes) == 2:
+        rho, m21 = sm.map_2d(cfg, axes[0], axes[1], bar.update)
+        bar.close()
+        sm.plot_2d(plot_path, cfg, axes[0], axes[1], rho, m21)
+        stable = np.isfinite(rho) & (rho < 1)
+        return {"axes": [a.key for a in axes], "points": total, "plot": str(plot_path),
+                "stable_fraction": float(stable.mean())}
+    values, eq21 = sm.map_1d(cfg, axes[0], bar.update)
+    bar.close()
+    sm.plot_1d(plot_path, cfg, axes[0], values, eq21)
+    return {"axes": [axes[0].key], "points": total, "plot": str(plot_path),
+            "x": axes[0].values.tolist(),
+            ("spectral_radius" if axes[0].key == "period" else "T_max"):
+                {m: [None if not np.isfinite(x) else float(x) for x in v]
+                 for m, v in values.items()},
+            "eq21_T_max": [None if not np.isfinite(x) else float(x) for x in eq21]}
+
+
+def _jsonable(x):
+    import math
+
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if hasattr(x, "item"):
+        return _jsonable(x.item())
+    return x
+
+
+def _ms(t) -> str:
+    return "none found" if t is None else f"{t * 1e3:.5g} ms"
+
+
+def _print_analysis(cfg, r: dict) -> None:
+    p = print
+    p(f"{cfg.name} (config {cfg.hash()}): period {cfg.period * 1e3:g} ms")
+    e = r["eq21_T_max"]
+    p(f"  eq. 21, the paper's bound b > Kp T + 2Kd - 2Pe - 2Kv:")
+    p(f"      T < {_ms(e['master'])} (master), {_ms(e['slave'])} (slave): "
+      f"{'holds' if e['holds_at_period'] else 'violated'} at {cfg.period * 1e3:g} ms")
+    for a in r["eq21_assumptions"]:
+        p(f"      - {a}")
+    k = r["kd_rule"]
+    p(f"  Kd rule Kd >= (nu/2) Kp with nu = (d1 + d2) T = {k['nu'] * 1e3:g} ms: "
+      f"Kd = {k['kd']:g} {'>=' if k['ok'] else '<'} {k['kd_min']:.4g}: "
+      f"{'ok' if k['ok'] else 'VIOLATED'}")
+    p("  exact limit of the configured loop:")
+    p(f"      {'mode':<18}{'rho at T':>12}  {'T_max':>16}  re-stabilising windows above T_max")
+    for m, d in r["modes"].items():
+        t = _ms(d["T_max"]) if d["T_max"] is not None else f"> {d['scan'][1] * 1e3:.4g} ms"
+        if d["T_max_note"] == "unstable at every scanned period":
+            t = "unstable at all T"
+        w = ", ".join(f"{lo * 1e3:.4g}-{hi * 1e3:.4g} ms"
+                      for lo, hi in d["stable_windows_above_T_max"]) or "-"
+        p(f"      {m:<18}{d['spectral_radius']:>12.6f}  {t:>16}  {w}")
+    for a in r["exact_assumptions"]:
+        p(f"      - {a}")
+    p(f"  verdict: {'STABLE' if r['stable'] else 'UNSTABLE'}: {r['verdict']}")
+    if r.get("validation"):
+        p(f"  validation, full nonlinear simulation in mode {r['critical_mode']} "
+          "from a 0.1 rad master-slave offset:")
+        for v in r["validation"]:
+            agree = "agrees with" if v["agrees_with_linear"] else "DISAGREES with"
+            p(f"      {v['factor']:g} T_max = {v['period'] * 1e3:.4g} ms (rho {v['spectral_radius']:.6f}):"
+              f" {v['outcome']} over {v['periods']} periods; {v['measure']}; {agree} the "
+              "linear analysis")
+    if "suggest" in r:
+        s = r["suggest"]
+        p(f"  suggestions (keep T <= {s['margin']:g} T_max):")
+        p(f"      largest period: {_ms(s['period'])}")
+        kp = f"{s['kp']:.5g}" if s["kp"] is not None else s["kp_note"]
+        p(f"      largest Kp at {cfg.period * 1e3:g} ms: {kp}")
+    if "map" in r:
+        p(f"  map: {' x '.join(r['map']['axes'])}, {r['map']['points']} points -> {r['map']['plot']}")
+
+
 # ---- entry point ----------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,7 +301,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--periods", dest="n_periods", type=int, default=None,
                    help="run this many periods instead of the configured duration")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--allow-unstable", action="store_true",
+                   help="run even if the period is at or above the exact stability limit")
     s.set_defaults(func=cmd_simulate)
+
+    a = sub.add_parser("analyze", help="stability: eq. 21, the exact limit, maps, suggestions")
+    _config_args(a)
+    a.add_argument("--json", action="store_true", help="print one JSON object")
+    a.add_argument("--map", dest="maps", action="append", default=[], metavar="AXIS=LO:HI:N",
+                   help="map over a config key (or `period`); give one or two")
+    a.add_argument("--plot", metavar="PNG", help="where to draw the map (default map.png)")
+    a.add_argument("--suggest", action="store_true",
+                   help="largest period and largest Kp that keep the margin")
+    a.add_argument("--margin", type=float, default=0.8,
+                   help="design margin: keep T <= MARGIN * T_max (default 0.8)")
+    a.add_argument("--no-validate", action="store_true",
+                   help="skip the nonlinear simulations at 0.9 and 1.1 T_max")
+    a.set_defaults(func=cmd_analyze)
     return parser
 
 

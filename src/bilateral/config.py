@@ -120,6 +120,9 @@ class Operator:
     stiffness: float
     damping: float
     force: ForceProfile = field(default_factory=lambda: ForceProfile("none"))
+    # The hand lets go at this time (s): spring, damper and force leave the master.  An
+    # operator can let go at any moment, which is why the analysis checks released modes.
+    release: float | None = None
 
 
 @dataclass(frozen=True)
@@ -591,10 +594,12 @@ def _plant(c: _Check, path: Key, v: Any) -> Plant:
 
 
 def _operator(c: _Check, path: Key, v: Any) -> Operator:
-    m = c.mapping(path, v, ("stiffness", "damping", "force"), ("stiffness", "damping"))
+    m = c.mapping(path, v, ("stiffness", "damping", "force", "release"), ("stiffness", "damping"))
+    release = m.get("release")
     return Operator(stiffness=c.number(path + ("stiffness",), m["stiffness"], ge=0),
                     damping=c.number(path + ("damping",), m["damping"], ge=0),
-                    force=_force(c, path + ("force",), m.get("force", {"type": "none"})))
+                    force=_force(c, path + ("force",), m.get("force", {"type": "none"})),
+                    release=None if release is None else c.number(path + ("release",), release, ge=0))
 
 
 _FORCE_KEYS = {

@@ -70,7 +70,7 @@ def loop_spec(cfg: Config) -> dict:
     wall = cfg.environment.wall
     op = cfg.operator
 
-    def side(plant, ground_k, ground_b, wall_cfg, has_profile):
+    def side(plant, ground_k, ground_b, wall_cfg, has_profile, release=None):
         return {
             "mass": plant.mass,
             "damping": plant.damping,
@@ -85,6 +85,11 @@ def loop_spec(cfg: Config) -> dict:
             "v0": plant.v0,
             "step": _zoh_pair(plant.mass, plant.damping, ground_k, ground_b, wall_cfg, T),
             "sub": _zoh_pair(plant.mass, plant.damping, ground_k, ground_b, wall_cfg, h),
+            "has_release": int(release is not None),
+            "release_t": release if release is not None else 0.0,
+            # after the hand lets go: the same plant without the grounded spring-damper
+            "step_rel": _zoh_pair(plant.mass, plant.damping, 0.0, 0.0, wall_cfg, T),
+            "sub_rel": _zoh_pair(plant.mass, plant.damping, 0.0, 0.0, wall_cfg, h),
         }
 
     bp = op.force.breakpoints()
@@ -117,7 +122,7 @@ def loop_spec(cfg: Config) -> dict:
         "noise_std": fs.noise_std if fs else 0.0,
         # The operator holds the master; the wall stands in front of the slave.
         "plant": [
-            side(cfg.plant.master, op.stiffness, op.damping, None, True),
+            side(cfg.plant.master, op.stiffness, op.damping, None, True, op.release),
             side(cfg.plant.slave, 0.0, 0.0, wall, False),
         ],
         "profile_t": [float(t) for t, _ in bp],

@@ -103,6 +103,9 @@ class Side:
         self.has_wall = bool(sp["has_wall"])
         self.step = _zoh_modes(sp["step"])
         self.sub = _zoh_modes(sp["sub"])
+        self.step_rel = _zoh_modes(sp["step_rel"])
+        self.sub_rel = _zoh_modes(sp["sub_rel"])
+        self.released = False
         n = spec["n_joints"]
         seed = spec["seed_lo"] | (spec["seed_hi"] << 32)
         self.q = [flush(sp["q0"], spec["flush_tiny"])] * n
@@ -112,13 +115,19 @@ class Side:
     def in_contact(self, q: float) -> bool:
         return self.has_wall and q > self.p["wall_q"]
 
+    def is_released(self, t: float) -> bool:
+        """The operator has let go (from the first sample at or after the release time)."""
+        return bool(self.p["has_release"]) and t >= self.p["release_t"]
+
     def external_force(self, q: float, v: float, f_star: float) -> float:
-        """f_ext = F*(t) - K_h q - B_h q' + one-sided wall force."""
+        """f_ext = F*(t) - K_h q - B_h q' + one-sided wall force (no hand once released)."""
         p = self.p
         fw = 0.0
+        gk = 0.0 if self.released else p["ground_k"]
+        gb = 0.0 if self.released else p["ground_b"]
         if self.in_contact(q):
             fw = -p["wall_k"] * (q - p["wall_q"]) - p["wall_b"] * v
-        return f_star - p["ground_k"] * q - p["ground_b"] * v + fw
+        return f_star - gk * q - gb * v + fw
 
     def sense(self, j: int, f_star: float) -> dict:
         """What the drive reports at the sample: encoder register, force sensor, truth."""
@@ -149,19 +158,20 @@ class Side:
 
     def advance(self, j: int, constant: bool, fsub: list[float], u: float, substeps: int):
         """Hold u for one period; one exact step when nothing changes inside it."""
-        has_profile = bool(self.p["has_profile"])
+        has_profile = bool(self.p["has_profile"]) and not self.released
+        step, sub = (self.step_rel, self.sub_rel) if self.released else (self.step, self.sub)
         f0 = fsub[0] if has_profile else 0.0
         q, v = self.q[j], self.v[j]
         if constant or not has_profile:
             mode = int(self.in_contact(q))
-            tq, tv = _apply(self.step[mode], q, v, self._input(mode, u, f0), self.sp["flush_tiny"])
+            tq, tv = _apply(step[mode], q, v, self._input(mode, u, f0), self.sp["flush_tiny"])
             if int(self.in_contact(tq)) == mode:
                 self.q[j], self.v[j] = tq, tv
                 return
         for s in range(substeps):
             mode = int(self.in_contact(q))
             f = (f0 if constant else fsub[s]) if has_profile else 0.0
-            q, v = _apply(self.sub[mode], q, v, self._input(mode, u, f), self.sp["flush_tiny"])
+            q, v = _apply(sub[mode], q, v, self._input(mode, u, f), self.sp["flush_tiny"])
         self.q[j], self.v[j] = q, v
 
 
@@ -291,8 +301,10 @@ class Loop:
 
         # read: the drives report
         f_now = self.profile(t)
-        meas = [[side.sense(j, f_now if side.p["has_profile"] else 0.0) for j in range(n)]
-                for side in self.sides]
+        for side in self.sides:
+            side.released = side.is_released(t)
+        meas = [[side.sense(j, f_now if side.p["has_profile"] and not side.released else 0.0)
+                 for j in range(n)] for side in self.sides]
 
         # update: measurements -> channel -> eq. 18 -> saturation
         first = not self.ctl[0][0].started

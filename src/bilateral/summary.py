@@ -4,7 +4,8 @@ Streaming (constant memory in the run length) because the same accumulator summa
 an hour-long trace as well as a 30 s simulation.  The verdict is deliberately simple and
 explained in words, so a user can check it against the plots:
 
-* **unstable** when any state is non-finite, when a position leaves the bound, or when the
+* **unstable** when any state is non-finite, when a position leaves the bound, when the
+  motion grows (velocity RMS doubles) while the operator's force stays constant, or when the
   motion has not died out by the end of the run although the operator's force was constant
   over its final stretch (velocity RMS over the final window above ``SETTLE_FRACTION`` of
   its largest window value, and above an absolute floor that quantisation alone reaches);
@@ -26,11 +27,13 @@ WINDOW_S = 0.5           # velocity-RMS window
 FINAL_FRACTION = 0.1     # the final stretch judged for settling (at least one window)
 SETTLE_FRACTION = 0.05
 POSITION_BOUND = 1.0e3   # rad; nothing on a teleoperator legitimately goes that far
+GROWTH_FACTOR = 2.0      # quiet-tail velocity RMS growth that counts as instability
 
 
 @dataclass
 class _Window:
     sumsq: float = 0.0
+    sumsq_rel: float = 0.0   # of the relative velocity alpha v_m - v_s
     n: int = 0
     f_lo: float = math.inf
     f_hi: float = -math.inf
@@ -135,10 +138,14 @@ class RunSummary:
     def _velocity_windows(self, rows):
         c = self._col
         v2 = np.zeros(len(rows))
+        r2 = np.zeros(len(rows))
         for side in record.SIDES:
             for j in range(self.n_joints):
                 v = rows[:, c("v", side, j)]
                 v2 += np.where(np.isfinite(v), v * v, 0.0)
+        for j in range(self.n_joints):
+            vr = self.alpha * rows[:, c("v", "master", j)] - rows[:, c("v", "slave", j)]
+            r2 += np.where(np.isfinite(vr), vr * vr, 0.0)
         fstar = rows[:, c("f_star", "master", 0)]
         k0 = self.rows_seen
         w = self.win_len
@@ -150,6 +157,7 @@ class RunSummary:
                 self.windows.append(_Window())
             win = self.windows[widx]
             win.sumsq += float(v2[i:end].sum())
+            win.sumsq_rel += float(r2[i:end].sum())
             win.n += end - i
             f = fstar[i:end]
             win.f_lo = min(win.f_lo, float(f.min()))
@@ -202,6 +210,23 @@ class RunSummary:
         if any(w.f_hi - w.f_lo > 0 for w in final):
             return "inconclusive", (f"the operator force still changes in {span}, so the run "
                                     "cannot show whether the motion settles")
+        # Growth over the quiet tail (the operator's force constant): a linear instability
+        # near its boundary grows slowly, and may not reach the settle threshold in time.
+        # Judged on the relative velocity: both sides drifting together is no instability.
+        tail = []
+        for w in reversed(full):
+            if w.f_hi - w.f_lo > 0 or (tail and w.f_hi != tail[-1].f_hi):
+                break
+            tail.append(w)
+        tail_rms = [math.sqrt(w.sumsq_rel / w.n) for w in reversed(tail)]
+        if len(tail_rms) >= 4:
+            i_low = int(np.argmin(tail_rms[:-1]))
+            low = tail_rms[i_low]
+            if tail_rms[-1] > GROWTH_FACTOR * max(low, floor):
+                span_g = (len(tail_rms) - 1 - i_low) * self.win_len * self.period
+                return "unstable", (f"the master-slave motion grows while the operator's force "
+                                    f"is constant: relative velocity RMS rose from {low:.3g} to "
+                                    f"{tail_rms[-1]:.3g} rad/s in {span_g:.2g} s")
         if final_rms <= max(SETTLE_FRACTION * peak, floor):
             pct = 100.0 * final_rms / peak if peak > 0 else 0.0
             return "stable", (f"finite and bounded (|q| <= {self.max_abs_q:.3g} rad), and the "
