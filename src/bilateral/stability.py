@@ -50,6 +50,7 @@ SCAN_POINTS_PER_DECADE = 60
 SCAN_DECADES_BELOW = 2.0
 SCAN_DECADES_ABOVE = 2.0
 REL_TOL = 1e-6
+DECAY_FACTOR = 0.5   # nonlinear check: the offset must at least halve to count as decayed
 
 
 # ---- the linear loop --------------------------------------------------------------------
@@ -391,63 +392,86 @@ def with_period(cfg: Config, T: float) -> Config:
     return replace(cfg, period=T)
 
 
-def mode_config(cfg: Config, mode: str) -> Config:
-    """cfg put into a mode for a nonlinear check: the operator released (no hand, no force)
-    or holding (still, no force), the slave starting in contact with the wall or in free
-    space, and the master 0.1 rad off the slave so there is something to decay or grow."""
+def mode_config(cfg: Config, mode: str) -> tuple[Config, tuple[float, float]]:
+    """cfg put into a mode for a nonlinear check, starting 0.1 rad (master) off the mode's
+    equilibrium so there is something to decay or grow.  Returns (config, (q_m, q_s) at
+    the equilibrium).
+
+    Released: no hand (no spring, damper or force).  Free: no wall.  Contact: a constant
+    force on the master holds the slave 0.05 rad inside the wall at rest, so the linear
+    contact mode is the one exercised (with nothing pressing, the slave would just leave
+    the wall and the check would test free space instead).  A constant force changes the
+    equilibrium, not the dynamics."""
     from . import config as config_mod
 
-    sets = ["operator.force={type: none}"]
-    if mode.startswith("released"):
+    released = mode.startswith("released")
+    sets = []
+    if released:
         sets += ["operator.stiffness=0", "operator.damping=0"]
+    kh = 0.0 if released else cfg.operator.stiffness
+    a, kp = cfg.controller.alpha, cfg.controller.kp
     wall = cfg.environment.wall
-    if mode.endswith("contact"):
-        # rest in contact: just inside the wall, then the offset
-        q0 = wall.position + 0.05
-        sets += [f"plant.slave.q0={q0!r}", f"plant.master.q0={(q0 * cfg.controller.alpha + 0.1)!r}"]
+    force = 0.0
+    if mode.endswith("contact") and kp > 0:
+        depth = 0.05
+        qs = wall.position + depth
+        # slave: 0 = -Kp (q_s - a q_m) - K_e depth;  master: 0 = F - K_h q_m - Kp (q_m - q_s/a)
+        qm = (kp * qs + wall.stiffness * depth) / (a * kp)
+        force = kh * qm + kp * (qm - qs / a)
     else:
+        qm = qs = 0.0
         if wall is not None:
             sets += ["environment.wall=null"]
-        sets += ["plant.slave.q0=0.0", f"plant.master.q0={0.1!r}"]
-    return config_mod.with_overrides(cfg, sets)
+    sets += [f"operator.force={{type: step, start: 0.0, amplitude: {force!r}}}",
+             f"plant.slave.q0={qs!r}", f"plant.master.q0={qm + 0.1!r}", "operator.release=null"]
+    return config_mod.with_overrides(cfg, sets), (qm, qs)
 
 
 def nonlinear_check(cfg: Config, mode: str, T: float, rho: float) -> dict:
     """Run the full nonlinear simulation (quantisation, saturation, one-sided wall) of cfg in
-    ``mode`` at period T, from a 0.1 rad master-slave offset, and say whether the offset
-    decayed or grew.  The run is long enough for the linear prediction rho^k to show."""
+    ``mode`` at period T, from a 0.1 rad offset, and say whether the offset decayed.
+
+    The measure is the distance from the mode's equilibrium: the master-slave error
+    alpha q_m - q_s in free space (where both sides may drift together), both positions'
+    deviations in contact.  "Decayed" means the RMS over the last tenth of the run is below
+    half that over the first tenth; the run is long enough (12 e-folds of rho^k, at least
+    2000 periods) for the linear prediction to show."""
     from . import record, sim
 
-    c = with_period(mode_config(cfg, mode), T)
+    mc, (qm_eq, qs_eq) = mode_config(cfg, mode)
+    c = with_period(mc, T)
     log_rho = abs(math.log(rho)) if rho > 0 and rho != 1 else 1e-3
     n = int(min(200_000, max(2_000, 12.0 / max(log_rho, 1e-9))))
-    e_first = e_last = None
-    peak = 0.0
-    chunk = []
-    rows_all = sim.run(c, "c", n_periods=n)
-    qm = rows_all[:, record.index("q", "master", 0, c.joints)]
-    qs = rows_all[:, record.index("q", "slave", 0, c.joints)]
-    err = c.controller.alpha * qm - qs
-    del chunk
-    w = max(1, n // 10)
-    finite = np.isfinite(err)
-    if not finite.all():
-        return {"mode": mode, "period": T, "periods": n, "outcome": "diverged",
-                "measure": "the state became non-finite",
+    rows = sim.run(c, "c", n_periods=n)
+    qm = rows[:, record.index("q", "master", 0, c.joints)]
+    qs = rows[:, record.index("q", "slave", 0, c.joints)]
+    if mode.endswith("contact"):
+        dev = np.hypot(qm - qm_eq, qs - qs_eq)
+        what = "distance from the contact equilibrium"
+    else:
+        dev = c.controller.alpha * qm - qs
+        what = "master-slave error"
+    base = {"mode": mode, "period": T, "periods": n}
+    if not np.isfinite(dev).all():
+        return {**base, "outcome": "diverged", "measure": "the state became non-finite",
                 "first_rms": None, "last_rms": None, "growth": math.inf}
-    e_first = float(np.sqrt(np.mean(err[:w] ** 2)))
-    e_last = float(np.sqrt(np.mean(err[-w:] ** 2)))
-    peak = float(np.abs(err).max())
-    growth = e_last / e_first if e_first > 0 else math.inf
-    outcome = "bounded, decayed" if growth < 1.0 else "diverged"
+    w = max(1, n // 10)
+    first = float(np.sqrt(np.mean(dev[:w] ** 2)))
+    last = float(np.sqrt(np.mean(dev[-w:] ** 2)))
+    growth = last / first if first > 0 else math.inf
+    outcome = ("decayed" if growth < DECAY_FACTOR else
+               "grew" if growth > 1.0 else "did not decay")
+    notes = []
     sat = c.controller.saturation
-    cmd = np.abs(rows_all[:, record.index("command", "slave", 0, c.joints)])
-    saturated = bool(sat is not None and np.any(cmd >= sat))
-    return {"mode": mode, "period": T, "periods": n, "outcome": outcome,
-            "measure": (f"tracking error RMS over the last tenth is {growth:.3g}x that over "
-                        f"the first tenth (peak {peak:.3g} rad)"
-                        + ("; the command saturated" if saturated else "")),
-            "first_rms": e_first, "last_rms": e_last, "growth": growth}
+    if sat is not None and np.any(np.abs(rows[:, record.index("command", "slave", 0, c.joints)]) >= sat):
+        notes.append("the command saturated")
+    if mode.endswith("contact") and np.any(qs <= c.environment.wall.position):
+        notes.append("the slave left the wall")
+    return {**base, "outcome": outcome,
+            "measure": (f"{what}: RMS over the last tenth is {growth:.3g}x that over the first "
+                        f"tenth (peak {float(np.abs(dev).max()):.3g} rad)"
+                        + "".join(f"; {n_}" for n_ in notes)),
+            "first_rms": first, "last_rms": last, "growth": growth}
 
 
 def analyze(cfg: Config, validate: bool = True) -> dict:
@@ -482,7 +506,7 @@ def analyze(cfg: Config, validate: bool = True) -> dict:
             res = nonlinear_check(cfg, g.mode, T, rho)
             res["factor"] = factor
             res["spectral_radius"] = rho
-            res["agrees_with_linear"] = (res["growth"] < 1.0) == (rho < 1.0)
+            res["agrees_with_linear"] = (res["outcome"] == "decayed") == (rho < 1.0)
             checks.append(res)
         report["validation"] = checks
     return report

@@ -1,0 +1,46 @@
+"""The README's comparison of eq. 21 with the exact limit, per preset and variant.
+
+    python bench/limits_table.py
+
+Variants: no delay / one sample each way, immediate / next-sample actuation.  For each, the
+exact T_max of every mode, and the nonlinear simulation (quantisation, saturation, one-sided
+wall) in the critical mode at 0.9 and 1.1 T_max.
+"""
+
+from __future__ import annotations
+
+import math
+
+from bilateral import config, stability
+
+
+def ms(t):
+    return "none < scan end" if t is None or math.isinf(t) else f"{t * 1e3:.3f}"
+
+
+def main():
+    print("| preset | delay d1 = d2 | actuation | eq. 21 T_max (ms) | held-free | held-contact "
+          "| released-free | released-contact | exact T_max (ms) | sim at 0.9 / 1.1 T_max |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for preset in ("paper-simulation", "paper-experiment"):
+        for d in (0, 1):
+            for act in ("immediate", "next_sample"):
+                cfg = config.load(preset, [f"controller.delay.forward={d}",
+                                           f"controller.delay.backward={d}",
+                                           f"controller.actuation={act}"])
+                r = stability.analyze(cfg)
+                cells = [ms(r["modes"].get(m, {}).get("T_max")) if m in r["modes"] else "-"
+                         for m in stability.MODES]
+                sims = " / ".join(v["outcome"] for v in (r["validation"] or []))
+                mark = " (preset)" if (d == cfg_default(preset)[0] and act == cfg_default(preset)[1]) else ""
+                print(f"| {preset}{mark} | {d} | {act} | {ms(r['eq21_T_max']['min'])} | "
+                      + " | ".join(cells) + f" | {ms(r['T_max'])} ({r['critical_mode']}) | {sims} |")
+
+
+def cfg_default(preset):
+    c = config.load(preset).controller
+    return c.delay.forward, c.actuation
+
+
+if __name__ == "__main__":
+    main()
