@@ -5,17 +5,18 @@ setup(
     ext_modules=[
         Extension(
             "bilateral._rt",
-            sources=["rt_ext/module.c", "rt_ext/controller.c", "rt_ext/plant.c", "rt_ext/loop.c"],
+            sources=["rt_ext/module.c", "rt_ext/controller.c", "rt_ext/plant.c", "rt_ext/loop.c",
+                     "rt_ext/ring.c", "rt_ext/rt.c"],
             include_dirs=["rt_ext"],
-            depends=["rt_ext/bilateral_rt.h"],
+            depends=["rt_ext/bilateral_rt.h", "rt_ext/rt.h"],
             # Same IEEE arithmetic as the Python twin: no fused multiply-add, no fast-math.
-            extra_compile_args=["-std=c99", "-O3", "-ffp-contract=off", "-fno-fast-math",
+            extra_compile_args=["-std=c11", "-O3", "-ffp-contract=off", "-fno-fast-math",
                                 "-Wall", "-Wextra", "-Wno-missing-field-initializers",
                                 # only PyInit__rt is exported: calls between the core's
                                 # files stay direct instead of going through the PLT
                                 "-fvisibility=hidden", "-flto"],
             extra_link_args=["-flto", "-O3"],
-            libraries=["m"],
+            libraries=["m", "pthread"],
         )
     ]
 )

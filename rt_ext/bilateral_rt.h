@@ -34,6 +34,26 @@ enum bl_joint_field {
 #define BL_STRIDE(n) (BL_F_COUNT + 2 * (n) * BL_J_COUNT)
 #define BL_JCOL(side, joint, n, field) (BL_F_COUNT + ((side) * (n) + (joint)) * BL_J_COUNT + (field))
 
+/* Fault word bits.  A fault latches and puts every axis at zero command. */
+enum bl_fault {
+    BL_FAULT_OVERRUN = 1u << 0,   /* K consecutive overruns */
+    BL_FAULT_NONFINITE = 1u << 1, /* NaN or Inf in a measurement or the command */
+    BL_FAULT_POSITION = 1u << 2,  /* |q_meas| over limits.position */
+    BL_FAULT_VELOCITY = 1u << 3,  /* |v_est| over limits.velocity */
+    BL_FAULT_COMMAND = 1u << 4,   /* |tau| over limits.command */
+    BL_FAULT_TRACKING = 1u << 5,  /* tracking error over its threshold for too long */
+    BL_FAULT_HEARTBEAT = 1u << 6, /* the supervisor went silent */
+    BL_FAULT_ESTOP = 1u << 7,     /* e-stop engaged */
+    BL_FAULT_PERIOD = 1u << 8,    /* measured period over the exact T_max, persistently */
+    BL_FAULT_DRIVER = 1u << 9     /* the driver reported an error */
+};
+
+/* Lifecycle states as the loop reports them (the supervisor adds CONFIGURED/ARMED). */
+enum bl_state {
+    BL_STATE_CONFIGURED = 0, BL_STATE_ARMED = 1, BL_STATE_RUNNING = 2, BL_STATE_STOPPING = 3,
+    BL_STATE_STOPPED = 4, BL_STATE_FAULT = 5
+};
+
 enum bl_velocity { BL_VEL_EXACT = 0, BL_VEL_DIFFERENCE = 1, BL_VEL_FILTERED = 2 };
 enum bl_actuation { BL_ACT_IMMEDIATE = 0, BL_ACT_NEXT_SAMPLE = 1 };
 enum bl_mode { BL_MODE_FREE = 0, BL_MODE_CONTACT = 1 };
@@ -103,9 +123,16 @@ static inline double bl_flush(double x, int on)
     return (on && x < BL_TINY && x > -BL_TINY) ? 0.0 : x;
 }
 
+/* Fault thresholds; a value <= 0 disables that check. */
+typedef struct {
+    double position, velocity, command, tracking;
+    int tracking_periods;   /* consecutive periods over the tracking threshold that fault */
+} bl_limits;
+
 typedef struct {
     int n_joints;
     double period;
+    bl_limits limits;
     int substeps;
     int flush_tiny;         /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
@@ -180,6 +207,14 @@ typedef struct bl_loop {
     double f_star_now;      /* exogenous force at the current sample */
     double const_value, const_from, const_until; /* F* = const_value on [from, until) */
     int released[2];        /* the operator has let go of this side (from the sample on) */
+    /* safety: written by the thread running the loop; fault_external and the requests by
+     * the real-time runner (rt.c) just before bl_loop_period */
+    uint32_t fault_latched, fault_active, fault_external;
+    int tracking_count;
+    int reset_request;      /* leave fault at this period if no cause is active */
+    int zero_command;       /* stopping: hold zero command without a fault */
+    int state;              /* enum bl_state */
+    int inject_nan;         /* fault injection: the next force reading is NaN */
     int profile_cursor;
     bl_plant_joint plant[2][BL_MAX_JOINTS];
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
@@ -213,6 +248,9 @@ void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
 void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                         bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
                         double command[2][BL_MAX_JOINTS], double *rec);
+
+/* safety (loop.c) */
+uint32_t bl_safety_check(bl_loop *L, const double *rec);
 
 /* loop.c */
 int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,

@@ -126,6 +126,10 @@ void bl_loop_reset(bl_loop *L)
     int side, j;
     L->k = 0;
     L->profile_cursor = 0;
+    L->fault_latched = L->fault_active = L->fault_external = 0;
+    L->tracking_count = 0;
+    L->reset_request = L->zero_command = L->inject_nan = 0;
+    L->state = BL_STATE_RUNNING;
     L->const_value = NAN;
     L->const_from = L->const_until = 0.0;
     memset(L->ctl, 0, sizeof L->ctl);
@@ -148,38 +152,111 @@ void bl_loop_free(bl_loop *L)
     L->storage = NULL;
 }
 
+/* ---- safety ----------------------------------------------------------------------------- */
+
+static int over(double x, double limit)
+{
+    return limit > 0.0 && (x > limit || x < -limit);
+}
+
+/* Fault causes present in this period's measurements and commands (the record's controller
+ * columns).  Tracking keeps its counter here.  RT-safe. */
+uint32_t bl_safety_check(bl_loop *L, const double *rec)
+{
+    const bl_params *p = &L->p;
+    const bl_limits *lim = &p->limits;
+    const int n = p->n_joints;
+    uint32_t a = 0;
+    int side, j, tracking = 0;
+    for (side = 0; side < 2; side++) {
+        for (j = 0; j < n; j++) {
+            const double *r = rec + BL_JCOL(side, j, n, 0);
+            double q = r[BL_J_Q_MEAS], v = r[BL_J_V_EST], tau = r[BL_J_TAU];
+            if (!isfinite(q) || !isfinite(v) || !isfinite(tau) || !isfinite(r[BL_J_F_MEAS]))
+                a |= BL_FAULT_NONFINITE;
+            if (over(q, lim->position))
+                a |= BL_FAULT_POSITION;
+            if (over(v, lim->velocity))
+                a |= BL_FAULT_VELOCITY;
+            if (over(tau, lim->command))
+                a |= BL_FAULT_COMMAND;
+        }
+    }
+    if (lim->tracking > 0.0) {
+        /* against what the slave was sent: alpha q_m[k - d1] */
+        const bl_delay_line *l = &L->line[BL_MASTER];
+        int slot = l->head - p->ctl.d1;
+        if (slot < 0)
+            slot += l->len;
+        for (j = 0; j < n; j++) {
+            double e = p->ctl.alpha * l->q[slot * n + j] - rec[BL_JCOL(BL_SLAVE, j, n, BL_J_Q_MEAS)];
+            if (over(e, lim->tracking) || e != e)
+                tracking = 1;
+        }
+        L->tracking_count = tracking ? L->tracking_count + 1 : 0;
+        if (L->tracking_count >= lim->tracking_periods)
+            a |= BL_FAULT_TRACKING;
+    }
+    return a;
+}
+
 /* ---- the period ------------------------------------------------------------------------- */
 
-/* read -> update -> write, and the sample record.  rec must hold BL_STRIDE(n) doubles.
+/* read -> update -> safety -> write, and the sample record.  rec must hold BL_STRIDE(n)
+ * doubles.  A latched fault (or stopping) puts zero on every axis in this very period.
  * RT-safe: fixed work, no allocation, no system call beyond what the driver does. */
 void bl_loop_period(bl_loop *L, double *rec)
 {
     const bl_params *p = &L->p;
     const int n = p->n_joints;
     double t = (double)L->k * p->period;
-    int side, j;
+    uint32_t active;
+    int side, j, hold;
 
     rec[BL_F_K] = (double)L->k;
     rec[BL_F_T] = t;
     rec[BL_F_WAKE_LATENCY_NS] = 0.0;
     rec[BL_F_COMPUTE_NS] = 0.0;
     rec[BL_F_OVERRUNS] = 0.0;
-    rec[BL_F_FAULT] = 0.0;
-    rec[BL_F_STATE] = 0.0;
 
     /* The sim driver is called directly so the compiler can inline it: an indirect call
      * costs little, but it hides the whole plant from the optimiser. */
     if (L->drv.read == sim_read)
         sim_read(&L->drv, L, t);
-    else
-        L->drv.read(&L->drv, L, t);
+    else if (L->drv.read(&L->drv, L, t))
+        L->fault_external |= BL_FAULT_DRIVER;
+    if (L->inject_nan) {
+        L->meas[BL_SLAVE][0].force_v = NAN;
+        L->inject_nan = 0;
+    }
     bl_controller_step(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
                        L->command, rec);
+
+    active = L->fault_external | bl_safety_check(L, rec);
+    if (L->reset_request) {
+        if (active == 0) /* only once every cause has cleared */
+            L->fault_latched = 0;
+        L->reset_request = 0;
+    }
+    L->fault_latched |= active;
+    L->fault_active = active;
+    hold = L->fault_latched || L->zero_command;
+    L->state = L->fault_latched ? BL_STATE_FAULT
+                                : (L->zero_command ? BL_STATE_STOPPING : BL_STATE_RUNNING);
+    rec[BL_F_FAULT] = (double)L->fault_latched;
+    rec[BL_F_STATE] = (double)L->state;
+
     for (side = 0; side < 2; side++) {
         for (j = 0; j < n; j++) {
             bl_ctl_joint *c = &L->ctl[side][j];
             const bl_measurement *m = &L->meas[side][j];
             double *r = rec + BL_JCOL(side, j, n, 0);
+            if (hold) {
+                /* safe state: zero now, and nothing queued for next-sample actuation */
+                L->command[side][j] = 0.0;
+                c->u_prev = 0.0;
+                r[BL_J_COMMAND] = 0.0;
+            }
             /* next_sample: what a drive in synchronous mode does, applying at the next SYNC
              * the command it received in this period. */
             L->applied[side][j] =
@@ -195,8 +272,8 @@ void bl_loop_period(bl_loop *L, double *rec)
     }
     if (L->drv.write == sim_write)
         sim_write(&L->drv, L, t);
-    else
-        L->drv.write(&L->drv, L, t);
+    else if (L->drv.write(&L->drv, L, t))
+        L->fault_external |= BL_FAULT_DRIVER;
     L->k++;
 }
 

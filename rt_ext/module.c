@@ -3,15 +3,21 @@
  * Nothing here runs in the real-time path: it converts a params dict into plain structs
  * once, and the run methods release the GIL around the C loop.
  */
+#define _GNU_SOURCE
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
 #include "bilateral_rt.h"
+#include "rt.h"
+
+#include <pthread.h>
+#include <sched.h>
 
 typedef struct {
     PyObject_HEAD
     bl_loop loop;
     int ready;
+    int rt_busy;            /* a RealTime runner owns the loop: lock-step runs are refused */
 } LoopObject;
 
 /* ---- dict helpers: every failure names the key, so a bad spec is easy to trace ---------- */
@@ -115,7 +121,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     PyObject *spec, *plants, *pt = NULL, *pf = NULL;
     bl_params p;
     long long n_joints, substeps, seed_lo, seed_hi, d1, d2, velocity, actuation, has_enc,
-        bits, has_force, flush_tiny;
+        bits, has_force, flush_tiny, tracking_periods;
     double *tbuf = NULL, *fbuf = NULL;
     Py_ssize_t np_ = 0;
     int rc;
@@ -140,8 +146,14 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
         get_int(spec, "register_bits", &bits) || get_int(spec, "has_force", &has_force) ||
         get_double(spec, "sensitivity", &p.sensor.sensitivity) ||
         get_double(spec, "arm", &p.sensor.arm) ||
-        get_double(spec, "noise_std", &p.sensor.noise_std))
+        get_double(spec, "noise_std", &p.sensor.noise_std) ||
+        get_double(spec, "limit_position", &p.limits.position) ||
+        get_double(spec, "limit_velocity", &p.limits.velocity) ||
+        get_double(spec, "limit_command", &p.limits.command) ||
+        get_double(spec, "limit_tracking", &p.limits.tracking) ||
+        get_int(spec, "tracking_periods", &tracking_periods))
         return -1;
+    p.limits.tracking_periods = (int)tracking_periods;
     p.n_joints = (int)n_joints;
     p.substeps = (int)substeps;
     p.flush_tiny = (int)flush_tiny;
@@ -229,6 +241,10 @@ static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
     size_t stride;
     if (check_ready(self))
         return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running in real time");
+        return NULL;
+    }
     if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K", kwlist, &buf, &n))
         return NULL;
     stride = (size_t)BL_STRIDE(self->loop.p.n_joints);
@@ -289,6 +305,241 @@ static PyTypeObject LoopType = {
     .tp_getset = Loop_getset,
 };
 
+/* ---- RealTime: the hard-period runner ------------------------------------------------ */
+
+typedef struct {
+    PyObject_HEAD
+    bl_rt rt;
+    LoopObject *loop;
+    int ready;
+    bl_command cmd;          /* the supervisor's copy of what it last wrote */
+} RealTimeObject;
+
+static int RealTime_init(RealTimeObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"loop", "params", NULL};
+    PyObject *loop, *d;
+    bl_rt_params rp;
+    long long period_ns, priority, cpu, spin_ns, catch_up, overrun_limit, plp, tmax_ns, hb_ns,
+        max_periods, stop_periods, lock_memory, ring_capacity;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "O!O!", kwlist, &LoopType, &loop, &PyDict_Type, &d))
+        return -1;
+    if (self->ready) {
+        PyErr_SetString(PyExc_RuntimeError, "RealTime is already initialised");
+        return -1;
+    }
+    if (check_ready((LoopObject *)loop))
+        return -1;
+    if (((LoopObject *)loop)->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop already has a real-time runner");
+        return -1;
+    }
+    if (get_int(d, "period_ns", &period_ns) || get_int(d, "priority", &priority) ||
+        get_int(d, "cpu", &cpu) || get_int(d, "spin_ns", &spin_ns) ||
+        get_int(d, "catch_up", &catch_up) || get_int(d, "overrun_limit", &overrun_limit) ||
+        get_int(d, "period_limit_periods", &plp) || get_int(d, "tmax_ns", &tmax_ns) ||
+        get_int(d, "heartbeat_timeout_ns", &hb_ns) || get_int(d, "max_periods", &max_periods) ||
+        get_int(d, "stop_periods", &stop_periods) || get_int(d, "lock_memory", &lock_memory) ||
+        get_int(d, "ring_capacity", &ring_capacity))
+        return -1;
+    if (period_ns <= 0 || ring_capacity < 2 || (ring_capacity & (ring_capacity - 1))) {
+        PyErr_SetString(PyExc_ValueError, "RealTime: period_ns > 0 and a power-of-two ring needed");
+        return -1;
+    }
+    memset(&rp, 0, sizeof rp);
+    rp.period_ns = period_ns;
+    rp.priority = (int)priority;
+    rp.cpu = (int)cpu;
+    rp.spin_ns = spin_ns;
+    rp.catch_up = (int)catch_up;
+    rp.overrun_limit = (int)overrun_limit;
+    rp.period_limit_periods = (int)plp;
+    rp.tmax_ns = tmax_ns;
+    rp.heartbeat_timeout_ns = hb_ns;
+    rp.max_periods = (uint64_t)max_periods;
+    rp.stop_periods = (int)stop_periods;
+    rp.lock_memory = (int)lock_memory;
+    if (bl_rt_init(&self->rt, &((LoopObject *)loop)->loop, &rp, (uint64_t)ring_capacity)) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    Py_INCREF(loop);
+    self->loop = (LoopObject *)loop;
+    self->loop->rt_busy = 1;
+    memset(&self->cmd, 0, sizeof self->cmd);
+    self->cmd.kp = self->rt.L->p.ctl.kp;
+    self->cmd.kv = self->rt.L->p.ctl.kv;
+    self->cmd.kd = self->rt.L->p.ctl.kd;
+    self->cmd.pe = self->rt.L->p.ctl.pe;
+    self->cmd.tmax_ns = rp.tmax_ns;
+    self->ready = 1;
+    return 0;
+}
+
+static void RealTime_dealloc(RealTimeObject *self)
+{
+    if (self->ready) {
+        if (self->rt.started) {
+            /* never leave the thread running on freed memory: stop it, wait for it */
+            self->cmd.force_stop = 1;
+            bl_mailbox_write(&self->rt.mbox, &self->cmd);
+            Py_BEGIN_ALLOW_THREADS
+            bl_rt_join(&self->rt, -1);
+            Py_END_ALLOW_THREADS
+        }
+        bl_rt_free(&self->rt);
+        self->loop->rt_busy = 0;
+        Py_DECREF(self->loop);
+    }
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *RealTime_start(RealTimeObject *self, PyObject *unused)
+{
+    int rc;
+    (void)unused;
+    if (self->rt.started || atomic_load(&self->rt.st.periods) > 0) {
+        PyErr_SetString(PyExc_RuntimeError, "RealTime has already been started");
+        return NULL;
+    }
+    rc = bl_rt_start(&self->rt);
+    if (rc) {
+        errno = rc;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    return Py_BuildValue(
+        "{s:i,s:i,s:O,s:i,s:O,s:i,s:O,s:i,s:i}", "policy", self->rt.sched_policy, "priority",
+        self->rt.sched_priority, "rt_fallback", self->rt.rt_fallback ? Py_True : Py_False,
+        "sched_errno", self->rt.sched_errno, "mlocked", self->rt.mlock_ok ? Py_True : Py_False,
+        "mlock_errno", self->rt.mlock_errno, "affinity", self->rt.affinity_ok ? Py_True : Py_False,
+        "affinity_errno", self->rt.affinity_errno, "cpu", self->rt.rp.cpu);
+}
+
+/* command(kp=, kv=, kd=, pe=, estop=, stop=, force_stop=, reset=, inject_busy_ns=,
+ * inject_nan=): write the mailbox; the loop applies it at its next period boundary. */
+static PyObject *RealTime_command(RealTimeObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"kp", "kv", "kd", "pe", "estop", "stop", "force_stop", "reset",
+                             "inject_busy_ns", "inject_nan", "tmax_ns", NULL};
+    bl_command c = self->cmd;
+    int estop = -1, stop = -1, force = -1, reset = 0, nan = 0;
+    long long busy = -1, tmax = -1;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "|$ddddiiipLpL", kwlist, &c.kp, &c.kv, &c.kd,
+                                     &c.pe, &estop, &stop, &force, &reset, &busy, &nan, &tmax))
+        return NULL;
+    if (tmax >= 0)
+        c.tmax_ns = tmax;
+    if (estop >= 0)
+        c.estop = estop;
+    if (stop >= 0)
+        c.stop = stop;
+    if (force >= 0)
+        c.force_stop = force;
+    if (reset)
+        c.reset_count++;
+    if (busy >= 0)
+        c.inject_busy_ns = busy;
+    if (nan)
+        c.inject_nan_count++;
+    self->cmd = c;
+    bl_mailbox_write(&self->rt.mbox, &c);
+    Py_RETURN_NONE;
+}
+
+static PyObject *RealTime_heartbeat(RealTimeObject *self, PyObject *unused)
+{
+    (void)unused;
+    atomic_fetch_add(&self->rt.st.sup_heartbeat, 1);
+    Py_RETURN_NONE;
+}
+
+/* drain(out): move up to len(out)/stride records from the ring into out; returns the count. */
+static PyObject *RealTime_drain(RealTimeObject *self, PyObject *args)
+{
+    Py_buffer buf;
+    uint64_t n, max;
+    if (!PyArg_ParseTuple(args, "w*", &buf))
+        return NULL;
+    max = (uint64_t)buf.len / (self->rt.ring.stride * sizeof(double));
+    n = bl_ring_pop(&self->rt.ring, (double *)buf.buf, max);
+    PyBuffer_Release(&buf);
+    return PyLong_FromUnsignedLongLong(n);
+}
+
+/* join(timeout=-1): wait for the thread (GIL released); True when it has ended. */
+static PyObject *RealTime_join(RealTimeObject *self, PyObject *args)
+{
+    double timeout = -1.0;
+    int rc;
+    if (!PyArg_ParseTuple(args, "|d", &timeout))
+        return NULL;
+    Py_BEGIN_ALLOW_THREADS
+    rc = bl_rt_join(&self->rt, timeout < 0 ? -1 : (int64_t)(timeout * 1e9));
+    Py_END_ALLOW_THREADS
+    return PyBool_FromLong(rc == 0);
+}
+
+static PyObject *RealTime_status(RealTimeObject *self, PyObject *unused)
+{
+    bl_status *st = &self->rt.st;
+    (void)unused;
+    return Py_BuildValue(
+        "{s:K,s:K,s:K,s:K,s:L,s:L,s:L,s:L,s:L,s:I,s:I,s:i,s:O,s:L}", "periods",
+        (unsigned long long)atomic_load(&st->periods), "overruns",
+        (unsigned long long)atomic_load(&st->overruns), "missed",
+        (unsigned long long)atomic_load(&st->missed), "drops",
+        (unsigned long long)atomic_load(&self->rt.ring.drops), "last_latency_ns",
+        (long long)atomic_load(&st->last_latency_ns), "max_latency_ns",
+        (long long)atomic_load(&st->max_latency_ns), "last_compute_ns",
+        (long long)atomic_load(&st->last_compute_ns), "max_compute_ns",
+        (long long)atomic_load(&st->max_compute_ns), "last_period_ns",
+        (long long)atomic_load(&st->last_period_ns), "fault",
+        (unsigned)atomic_load(&st->fault_latched), "fault_active",
+        (unsigned)atomic_load(&st->fault_active), "state", (int)atomic_load(&st->state),
+        "running", atomic_load(&st->running) ? Py_True : Py_False, "t_start_ns",
+        (long long)atomic_load(&self->rt.t_start_ns));
+}
+
+/* histogram(out): copy the wake-latency histogram (BL_HIST_BINS uint64 counts, 1 us bins). */
+static PyObject *RealTime_histogram(RealTimeObject *self, PyObject *args)
+{
+    Py_buffer buf;
+    int i;
+    if (!PyArg_ParseTuple(args, "w*", &buf))
+        return NULL;
+    if ((size_t)buf.len < BL_HIST_BINS * sizeof(uint64_t)) {
+        PyBuffer_Release(&buf);
+        PyErr_SetString(PyExc_ValueError, "histogram buffer too small");
+        return NULL;
+    }
+    for (i = 0; i < BL_HIST_BINS; i++)
+        ((uint64_t *)buf.buf)[i] = atomic_load_explicit(&self->rt.st.hist[i], memory_order_relaxed);
+    PyBuffer_Release(&buf);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef RealTime_methods[] = {
+    {"start", (PyCFunction)RealTime_start, METH_NOARGS, "Start the thread; returns what it got."},
+    {"command", (PyCFunction)(void (*)(void))RealTime_command, METH_VARARGS | METH_KEYWORDS,
+     "Write the mailbox (gains, estop, stop, reset, fault injection)."},
+    {"heartbeat", (PyCFunction)RealTime_heartbeat, METH_NOARGS, "The supervisor is alive."},
+    {"drain", (PyCFunction)RealTime_drain, METH_VARARGS, "drain(out) -> records copied"},
+    {"join", (PyCFunction)RealTime_join, METH_VARARGS, "join(timeout=-1) -> ended"},
+    {"status", (PyCFunction)RealTime_status, METH_NOARGS, "Status counters."},
+    {"histogram", (PyCFunction)RealTime_histogram, METH_VARARGS, "histogram(out)"},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject RealTimeType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bilateral._rt.RealTime",
+    .tp_basicsize = sizeof(RealTimeObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The hard-period runner of a Loop: RealTime(loop, params).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)RealTime_init,
+    .tp_dealloc = (destructor)RealTime_dealloc,
+    .tp_methods = RealTime_methods,
+};
+
 /* filter_run(a, x, y, y0): the controller's velocity smoother over a buffer. */
 static PyObject *mod_filter_run(PyObject *m, PyObject *args)
 {
@@ -344,7 +595,37 @@ static PyObject *names_tuple(const char *const *names, int n)
     return t;
 }
 
+/* probe_rt(priority): can a thread get SCHED_FIFO here?  0 if so, else the errno. */
+static void *probe_thread(void *arg)
+{
+    (void)arg;
+    return NULL;
+}
+
+static PyObject *mod_probe_rt(PyObject *m, PyObject *args)
+{
+    int prio, rc;
+    pthread_attr_t attr;
+    pthread_t th;
+    struct sched_param sp;
+    (void)m;
+    if (!PyArg_ParseTuple(args, "i", &prio))
+        return NULL;
+    pthread_attr_init(&attr);
+    pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
+    pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
+    memset(&sp, 0, sizeof sp);
+    sp.sched_priority = prio;
+    pthread_attr_setschedparam(&attr, &sp);
+    rc = pthread_create(&th, &attr, probe_thread, NULL);
+    pthread_attr_destroy(&attr);
+    if (rc == 0)
+        pthread_join(th, NULL);
+    return PyLong_FromLong(rc);
+}
+
 static PyMethodDef mod_methods[] = {
+    {"probe_rt", mod_probe_rt, METH_VARARGS, "probe_rt(priority) -> 0 or errno"},
     {"filter_run", mod_filter_run, METH_VARARGS, "filter_run(a, x, y, y0)"},
     {"gauss", mod_gauss, METH_VARARGS, "gauss(seed, stream, out)"},
     {NULL, NULL, 0, NULL}};
@@ -361,13 +642,32 @@ PyMODINIT_FUNC PyInit__rt(void)
                                                   "enc_reg", "tau",     "command", "applied",
                                                   "f_ext",   "f_meas",  "f_star"};
     PyObject *m;
-    if (PyType_Ready(&LoopType) < 0)
+    if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0)
         return NULL;
     m = PyModule_Create(&rt_module);
     if (!m)
         return NULL;
     Py_INCREF(&LoopType);
+    Py_INCREF(&RealTimeType);
     if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0 ||
+        PyModule_AddObject(m, "RealTime", (PyObject *)&RealTimeType) < 0 ||
+        PyModule_AddIntConstant(m, "HIST_BINS", BL_HIST_BINS) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_OVERRUN", BL_FAULT_OVERRUN) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_NONFINITE", BL_FAULT_NONFINITE) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_POSITION", BL_FAULT_POSITION) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_VELOCITY", BL_FAULT_VELOCITY) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_COMMAND", BL_FAULT_COMMAND) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_TRACKING", BL_FAULT_TRACKING) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_HEARTBEAT", BL_FAULT_HEARTBEAT) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_ESTOP", BL_FAULT_ESTOP) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_PERIOD", BL_FAULT_PERIOD) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_DRIVER", BL_FAULT_DRIVER) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_CONFIGURED", BL_STATE_CONFIGURED) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_ARMED", BL_STATE_ARMED) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_RUNNING", BL_STATE_RUNNING) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_STOPPING", BL_STATE_STOPPING) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_STOPPED", BL_STATE_STOPPED) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_FAULT", BL_STATE_FAULT) < 0 ||
         PyModule_AddObject(m, "HEADER_FIELDS", names_tuple(header, BL_F_COUNT)) < 0 ||
         PyModule_AddObject(m, "JOINT_FIELDS", names_tuple(joint, BL_J_COUNT)) < 0 ||
         PyModule_AddIntConstant(m, "MAX_JOINTS", BL_MAX_JOINTS) < 0 ||

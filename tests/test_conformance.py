@@ -72,6 +72,12 @@ def configs(draw):
                      "release": draw(st.one_of(st.none(), _finite(0, 300 * period)))},
         "environment": {"wall": wall, "substeps": draw(st.integers(1, 30))},
         "sensors": {"encoder": enc, "force": fs},
+        # low enough that some runs fault: the safe state must match too
+        "limits": {"position": draw(st.one_of(st.none(), _finite(0.05, 5))),
+                   "velocity": draw(st.one_of(st.none(), _finite(0.1, 50))),
+                   "command": draw(st.one_of(st.none(), _finite(0.1, 50))),
+                   "tracking_error": draw(st.one_of(st.none(), _finite(0.01, 1))),
+                   "tracking_time": draw(_finite(0, 0.5))},
     })
 
 

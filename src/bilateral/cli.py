@@ -128,13 +128,10 @@ def cmd_simulate(args) -> int:
     return EXIT_OK
 
 
-class Refused(BilateralError):
-    exit_code = EXIT_REFUSED
-
-
 def _stability_gate(cfg, allow_unstable: bool):
     """The exact analysis decides before anything moves (bilateral analyze explains it)."""
     from . import stability
+    from .supervisor import Refused
 
     g = stability.gate(cfg)
     if not g.ok and not allow_unstable:
@@ -283,6 +280,84 @@ def _print_analysis(cfg, r: dict) -> None:
         p(f"  map: {' x '.join(r['map']['axes'])}, {r['map']['points']} points -> {r['map']['plot']}")
 
 
+# ---- run and ctl ------------------------------------------------------------------------------
+
+def cmd_run(args) -> int:
+    from . import config as config_mod
+    from .supervisor import RunOptions, Supervisor
+
+    cfg = config_mod.load(args.config, args.overrides)
+    if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
+        raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
+    out = Path(args.out) if args.out else Path(f"{cfg.name}.mcap")
+    opts = RunOptions(out=out, duration=args.duration, allow_unstable=args.allow_unstable,
+                      allow_soft_rt=args.allow_soft_rt, socket_path=args.socket,
+                      status=not args.quiet)
+    sup = Supervisor(cfg, opts)
+    code = sup.run()
+    r = sup.result
+    loop = r["loop"]
+    print(f"{cfg.name}: {loop['periods']} periods of {cfg.period * 1e3:g} ms in real time, "
+          f"config {cfg.hash()}")
+    print(f"  scheduler {r['startup'].get('scheduler', '?')}")
+    print(f"  timing    wake latency p50 {loop['latency_us_p50']:.0f} us, p99 "
+          f"{loop['latency_us_p99']:.0f} us, max {loop['max_latency_ns'] / 1e3:.0f} us; "
+          f"{loop['late_over_500us']} periods over 500 us late; overruns {loop['overruns']}, "
+          f"missed {loop['missed']}, ring drops {loop['ring_drops']}")
+    print(f"  verdict   {r['verdict'].upper()}: {r['reason']}")
+    print(f"  loop      final state {loop['final_state']}"
+          + (f", FAULT: {loop['fault_names']}" if loop["fault"] else ""))
+    print(f"  trace     {out}")
+    return code
+
+
+def cmd_ctl(args) -> int:
+    import json
+    import socket as socket_mod
+
+    from .supervisor import default_socket_path
+
+    path = args.socket or default_socket_path()
+    req: dict = {"cmd": args.action}
+    if args.action == "estop":
+        req["engage"] = not args.release
+    if args.action == "set":
+        if not args.assignment or "=" not in args.assignment:
+            raise ConfigError("ctl", 1, "set", "expected KEY=VALUE, e.g. controller.kp=7")
+        req["key"], req["value"] = args.assignment.split("=", 1)
+    s = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
+    s.settimeout(5.0)
+    try:
+        s.connect(path)
+        s.sendall((json.dumps(req) + "\n").encode())
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    except (FileNotFoundError, ConnectionRefusedError):
+        print(f"bilateral ctl: no bilateral run is listening on {path}", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        s.close()
+    reply = json.loads(data.decode())
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    elif args.action == "status" and reply.get("ok"):
+        st = reply["status"]
+        print(f"state {st['state_name']}  periods {st['periods']}  overruns {st['overruns']}  "
+              f"missed {st['missed']}  drops {st['drops']}  latency last "
+              f"{st['last_latency_ns'] / 1e3:.0f} us max {st['max_latency_ns'] / 1e3:.0f} us  "
+              f"fault {st['fault_names']}")
+    elif reply.get("ok"):
+        print("ok" + (f": {reply['gate']}" if "gate" in reply else ""))
+    if not reply.get("ok"):
+        print(f"bilateral ctl: {reply.get('error', 'failed')}", file=sys.stderr)
+        return EXIT_REFUSED if "refused" in reply.get("error", "") else EXIT_FAILED
+    return EXIT_OK
+
+
 # ---- entry point ----------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -318,6 +393,28 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-validate", action="store_true",
                    help="skip the nonlinear simulations at 0.9 and 1.1 T_max")
     a.set_defaults(func=cmd_analyze)
+
+    r = sub.add_parser("run", help="run the loop in real time (the daemon)")
+    _config_args(r)
+    r.add_argument("--out", help="trace file (default: NAME.mcap in the current directory)")
+    r.add_argument("--duration", type=float, default=None,
+                   help="seconds to run (default: the config's duration; 0: until stopped)")
+    r.add_argument("--socket", help="control socket path (default: $XDG_RUNTIME_DIR/bilateral.sock"
+                                    " or /tmp/bilateral-UID.sock)")
+    r.add_argument("--allow-unstable", action="store_true",
+                   help="run even if the period is at or above the exact stability limit")
+    r.add_argument("--allow-soft-rt", action="store_true",
+                   help="drive a real bus even without real-time scheduling")
+    r.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("ctl", help="talk to a running `bilateral run`")
+    c.add_argument("action", choices=("status", "estop", "reset", "set", "stop"))
+    c.add_argument("assignment", nargs="?", metavar="KEY=VALUE", help="for set, e.g. controller.kp=7")
+    c.add_argument("--release", action="store_true", help="with estop: release it")
+    c.add_argument("--socket", help="control socket path")
+    c.add_argument("--json", action="store_true", help="print the raw reply")
+    c.set_defaults(func=cmd_ctl)
     return parser
 
 

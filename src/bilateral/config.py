@@ -158,6 +158,41 @@ class Sensors:
 
 
 @dataclass(frozen=True)
+class Limits:
+    """Fault thresholds checked every period inside the loop (null: not checked)."""
+
+    position: float | None = None        # |q_meas| rad
+    velocity: float | None = None        # |v_est| rad/s
+    command: float | None = None         # |tau| before saturation
+    tracking_error: float | None = None  # |alpha q_m[k-d1] - q_s[k]| rad ...
+    tracking_time: float = 0.1           # ... for longer than this, s
+
+
+OVERRUN_POLICIES = ("skip", "catch_up")
+
+
+@dataclass(frozen=True)
+class RealTime:
+    """How `bilateral run` schedules the loop."""
+
+    priority: int = 80              # SCHED_FIFO priority
+    cpu: int | None = None          # pin the loop thread to this CPU
+    spin_us: float = 0.0            # sleep until this long before the deadline, then spin
+    overrun_policy: str = "skip"    # skip the missed periods and re-phase, or catch up
+    overrun_limit: int = 10         # consecutive overruns that fault the loop
+    # consecutive measured periods over T_max that fault it: the stability guarantee needs
+    # the period sustained, and this VM's host pauses stretch a few periods in a row
+    period_limit_periods: int = 20
+    ring_capacity: int = 65536      # sample records between the loop and the trace writer
+    heartbeat_timeout: float = 0.5  # s of supervisor silence that faults the loop
+    lock_memory: bool = True        # mlockall
+    dma_latency: bool = True        # hold /dev/cpu_dma_latency at 0 while running
+
+
+DRIVERS = ("sim",)
+
+
+@dataclass(frozen=True)
 class Config:
     name: str
     period: float
@@ -169,9 +204,12 @@ class Config:
     operator: Operator
     environment: Environment
     sensors: Sensors
+    limits: Limits = field(default_factory=Limits)
+    rt: RealTime = field(default_factory=RealTime)
+    driver: str = "sim"
     # Where it came from, not what it is: two equal configurations from different files compare
     # equal and hash the same.
-    source: str = field(compare=False)
+    source: str = field(default="<dict>", compare=False)
 
     @property
     def n_periods(self) -> int:
@@ -500,7 +538,8 @@ class _Check:
 
 def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
-                               "plant", "operator", "environment", "sensors"),
+                               "plant", "operator", "environment", "sensors", "limits", "rt",
+                               "driver"),
                     ("period", "duration", "controller", "plant", "operator"))
     name = top.get("name", default_name)
     if not isinstance(name, str) or not name:
@@ -520,7 +559,63 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         operator=_operator(c, ("operator",), top["operator"]),
         environment=_environment(c, ("environment",), top.get("environment", {})),
         sensors=_sensors(c, ("sensors",), top.get("sensors", {})),
+        limits=_limits(c, ("limits",), top.get("limits", {}), period),
+        rt=_realtime(c, ("rt",), top.get("rt", {}), period),
+        driver=c.choice(("driver",), top.get("driver", "sim"), DRIVERS),
         source=source,
+    )
+
+
+def _optional_positive(c: _Check, path: Key, v: Any) -> float | None:
+    return None if v is None else c.number(path, v, gt=0)
+
+
+def _limits(c: _Check, path: Key, v: Any, period: float) -> Limits:
+    m = c.mapping(path, v, ("position", "velocity", "command", "tracking_error", "tracking_time"))
+    return Limits(
+        position=_optional_positive(c, path + ("position",), m.get("position")),
+        velocity=_optional_positive(c, path + ("velocity",), m.get("velocity")),
+        command=_optional_positive(c, path + ("command",), m.get("command")),
+        tracking_error=_optional_positive(c, path + ("tracking_error",), m.get("tracking_error")),
+        tracking_time=c.number(path + ("tracking_time",), m.get("tracking_time", 0.1), ge=0),
+    )
+
+
+def _realtime(c: _Check, path: Key, v: Any, period: float) -> RealTime:
+    m = c.mapping(path, v, ("priority", "cpu", "spin_us", "overrun_policy", "overrun_limit",
+                            "period_limit_periods", "ring_capacity", "heartbeat_timeout",
+                            "lock_memory", "dma_latency"))
+    d = RealTime()
+    cpu = m.get("cpu")
+
+    def flag(key):
+        x = m.get(key, getattr(d, key))
+        if not isinstance(x, bool):
+            c.fail(path + (key,), f"expected true or false, got {_got(x)}")
+        return x
+
+    spin = c.number(path + ("spin_us",), m.get("spin_us", d.spin_us), ge=0)
+    if spin * 1e-6 >= period:
+        c.fail(path + ("spin_us",), f"must be below the period ({period * 1e6:g} us), got {spin:g}")
+    ring = c.integer(path + ("ring_capacity",), m.get("ring_capacity", d.ring_capacity), 16, 1 << 24)
+    if ring & (ring - 1):
+        c.fail(path + ("ring_capacity",), f"must be a power of two, got {ring}")
+    return RealTime(
+        priority=c.integer(path + ("priority",), m.get("priority", d.priority), 1, 99),
+        cpu=None if cpu is None else c.integer(path + ("cpu",), cpu, 0, 4095),
+        spin_us=spin,
+        overrun_policy=c.choice(path + ("overrun_policy",), m.get("overrun_policy", d.overrun_policy),
+                                OVERRUN_POLICIES),
+        overrun_limit=c.integer(path + ("overrun_limit",), m.get("overrun_limit", d.overrun_limit),
+                                1, 1_000_000),
+        period_limit_periods=c.integer(path + ("period_limit_periods",),
+                                       m.get("period_limit_periods", d.period_limit_periods),
+                                       1, 1_000_000),
+        ring_capacity=ring,
+        heartbeat_timeout=c.number(path + ("heartbeat_timeout",),
+                                   m.get("heartbeat_timeout", d.heartbeat_timeout), gt=0),
+        lock_memory=flag("lock_memory"),
+        dma_latency=flag("dma_latency"),
     )
 
 

@@ -120,6 +120,12 @@ def loop_spec(cfg: Config) -> dict:
         "sensitivity": fs.sensitivity if fs else 1.0,
         "arm": fs.arm if fs else 1.0,
         "noise_std": fs.noise_std if fs else 0.0,
+        # fault thresholds (0: not checked)
+        "limit_position": cfg.limits.position or 0.0,
+        "limit_velocity": cfg.limits.velocity or 0.0,
+        "limit_command": cfg.limits.command or 0.0,
+        "limit_tracking": cfg.limits.tracking_error or 0.0,
+        "tracking_periods": max(1, math.ceil(cfg.limits.tracking_time / T - 1e-9)),
         # The operator holds the master; the wall stands in front of the slave.
         "plant": [
             side(cfg.plant.master, op.stiffness, op.damping, None, True, op.release),

@@ -20,6 +20,8 @@ MASK64 = (1 << 64) - 1
 VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = 0, 1, 2
 ACT_IMMEDIATE, ACT_NEXT_SAMPLE = 0, 1
 MAX_JOINTS = 16
+STATE_RUNNING, STATE_FAULT = 2, 5
+FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY, FAULT_COMMAND, FAULT_TRACKING = 2, 4, 8, 16, 32
 TINY = 1e-200
 
 
@@ -286,6 +288,8 @@ class Loop:
         self.ctl = [[JointController() for _ in range(n)] for _ in range(2)]
         self.lines = [DelayLine(s["d1"], n), DelayLine(s["d2"], n)]
         self.profile = Profile(s["profile_t"], s["profile_f"])
+        self.fault_latched = 0
+        self.tracking_count = 0
 
     def period(self, rec) -> None:
         """read -> update -> write for one sample, filling one record row."""
@@ -327,12 +331,25 @@ class Loop:
                                         qm_d, vm_d, qs_d, vs_d)
             for i in range(2):
                 command[i][j] = saturate(tau[i][j], s["u_max"])
+        f_meas = [[(meas[i][j]["force_v"] * s["volts_to_force"] if s["has_force"]
+                    else meas[i][j]["force_v"]) for j in range(n)] for i in range(2)]
+
+        # safety: a latched fault puts zero on every axis in this very period
+        active = self.safety(q, v, tau, f_meas)
+        self.fault_latched |= active
+        hold = self.fault_latched != 0
+        rec[record.HEADER.index("fault")] = float(self.fault_latched)
+        rec[record.HEADER.index("state")] = float(STATE_FAULT if hold else STATE_RUNNING)
+        if hold:
+            command = [[0.0] * n for _ in range(2)]
 
         # write: what each drive applies this period
         applied = [[0.0] * n for _ in range(2)]
         for i in range(2):
             for j in range(n):
                 c, m = self.ctl[i][j], meas[i][j]
+                if hold:
+                    c.u_prev = 0.0
                 applied[i][j] = c.u_prev if s["actuation"] == ACT_NEXT_SAMPLE else command[i][j]
                 c.u_prev = command[i][j]
                 base = H + (i * n + j) * J
@@ -345,8 +362,7 @@ class Loop:
                 rec[base + col["command"]] = command[i][j]
                 rec[base + col["applied"]] = applied[i][j]
                 rec[base + col["f_ext"]] = m["f_ext"]
-                rec[base + col["f_meas"]] = (m["force_v"] * s["volts_to_force"]
-                                             if s["has_force"] else m["force_v"])
+                rec[base + col["f_meas"]] = f_meas[i][j]
                 rec[base + col["f_star"]] = m["f_star"]
 
         # the simulated plant integrates over the period
@@ -361,6 +377,36 @@ class Loop:
             for j in range(n):
                 side.advance(j, constant, fsub, applied[i][j], substeps)
         self.k += 1
+
+    def safety(self, q, v, tau, f_meas) -> int:
+        """Fault causes in this period (rt_ext/loop.c bl_safety_check)."""
+        s, n = self.spec, self.n
+
+        def over(x, limit):
+            return limit > 0.0 and (x > limit or x < -limit)
+
+        a = 0
+        for i in range(2):
+            for j in range(n):
+                if not all(math.isfinite(x) for x in (q[i][j], v[i][j], tau[i][j], f_meas[i][j])):
+                    a |= FAULT_NONFINITE
+                if over(q[i][j], s["limit_position"]):
+                    a |= FAULT_POSITION
+                if over(v[i][j], s["limit_velocity"]):
+                    a |= FAULT_VELOCITY
+                if over(tau[i][j], s["limit_command"]):
+                    a |= FAULT_COMMAND
+        if s["limit_tracking"] > 0.0:
+            tracking = False
+            for j in range(n):
+                qm_d, _ = self.lines[0].delayed(j)  # what the slave was sent
+                e = s["alpha"] * qm_d - q[1][j]
+                if over(e, s["limit_tracking"]) or e != e:
+                    tracking = True
+            self.tracking_count = self.tracking_count + 1 if tracking else 0
+            if self.tracking_count >= s["tracking_periods"]:
+                a |= FAULT_TRACKING
+        return a
 
     def run(self, out, n: int) -> None:
         """n periods into ``out`` (a float64 buffer of n * stride values, e.g. numpy)."""

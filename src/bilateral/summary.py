@@ -198,6 +198,12 @@ class RunSummary:
             return "unstable", (f"a position reached {self.max_abs_q:.3g} rad, beyond the "
                                 f"{POSITION_BOUND:g} rad bound")
         full = [w for w in self.windows if w.n > 0]
+        if len(full) > 1 and full[-1].n < self.win_len // 2:
+            # a few trailing samples are too few to judge: fold them into the window before
+            last = full.pop()
+            w = full[-1] = _Window(full[-1].sumsq + last.sumsq, full[-1].sumsq_rel + last.sumsq_rel,
+                                   full[-1].n + last.n, min(full[-1].f_lo, last.f_lo),
+                                   max(full[-1].f_hi, last.f_hi))
         if not full:
             return "inconclusive", "no samples"
         rms = [math.sqrt(w.sumsq / w.n) for w in full]

@@ -1,0 +1,34 @@
+"""Names for the loop's fault bits and lifecycle states (the codes come from the C core)."""
+
+from __future__ import annotations
+
+from . import _rt
+
+FAULTS = {
+    _rt.FAULT_OVERRUN: "overrun (consecutive overruns over the limit)",
+    _rt.FAULT_NONFINITE: "non-finite input (NaN or Inf)",
+    _rt.FAULT_POSITION: "position limit",
+    _rt.FAULT_VELOCITY: "velocity limit",
+    _rt.FAULT_COMMAND: "command limit",
+    _rt.FAULT_TRACKING: "tracking error over its threshold too long",
+    _rt.FAULT_HEARTBEAT: "supervisor heartbeat lost",
+    _rt.FAULT_ESTOP: "e-stop",
+    _rt.FAULT_PERIOD: "measured period over the exact T_max",
+    _rt.FAULT_DRIVER: "driver error",
+}
+
+STATES = {
+    _rt.STATE_CONFIGURED: "configured",
+    _rt.STATE_ARMED: "armed",
+    _rt.STATE_RUNNING: "running",
+    _rt.STATE_STOPPING: "stopping",
+    _rt.STATE_STOPPED: "stopped",
+    _rt.STATE_FAULT: "fault",
+}
+
+
+def describe(word: int) -> str:
+    """'e-stop, tracking error ...' for a fault word, 'none' for 0."""
+    word = int(word)
+    names = [name for bit, name in FAULTS.items() if word & bit]
+    return ", ".join(names) if names else "none"

@@ -1,0 +1,489 @@
+"""The daemon behind `bilateral run`: the non-real-time supervisor around the C loop.
+
+Lifecycle: configured -> armed -> running -> stopping -> stopped, and fault (latched in the
+loop).  The supervisor never sits in the real-time path.  It talks to the loop only through
+the C runner's mailbox (gains, e-stop, reset, stop), ring (sample records) and status
+counters, the way a LinuxCNC user-space component talks to HAL:
+
+* the **drain thread** empties the ring into the MCAP trace in batches, turns state and
+  fault changes into events, and beats the heartbeat the loop watches (a wedged Python side
+  therefore faults the loop rather than leaving it driving unsupervised);
+* the **main thread** handles signals, prints the status line and enforces the stop bound;
+* the **control socket** thread serves `bilateral ctl`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import queue
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import _rt, faults, model, record, stability, summary
+from .config import Config, ConfigError, with_overrides
+from .errors import BilateralError
+from .trace import TraceWriter
+
+LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
+DRAIN_INTERVAL_S = 0.01
+STOP_PERIODS = 5          # zero-command periods before the loop ends on a stop
+
+
+class Refused(BilateralError):
+    exit_code = 3
+
+
+def default_socket_path() -> str:
+    run = os.environ.get("XDG_RUNTIME_DIR")
+    if run and os.path.isdir(run):
+        return os.path.join(run, "bilateral.sock")
+    return f"/tmp/bilateral-{os.getuid()}.sock"
+
+
+@dataclass
+class RunOptions:
+    out: Path
+    duration: float | None = None    # None: the config's duration; 0: until stopped
+    allow_unstable: bool = False
+    allow_soft_rt: bool = False
+    socket_path: str | None = None
+    status: bool = True
+    stop_timeout: float = 2.0
+    on_running: object = None        # test hook: called with the Supervisor once running
+
+
+@dataclass
+class _Events:
+    """Events raised outside the drain thread, written by it in order."""
+
+    q: queue.Queue = field(default_factory=queue.Queue)
+
+    def put(self, level: str, message: str) -> None:
+        self.q.put((level, message))
+
+
+# ---- start-up report ------------------------------------------------------------------------
+
+def kernel_preemption() -> str:
+    v = platform.uname().version
+    if os.path.exists("/sys/kernel/realtime") and open("/sys/kernel/realtime").read().strip() == "1":
+        return "PREEMPT_RT (/sys/kernel/realtime = 1)"
+    for tag in ("PREEMPT_RT", "PREEMPT_DYNAMIC", "PREEMPT"):
+        if tag in v:
+            return tag + (" (not a real-time kernel)" if tag != "PREEMPT_RT" else "")
+    return "none (voluntary or server preemption)"
+
+
+class DmaLatencyHold:
+    """Hold /dev/cpu_dma_latency at 0 us while open: the CPU stays out of deep idle states,
+    which halved the median wake-up latency on this machine."""
+
+    def __init__(self, enabled: bool):
+        self.fd = None
+        self.status = "not requested"
+        if not enabled:
+            return
+        try:
+            self.fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(self.fd, struct.pack("i", 0))
+            self.status = "held at 0 us"
+        except OSError as e:
+            self.fd = None
+            self.status = f"not held ({e.strerror})"
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def _percentiles(hist: np.ndarray, ps=(50, 99)) -> list[float]:
+    """Percentiles in us from a 1 us-bin histogram (NaN when empty)."""
+    total = hist.sum()
+    if total == 0:
+        return [math.nan for _ in ps]
+    c = np.cumsum(hist)
+    return [float(np.searchsorted(c, total * p / 100.0)) for p in ps]
+
+
+# ---- the supervisor --------------------------------------------------------------------------
+
+class Supervisor:
+    def __init__(self, cfg: Config, opts: RunOptions, log=None):
+        self.cfg = cfg
+        self.opts = opts
+        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.state = "configured"
+        self.events = _Events()
+        self._stop_requests = 0
+        self._stop_at = None
+        self._forced = False
+        self.startup: dict = {}
+        self.acc = summary.for_config(cfg)
+        self.last_row = None
+        self._sock = None
+        self.heartbeat_enabled = True   # tests switch it off to play a wedged supervisor
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def arm(self) -> None:
+        cfg = self.cfg
+        self.gate = stability.gate(cfg)
+        if not self.gate.ok and not self.opts.allow_unstable:
+            raise Refused(f"refused: {self.gate.message}; see `bilateral analyze`, or pass "
+                          "--allow-unstable to run it anyway")
+        rt_errno = _rt.probe_rt(cfg.rt.priority)
+        if cfg.driver != "sim" and rt_errno and not self.opts.allow_soft_rt:
+            raise Refused(f"refused: driver {cfg.driver!r} drives a real bus but SCHED_FIFO was "
+                          f"refused ({os.strerror(rt_errno)}); fix the limits (see README, RT PC "
+                          "setup) or pass --allow-soft-rt")
+        T = cfg.period
+        duration = cfg.duration if self.opts.duration is None else self.opts.duration
+        self.max_periods = 0 if duration == 0 else max(1, round(duration / T))
+        tmax = self.gate.T_max if math.isfinite(self.gate.T_max) else 0.0
+        self.loop = _rt.Loop(model.loop_spec(cfg))
+        self.rt = _rt.RealTime(self.loop, {
+            "period_ns": round(T * 1e9), "priority": cfg.rt.priority,
+            "cpu": -1 if cfg.rt.cpu is None else cfg.rt.cpu,
+            "spin_ns": round(cfg.rt.spin_us * 1e3),
+            "catch_up": int(cfg.rt.overrun_policy == "catch_up"),
+            "overrun_limit": cfg.rt.overrun_limit,
+            "period_limit_periods": cfg.rt.period_limit_periods,
+            "tmax_ns": round(tmax * 1e9),
+            "heartbeat_timeout_ns": round(cfg.rt.heartbeat_timeout * 1e9),
+            "max_periods": self.max_periods, "stop_periods": STOP_PERIODS,
+            "lock_memory": int(cfg.rt.lock_memory), "ring_capacity": cfg.rt.ring_capacity,
+        })
+        self.dma = DmaLatencyHold(cfg.rt.dma_latency)
+        self.writer = TraceWriter(
+            self.opts.out, n_joints=cfg.joints, config_name=cfg.name, config_hash=cfg.hash(),
+            config_yaml=cfg.to_yaml(),
+            metadata={"run": {"mode": "real-time", "driver": cfg.driver,
+                              "period_ns": str(round(T * 1e9)),
+                              "kernel": platform.uname().release,
+                              "preemption": kernel_preemption()}})
+        self.state = "armed"
+
+    def start(self) -> None:
+        info = self.rt.start()
+        self.t0 = time.monotonic()
+        policy = {0: "SCHED_OTHER", 1: "SCHED_FIFO", 2: "SCHED_RR"}.get(info["policy"],
+                                                                          str(info["policy"]))
+        sched = f"{policy} priority {info['priority']}"
+        if info["rt_fallback"]:
+            sched = (f"SCHED_OTHER: SCHED_FIFO {self.cfg.rt.priority} was REFUSED "
+                     f"({os.strerror(info['sched_errno'])}); running WITHOUT real-time scheduling")
+        self.startup = {
+            "scheduler": sched,
+            "real_time": not info["rt_fallback"] and info["policy"] == 1,
+            "memory_lock": ("locked (mlockall)" if info["mlocked"] else
+                            f"not locked ({os.strerror(info['mlock_errno'])})"
+                            if self.cfg.rt.lock_memory else "not requested"),
+            "cpu": (f"pinned to CPU {info['cpu']}" if info["affinity"] else
+                    f"not pinned ({os.strerror(info['affinity_errno'])})" if info["cpu"] >= 0
+                    else f"any of {os.cpu_count()} CPUs"),
+            "dma_latency": self.dma.status,
+            "timer_slack": "1 ns (loop thread)",
+            "kernel_preemption": kernel_preemption(),
+            "spin": (f"spin the last {self.cfg.rt.spin_us:g} us" if self.cfg.rt.spin_us > 0
+                     else "sleep (clock_nanosleep, absolute)"),
+            "gate": self.gate.message,
+        }
+        self.state = "running"
+        level = "warning" if info["rt_fallback"] else "info"
+        for k, v in self.startup.items():
+            self.log(f"bilateral run: {k.replace('_', ' ')}: {v}")
+        if info["rt_fallback"]:
+            self.log("bilateral run: WARNING: NO REAL-TIME SCHEDULING: periods may stretch")
+        self.events.put(level, "start-up: " + "; ".join(f"{k}: {v}" for k, v in self.startup.items()))
+
+    # -- requests (any thread) -----------------------------------------------------------------
+
+    def request_stop(self, force: bool = False) -> None:
+        self._stop_requests += 1
+        if force or self._stop_requests > 1:
+            self._forced = True
+            self.rt.command(force_stop=1)
+        else:
+            self.rt.command(stop=1)
+        if self._stop_at is None:
+            self._stop_at = time.monotonic()
+        if self.state == "running":
+            self.state = "stopping"
+
+    def estop(self, engage: bool = True) -> None:
+        self.rt.command(estop=int(engage))
+        self.events.put("warning", "e-stop " + ("engaged" if engage else "released"))
+
+    def reset(self) -> dict:
+        self.rt.command(reset=1)
+        self.events.put("info", "reset requested")
+        time.sleep(3 * self.cfg.period + 0.005)
+        st = self.rt.status()
+        return {"fault": st["fault"], "cleared": st["fault"] == 0,
+                "active": faults.describe(st["fault_active"])}
+
+    def set_value(self, key: str, value: str) -> dict:
+        if key not in LIVE_KEYS:
+            return {"ok": False, "error": f"{key}: only {', '.join(LIVE_KEYS)} can change while "
+                                          "running"}
+        try:
+            new = with_overrides(self.cfg, [f"{key}={value}"])
+        except ConfigError as e:
+            return {"ok": False, "error": str(e)}
+        g = stability.gate(new)
+        if not g.ok:
+            return {"ok": False, "error": f"refused by the stability gate: {g.message}"}
+        c = new.controller
+        tmax = round(g.T_max * 1e9) if math.isfinite(g.T_max) else 0
+        self.rt.command(kp=c.kp, kv=c.kv, kd=c.kd, pe=c.pe, tmax_ns=tmax)
+        self.cfg = new
+        self.events.put("info", f"set {key}={value}: {g.message}")
+        return {"ok": True, "gate": g.message}
+
+    def status(self) -> dict:
+        st = self.rt.status()
+        st["state_name"] = faults.STATES.get(st["state"], str(st["state"]))
+        st["fault_names"] = faults.describe(st["fault"])
+        st["supervisor_state"] = self.state
+        return st
+
+    # -- threads -------------------------------------------------------------------------------
+
+    def _drain(self) -> None:
+        stride = record.stride(self.cfg.joints)
+        buf = np.empty(4096 * stride)
+        prev_state, prev_fault = None, 0
+        i_fault = record.index("fault")
+        i_state = record.index("state")
+        i_t = record.index("t")
+        finishing = False
+        while True:
+            if self.heartbeat_enabled:
+                self.rt.heartbeat()
+            n = self.rt.drain(buf)
+            if n:
+                rows = buf[: n * stride].reshape(n, stride).copy()
+                # state and fault changes become events at the sample where they happened
+                f_prev = np.concatenate([[prev_fault], rows[:-1, i_fault]])
+                s_prev = np.concatenate([[-1 if prev_state is None else prev_state],
+                                         rows[:-1, i_state]])
+                for k in np.flatnonzero((rows[:, i_fault] != f_prev) | (rows[:, i_state] != s_prev)):
+                    f, s_ = int(rows[k, i_fault]), int(rows[k, i_state])
+                    if f != prev_fault and f:
+                        self.writer.log(rows[k, i_t], "error",
+                                        f"fault 0x{f:x}: {faults.describe(f)}; safe state "
+                                        "(zero command on every axis)")
+                    elif f != prev_fault:
+                        self.writer.log(rows[k, i_t], "info", "fault cleared by reset")
+                    if s_ != prev_state:
+                        self.writer.log(rows[k, i_t], "info",
+                                        f"state: {faults.STATES.get(s_, s_)}")
+                    prev_fault, prev_state = f, s_
+                self.writer.write(rows)
+                self.acc.update(rows)
+                self.last_row = rows[-1]
+            t_now = float(self.last_row[i_t]) if self.last_row is not None else 0.0
+            while not self.events.q.empty():
+                level, msg = self.events.q.get()
+                self.writer.log(t_now, level, msg)
+            if not n:
+                if finishing:
+                    return  # the loop has ended and the ring is empty
+                st = self.rt.status()
+                # one more pass after the loop ends: its last records may still be in the ring
+                finishing = not st["running"] and st["periods"] > 0
+                time.sleep(DRAIN_INTERVAL_S)
+
+    def _serve(self) -> None:
+        while self._sock is not None:
+            try:
+                conn, _ = self._sock.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            with conn:
+                conn.settimeout(2.0)
+                try:
+                    data = b""
+                    while not data.endswith(b"\n") and len(data) < 65536:
+                        chunk = conn.recv(4096)
+                        if not chunk:
+                            break
+                        data += chunk
+                    reply = self._handle(json.loads(data.decode() or "{}"))
+                except (ValueError, OSError) as e:
+                    reply = {"ok": False, "error": f"bad request: {e}"}
+                try:
+                    conn.sendall((json.dumps(reply) + "\n").encode())
+                except OSError:
+                    pass
+
+    def _handle(self, req: dict) -> dict:
+        cmd = req.get("cmd")
+        if cmd == "status":
+            return {"ok": True, "status": self.status()}
+        if cmd == "estop":
+            self.estop(bool(req.get("engage", True)))
+            return {"ok": True}
+        if cmd == "reset":
+            r = self.reset()
+            return {"ok": r["cleared"], **r,
+                    **({} if r["cleared"] else {"error": f"still in fault: active cause "
+                                                         f"{r['active']}"})}
+        if cmd == "set":
+            return self.set_value(str(req.get("key", "")), str(req.get("value", "")))
+        if cmd == "stop":
+            self.request_stop()
+            return {"ok": True}
+        return {"ok": False, "error": f"unknown command {cmd!r} (status, estop, reset, set, stop)"}
+
+    def _open_socket(self) -> None:
+        path = self.opts.socket_path or default_socket_path()
+        if os.path.exists(path):
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                probe.connect(path)
+                probe.close()
+                raise Refused(f"refused: another bilateral run is listening on {path} "
+                              "(--socket PATH for a second one)")
+            except (ConnectionRefusedError, FileNotFoundError):
+                os.unlink(path)  # stale socket of a run that died
+            finally:
+                probe.close()
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.bind(path)
+        os.chmod(path, 0o660)
+        s.listen(4)
+        s.settimeout(0.2)
+        self._sock, self.socket_path = s, path
+
+    def _close_socket(self) -> None:
+        s, self._sock = self._sock, None
+        if s is not None:
+            s.close()
+            try:
+                os.unlink(self.socket_path)
+            except OSError:
+                pass
+
+    # -- the run -------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self.arm()
+        handlers = {}
+        try:
+            self._open_socket()
+            if threading.current_thread() is threading.main_thread():
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    handlers[sig] = signal.signal(sig, lambda s, f: self.request_stop())
+            self.start()
+            drain = threading.Thread(target=self._drain, name="bilateral-drain", daemon=True)
+            self._drain_thread = drain
+            drain.start()
+            server = threading.Thread(target=self._serve, name="bilateral-ctl", daemon=True)
+            server.start()
+            if self.opts.on_running:
+                threading.Thread(target=self.opts.on_running, args=(self,), daemon=True).start()
+            self._watch(drain)
+        finally:
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
+            self._close_socket()
+            self._finish()
+        st = self.rt.status()
+        return 0 if st["fault"] == 0 else 1
+
+    def _watch(self, drain: threading.Thread) -> None:
+        last_status = time.monotonic()
+        hist_prev = np.zeros(_rt.HIST_BINS, dtype=np.uint64)
+        hist = np.zeros(_rt.HIST_BINS, dtype=np.uint64)
+        tty = sys.stderr.isatty()
+        while drain.is_alive():
+            drain.join(0.1)
+            now = time.monotonic()
+            if self._stop_at is not None and now - self._stop_at > self.opts.stop_timeout \
+                    and not self._forced:
+                self.log("bilateral run: stop did not finish in time: forcing it")
+                self.request_stop(force=True)
+            if self.opts.status and now - last_status >= 1.0:
+                last_status = now
+                self.rt.histogram(hist)
+                p50, p99 = _percentiles(hist - hist_prev)
+                hist_prev[:] = hist
+                st = self.status()
+                line = (f"t {now - self.t0:6.1f} s  periods {st['periods']}  overruns "
+                        f"{st['overruns']}  missed {st['missed']}  latency p50 {p50:.0f} "
+                        f"p99 {p99:.0f} max {st['max_latency_ns'] / 1e3:.0f} us  drops "
+                        f"{st['drops']}  state {st['state_name']}"
+                        + (f" ({st['fault_names']})" if st["fault"] else ""))
+                if tty:
+                    sys.stderr.write("\r" + line + "\033[K")
+                    sys.stderr.flush()
+                else:
+                    self.log(line)
+        if self.opts.status and tty:
+            sys.stderr.write("\n")
+
+    def _finish(self) -> None:
+        """Stop the loop (it zeroes the command first), drain, close the trace."""
+        if getattr(self, "rt", None) is None:
+            return
+        st = self.rt.status()
+        if st["running"] or (st["periods"] == 0 and self.state in ("running", "stopping")):
+            self.rt.command(stop=1)
+            if not self.rt.join(self.opts.stop_timeout):
+                self.rt.command(force_stop=1)
+                self.rt.join(-1)
+        self.rt.join(-1)
+        d = getattr(self, "_drain_thread", None)
+        if d is not None:
+            d.join()  # one consumer at a time: the ring is single-consumer
+        if self.state != "armed":
+            # drain what the loop left in the ring
+            stride = record.stride(self.cfg.joints)
+            buf = np.empty(4096 * stride)
+            while True:
+                n = self.rt.drain(buf)
+                if not n:
+                    break
+                rows = buf[: n * stride].reshape(n, stride).copy()
+                self.writer.write(rows)
+                self.acc.update(rows)
+        self.state = "stopped"
+        st = self.status()
+        hist = np.zeros(_rt.HIST_BINS, dtype=np.uint64)
+        self.rt.histogram(hist)
+        p50, p99, p999 = _percentiles(hist, (50, 99, 99.9))
+        nz = np.flatnonzero(hist)
+        result = self.acc.result()
+        result.update({
+            "mode": "real-time",
+            "startup": self.startup,
+            "loop": {"periods": st["periods"], "overruns": st["overruns"],
+                     "missed": st["missed"], "ring_drops": st["drops"],
+                     "max_latency_ns": st["max_latency_ns"],
+                     "max_compute_ns": st["max_compute_ns"],
+                     "latency_us_p50": p50, "latency_us_p99": p99, "latency_us_p999": p999,
+                     "late_over_500us": int(hist[500:].sum()),
+                     "fault": st["fault"], "fault_names": st["fault_names"],
+                     "final_state": st["state_name"], "forced_stop": self._forced},
+            "latency_histogram_us": {str(int(i)): int(hist[i]) for i in nz},
+        })
+        if st["fault"]:
+            result["verdict_loop"] = f"ended in fault: {st['fault_names']}"
+        self.result = result
+        self.writer.close(summary=result)
+        self.dma.close()
