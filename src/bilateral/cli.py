@@ -290,6 +290,8 @@ def cmd_run(args) -> int:
     if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
         raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
     out = Path(args.out) if args.out else Path(f"{cfg.name}.mcap")
+    if "{time}" in str(out):  # a daemon restarted by systemd keeps every run's trace
+        out = Path(str(out).replace("{time}", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
     opts = RunOptions(out=out, duration=args.duration, allow_unstable=args.allow_unstable,
                       allow_soft_rt=args.allow_soft_rt, socket_path=args.socket,
                       status=not args.quiet)
@@ -396,7 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the loop in real time (the daemon)")
     _config_args(r)
-    r.add_argument("--out", help="trace file (default: NAME.mcap in the current directory)")
+    r.add_argument("--out", help="trace file (default: NAME.mcap in the current directory); "
+                                 "{time} in it becomes the UTC start time")
     r.add_argument("--duration", type=float, default=None,
                    help="seconds to run (default: the config's duration; 0: until stopped)")
     r.add_argument("--socket", help="control socket path (default: $XDG_RUNTIME_DIR/bilateral.sock"

@@ -233,6 +233,8 @@ class RunSummary:
                 return "unstable", (f"the master-slave motion grows while the operator's force "
                                     f"is constant: relative velocity RMS rose from {low:.3g} to "
                                     f"{tail_rms[-1]:.3g} rad/s in {span_g:.2g} s")
+        if peak == 0.0:
+            return "stable", "finite and bounded, and nothing moved"
         if final_rms <= max(SETTLE_FRACTION * peak, floor):
             pct = 100.0 * final_rms / peak if peak > 0 else 0.0
             return "stable", (f"finite and bounded (|q| <= {self.max_abs_q:.3g} rad), and the "

@@ -57,3 +57,8 @@ sensors:
     sensitivity: 4.054 # V/N
     arm: 0.1           # m
     noise_std: 0.01    # V
+limits:                # faults that put both motors at zero command
+  position: 20.0       # rad
+  velocity: 150.0      # rad/s, above the motor's 97 rad/s top speed at 5 V
+  tracking_error: 2.0  # rad ...
+  tracking_time: 0.5   # ... for longer than this
