@@ -97,6 +97,9 @@ typedef struct {
     int has_encoder;
     double rad_per_count;
     int register_bits;      /* 2..32 */
+    int64_t home[2];        /* [side] count at the start position: the register is read
+                             * relative to it, so a start far from zero is not mistaken for a
+                             * wrapped one */
     int has_force;
     double sensitivity;     /* V per N at the handle */
     double arm;             /* m, lever from joint to sensor */

@@ -34,7 +34,7 @@ void bl_filter_run(double a, const double *x, double *y, size_t n, double y0)
 /* Position from the counter register, unwrapping across register overflow: the register
  * moves by less than half its range per period, so the signed difference is the motion.
  * RT-safe. */
-static double measured_position(const bl_sensor_params *s, bl_ctl_joint *c,
+static double measured_position(const bl_sensor_params *s, int side, bl_ctl_joint *c,
                                 const bl_measurement *m)
 {
     if (!s->has_encoder)
@@ -44,8 +44,11 @@ static double measured_position(const bl_sensor_params *s, bl_ctl_joint *c,
         int64_t half = full >> 1;
         uint64_t mask = (uint64_t)full - 1ULL;
         if (!c->started) {
-            int64_t r = (int64_t)m->enc_reg;
-            c->count = r >= half ? r - full : r;
+            /* the count nearest the home position that matches the register */
+            int64_t d = (int64_t)(((uint64_t)m->enc_reg - (uint64_t)s->home[side]) & mask);
+            if (d >= half)
+                d -= full;
+            c->count = s->home[side] + d;
         } else {
             int64_t d = (int64_t)(((uint64_t)m->enc_reg - (uint64_t)c->reg_prev) & mask);
             if (d >= half)
@@ -119,7 +122,7 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
             bl_ctl_joint *c = &ctl[side][j];
             const bl_measurement *m = &meas[side][j];
             double *r = rec + BL_JCOL(side, j, n, 0);
-            q[side][j] = measured_position(&p->sensor, c, m);
+            q[side][j] = measured_position(&p->sensor, side, c, m);
             v[side][j] = velocity_estimate(p, c, m, q[side][j]);
             c->q_prev = q[side][j];
             c->started = 1;

@@ -12,6 +12,7 @@
 
 #include <pthread.h>
 #include <sched.h>
+#include <math.h>
 
 typedef struct {
     PyObject_HEAD
@@ -128,6 +129,10 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
 
     if (!PyArg_ParseTupleAndKeywords(args, kw, "O!", kwlist, &PyDict_Type, &spec))
         return -1;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return -1;
+    }
     if (self->ready) {
         bl_loop_free(&self->loop);
         self->ready = 0;
@@ -154,6 +159,16 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
         get_int(spec, "tracking_periods", &tracking_periods))
         return -1;
     p.limits.tracking_periods = (int)tracking_periods;
+    /* range checks before narrowing to int: 2**32 must not become 0 */
+    if (n_joints < 1 || n_joints > BL_MAX_JOINTS || substeps < 1 || substeps > BL_MAX_SUBSTEPS ||
+        d1 < 0 || d1 > 1000000 || d2 < 0 || d2 > 1000000 || velocity < 0 || velocity > 2 ||
+        actuation < 0 || actuation > 1 || tracking_periods < 1 || tracking_periods > 1000000000LL ||
+        !(p.period > 0.0) || !(p.ctl.alpha > 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: a value is out of range (joints 1..16, "
+                                          "substeps 1..1000, delays 0..1e6, known codes, period "
+                                          "and alpha > 0)");
+        return -1;
+    }
     p.n_joints = (int)n_joints;
     p.substeps = (int)substeps;
     p.flush_tiny = (int)flush_tiny;
@@ -165,6 +180,17 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     p.sensor.has_encoder = (int)has_enc;
     p.sensor.register_bits = (int)bits;
     p.sensor.has_force = (int)has_force;
+    {
+        double home[2];
+        if (get_doubles(spec, "enc_home", home, 2))
+            return -1;
+        if (!(fabs(home[0]) < 4e18 && fabs(home[1]) < 4e18)) {
+            PyErr_SetString(PyExc_ValueError, "loop spec: enc_home out of range");
+            return -1;
+        }
+        p.sensor.home[0] = (int64_t)home[0];
+        p.sensor.home[1] = (int64_t)home[1];
+    }
     if (bits < 2 || bits > 32) {
         PyErr_SetString(PyExc_ValueError, "loop spec: register_bits must be 2..32");
         return -1;
@@ -248,15 +274,18 @@ static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
     if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K", kwlist, &buf, &n))
         return NULL;
     stride = (size_t)BL_STRIDE(self->loop.p.n_joints);
-    if ((size_t)buf.len < n * stride * sizeof(double)) {
+    if (n > ((size_t)-1 / sizeof(double)) / stride || (size_t)buf.len < n * stride * sizeof(double)) {
         PyBuffer_Release(&buf);
         PyErr_Format(PyExc_ValueError, "out holds %zd bytes, %zu periods need %zu", buf.len,
                      (size_t)n, (size_t)(n * stride * sizeof(double)));
         return NULL;
     }
+    /* the GIL is released for the run, so nothing else may touch the loop meanwhile */
+    self->rt_busy = 1;
     Py_BEGIN_ALLOW_THREADS
     bl_loop_run_lockstep(&self->loop, n, (double *)buf.buf);
     Py_END_ALLOW_THREADS
+    self->rt_busy = 0;
     PyBuffer_Release(&buf);
     Py_RETURN_NONE;
 }
@@ -266,6 +295,10 @@ static PyObject *Loop_reset(LoopObject *self, PyObject *unused)
     (void)unused;
     if (check_ready(self))
         return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return NULL;
+    }
     bl_loop_reset(&self->loop);
     Py_RETURN_NONE;
 }

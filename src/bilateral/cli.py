@@ -35,6 +35,26 @@ def _config_args(p: argparse.ArgumentParser) -> None:
                    help="override a config key, e.g. --set controller.kp=2.5 (repeatable)")
 
 
+def _writable(path, option: str) -> Path:
+    """Check an output path before anything runs, so a typo costs nothing."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise ConfigError(option, 1, option.lstrip("-"), f"{p} is a directory, not a file")
+    if not parent.is_dir():
+        raise ConfigError(option, 1, option.lstrip("-"), f"no such directory {parent}")
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(option, 1, option.lstrip("-"), f"cannot write in {parent}")
+    return p
+
+
+def _check_model(cfg) -> None:
+    """Build the discrete model once: extreme values fail here with a clear message."""
+    from . import model
+
+    model.loop_spec(cfg)
+
+
 class Progress:
     """A progress bar on stderr that appears only once a run has taken about a second."""
 
@@ -75,8 +95,14 @@ def cmd_simulate(args) -> int:
     from .trace import TraceWriter
 
     cfg = config_mod.load(args.config, args.overrides)
-    out = Path(args.out) if args.out else Path(f"{cfg.name}.mcap")
+    out = _writable(args.out or f"{cfg.name}.mcap", "--out")
+    if args.plot:
+        _writable(args.plot, "--plot")
+    _check_model(cfg)
     gate = _stability_gate(cfg, args.allow_unstable)
+    cfg, drive_note = _drive_critical_mode(cfg, gate)
+    if drive_note:
+        print(f"bilateral simulate: {drive_note}", file=sys.stderr)
     if args.n_periods is not None and args.n_periods < 1:
         raise ConfigError("--periods", 1, "periods", "must be at least 1")
     n_total = cfg.n_periods if args.n_periods is None else args.n_periods
@@ -97,6 +123,8 @@ def cmd_simulate(args) -> int:
             writer.log(0.0, "info" if gate.ok else "warning",
                        f"stability gate: {gate.message}"
                        + ("" if gate.ok else "; overridden by --allow-unstable"))
+            if drive_note:
+                writer.log(0.0, "warning", drive_note)
         done = 0
         for rows in sim.batches(cfg, args.impl, n_total):
             acc.update(rows)
@@ -128,6 +156,23 @@ def cmd_simulate(args) -> int:
     return EXIT_OK
 
 
+def _drive_critical_mode(cfg, gate):
+    """An overridden gate must show its divergence: when the unstable mode is one with the
+    operator's hand off and the scenario never lets go, let go once the force profile is
+    over (or at half time), so the run enters that mode."""
+    import dataclasses
+
+    if gate.ok or not gate.mode.startswith("released") or cfg.operator.release is not None:
+        return cfg, ""
+    bp = cfg.operator.force.breakpoints()
+    last = max([t1 for (t0, f0), (t1, f1) in zip(bp, bp[1:]) if f1 != f0], default=0.0)
+    t = last if last < 0.9 * cfg.duration else 0.5 * cfg.duration
+    op = dataclasses.replace(cfg.operator, release=t)
+    return (dataclasses.replace(cfg, operator=op),
+            f"the unstable mode is {gate.mode}: the operator lets go at t = {t:g} s so the run "
+            "shows it (set operator.release to choose the time)")
+
+
 def _stability_gate(cfg, allow_unstable: bool):
     """The exact analysis decides before anything moves (bilateral analyze explains it)."""
     from . import stability
@@ -153,11 +198,11 @@ def _print_summary(cfg, r: dict, trace_path, plot_path, gate) -> None:
       f"max {r['tracking_error_max']:.4g} rad at t = {r['tracking_error_max_t']:.3f} s")
     if "contact" in r:
         c = r["contact"]
-        speeds = ", ".join(f"{s:.2f}" for s in c["impact_speeds"][:6])
-        more = " ..." if len(c["impact_speeds"]) > 6 else ""
-        p(f"  contact   wall at {c['wall']:g} rad: {c['contacts']} contacts, "
-          f"{c['time_in_contact']:.2f} s in contact, peak force {c['peak_force']:.4g}; "
-          f"impact speeds {speeds}{more} rad/s")
+        speeds = ", ".join(f"{s:.2f}" for s in c["impact_speeds_first"][:6])
+        more = " ..." if len(c["impact_speeds_first"]) > 6 else ""
+        p(f"  contact   wall at {c['wall']:g} rad: {c['impacts']} impacts ({c['contacts']} "
+          f"contacts with rebounds), {c['time_in_contact']:.2f} s in contact, peak force "
+          f"{c['peak_force']:.4g}; impact speeds {speeds}{more} rad/s")
     p(f"  verdict   {r['verdict'].upper()}: {r['reason']}")
     if trace_path:
         p(f"  trace     {trace_path}")
@@ -174,15 +219,16 @@ def cmd_analyze(args) -> int:
     from . import stability, stability_map
 
     cfg = config_mod.load(args.config, args.overrides)
+    if args.plot:
+        _writable(args.plot, "--plot")
+    _check_model(cfg)
     if not 0 < args.margin <= 1:
         raise ConfigError("--margin", 1, "margin", f"must be in (0, 1], got {args.margin:g}")
     axes = [stability_map.Axis.parse(m, i + 1) for i, m in enumerate(args.maps)]
     if len(axes) > 2:
         raise ConfigError("--map", 3, axes[2].key, "at most two --map axes")
     for i, ax in enumerate(axes):
-        if ax.key != "period" and not isinstance(stability_map.getattr_path(cfg, ax.key), float):
-            if stability_map.getattr_path(cfg, ax.key) != stability_map.getattr_path(cfg, ax.key):
-                raise ConfigError("--map", i + 1, ax.key, "not a numeric key of the config")
+        stability_map.check_axis(cfg, ax, i + 1)
 
     report = stability.analyze(cfg, validate=not args.no_validate)
     if args.suggest:
@@ -289,7 +335,8 @@ def cmd_run(args) -> int:
     cfg = config_mod.load(args.config, args.overrides)
     if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
         raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
-    out = Path(args.out) if args.out else Path(f"{cfg.name}.mcap")
+    out = _writable(args.out or f"{cfg.name}.mcap", "--out")
+    _check_model(cfg)
     if "{time}" in str(out):  # a daemon restarted by systemd keeps every run's trace
         out = Path(str(out).replace("{time}", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
     opts = RunOptions(out=out, duration=args.duration, allow_unstable=args.allow_unstable,

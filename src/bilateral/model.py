@@ -15,6 +15,13 @@ import numpy as np
 from scipy.linalg import expm
 
 from .config import Config
+from .errors import BilateralError
+
+
+class ModelError(BilateralError):
+    """A valid config whose numbers make no usable discrete model."""
+
+    exit_code = 2
 
 VELOCITY_CODES = {"exact": 0, "difference": 1, "filtered": 2}
 ACTUATION_CODES = {"immediate": 0, "next_sample": 1}
@@ -38,6 +45,9 @@ def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     m[:n, :n] = a
     m[:n, n] = b
     e = expm(m * dt)
+    if not np.isfinite(e).all():
+        raise ModelError(f"the exact ZOH over {dt:g} s is not finite (stiffness {-a[1, 0]:g} per "
+                         f"unit mass, damping {-a[1, 1]:g}): the values are too extreme")
     return e[:n, :n], e[:n, n]
 
 
@@ -70,7 +80,13 @@ def loop_spec(cfg: Config) -> dict:
     wall = cfg.environment.wall
     op = cfg.operator
 
-    def side(plant, ground_k, ground_b, wall_cfg, has_profile, release=None):
+    def side(plant, ground_k, ground_b, wall_cfg, has_profile, release=None, name=""):
+        try:
+            return _side(plant, ground_k, ground_b, wall_cfg, has_profile, release)
+        except ModelError as e:
+            raise ModelError(f"config: {name}: {e}") from None
+
+    def _side(plant, ground_k, ground_b, wall_cfg, has_profile, release=None):
         return {
             "mass": plant.mass,
             "damping": plant.damping,
@@ -93,6 +109,8 @@ def loop_spec(cfg: Config) -> dict:
         }
 
     bp = op.force.breakpoints()
+    if not all(math.isfinite(x) for x in (1.0 / T, 1.0 / c.alpha)):
+        raise ModelError("period and alpha must have finite reciprocals")
     enc = cfg.sensors.encoder
     fs = cfg.sensors.force
     return {
@@ -116,6 +134,10 @@ def loop_spec(cfg: Config) -> dict:
         "has_encoder": int(enc is not None),
         "rad_per_count": 2.0 * math.pi / enc.counts_per_rev if enc else 0.0,
         "register_bits": enc.register_bits if enc else 32,
+        # where the encoders start counting from: the plants' start positions (on the rig,
+        # the homed position; 0 after power-up)
+        "enc_home": [float(math.floor(p.q0 / (2.0 * math.pi / enc.counts_per_rev))) if enc else 0.0
+                     for p in (cfg.plant.master, cfg.plant.slave)],
         "has_force": int(fs is not None),
         "sensitivity": fs.sensitivity if fs else 1.0,
         "arm": fs.arm if fs else 1.0,
@@ -128,8 +150,10 @@ def loop_spec(cfg: Config) -> dict:
         "tracking_periods": max(1, math.ceil(cfg.limits.tracking_time / T - 1e-9)),
         # The operator holds the master; the wall stands in front of the slave.
         "plant": [
-            side(cfg.plant.master, op.stiffness, op.damping, None, True, op.release),
-            side(cfg.plant.slave, 0.0, 0.0, wall, False),
+            side(cfg.plant.master, op.stiffness, op.damping, None, True, op.release,
+                 name="plant.master with operator.stiffness/damping"),
+            side(cfg.plant.slave, 0.0, 0.0, wall, False,
+                 name="plant.slave with environment.wall"),
         ],
         "profile_t": [float(t) for t, _ in bp],
         "profile_f": [float(f) for _, f in bp],

@@ -200,14 +200,16 @@ class JointController:
         self.v_filt = 0.0
         self.u_prev = 0.0
 
-    def position(self, s: dict, m: dict) -> float:
+    def position(self, s: dict, m: dict, side: int = 0) -> float:
         if not s["has_encoder"]:
             return m["q_ideal"]
         full = 1 << s["register_bits"]
         half = full >> 1
         if not self.started:
-            r = m["enc_reg"]
-            self.count = r - full if r >= half else r
+            # the count nearest the home (start) position that matches the register
+            home = int(s["enc_home"][side])
+            d = (m["enc_reg"] - home) & (full - 1)
+            self.count = home + (d - full if d >= half else d)
         else:
             d = (m["enc_reg"] - self.reg_prev) & (full - 1)
             if d >= half:  # the register moves less than half its range per period
@@ -317,7 +319,7 @@ class Loop:
         for i in range(2):
             for j in range(n):
                 c, m = self.ctl[i][j], meas[i][j]
-                q[i][j] = c.position(s, m)
+                q[i][j] = c.position(s, m, i)
                 v[i][j] = c.velocity(s, m, q[i][j])
                 c.q_prev = q[i][j]
                 c.started = True

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -50,6 +51,7 @@ SCAN_POINTS_PER_DECADE = 60
 SCAN_DECADES_BELOW = 2.0
 SCAN_DECADES_ABOVE = 2.0
 REL_TOL = 1e-6
+MARGINAL = 1e-9      # spectral radius this close to 1 counts as not asymptotically stable
 DECAY_FACTOR = 0.5   # nonlinear check: the offset must at least halve to count as decayed
 
 
@@ -140,7 +142,9 @@ class _Layout:
         return e
 
 
+@lru_cache(maxsize=4096)
 def _plant(m, b, k, bg, T):
+    # modes share plants (held/released master, free/contact slave) at the same period
     return model.zoh(*model.side_matrices(m, b, k, bg), T)
 
 
@@ -239,7 +243,12 @@ def spectrum(A: np.ndarray, e: np.ndarray | None) -> np.ndarray:
 
 
 def spectral_radius(loop: LinearLoop, T: float, mode: str, plants=None) -> float:
-    A, e = closed_loop(loop, T, mode, plants)
+    try:
+        A, e = closed_loop(loop, T, mode, plants)
+    except model.ModelError:
+        return math.inf  # no finite discrete model at this period: certainly not stable
+    if not np.isfinite(A).all():
+        return math.inf
     lam = spectrum(A, e)
     return float(np.max(np.abs(lam))) if len(lam) else 0.0
 
@@ -264,6 +273,8 @@ class Limit:
             "spectral_radius": self.spectral_radius,
             "T_max": None if math.isinf(self.T_max) else self.T_max,
             "T_max_note": ("no crossing up to the end of the scan" if math.isinf(self.T_max)
+                           else "not asymptotically stable at any scanned period (marginal)"
+                           if self.unstable_everywhere and abs(self.spectral_radius - 1) < 1e-6
                            else "unstable at every scanned period" if self.unstable_everywhere
                            else ""),
             "non_monotone": self.non_monotone,
@@ -277,37 +288,87 @@ def _bisect(f, lo, hi, lo_stable: bool) -> float:
     lo, hi = float(lo), float(hi)
     while hi - lo > REL_TOL * hi:
         mid = 0.5 * (lo + hi)
-        if (f(mid) < 1.0) == lo_stable:
+        if _is_stable(f(mid)) == lo_stable:
             lo = mid
         else:
             hi = mid
     return hi if lo_stable else lo
 
 
+def _is_stable(rho: float) -> bool:
+    """Asymptotically stable.  An eigenvalue within MARGINAL of the unit circle is not: a
+    structural integrator (Kp = 0 leaves a side's position free) sits at 1 +- 1e-16, and
+    treating its rounding as stable or unstable would make noise of the answer."""
+    return rho < 1.0 - MARGINAL
+
+
+def _resonances(loop: LinearLoop, mode: str, lo: float, hi: float) -> list[float]:
+    """Periods where a lightly damped plant mode aliases (T = k pi / omega_d): narrow
+    unstable bands sit there, and a geometric grid can step over them."""
+    held, contact = mode.startswith("held"), mode.endswith("contact")
+    out = []
+    for m, b, k, bg in ((loop.m_m, loop.b_m, loop.op_k if held else 0.0, loop.op_b if held else 0.0),
+                        (loop.m_s, loop.b_s, loop.wall_k if contact else 0.0,
+                         loop.wall_b if contact else 0.0)):
+        lam = np.linalg.eigvals(model.side_matrices(m, b, k, bg)[0])
+        for w in np.abs(lam.imag):
+            if w <= 0:
+                continue
+            for kk in range(1, 200):
+                T = kk * math.pi / w
+                if T > hi:
+                    break
+                if T >= lo:
+                    out += [T * (1 - 2e-3), T, T * (1 + 2e-3)]
+    return out
+
+
 def find_limit(loop: LinearLoop, mode: str, period: float, scan=None) -> Limit:
-    lo = period * 10 ** -SCAN_DECADES_BELOW
-    hi = min(period * 10 ** SCAN_DECADES_ABOVE, loop.max_period())
+    """T_max and the re-stabilising windows above it, by a scan plus bisection.
+
+    The scan covers a physical range, not one tied to the configured period alone (from
+    min(T/100, 10 us) to max(100 T, 1 s), or to the filter's Nyquist limit), on a geometric
+    grid with the plant's aliasing periods added, refined where the spectral radius comes
+    within 2% of 1."""
+    lo = min(period * 10 ** -SCAN_DECADES_BELOW, 1e-5)
+    hi = min(max(period * 10 ** SCAN_DECADES_ABOVE, 1.0), loop.max_period())
     if scan:
         lo, hi = scan
     n = max(8, int(SCAN_POINTS_PER_DECADE * math.log10(hi / lo)) + 1)
-    grid = [float(T) for T in np.geomspace(lo, hi, n)]
+    grid = sorted(set([float(T) for T in np.geomspace(lo, hi, n)] + _resonances(loop, mode, lo, hi)))
     rho = lambda T: spectral_radius(loop, T, mode)  # noqa: E731
-    r = np.array([rho(T) for T in grid])
-    stable = r < 1.0
+    r = [rho(T) for T in grid]
+    # refine intervals that come close to the boundary without crossing it on the grid
+    extra = []
+    for a, b, ra, rb in zip(grid, grid[1:], r, r[1:]):
+        # rising toward 1 (at small T the radius falls away from 1 and needs nothing)
+        if _is_stable(ra) and _is_stable(rb) and rb > 0.98 and rb > ra:
+            extra += [float(x) for x in np.geomspace(a, b, 5)[1:-1]]
+    if extra:
+        pts = sorted(zip(grid + extra, r + [rho(T) for T in extra]))
+        grid, r = [p[0] for p in pts], [p[1] for p in pts]
+    n = len(grid)
+    stable = [_is_stable(x) for x in r]
     at_cfg = rho(period) if period <= loop.max_period() else math.inf
+    unstable_everywhere = False
     if not stable[0]:
         # look further down before declaring it unstable at every period
         T = lo
+        t_max = 0.0
         for _ in range(40):
             T *= 0.5
-            if rho(T) < 1.0:
+            if _is_stable(rho(T)):
                 t_max = _bisect(rho, T, 2 * T, lo_stable=True)
-                return Limit(mode, at_cfg, t_max, [], (T, hi))
-        return Limit(mode, at_cfg, 0.0, [], (T, hi), unstable_everywhere=True)
-    if stable.all():
+                break
+        else:
+            unstable_everywhere = True
+        lo = min(lo, T)
+        first = 0
+    elif all(stable):
         return Limit(mode, at_cfg, math.inf, [], (lo, hi))
-    first = int(np.argmin(stable))
-    t_max = _bisect(rho, grid[first - 1], grid[first], lo_stable=True)
+    else:
+        first = stable.index(False)
+        t_max = _bisect(rho, grid[first - 1], grid[first], lo_stable=True)
     windows = []
     i = first
     while i < n:
@@ -321,7 +382,7 @@ def find_limit(loop: LinearLoop, mode: str, period: float, scan=None) -> Limit:
             i = j + 1
         else:
             i += 1
-    return Limit(mode, at_cfg, t_max, windows, (lo, hi))
+    return Limit(mode, at_cfg, t_max, windows, (lo, hi), unstable_everywhere)
 
 
 # ---- the paper's bound and rule -----------------------------------------------------------
@@ -373,12 +434,14 @@ def gate(cfg: Config, lims: dict[str, Limit] | None = None) -> GateResult:
     T = cfg.period
     margin = 1.0 - T / worst.T_max if worst.T_max > 0 and not math.isinf(worst.T_max) else (
         1.0 if math.isinf(worst.T_max) else -math.inf)
-    ok = T < worst.T_max
+    ok = T < worst.T_max and _is_stable(worst.spectral_radius)
     if math.isinf(worst.T_max):
         text = (f"period {T * 1e3:g} ms: stable in every mode, no stability limit up to "
                 f"{worst.scan[1] * 1e3:g} ms")
     elif worst.unstable_everywhere:
-        text = (f"period {T * 1e3:g} ms: mode {worst.mode} is unstable at every period down "
+        kind = ("only marginally stable (an eigenvalue on the unit circle, e.g. Kp = 0 leaves "
+                "a position free)" if abs(worst.spectral_radius - 1) < 1e-6 else "unstable")
+        text = (f"period {T * 1e3:g} ms: mode {worst.mode} is {kind} at every period down "
                 f"to {worst.scan[0] * 1e3:.3g} ms")
     else:
         rel = "below" if ok else "at or above"
@@ -459,8 +522,10 @@ def nonlinear_check(cfg: Config, mode: str, T: float, rho: float) -> dict:
     first = float(np.sqrt(np.mean(dev[:w] ** 2)))
     last = float(np.sqrt(np.mean(dev[-w:] ** 2)))
     growth = last / first if first > 0 else math.inf
-    outcome = ("decayed" if growth < DECAY_FACTOR else
-               "grew" if growth > 1.0 else "did not decay")
+    peak = float(np.abs(dev).max())
+    outcome = ("bounded, decayed" if growth < DECAY_FACTOR else
+               "diverged" if growth > 1.0 and peak > 2.0 * max(first, 1e-12) * math.sqrt(2)
+               else "bounded, did not decay")
     notes = []
     sat = c.controller.saturation
     if sat is not None and np.any(np.abs(rows[:, record.index("command", "slave", 0, c.joints)]) >= sat):
@@ -469,7 +534,7 @@ def nonlinear_check(cfg: Config, mode: str, T: float, rho: float) -> dict:
         notes.append("the slave left the wall")
     return {**base, "outcome": outcome,
             "measure": (f"{what}: RMS over the last tenth is {growth:.3g}x that over the first "
-                        f"tenth (peak {float(np.abs(dev).max()):.3g} rad)"
+                        f"tenth (peak {peak:.3g} rad)"
                         + "".join(f"; {n_}" for n_ in notes)),
             "first_rms": first, "last_rms": last, "growth": growth}
 
@@ -506,7 +571,7 @@ def analyze(cfg: Config, validate: bool = True) -> dict:
             res = nonlinear_check(cfg, g.mode, T, rho)
             res["factor"] = factor
             res["spectral_radius"] = rho
-            res["agrees_with_linear"] = (res["outcome"] == "decayed") == (rho < 1.0)
+            res["agrees_with_linear"] = (res["outcome"] == "bounded, decayed") == (rho < 1.0)
             checks.append(res)
         report["validation"] = checks
     return report

@@ -54,12 +54,36 @@ class Axis:
         return cls(key, lo, hi, n)
 
 
+def check_axis(cfg: Config, ax: Axis, index: int) -> None:
+    """The axis must be the period or a numeric key of the config."""
+    if ax.key == "period":
+        if ax.lo <= 0:
+            raise ConfigError("--map", index, ax.key, f"periods must be > 0, got LO = {ax.lo:g}")
+        return
+    v = _lookup(cfg, ax.key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError("--map", index, ax.key,
+                          "not a numeric key of the config (e.g. controller.kp, "
+                          "plant.slave.mass, environment.wall.stiffness)")
+
+
+def _lookup(cfg, key):
+    obj = cfg
+    for part in key.split("."):
+        if not hasattr(obj, part):
+            return None
+        obj = getattr(obj, part)
+    return obj
+
+
 def _apply(cfg: Config, key: str, value: float) -> Config | None:
     """cfg with key=value, or None where that value makes no valid config."""
     if key == "period":
         return replace(cfg, period=float(value))
+    current = _lookup(cfg, key)
+    text = str(int(round(value))) if isinstance(current, int) else repr(float(value))
     try:
-        return config_mod.with_overrides(cfg, [f"{key}={float(value)!r}"])
+        return config_mod.with_overrides(cfg, [f"{key}={text}"])
     except ConfigError:
         return None
 

@@ -24,6 +24,7 @@ import numpy as np
 from . import record
 
 WINDOW_S = 0.5           # velocity-RMS window
+REBOUND_S = 0.5          # contact re-entries within this of leaving count as one impact
 FINAL_FRACTION = 0.1     # the final stretch judged for settling (at least one window)
 SETTLE_FRACTION = 0.05
 POSITION_BOUND = 1.0e3   # rad; nothing on a teleoperator legitimately goes that far
@@ -63,6 +64,8 @@ class RunSummary:
     contacts: int = 0
     peak_wall_force: float = 0.0
     impact_speeds: list[float] = field(default_factory=list)
+    impacts: list[tuple[float, float]] = field(default_factory=list)  # (t, speed) per impact
+    _last_exit_t: float = -math.inf
     windows: list[_Window] = field(default_factory=list)
     _tail_qm: np.ndarray | None = None
     _in_contact: bool = False
@@ -124,15 +127,24 @@ class RunSummary:
             qs = rows[:, c("q", "slave", j)]
             vs = rows[:, c("v", "slave", j)]
             fw = rows[:, c("f_ext", "slave", j)]
+            t = rows[:, c("t")]
             inside = qs > self.wall
             self.contact_periods += int(inside.sum())
             if inside.any():
                 self.peak_wall_force = max(self.peak_wall_force, float(np.abs(fw[inside]).max()))
             prev = np.concatenate([[self._in_contact], inside[:-1]])
             entries = np.flatnonzero(inside & ~prev)
+            exits = np.flatnonzero(~inside & prev)
             self.contacts += len(entries)
-            # impact speed: the speed just before the wall was met
-            self.impact_speeds.extend(float(abs(vs[max(i - 1, 0)])) for i in entries)
+            for i in sorted(list(entries) + list(exits)):
+                if inside[i]:
+                    speed = float(abs(vs[max(i - 1, 0)]))  # just before the wall was met
+                    self.impact_speeds.append(speed)
+                    # a re-entry soon after leaving is a rebound of the same impact
+                    if t[i] - self._last_exit_t > REBOUND_S:
+                        self.impacts.append((float(t[i]), speed))
+                else:
+                    self._last_exit_t = float(t[i])
             self._in_contact = bool(inside[-1])
 
     def _velocity_windows(self, rows):
@@ -187,6 +199,9 @@ class RunSummary:
                 "time_in_contact": self.contact_periods * self.period,
                 "peak_force": self.peak_wall_force,
                 "impact_speeds": self.impact_speeds,
+                "impacts": len(self.impacts),
+                "impact_times": [t for t, _ in self.impacts],
+                "impact_speeds_first": [v for _, v in self.impacts],
             }
         out["verdict"], out["reason"] = self._verdict()
         return out
