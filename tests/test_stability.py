@@ -43,7 +43,7 @@ def control_poles(loop: LinearLoop, T: float, mode: str) -> np.ndarray:
         if loop.velocity == "difference":
             g = control.tf([1.0, -1.0], [T, 0.0], dt=T)          # (1 - z^-1)/T
         else:
-            a = model.filter_pole(loop.cutoff, T)
+            a = pole_from_corner(loop.cutoff, T)
             g = control.tf([1 - a, -(1 - a)], [T, -T * a], dt=T)  # (1-a)/(1 - a z^-1) (1 - z^-1)/T
         return control.tf2ss(g, inputs=q, outputs=out, name=f"est_{out}")
 
@@ -68,13 +68,24 @@ def control_poles(loop: LinearLoop, T: float, mode: str) -> np.ndarray:
     return np.linalg.eigvals(closed.A)
 
 
+def pole_from_corner(cutoff, T):
+    """The smoother's pole found numerically from its definition (gain 1/sqrt 2 at the
+    cutoff), not from the closed form the code uses."""
+    from scipy.optimize import brentq
+
+    w = 2 * np.pi * cutoff * T
+    gain = lambda a: abs((1 - a) / (1 - a * np.exp(-1j * w)))  # noqa: E731
+    return brentq(lambda a: gain(a) - 2 ** -0.5, 0.0, 1.0 - 1e-15, xtol=1e-15)
+
+
 def radius_from_control(loop, T, mode):
     lam = control_poles(loop, T, mode)
-    held, contact = mode.startswith("held"), mode.endswith("contact")
-    if not ((held and loop.op_k > 0) or (contact and loop.wall_k > 0)):
-        # no spring grounds the two sides: moving both together is an equilibrium, an
-        # eigenvalue exactly 1 that the analysis factors out; take it out here too
-        lam = np.delete(lam, np.argmin(np.abs(lam - 1.0)))
+    # where nothing grounds the two sides, moving both together is an equilibrium: an
+    # eigenvalue 1 to machine precision, which the analysis factors out; take it out here
+    # too, found numerically rather than by the analysis' rule
+    near = np.abs(lam - 1.0)
+    if near.min() < 1e-9:
+        lam = np.delete(lam, np.argmin(near))
     return float(np.max(np.abs(lam)))
 
 
@@ -104,6 +115,8 @@ def loops(draw):
         alpha=draw(_f(0.3, 3)), d1=draw(st.integers(0, 4)), d2=draw(st.integers(0, 4)),
         velocity=velocity, cutoff=draw(_f(1, 0.45 / T)) if velocity == "filtered" else None,
         actuation=draw(st.sampled_from(["immediate", "next_sample"])),
+        # kp >= 0.1 and a grounding spring of 0 or >= 0.01 keep away from marginal cases,
+        # where the two constructions may legitimately disagree about a rounding of 1
         op_k=draw(st.one_of(st.just(0.0), _f(0.01, 20))), op_b=draw(_f(0, 2)),
         wall_k=draw(st.one_of(st.just(0.0), _f(0.01, 500))), wall_b=draw(_f(0, 2)),
         has_wall=True), T
@@ -327,3 +340,112 @@ def test_map_2d_png(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     r = run_cli("analyze", "paper-experiment", "--no-validate", "--map", "controller.kp=1:x:8")
     assert r.returncode == 2 and r.stderr.startswith("--map:1: controller.kp:")
+
+
+# ---- the analysed matrix is the C loop's own dynamics -----------------------------------------
+
+def _states(cfg, rows, loop):
+    """The analysis' state vector rebuilt from the C loop's records, column by column."""
+    L = stability._Layout(loop)
+    c = lambda f, side: rows[:, record.index(f, side)]  # noqa: E731
+
+    def ago(a, d):
+        return np.concatenate([np.full(d, np.nan), a[:-d]]) if d else a
+
+    X = np.full((len(rows), L.n), np.nan)
+    X[:, L.qm], X[:, L.vm] = c("q", "master"), c("v", "master")
+    X[:, L.qs], X[:, L.vs] = c("q", "slave"), c("v", "slave")
+    qm, qs = c("q_meas", "master"), c("q_meas", "slave")
+    em, es = c("v_est", "master"), c("v_est", "slave")
+    if L.pm is not None:
+        X[:, L.pm], X[:, L.ps] = ago(qm, 1), ago(qs, 1)
+    if L.fm is not None:
+        X[:, L.fm], X[:, L.fs] = ago(em, 1), ago(es, 1)
+    for lines, sig in ((L.line_qm, qm), (L.line_vm, em), (L.line_qs, qs), (L.line_vs, es)):
+        for i, idx in enumerate(lines):
+            X[:, idx] = ago(sig, i + 1)
+    if L.um is not None:
+        X[:, L.um], X[:, L.us] = ago(c("command", "master"), 1), ago(c("command", "slave"), 1)
+    return X
+
+
+@pytest.mark.parametrize("sets", [
+    [],
+    ["controller.velocity=filtered", "controller.filter_cutoff=20"],
+    ["controller.actuation=next_sample", "controller.alpha=2.0"],
+    ["controller.delay.forward=3", "controller.delay.backward=0", "controller.velocity=exact"],
+    ["controller.velocity=filtered", "controller.filter_cutoff=30", "controller.actuation=next_sample",
+     "controller.delay.forward=2", "controller.alpha=1.5"],
+])
+@pytest.mark.parametrize("mode", stability.MODES)
+def test_c_loop_evolves_by_the_analysed_matrix(sets, mode):
+    # ideal sensors, no saturation, no exogenous force: the C loop is then linear, and its
+    # state increments must obey dx[k+1] = A dx[k] (increments cancel the constant inputs:
+    # the wall's K_e q_w, the equilibrium offsets)
+    base = ["sensors.encoder=null", "sensors.force=null", "controller.saturation=null",
+            "operator.force={type: none}", "plant.master.q0=0.3", "plant.slave.q0=-0.2"]
+    base += (["environment.wall={position: -100.0, stiffness: 30.0, damping: 0.5}"]
+             if mode.endswith("contact") else ["environment.wall=null"])
+    if mode.startswith("released"):
+        base += ["operator.stiffness=0", "operator.damping=0"]
+    cfg = config.load("paper-simulation", base + sets)
+    loop = LinearLoop.from_config(cfg)
+    X = _states(cfg, sim.run(cfg, "c", n_periods=60), loop)
+    A, _ = stability.closed_loop(loop, cfg.period, mode)
+    D = np.diff(X, axis=0)[12:]  # past the start, where the channel is primed
+    err = D[1:] - D[:-1] @ A.T
+    assert np.abs(err).max() <= 1e-9 * np.abs(D).max()
+
+
+# ---- edges: marginal loops, narrow bands, far periods ----------------------------------------
+
+def test_kp_zero_is_marginal_and_refused():
+    cfg = config.load("paper-experiment", ["controller.kp=0"])
+    g = stability.gate(cfg)
+    assert not g.ok and "marginally stable" in g.message
+
+
+def test_narrow_aliasing_band_is_found():
+    # a stiff wall on the slave: unstable only in a band about 2 ms wide near T = pi/omega_wall,
+    # which a plain geometric scan (4% steps) stepped over (the review's counter-example)
+    loop = LinearLoop(m_m=0.7696, b_m=0.0655, m_s=1.7032, b_s=0.0683, kp=2.4077, kv=1.4705,
+                      kd=0.2387, pe=0.0554, alpha=2.5377, d1=0, d2=4, velocity="exact",
+                      cutoff=None, actuation="immediate", op_k=0.3055, op_b=0.4945,
+                      wall_k=1616.25, wall_b=0.8364, has_wall=True)
+    dense = np.linspace(0.09, 0.11, 4001)
+    band = [T for T in dense if stability.spectral_radius(loop, T, "held-contact") >= 1]
+    assert band and max(band) - min(band) < 0.005          # the band is real and narrow
+    lim = stability.find_limit(loop, "held-contact", 0.0183)
+    assert lim.T_max <= min(band) * (1 + 1e-5)
+    assert lim.windows and lim.windows[0][0] >= max(band) * (1 - 1e-5)  # and stable above it
+
+
+@pytest.mark.parametrize("preset,period", [("paper-simulation", 0.0003), ("paper-experiment", 3e-5)])
+def test_t_max_does_not_depend_on_how_small_the_period_is(preset, period):
+    ref = min(l.T_max for l in stability.limits(config.load(preset)).values())
+    small = min(l.T_max for l in stability.limits(config.load(preset, [f"period={period}"])).values())
+    assert small == pytest.approx(ref, rel=1e-5)
+
+
+def test_allow_unstable_shows_the_divergence_without_help(tmp_path):
+    out = tmp_path / "u.mcap"
+    r = run_cli("simulate", "paper-experiment", "--set", "period=0.009", "--allow-unstable",
+                "--out", str(out), "-q")
+    assert r.returncode == 0, r.stderr
+    assert "lets go" in r.stderr
+    from bilateral.trace import read_trace
+
+    assert read_trace(out).summary["verdict"] == "unstable"
+
+
+@pytest.mark.parametrize("args,prefix", [
+    (["simulate", "--out", "/nonexistent/dir/x.mcap"], "--out:1: out:"),
+    (["simulate", "--plot", "/nonexistent/dir/x.png", "--no-trace"], "--plot:1: plot:"),
+    (["analyze", "--map", "period=0:0.01:5"], "--map:1: period:"),
+    (["analyze", "--map", "controller.kpp=1:2:3"], "--map:1: controller.kpp:"),
+    (["simulate", "--set", "environment.wall.stiffness=1e300", "--no-trace"], "bilateral: config: plant.slave"),
+])
+def test_bad_outputs_and_axes_are_one_line_exit_2(args, prefix):
+    r = run_cli(*args)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith(prefix) and len(r.stderr.strip().splitlines()) == 1, r.stderr
