@@ -252,6 +252,11 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                         bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
                         double command[2][BL_MAX_JOINTS], double *rec);
 
+void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released,
+                          double f, double u);
+void bl_plant_only_sense(struct bl_loop *L, double t);
+void bl_plant_only_advance(struct bl_loop *L, double t, const double *applied, int n_sub);
+
 /* safety (loop.c) */
 uint32_t bl_safety_check(bl_loop *L, const double *rec);
 

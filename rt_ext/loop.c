@@ -70,6 +70,41 @@ static void sim_safe_stop(bl_driver *d, bl_loop *L)
             L->applied[side][j] = 0.0;
 }
 
+/* ---- the plant alone, for the drive emulator ------------------------------------------- */
+
+/* Sense at time t (fills L->meas), as a drive samples on SYNC.  RT-safe. */
+void bl_plant_only_sense(bl_loop *L, double t)
+{
+    sim_read(&L->drv, L, t);
+}
+
+/* Advance the plant from t with `applied` held: n_sub < 0 means one period T (exactly what
+ * the sim driver does), otherwise n_sub sub-steps of T/substeps (a drive emulator on the
+ * wall clock advances by the time that really passed).  RT-safe. */
+void bl_plant_only_advance(bl_loop *L, double t, const double *applied, int n_sub)
+{
+    const bl_params *p = &L->p;
+    int side, j, s;
+    for (side = 0; side < 2; side++)
+        for (j = 0; j < p->n_joints; j++)
+            L->applied[side][j] = applied[side * p->n_joints + j];
+    if (n_sub < 0) {
+        sim_write(&L->drv, L, t);
+        return;
+    }
+    {
+        double h = p->period / (double)p->substeps;
+        for (s = 0; s < n_sub; s++) {
+            double ts = t + (double)s * h;
+            L->fsub[0] = bl_profile_eval(&p->profile, &L->profile_cursor, ts + 0.5 * h);
+            for (side = 0; side < 2; side++)
+                for (j = 0; j < p->n_joints; j++)
+                    bl_plant_advance_sub(p, side, &L->plant[side][j], L->released[side],
+                                         L->fsub[0], L->applied[side][j]);
+        }
+    }
+}
+
 /* ---- lifecycle (not real-time: allocates) ---------------------------------------------- */
 
 /* Copy the params, allocate the delay lines and the profile table, reset the state.

@@ -163,6 +163,17 @@ static inline double total_input(const bl_plant_params *pp, int mode, double u, 
  * stays constant and the wall contact state is the same at both ends) one whole-period
  * step is taken; otherwise the period is sub-stepped and the contact state re-read at each
  * sub-step start.  RT-safe: at most BL_MAX_SUBSTEPS iterations. */
+/* One sub-step h = T/substeps with command u and exogenous force f.  RT-safe. */
+void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released,
+                          double f, double u)
+{
+    const bl_plant_params *pp = &p->plant[side];
+    const bl_zoh *sub = released ? pp->sub_rel : pp->sub;
+    int mode = in_contact(pp, j->q);
+    double fe = (pp->has_profile && !released) ? f : 0.0;
+    zoh_apply(&sub[mode], &j->q, &j->v, total_input(pp, mode, u, fe), p->flush_tiny);
+}
+
 void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int released,
                       int force_constant, const double *fsub, double u)
 {

@@ -1,0 +1,176 @@
+"""The wire protocol: CANopen (CiA 301) with a CiA 402-style drive profile.
+
+This module is the one statement of the frame layout on the Python side; rt_ext/canopen.h
+is the C side, and tests/test_protocol.py checks that they agree.  The README's wire table is
+generated from ``TABLE`` below (``python -m bilateral.can.protocol``).
+
+Every frame is a classic CAN frame (11-bit id, up to 8 bytes), carried as Linux's
+``struct can_frame``: 4-byte id, 1-byte length, 3 bytes padding, 8 data bytes, all
+little-endian.  CANopen's own payloads are little-endian too.
+
+Per period k the controller (SYNC producer) does, in this order:
+
+1. send **SYNC** (counter k mod 240 + 1);
+2. each drive, on SYNC: advances its plant to the SYNC instant with the command that was
+   active, makes active the command of the last RPDO it received (CiA 402 synchronous mode:
+   a command takes effect at the next SYNC), samples its encoder and force sensor and answers
+   with its **TPDO**;
+3. the controller waits (bounded) for every drive's TPDO, runs eq. 18, and sends each drive
+   its **RPDO** with the new command, which that drive applies at SYNC k+1.
+
+So over CAN the actuation is always ``next_sample``: the config must say so.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+# ---- COB-IDs (CiA 301 predefined connection set) ---------------------------------------------
+NMT = 0x000
+SYNC = 0x080
+EMCY_BASE = 0x080       # + node id
+TPDO1_BASE = 0x180      # + node id: drive -> controller
+RPDO1_BASE = 0x200      # + node id: controller -> drive
+SDO_TX_BASE = 0x580     # + node id: drive -> client
+SDO_RX_BASE = 0x600     # + node id: client -> drive
+HEARTBEAT_BASE = 0x700  # + node id
+
+# NMT commands (byte 0 of an NMT frame; byte 1 is the node id, 0 = all)
+NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL = 0x01, 0x02, 0x80
+NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
+# heartbeat states
+HB_BOOTUP, HB_STOPPED, HB_OPERATIONAL, HB_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+
+# ---- CiA 402 -----------------------------------------------------------------------------------
+# controlword (0x6040) commands
+CW_DISABLE_VOLTAGE = 0x0000
+CW_QUICK_STOP = 0x0002
+CW_SHUTDOWN = 0x0006          # -> ready to switch on
+CW_SWITCH_ON = 0x0007         # -> switched on
+CW_ENABLE_OPERATION = 0x000F  # -> operation enabled
+CW_FAULT_RESET = 0x0080       # rising edge: fault -> switch on disabled
+
+# statusword (0x6041): state = statusword & mask == value
+STATES_402 = {
+    "not ready to switch on": (0x004F, 0x0000),
+    "switch on disabled": (0x004F, 0x0040),
+    "ready to switch on": (0x006F, 0x0021),
+    "switched on": (0x006F, 0x0023),
+    "operation enabled": (0x006F, 0x0027),
+    "quick stop active": (0x006F, 0x0007),
+    "fault reaction active": (0x004F, 0x000F),
+    "fault": (0x004F, 0x0008),
+}
+SW_FAULT_BIT = 0x0008
+SW_WARNING_BIT = 0x0080
+SW_VALUE = {name: value for name, (mask, value) in STATES_402.items()}
+
+# the order the controller enables a drive in, never skipping a state
+ENABLE_SEQUENCE = (
+    (CW_SHUTDOWN, "ready to switch on"),
+    (CW_SWITCH_ON, "switched on"),
+    (CW_ENABLE_OPERATION, "operation enabled"),
+)
+
+
+def state_402(statusword: int) -> str:
+    for name, (mask, value) in STATES_402.items():
+        if statusword & mask == value:
+            return name
+    return f"unknown (0x{statusword:04x})"
+
+
+# ---- EMCY error codes (CiA 301 / 402) ------------------------------------------------------------
+EMCY_NO_ERROR = 0x0000
+EMCY_OVER_CURRENT = 0x2310
+EMCY_RPDO_TIMEOUT = 0x8250       # "RPDO timeout" (CiA 301: protocol error, PDO not processed)
+EMCY_HEARTBEAT = 0x8130          # life guard / heartbeat error
+EMCY_NAMES = {EMCY_NO_ERROR: "no error", EMCY_OVER_CURRENT: "over-current",
+              EMCY_RPDO_TIMEOUT: "RPDO timeout (command watchdog)",
+              EMCY_HEARTBEAT: "heartbeat consumer timeout"}
+
+# ---- scaling --------------------------------------------------------------------------------------
+COMMAND_UV_PER_UNIT = 1_000_000   # RPDO command: int32 in microvolts (1 uV resolution)
+FORCE_MV_PER_UNIT = 1_000         # TPDO force sensor: int16 in millivolts (1 mV, +-32.767 V)
+INT16_MAX, INT32_MAX = 32767, 2**31 - 1
+
+# ---- payload layouts -----------------------------------------------------------------------------
+RPDO1 = struct.Struct("<HiBx")    # controlword u16, command i32 (uV), sync counter u8, pad
+TPDO1 = struct.Struct("<HIh")     # statusword u16, encoder register u32, force i16 (mV)
+EMCY = struct.Struct("<HB5s")     # error code u16, error register u8, manufacturer bytes
+CAN_FRAME = struct.Struct("<IB3x8s")  # Linux struct can_frame: id, dlc, pad, data
+
+# the drive's object dictionary entries the controller uses (see hil/bilateral-drive.eds)
+OD_DEVICE_TYPE = 0x1000
+OD_ERROR_REGISTER = 0x1001
+OD_HEARTBEAT_PRODUCER = 0x1017   # u16 ms
+OD_IDENTITY = 0x1018             # sub 1 vendor, 2 product, 3 revision, 4 serial
+OD_RPDO_WATCHDOG_MS = 0x2010     # u16 ms: command missing this long -> zero output, fault, EMCY
+OD_ENCODER_BITS = 0x2011         # u8: width of the encoder counter register
+OD_CONTROLWORD = 0x6040
+OD_STATUSWORD = 0x6041
+
+
+def quantize_command(u: float) -> int:
+    """Command in plant units (V) -> RPDO integer (uV), saturating at the int32 range."""
+    x = round(u * COMMAND_UV_PER_UNIT)
+    return max(-INT32_MAX, min(INT32_MAX, x))
+
+
+def quantize_force(volts: float) -> int:
+    """Force-sensor volts -> TPDO integer (mV), saturating like the drive's ADC."""
+    x = round(volts * FORCE_MV_PER_UNIT)
+    return max(-INT16_MAX, min(INT16_MAX, x))
+
+
+def sync_counter(k: int) -> int:
+    """CiA 301 SYNC counter for period k: 1..240."""
+    return k % 240 + 1
+
+
+@dataclass(frozen=True)
+class Row:
+    frame: str
+    cob_id: str
+    direction: str
+    dlc: int
+    bytes_: str
+    scaling: str
+
+
+TABLE = (
+    Row("NMT", "0x000", "controller -> all", 2,
+        "0: command (0x01 start, 0x02 stop, 0x80 pre-operational, 0x81 reset node, "
+        "0x82 reset communication); 1: node id (0 = all)", "-"),
+    Row("SYNC", "0x080", "controller -> all", 1, "0: counter 1..240 (period k -> k mod 240 + 1)",
+        "one per period T"),
+    Row("EMCY", "0x080 + node", "drive -> controller", 8,
+        "0-1: error code u16 (0x2310 over-current, 0x8250 RPDO timeout); 2: error register u8; "
+        "3-7: manufacturer", "-"),
+    Row("TPDO1", "0x180 + node", "drive -> controller", 8,
+        "0-1: statusword u16 (0x6041); 2-5: encoder counter register u32 (raw, wraps at 2^bits); "
+        "6-7: force sensor i16", "counts; mV (1 mV, saturates at +-32.767 V)"),
+    Row("RPDO1", "0x200 + node", "controller -> drive", 8,
+        "0-1: controlword u16 (0x6040); 2-5: voltage command i32; 6: SYNC counter it answers; "
+        "7: 0", "uV (1 uV); applied at the next SYNC"),
+    Row("SDO", "0x600 / 0x580 + node", "client <-> drive", 8,
+        "CiA 301 expedited/segmented transfers (canopen library): identity 0x1018, heartbeat "
+        "0x1017, RPDO watchdog 0x2010, encoder bits 0x2011, controlword 0x6040, statusword 0x6041",
+        "-"),
+    Row("Heartbeat", "0x700 + node", "drive -> all", 1,
+        "0: NMT state (0x00 boot-up, 0x04 stopped, 0x05 operational, 0x7F pre-operational)",
+        "every 0x1017 ms"),
+)
+
+
+def markdown_table() -> str:
+    lines = ["| frame | COB-ID | direction | DLC | bytes | scaling, units |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {r.frame} | {r.cob_id} | {r.direction} | {r.dlc} | {r.bytes_} | {r.scaling} |"
+              for r in TABLE]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(markdown_table())
