@@ -101,9 +101,9 @@ typedef struct {
                              * relative to it, so a start far from zero is not mistaken for a
                              * wrapped one */
     int has_force;
-    double sensitivity;     /* V per N at the handle */
-    double arm;             /* m, lever from joint to sensor */
-    double noise_std;       /* V */
+    double sensitivity;     /* plant force units (V on the rig) per N at the handle */
+    double arm;             /* m, lever from joint to handle (reporting only) */
+    double noise_std;       /* N */
 } bl_sensor_params;
 
 typedef struct {
@@ -145,7 +145,7 @@ typedef struct {
     bl_profile profile;
     /* Reciprocals, derived by bl_loop_init: a division costs ~15 cycles of latency on the
      * critical path, a multiplication 4.  The twin derives the same values the same way. */
-    double inv_period, inv_alpha, counts_per_rad, inv_arm, volts_to_force;
+    double inv_period, inv_alpha, counts_per_rad, inv_sensitivity;
 } bl_params;
 
 /* ---- state ------------------------------------------------------------------------------ */
@@ -237,6 +237,8 @@ uint64_t bl_rng_next(bl_rng *r);
 double bl_rng_gauss(bl_rng *r);
 
 /* plant.c */
+double bl_wire_command(double u);
+double bl_wire_force(double volts);
 double bl_profile_eval(const bl_profile *pr, int *cursor, double t);
 double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, double v0);
 double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star,

@@ -129,7 +129,7 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
             line_push(l, n, j, first, q[side][j], v[side][j]);
             r[BL_J_Q_MEAS] = q[side][j];
             r[BL_J_V_EST] = v[side][j];
-            r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v * p->volts_to_force : m->force_v;
+            r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v * p->sensor.sensitivity : m->force_v;
         }
     }
     for (j = 0; j < n; j++) {

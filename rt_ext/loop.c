@@ -122,8 +122,7 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
     L->p.inv_period = 1.0 / p->period;
     L->p.inv_alpha = 1.0 / p->ctl.alpha;
     L->p.counts_per_rad = p->sensor.has_encoder ? 1.0 / p->sensor.rad_per_count : 0.0;
-    L->p.inv_arm = 1.0 / p->sensor.arm;
-    L->p.volts_to_force = p->sensor.arm / p->sensor.sensitivity;
+    L->p.inv_sensitivity = 1.0 / p->sensor.sensitivity;
     need = 2 * n * (size_t)(p->ctl.d1 + 1) + 2 * n * (size_t)(p->ctl.d2 + 1) +
            2 * (size_t)p->profile.n;
     m = (double *)calloc(need ? need : 1, sizeof(double));

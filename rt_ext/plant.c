@@ -80,6 +80,31 @@ double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, do
     return INFINITY;
 }
 
+/* ---- the wire's resolution ---------------------------------------------------------------
+ * What crosses the CAN bus is integers (protocol.py): the command in uV (int32), the force
+ * sensor in mV (int16, saturating like the drive's ADC).  The simulated drive rounds the same
+ * way, so a run over the bus and a run in-process see the same numbers.  nearbyint rounds half
+ * to even, as Python's round() does.  RT-safe. */
+static double wire_round(double x, double scale, double limit)
+{
+    double n = nearbyint(x * scale);
+    if (n > limit)
+        n = limit;
+    else if (n < -limit)
+        n = -limit;
+    return n / scale;
+}
+
+double bl_wire_command(double u)
+{
+    return wire_round(u, 1e6, 2147483647.0);
+}
+
+double bl_wire_force(double volts)
+{
+    return wire_round(volts, 1e3, 32767.0);
+}
+
 /* ---- plant ------------------------------------------------------------------------------ */
 
 static inline int in_contact(const bl_plant_params *pp, double q)
@@ -131,10 +156,12 @@ __attribute__((hot)) void bl_plant_sense(const bl_params *p, int side, bl_plant_
         }
     }
     if (s->has_force) {
-        double v = s->sensitivity * (f_ext * p->inv_arm);
+        /* the sensor reads the handle force in N; the paper's 4.054 V/N is how many volts of
+         * motor command one newton at the handle is worth */
+        double v = f_ext * p->inv_sensitivity;
         if (s->noise_std > 0.0)
             v = v + s->noise_std * bl_rng_gauss(&j->rng);
-        m->force_v = v;
+        m->force_v = bl_wire_force(v);
     } else {
         m->force_v = f_ext;
     }
@@ -171,6 +198,7 @@ void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int r
     const bl_zoh *sub = released ? pp->sub_rel : pp->sub;
     int mode = in_contact(pp, j->q);
     double fe = (pp->has_profile && !released) ? f : 0.0;
+    u = bl_wire_command(u);
     zoh_apply(&sub[mode], &j->q, &j->v, total_input(pp, mode, u, fe), p->flush_tiny);
 }
 
@@ -179,6 +207,8 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int relea
 {
     const bl_plant_params *pp = &p->plant[side];
     const bl_zoh *step = released ? pp->step_rel : pp->step;
+    /* the drive receives the command as an integer number of uV (idempotent if it already is) */
+    u = bl_wire_command(u);
     const bl_zoh *sub = released ? pp->sub_rel : pp->sub;
     int has_profile = pp->has_profile && !released;
     double f0 = has_profile ? fsub[0] : 0.0;

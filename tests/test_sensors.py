@@ -142,8 +142,8 @@ def test_force_sensor_scaling_and_noise(impl):
     rows = sim.run(cfg, impl, n_periods=10000)
     fs = cfg.sensors.force
     err = col(rows, "f_meas") - col(rows, "f_ext")
-    # volts = sens * f/arm + noise, read back as volts/sens*arm: noise_std * arm / sens
-    expected = fs.noise_std * fs.arm / fs.sensitivity
+    # newtons = f/sens + noise, read back as newtons * sens: noise_std * sens in plant units
+    expected = fs.noise_std * fs.sensitivity
     assert abs(err.std() / expected - 1) < 0.05
     assert abs(err.mean()) < 4 * expected / math.sqrt(len(err))
 

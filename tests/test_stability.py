@@ -394,7 +394,11 @@ def test_c_loop_evolves_by_the_analysed_matrix(sets, mode):
     A, _ = stability.closed_loop(loop, cfg.period, mode)
     D = np.diff(X, axis=0)[12:]  # past the start, where the channel is primed
     err = D[1:] - D[:-1] @ A.T
-    assert np.abs(err).max() <= 1e-9 * np.abs(D).max()
+    # the one thing the linear model leaves out here: the drive receives the command in
+    # whole microvolts, a rounding of at most 0.5 uV per period, through each plant's Gamma
+    gam = max(np.abs(model.zoh(*model.side_matrices(p.mass, p.damping, 10.0, 1.0), cfg.period)[1]).max()
+              for p in (cfg.plant.master, cfg.plant.slave))
+    assert np.abs(err).max() <= 1e-9 * np.abs(D).max() + 4 * 0.5e-6 * gam
 
 
 # ---- edges: marginal loops, narrow bands, far periods ----------------------------------------

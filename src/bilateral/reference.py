@@ -146,10 +146,10 @@ class Side:
                 r = math.fmod(float(math.floor(x)), full)
                 m["enc_reg"] = int(r + full if r < 0.0 else r)
         if s["has_force"]:
-            volts = s["sensitivity"] * (f_ext * s["inv_arm"])
+            volts = f_ext * s["inv_sensitivity"]  # the handle force in N
             if s["noise_std"] > 0.0:
                 volts = volts + s["noise_std"] * self.rng[j].gauss()
-            m["force_v"] = volts
+            m["force_v"] = wire_force(volts)
         else:
             m["force_v"] = f_ext
         return m
@@ -160,6 +160,7 @@ class Side:
 
     def advance(self, j: int, constant: bool, fsub: list[float], u: float, substeps: int):
         """Hold u for one period; one exact step when nothing changes inside it."""
+        u = wire_command(u)  # the drive gets the command as integer uV
         has_profile = bool(self.p["has_profile"]) and not self.released
         step, sub = (self.step_rel, self.sub_rel) if self.released else (self.step, self.sub)
         f0 = fsub[0] if has_profile else 0.0
@@ -175,6 +176,23 @@ class Side:
             f = (f0 if constant else fsub[s]) if has_profile else 0.0
             q, v = _apply(sub[mode], q, v, self._input(mode, u, f), self.sp["flush_tiny"])
         self.q[j], self.v[j] = q, v
+
+
+def _wire_round(x: float, scale: float, limit: float) -> float:
+    """The CAN wire carries integers (protocol.py); round half to even, like C's nearbyint."""
+    if math.isnan(x):
+        return x
+    n = x * scale
+    n = float(round(n)) if math.isfinite(n) else n
+    return max(-limit, min(limit, n)) / scale
+
+
+def wire_command(u: float) -> float:
+    return _wire_round(u, 1e6, 2147483647.0)
+
+
+def wire_force(volts: float) -> float:
+    return _wire_round(volts, 1e3, 32767.0)
 
 
 def _zoh_modes(flat: list[float]):
@@ -277,8 +295,7 @@ class Loop:
         self.spec["inv_period"] = 1.0 / spec["period"]
         self.spec["inv_alpha"] = 1.0 / spec["alpha"]
         self.spec["counts_per_rad"] = 1.0 / spec["rad_per_count"] if spec["has_encoder"] else 0.0
-        self.spec["inv_arm"] = 1.0 / spec["arm"]
-        self.spec["volts_to_force"] = spec["arm"] / spec["sensitivity"]
+        self.spec["inv_sensitivity"] = 1.0 / spec["sensitivity"]
         self.n = spec["n_joints"]
         self.stride = record.stride(self.n)
         self.reset()
@@ -333,7 +350,7 @@ class Loop:
                                         qm_d, vm_d, qs_d, vs_d)
             for i in range(2):
                 command[i][j] = saturate(tau[i][j], s["u_max"])
-        f_meas = [[(meas[i][j]["force_v"] * s["volts_to_force"] if s["has_force"]
+        f_meas = [[(meas[i][j]["force_v"] * s["sensitivity"] if s["has_force"]
                     else meas[i][j]["force_v"]) for j in range(n)] for i in range(2)]
 
         # safety: a latched fault puts zero on every axis in this very period

@@ -54,9 +54,9 @@ sensors:
     counts_per_rev: 4096
     register_bits: 18  # the rig's counter wraps after 64 turns
   force:
-    sensitivity: 4.054 # V/N
-    arm: 0.1           # m
-    noise_std: 0.01    # V
+    sensitivity: 4.054 # V of motor command per N at the handle (the paper's coefficient)
+    arm: 0.1           # m, handle lever (joint torque = arm x force)
+    noise_std: 0.01    # N
 limits:                # faults that put both motors at zero command
   position: 20.0       # rad
   velocity: 150.0      # rad/s, above the motor's 97 rad/s top speed at 5 V
