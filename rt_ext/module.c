@@ -9,6 +9,7 @@
 
 #include "bilateral_rt.h"
 #include "rt.h"
+#include "can_driver.h"
 
 #include <pthread.h>
 #include <sched.h>
@@ -19,6 +20,8 @@ typedef struct {
     bl_loop loop;
     int ready;
     int rt_busy;            /* a RealTime runner owns the loop: lock-step runs are refused */
+    bl_can_driver can;      /* the `can` driver's state, once attached */
+    PyObject *bus;          /* the python-can bus whose fd the driver uses (kept alive) */
 } LoopObject;
 
 /* ---- dict helpers: every failure names the key, so a bad spec is easy to trace ---------- */
@@ -244,6 +247,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
 
 static void Loop_dealloc(LoopObject *self)
 {
+    Py_XDECREF(self->bus);
     if (self->ready)
         bl_loop_free(&self->loop);
     Py_TYPE(self)->tp_free((PyObject *)self);
@@ -370,7 +374,67 @@ static PyObject *Loop_advance(LoopObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit): from now on the
+ * loop reads and writes CANopen frames on fd (the bus's fileno(); the bus object is kept
+ * alive).  Not while running. */
+static PyObject *Loop_attach_can(LoopObject *self, PyObject *args)
+{
+    PyObject *bus, *mn, *sn;
+    int fd, limit, j;
+    double wait_s;
+    if (check_ready(self))
+        return NULL;
+    if (!PyArg_ParseTuple(args, "OiOOdi", &bus, &fd, &mn, &sn, &wait_s, &limit))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return NULL;
+    }
+    if (fd < 0 || !(wait_s >= 0) || limit < 1 || PySequence_Size(mn) != self->loop.p.n_joints ||
+        PySequence_Size(sn) != self->loop.p.n_joints) {
+        PyErr_SetString(PyExc_ValueError, "attach_can: fd >= 0, wait >= 0, limit >= 1, one node per joint");
+        return NULL;
+    }
+    memset(&self->can, 0, sizeof self->can);
+    self->can.fd = fd;
+    self->can.wait_ns = (int64_t)(wait_s * 1e9);
+    self->can.missing_limit = limit;
+    for (j = 0; j < self->loop.p.n_joints; j++) {
+        PyObject *a = PySequence_GetItem(mn, j), *b = PySequence_GetItem(sn, j);
+        long na = a ? PyLong_AsLong(a) : -1, nb = b ? PyLong_AsLong(b) : -1;
+        Py_XDECREF(a);
+        Py_XDECREF(b);
+        if (na < 1 || na > 127 || nb < 1 || nb > 127) {
+            PyErr_Clear();
+            PyErr_SetString(PyExc_ValueError, "attach_can: node ids are 1..127");
+            return NULL;
+        }
+        self->can.node[0][j] = (int)na;
+        self->can.node[1][j] = (int)nb;
+    }
+    Py_INCREF(bus);
+    Py_XSETREF(self->bus, bus);
+    bl_can_attach(&self->loop, &self->can);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Loop_can_stats(LoopObject *self, PyObject *unused)
+{
+    bl_can_driver *c = &self->can;
+    (void)unused;
+    return Py_BuildValue("{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:i,s:i,s:I}", "periods",
+                         (unsigned long long)c->periods, "frames_rx", (unsigned long long)c->frames_rx,
+                         "frames_tx", (unsigned long long)c->frames_tx, "malformed",
+                         (unsigned long long)c->malformed, "stale", (unsigned long long)c->stale,
+                         "emcy", (unsigned long long)c->emcy, "other", (unsigned long long)c->other,
+                         "tx_errors", (unsigned long long)c->tx_errors, "fault_kind", c->fault_kind,
+                         "fault_node", c->fault_node, "fault_code", (unsigned)c->fault_code);
+}
+
 static PyMethodDef Loop_methods[] = {
+    {"attach_can", (PyCFunction)Loop_attach_can, METH_VARARGS,
+     "attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit)"},
+    {"can_stats", (PyCFunction)Loop_can_stats, METH_NOARGS, "the can driver's counters"},
     {"sense", (PyCFunction)Loop_sense, METH_VARARGS, "sense(t, out): drive-side readings at t"},
     {"advance", (PyCFunction)Loop_advance, METH_VARARGS,
      "advance(t, applied, n_sub=-1): integrate the plant from t"},

@@ -189,7 +189,23 @@ class RealTime:
     dma_latency: bool = True        # hold /dev/cpu_dma_latency at 0 while running
 
 
-DRIVERS = ("sim",)
+DRIVERS = ("sim", "can")
+
+
+@dataclass(frozen=True)
+class Can:
+    """The `can` driver: CANopen drives on a bus python-can opens (README, wire protocol)."""
+
+    interface: str = "bilateral"     # python-can interface: bilateral (virtual) | socketcan | ...
+    channel: str = "vcan0"
+    master_node: int = 1             # node ids; joint j of a side is base + j
+    slave_node: int = 2
+    tpdo_wait_us: float = 800.0      # real time: longest wait for the TPDOs after SYNC
+    lockstep_timeout: float = 2.0    # lock-step: how long to wait for a TPDO before counting it missing
+    tpdo_missing_limit: int = 3      # consecutive periods a drive may miss before the loop faults
+    drive_watchdog_ms: int = 50      # written to the drives (0x2010): command missing -> zero, fault
+    heartbeat_ms: int = 100          # written to the drives (0x1017)
+    sdo_timeout: float = 1.0         # s, per SDO transfer during set-up
 
 
 @dataclass(frozen=True)
@@ -207,6 +223,7 @@ class Config:
     limits: Limits = field(default_factory=Limits)
     rt: RealTime = field(default_factory=RealTime)
     driver: str = "sim"
+    can: Can = field(default_factory=Can)
     # Where it came from, not what it is: two equal configurations from different files compare
     # equal and hash the same.
     source: str = field(default="<dict>", compare=False)
@@ -539,7 +556,7 @@ class _Check:
 def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
                                "plant", "operator", "environment", "sensors", "limits", "rt",
-                               "driver"),
+                               "driver", "can"),
                     ("period", "duration", "controller", "plant", "operator"))
     name = top.get("name", default_name)
     if not isinstance(name, str) or not name:
@@ -548,7 +565,7 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     duration = c.number(("duration",), top["duration"], gt=0)
     if round(duration / period) < 1:
         c.fail(("duration",), f"must be at least one period ({period:g} s), got {duration:g}")
-    return Config(
+    cfg = Config(
         name=name,
         period=period,
         duration=duration,
@@ -562,8 +579,62 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         limits=_limits(c, ("limits",), top.get("limits", {}), period),
         rt=_realtime(c, ("rt",), top.get("rt", {}), period),
         driver=c.choice(("driver",), top.get("driver", "sim"), DRIVERS),
+        can=_can(c, ("can",), top.get("can", {})),
         source=source,
     )
+    if cfg.driver == "can":
+        _check_can(c, cfg)
+    return cfg
+
+
+def _can(c: _Check, path: Key, v: Any) -> Can:
+    m = c.mapping(path, v, ("interface", "channel", "master_node", "slave_node", "tpdo_wait_us",
+                            "lockstep_timeout", "tpdo_missing_limit", "drive_watchdog_ms",
+                            "heartbeat_ms", "sdo_timeout"))
+    d = Can()
+
+    def text(key):
+        x = m.get(key, getattr(d, key))
+        if not isinstance(x, str) or not x:
+            c.fail(path + (key,), f"expected a non-empty string, got {_got(x)}")
+        return x
+
+    out = Can(
+        interface=text("interface"), channel=text("channel"),
+        master_node=c.integer(path + ("master_node",), m.get("master_node", d.master_node), 1, 127),
+        slave_node=c.integer(path + ("slave_node",), m.get("slave_node", d.slave_node), 1, 127),
+        tpdo_wait_us=c.number(path + ("tpdo_wait_us",), m.get("tpdo_wait_us", d.tpdo_wait_us), gt=0),
+        lockstep_timeout=c.number(path + ("lockstep_timeout",),
+                                  m.get("lockstep_timeout", d.lockstep_timeout), gt=0),
+        tpdo_missing_limit=c.integer(path + ("tpdo_missing_limit",),
+                                     m.get("tpdo_missing_limit", d.tpdo_missing_limit), 1, 10000),
+        drive_watchdog_ms=c.integer(path + ("drive_watchdog_ms",),
+                                    m.get("drive_watchdog_ms", d.drive_watchdog_ms), 1, 65535),
+        heartbeat_ms=c.integer(path + ("heartbeat_ms",), m.get("heartbeat_ms", d.heartbeat_ms),
+                               0, 65535),
+        sdo_timeout=c.number(path + ("sdo_timeout",), m.get("sdo_timeout", d.sdo_timeout), gt=0),
+    )
+    return out
+
+
+def _check_can(c: _Check, cfg: "Config") -> None:
+    """What the CAN path cannot do, said before anything opens a bus."""
+    ctl = cfg.controller
+    if ctl.actuation != "next_sample":
+        c.fail(("controller", "actuation"), "driver can: CANopen drives apply a command at the "
+               "next SYNC, so set controller.actuation: next_sample")
+    if ctl.velocity == "exact":
+        c.fail(("controller", "velocity"), "driver can: drives report positions, not true "
+               "velocities; use difference or filtered")
+    if cfg.sensors.encoder is None or cfg.sensors.force is None:
+        c.fail(("sensors",), "driver can: drives report encoder counts and a force reading; "
+               "configure sensors.encoder and sensors.force")
+    n = cfg.joints
+    a = set(range(cfg.can.master_node, cfg.can.master_node + n))
+    b = set(range(cfg.can.slave_node, cfg.can.slave_node + n))
+    if a & b or max(a | b) > 127:
+        c.fail(("can", "slave_node"), f"node ids overlap or pass 127 with {n} joint(s) per side: "
+               f"master {sorted(a)}, slave {sorted(b)}")
 
 
 def _optional_positive(c: _Check, path: Key, v: Any) -> float | None:

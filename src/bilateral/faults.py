@@ -27,6 +27,30 @@ STATES = {
 }
 
 
+CAN_CAUSES = {
+    1: "TPDO missing", 2: "EMCY", 3: "drive in fault (statusword)",
+    4: "drive left operation enabled (statusword)", 5: "bus-off", 6: "error-passive",
+    7: "transmit error",
+}
+
+
+def describe_driver(stats: dict | None) -> str:
+    """Which drive and why, from Loop.can_stats(), for a driver fault."""
+    if not stats or not stats.get("fault_kind"):
+        return ""
+    kind = stats["fault_kind"]
+    what = CAN_CAUSES.get(kind, f"cause {kind}")
+    node = f"drive {stats['fault_node']}: " if stats["fault_node"] else "bus: "
+    code = stats["fault_code"]
+    detail = {1: f" for {code} periods", 2: f" 0x{code:04x}", 3: f" 0x{code:04x}",
+              4: f" 0x{code:04x}"}.get(kind, "")
+    if kind == 2:
+        from .can import protocol
+
+        detail += f" ({protocol.EMCY_NAMES.get(code, 'unknown code')})"
+    return node + what + detail
+
+
 def describe(word: int) -> str:
     """'e-stop, tracking error ...' for a fault word, 'none' for 0."""
     word = int(word)

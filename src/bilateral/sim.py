@@ -37,13 +37,42 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
     loop = make_loop(cfg, impl)
     total = cfg.n_periods if n_periods is None else n_periods
     stride = record.stride(cfg.joints)
-    done = 0
-    while done < total:
-        n = min(batch, total - done)
-        out = np.empty((n, stride))
-        loop.run(out, n)
-        done += n
-        yield out
+    drives = None
+    if cfg.driver == "can":
+        if impl != "c":
+            raise ValueError("the can driver runs in the C loop only")
+        drives = attach_can(cfg, loop, lockstep=True)
+    try:
+        done = 0
+        while done < total:
+            n = min(batch, total - done)
+            out = np.empty((n, stride))
+            loop.run(out, n)
+            done += n
+            yield out
+    finally:
+        if drives is not None:
+            drives.release()
+            drives.close()
+
+
+def attach_can(cfg: Config, loop, lockstep: bool):
+    """Open the bus, set the drives up and let the loop take the bus's fd.
+
+    Lock-step waits for each TPDO up to can.lockstep_timeout (the emulator sets the pace);
+    real time waits at most can.tpdo_wait_us."""
+    from .can.drives import Drives
+
+    d = Drives(cfg).open()
+    try:
+        d.setup()
+        fd = d.take_over()
+        wait = cfg.can.lockstep_timeout if lockstep else cfg.can.tpdo_wait_us * 1e-6
+        loop.attach_can(d.bus, fd, d.master_nodes, d.slave_nodes, wait, cfg.can.tpdo_missing_limit)
+    except BaseException:
+        d.close()
+        raise
+    return d
 
 
 def run(cfg: Config, impl: str = "c", n_periods: int | None = None) -> np.ndarray:

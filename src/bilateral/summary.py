@@ -50,6 +50,7 @@ class RunSummary:
     d1: int = 0
     wall: float | None = None
     encoder_step: float | None = None
+    measured: bool = False   # no plant truth (a real bus): judge on what the sensors saw
     rows_seen: int = 0
     last: np.ndarray | None = None
     peak_q: list[float] = field(default_factory=lambda: [-math.inf, -math.inf])
@@ -72,6 +73,7 @@ class RunSummary:
 
     def __post_init__(self):
         self.win_len = max(1, int(round(WINDOW_S / self.period)))
+        self.qf, self.vf, self.ff = ("q_meas", "v_est", "f_meas") if self.measured else ("q", "v", "f_ext")
 
     def _col(self, f, side=None, j=0):
         return record.index(f, side, j, self.n_joints)
@@ -81,13 +83,15 @@ class RunSummary:
             return
         c = self._col
         t = rows[:, c("t")]
-        bad = ~np.isfinite(rows).all(axis=1)
+        cols = [c(f, side, j) for f in (self.qf, self.vf) for side in record.SIDES
+                for j in range(self.n_joints)]
+        bad = ~np.isfinite(rows[:, cols]).all(axis=1)
         if self.nonfinite_t is None and bad.any():
             self.nonfinite_t = float(t[np.argmax(bad)])
         ok = rows[~bad]
         for s, side in enumerate(record.SIDES):
             for j in range(self.n_joints):
-                q = ok[:, c("q", side, j)]
+                q = ok[:, c(self.qf, side, j)]
                 if len(q):
                     self.peak_q[s] = max(self.peak_q[s], float(q.max()))
                     self.min_q[s] = min(self.min_q[s], float(q.min()))
@@ -103,11 +107,11 @@ class RunSummary:
         # The channel is primed with the first sample, and so is this history.
         c, d = self._col, self.d1
         if self._tail_qm is None:
-            self._tail_qm = [np.full(d, rows[0, c("q", "master", j)]) for j in range(self.n_joints)]
+            self._tail_qm = [np.full(d, rows[0, c(self.qf, "master", j)]) for j in range(self.n_joints)]
         for j in range(self.n_joints):
-            qm = rows[:, c("q", "master", j)]
+            qm = rows[:, c(self.qf, "master", j)]
             hist = np.concatenate([self._tail_qm[j], qm])
-            e = self.alpha * hist[: len(qm)] - rows[:, c("q", "slave", j)]
+            e = self.alpha * hist[: len(qm)] - rows[:, c(self.qf, "slave", j)]
             good = np.isfinite(e)
             if good.any():
                 eg = np.where(good, e, 0.0)
@@ -124,9 +128,9 @@ class RunSummary:
             return
         c = self._col
         for j in range(self.n_joints):
-            qs = rows[:, c("q", "slave", j)]
-            vs = rows[:, c("v", "slave", j)]
-            fw = rows[:, c("f_ext", "slave", j)]
+            qs = rows[:, c(self.qf, "slave", j)]
+            vs = rows[:, c(self.vf, "slave", j)]
+            fw = rows[:, c(self.ff, "slave", j)]
             t = rows[:, c("t")]
             inside = qs > self.wall
             self.contact_periods += int(inside.sum())
@@ -153,12 +157,13 @@ class RunSummary:
         r2 = np.zeros(len(rows))
         for side in record.SIDES:
             for j in range(self.n_joints):
-                v = rows[:, c("v", side, j)]
+                v = rows[:, c(self.vf, side, j)]
                 v2 += np.where(np.isfinite(v), v * v, 0.0)
         for j in range(self.n_joints):
-            vr = self.alpha * rows[:, c("v", "master", j)] - rows[:, c("v", "slave", j)]
+            vr = self.alpha * rows[:, c(self.vf, "master", j)] - rows[:, c(self.vf, "slave", j)]
             r2 += np.where(np.isfinite(vr), vr * vr, 0.0)
         fstar = rows[:, c("f_star", "master", 0)]
+        fstar = np.where(np.isfinite(fstar), fstar, 0.0)  # unknown on a real rig
         k0 = self.rows_seen
         w = self.win_len
         i = 0
@@ -189,7 +194,7 @@ class RunSummary:
         }
         if self.last is not None:
             for side in record.SIDES:
-                out["final_position"][side] = float(self.last[self._col("q", side, 0)])
+                out["final_position"][side] = float(self.last[self._col(self.qf, side, 0)])
         for s, side in enumerate(record.SIDES):
             out["peak_position"][side] = self.peak_q[s]
         if self.wall is not None:
@@ -272,4 +277,5 @@ def for_config(cfg) -> RunSummary:
     return RunSummary(
         n_joints=cfg.joints, period=cfg.period, alpha=cfg.controller.alpha,
         d1=cfg.controller.delay.forward, wall=wall.position if wall else None,
-        encoder_step=(2 * math.pi / enc.counts_per_rev) if enc else None)
+        encoder_step=(2 * math.pi / enc.counts_per_rev) if enc else None,
+        measured=cfg.driver != "sim")

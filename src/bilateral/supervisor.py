@@ -153,6 +153,16 @@ class Supervisor:
         self.max_periods = 0 if duration == 0 else max(1, round(duration / T))
         tmax = self.gate.T_max if math.isfinite(self.gate.T_max) else 0.0
         self.loop = _rt.Loop(model.loop_spec(cfg))
+        self.drives = None
+        if cfg.driver == "can":
+            from . import sim
+
+            self.drives = sim.attach_can(cfg, self.loop, lockstep=False)
+            for d in self.drives.info:
+                self.events.put("info", f"drive {d.node} ({d.side} joint {d.joint}): vendor "
+                                f"0x{d.vendor:x} product 0x{d.product:x} revision {d.revision} "
+                                f"serial {d.serial}, encoder {d.encoder_bits} bits: operation "
+                                "enabled")
         self.rt = _rt.RealTime(self.loop, {
             "period_ns": round(T * 1e9), "priority": cfg.rt.priority,
             "cpu": -1 if cfg.rt.cpu is None else cfg.rt.cpu,
@@ -282,9 +292,12 @@ class Supervisor:
                 for k in np.flatnonzero((rows[:, i_fault] != f_prev) | (rows[:, i_state] != s_prev)):
                     f, s_ = int(rows[k, i_fault]), int(rows[k, i_state])
                     if f != prev_fault and f:
+                        detail = (faults.describe_driver(self.loop.can_stats())
+                                  if f & _rt.FAULT_DRIVER and self.drives else "")
                         self.writer.log(rows[k, i_t], "error",
-                                        f"fault 0x{f:x}: {faults.describe(f)}; safe state "
-                                        "(zero command on every axis)")
+                                        f"fault 0x{f:x}: {faults.describe(f)}"
+                                        + (f" ({detail})" if detail else "")
+                                        + "; safe state (zero command on every axis)")
                     elif f != prev_fault:
                         self.writer.log(rows[k, i_t], "info", "fault cleared by reset")
                     if s_ != prev_state:
@@ -482,8 +495,17 @@ class Supervisor:
                      "final_state": st["state_name"], "forced_stop": self._forced},
             "latency_histogram_us": {str(int(i)): int(hist[i]) for i in nz},
         })
+        if st["fault"] & _rt.FAULT_DRIVER and self.drives is not None:
+            result["loop"]["fault_names"] += f" ({faults.describe_driver(self.loop.can_stats())})"
         if st["fault"]:
             result["verdict_loop"] = f"ended in fault: {st['fault_names']}"
+        if self.drives is not None:
+            result["can"] = self.loop.can_stats()
+            result["can"]["fault"] = faults.describe_driver(result["can"])
+            try:
+                self.drives.release()
+            finally:
+                self.drives.close()
         self.result = result
         self.writer.close(summary=result)
         self.dma.close()
