@@ -122,6 +122,8 @@ static void drain(bl_can_driver *c, int fresh)
         }
         handle(c, &f, fresh);
     }
+    if (n == 0) /* end of stream: the bus went away (the virtual bus's hub died) */
+        fault(c, BL_CAN_BUS_GONE, 0, 0);
 }
 
 static int all_fresh(const bl_can_driver *c)

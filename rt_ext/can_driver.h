@@ -16,7 +16,8 @@ enum bl_can_fault {
     BL_CAN_NOT_ENABLED = 4,   /* statusword left operation enabled */
     BL_CAN_BUS_OFF = 5,
     BL_CAN_ERROR_PASSIVE = 6,
-    BL_CAN_TX_ERROR = 7
+    BL_CAN_TX_ERROR = 7,
+    BL_CAN_BUS_GONE = 8
 };
 
 typedef struct {

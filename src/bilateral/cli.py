@@ -458,6 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no status line")
     r.set_defaults(func=cmd_run)
 
+    # `bilateral hil ...` is handed whole to the emulator's own parser (see main)
+    sub.add_parser("hil", help="the drive emulator: CiA 402 drives on a CAN bus (hil --help)")
+
     c = sub.add_parser("ctl", help="talk to a running `bilateral run`")
     c.add_argument("action", choices=("status", "estop", "reset", "set", "stop"))
     c.add_argument("assignment", nargs="?", metavar="KEY=VALUE", help="for set, e.g. controller.kp=7")
@@ -469,6 +472,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["hil"]:
+        from .can import emulator
+
+        try:
+            return emulator.main(argv[1:])
+        except ConfigError as e:
+            print(str(e), file=sys.stderr)
+            return EXIT_BAD_INPUT
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

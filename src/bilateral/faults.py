@@ -30,7 +30,7 @@ STATES = {
 CAN_CAUSES = {
     1: "TPDO missing", 2: "EMCY", 3: "drive in fault (statusword)",
     4: "drive left operation enabled (statusword)", 5: "bus-off", 6: "error-passive",
-    7: "transmit error",
+    7: "transmit error", 8: "bus gone (end of stream)",
 }
 
 

@@ -266,6 +266,9 @@ class Hub:
             except BlockingIOError:
                 return
             except OSError:
+                # Out of fds, say: the connection stays queued and the listener readable, so
+                # back off briefly instead of spinning on it.
+                time.sleep(0.01)
                 return
             sock.setblocking(False)
             self.pending[sock.fileno()] = (sock, time.monotonic())

@@ -22,6 +22,7 @@ sent/received/dropped), ``hub_stats()`` (every node on the channel) and ``inject
 from __future__ import annotations
 
 import json
+import math
 import os
 import select
 import socket
@@ -113,6 +114,14 @@ def _start_hub(channel: str, timeout: float) -> None:
             f"{proc.stderr.decode(errors='replace').strip()}")
 
 
+def _wait(sock: socket.socket, event: int, timeout: Optional[float]) -> bool:
+    # poll, not select: select() fails outright on fds >= 1024 in fd-heavy processes.  One
+    # poll object per call, because CPython refuses concurrent poll() on a shared one.
+    p = select.poll()
+    p.register(sock, event)
+    return bool(p.poll(-1 if timeout is None else max(0, math.ceil(timeout * 1000))))
+
+
 class _Retry(Exception):
     """The hub went away mid-handshake (it was just exiting): connect again."""
 
@@ -186,11 +195,11 @@ class BilateralVirtualBus(BusABC):
                 if not ack.get("ok"):
                     raise can.CanInitializationError(f"hub refused data link: {ack.get('error')}")
                 # Blocking, like a fresh CAN_RAW socket: the C loop may set O_NONBLOCK itself;
-                # Python-side timeouts use select() and MSG_DONTWAIT instead.
+                # Python-side timeouts use poll() and MSG_DONTWAIT instead.
                 data.settimeout(None)
                 ctl.settimeout(REQUEST_TIMEOUT_S)
                 return ctl, data, hello
-            except (_Retry, ConnectionError) as exc:
+            except (_Retry, ConnectionError, TimeoutError) as exc:
                 last = exc
                 ctl.close()
                 if data is not None:
@@ -230,7 +239,7 @@ class BilateralVirtualBus(BusABC):
             try:
                 self._data.send(frame, socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL)
             except BlockingIOError:
-                if not select.select([], [self._data], [], max(timeout, 0))[1]:
+                if not _wait(self._data, select.POLLOUT, timeout):
                     raise can.CanOperationError("Transmit buffer full") from None
                 self._data.send(frame, socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL)
         except BlockingIOError:
@@ -247,7 +256,7 @@ class BilateralVirtualBus(BusABC):
             except BlockingIOError:
                 if timeout is not None and timeout <= 0:
                     return None, True
-                if not select.select([sock], [], [], timeout)[0]:
+                if not _wait(sock, select.POLLIN, timeout):
                     return None, True
                 try:
                     frame = sock.recv(_RECV_SIZE, socket.MSG_DONTWAIT)

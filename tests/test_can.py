@@ -1,0 +1,208 @@
+"""The loop over CAN: controller (C loop, can driver) and the drive emulator in separate
+processes on the virtual bus, and the same suite on SocketCAN where a vcan exists."""
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from bilateral import _rt, config, record, sim
+from bilateral.trace import read_trace
+
+RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
+PY = [sys.executable, "-m", "bilateral.cli"]
+
+
+def _socketcan_available():
+    if not hasattr(socket, "AF_CAN"):
+        return "this kernel/Python has no AF_CAN"
+    if not os.path.exists("/sys/class/net/vcan0"):
+        return "no vcan0 (run hil/setup-vcan.sh where the kernel has vcan)"
+    return None
+
+
+BUSES = [("bilateral", None),
+         pytest.param("socketcan", "vcan0", marks=pytest.mark.skipif(
+             _socketcan_available() is not None,
+             reason=f"SocketCAN suite skipped: {_socketcan_available()}"))]
+
+
+class Emulator:
+    """`bilateral hil` in its own process, with its fault-injection socket."""
+
+    def __init__(self, tmp_path, interface, channel, lockstep, extra=()):
+        self.control = str(tmp_path / f"emu-{uuid.uuid4().hex[:6]}.sock")
+        args = PY + ["hil", RIG, "--interface", interface, "--channel", channel,
+                     "--lockstep" if lockstep else "--wallclock", "--control", self.control, *extra]
+        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 20
+        while not os.path.exists(self.control):
+            if self.p.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"emulator did not start: {self.p.stderr.read()}")
+            time.sleep(0.05)
+
+    def ask(self, **req):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(5)
+        s.connect(self.control)
+        s.sendall((json.dumps(req) + "\n").encode())
+        data = b""
+        while not data.endswith(b"\n"):
+            data += s.recv(65536)
+        s.close()
+        return json.loads(data)
+
+    def close(self):
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+            try:
+                self.p.wait(5)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+
+
+@pytest.fixture
+def channel():
+    return f"t{uuid.uuid4().hex[:8]}"
+
+
+def rig(interface, channel, *sets):
+    return config.load(RIG, [f"can.interface={interface}", f"can.channel={channel}", *sets])
+
+
+@pytest.mark.parametrize("interface,chan", BUSES)
+def test_lockstep_over_the_bus_matches_the_in_process_sim(tmp_path, channel, interface, chan):
+    channel = chan or channel
+    emu = Emulator(tmp_path, interface, channel, lockstep=True)
+    try:
+        cfg = rig(interface, channel, "duration=3")
+        over_bus = sim.run(cfg, "c")
+    finally:
+        emu.close()
+    in_process = sim.run(config.with_overrides(cfg, ["driver=sim"]), "c")
+    assert over_bus.shape == in_process.shape
+    for f in ("q_meas", "v_est", "tau", "command", "applied", "enc_reg", "f_meas", "fault"):
+        for side in ((None,) if f == "fault" else record.SIDES):
+            a = over_bus[:, record.index(f, side)]
+            b = in_process[:, record.index(f, side)]
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=f"{f} {side}")
+    assert (over_bus[:, record.index("fault")] == 0).all()
+
+
+def _batches_with(cfg, injections):
+    """Lock-step run over the bus, calling injections[k]() before the batch that starts at k."""
+    rows = []
+    for b in sim.batches(cfg, "c", batch=100):
+        rows.append(b)
+        k = int(b[-1, record.index("k")]) + 1
+        if k in injections:
+            injections[k]()
+    return np.concatenate(rows)
+
+
+@pytest.mark.parametrize("inject,node,cause", [
+    ({"cmd": "drop", "n": 10}, 2, 1),            # TPDO missing
+    ({"cmd": "silent"}, 1, 1),                   # a drive gone silent: TPDO missing
+    ({"cmd": "overcurrent"}, 2, 2),              # EMCY (and the statusword fault)
+])
+def test_injected_drive_faults_end_in_the_safe_state(tmp_path, channel, inject, node, cause):
+    emu = Emulator(tmp_path, "bilateral", channel, lockstep=True)
+    limit = 3
+    cfg = rig("bilateral", channel, "duration=1", "can.lockstep_timeout=0.2",
+              f"can.tpdo_missing_limit={limit}")
+    loop_stats = {}
+    try:
+        rows = _batches_with(cfg, {300: lambda: emu.ask(node=node, **inject)})
+    finally:
+        emu.close()
+    fault = rows[:, record.index("fault")].astype(int)
+    k = int(np.flatnonzero(fault)[0])
+    assert fault[k] & _rt.FAULT_DRIVER
+    # the injection lands before period 300; the fault follows within the limit (+1 period for
+    # an EMCY that arrives after the TPDO wait)
+    assert 300 <= k <= 300 + limit + 1
+    for side in record.SIDES:
+        assert (rows[k:, record.index("command", side)] == 0).all()
+    np.testing.assert_array_equal(rows[:, record.index("k")], np.arange(len(rows)))
+
+
+def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
+    emu = Emulator(tmp_path, "bilateral", channel, lockstep=True)
+    cfg = rig("bilateral", channel, "duration=0.6", "can.lockstep_timeout=0.2",
+              "can.tpdo_missing_limit=5")
+    captured = {}
+
+    def inject():
+        emu.ask(cmd="malformed", node=2, kind="dlc", n=2, dlc=5)
+        emu.ask(cmd="malformed", node=1, kind="id", n=2)
+
+    try:
+        loop = sim.make_loop(cfg)
+        d = sim.attach_can(cfg, loop, lockstep=True)
+        out = np.empty((600, record.stride(1)))
+        loop.run(out[:300], 300)
+        inject()
+        loop.run(out[300:], 300)
+        captured = loop.can_stats()
+        d.release()
+        d.close()
+    finally:
+        emu.close()
+    assert captured["malformed"] >= 2
+    assert (out[:, record.index("fault")] == 0).all()  # two missed TPDOs < the limit of 5
+
+
+def test_realtime_run_through_the_emulator(tmp_path, channel):
+    emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
+    out = tmp_path / "rt.mcap"
+    try:
+        r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
+                                 f"can.channel={channel}", "--duration", "3", "-q", "--out",
+                                 str(out), "--socket", str(tmp_path / "c.sock")],
+                           capture_output=True, text=True, timeout=60)
+    finally:
+        emu.close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    t = read_trace(out)
+    assert t.summary["loop"]["ring_drops"] == 0
+    assert t.summary["loop"]["fault"] == 0
+    assert t.summary["verdict"] in ("stable", "inconclusive")
+    assert t.summary["can"]["malformed"] == 0
+    np.testing.assert_array_equal(t.column("k"), np.arange(len(t.rows)))
+
+
+def test_controller_killed_drives_zero_within_their_watchdog(tmp_path, channel):
+    emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
+    try:
+        p = subprocess.Popen(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
+                                   f"can.channel={channel}", "--duration", "0", "-q", "--out",
+                                   str(tmp_path / "k.mcap"), "--socket", str(tmp_path / "k.sock")],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 20
+        while not any(n.get("state") == "operation enabled"
+                      for n in emu.ask(cmd="state")["nodes"].values()):
+            assert time.monotonic() < deadline and p.poll() is None, p.stderr.read()
+            time.sleep(0.05)
+        time.sleep(0.5)
+        p.kill()
+        t_kill = time.monotonic()
+        p.wait(10)
+        watchdog = config.load(RIG).can.drive_watchdog_ms / 1000
+        while True:
+            nodes = emu.ask(cmd="state")["nodes"].values()
+            if all(n["output"] == 0 and n["state"] == "fault" for n in nodes):
+                break
+            assert time.monotonic() - t_kill < watchdog + 0.5, list(nodes)
+            time.sleep(0.005)
+        counters = emu.ask(cmd="counters")["counters"]
+        assert sum(c["watchdog_trips"] for c in counters.values()) >= 2
+    finally:
+        emu.close()

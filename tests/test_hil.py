@@ -1,0 +1,617 @@
+"""The drive emulator (bilateral.can.emulator) seen from the bus, as the C controller sees it.
+
+The emulator runs in a thread on python-can's in-process ``virtual`` bus; the "controller" here
+is a few lines of python-can (and canopen for the third-party view).  Every check reads what
+crossed the bus, except where a plant value has no frame (q), read from the emulator's history.
+"""
+
+from __future__ import annotations
+
+import array
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+
+import can
+import canopen
+import pytest
+
+from bilateral import _rt, config, model, record, sim
+from bilateral.can import protocol as P
+from bilateral.can.emulator import EDS_PATH, ControlServer, DriveEmulator, main, next_state
+
+M, S = 1, 2
+CFG = config.load("paper-experiment", ["controller.actuation=next_sample"])
+T = CFG.period
+
+
+class Ctl:
+    """A hand-driven SYNC producer: sends SYNC/RPDO/NMT, sorts what comes back."""
+
+    def __init__(self, channel: str):
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.k = 0
+        self.other: list[can.Message] = []   # every non-TPDO frame, in arrival order
+
+    def send(self, can_id: int, data) -> float:
+        t = time.monotonic()
+        self.bus.send(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False))
+        return t
+
+    def nmt(self, cmd: int, node: int = 0) -> None:
+        self.send(P.NMT, (cmd, node))
+
+    def rpdo(self, node: int, cw: int, u: float = 0.0, counter: int | None = None) -> None:
+        if counter is None:
+            counter = P.sync_counter(self.k - 1) if self.k else 0
+        self.send(P.RPDO1_BASE + node, P.RPDO1.pack(cw, P.quantize_command(u), counter))
+
+    def sync(self, expect=(M, S), timeout: float = 1.0) -> dict:
+        """Send SYNC k and wait for the TPDOs of ``expect``: {node: (sw, enc, force, t_rx)}.
+
+        The emulator answers master then slave, so once the last expected one is in, any
+        earlier one that was sent is in too."""
+        self.send(P.SYNC, (P.sync_counter(self.k),))
+        self.k += 1
+        t_sync = time.monotonic()
+        got: dict = {}
+        end = t_sync + timeout
+        while not all(n in got for n in expect):
+            left = end - time.monotonic()
+            m = self.bus.recv(max(left, 0)) if left > 0 else None
+            if m is None:
+                break
+            node = m.arbitration_id - P.TPDO1_BASE
+            if 1 <= node <= 127 and m.dlc == 8:
+                got[node] = (*P.TPDO1.unpack(m.data), time.monotonic() - t_sync)
+            else:
+                self.other.append(m)
+        return got
+
+    def collect(self, seconds: float) -> list[can.Message]:
+        out, end = [], time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            m = self.bus.recv(left)
+            if m is not None:
+                out.append(m)
+        self.other.extend(out)
+        return out
+
+    def emcys(self, node: int) -> list[int]:
+        return [P.EMCY.unpack(m.data)[0] for m in self.other
+                if m.arbitration_id == P.EMCY_BASE + node]
+
+
+class Rig:
+    def __init__(self, cfg=CFG, **kw):
+        self.channel = f"hil-{uuid.uuid4().hex}"
+        self.ebus = can.Bus(interface="virtual", channel=self.channel)
+        self.ctl = Ctl(self.channel)
+        self.emu = DriveEmulator(cfg, self.ebus, M, S, **kw).start()
+
+    def enable(self, nodes=(M, S)) -> None:
+        """NMT start and the enable sequence over RPDO + SYNC, as the controller does it."""
+        self.ctl.nmt(P.NMT_START)
+        for cw, _ in P.ENABLE_SEQUENCE:
+            for n in nodes:
+                self.ctl.rpdo(n, cw)
+            self.ctl.sync()
+
+    def close(self) -> None:
+        self.emu.stop()
+        self.ctl.bus.shutdown()
+        self.ebus.shutdown()
+
+
+@pytest.fixture
+def rig():
+    made = []
+
+    def make(**kw):
+        r = Rig(**kw)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+def state(tpdo) -> str:
+    return P.state_402(tpdo[0])
+
+
+# ---- the third-party master ------------------------------------------------------------------
+
+
+def test_canopen_master_reads_identity_and_decodes_tpdo_with_the_eds(rig):
+    r = rig(heartbeat_ms=20)
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=r.channel)
+    try:
+        nodes = [net.add_node(n, str(EDS_PATH)) for n in (M, S)]
+        for node in nodes:
+            assert node.sdo[0x1000].raw == 0x00020192   # CiA 402
+            ident = node.sdo[0x1018]
+            assert ident[1].raw == node.object_dictionary[0x1018][1].default != 0
+            assert ident[2].raw == 0x402
+            assert ident[3].raw == 0x00010000
+            assert ident[4].raw == node.id                # serial = node id
+            assert node.sdo[0x2011].raw == CFG.sensors.encoder.register_bits == 18
+            assert node.sdo[0x1008].raw == "bilateral drive emulator"   # segmented upload
+            assert node.sdo[0x6041].raw == P.SW_VALUE["switch on disabled"]
+            node.nmt.wait_for_heartbeat(1.0)
+            assert node.nmt.state == "PRE-OPERATIONAL"
+        # reset node: boot-up message, as canopen expects it
+        nodes[0].nmt.state = "RESET"
+        nodes[0].nmt.wait_for_bootup(1.0)
+        # canopen configures its TPDO decoding from the same EDS and reads the emulator's
+        for node in nodes:
+            node.tpdo.read(from_od=True)
+        net.nmt.state = "OPERATIONAL"
+        time.sleep(0.05)
+        net.sync.transmit(1)
+        for node in nodes:
+            node.tpdo[1].wait_for_reception(1.0)
+            assert node.tpdo[1]["Statusword"].raw == P.SW_VALUE["switch on disabled"]
+            assert node.tpdo[1]["Encoder counter register"].raw == node.sdo[0x2012].raw
+        assert nodes[0].sdo[0x2020][1].raw == 1          # SYNCs seen
+        with pytest.raises(canopen.SdoAbortedError):
+            nodes[0].sdo[0x6041].raw = 0x27              # statusword is read-only
+    finally:
+        net.disconnect()
+
+
+# ---- CiA 402 ---------------------------------------------------------------------------------
+
+
+def test_enable_sequence_in_order_reaches_operation_enabled(rig):
+    r = rig()
+    c = r.ctl
+    c.nmt(P.NMT_START)
+    assert state(c.sync()[M]) == "switch on disabled"
+    for cw, want in P.ENABLE_SEQUENCE:
+        c.rpdo(M, cw, 1.0)
+        got = c.sync()
+        assert state(got[M]) == want
+        assert state(got[S]) == "switch on disabled"   # only the node that was told
+    # the output follows only once enabled
+    assert r.emu.applied()[0] == 1.0 and r.emu.node_state(M)["output"] == 1.0
+    # quick stop: output zero; out of it only by disable voltage
+    c.rpdo(M, P.CW_QUICK_STOP, 1.0)
+    assert state(c.sync()[M]) == "quick stop active"
+    assert r.emu.applied()[0] == 0.0
+    c.rpdo(M, P.CW_ENABLE_OPERATION, 1.0)
+    assert state(c.sync()[M]) == "quick stop active"
+    c.rpdo(M, P.CW_DISABLE_VOLTAGE)
+    assert state(c.sync()[M]) == "switch on disabled"
+
+
+@pytest.mark.parametrize("sequence", [
+    (P.CW_ENABLE_OPERATION,),                       # straight to enable
+    (P.CW_SWITCH_ON, P.CW_ENABLE_OPERATION),        # no shutdown first
+    (P.CW_SHUTDOWN, P.CW_ENABLE_OPERATION, P.CW_ENABLE_OPERATION),   # switch on skipped
+])
+def test_a_skipped_state_does_not_enable(rig, sequence):
+    r = rig()
+    r.ctl.nmt(P.NMT_START)
+    for cw in sequence:
+        r.ctl.rpdo(M, cw, 1.0)
+        got = r.ctl.sync()
+        assert state(got[M]) != "operation enabled"
+    assert r.emu.applied()[0] == 0.0
+
+
+def test_fault_reset_is_a_rising_edge(rig):
+    r = rig()
+    r.enable()
+    c = r.ctl
+    r.emu.overcurrent(M)
+    assert c.emcys(M) == [] and state(c.sync()[M]) == "fault"
+    assert c.emcys(M) == [P.EMCY_OVER_CURRENT]
+    c.rpdo(M, P.CW_ENABLE_OPERATION, 1.0)
+    assert state(c.sync()[M]) == "fault"               # nothing but a reset leaves fault
+    c.rpdo(M, P.CW_FAULT_RESET)
+    assert state(c.sync()[M]) == "switch on disabled"
+    assert c.emcys(M)[-1] == P.EMCY_NO_ERROR           # CiA 301 error reset
+    r.emu.overcurrent(M)
+    c.rpdo(M, P.CW_FAULT_RESET)                         # bit 7 held high: no edge
+    assert state(c.sync()[M]) == "fault"
+    c.rpdo(M, 0)
+    c.sync()
+    c.rpdo(M, P.CW_FAULT_RESET)
+    assert state(c.sync()[M]) == "switch on disabled"
+    # and by SDO, which acts at once
+    r.emu.overcurrent(S)
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=r.channel)
+    try:
+        node = net.add_node(S, str(EDS_PATH))
+        assert P.state_402(node.sdo[0x6041].raw) == "fault"
+        assert node.sdo[0x603F].raw == P.EMCY_OVER_CURRENT
+        node.sdo[0x6040].raw = P.CW_FAULT_RESET
+        assert P.state_402(node.sdo[0x6041].raw) == "switch on disabled"
+        for cw, want in P.ENABLE_SEQUENCE:
+            node.sdo[0x6040].raw = cw
+            assert P.state_402(node.sdo[0x6041].raw) == want
+    finally:
+        net.disconnect()
+
+
+def test_state_machine_table():
+    sod, rtso, so, oe = ("switch on disabled", "ready to switch on", "switched on",
+                         "operation enabled")
+    assert next_state(sod, 0x06) == rtso and next_state(rtso, 0x07) == so
+    assert next_state(so, 0x0F) == oe and next_state(oe, 0x07) == so
+    assert next_state(oe, 0x06) == rtso and next_state(oe, 0x00) == sod
+    assert next_state(sod, 0x0F) == sod and next_state(sod, 0x07) == sod
+    assert next_state(rtso, 0x0F) == rtso
+    assert next_state(oe, 0x02) == "quick stop active" and next_state(so, 0x02) == sod
+    assert next_state(oe, 0x8F) == oe and next_state("fault", 0x06) == "fault"
+
+
+# ---- lock-step -------------------------------------------------------------------------------
+
+
+def test_lockstep_reproduces_the_in_process_run(rig):
+    """300 periods by hand: SYNC, both TPDOs, both RPDOs with the commands the in-process run
+    applied.  The plant must be the simulator's, bit for bit (the wire's 1 uV is the sim
+    drive's resolution too)."""
+    cfg = config.load("paper-experiment", [
+        "controller.actuation=next_sample", "plant.master.q0=0.5",
+        "operator.force.points=[[0,0],[0.3,0],[0.31,2.0],[0.9,2.0]]"])
+    n = 300
+    rows = sim.run(cfg, n_periods=n)
+    col = {(f, s): record.index(f, s) for f in ("q", "enc_reg", "applied", "f_meas")
+           for s in record.SIDES}
+    assert abs(rows[:, col["applied", "master"]]).max() > 0.1    # the commands do something
+    r = rig(cfg=cfg, history=n)
+    c = r.ctl
+    c.nmt(P.NMT_START)
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=r.channel)
+    try:
+        for node_id in (M, S):   # enable by SDO: no SYNC, so the plant is still at t = 0
+            node = net.add_node(node_id, str(EDS_PATH))
+            for cw, _ in P.ENABLE_SEQUENCE:
+                node.sdo[0x6040].raw = cw
+    finally:
+        net.disconnect()
+    for k in range(n):
+        for node_id, side in ((M, "master"), (S, "slave")):
+            c.rpdo(node_id, P.CW_ENABLE_OPERATION, rows[k, col["applied", side]])
+        got = c.sync()
+        kk, t, out = r.emu.history[-1]
+        assert kk == k and t == k * cfg.period
+        for i, (node_id, side) in enumerate(((M, "master"), (S, "slave"))):
+            assert state(got[node_id]) == "operation enabled"
+            assert got[node_id][1] == rows[k, col["enc_reg", side]], (k, side)
+            assert abs(out[6 * i + 2] - rows[k, col["q", side]]) <= 1e-9, (k, side)
+            force = got[node_id][2] / P.FORCE_MV_PER_UNIT * cfg.sensors.force.sensitivity
+            assert abs(force - rows[k, col["f_meas", side]]) <= 1e-12, (k, side)
+    cnt = r.emu.counters()
+    assert cnt["syncs"] == n and cnt["tpdos_sent"] == 2 * n and cnt["rpdos_received"] == 2 * n
+    assert cnt["sync_counter_errors"] == 0 and cnt["rpdo_counter_errors"] == 0
+
+
+def test_rpdo_acts_at_the_next_sync_not_the_current_one(rig):
+    r = rig(history=10)
+    r.enable()                               # SYNCs 0..2 at rest, zero command
+    c, u = r.ctl, 2.0
+    q0 = r.emu.history[-1][2][2]
+    c.rpdo(M, P.CW_ENABLE_OPERATION, u)      # received between SYNC 2 and 3
+    assert r.emu.applied()[0] == 0.0
+    c.sync()                                 # SYNC 3: plant advanced over [t2, t3] with 0
+    q3 = r.emu.history[-1][2][2]
+    assert q3 == q0
+    assert r.emu.applied()[0] == u           # ... and from t3 on with u
+    c.sync()                                 # SYNC 4
+    q4 = r.emu.history[-1][2][2]
+    # the plant alone, driven as it must be: zero over [t0, t3], u over [t3, t4]
+    ref = _rt.Loop(model.loop_spec(CFG))
+    zero, cmd = array.array("d", [0.0, 0.0]), array.array("d", [u, 0.0])
+    out = array.array("d", bytes(8 * 12))
+    for k in range(5):
+        if k:
+            ref.advance((k - 1) * T, cmd if k == 4 else zero, -1)
+        ref.sense(k * T, out)
+    assert q4 > q0 and q4 == out[2]
+
+
+# ---- watchdog --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("watchdog_ms", [50, 48])   # 16.7 periods and exactly 16
+def test_watchdog_trips_once_within_the_timeout(rig, watchdog_ms):
+    r = rig(watchdog_ms=watchdog_ms)
+    r.enable()
+    c = r.ctl
+    for _ in range(5):
+        c.rpdo(M, P.CW_ENABLE_OPERATION, 1.0)
+        c.rpdo(S, P.CW_ENABLE_OPERATION, -1.0)
+        c.sync()
+    assert r.emu.applied() == [1.0, -1.0]
+    k_last = c.k          # the last RPDOs were taken over at SYNC k_last - 1
+    trip = {}
+    for _ in range(40):
+        k = c.k
+        got = c.sync()
+        for node in (M, S):
+            if node not in trip and state(got[node]) == "fault":
+                trip[node] = k
+    for node in (M, S):
+        missing_s = (trip[node] - (k_last - 1)) * T
+        assert watchdog_ms / 1000 < missing_s <= watchdog_ms / 1000 + T + 1e-12
+        assert c.emcys(node) == [P.EMCY_RPDO_TIMEOUT]
+        assert r.emu.node_state(node)["output"] == 0.0
+    assert r.emu.applied() == [0.0, 0.0]
+    assert r.emu.counters()["watchdog_trips"] == 2
+
+
+def test_watchdog_on_the_wall_clock_needs_no_sync(rig):
+    r = rig(lockstep=False, watchdog_ms=40)
+    r.enable()
+    c = r.ctl
+    c.rpdo(M, P.CW_ENABLE_OPERATION, 1.0)
+    c.rpdo(S, P.CW_ENABLE_OPERATION, 1.0)
+    t0 = time.monotonic()
+    c.sync()                                   # then the controller dies: no SYNC, no RPDO
+    m, end = None, t0 + 1.0
+    while time.monotonic() < end:
+        m = c.bus.recv(end - time.monotonic())
+        if m is not None and m.arbitration_id == P.EMCY_BASE + M:
+            break
+    assert m is not None and P.EMCY.unpack(m.data)[0] == P.EMCY_RPDO_TIMEOUT
+    assert 0.040 <= time.monotonic() - t0 < 0.040 + 0.1
+    assert r.emu.node_state(M)["state"] == "fault" and r.emu.applied() == [0.0, 0.0]
+
+
+def test_watchdog_leaves_a_disabled_drive_alone(rig):
+    r = rig(watchdog_ms=30)
+    r.enable()
+    c = r.ctl
+    c.rpdo(M, P.CW_SHUTDOWN)                   # how bilateral run ends: disable, then silence
+    c.rpdo(S, P.CW_ENABLE_OPERATION)
+    c.sync()
+    for _ in range(20):
+        got = c.sync()
+    assert state(got[M]) == "ready to switch on" and c.emcys(M) == []
+    assert state(got[S]) == "fault" and c.emcys(S) == [P.EMCY_RPDO_TIMEOUT]
+
+
+def test_wall_clock_advances_by_real_time(rig):
+    r = rig(lockstep=False, history=10)
+    c = r.ctl
+    c.nmt(P.NMT_START)
+    t_first = None
+    for _ in range(6):
+        c.sync()
+        t_first = t_first or time.monotonic()
+        time.sleep(0.010)
+    elapsed = time.monotonic() - t_first
+    ts = [t for _, t, _ in r.emu.history]
+    h = T / CFG.environment.substeps
+    assert ts[0] == 0.0
+    assert all(abs(t / h - round(t / h)) < 1e-6 for t in ts)        # whole sub-steps
+    assert all(0.008 < b - a < 0.030 for a, b in zip(ts, ts[1:]))    # ~10 ms, not T
+    assert abs(ts[-1] - elapsed) < 0.015
+
+
+# ---- NMT and heartbeat -----------------------------------------------------------------------
+
+
+def test_heartbeat_at_the_configured_period_and_nmt_stop_silences_pdos(rig):
+    r = rig(heartbeat_ms=20)
+    c = r.ctl
+
+    def beats(seconds):
+        frames = c.collect(seconds)
+        return {n: [(m.timestamp, m.data[0]) for m in frames
+                    if m.arbitration_id == P.HEARTBEAT_BASE + n] for n in (M, S)}
+
+    hb = beats(0.3)
+    for n in (M, S):
+        gaps = [b[0] - a[0] for a, b in zip(hb[n][1:], hb[n][2:])]
+        assert len(gaps) >= 8 and abs(statistics.median(gaps) - 0.020) < 0.004
+        assert hb[n][0][1] == P.HB_BOOTUP                       # power-on
+        assert {s for _, s in hb[n][1:]} == {P.HB_PRE_OPERATIONAL}
+    assert c.sync(timeout=0.05) == {}                 # pre-operational: no PDO
+    c.nmt(P.NMT_START)
+    assert set(c.sync()) == {M, S}
+    assert beats(0.05)[M][-1][1] == P.HB_OPERATIONAL
+    c.nmt(P.NMT_STOP, M)
+    got = c.sync(expect=(S,))
+    assert set(got) == {S}                            # node 1's TPDO silenced
+    assert beats(0.05)[M][-1][1] == P.HB_STOPPED
+    c.nmt(P.NMT_START, M)
+    assert set(c.sync()) == {M, S}
+    # 0x1017 by SDO changes the period
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=r.channel)
+    try:
+        net.add_node(S, str(EDS_PATH)).sdo[0x1017].raw = 50
+    finally:
+        net.disconnect()
+    hb = beats(0.4)
+    gaps = [b[0] - a[0] for a, b in zip(hb[S], hb[S][1:])]
+    assert abs(statistics.median(gaps) - 0.050) < 0.006
+    # reset node: boot-up, then pre-operational heartbeats
+    c.nmt(P.NMT_RESET_NODE, M)
+    hb = beats(0.1)
+    assert hb[M][0][1] == P.HB_BOOTUP and hb[M][-1][1] == P.HB_PRE_OPERATIONAL
+
+
+# ---- fault injection -------------------------------------------------------------------------
+
+
+def test_each_fault_injection_is_observable_on_the_bus(rig):
+    r = rig(heartbeat_ms=20, watchdog_ms=0)
+    c, emu = r.ctl, r.emu
+    r.enable()
+    # drop the next 3 TPDOs of the master
+    emu.drop_tpdos(M, 3)
+    assert [set(c.sync(expect=(S,))) for _ in range(4)] == [{S}] * 3 + [{M, S}]
+    # delay
+    emu.delay_tpdos(M, 5000)
+    got = c.sync()
+    assert got[M][3] >= 0.005 and got[S][3] < 0.005
+    emu.delay_tpdos(M, 0)
+    assert c.sync()[M][3] < 0.005
+    # wrong DLC
+    emu.malformed(M, "dlc", dlc=5)
+    c.sync(expect=(S,))
+    c.collect(0.02)
+    bad = [m for m in c.other if m.arbitration_id == P.TPDO1_BASE + M]
+    assert len(bad) == 1 and bad[0].dlc == 5
+    # garbage id instead of the TPDO
+    emu.malformed(M, "id", id=0x6EF)
+    assert set(c.sync(expect=(S,))) == {S}
+    c.collect(0.02)
+    assert [m.dlc for m in c.other if m.arbitration_id == 0x6EF] == [8]
+    # over-current
+    emu.overcurrent(S)
+    c.collect(0.02)
+    assert c.emcys(S) == [P.EMCY_OVER_CURRENT]
+    assert state(c.sync()[S]) == "fault" and emu.applied()[1] == 0.0
+    # silent: no TPDO, no heartbeat, no SDO
+    emu.silence(M)
+    assert set(c.sync(expect=(S,))) == {S}
+    frames = c.collect(0.1)
+    assert not [m for m in frames if m.arbitration_id & 0x7F == M]
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=r.channel)
+    try:
+        node = net.add_node(M, str(EDS_PATH))
+        node.sdo.RESPONSE_TIMEOUT = 0.1
+        with pytest.raises(canopen.sdo.SdoCommunicationError):
+            node.sdo[0x1018][4].raw
+        emu.recover(M)
+        assert node.sdo[0x1018][4].raw == M
+    finally:
+        net.disconnect()
+    assert set(c.sync()) == {M, S}
+    assert any(m.arbitration_id == P.HEARTBEAT_BASE + M for m in c.collect(0.05))
+    cnt = emu.counters()["nodes"][M]
+    assert cnt["tpdos_dropped"] == 3 and cnt["tpdos_malformed"] == 2 and cnt["tpdos_delayed"] == 1
+
+
+def test_silent_node_times_out_its_watchdog_without_a_word(rig):
+    r = rig(watchdog_ms=30)
+    r.enable()
+    c = r.ctl
+    r.emu.silence(S)
+    for _ in range(15):
+        c.rpdo(M, P.CW_ENABLE_OPERATION)
+        c.rpdo(S, P.CW_ENABLE_OPERATION, 1.0)     # never heard
+        c.sync(expect=(M,))
+    st = r.emu.node_state(S)
+    assert st["state"] == "fault" and st["output"] == 0.0
+    assert c.emcys(S) == []                        # off the bus: no EMCY either
+    assert r.emu.counters()["nodes"][S]["rpdos_ignored"] == 15
+
+
+def test_control_socket_takes_json_lines(rig, tmp_path):
+    r = rig()
+    r.enable()
+    path = str(tmp_path / "hil.sock")
+    server = ControlServer(r.emu, path)
+    try:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(path)
+        f = s.makefile("rwb")
+
+        def ask(req):
+            f.write((json.dumps(req) + "\n").encode())
+            f.flush()
+            return json.loads(f.readline())
+
+        assert ask({"cmd": "drop", "node": S, "n": 2}) == {"ok": True}
+        assert set(r.ctl.sync(expect=(M,))) == {M}
+        assert not ask({"cmd": "drop", "node": 9})["ok"]
+        assert not ask({"cmd": "frobnicate"})["ok"]
+        assert ask({"cmd": "clear"}) == {"ok": True}
+        assert set(r.ctl.sync()) == {M, S}
+        reply = ask({"cmd": "counters"})
+        assert reply["ok"] and reply["counters"]["nodes"][str(S)]["tpdos_dropped"] == 1
+        assert ask({"cmd": "state"})["nodes"][str(M)]["state"] == "operation enabled"
+        f.close()
+        s.close()
+    finally:
+        server.close()
+    assert not os.path.exists(path)
+
+
+# ---- the command line and the cross-process bus --------------------------------------------
+
+
+def test_main_rejects_bad_input(capsys):
+    assert main(["--help"]) == 0
+    assert main(["no-such-preset", "--interface", "virtual"]) == 2
+    assert main(["--nodes", "1"]) == 2
+    assert main(["--nodes", "3,3", "--interface", "virtual", "--channel", "x"]) == 1
+    err = capsys.readouterr().err
+    assert "unknown preset" in err and "--nodes" in err and "distinct" in err
+
+
+def _bilateral_bus_available() -> str:
+    try:
+        can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:8]}").shutdown()
+        return ""
+    except Exception as e:   # the plugin is another engineer's work in progress
+        return f"interface 'bilateral' not available: {type(e).__name__}: {e}"
+
+
+@pytest.mark.skipif(bool(_bilateral_bus_available()), reason=_bilateral_bus_available() or "-")
+def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    ctl_path = str(tmp_path / "ctl.sock")
+    code = textwrap.dedent(f"""
+        import sys
+        from bilateral.can.emulator import main
+        sys.exit(main(["paper-experiment", "--interface", "bilateral", "--channel", {channel!r},
+                       "--heartbeat-ms", "20", "--control", {ctl_path!r}]))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE)
+    bus = can.Bus(interface="bilateral", channel=channel)
+    try:
+        end = time.monotonic() + 10
+        while not os.path.exists(ctl_path) and time.monotonic() < end:
+            time.sleep(0.05)
+        frames = []
+        while time.monotonic() < end and not any(
+                m.arbitration_id == P.HEARTBEAT_BASE + S for m in frames):
+            m = bus.recv(0.5)
+            frames += [m] if m else []
+        bus.send(can.Message(arbitration_id=P.NMT, data=[P.NMT_START, 0], is_extended_id=False))
+        time.sleep(0.05)
+
+        def sync(k):
+            bus.send(can.Message(arbitration_id=P.SYNC, data=[P.sync_counter(k)],
+                                 is_extended_id=False))
+            got, end = {}, time.monotonic() + 2
+            while len(got) < 2 and time.monotonic() < end:
+                m = bus.recv(0.5)
+                if m is not None and m.arbitration_id in (0x180 + M, 0x180 + S):
+                    got[m.arbitration_id - 0x180] = P.TPDO1.unpack(m.data)
+            return got
+
+        assert set(sync(0)) == {M, S}
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(ctl_path)
+        s.sendall(b'{"cmd": "drop", "node": 1, "n": 1}\n')
+        assert json.loads(s.makefile().readline()) == {"ok": True}
+        s.close()
+        assert set(sync(1)) == {S}
+        assert set(sync(2)) == {M, S}
+    finally:
+        bus.shutdown()
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err.decode()
+    assert b"3 SYNCs" in err
