@@ -146,7 +146,7 @@ def one_run(bus_kind: str, responder: str, periods: int, cfg) -> dict:
             rate, lat = drive(ctl, periods)
         finally:
             if responder == "emulator":
-                c = r.counters()
+                c = r.totals()
                 info = {"work_mean": c["sync_work_us_mean"], "work_max": c["sync_work_us_max"]}
             r.stop()
             ctl.shutdown()
@@ -211,6 +211,62 @@ def c_controller_run(periods: int) -> dict | None:
     return {"rate": periods / total, "total_s": total}
 
 
+def paced_run(responder: str, periods: int, period: float, wait: float) -> dict:
+    """Real-time pacing over the bilateral bus: SYNC every ``period`` (busy-wait to the
+    deadline, as the loop's spin mode does), TPDOs awaited at most ``wait``; the emulator on
+    the wall clock.  Counts the periods whose TPDOs came late and the longest run of them
+    (the C driver faults after can.tpdo_missing_limit in a row)."""
+    channel = f"bench-{uuid.uuid4().hex[:8]}"
+    code = ECHO if responder == "echo" else EMULATOR.replace(
+        '"--watchdog-ms", "0", "--heartbeat-ms", "0"', '"--wallclock"')
+    ctl = can.Bus(interface="bilateral", channel=channel)
+    proc = subprocess.Popen([sys.executable, "-c", code, "bilateral", channel],
+                            stderr=subprocess.PIPE)
+    mk = lambda cid, data: can.Message(arbitration_id=cid, data=data, is_extended_id=False)
+    want = {P.TPDO1_BASE + M, P.TPDO1_BASE + S}
+    late = run = longest = 0
+    try:
+        if responder == "echo":
+            time.sleep(0.5)
+        else:
+            wait_for_boot(ctl)
+        ctl.send(mk(P.NMT, bytes((P.NMT_START, 0))))
+        time.sleep(0.02)
+        t_next = time.monotonic() + period
+        for k in range(periods):
+            while time.monotonic() < t_next:
+                pass
+            t_next = max(t_next + period, time.monotonic())
+            for n in (M, S):
+                ctl.send(mk(P.RPDO1_BASE + n, P.RPDO1.pack(P.CW_ENABLE_OPERATION, 0,
+                                                         P.sync_counter(k - 1) if k else 0)))
+            deadline = time.monotonic() + wait
+            ctl.send(mk(P.SYNC, bytes((P.sync_counter(k),))))
+            got = set()
+            while got != want and (left := deadline - time.monotonic()) > 0:
+                m = ctl.recv(left)
+                if m is not None and m.arbitration_id in want:
+                    got.add(m.arbitration_id)
+            if got == want:
+                run = 0
+            else:
+                late, run = late + 1, run + 1
+                longest = max(longest, run)
+                while ctl.recv(0) is not None:   # the late ones are stale next period
+                    pass
+    finally:
+        ctl.send(mk(P.NMT, bytes((P.NMT_STOP, 0))))
+        if responder == "emulator":
+            proc.terminate()
+        try:
+            proc.communicate(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+        ctl.shutdown()
+    return {"late": late, "longest": longest}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--bus", choices=("virtual", "bilateral", "both"), default="both")
@@ -218,8 +274,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args()
     cfg = config.load("paper-experiment", ["controller.actuation=next_sample"])
-    print(f"python {platform.python_version()}, {os.cpu_count()} CPUs, python-can {can.__version__}; "
-          f"{a.periods} periods x {a.repeats} repeats, medians")
+    print(f"python {platform.python_version()}, {os.cpu_count()} CPUs, python-can "
+          f"{can.__version__}; {a.periods} periods x {a.repeats} repeats, medians")
     kinds = ("virtual", "bilateral") if a.bus == "both" else (a.bus,)
     for kind in kinds:
         if kind == "bilateral":
@@ -237,8 +293,15 @@ def main() -> None:
                      f"{r['work_max']:.0f} us" if "work_mean" in r else "")
             print(f"{kind:9s} {responder:8s} {r['rate']:8.0f} periods/s   SYNC->TPDOs p50 "
                   f"{r['p50']:6.0f} us  p99 {r['p99']:6.0f} us  max {r['max']:7.0f} us{extra}")
-        print(f"{kind:9s} emulator / echo rate: {res['emulator']['rate'] / res['echo']['rate']:.2f}")
+        ratio = res["emulator"]["rate"] / res["echo"]["rate"]
+        print(f"{kind:9s} emulator / echo rate: {ratio:.2f}")
     if "bilateral" in kinds:
+        for responder in ("echo", "emulator"):
+            runs = [paced_run(responder, a.periods, 0.001, 600e-6) for _ in range(a.repeats)]
+            print(f"bilateral paced 1 kHz, TPDO wait 600 us, {responder:8s}: late periods "
+                  f"{statistics.median(r['late'] for r in runs):.0f}/{a.periods} (runs: "
+                  f"{', '.join(str(r['late']) for r in runs)}), longest run of late "
+                  f"{max(r['longest'] for r in runs)}")
         rates = [c_controller_run(a.periods) for _ in range(a.repeats)]
         if all(rates):
             print(f"bilateral C loop (bilateral simulate hil/rig.yaml) vs emulator subprocess: "

@@ -295,7 +295,7 @@ def test_lockstep_reproduces_the_in_process_run(rig):
             assert abs(out[6 * i + 2] - rows[k, col["q", side]]) <= 1e-9, (k, side)
             force = got[node_id][2] / P.FORCE_MV_PER_UNIT * cfg.sensors.force.sensitivity
             assert abs(force - rows[k, col["f_meas", side]]) <= 1e-12, (k, side)
-    cnt = r.emu.counters()
+    cnt = r.emu.totals()
     assert cnt["syncs"] == n and cnt["tpdos_sent"] == 2 * n and cnt["rpdos_received"] == 2 * n
     assert cnt["sync_counter_errors"] == 0 and cnt["rpdo_counter_errors"] == 0
 
@@ -351,7 +351,8 @@ def test_watchdog_trips_once_within_the_timeout(rig, watchdog_ms):
         assert c.emcys(node) == [P.EMCY_RPDO_TIMEOUT]
         assert r.emu.node_state(node)["output"] == 0.0
     assert r.emu.applied() == [0.0, 0.0]
-    assert r.emu.counters()["watchdog_trips"] == 2
+    assert r.emu.totals()["watchdog_trips"] == 2
+    assert [c["watchdog_trips"] for c in r.emu.counters().values()] == [1, 1]
 
 
 def test_watchdog_on_the_wall_clock_needs_no_sync(rig):
@@ -497,7 +498,7 @@ def test_each_fault_injection_is_observable_on_the_bus(rig):
         net.disconnect()
     assert set(c.sync()) == {M, S}
     assert any(m.arbitration_id == P.HEARTBEAT_BASE + M for m in c.collect(0.05))
-    cnt = emu.counters()["nodes"][M]
+    cnt = emu.counters()[M]
     assert cnt["tpdos_dropped"] == 3 and cnt["tpdos_malformed"] == 2 and cnt["tpdos_delayed"] == 1
 
 
@@ -513,7 +514,7 @@ def test_silent_node_times_out_its_watchdog_without_a_word(rig):
     st = r.emu.node_state(S)
     assert st["state"] == "fault" and st["output"] == 0.0
     assert c.emcys(S) == []                        # off the bus: no EMCY either
-    assert r.emu.counters()["nodes"][S]["rpdos_ignored"] == 15
+    assert r.emu.counters()[S]["rpdos_ignored"] == 15
 
 
 def test_control_socket_takes_json_lines(rig, tmp_path):
@@ -538,7 +539,8 @@ def test_control_socket_takes_json_lines(rig, tmp_path):
         assert ask({"cmd": "clear"}) == {"ok": True}
         assert set(r.ctl.sync()) == {M, S}
         reply = ask({"cmd": "counters"})
-        assert reply["ok"] and reply["counters"]["nodes"][str(S)]["tpdos_dropped"] == 1
+        assert reply["ok"] and reply["counters"][str(S)]["tpdos_dropped"] == 1
+        assert reply["totals"]["tpdos_dropped"] == 1 and reply["totals"]["syncs"] == 5
         assert ask({"cmd": "state"})["nodes"][str(M)]["state"] == "operation enabled"
         f.close()
         s.close()
@@ -615,3 +617,49 @@ def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
         _, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err.decode()
     assert b"3 SYNCs" in err
+
+
+def _c_can_driver_missing() -> str:
+    why = _bilateral_bus_available()
+    if why:
+        return why
+    if not hasattr(_rt.Loop, "attach_can"):
+        return "the C loop has no can driver (Loop.attach_can) in this build"
+    return ""
+
+
+@pytest.mark.skipif(bool(_c_can_driver_missing()), reason=_c_can_driver_missing() or "-")
+def test_c_loop_over_the_bus_is_the_in_process_run(tmp_path):
+    """The whole contract at once: the C loop's can driver, lock-step, against `bilateral hil`
+    in another process, closes the same loop bit for bit as the in-process simulation."""
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    sets = ["controller.actuation=next_sample", "plant.master.q0=0.5",
+            "operator.force.points=[[0,0],[0.5,0],[0.6,3.0],[2,3.0]]"]
+    code = ("import sys\nfrom bilateral.can.emulator import main\n"
+            f"sys.exit(main(['paper-experiment', '--interface', 'bilateral', '--channel', "
+            f"{channel!r}] + [a for s in {sets!r} for a in ('--set', s)]))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE)
+    try:
+        probe = can.Bus(interface="bilateral", channel=channel)
+        seen, end = set(), time.monotonic() + 10
+        while seen != {M, S} and time.monotonic() < end:
+            m = probe.recv(0.2)
+            if m is not None and m.arbitration_id - P.HEARTBEAT_BASE in (M, S):
+                seen.add(m.arbitration_id - P.HEARTBEAT_BASE)
+        probe.shutdown()
+        n = 600
+        cfg = config.load("paper-experiment",
+                          sets + ["driver=can", "can.interface=bilateral",
+                                  f"can.channel={channel}"])
+        over_can = sim.run(cfg, n_periods=n)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    in_process = sim.run(config.load("paper-experiment", sets), n_periods=n)
+    assert over_can[:, record.index("fault")].max() == 0
+    for f in ("enc_reg", "q_meas", "v_est", "tau", "command", "f_meas"):
+        for side in record.SIDES:
+            i = record.index(f, side)
+            assert (over_can[:, i] == in_process[:, i]).all(), (f, side)
+    assert abs(in_process[:, record.index("q_meas", "slave")]).max() > 0.1
+    assert f"{n} SYNCs".encode() in err

@@ -111,7 +111,7 @@ class _SdoOnlyNode(canopen.LocalNode):
         network.subscribe(self.sdo.rx_cobid, self.sdo.on_request)
 
 
-NODE_COUNTERS = ("tpdos_sent", "tpdos_dropped", "tpdos_malformed", "tpdos_delayed",
+NODE_COUNTERS = ("syncs", "tpdos_sent", "tpdos_dropped", "tpdos_malformed", "tpdos_delayed",
                  "rpdos_received", "rpdos_ignored", "rpdo_length_errors", "rpdo_counter_errors",
                  "watchdog_trips", "emcys_sent", "heartbeats_sent", "sdo_requests")
 
@@ -210,9 +210,9 @@ class DriveEmulator:
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._delayed: list = []          # heap of (due, seq, can_id, data)
+        self._delayed: list = []   # heap of (due, seq, drive, can_id, data, is a good TPDO)
         self._seq = 0
-        self.history: deque = deque(maxlen=history) if history else deque(maxlen=0)
+        self.history: deque = deque(maxlen=max(0, int(history)))
         self._keep_history = bool(history)
         self.drives = [_Drive(self, node_id, side, j, side * n + j)
                        for side, side_ids in enumerate((masters, slaves))
@@ -237,8 +237,8 @@ class DriveEmulator:
     # ---- lifecycle ---------------------------------------------------------------------
 
     def run(self) -> None:
-        """Power on (boot-up of every node) and serve the bus until :meth:`stop`."""
-        self._stop.clear()
+        """Power on (boot-up of every node) and serve the bus until :meth:`stop` (at once if
+        stop() came first).  A bus error (the bus gone) propagates."""
         with self._lock:
             now = time.monotonic()
             for d in self.drives:
@@ -258,6 +258,7 @@ class DriveEmulator:
 
     def start(self) -> "DriveEmulator":
         """Run in a daemon thread (for tests and embedding)."""
+        self._stop.clear()
         self._thread = threading.Thread(target=self.run, name="drive-emulator", daemon=True)
         self._thread.start()
         return self
@@ -277,15 +278,22 @@ class DriveEmulator:
     # ---- observation -------------------------------------------------------------------
 
     def counters(self) -> dict:
-        """SYNCs seen, TPDOs sent, RPDOs received, watchdog trips, ...: totals and per node."""
+        """Per node: SYNCs it saw, TPDOs sent, RPDOs received, watchdog trips, ...
+        ``{node_id: {name: count}}``."""
+        with self._lock:
+            return {d.node_id: dict(d.counts) for d in self.drives}
+
+    def totals(self) -> dict:
+        """The emulator's own counters (SYNCs counted and ignored, bad SYNC counters, frames
+        ignored, send errors, per-SYNC work in us) and the node counters summed."""
         with self._lock:
             out: dict[str, Any] = dict(self.counts)
             for name in NODE_COUNTERS:
-                out[name] = sum(d.counts[name] for d in self.drives)
+                if name != "syncs":
+                    out[name] = sum(d.counts[name] for d in self.drives)
             syncs = max(1, self.counts["syncs"])
             out["sync_work_us_mean"] = self._work_ns_total / syncs / 1e3
             out["sync_work_us_max"] = self._work_ns_max / 1e3
-            out["nodes"] = {d.node_id: dict(d.counts) for d in self.drives}
             return out
 
     def node_state(self, node: int) -> dict:
@@ -300,7 +308,8 @@ class DriveEmulator:
     def can_filters(self) -> list[dict]:
         """python-can receive filters for exactly the frames the emulator acts on, for a bus
         the emulator owns (on the bilateral bus the hub then drops the rest)."""
-        ids = [P.NMT, P.SYNC] + [d.rpdo_id for d in self.drives] + [d.sdo_rx_id for d in self.drives]
+        ids = [P.NMT, P.SYNC] + [d.rpdo_id for d in self.drives]
+        ids += [d.sdo_rx_id for d in self.drives]
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
     def applied(self) -> list[float]:
@@ -326,11 +335,12 @@ class DriveEmulator:
         fault reset clears it); ``{"cmd": "silent", "node": N}``: the node drops off the bus (no
         TPDO, heartbeat, EMCY or SDO; it hears nothing either, so its watchdog runs out);
         ``{"cmd": "recover", "node": N}`` / ``{"cmd": "clear"}``: end every injection on N / on
-        all nodes; ``counters``, ``state``, ``stop``.  Returns ``{"ok": ...}``."""
+        all nodes; ``counters`` (``{"counters": per node, "totals": ...}``), ``state``
+        (``{"nodes": {node: node_state}}``), ``stop``.  Returns ``{"ok": ...}``."""
         cmd = req.get("cmd") if isinstance(req, dict) else None
         try:
             if cmd == "counters":
-                return {"ok": True, "counters": self.counters()}
+                return {"ok": True, "counters": self.counters(), "totals": self.totals()}
             if cmd == "state":
                 return {"ok": True, "nodes": {d.node_id: self.node_state(d.node_id)
                                               for d in self.drives},
@@ -444,6 +454,7 @@ class DriveEmulator:
         t = k * self.period if self.lockstep else self._sub * self._h
         applied = self._applied
         for d in self.drives:
+            d.counts["syncs"] += not d.silent
             if d.armed and d.pending is None:
                 if (k - d.rpdo_k > d.wd_periods + 1e-9 if self.lockstep
                         else now - d.rpdo_wall > d.wd_s):
@@ -684,7 +695,7 @@ class DriveEmulator:
                 return 0 if self.saturation is None else P.quantize_command(self.saturation)
             if index == 0x2020 and subindex:
                 c, g = d.counts, self.counts
-                return (g["syncs"], c["tpdos_sent"], c["rpdos_received"], c["watchdog_trips"],
+                return (c["syncs"], c["tpdos_sent"], c["rpdos_received"], c["watchdog_trips"],
                         c["rpdo_counter_errors"], g["sync_counter_errors"])[subindex - 1]
             if index == P.OD_IDENTITY and subindex == 4:
                 return d.node_id
@@ -916,7 +927,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: emu.stop(timeout=0))
         emu.run()
-        n = emu.counters()
+        n = emu.totals()
         print(f"bilateral hil: stopped; {n['syncs']} SYNCs, {n['tpdos_sent']} TPDOs sent, "
               f"{n['rpdos_received']} RPDOs received, {n['watchdog_trips']} watchdog trips, "
               f"SYNC work mean {n['sync_work_us_mean']:.0f} us max {n['sync_work_us_max']:.0f} us",
@@ -925,6 +936,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (BilateralError, ValueError) as e:
         print(f"bilateral hil: {e}", file=sys.stderr)
         return getattr(e, "exit_code", 1)
+    except can.CanError as e:
+        print(f"bilateral hil: bus {interface}:{channel}: {e}", file=sys.stderr)
+        return 1
     finally:
         if server is not None:
             server.close()

@@ -464,6 +464,20 @@ def _daemonize() -> None:
     os.chdir("/")
 
 
+def realtime_priority(priority: int) -> bool:
+    """The hub stands in for the wire: let it preempt ordinary work, as a CAN controller
+    would, when the process may (root or RLIMIT_RTPRIO); never required.  The garbage
+    collector's pauses are the other source of milliseconds here: freeze what exists."""
+    import gc
+
+    gc.freeze()
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (PermissionError, OSError, AttributeError):
+        return False
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bilateral.can.hub",
                                  description="Hub of one bilateral virtual CAN channel.")
@@ -482,6 +496,7 @@ def main(argv=None) -> int:
     # Bound before forking: when the starter sees our exit status, the name already accepts.
     if args.detach:
         _daemonize()
+    realtime_priority(60)
     try:
         Hub(args.channel, listener, args.idle_exit).serve()
     except KeyboardInterrupt:
