@@ -72,8 +72,8 @@ can:
   channel: vcan0         # can0 on the rig
   master_node: 1
   slave_node: 2
-  tpdo_wait_us: 600      # longest wait for the drives' TPDOs after SYNC
-  tpdo_missing_limit: 3
+  tpdo_wait_us: 850      # longest wait for the drives' TPDOs after SYNC (of 1000)
+  tpdo_missing_limit: 10 # 10 ms without a drive's TPDO faults the loop
   drive_watchdog_ms: 50
   heartbeat_ms: 100
 rt:

@@ -126,12 +126,14 @@ static void drain(bl_can_driver *c, int fresh)
         fault(c, BL_CAN_BUS_GONE, 0, 0);
 }
 
+/* Every drive that is still answering has answered.  A drive already given up on (missing
+ * for the limit) is not waited for again: a dead node must not cost the wait every period. */
 static int all_fresh(const bl_can_driver *c)
 {
     int s, j;
     for (s = 0; s < 2; s++)
         for (j = 0; j < c->n_joints; j++)
-            if (!c->fresh[s][j])
+            if (!c->fresh[s][j] && c->missing[s][j] < c->missing_limit)
                 return 0;
     return 1;
 }

@@ -161,22 +161,32 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
 
 
 def test_realtime_run_through_the_emulator(tmp_path, channel):
+    # the whole paper-experiment scenario (three pushes onto the wall, 30 s) at 1 kHz
     emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
     out = tmp_path / "rt.mcap"
     try:
         r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
-                                 f"can.channel={channel}", "--duration", "3", "-q", "--out",
+                                 f"can.channel={channel}", "-q", "--out",
                                  str(out), "--socket", str(tmp_path / "c.sock")],
-                           capture_output=True, text=True, timeout=60)
+                           capture_output=True, text=True, timeout=120)
+        syncs = emu.ask(cmd="counters")["totals"]["syncs"]
     finally:
         emu.close()
     assert r.returncode == 0, r.stdout + r.stderr
     t = read_trace(out)
+    n = len(t.rows)
     assert t.summary["loop"]["ring_drops"] == 0
     assert t.summary["loop"]["fault"] == 0
-    assert t.summary["verdict"] in ("stable", "inconclusive")
-    assert t.summary["can"]["malformed"] == 0
-    np.testing.assert_array_equal(t.column("k"), np.arange(len(t.rows)))
+    assert t.summary["verdict"] == "stable", t.summary["reason"]
+    can_ = t.summary["can"]
+    assert can_["malformed"] == 0 and can_["tx_errors"] == 0
+    # no period missed by the protocol: one SYNC and one RPDO per drive every period (and a
+    # zero RPDO per drive from the safe stop at the end), and the drives saw every SYNC
+    assert can_["frames_tx"] == 3 * n + 2 and syncs == n
+    # every period's TPDOs came (late ones, after the wait, stand in for the next period on
+    # this VM with a Python hub; they stay a small fraction)
+    assert can_["stale"] <= 0.02 * 2 * n
+    np.testing.assert_array_equal(t.column("k"), np.arange(n))
 
 
 def test_controller_killed_drives_zero_within_their_watchdog(tmp_path, channel):

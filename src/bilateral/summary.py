@@ -255,6 +255,16 @@ class RunSummary:
                                     f"{tail_rms[-1]:.3g} rad/s in {span_g:.2g} s")
         if peak == 0.0:
             return "stable", "finite and bounded, and nothing moved"
+        if self.measured:
+            # a real rig: the operator's force is not known, so motion at the end may be the
+            # operator's; only a settled end is a verdict
+            if final_rms <= max(SETTLE_FRACTION * peak, floor):
+                return "stable", (f"finite and bounded (|q_meas| <= {self.max_abs_q:.3g} rad), "
+                                  f"and the measured motion settled: velocity RMS in {span} is "
+                                  f"{final_rms:.3g} rad/s of a peak {peak:.3g} rad/s")
+            return "inconclusive", (f"finite and bounded, still moving at the end ({final_rms:.3g} "
+                                    "rad/s); the operator's force is not measured by the loop, "
+                                    "so the run cannot tell settling from handling")
         if final_rms <= max(SETTLE_FRACTION * peak, floor):
             pct = 100.0 * final_rms / peak if peak > 0 else 0.0
             return "stable", (f"finite and bounded (|q| <= {self.max_abs_q:.3g} rad), and the "

@@ -882,6 +882,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BilateralError as e:
         print(f"bilateral hil: {e}", file=sys.stderr)
         return 2
+    # The emulator stands in for drive firmware, which is hard real time: take SCHED_FIFO
+    # when allowed, and freeze the garbage collector's view of start-up objects.
+    from .hub import realtime_priority
+
+    realtime_priority(70)
     c = getattr(cfg, "can", None)
     interface = args.interface or getattr(c, "interface", "bilateral")
     channel = args.channel or getattr(c, "channel", "vcan0")
