@@ -216,3 +216,48 @@ def test_controller_killed_drives_zero_within_their_watchdog(tmp_path, channel):
         assert sum(c["watchdog_trips"] for c in counters.values()) >= 2
     finally:
         emu.close()
+
+
+def test_bus_off_faults_the_loop(tmp_path, channel):
+    import can
+
+    emu = Emulator(tmp_path, "bilateral", channel, lockstep=True)
+    cfg = rig("bilateral", channel, "duration=0.6", "can.lockstep_timeout=0.2")
+    other = can.Bus(interface="bilateral", channel=channel)
+    try:
+        rows = _batches_with(cfg, {200: lambda: other.inject_error("bus-off")})
+        stats = None
+    finally:
+        other.shutdown()
+        emu.close()
+    fault = rows[:, record.index("fault")].astype(int)
+    k = int(np.flatnonzero(fault)[0])
+    assert 200 <= k <= 201 and fault[k] & _rt.FAULT_DRIVER
+    assert (rows[k:, record.index("command", "slave")] == 0).all()
+
+
+def test_realtime_trace_names_the_drive_and_the_cause(tmp_path, channel):
+    from bilateral.supervisor import RunOptions, Supervisor
+
+    emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
+    cfg = rig("bilateral", channel, "rt.lock_memory=false")
+
+    def hook(sup):
+        time.sleep(0.8)
+        emu.ask(cmd="overcurrent", node=2)
+
+    opts = RunOptions(out=tmp_path / "f.mcap", duration=2.0, status=False,
+                      socket_path=str(tmp_path / "f.sock"), on_running=hook)
+    try:
+        code = Supervisor(cfg, opts, log=lambda m: None).run()
+    finally:
+        emu.close()
+    assert code == 1
+    t = read_trace(opts.out)
+    msgs = [e["message"] for e in t.events if e["message"].startswith("fault")]
+    assert msgs and "drive 2" in msgs[0] and "0x2310" in msgs[0] and "over-current" in msgs[0]
+    assert "drive 2" in t.summary["loop"]["fault_names"]
+    rows = t.rows
+    k = int(np.flatnonzero(rows[:, record.index("fault")])[0])
+    assert (rows[k:, record.index("command", "master")] == 0).all()
+    np.testing.assert_array_equal(t.column("k"), np.arange(len(rows)))  # complete up to the end
