@@ -2,7 +2,6 @@
 processes on the virtual bus, and the same suite on SocketCAN where a vcan exists."""
 
 import json
-import math
 import os
 import signal
 import socket
@@ -118,7 +117,6 @@ def test_injected_drive_faults_end_in_the_safe_state(tmp_path, channel, inject, 
     limit = 3
     cfg = rig("bilateral", channel, "duration=1", "can.lockstep_timeout=0.2",
               f"can.tpdo_missing_limit={limit}")
-    loop_stats = {}
     try:
         rows = _batches_with(cfg, {300: lambda: emu.ask(node=node, **inject)})
     finally:
@@ -161,12 +159,16 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
 
 
 def test_realtime_run_through_the_emulator(tmp_path, channel):
-    # the whole paper-experiment scenario (three pushes onto the wall, 30 s) at 1 kHz
+    # the whole paper-experiment scenario (three pushes onto the wall, 30 s) at 1 kHz.  The
+    # missing-TPDO limit is raised to the drives' 50 ms watchdog: this VM's host pauses (up to
+    # 30 ms) and the Python hub and emulator can hold TPDOs back for that long, which the
+    # rig's SocketCAN and firmware drives do not
     emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
     out = tmp_path / "rt.mcap"
     try:
         r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
-                                 f"can.channel={channel}", "-q", "--out",
+                                 f"can.channel={channel}", "--set", "can.tpdo_missing_limit=50",
+                                 "-q", "--out",
                                  str(out), "--socket", str(tmp_path / "c.sock")],
                            capture_output=True, text=True, timeout=120)
         syncs = emu.ask(cmd="counters")["totals"]["syncs"]
@@ -226,7 +228,6 @@ def test_bus_off_faults_the_loop(tmp_path, channel):
     other = can.Bus(interface="bilateral", channel=channel)
     try:
         rows = _batches_with(cfg, {200: lambda: other.inject_error("bus-off")})
-        stats = None
     finally:
         other.shutdown()
         emu.close()

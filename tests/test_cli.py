@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bilateral import cli, config, record, sim
+from bilateral import cli, config, sim
 from bilateral.trace import read_trace
 
 

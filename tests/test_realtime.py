@@ -5,7 +5,6 @@ these tests assert structure (every period present, bounds in periods) and only 
 timing, never a latency figure."""
 
 import math
-import os
 import signal
 import subprocess
 import sys

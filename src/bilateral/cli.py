@@ -287,7 +287,7 @@ def _print_analysis(cfg, r: dict) -> None:
     p = print
     p(f"{cfg.name} (config {cfg.hash()}): period {cfg.period * 1e3:g} ms")
     e = r["eq21_T_max"]
-    p(f"  eq. 21, the paper's bound b > Kp T + 2Kd - 2Pe - 2Kv:")
+    p("  eq. 21, the paper's bound b > Kp T + 2Kd - 2Pe - 2Kv:")
     p(f"      T < {_ms(e['master'])} (master), {_ms(e['slave'])} (slave): "
       f"{'holds' if e['holds_at_period'] else 'violated'} at {cfg.period * 1e3:g} ms")
     for a in r["eq21_assumptions"]:

@@ -14,13 +14,11 @@ counters, the way a LinuxCNC user-space component talks to HAL:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
 import queue
 import signal
-import socket
 import struct
 import sys
 import threading
@@ -33,6 +31,7 @@ import numpy as np
 from . import _rt, faults, model, record, stability, summary
 from .config import Config, ConfigError, with_overrides
 from .errors import BilateralError
+from .jsonsock import JsonLineServer, SocketInUse
 from .trace import TraceWriter
 
 LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
@@ -319,31 +318,6 @@ class Supervisor:
                 finishing = not st["running"] and st["periods"] > 0
                 time.sleep(DRAIN_INTERVAL_S)
 
-    def _serve(self) -> None:
-        while self._sock is not None:
-            try:
-                conn, _ = self._sock.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            with conn:
-                conn.settimeout(2.0)
-                try:
-                    data = b""
-                    while not data.endswith(b"\n") and len(data) < 65536:
-                        chunk = conn.recv(4096)
-                        if not chunk:
-                            break
-                        data += chunk
-                    reply = self._handle(json.loads(data.decode() or "{}"))
-                except (ValueError, OSError) as e:
-                    reply = {"ok": False, "error": f"bad request: {e}"}
-                try:
-                    conn.sendall((json.dumps(reply) + "\n").encode())
-                except OSError:
-                    pass
-
     def _handle(self, req: dict) -> dict:
         cmd = req.get("cmd")
         if cmd == "status":
@@ -365,32 +339,17 @@ class Supervisor:
 
     def _open_socket(self) -> None:
         path = self.opts.socket_path or default_socket_path()
-        if os.path.exists(path):
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            try:
-                probe.connect(path)
-                probe.close()
-                raise Refused(f"refused: another bilateral run is listening on {path} "
-                              "(--socket PATH for a second one)")
-            except (ConnectionRefusedError, FileNotFoundError):
-                os.unlink(path)  # stale socket of a run that died
-            finally:
-                probe.close()
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.bind(path)
-        os.chmod(path, 0o660)
-        s.listen(4)
-        s.settimeout(0.2)
-        self._sock, self.socket_path = s, path
+        try:
+            self._sock = JsonLineServer(path, self._handle, name="bilateral-ctl")
+        except SocketInUse:
+            raise Refused(f"refused: another bilateral run is listening on {path} "
+                          "(--socket PATH for a second one)") from None
+        self.socket_path = path
 
     def _close_socket(self) -> None:
         s, self._sock = self._sock, None
         if s is not None:
             s.close()
-            try:
-                os.unlink(self.socket_path)
-            except OSError:
-                pass
 
     # -- the run -------------------------------------------------------------------------------
 
@@ -406,8 +365,6 @@ class Supervisor:
             drain = threading.Thread(target=self._drain, name="bilateral-drain", daemon=True)
             self._drain_thread = drain
             drain.start()
-            server = threading.Thread(target=self._serve, name="bilateral-ctl", daemon=True)
-            server.start()
             if self.opts.on_running:
                 threading.Thread(target=self.opts.on_running, args=(self,), daemon=True).start()
             self._watch(drain)

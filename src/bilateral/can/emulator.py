@@ -30,11 +30,9 @@ from __future__ import annotations
 import argparse
 import array
 import heapq
-import json
 import math
 import os
 import signal
-import socket
 import sys
 import threading
 import time
@@ -48,6 +46,7 @@ from canopen.sdo import SdoAbortedError
 
 from .. import __version__, model
 from ..config import Config
+from ..jsonsock import JsonLineServer
 from ..errors import BilateralError, ConfigError
 from . import protocol as P
 
@@ -771,62 +770,13 @@ def _num(req: dict, key: str, default: float, lo: float) -> float:
 # ---- control socket ----------------------------------------------------------------------
 
 
-class ControlServer:
-    """JSON lines on a Unix stream socket, one reply line per request line, for fault
-    injection from another process: ``{"cmd": "drop", "node": 2, "n": 3}`` (see
-    :meth:`DriveEmulator.inject`).  A connection may carry any number of requests."""
+class ControlServer(JsonLineServer):
+    """JSON lines on a Unix stream socket for fault injection from another process:
+    ``{"cmd": "drop", "node": 2, "n": 3}`` (see :meth:`DriveEmulator.inject`)."""
 
     def __init__(self, emu: DriveEmulator, path: str):
-        self.emu, self.path = emu, path
-        if os.path.exists(path):
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            try:
-                probe.connect(path)
-                raise BilateralError(f"another process is listening on {path}")
-            except (ConnectionRefusedError, FileNotFoundError):
-                os.unlink(path)   # left behind by an emulator that died
-            finally:
-                probe.close()
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self._sock.bind(path)
-        os.chmod(path, 0o600)
-        self._sock.listen(4)
-        self._sock.settimeout(0.2)
-        self._thread = threading.Thread(target=self._serve, name="hil-control", daemon=True)
-        self._thread.start()
-
-    def _serve(self) -> None:
-        while self._sock is not None:
-            try:
-                conn, _ = self._sock.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
-
-    def _client(self, conn: socket.socket) -> None:
-        with conn, conn.makefile("rwb") as f:
-            for line in f:
-                try:
-                    req = json.loads(line.decode() or "{}")
-                    reply = self.emu.inject(req)
-                except ValueError as e:
-                    reply = {"ok": False, "error": f"bad request: {e}"}
-                try:
-                    f.write((json.dumps(reply) + "\n").encode())
-                    f.flush()
-                except OSError:
-                    return
-
-    def close(self) -> None:
-        s, self._sock = self._sock, None
-        if s is not None:
-            s.close()
-            try:
-                os.unlink(self.path)
-            except OSError:
-                pass
+        self.emu = emu
+        super().__init__(path, emu.inject, mode=0o600, name="hil-control")
 
 
 # ---- command line ------------------------------------------------------------------------
