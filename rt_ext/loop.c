@@ -239,7 +239,7 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec)
 /* read -> update -> safety -> write, and the sample record.  rec must hold BL_STRIDE(n)
  * doubles.  A latched fault (or stopping) puts zero on every axis in this very period.
  * RT-safe: fixed work, no allocation, no system call beyond what the driver does. */
-void bl_loop_period(bl_loop *L, double *rec)
+__attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
 {
     const bl_params *p = &L->p;
     const int n = p->n_joints;

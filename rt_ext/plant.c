@@ -85,9 +85,20 @@ double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, do
  * sensor in mV (int16, saturating like the drive's ADC).  The simulated drive rounds the same
  * way, so a run over the bus and a run in-process see the same numbers.  nearbyint rounds half
  * to even, as Python's round() does.  RT-safe. */
+/* Round half to even without a libm call (nearbyint is one without SSE4.1): adding and
+ * subtracting 2^52 leaves exactly the nearest-even integer in round-to-nearest mode, and
+ * -ffp-contract=off -fno-fast-math keep the compiler from folding it away. */
+static inline double round_half_even(double x)
+{
+    const double two52 = 4503599627370496.0;
+    if (!(x < two52 && x > -two52))
+        return x; /* already an integer (or NaN/Inf) */
+    return x >= 0.0 ? (x + two52) - two52 : (x - two52) + two52;
+}
+
 static double wire_round(double x, double scale, double limit)
 {
-    double n = nearbyint(x * scale);
+    double n = round_half_even(x * scale);
     if (n > limit)
         n = limit;
     else if (n < -limit)
