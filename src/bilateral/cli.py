@@ -99,7 +99,9 @@ def cmd_simulate(args) -> int:
     if args.plot:
         _writable(args.plot, "--plot")
     _check_model(cfg)
-    gate = _stability_gate(cfg, args.allow_unstable)
+    from .supervisor import gate_or_refuse
+
+    gate = gate_or_refuse(cfg, args.allow_unstable)
     cfg, drive_note = _drive_critical_mode(cfg, gate)
     if drive_note:
         print(f"bilateral simulate: {drive_note}", file=sys.stderr)
@@ -171,18 +173,6 @@ def _drive_critical_mode(cfg, gate):
     return (dataclasses.replace(cfg, operator=op),
             f"the unstable mode is {gate.mode}: the operator lets go at t = {t:g} s so the run "
             "shows it (set operator.release to choose the time)")
-
-
-def _stability_gate(cfg, allow_unstable: bool):
-    """The exact analysis decides before anything moves (bilateral analyze explains it)."""
-    from . import stability
-    from .supervisor import Refused
-
-    g = stability.gate(cfg)
-    if not g.ok and not allow_unstable:
-        raise Refused(f"refused: {g.message}; see `bilateral analyze`, or pass "
-                      "--allow-unstable to run it anyway")
-    return g
 
 
 def _print_summary(cfg, r: dict, trace_path, plot_path, gate) -> None:

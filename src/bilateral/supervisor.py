@@ -43,6 +43,16 @@ class Refused(BilateralError):
     exit_code = 3
 
 
+def gate_or_refuse(cfg: Config, allow_unstable: bool) -> "stability.GateResult":
+    """The exact analysis decides before anything moves (`bilateral analyze` explains it);
+    the one place `simulate` and `run` refuse an unstable period."""
+    g = stability.gate(cfg)
+    if not g.ok and not allow_unstable:
+        raise Refused(f"refused: {g.message}; see `bilateral analyze`, or pass "
+                      "--allow-unstable to run it anyway")
+    return g
+
+
 def default_socket_path() -> str:
     run = os.environ.get("XDG_RUNTIME_DIR")
     if run and os.path.isdir(run):
@@ -138,10 +148,7 @@ class Supervisor:
 
     def arm(self) -> None:
         cfg = self.cfg
-        self.gate = stability.gate(cfg)
-        if not self.gate.ok and not self.opts.allow_unstable:
-            raise Refused(f"refused: {self.gate.message}; see `bilateral analyze`, or pass "
-                          "--allow-unstable to run it anyway")
+        self.gate = gate_or_refuse(cfg, self.opts.allow_unstable)
         rt_errno = _rt.probe_rt(cfg.rt.priority)
         if cfg.driver != "sim" and rt_errno and not self.opts.allow_soft_rt:
             raise Refused(f"refused: driver {cfg.driver!r} drives a real bus but SCHED_FIFO was "
