@@ -110,7 +110,7 @@ def cmd_simulate(args) -> int:
     n_total = cfg.n_periods if args.n_periods is None else args.n_periods
 
     acc = summary.for_config(cfg)
-    keep_rows = []
+    envelope = plots.Envelope(cfg.joints) if args.plot else None
     progress = Progress(n_total, "simulate", enabled=not args.quiet)
     meta = {"run": {"mode": "lock-step", "driver": "sim", "impl": args.impl,
                     "scheduler": "none (virtual clock)", "bilateral": __version__}}
@@ -132,8 +132,8 @@ def cmd_simulate(args) -> int:
             acc.update(rows)
             if writer:
                 writer.write(rows)
-            if args.plot:
-                keep_rows.append(rows)
+            if envelope:
+                envelope.update(rows)
             done += len(rows)
             progress.update(done)
         progress.close()
@@ -148,12 +148,10 @@ def cmd_simulate(args) -> int:
             writer.close(summary=None)
         raise
 
-    if args.plot:
-        import numpy as np
-
+    if envelope:
         wall = cfg.environment.wall
-        plots.paper_figures(np.concatenate(keep_rows), cfg.joints, args.plot, title=cfg.name,
-                            wall=wall.position if wall else None)
+        plots.paper_figure(envelope.series(), args.plot, title=cfg.name,
+                           wall=wall.position if wall else None)
     _print_summary(cfg, result, out if writer else None, args.plot, gate)
     return EXIT_OK
 
@@ -397,6 +395,102 @@ def cmd_ctl(args) -> int:
     return EXIT_OK
 
 
+# ---- inspect --------------------------------------------------------------------------------
+
+def _trace_arg(path: str, option: str) -> str:
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(path, 0, option, "no such file")
+    if p.is_dir():
+        raise ConfigError(path, 0, option, "is a directory, not a trace file")
+    with open(p, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise ConfigError(path, 0, option, "not an MCAP file (bad magic)")
+    return str(p)
+
+
+def cmd_inspect(args) -> int:
+    import json
+
+    from . import inspect as insp
+    from . import plots
+
+    path = _trace_arg(args.trace, "trace")
+    other = _trace_arg(args.against, "--against") if args.against else None
+    for opt in ("plot", "csv", "recover"):
+        if getattr(args, opt):
+            _writable(getattr(args, opt), f"--{opt}")
+    if args.tolerance < 0 or args.tolerance != args.tolerance:
+        raise ConfigError("--tolerance", 1, "tolerance", f"must be >= 0, got {args.tolerance:g}")
+    if args.recover and Path(args.recover).resolve() == Path(path).resolve():
+        raise ConfigError("--recover", 1, "recover", "would overwrite the trace it reads")
+
+    makers = []
+    if args.plot:
+        makers.append(lambda n, measured: plots.Envelope(n, measured=measured))
+    if args.csv:
+        makers.append(lambda n, measured: insp.CsvExport(args.csv, n))
+    try:
+        report, acc, sinks = insp.inspect_trace(path, makers)
+    except ValueError as e:
+        raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
+    envelope = sinks[0] if args.plot else None
+    code = EXIT_OK
+    out = dict(report)
+    if args.check or args.recover:
+        from . import trace_check
+
+        rep = (trace_check.recover(path, args.recover) if args.recover
+               else trace_check.check(path))
+        out["check"] = rep.to_dict()
+        if rep.damaged:
+            code = EXIT_FAILED
+    if other:
+        from . import trace_diff
+
+        cmp = trace_diff.compare(path, other, args.tolerance)
+        out["comparison"] = cmp.to_dict()
+        if not cmp.same:
+            code = EXIT_FAILED
+    if envelope is not None:
+        run = report["run"]
+        wall = report["contacts"][0]["wall"] if report["contacts"] else None
+        rt = run["mode"] == "real-time"
+        w, h = plots.paper_figure(
+            envelope.series(), args.plot,
+            title=f"{run['config_name']} {run['config_hash']} ({Path(path).name})",
+            wall=wall, measured=not acc.truth,
+            faults=[(f["t"], f"fault: {f['names']}") for f in report["faults"]],
+            latency_us=report["timing"]["latency_histogram_us"] if rt else {},
+            latency_note="lock-step run on a virtual clock: no wake latency")
+    if args.json:
+        print(json.dumps(out, indent=1, allow_nan=False, default=_json_safe))
+        return code
+    for line in insp.format_report(report):
+        print(line)
+    if "check" in out:
+        for line in rep.lines():
+            print("  " + line)
+        if args.recover:
+            print(f"  recovered {args.recover}")
+    if other:
+        for line in cmp.lines():
+            print(line)
+    if args.csv:
+        print(f"  csv       {args.csv}")
+    if args.plot:
+        print(f"  plot      {args.plot} ({w}x{h} px)")
+    return code
+
+
+def _json_safe(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
 # ---- entry point ----------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -447,6 +541,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drive a real bus even without real-time scheduling")
     r.add_argument("-q", "--quiet", action="store_true", help="no status line")
     r.set_defaults(func=cmd_run)
+
+    i = sub.add_parser("inspect", help="explain a trace: summary, plots, CSV, comparison, check")
+    i.add_argument("trace", help="an MCAP trace written by simulate or run")
+    i.add_argument("--json", action="store_true", help="print the summary as one JSON object "
+                   "(schema: bilateral/schemas/inspect.schema.json)")
+    i.add_argument("--plot", metavar="PNG", help="write the paper-style figures, the latency "
+                   "histogram and the fault markers")
+    i.add_argument("--csv", metavar="CSV", help="write one row per period with every field")
+    i.add_argument("--against", metavar="OTHER", help="compare with another trace, period by "
+                   "period (exit 1 when they differ)")
+    i.add_argument("--tolerance", type=float, default=0.0,
+                   help="with --against: absolute difference still counted equal (default 0)")
+    i.add_argument("--check", action="store_true", help="check the file's integrity, also "
+                   "reading it without its index (exit 1 when damaged)")
+    i.add_argument("--recover", metavar="OUT", help="write what can be recovered of a damaged "
+                   "trace as a new, complete trace (implies --check)")
+    i.set_defaults(func=cmd_inspect)
 
     # `bilateral hil ...` is handed whole to the emulator's own parser (see main)
     sub.add_parser("hil", help="the drive emulator: CiA 402 drives on a CAN bus (hil --help)")
