@@ -218,7 +218,7 @@ class _Energy:
         self.peak, self.peak_t = 0.0, 0.0
         # (t, cumulative) every CHECKPOINT periods: enough to read the final tenth's growth
         # of any run without keeping a value per period
-        self.checkpoints: list[tuple[float, float]] = []
+        self.checkpoints: list[np.ndarray] = []   # (2, n) blocks of t and cumulative
         self.rows = 0
 
     def update(self, t, u, q, f, is_master) -> None:
@@ -244,8 +244,8 @@ class _Energy:
         if len(cum):
             first = (-self.rows) % self.CHECKPOINT
             tc = t[1:]
-            self.checkpoints += zip(tc[first::self.CHECKPOINT].tolist(),
-                                    cum[first::self.CHECKPOINT].tolist())
+            self.checkpoints.append(np.stack([tc[first::self.CHECKPOINT],
+                                              cum[first::self.CHECKPOINT]]))
             self.rows += len(cum)
         self.last = (u[-1:], q[-1:], f[-1:], float(t[-1]))
 
@@ -254,8 +254,9 @@ class _Energy:
     def result(self, t_start: float, t_end: float) -> dict:
         # net work over the final tenth of the run: a passive loop has stopped injecting
         t_tail = t_end - 0.1 * (t_end - t_start)
-        before = [c for tt, c in self.checkpoints if tt <= t_tail]
-        base = before[-1] if before else 0.0
+        cp = np.concatenate(self.checkpoints, axis=1) if self.checkpoints else np.zeros((2, 0))
+        before = cp[1][cp[0] <= t_tail]
+        base = float(before[-1]) if len(before) else 0.0
         return {"controller_net": self.controller, "controller_peak": self.peak,
                 "controller_peak_t": self.peak_t, "operator": self.operator,
                 "environment": self.environment,
@@ -326,8 +327,8 @@ class TraceSummary:
         self.pos_slave = [_Delayed(self.d1, self.alpha) for _ in range(n)]
         self.pos_master = [_Delayed(self.d2, 1.0 / self.alpha) for _ in range(n)]
         # at rest f_e = -alpha f_h; the master feels the slave's force d2 periods late
-        self.force = [_Delayed(self.d2, -1.0 / self.alpha) for _ in range(n)]
-        self.force_contact = [_Delayed(self.d2, -1.0 / self.alpha) for _ in range(n)]
+        self.force = [_Delayed(self.d2, 1.0 / self.alpha) for _ in range(n)]
+        self.force_contact = [_Delayed(self.d2, 1.0 / self.alpha) for _ in range(n)]
         self.contacts = [_Contacts(wall, self.period, max(CONTACT_FORCE_FLOOR * noise, 1e-9))
                          for _ in range(n)]
         self.energy = _Energy()

@@ -1,0 +1,388 @@
+"""`bilateral inspect`: the summary against numbers computed directly from the samples, the
+unstable verdict, plots, CSV, --against and --json against the schema in the repo."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import subprocess
+import sys
+from importlib import resources
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+import yaml
+
+from bilateral import config, inspect as insp, plots, record, summary
+from bilateral.trace import TraceWriter, read_trace
+
+CLI = [sys.executable, "-m", "bilateral.cli"]
+
+
+def run_cli(*args, check_rc=None):
+    p = subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300)
+    if check_rc is not None:
+        assert p.returncode == check_rc, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
+    return p
+
+
+@pytest.fixture(scope="module")
+def sim_trace(tmp_path_factory):
+    """The paper-simulation preset, simulated whole (30 s, a wall contact, delays of 1)."""
+    path = tmp_path_factory.mktemp("inspect") / "ps.mcap"
+    run_cli("simulate", "paper-simulation", "--out", path, "-q", check_rc=0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def unstable_trace(tmp_path_factory):
+    path = tmp_path_factory.mktemp("inspect") / "unstable.mcap"
+    run_cli("simulate", "paper-simulation", "--set", "period=0.04", "--allow-unstable",
+            "--out", path, "-q", check_rc=0)
+    return path
+
+
+def schema():
+    text = resources.files("bilateral").joinpath("schemas/inspect.schema.json").read_text()
+    s = json.loads(text)
+    jsonschema.Draft202012Validator.check_schema(s)
+    return s
+
+
+def delayed(x, d):
+    """x[k - d], the history primed with x[0] as the loop primes its delay lines."""
+    return np.concatenate([np.full(d, x[0]), x[: len(x) - d]]) if d else x
+
+
+def rms_max(e):
+    i = int(np.argmax(np.abs(e)))
+    return math.sqrt(np.mean(e * e)), abs(e[i]), i
+
+
+# ------------------------------------------------------------------- summary from the samples
+
+
+def test_summary_matches_values_computed_from_the_samples(sim_trace):
+    tr = read_trace(sim_trace)
+    cfg = config.load("paper-simulation")
+    r, _, _ = insp.inspect_trace(sim_trace)
+    col = tr.column
+    t, k = col("t"), col("k")
+    T = cfg.period
+    a, d1, d2 = cfg.controller.alpha, cfg.controller.delay.forward, cfg.controller.delay.backward
+    assert (d1, d2) == (1, 1)  # the preset's delays: the shifts below are really exercised
+
+    run = r["run"]
+    assert run["periods"] == len(tr.rows) == cfg.n_periods
+    assert run["duration"] == pytest.approx(cfg.duration)
+    assert run["period"] == T and run["period_measured"] == pytest.approx(T, rel=1e-12)
+    assert (run["first_k"], run["last_k"]) == (0, cfg.n_periods - 1)
+    assert run["config_name"] == "paper-simulation" and run["config_hash"] == cfg.hash()
+    assert run["driver"] == "sim" and run["mode"] == "lock-step"
+    assert run["signals"].startswith("plant truth")
+
+    qm, qs = col("q", "master"), col("q", "slave")
+    fh, fe = col("f_ext", "master"), col("f_ext", "slave")
+    tp = r["transparency"]
+    for got, e in ((tp["position_slave"][0], a * delayed(qm, d1) - qs),
+                   (tp["position_master"][0], qm - delayed(qs, d2) / a),
+                   (tp["force"][0], fh + delayed(fe, d2) / a)):
+        rms, mx, i = rms_max(e)
+        assert got["rms"] == pytest.approx(rms, rel=1e-12)
+        assert got["max"] == pytest.approx(mx, rel=1e-12)
+        assert got["max_k"] == int(k[i]) and got["max_t"] == t[i]
+    # the slave-side error is what the run's own summary computed while simulating
+    assert tp["position_slave"][0]["rms"] == pytest.approx(tr.summary["tracking_error_rms"],
+                                                           rel=1e-12)
+
+    # contacts: entries into the wall, re-entries within REBOUND_S folded into one impact
+    wall = cfg.environment.wall.position
+    inside = qs > wall
+    entries = np.flatnonzero(inside & ~np.concatenate([[False], inside[:-1]]))
+    exits = np.flatnonzero(~inside & np.concatenate([[False], inside[:-1]]))
+    groups = []
+    for i in entries:
+        prev_exit = exits[exits < i]
+        if groups and len(prev_exit) and t[i] - t[prev_exit[-1]] <= summary.REBOUND_S:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    c = r["contacts"][0]
+    assert len(c["impacts"]) == len(groups) >= 1
+    assert c["contacts"] == len(entries)
+    assert c["time_in_contact"] == pytest.approx(inside.sum() * T)
+    vs = col("v", "slave")
+    for g, imp in zip(groups, c["impacts"]):
+        end = exits[exits > g[-1]]
+        stop = end[0] if len(end) else len(t)
+        assert imp["t"] == t[g[0]]
+        assert imp["speed"] == pytest.approx(abs(vs[g[0] - 1]))
+        assert imp["peak_force"] == pytest.approx(np.abs(fe[g[0]:stop][inside[g[0]:stop]]).max())
+    assert c["peak_force"] == pytest.approx(np.abs(fe[inside]).max())
+
+    # energy: the held command's exact work, and the external forces' by the trapezoid rule
+    en = r["energy"]
+    e_ctrl = sum(float(np.sum(col("applied", s)[:-1] * np.diff(col("q", s))))
+                 for s in record.SIDES)
+    cum = np.cumsum(sum(col("applied", s)[:-1] * np.diff(col("q", s)) for s in record.SIDES))
+    assert en["controller_net"] == pytest.approx(e_ctrl, rel=1e-9)
+    assert en["controller_peak"] == pytest.approx(max(0.0, cum.max()), abs=1e-12)
+    e_op = float(np.sum(0.5 * (fh[1:] + fh[:-1]) * np.diff(qm)))
+    assert en["operator"] == pytest.approx(e_op, rel=1e-9)
+
+    # ... and a physical check of the whole: the work done on the plants equals the kinetic
+    # energy gained plus what their damping dissipated (b v^2, integrated from the samples)
+    m, b = 0.5, 1.0  # M(s) = 2/(s + 2), DESIGN.md
+    assert cfg.plant.master.mass == pytest.approx(m) and cfg.plant.master.damping == pytest.approx(b)
+    ke = sum(0.5 * m * (col("v", s)[-1] ** 2 - col("v", s)[0] ** 2) for s in record.SIDES)
+    diss = sum(float(np.trapezoid(b * col("v", s) ** 2, t)) for s in record.SIDES)
+    work = en["controller_net"] + en["operator"] + en["environment"]
+    assert work == pytest.approx(ke + diss, rel=0.02)
+
+    assert r["verdict"]["verdict"] == "stable" == tr.summary["verdict"]
+    assert r["faults"] == [] and r["timing"]["periods_absent"] == 0
+    assert [e["message"] for e in r["events"]] == [e["message"] for e in tr.events]
+
+
+def test_streamed_in_small_batches_gives_the_same_summary(sim_trace, monkeypatch):
+    whole, _, _ = insp.inspect_trace(sim_trace)
+    monkeypatch.setattr(insp, "BATCH_ROWS", 7)
+    small, _, _ = insp.inspect_trace(sim_trace)
+
+    def close(x, y, path=""):
+        if isinstance(x, dict):
+            assert x.keys() == y.keys(), path
+            for key in x:
+                close(x[key], y[key], f"{path}.{key}")
+        elif isinstance(x, list):
+            assert len(x) == len(y), path
+            for i, (u, v) in enumerate(zip(x, y)):
+                close(u, v, f"{path}[{i}]")
+        elif isinstance(x, float):
+            assert x == pytest.approx(y, rel=1e-9, abs=1e-12), path
+        else:
+            assert x == y, path
+
+    close(whole, small)
+
+
+def test_unstable_run_is_reported_unstable(unstable_trace):
+    p = run_cli("inspect", unstable_trace, "--json", check_rc=0)
+    r = json.loads(p.stdout)
+    assert r["verdict"]["verdict"] == "unstable"
+    # a diverging loop is one that keeps injecting energy
+    assert r["energy"]["controller_final_tenth"] > 0
+    assert r["energy"]["controller_net"] > 1e3 * abs(r["energy"]["environment"]) > 0
+    text = run_cli("inspect", unstable_trace, check_rc=0).stdout
+    assert "verdict   UNSTABLE" in text
+
+
+# --------------------------------------------------------------------------- a real-time trace
+
+
+def rt_like_trace(path, sim_path, seed=3):
+    """The simulated rows dressed as a real-time run: known wake latencies, a skipped
+    deadline, two periods lost to the ring, and an e-stop fault that zeroes the command."""
+    tr = read_trace(sim_path)
+    rows = tr.rows.copy()
+    n = len(rows)
+    T = 0.006
+    rng = np.random.default_rng(seed)
+    lat = np.rint(rng.lognormal(np.log(25e3), 0.6, n))
+    lat[[100, 2000, 3000]] = [650e3, 1.2e6, 30e6]   # late ones, beyond the histogram too
+    rows[:, record.index("wake_latency_ns")] = lat
+    rows[:, record.index("compute_ns")] = np.rint(rng.uniform(500, 4000, n))
+    t = rows[:, record.index("t")].copy()
+    t[1500:] += 3 * T                           # three deadlines skipped before k = 1500
+    rows[:, record.index("t")] = t
+    fault_k = 4000
+    rows[fault_k:, record.index("fault")] = 128      # e-stop
+    for s in record.SIDES:
+        rows[fault_k + 1:, record.index("command", s)] = 0.0
+    keep = np.ones(n, bool)
+    keep[[2500, 2501]] = False                  # lost in the ring
+    with TraceWriter(path, n_joints=1, config_name=tr.config_name, config_hash=tr.config_hash,
+                     config_yaml=tr.config_yaml,
+                     metadata={"run": {"mode": "real-time", "driver": "sim"},
+                               "startup": {"scheduler": "SCHED_FIFO priority 80"}}) as w:
+        w.write(rows[keep])
+        w.log(t[fault_k], "error", "fault 0x80: e-stop; safe state")
+    return rows[keep], lat[keep]
+
+
+def test_realtime_timing_faults_and_gaps_from_the_samples(tmp_path, sim_trace):
+    rows, lat = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
+    r, _, _ = insp.inspect_trace(tmp_path / "rt.mcap")
+    tm = r["timing"]
+    assert r["run"]["scheduler"] == "SCHED_FIFO priority 80"
+    assert tm["clock"].startswith("monotonic")
+    # percentiles at 1 us resolution: the inverted-CDF quantile, floored to whole us
+    for key, p in (("p50", 50), ("p99", 99), ("p99_9", 99.9)):
+        want = math.floor(np.quantile(lat, p / 100, method="inverted_cdf") / 1e3)
+        assert tm["wake_latency_us"][key] == want, key
+    assert tm["wake_latency_us"]["max"] == pytest.approx(30e3)
+    assert tm["late_over_500us"] == int((lat > 500e3).sum()) == 3
+    assert tm["periods_missed"] == 3
+    assert tm["periods_absent"] == 2 and tm["gaps"] == [{"first_k": 2500, "periods": 2}]
+    assert sum(tm["latency_histogram_us"].values()) == len(lat)
+    (f,) = r["faults"]
+    assert f["k"] == 4000 and f["word"] == 128 and "e-stop" in f["names"]
+    assert f["periods_to_zero_command"] == 1 and f["cleared_t"] is None
+    assert "fault" in r["verdict"]["loop"]
+    jsonschema.validate(json.loads(json.dumps(r)), schema(),
+                        cls=jsonschema.Draft202012Validator)
+
+
+# ----------------------------------------------------------------------------- plots and CSV
+
+
+def png_size(path):
+    data = Path(path).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+def test_plots_are_pngs_of_the_expected_size(tmp_path, sim_trace):
+    rows, _ = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
+    out = tmp_path / "inspect.png"
+    p = run_cli("inspect", tmp_path / "rt.mcap", "--plot", out, check_rc=0)
+    assert png_size(out) == plots.figure_size_px(4)
+    assert f"{plots.figure_size_px(4)[0]}x{plots.figure_size_px(4)[1]} px" in p.stdout
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(out)
+    # something was drawn: many distinct colours, and the fault marker's purple among them
+    flat = (img[:, :, :3] * 255).astype(np.uint8).reshape(-1, 3)
+    assert len(np.unique(flat, axis=0)) > 50
+    purple = np.array([148, 103, 189])  # tab:purple
+    assert (np.abs(flat.astype(int) - purple).sum(axis=1) < 30).sum() > 100
+
+    sim_png = tmp_path / "sim.png"
+    run_cli("inspect", sim_trace, "--plot", sim_png, check_rc=0)
+    assert png_size(sim_png) == plots.figure_size_px(4)
+    sim_img = (mpimg.imread(sim_png)[:, :, :3] * 255).astype(np.uint8).reshape(-1, 3)
+    assert (np.abs(sim_img.astype(int) - purple).sum(axis=1) < 30).sum() == 0  # no faults
+
+
+def test_envelope_keeps_every_extreme():
+    rng = np.random.default_rng(0)
+    n = 100_003
+    rows = np.zeros((n, record.stride(1)))
+    rows[:, record.index("t")] = np.arange(n) * 1e-3
+    q = rng.normal(size=n)
+    q[77_777] = 50.0
+    rows[:, record.index("q", "master")] = q
+    env = plots.Envelope(1, cap=500)
+    for i in range(0, n, 997):
+        env.update(rows[i:i + 997])
+    tq, yq = env.series()["q_m"]
+    assert len(tq) <= 4 * 500 + 2
+    assert yq.max() == 50.0 and yq.min() == q.min()
+    assert tq[np.argmax(yq)] <= 77.777 < tq[np.argmax(yq)] + env.width * 1e-3 + 1e-9
+
+
+def test_csv_has_every_field_of_every_period_bit_for_bit(tmp_path, sim_trace):
+    out = tmp_path / "t.csv"
+    run_cli("inspect", sim_trace, "--csv", out, check_rc=0)
+    with open(out) as f:
+        header = f.readline().strip().split(",")
+    assert header == record.column_names(1)
+    data = np.loadtxt(out, delimiter=",", skiprows=1)
+    rows = read_trace(sim_trace).rows
+    assert data.shape == rows.shape
+    assert np.array_equal(data.view(np.uint64), rows.view(np.uint64))
+
+
+# ----------------------------------------------------------------------------------- against
+
+
+def test_against_finds_an_injected_difference_at_its_sample(tmp_path, sim_trace):
+    tr = read_trace(sim_trace)
+    rows = tr.rows.copy()
+    k_bad = 1234
+    rows[k_bad, record.index("command", "slave")] += 0.25
+    other = tmp_path / "changed.mcap"
+    with TraceWriter(other, n_joints=1, config_name=tr.config_name,
+                     config_hash=tr.config_hash, config_yaml=tr.config_yaml) as w:
+        w.write(rows)
+
+    p = run_cli("inspect", sim_trace, "--against", other, "--json", check_rc=1)
+    cmp = json.loads(p.stdout)["comparison"]
+    assert cmp["periods_matched"] == len(rows) and not cmp["same"]
+    (f,) = [f for f in cmp["fields"] if f["periods_differ"]]
+    assert f["field"] == "slave.command[0]"
+    assert f["k"] == f["first_k"] == k_bad and f["periods_differ"] == 1
+    assert f["t"] == tr.rows[k_bad, record.index("t")]
+    assert f["max_abs_diff"] == pytest.approx(0.25)
+    assert f["b"] - f["a"] == pytest.approx(0.25)
+    assert "slave.command[0]" in run_cli("inspect", sim_trace, "--against", other).stdout
+
+    # within a tolerance above the change: the same
+    run_cli("inspect", sim_trace, "--against", other, "--tolerance", "0.3", check_rc=0)
+    # a trace against itself: equal everywhere, exit 0
+    run_cli("inspect", sim_trace, "--against", sim_trace, check_rc=0)
+
+
+def test_against_matches_periods_by_index_not_position(tmp_path, sim_trace):
+    from bilateral import trace_diff
+
+    tr = read_trace(sim_trace)
+    keep = np.ones(len(tr.rows), bool)
+    keep[[10, 3000, 3001]] = False
+    nan_rows = tr.rows.copy()
+    nan_rows[:, record.index("q", "master")] = np.nan  # as hardware writes the truth
+    for name, rows in (("dropped", tr.rows[keep]), ("nan", nan_rows)):
+        with TraceWriter(tmp_path / f"{name}.mcap", n_joints=1, config_name="x",
+                         config_hash="y", config_yaml="") as w:
+            w.write(rows)
+    c = trace_diff.compare(sim_trace, tmp_path / "dropped.mcap")
+    assert (c.matched, c.only_a, c.only_b) == (len(tr.rows) - 3, 3, 0)
+    assert not c.differing and not c.same
+    c = trace_diff.compare(sim_trace, tmp_path / "nan.mcap")
+    (f,) = c.differing
+    assert f.name == "master.q[0]" and f.max_abs == math.inf
+    # rows where the first trace had exactly 0 also differ: every period
+    assert f.n_differ == len(tr.rows) and f.first_k == 0
+    c = trace_diff.compare(tmp_path / "nan.mcap", tmp_path / "nan.mcap")
+    assert c.same
+
+
+# -------------------------------------------------------------------------------------- json
+
+
+def test_json_validates_against_the_schema_in_the_repo(sim_trace, unstable_trace):
+    s = schema()
+    v = jsonschema.Draft202012Validator(s)
+    for args in ((sim_trace,), (unstable_trace, "--against", sim_trace),
+                 (sim_trace, "--check")):
+        p = run_cli("inspect", *args, "--json")
+        assert p.returncode in (0, 1), p.stderr
+        doc = json.loads(p.stdout)
+        errors = list(v.iter_errors(doc))
+        assert not errors, [e.message for e in errors[:3]]
+    # the schema is not vacuous: a wrong verdict or a missing section is refused
+    bad = dict(doc, verdict=dict(doc["verdict"], verdict="probably fine"))
+    assert list(v.iter_errors(bad))
+    assert list(v.iter_errors({k: x for k, x in doc.items() if k != "energy"}))
+
+
+# --------------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("/no/such/trace.mcap",), "/no/such/trace.mcap:0: trace: no such file"),
+    (("{tr}", "--plot", "/no/such/dir/x.png"), "--plot:1: plot: no such directory"),
+    (("{tr}", "--against", "{cfg}"), "not an MCAP file"),
+    (("{tr}", "--tolerance", "-1"), "tolerance: must be >= 0"),
+    (("{tr}", "--recover", "{tr}"), "would overwrite"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, sim_trace, args, needle):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"a": 1}))
+    args = [a.format(tr=sim_trace, cfg=cfg) for a in args]
+    p = run_cli("inspect", *args, check_rc=2)
+    assert needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert p.stdout == ""
