@@ -483,6 +483,16 @@ def cmd_inspect(args) -> int:
     return code
 
 
+def cmd_layout(args) -> int:
+    from .foxglove import LAYOUT_PATH
+
+    out = _writable(args.out, "--out")
+    out.write_bytes(LAYOUT_PATH.read_bytes())
+    print(f"{out}: Foxglove layout (paper plots, loop timing, state, events); in Foxglove: "
+          "Layouts -> Import from file...")
+    return EXIT_OK
+
+
 def _json_safe(o):
     import numpy as np
 
@@ -558,6 +568,11 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--recover", metavar="OUT", help="write what can be recovered of a damaged "
                    "trace as a new, complete trace (implies --check)")
     i.set_defaults(func=cmd_inspect)
+
+    lay = sub.add_parser("layout", help="write the Foxglove layout with the paper's plots")
+    lay.add_argument("out", nargs="?", default="bilateral-layout.json",
+                     help="where to write it (default: bilateral-layout.json)")
+    lay.set_defaults(func=cmd_layout)
 
     # `bilateral hil ...` is handed whole to the emulator's own parser (see main)
     sub.add_parser("hil", help="the drive emulator: CiA 402 drives on a CAN bus (hil --help)")

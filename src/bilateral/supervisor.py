@@ -216,6 +216,8 @@ class Supervisor:
                      else "sleep (clock_nanosleep, absolute)"),
             "gate": self.gate.message,
         }
+        # as metadata too, written now: a trace cut off by a crash still says what it ran on
+        self.writer.add_metadata("startup", {k: str(v) for k, v in self.startup.items()})
         self.state = "running"
         level = "warning" if info["rt_fallback"] else "info"
         for k, v in self.startup.items():
