@@ -386,3 +386,75 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, sim_trace, args, needle):
     p = run_cli("inspect", *args, check_rc=2)
     assert needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert p.stdout == ""
+
+
+# --------------------------------------------------------------------- real real-time traces
+
+
+def test_realtime_run_with_an_estop_explained(tmp_path):
+    import time
+
+    from bilateral import _rt
+    from bilateral.supervisor import RunOptions, Supervisor
+
+    cfg = config.load("paper-experiment", ["rt.lock_memory=false"])
+    out = tmp_path / "rt.mcap"
+
+    def hook(s):
+        time.sleep(0.4)
+        s.estop(True)
+
+    opts = RunOptions(out=out, duration=1.0, status=False, socket_path=str(tmp_path / "c.sock"),
+                      on_running=hook)
+    sup = Supervisor(cfg, opts, log=lambda m: None)
+    assert sup.run() == 1  # ended in fault
+    r, _, _ = insp.inspect_trace(out)
+    tr = read_trace(out)
+    assert r["run"]["mode"] == "real-time" and r["run"]["complete"]
+    assert r["run"]["scheduler"] == sup.startup["scheduler"]
+    assert r["timing"]["ring_drops"] == 0 == r["timing"]["periods_absent"]
+    assert r["timing"]["overruns"] == tr.summary["loop"]["overruns"]
+    # the loop's own histogram (C, every period) and the trace's agree to the bin
+    lat = r["timing"]["wake_latency_us"]
+    assert abs(lat["p50"] - tr.summary["loop"]["latency_us_p50"]) <= 1
+    assert lat["max"] == pytest.approx(tr.summary["loop"]["max_latency_ns"] / 1e3)
+    (f,) = r["faults"]
+    assert f["word"] & _rt.FAULT_ESTOP and "e-stop" in f["names"]
+    assert f["periods_to_zero_command"] == 0      # the same period: the loop's promise
+    fault = tr.column("fault")
+    assert f["k"] == int(tr.column("k")[np.argmax(fault != 0)])
+    assert any("e-stop" in e["message"] for e in r["events"])
+    text = "\n".join(insp.format_report(r))
+    assert "fault     t = " in text and "zero command 0 periods later" in text
+
+
+def test_trace_cut_off_by_sigkill_is_still_explained(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "killed.mcap"
+    p = subprocess.Popen([*CLI, "run", "paper-experiment", "--duration", "0", "-q", "--out",
+                          str(out), "--socket", str(tmp_path / "s.sock")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+            time.sleep(0.1)
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=20)
+    r = json.loads(run_cli("inspect", out, "--json", check_rc=0).stdout)
+    assert r["run"]["complete"] is False
+    assert r["run"]["scheduler"].startswith(("SCHED_FIFO", "SCHED_OTHER"))
+    assert r["run"]["periods"] > 100 and r["timing"]["periods_absent"] == 0
+    assert r["verdict"]["stored"] is None
+    assert "INCOMPLETE" in run_cli("inspect", out, check_rc=0).stdout
+
+
+def test_layout_command_writes_the_packaged_layout(tmp_path):
+    from bilateral.foxglove import LAYOUT_PATH
+
+    out = tmp_path / "lay.json"
+    run_cli("layout", out, check_rc=0)
+    assert out.read_bytes() == LAYOUT_PATH.read_bytes()
+    assert "configById" in json.loads(out.read_text())
