@@ -376,16 +376,27 @@ def test_json_validates_against_the_schema_in_the_repo(sim_trace, unstable_trace
     (("/no/such/trace.mcap",), "/no/such/trace.mcap:0: trace: no such file"),
     (("{tr}", "--plot", "/no/such/dir/x.png"), "--plot:1: plot: no such directory"),
     (("{tr}", "--against", "{cfg}"), "not an MCAP file"),
-    (("{tr}", "--tolerance", "-1"), "tolerance: must be >= 0"),
-    (("{tr}", "--recover", "{tr}"), "would overwrite"),
+    (("{tr}", "--tolerance", "-1"), "tolerance: must be finite and >= 0"),
+    (("{tr}", "--tolerance", "inf"), "tolerance: must be finite and >= 0"),
+    (("{tr}", "--recover", "{tr}"), "it would be overwritten"),
+    (("{tr}", "--csv", "{tr}"), "it would be overwritten"),
+    (("{tr}", "--plot", "{tmp}/x.jpg"), "the figure is a PNG"),
+    (("{tr}", "--plot", "{tmp}/x.png", "--joint", "3"), "the trace has 1 joint(s)"),
+    (("{tr}", "--against", "{short}"), "the trace holds no complete period"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, sim_trace, args, needle):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump({"a": 1}))
-    args = [a.format(tr=sim_trace, cfg=cfg) for a in args]
+    short = tmp_path / "short.mcap"
+    short.write_bytes(Path(sim_trace).read_bytes()[:3000])   # header and schemas only
+    before = Path(sim_trace).read_bytes()
+    args = [a.format(tr=sim_trace, cfg=cfg, tmp=tmp_path, short=short) for a in args]
     p = run_cli("inspect", *args, check_rc=2)
     assert needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert p.stdout == ""
+    assert Path(sim_trace).read_bytes() == before
+    # nothing half-written: no output and no staging file left behind
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["c.yaml", "short.mcap"]
 
 
 # --------------------------------------------------------------------- real real-time traces
@@ -458,3 +469,101 @@ def test_layout_command_writes_the_packaged_layout(tmp_path):
     run_cli("layout", out, check_rc=0)
     assert out.read_bytes() == LAYOUT_PATH.read_bytes()
     assert "configById" in json.loads(out.read_text())
+
+
+# ------------------------------------------------------------------ traces from elsewhere
+
+
+def rewrite(path, rows, tr, config_yaml=None, metadata=None):
+    with TraceWriter(path, n_joints=tr.n_joints, config_name=tr.config_name,
+                     config_hash=tr.config_hash,
+                     config_yaml=tr.config_yaml if config_yaml is None else config_yaml,
+                     metadata=metadata) as w:
+        w.write(rows)
+    return path
+
+
+@pytest.fixture(scope="module")
+def experiment_trace(tmp_path_factory):
+    path = tmp_path_factory.mktemp("inspect") / "pe.mcap"
+    run_cli("simulate", "paper-experiment", "--out", path, "-q", check_rc=0)
+    return path
+
+
+def test_hardware_trace_without_a_wall_finds_contacts_by_force(tmp_path, experiment_trace):
+    """A rig's trace: no plant truth, and no wall in the config.  Contact is then the
+    measured environment force above the sensor's noise floor, and the impacts found must be
+    the ones the wall-based detector finds on the truth."""
+    tr = read_trace(experiment_trace)
+    truth, _, _ = insp.inspect_trace(experiment_trace)
+    rows = tr.rows.copy()
+    for s in record.SIDES:
+        for f in ("q", "v", "f_ext"):
+            rows[:, record.index(f, s)] = np.nan
+    cfg = yaml.safe_load(tr.config_yaml)
+    del cfg["environment"]["wall"]
+    hw = rewrite(tmp_path / "hw.mcap", rows, tr, yaml.safe_dump(cfg))
+    r, _, _ = insp.inspect_trace(hw)
+    assert r["run"]["signals"].startswith("measured")
+    c, c_true = r["contacts"][0], truth["contacts"][0]
+    sigma = 0.01 * 4.054   # noise_std (N) x sensitivity (V/N): the preset's sensor
+    assert c["force_threshold"] == pytest.approx(6 * sigma)
+    assert len(c["impacts"]) == len(c_true["impacts"]) == 3
+    for got, want in zip(c["impacts"], c_true["impacts"]):
+        assert abs(got["t"] - want["t"]) < 0.1
+        assert got["peak_force"] == pytest.approx(want["peak_force"], rel=0.05, abs=6 * sigma)
+    assert c["time_in_contact"] == pytest.approx(c_true["time_in_contact"], rel=0.1)
+
+
+def test_unusable_config_is_inconclusive_and_read_leniently(tmp_path, experiment_trace):
+    tr = read_trace(experiment_trace)
+    cfg = yaml.safe_load(tr.config_yaml)
+    cfg["controller"]["actuation"] = "someday"          # a key this version refuses
+    cfg["controller"]["delay"]["forward"] = 2
+    bad = rewrite(tmp_path / "old.mcap", tr.rows, tr, yaml.safe_dump(cfg))
+    r, _, _ = insp.inspect_trace(bad)
+    assert "actuation" in r["run"]["config_error"]
+    assert r["verdict"]["verdict"] == "inconclusive"
+    assert r["transparency"]["forward_delay"] == 2            # still read from the YAML
+    assert r["contacts"][0]["wall"] == 3.5
+
+
+def test_a_fault_that_clears_is_not_reported_as_the_ending(tmp_path, experiment_trace):
+    tr = read_trace(experiment_trace)
+    rows = tr.rows.copy()
+    ifault = record.index("fault")
+    rows[3000:3100, ifault] = 4        # position limit ...
+    rows[3050:3100, ifault] = 4 | 128  # ... and an e-stop on top, then both clear
+    rows[8000:, ifault] = 128          # a second e-stop that stays
+    r, _, _ = insp.inspect_trace(rewrite(tmp_path / "f.mcap", rows, tr))
+    f = r["faults"]
+    assert [x["k"] for x in f] == [3000, 3050, 8000]
+    t = tr.column("t")
+    assert f[0]["cleared_t"] == f[1]["cleared_t"] == t[3100] and f[2]["cleared_t"] is None
+    assert "ended in fault" in r["verdict"]["loop"] and "e-stop" in r["verdict"]["loop"]
+    assert f"since t = {t[8000]:.3f} s" in r["verdict"]["loop"]
+    rows[8000:, ifault] = 0
+    r, _, _ = insp.inspect_trace(rewrite(tmp_path / "g.mcap", rows, tr))
+    assert "all cleared" in r["verdict"]["loop"]
+
+
+def test_nonfinite_values_become_null_in_json(tmp_path, experiment_trace):
+    tr = read_trace(experiment_trace)
+    rows = tr.rows.copy()
+    first_entry = truth_k = int(np.argmax(tr.column("q", "slave") > 3.5))
+    rows[first_entry - 1, record.index("v", "slave")] = np.nan   # the impact speed's sample
+    p = run_cli("inspect", rewrite(tmp_path / "n.mcap", rows, tr), "--json", check_rc=0)
+    doc = json.loads(p.stdout)     # strict JSON: no NaN token
+    jsonschema.validate(doc, schema(), cls=jsonschema.Draft202012Validator)
+    imp = doc["contacts"][0]["impacts"][0]
+    assert imp["k"] == truth_k and imp["speed"] is None
+
+
+def test_against_refuses_to_call_different_joint_counts_equal(tmp_path, sim_trace):
+    p2 = tmp_path / "j2.mcap"
+    run_cli("simulate", "paper-simulation", "--set", "joints=2", "--periods", "500",
+            "--out", p2, "-q", check_rc=0)
+    p = run_cli("inspect", p2, "--against", sim_trace, "--json", check_rc=1)
+    cmp = json.loads(p.stdout)["comparison"]
+    assert cmp["joints"] == [2, 1] and cmp["same"] is False
+    assert "DIFFERENT JOINT COUNTS" in run_cli("inspect", p2, "--against", sim_trace).stdout

@@ -411,76 +411,118 @@ def _trace_arg(path: str, option: str) -> str:
 
 def cmd_inspect(args) -> int:
     import json
+    import math
 
     from . import inspect as insp
     from . import plots
 
     path = _trace_arg(args.trace, "trace")
     other = _trace_arg(args.against, "--against") if args.against else None
+    inputs = [Path(p).resolve() for p in (path, other) if p]
+    outputs = {}
     for opt in ("plot", "csv", "recover"):
-        if getattr(args, opt):
-            _writable(getattr(args, opt), f"--{opt}")
-    if args.tolerance < 0 or args.tolerance != args.tolerance:
-        raise ConfigError("--tolerance", 1, "tolerance", f"must be >= 0, got {args.tolerance:g}")
-    if args.recover and Path(args.recover).resolve() == Path(path).resolve():
-        raise ConfigError("--recover", 1, "recover", "would overwrite the trace it reads")
+        value = getattr(args, opt)
+        if not value:
+            continue
+        out = _writable(value, f"--{opt}")
+        if out.resolve() in inputs:
+            raise ConfigError(f"--{opt}", 1, opt, f"{value} is a trace this command reads; "
+                              "it would be overwritten")
+        if out.resolve() in outputs.values():
+            raise ConfigError(f"--{opt}", 1, opt, f"{value} is already another output")
+        outputs[opt] = out.resolve()
+    if args.plot and Path(args.plot).suffix.lower() != ".png":
+        raise ConfigError("--plot", 1, "plot", f"{args.plot}: the figure is a PNG; name it *.png")
+    if not (args.tolerance >= 0 and math.isfinite(args.tolerance)):
+        raise ConfigError("--tolerance", 1, "tolerance",
+                          f"must be finite and >= 0, got {args.tolerance:g}")
+    if args.joint < 0:
+        raise ConfigError("--joint", 1, "joint", f"must be >= 0, got {args.joint}")
+
+    # Outputs are written beside their target and renamed into place only once everything
+    # succeeded: a failure never leaves half a CSV or a stale figure behind.
+    staged = {opt: out.with_name(f".{out.name}.{os.getpid()}.partial")
+              for opt, out in outputs.items()}
+    try:
+        code, lines, doc = _inspect(args, path, other, staged, insp, plots)
+        for opt, tmp in staged.items():
+            if tmp.exists():
+                os.replace(tmp, outputs[opt])
+    finally:
+        for tmp in staged.values():
+            if tmp.exists():
+                tmp.unlink()
+    if args.json:
+        print(json.dumps(insp.jsonable(doc), indent=1, allow_nan=False, default=_json_safe))
+    else:
+        for line in lines:
+            print(line)
+    return code
+
+
+def _inspect(args, path, other, staged, insp, plots):
+    """The work of `inspect`, writing its files to the ``staged`` paths: (exit code, text
+    lines, JSON document)."""
+
+    def maker_envelope(n, measured):
+        if args.joint >= n:
+            raise ConfigError("--joint", 1, "joint", f"the trace has {n} joint(s): 0..{n - 1}")
+        return plots.Envelope(n, joint=args.joint, measured=measured)
 
     makers = []
     if args.plot:
-        makers.append(lambda n, measured: plots.Envelope(n, measured=measured))
+        makers.append(maker_envelope)
     if args.csv:
-        makers.append(lambda n, measured: insp.CsvExport(args.csv, n))
+        makers.append(lambda n, measured: insp.CsvExport(staged["csv"], n))
     try:
         report, acc, sinks = insp.inspect_trace(path, makers)
     except ValueError as e:
         raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
-    envelope = sinks[0] if args.plot else None
     code = EXIT_OK
-    out = dict(report)
+    doc = dict(report)
+    lines = insp.format_report(report)
     if args.check or args.recover:
         from . import trace_check
 
-        rep = (trace_check.recover(path, args.recover) if args.recover
+        rep = (trace_check.recover(path, staged["recover"]) if args.recover
                else trace_check.check(path))
-        out["check"] = rep.to_dict()
+        doc["check"] = rep.to_dict()
+        lines += ["  " + line for line in rep.lines()]
+        if args.recover:
+            lines.append(f"  recovered {args.recover}")
         if rep.damaged:
             code = EXIT_FAILED
     if other:
         from . import trace_diff
 
-        cmp = trace_diff.compare(path, other, args.tolerance)
-        out["comparison"] = cmp.to_dict()
+        try:
+            cmp = trace_diff.compare(path, other, args.tolerance)
+        except ValueError as e:
+            raise ConfigError(other, 0, "--against", str(e).removeprefix(f"{other}: "))
+        doc["comparison"] = cmp.to_dict()
+        lines += cmp.lines()
         if not cmp.same:
             code = EXIT_FAILED
-    if envelope is not None:
-        run = report["run"]
-        wall = report["contacts"][0]["wall"] if report["contacts"] else None
-        rt = run["mode"] == "real-time"
-        w, h = plots.paper_figure(
-            envelope.series(), args.plot,
-            title=f"{run['config_name']} {run['config_hash']} ({Path(path).name})",
-            wall=wall, measured=not acc.truth,
-            faults=[(f["t"], f"fault: {f['names']}") for f in report["faults"]],
-            latency_us=report["timing"]["latency_histogram_us"] if rt else {},
-            latency_note="lock-step run on a virtual clock: no wake latency")
-    if args.json:
-        print(json.dumps(out, indent=1, allow_nan=False, default=_json_safe))
-        return code
-    for line in insp.format_report(report):
-        print(line)
-    if "check" in out:
-        for line in rep.lines():
-            print("  " + line)
-        if args.recover:
-            print(f"  recovered {args.recover}")
-    if other:
-        for line in cmp.lines():
-            print(line)
     if args.csv:
-        print(f"  csv       {args.csv}")
+        lines.append(f"  csv       {args.csv}")
     if args.plot:
-        print(f"  plot      {args.plot} ({w}x{h} px)")
-    return code
+        run = report["run"]
+        j = args.joint
+        wall = report["contacts"][j]["wall"]
+        rt = report["timing"]["clock"].startswith("monotonic")
+        try:
+            w, h = plots.paper_figure(
+                sinks[0].series(), staged["plot"],
+                title=(f"{run['config_name']} {run['config_hash']} ({Path(path).name})"
+                       + (f", joint {j} of {run['joints']}" if run["joints"] > 1 else "")),
+                wall=wall, measured=not acc.truth,
+                faults=[(f["t"], f"fault: {f['names']}") for f in report["faults"]],
+                latency_us=report["timing"]["latency_histogram_us"] if rt else {},
+                latency_note="lock-step run on a virtual clock: no wake latency")
+        except (ValueError, OverflowError, ArithmeticError) as e:
+            raise BilateralError(f"--plot: the figure could not be drawn: {e}") from e
+        lines.append(f"  plot      {args.plot} ({w}x{h} px)")
+    return code, lines, doc
 
 
 def cmd_layout(args) -> int:
@@ -558,6 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(schema: bilateral/schemas/inspect.schema.json)")
     i.add_argument("--plot", metavar="PNG", help="write the paper-style figures, the latency "
                    "histogram and the fault markers")
+    i.add_argument("--joint", type=int, default=0, help="with --plot: which joint (default 0)")
     i.add_argument("--csv", metavar="CSV", help="write one row per period with every field")
     i.add_argument("--against", metavar="OTHER", help="compare with another trace, period by "
                    "period (exit 1 when they differ)")

@@ -25,8 +25,7 @@ from .errors import ConfigError
 BATCH_ROWS = 16384            # rows per analysis batch: amortises numpy call overhead
 LATE_NS = 500_000             # the "late period" threshold the issue asks to count
 HIST_LIMIT_US = 1_000_000     # latency histogram range, 1 us bins; later wake-ups overflow
-CONTACT_FORCE_FRACTION = 0.05  # no wall configured: contact = |f_e| above 5% of its peak ...
-CONTACT_FORCE_FLOOR = 6.0      # ... and above six sensor-noise sigmas
+CONTACT_FORCE_FLOOR = 6.0     # no wall configured: contact = |f_e| above six noise sigmas
 
 TRUTH = {"q": "q", "v": "v", "f": "f_ext"}
 MEASURED = {"q": "q_meas", "v": "v_est", "f": "f_meas"}
@@ -140,8 +139,8 @@ class _Contacts:
 
     With a wall in the config contact means q_s beyond it (the plant's own definition).  A
     trace from hardware knows no wall position, so contact there is the environment force
-    above a threshold set from the force itself, after the run (two values kept per period
-    would not be bounded memory, so the threshold is the sensor-noise floor known up front).
+    above the force sensor's noise floor, which the config states up front (a threshold
+    learned from the run would need a second pass over the file).
     """
 
     def __init__(self, wall: float | None, period: float, force_floor: float):
@@ -294,6 +293,7 @@ class Context:
     startup: dict[str, str]
     stored_summary: dict | None
     complete: bool
+    raw_config: dict = field(default_factory=dict)
 
 
 class TraceSummary:
@@ -313,11 +313,20 @@ class TraceSummary:
             self.alpha, self.d1, self.d2 = c.alpha, c.delay.forward, c.delay.backward
             wall = cfg.environment.wall.position if cfg.environment.wall else None
             fs = cfg.sensors.force
-            noise = fs.noise_std * fs.sensitivity * fs.arm if fs is not None else 0.0
+            # the sensor's noise is in N; f_meas is N times the sensitivity (plant.c)
+            noise = fs.noise_std * fs.sensitivity if fs is not None else 0.0
         else:
+            # the config does not validate (e.g. a trace from another version): take what
+            # the raw YAML still says, and fall back to the samples for the period
+            raw = ctx.raw_config
             t = first_rows[:, record.index("t")]
-            self.period = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-            self.alpha, self.d1, self.d2, wall, noise = 1.0, 0, 0, None, 0.0
+            self.period = _positive(raw.get("period")) or (
+                float(np.median(np.diff(t))) if len(t) > 1 else 1.0)
+            self.alpha = _positive(_dig(raw, "controller", "alpha")) or 1.0
+            self.d1 = _count(_dig(raw, "controller", "delay", "forward"))
+            self.d2 = _count(_dig(raw, "controller", "delay", "backward"))
+            wall = _number(_dig(raw, "environment", "wall", "position"))
+            noise = 0.0
         self.verdict = (summary.for_config(cfg) if cfg is not None else summary.RunSummary(
             n_joints=n, period=self.period, measured=not self.truth))
         if cfg is not None and self.verdict.measured != (not self.truth):
@@ -344,6 +353,7 @@ class TraceSummary:
         self.missed = 0          # deadlines the loop skipped (t jumps beyond the k step)
         self.late = 0
         self.backwards = 0       # k not increasing: a trace joined from two runs
+        self.realtime_data = False   # any wake latency or compute time recorded
         self.fault_prev = 0
         self.pending_zero: _Fault | None = None
         self.states: dict[int, int] = {}
@@ -387,6 +397,11 @@ class TraceSummary:
         if self.last is not None:
             k = np.concatenate([[self.last[c("k")]], k])
             t = np.concatenate([[self.last[c("t")]], t])
+        elif k[0] > 0:
+            # the loop starts every run at k = 0: a later first k means the start is lost
+            self.absent += int(k[0])
+            self.n_gaps += 1
+            self.gaps.append((0, int(k[0])))
         dk = np.diff(k)
         self.backwards += int((dk <= 0).sum())
         gap = np.flatnonzero(dk > 1)
@@ -398,6 +413,8 @@ class TraceSummary:
         steps = np.rint(np.diff(t) / self.period)
         self.missed += int(np.clip(steps - dk, 0, None)[dk > 0].sum())
         lat = rows[:, c("wake_latency_ns")]
+        if not self.realtime_data:
+            self.realtime_data = bool(np.any(lat != 0) or np.any(rows[:, c("compute_ns")] != 0))
         self.latency.update(lat)
         self.late += int((lat > LATE_NS).sum())
         self.compute.update(rows[:, c("compute_ns")])
@@ -414,8 +431,10 @@ class TraceSummary:
             w, p = int(word[i]), int(prev[i])
             if w & ~p:  # a new cause: a fault begins (or worsens)
                 self.faults.append(_Fault(float(t[i]), int(k[i]), w, faults.describe(w)))
-            if w == 0 and self.faults and self.faults[-1].cleared_t is None:
-                self.faults[-1].cleared_t = float(t[i])
+            if w == 0:
+                for fl in self.faults:
+                    if fl.cleared_t is None:
+                        fl.cleared_t = float(t[i])
         # how many periods until every command is zero, for each fault not yet settled
         for fl in self.faults:
             if fl.periods_to_zero is not None:
@@ -433,7 +452,8 @@ class TraceSummary:
         first, last = self.first, self.last
         T = self.period
         duration = (float(last[c("t")] - first[c("t")]) + T) if last is not None else 0.0
-        realtime = ctx.run.get("mode") == "real-time"
+        mode = ctx.run.get("mode") or ("real-time" if self.realtime_data else "unknown")
+        realtime = mode == "real-time" or (mode == "unknown" and self.realtime_data)
         lat = self.latency
         timing = {
             "clock": "monotonic (real time)" if realtime else "virtual (lock-step)",
@@ -441,6 +461,7 @@ class TraceSummary:
             "gaps": [{"first_k": a, "periods": b} for a, b in self.gaps],
             "gap_count": self.n_gaps,
             "periods_missed": self.missed,
+            "k_out_of_order": self.backwards,
             "overruns": int(last[c("overruns")]) if last is not None else 0,
             "ring_drops": _dig(ctx.stored_summary, "loop", "ring_drops"),
             "wake_latency_us": None,
@@ -458,7 +479,7 @@ class TraceSummary:
         run = {
             "path": ctx.path,
             "complete": ctx.complete,
-            "mode": ctx.run.get("mode", "unknown"),
+            "mode": mode,
             "driver": ctx.run.get("driver") or (ctx.cfg.driver if ctx.cfg else "unknown"),
             "scheduler": (ctx.startup.get("scheduler") or ctx.run.get("scheduler")
                           or _startup_from_events(events) or "unknown"),
@@ -496,12 +517,39 @@ class TraceSummary:
             "verdict": {"verdict": v["verdict"], "reason": v["reason"]},
             "integrity": {"problems": [_problem_dict(p) for p in problems]},
         }
-        if self.faults:
-            f0 = self.faults[0]
-            out["verdict"]["loop"] = f"fault at t = {f0.t:.3f} s: {f0.names}"
+        if ctx.cfg is None and not v["reason"].startswith(("the state became", "a position")):
+            # without the config the settling and growth tests have no thresholds to trust
+            out["verdict"] = {"verdict": "inconclusive", "reason": (
+                f"the trace's config is not usable, so only a non-finite or unbounded state "
+                f"could be judged; neither happened (the samples alone say: {v['verdict']}, "
+                f"{v['reason']})")}
+        word = int(last[c("fault")])
+        if word:
+            since = next((f.t for f in self.faults if f.cleared_t is None), None)
+            out["verdict"]["loop"] = (f"the loop ended in fault (safe state, zero command): "
+                                      f"{faults.describe(word)}"
+                                      + (f", since t = {since:.3f} s" if since is not None else ""))
+        elif self.faults:
+            out["verdict"]["loop"] = (f"{len(self.faults)} fault(s), all cleared by reset; the "
+                                      "loop ended without a fault")
         stored = (ctx.stored_summary or {}).get("verdict")
         out["verdict"]["stored"] = stored
         return out
+
+
+def jsonable(x):
+    """The report with every non-finite float as None: JSON has no NaN or Infinity, and a
+    diverging run does produce them (an impact speed read from a NaN velocity, an error
+    whose square overflows)."""
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
 
 
 def _dig(d, *keys):
@@ -510,6 +558,21 @@ def _dig(d, *keys):
             return None
         d = d[key]
     return d
+
+
+def _number(x) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(
+        x) else None
+
+
+def _positive(x) -> float | None:
+    x = _number(x)
+    return x if x is not None and x > 0 else None
+
+
+def _count(x) -> int:
+    x = _number(x)
+    return int(x) if x is not None and x >= 0 and x == int(x) else 0
 
 
 def _startup_from_events(events) -> str | None:
@@ -532,13 +595,15 @@ def _problem_dict(p) -> dict:
 
 
 def _context(scan, path: str) -> Context:
-    cfg, err = None, None
+    cfg, err, raw = None, None, {}
     text = scan.config.get("yaml", "")
     if text:
         from . import config as config_mod
 
         try:
-            cfg = config_mod.load_dict(yaml.safe_load(text), source=f"{path}:config")
+            raw = yaml.safe_load(text)
+            raw = raw if isinstance(raw, dict) else {}
+            cfg = config_mod.load_dict(raw, source=f"{path}:config")
         except (ConfigError, yaml.YAMLError) as e:
             err = str(e).splitlines()[0]
     else:
@@ -551,7 +616,7 @@ def _context(scan, path: str) -> Context:
                    config_name=scan.config.get("name", ""),
                    config_hash=scan.config.get("hash", ""),
                    run=dict(scan.metadata.get("run", {})), startup=startup,
-                   stored_summary=stored, complete=scan.complete)
+                   stored_summary=stored, complete=scan.complete, raw_config=raw)
 
 
 def _scanner(path):
@@ -656,7 +721,11 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
          and abs(pm - run["period"]) > 1e-9 * run["period"] else ""))
     p(f"            scheduler {run['scheduler']}; judged on {run['signals']}")
     if run["config_error"]:
-        p(f"            config not usable ({run['config_error']}): delays 0, alpha 1, no wall")
+        tr_ = r["transparency"]
+        wall = r["contacts"][0]["wall"] if r["contacts"] else None
+        p(f"            config not usable ({run['config_error']}); read leniently: alpha "
+          f"{tr_['alpha']:g}, delays {tr_['forward_delay']}/{tr_['backward_delay']}, "
+          + (f"wall at {wall:g} rad" if wall is not None else "no wall"))
     p(f"  timing    clock {tm['clock']}: {tm['periods_missed']} periods missed, "
       f"{tm['overruns']} overruns, {tm['periods_absent']} periods absent from the trace"
       + (f" in {tm['gap_count']} gaps" if tm["gap_count"] else "")
@@ -671,6 +740,9 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
           f"max {cp['max']:.0f} us")
     else:
         p("            no wake latency: the loop ran lock-step on a virtual clock")
+    if tm["k_out_of_order"]:
+        p(f"            WARNING: {tm['k_out_of_order']} periods with k not after the one before "
+          "(a trace joined from two runs?)")
     for g in tm["gaps"][:5]:
         p(f"            gap: {g['periods']} periods absent from k = {g['first_k']}")
     if r["faults"]:
@@ -719,7 +791,7 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
     v = r["verdict"]
     p(f"  verdict   {v['verdict'].upper()}: {v['reason']}")
     if v.get("loop"):
-        p(f"            the loop ended in the safe state: {v['loop']}")
+        p(f"            {v['loop']}")
     if v.get("stored") and v["stored"] != v["verdict"]:
         p(f"            (the summary stored by the writer says {v['stored']})")
     probs = r["integrity"]["problems"]

@@ -64,7 +64,8 @@ class Envelope:
         full = len(x) // w * w
         if full:
             b = x[:full].reshape(-1, w, x.shape[1])
-            self.t.append(b[:, 0, 0])
+            # copies: a view would keep the whole batch alive until the next halving
+            self.t.append(b[:, 0, 0].copy())
             # fmin/fmax skip NaN unless every value in the bucket is NaN
             self.lo.append(np.fmin.reduce(b[:, :, 1:], axis=1))
             self.hi.append(np.fmax.reduce(b[:, :, 1:], axis=1))
@@ -126,6 +127,9 @@ def paper_figure(series: dict, path, *, title: str = "", wall: float | None = No
 
     def line(a, key, **kw):
         t, y = series[key]
+        # a diverged run reaches values the axis transforms cannot handle; beyond 1e100 the
+        # picture says the same thing
+        y = np.where(np.isfinite(y), np.clip(y, -1e100, 1e100), np.nan)
         if len(t) and np.isfinite(y).any():
             a.plot(t, y, **kw)
 
@@ -183,6 +187,6 @@ def paper_figure(series: dict, path, *, title: str = "", wall: float | None = No
 
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, format="png")
     plt.close(fig)
     return w, h

@@ -66,6 +66,7 @@ class Comparison:
     def same(self) -> bool:
         """Equal within the tolerance on every field but the timing ones, period for period."""
         return (self.only_a == 0 and self.only_b == 0 and self.matched > 0
+                and self.joints[0] == self.joints[1]
                 and not any(f.n_differ for f in self.fields
                             if f.name.split("[")[0] not in TIMING_FIELDS))
 
@@ -73,14 +74,23 @@ class Comparison:
         return {"a": self.a, "b": self.b, "tolerance": self.tolerance,
                 "periods_matched": self.matched, "periods_only_in_a": self.only_a,
                 "periods_only_in_b": self.only_b, "same": self.same,
+                "joints": list(self.joints),
                 "fields": [f.to_dict() for f in self.fields]}
 
     def lines(self) -> list[str]:
         out = [f"compare   {self.a}  vs  {self.b}: {self.matched} periods matched by k, "
                f"{self.only_a} only in the first, {self.only_b} only in the second"]
+        if self.joints[0] != self.joints[1]:
+            out.append(f"          DIFFERENT JOINT COUNTS: {self.joints[0]} vs {self.joints[1]}; "
+                       f"only joint(s) 0..{min(self.joints) - 1} compared")
         diff = self.differing
+        if not self.matched:
+            out.append("          no period is in both traces: nothing to compare")
+            return out
         if not diff:
-            out.append(f"          every field equal (tolerance {self.tolerance:g})")
+            out.append(f"          every field equal over the matched periods (tolerance "
+                       f"{self.tolerance:g})"
+                       + ("" if self.same else "; the traces still differ (see above)"))
             return out
         same = len(self.fields) - len(diff)
         out.append(f"          {len(diff)} fields differ, {same} equal (tolerance "
@@ -94,32 +104,60 @@ class Comparison:
         return out
 
 
-def _rows_by_k(path) -> Iterator[np.ndarray]:
-    for block in trace.iter_rows(path):
-        if len(block):
-            yield block
-
-
 class _Stream:
-    """A trace's rows with a cursor, pulling chunks as the other side needs them."""
+    """A trace's rows with a cursor, pulling chunks as the other side needs them.
+
+    Blocks are kept as a list and joined only when taken, so a side that runs ahead of the
+    other costs its blocks once, not a re-copy per chunk.
+    """
 
     def __init__(self, path):
-        self.it = _rows_by_k(path)
-        self.buf = np.empty((0, 0))
+        self.it = iter(trace.iter_rows(path))
+        self.blocks: list[np.ndarray] = []
         self.done = False
         self.ik = record.index("k")
+        self.n_rows = 0
 
     def fill(self) -> bool:
-        try:
-            block = next(self.it)
-        except StopIteration:
-            self.done = True
-            return False
-        self.buf = block if not len(self.buf) else np.vstack([self.buf, block])
-        return True
+        for block in self.it:
+            if len(block):
+                self.blocks.append(block)
+                self.n_rows += len(block)
+                return True
+        self.done = True
+        return False
+
+    def empty(self) -> bool:
+        return not self.blocks
 
     def last_k(self) -> float:
-        return self.buf[-1, self.ik] if len(self.buf) else -math.inf
+        return self.blocks[-1][-1, self.ik] if self.blocks else -math.inf
+
+    def first_k(self) -> float:
+        return self.blocks[0][0, self.ik] if self.blocks else math.inf
+
+    def take(self, upto: float) -> np.ndarray:
+        """Every buffered row with k <= upto, removed from the buffer."""
+        out = []
+        while self.blocks and self.blocks[0][-1, self.ik] <= upto:
+            out.append(self.blocks.pop(0))
+        if self.blocks and self.blocks[0][0, self.ik] <= upto:
+            b = self.blocks[0]
+            i = int(np.searchsorted(b[:, self.ik], upto, side="right"))
+            out.append(b[:i])
+            self.blocks[0] = b[i:]
+        if not out:
+            return np.empty((0, self.blocks[0].shape[1] if self.blocks else 0))
+        return out[0] if len(out) == 1 else np.concatenate(out)
+
+    def drop_rest(self) -> int:
+        """Count (and discard) everything left: rows with no partner in the other trace."""
+        n = sum(len(b) for b in self.blocks)
+        self.blocks = []
+        for block in self.it:
+            n += len(block)
+        self.done = True
+        return n
 
 
 def compare(path_a, path_b, tolerance: float = 0.0) -> Comparison:
@@ -128,42 +166,52 @@ def compare(path_a, path_b, tolerance: float = 0.0) -> Comparison:
     a, b = _Stream(path_a), _Stream(path_b)
     a.fill()
     b.fill()
-    if not len(a.buf) or not len(b.buf):
-        raise ValueError(f"{path_a if not len(a.buf) else path_b}: the trace holds no period")
-    na = (a.buf.shape[1] - len(record.HEADER)) // (2 * len(record.JOINT))
-    nb = (b.buf.shape[1] - len(record.HEADER)) // (2 * len(record.JOINT))
+    for s_, p in ((a, path_a), (b, path_b)):
+        if s_.empty():
+            raise ValueError(f"{p}: the trace holds no complete period")
+    na = (a.blocks[0].shape[1] - len(record.HEADER)) // (2 * len(record.JOINT))
+    nb = (b.blocks[0].shape[1] - len(record.HEADER)) // (2 * len(record.JOINT))
     cmp = Comparison(str(path_a), str(path_b), tolerance, joints=(na, nb))
-    n = min(na, nb)  # joints both have
+    n = min(na, nb)  # the joints both have are compared; the rest is reported as missing
     names = record.column_names(n)
     cols_a = [_col(name, na) for name in names]
     cols_b = [_col(name, nb) for name in names]
     cmp.fields = [FieldDiff(name) for name in names]
     ik, it = record.index("k"), record.index("t")
+    def prune() -> None:
+        # rows before the other side's first k have no partner (k only grows in a trace):
+        # count them now, so a late-starting trace does not hold the other in memory
+        if not a.empty() and not b.empty():
+            if a.first_k() < b.first_k():
+                cmp.only_a += len(a.take(b.first_k() - 0.5))
+            elif b.first_k() < a.first_k():
+                cmp.only_b += len(b.take(a.first_k() - 0.5))
+
     while True:
-        # compare everything up to the smaller of the two last k; pull more where needed
-        while not a.done and a.last_k() <= b.last_k():
-            if not a.fill():
-                break
+        # bring both sides to the same k: a side that ends before the other's next row has
+        # no partner there, whatever comes later
+        prune()
+        while not a.done and a.last_k() < b.last_k():
+            a.fill()
+            prune()
         while not b.done and b.last_k() < a.last_k():
-            if not b.fill():
-                break
-        upto = min(a.last_k(), b.last_k()) if not (a.done and b.done) else math.inf
-        sa = a.buf[a.buf[:, ik] <= upto]
-        sb = b.buf[b.buf[:, ik] <= upto]
-        a.buf, b.buf = a.buf[len(sa):], b.buf[len(sb):]
+            b.fill()
+            prune()
+        upto = min(a.last_k(), b.last_k())
+        if a.done and b.done:
+            upto = math.inf
+        sa, sb = a.take(upto), b.take(upto)
         _update(cmp, sa, sb, cols_a, cols_b, ik, it)
-        if a.done and b.done and not len(a.buf) and not len(b.buf):
+        if a.empty() and a.done:
+            cmp.only_b += b.drop_rest()
             break
-        if (a.done and not len(a.buf)) or (b.done and not len(b.buf)):
-            # the rest of the other side has no partner
-            rest = b if (a.done and not len(a.buf)) else a
-            while rest.fill():
-                pass
-            if rest is a:
-                cmp.only_a += len(a.buf)
-            else:
-                cmp.only_b += len(b.buf)
+        if b.empty() and b.done:
+            cmp.only_a += a.drop_rest()
             break
+        if a.empty() and not a.fill():
+            continue
+        if b.empty():
+            b.fill()
     return cmp
 
 
