@@ -6,6 +6,7 @@ Makes a 1 kHz trace of ``--hours`` (paper-experiment at T = 1 ms; an hour is 3.6
 and one a tenth as long, then runs each of these in a fresh process, ``--runs`` times:
 
   inspect    `bilateral inspect TRACE --json` (the whole summary, as a user runs it)
+  plot       the same with `--plot` (the streamed min/max envelope and the figure)
   read       trace.iter_rows over the file and nothing else (the decoding baseline)
   import     `import bilateral.inspect` and exit (the memory every process starts with)
 
@@ -31,11 +32,12 @@ CHILD = r"""
 import resource, sys, time
 what, path = sys.argv[1], sys.argv[2]
 t0 = time.perf_counter()
-if what == "inspect":
-    import contextlib, io
+if what in ("inspect", "plot"):
+    import contextlib, io, os, tempfile
     from bilateral.cli import main
+    extra = ["--plot", os.path.join(tempfile.mkdtemp(), "p.png")] if what == "plot" else []
     with contextlib.redirect_stdout(io.StringIO()):
-        rc = main(["inspect", path, "--json"])
+        rc = main(["inspect", path, "--json", *extra])
     assert rc == 0, rc
 elif what == "read":
     from bilateral.trace import iter_rows
@@ -88,26 +90,30 @@ def main() -> None:
 
     res = {}
     for name, path in (("long", long_), ("short", short)):
-        for what in ("inspect", "read", "import"):
+        for what in ("inspect", "plot", "read", "import"):
             res[name, what] = measure(what, path, args.runs)
     periods = round(seconds * 1000)
     print(f"\nmedian of {args.runs} fresh processes each, 1 kHz traces")
     print(f"{'':24}{'time s':>9}{'peak RSS MiB':>14}")
     for name, label in (("long", f"{periods / 1e6:g} M periods"),
                         ("short", f"{periods / 1e7:g} M periods")):
-        for what in ("inspect", "read", "import"):
+        for what in ("inspect", "plot", "read", "import"):
             t, r = res[name, what]
             print(f"{label + ' ' + what:24}{t:9.2f}{r:14.0f}")
     ti, ri = res["long", "inspect"]
     tr, _ = res["long", "read"]
     _, r_short = res["short", "inspect"]
     _, r_import = res["long", "import"]
+    tp, rp = res["long", "plot"]
+    _, rp_short = res["short", "plot"]
     print(f"\ninspect {periods / 1e6:g} M periods: {ti:.2f} s (goal < 10 s), "
           f"{periods / ti / 1e6:.2f} M periods/s")
     print(f"inspect / read-only time: {ti / tr:.2f}x")
     print(f"peak RSS, {periods / 1e6:g} M vs {periods / 1e7:g} M periods: {ri:.0f} vs "
           f"{r_short:.0f} MiB ({ri / r_short:.2f}x for 10x the periods); "
           f"{ri - r_import:.0f} MiB above the import baseline")
+    print(f"with --plot: {tp:.2f} s, peak RSS {rp:.0f} vs {rp_short:.0f} MiB "
+          f"({rp / rp_short:.2f}x for 10x the periods)")
     if tmp:
         tmp.cleanup()
 

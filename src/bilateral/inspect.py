@@ -103,7 +103,9 @@ class _Histogram:
             return
         self.negative += int((ns < 0).sum())
         us = np.clip(ns // 1000, 0, HIST_LIMIT_US).astype(np.int64)
-        self.counts += np.bincount(us, minlength=HIST_LIMIT_US + 1)
+        # only as long as this batch's largest value: a full-range count would cost 8 MB a call
+        b = np.bincount(us)
+        self.counts[: len(b)] += b
         m = float(ns.max())
         self.max_ns = m if self.max_ns is None else max(self.max_ns, m)
         self.n += len(ns)
