@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bilateral import cli, config, sim
+from bilateral import cli, config, plots, sim
 from bilateral.trace import read_trace
 
 
@@ -63,7 +63,7 @@ def test_plot_is_a_png_of_the_expected_size(tmp_path):
     data = png.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     w, h = struct.unpack(">II", data[16:24])
-    assert (w, h) == (900, 850)
+    assert (w, h) == plots.figure_size_px(3) == (900, 855)
     assert len(data) > 30_000  # three panels of curves, not a blank canvas
 
 
