@@ -3,6 +3,7 @@ unstable verdict, plots, CSV, --against and --json against the schema in the rep
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import struct
@@ -15,6 +16,10 @@ import jsonschema
 import numpy as np
 import pytest
 import yaml
+from mcap.data_stream import ReadDataStream
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
 
 from bilateral import config, inspect as insp, plots, record, summary
 from bilateral.trace import TraceWriter, read_trace
@@ -567,3 +572,65 @@ def test_against_refuses_to_call_different_joint_counts_equal(tmp_path, sim_trac
     cmp = json.loads(p.stdout)["comparison"]
     assert cmp["joints"] == [2, 1] and cmp["same"] is False
     assert "DIFFERENT JOINT COUNTS" in run_cli("inspect", p2, "--against", sim_trace).stdout
+
+
+# -------------------------------------------------------------------------------- --check
+
+
+def chunk_spans(path):
+    """(offset, length, first k, last k) of every chunk, from mcap's own reader."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        out = []
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            f.seek(ci.chunk_start_offset + 9)
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(ci.chunk_length - 9))))
+            ks = [struct.unpack_from("<Q", m.data)[0] for m in breakup_chunk(chunk)
+                  if isinstance(m, Message) and summary.channels[m.channel_id].topic == "/master"]
+            if ks:
+                out.append((ci.chunk_start_offset, ci.chunk_length, min(ks), max(ks)))
+    return out
+
+
+def test_check_and_recover_a_truncated_and_a_corrupted_trace(tmp_path, sim_trace):
+    data = Path(sim_trace).read_bytes()
+    rows = read_trace(sim_trace).rows
+    spans = chunk_spans(sim_trace)
+    clean = run_cli("inspect", sim_trace, "--check", "--json", check_rc=0)
+    assert json.loads(clean.stdout)["check"]["damaged"] is False
+
+    # cut in the middle of a late chunk, as a crash would
+    off, length, k_cut, _ = spans[-3]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: off + length // 2])
+    p = run_cli("inspect", cut, "--check", "--json", check_rc=1)
+    doc = json.loads(p.stdout)
+    assert doc["check"]["damaged"] is True
+    assert doc["run"]["periods"] == k_cut and doc["run"]["last_k"] == k_cut - 1
+    assert doc["run"]["complete"] is False
+    assert any("truncated" in pr["what"] for pr in doc["integrity"]["problems"])
+    text = run_cli("inspect", cut, "--check", check_rc=1).stdout
+    assert "DAMAGED" in text
+
+    # flip bytes inside a middle chunk's compressed data: that chunk is lost, nothing else
+    off, length, k0, k1 = spans[len(spans) // 2]
+    bad = bytearray(data)
+    for i in range(off + length // 2, off + length // 2 + 16):
+        bad[i] ^= 0xFF
+    corrupt = tmp_path / "corrupt.mcap"
+    corrupt.write_bytes(bytes(bad))
+    p = run_cli("inspect", corrupt, "--check", "--json", check_rc=1)
+    doc = json.loads(p.stdout)
+    assert doc["timing"]["gaps"] == [{"first_k": k0, "periods": k1 - k0 + 1}]
+    assert doc["run"]["periods"] == len(rows) - (k1 - k0 + 1)
+    assert doc["check"]["damaged"] is True
+
+    # --recover: a complete, clean trace of every surviving period, bit for bit
+    fixed = tmp_path / "fixed.mcap"
+    run_cli("inspect", corrupt, "--recover", fixed, check_rc=1)
+    run_cli("inspect", fixed, "--check", check_rc=0)
+    got = read_trace(fixed)
+    keep = (rows[:, record.index("k")] < k0) | (rows[:, record.index("k")] > k1)
+    assert got.complete
+    assert np.array_equal(got.rows.view(np.uint64), rows[keep].view(np.uint64))
+    assert any("recovered" in e["message"] for e in got.events)
