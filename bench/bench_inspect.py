@@ -9,6 +9,8 @@ and one a tenth as long, then runs each of these in a fresh process, ``--runs`` 
   plot       the same with `--plot` (the streamed min/max envelope and the figure)
   read       trace.iter_rows over the file and nothing else (the decoding baseline)
   import     `import bilateral.inspect` and exit (the memory every process starts with)
+  check      (with --check, once) trace_check.check: the indexed read by mcap's own library
+             plus the sequential one
 
 and prints the median wall time and peak RSS of each, the inspect/read time ratio, and the
 peak RSS of the long trace against the short one (bounded memory: about 1x, not 10x).
@@ -39,6 +41,9 @@ if what in ("inspect", "plot"):
     with contextlib.redirect_stdout(io.StringIO()):
         rc = main(["inspect", path, "--json", *extra])
     assert rc == 0, rc
+elif what == "check":
+    from bilateral import trace_check
+    assert not trace_check.check(path).damaged
 elif what == "read":
     from bilateral.trace import iter_rows
     n = sum(len(b) for b in iter_rows(path))
@@ -75,6 +80,8 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--keep", help="directory to keep (and reuse) the traces in")
+    ap.add_argument("--check", action="store_true",
+                    help="also time `inspect --check`'s integrity check (once, long trace)")
     args = ap.parse_args()
     tmp = None
     if args.keep:
@@ -114,6 +121,10 @@ def main() -> None:
           f"{ri - r_import:.0f} MiB above the import baseline")
     print(f"with --plot: {tp:.2f} s, peak RSS {rp:.0f} vs {rp_short:.0f} MiB "
           f"({rp / rp_short:.2f}x for 10x the periods)")
+    if args.check:
+        tc, rc = measure("check", long_, 1)
+        print(f"integrity check alone ({periods / 1e6:g} M periods, both reads): {tc:.1f} s, "
+              f"peak RSS {rc:.0f} MiB")
     if tmp:
         tmp.cleanup()
 
