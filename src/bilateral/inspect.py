@@ -621,9 +621,6 @@ def _context(scan, path: str) -> Context:
                    stored_summary=stored, complete=scan.complete, raw_config=raw)
 
 
-def _scanner(path):
-    cls = getattr(trace, "TraceScan", None) or trace._Scanner
-    return cls(path)
 
 
 def inspect_trace(path, makers: Iterable[Callable] = ()) -> tuple[dict, TraceSummary, list]:
@@ -635,7 +632,7 @@ def inspect_trace(path, makers: Iterable[Callable] = ()) -> tuple[dict, TraceSum
     sees the same batches, so every output costs one read of the file.
     """
     path = str(path)
-    scan = _scanner(path)
+    scan = trace.TraceScan(path)
     acc = ctx = None
     sinks: list = []
     try:

@@ -28,15 +28,9 @@ from mcap.records import Chunk, Footer, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 
 from . import record
-from .trace import (
-    TOPICS,
-    Problem,
-    TraceScan,
-    TraceWriter,
-    _assemble_rows,
-    _join_periods,
-    _payload_dtype,
-)
+from .trace_format import TOPICS, _payload_dtype
+from .trace_reader import Problem, TraceScan, _assemble_rows, _join_periods
+from .trace_writer import TraceWriter
 
 __all__ = ["check", "recover", "CheckReport", "BadChunk"]
 
