@@ -9,12 +9,16 @@ from __future__ import annotations
 import json
 import shutil
 import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk, Footer, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -562,3 +566,94 @@ def test_damaged_summary_is_reported(source):
     assert rep.damaged and rep.summary_crc_ok is False and not rep.summary_ok
     assert rep.data_crc_ok is True and rep.bad_chunks == []
     assert np.array_equal(bits(read_trace(path).rows), bits(rows))
+
+
+# ------------------------------------------------- damage at the start, in indexes, duplicated
+
+
+def first_definition_offsets(path):
+    """Byte offsets of the data section's Schema and Channel records, walked with mcap's own
+    record framing (independent of the reader under test)."""
+    data = Path(path).read_bytes()
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            out.append((op, pos, length))
+        if op == Opcode.CHUNK:
+            break
+        pos += 9 + length
+    return out
+
+
+@pytest.mark.parametrize("where", ["schema name", "schema text", "channel length",
+                                   "magic", "first 4 KiB"])
+def test_damaged_start_still_recovers_every_period(source, tmp_path, where):
+    """The summary repeats the Schema and Channel records: a damaged copy at the start must
+    not make intact chunks undecodable."""
+    path, rows = source
+    data = bytearray(path.read_bytes())
+    defs = first_definition_offsets(path)
+    joint_schema = next(p for op, p, n in defs if op == Opcode.SCHEMA)
+    first_channel = next((p, n) for op, p, n in defs if op == Opcode.CHANNEL)
+    if where == "schema name":
+        data[joint_schema + 9 + 2 + 4 + 3] ^= 0xFF
+    elif where == "schema text":
+        data[joint_schema + 9 + 200] = 0x8B     # not UTF-8
+    elif where == "channel length":
+        struct.pack_into("<Q", data, first_channel[0] + 1, 1 << 40)
+    elif where == "magic":
+        data[0] ^= 0xFF
+    else:
+        data[:4096] = bytes(4096)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rep = check(bad)
+    assert rep.damaged
+    got = read_trace(bad)
+    # zeroing 4 KiB also destroys any chunk that starts inside it, and only those
+    lost = [ks for ci, ks, _ in chunks_of(path)
+            if where == "first 4 KiB" and ci.chunk_start_offset < 4096]
+    want = without(rows, np.concatenate(lost)) if lost else rows
+    np.testing.assert_array_equal(bits(got.rows), bits(want))
+    p = subprocess.run([sys.executable, "-m", "bilateral.cli", "inspect", str(bad), "--check"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr
+    assert "DAMAGED" in p.stdout
+
+
+def test_repeated_message_index_offset_loses_no_period(source, tmp_path):
+    """A damaged index entry repeating another's offset still sums to the chunk's size; the
+    reader must see that the records do not tile the chunk and walk it instead."""
+    path, rows = source
+    (ci, ks, _), _ = middle_chunk(path)
+    data = bytearray(path.read_bytes())
+    at = ci.message_index_offsets[min(ci.message_index_offsets)]
+    # entry 1 of that channel's index gets entry 0's offset
+    off0 = struct.unpack_from("<Q", data, at + 15 + 8)[0]
+    struct.pack_into("<Q", data, at + 15 + 16 + 8, off0)
+    bad = tmp_path / "dup.mcap"
+    bad.write_bytes(bytes(data))
+    np.testing.assert_array_equal(bits(read_trace(bad).rows), bits(rows))
+
+
+def test_recover_writes_a_duplicated_file_once(source, tmp_path):
+    path, rows = source
+    twice = tmp_path / "twice.mcap"
+    twice.write_bytes(path.read_bytes() * 2)
+    rep = check(twice)
+    assert rep.damaged
+    out = tmp_path / "once.mcap"
+    recover(twice, out)
+    assert not check(out).damaged
+    np.testing.assert_array_equal(bits(read_trace(out).rows), bits(rows))
+
+
+def test_chunk_like_bytes_at_the_very_end_do_not_crash(source, tmp_path):
+    path, _ = source
+    data = path.read_bytes()
+    fake = (bytes([Opcode.CHUNK]) + struct.pack("<Q", 40) + struct.pack("<QQQII", 0, 1, 0, 0, 4)
+            + b"zstd" + bytes(4))
+    bad = tmp_path / "tail.mcap"
+    bad.write_bytes(data[: len(data) // 2] + fake)
+    assert check(bad).damaged      # and no struct.error on the short read

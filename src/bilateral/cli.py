@@ -397,15 +397,19 @@ def cmd_ctl(args) -> int:
 
 # ---- inspect --------------------------------------------------------------------------------
 
-def _trace_arg(path: str, option: str) -> str:
+def _trace_arg(path: str, option: str, damaged_ok: bool = False) -> str:
+    """The path of an existing trace; with ``damaged_ok`` (``--check``, ``--recover``) a file
+    whose opening magic is damaged is left to the damage-tolerant reader."""
     p = Path(path)
     if not p.exists():
         raise ConfigError(path, 0, option, "no such file")
     if p.is_dir():
         raise ConfigError(path, 0, option, "is a directory, not a trace file")
-    with open(p, "rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise ConfigError(path, 0, option, "not an MCAP file (bad magic)")
+    if not damaged_ok:
+        with open(p, "rb") as f:
+            if f.read(8) != b"\x89MCAP0\r\n":
+                raise ConfigError(path, 0, option, "not an MCAP file (bad magic; --check "
+                                                   "reads what a damaged file still holds)")
     return str(p)
 
 
@@ -416,7 +420,7 @@ def cmd_inspect(args) -> int:
     from . import inspect as insp
     from . import plots
 
-    path = _trace_arg(args.trace, "trace")
+    path = _trace_arg(args.trace, "trace", damaged_ok=bool(args.check or args.recover))
     other = _trace_arg(args.against, "--against") if args.against else None
     inputs = [Path(p).resolve() for p in (path, other) if p]
     outputs = {}
@@ -474,24 +478,38 @@ def _inspect(args, path, other, staged, insp, plots):
         makers.append(maker_envelope)
     if args.csv:
         makers.append(lambda n, measured: insp.CsvExport(staged["csv"], n))
+    checking = bool(args.check or args.recover)
     try:
         report, acc, sinks = insp.inspect_trace(path, makers)
     except ValueError as e:
-        raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
+        why = str(e).removeprefix(f"{path}: ")
+        if not checking:
+            raise ConfigError(path, 0, "trace", why)
+        # the integrity report is what a user of --check needs most when nothing is left to
+        # summarise (a run killed within its first chunk, a destroyed start)
+        report = None
+        lines = [f"{path}: no summary: {why}"]
     code = EXIT_OK
-    doc = dict(report)
-    lines = insp.format_report(report)
-    if args.check or args.recover:
+    doc = {"error": lines[0]} if report is None else dict(report)
+    if report is not None:
+        lines = insp.format_report(report)
+    if checking:
         from . import trace_check
 
-        rep = (trace_check.recover(path, staged["recover"]) if args.recover
-               else trace_check.check(path))
+        try:
+            rep = (trace_check.recover(path, staged["recover"]) if args.recover
+                   else trace_check.check(path))
+        except ValueError as e:
+            raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
         doc["check"] = rep.to_dict()
         lines += ["  " + line for line in rep.lines()]
         if args.recover:
             lines.append(f"  recovered {args.recover}")
         if rep.damaged:
             code = EXIT_FAILED
+    if report is None:
+        # only the check could run; it says why the file is unusable
+        return EXIT_FAILED, lines, doc
     if other:
         from . import trace_diff
 

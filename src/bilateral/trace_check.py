@@ -595,7 +595,7 @@ def _check(path) -> tuple[CheckReport, TraceScan]:
     rep.damaged = bool(
         rep.problems or rep.bad_chunks or not rep.header_ok or not rep.data_end
         or rep.data_crc_ok is False or not rep.footer_ok or not rep.summary_ok
-        or rep.agree is not True or rep.truncated_at is not None)
+        or rep.agree is not True or rep.truncated_at is not None or rep.duplicate_periods)
     return rep, sc
 
 
@@ -670,7 +670,21 @@ def recover(path, out_path, *, verify: bool = True) -> CheckReport:
 
         # A second pass for the rows: the first one (inside _check) kept only their digests,
         # so memory stays at one chunk however long the run.
+        written = np.zeros(0, bool)   # by k: a period seen twice (a duplicated chunk) once
         for rows in TraceScan(path):
+            k = rows[:, _K].astype(np.int64)
+            if len(k) and k.max() >= len(written):
+                grown = max(int(k.max()) + 1, 2 * len(written))
+                written = np.concatenate([written, np.zeros(grown - len(written), bool)])
+            fresh = ~written[k] if len(k) else np.zeros(0, bool)
+            _, first_of = np.unique(k, return_index=True)
+            once = np.zeros(len(k), bool)
+            once[first_of] = True
+            keep = fresh & once
+            written[k[keep]] = True
+            rows = rows[keep]
+            if not len(rows):
+                continue
             if first:
                 first = False
                 t0 = float(rows[0, _T]) if len(rows) else 0.0

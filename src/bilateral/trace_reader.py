@@ -232,19 +232,62 @@ class TraceScan:
                   else open(self.path, "rb"))
         with opened as f:
             self.size = _size_of(f)
+            # The summary repeats every Schema and Channel record: read them first, so a
+            # damaged definition at the start of the file does not make intact chunks
+            # undecodable (the data section's own records, read later, take precedence).
+            from_summary = self._summary_definitions(f)
+            f.seek(0)
             if f.read(8) != _MAGIC:
-                # A damaged magic still leaves a readable trace when a Header record follows;
-                # anything else is not an MCAP file at all.
-                if not (self.size is not None and self.size >= 17 and self._plausible(f, 8)
-                        and f.seek(8) == 8 and f.read(1) == bytes([Opcode.HEADER])):
+                # A damaged magic still leaves a readable trace when a Header record follows,
+                # or when the file's end holds an MCAP footer and summary; anything else is
+                # not an MCAP file at all.
+                header_follows = (self.size is not None and self.size >= 17
+                                  and self._plausible(f, 8) and f.seek(8) == 8
+                                  and f.read(1) == bytes([Opcode.HEADER]))
+                if not header_follows and not from_summary:
                     raise ValueError(f"{self.path}: not an MCAP file")
-                self.problems.append(Problem(0, 8, "the file does not start with the MCAP magic"))
+                self.problems.append(Problem(0, 8, "the file does not start with the MCAP magic"
+                                             + ("" if header_follows else
+                                                " and no Header follows; read by its summary")))
                 f.seek(8)
             yield from self._records(f)
         block = self._join_loose()
         if block is not None:
             self.last_chunk = None
             yield block
+
+    def _summary_definitions(self, f) -> bool:
+        """Define the schemas and channels the summary section holds; False if it has none."""
+        size = self.size
+        try:
+            if size is None or size < 8 + _FOOTER_TAIL or not f.seekable():
+                return False
+            f.seek(size - _FOOTER_TAIL)
+            tail = f.read(_FOOTER_TAIL)
+            if tail[:9] != _HEAD.pack(Opcode.FOOTER, 20) or tail[-8:] != _MAGIC:
+                return False
+            summary_start = struct.unpack_from("<Q", tail, 9)[0]
+            stop = size - _FOOTER_TAIL
+            if not 8 < summary_start < stop or stop - summary_start > _SMALL_RECORD_LIMIT:
+                return False
+            f.seek(summary_start)
+            data = f.read(stop - summary_start)
+        except (OSError, ValueError, io.UnsupportedOperation):
+            return False
+        pos, found = 0, []
+        while pos + 9 <= len(data):
+            op, length = _HEAD.unpack_from(data, pos)
+            if pos + 9 + length > len(data):
+                break
+            if op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                rec = _parse_exact(op, data[pos + 9:pos + 9 + length])
+                if rec is not None:
+                    found.append((rec, summary_start + pos))
+            pos += 9 + length
+        # schemas before channels: a channel's kind depends on its schema
+        for rec, at in sorted(found, key=lambda r: not isinstance(r[0], Schema)):
+            self._define(rec, at)
+        return bool(found)
 
     def _records(self, f) -> Iterator[np.ndarray]:
         size = self.size
@@ -372,6 +415,12 @@ class TraceScan:
 
     def _plausible(self, f, off: int) -> bool:
         """Whether a record that parses, with a length that fits its content, starts at off."""
+        try:
+            return self._plausible_at(f, off)
+        except (struct.error, ValueError, OverflowError):
+            return False  # a short read near the end of the file: nothing starts there
+
+    def _plausible_at(self, f, off: int) -> bool:
         f.seek(off)
         op, length = _HEAD.unpack(f.read(9))
         if op == Opcode.CHUNK:
@@ -493,12 +542,15 @@ class TraceScan:
         if isinstance(rec, Schema):
             self.schemas[rec.id] = rec
             return
-        self.channels[rec.id] = rec
         try:
-            self.kinds[rec.id] = self._kind(rec)
-        except ValueError as e:
-            self.kinds[rec.id] = ("other", None)
+            kind = self._kind(rec)
+        except ValueError as e:  # UnicodeDecodeError included: a damaged schema text
             self.problems.append(Problem(pos, None, f"channel {rec.topic} is unusable: {e}"))
+            if self.kinds.get(rec.id, ("other", None))[1] is not None:
+                return  # the summary's copy of it was usable: keep that one
+            kind = ("other", None)
+        self.channels[rec.id] = rec
+        self.kinds[rec.id] = kind
 
     def _kind(self, c: Channel) -> tuple[str, np.dtype | None]:
         schema = self.schemas.get(c.schema_id)
@@ -595,8 +647,8 @@ class TraceScan:
         the chunk; otherwise (a crash cut them off, or the chunk holds other records) the
         chunk is walked record by record.
         """
-        covered = 0
         out = {}
+        starts, ends = [], []
         for cid, entries in index.items():
             offs = np.sort(entries["offset"].astype(np.int64))
             if len(offs) and (offs[0] < 0 or offs[-1] + _MSG_HEADER_SIZE > len(buf)):
@@ -607,9 +659,19 @@ class TraceScan:
             # the chunk, and would hand one topic's messages to another.
             if np.any(heads["op"] != Opcode.MESSAGE) or np.any(heads["chan"] != cid):
                 return None
-            covered += int(heads["len"].sum()) + 9 * len(offs)
+            starts.append(offs)
+            ends.append(offs + 9 + heads["len"].astype(np.int64))
             out[cid] = offs
-        return out if covered == len(buf) else None
+        if not starts:
+            return None
+        # The records must tile the chunk: each starts where the one before ends.  A sum of
+        # lengths would accept a damaged entry repeating another's offset, and drop a period.
+        st, en = np.concatenate(starts), np.concatenate(ends)
+        order = np.argsort(st, kind="stable")
+        st, en = st[order], en[order]
+        if st[0] != 0 or en[-1] != len(buf) or np.any(st[1:] != en[:-1]):
+            return None
+        return out
 
     def _walk(self, data: bytes, pos: int) -> dict[int, np.ndarray]:
         found: dict[int, list[int]] = {}
