@@ -657,3 +657,18 @@ def test_chunk_like_bytes_at_the_very_end_do_not_crash(source, tmp_path):
     bad = tmp_path / "tail.mcap"
     bad.write_bytes(data[: len(data) // 2] + fake)
     assert check(bad).damaged      # and no struct.error on the short read
+
+
+def test_a_lost_config_record_is_named_as_lost(source, tmp_path):
+    path, rows = source
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        (mi,) = [m for m in make_reader(f).get_summary().metadata_indexes if m.name == "config"]
+    data[mi.offset + mi.length // 2] = 0x88      # inside the YAML text: no longer UTF-8
+    bad = tmp_path / "nocfg.mcap"
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "rec.mcap"
+    rep = recover(bad, out)
+    assert rep.damaged and rep.metadata_lost == ["config"]
+    assert any("lost metadata record(s) config" in e for e in event_texts(out))
+    np.testing.assert_array_equal(bits(read_trace(out).rows), bits(rows))

@@ -79,6 +79,7 @@ class CheckReport:
     t_last: float | None = None
     k_gaps: list[tuple[int, int]] = field(default_factory=list)  # inclusive ranges of k
     duplicate_periods: int = 0
+    metadata_lost: list[str] = field(default_factory=list)  # records only the index still has
     events: int = 0
     agree: bool | None = None  # None: no usable index to compare with
     disagreements: list[str] = field(default_factory=list)
@@ -134,6 +135,8 @@ class CheckReport:
             out.append(f"  missing k: {shown}{more} ({self.periods_missing} periods)")
         if self.duplicate_periods:
             out.append(f"  duplicate periods: {self.duplicate_periods}")
+        if self.metadata_lost:
+            out.append(f"  metadata records lost: {', '.join(self.metadata_lost)}")
         out.append(f"  events recovered: {self.events}")
         if self.agree is None:
             out.append("  indexed and sequential reads: not compared (no usable index)")
@@ -257,7 +260,7 @@ def _indexed_read(path: str, size: int) -> _IndexRead:
             summary = reader.get_summary()
         except Exception as e:  # noqa: BLE001
             out.problems.append(Problem(footer.summary_start, None,
-                                        f"summary section does not parse: {e}"))
+                                        f"summary section does not parse: {type(e).__name__}: {e}"))
             return out
         if summary is None:
             return out
@@ -431,7 +434,7 @@ def _read_indexed_metadata(f, size: int, summary, out: _IndexRead) -> None:
                                      f"{mi.name!r}")
         except Exception as e:  # noqa: BLE001
             out.problems.append(Problem(mi.offset, mi.length,
-                                        f"metadata index entry {mi.name!r} is wrong: {e}"))
+                                        f"metadata index entry {mi.name!r} is wrong: {type(e).__name__}: {e}"))
             continue
         out.metadata[m.name] = dict(m.metadata)
 
@@ -590,6 +593,12 @@ def _check(path) -> tuple[CheckReport, TraceScan]:
                              if rep.messages.get(t, 0) != rep.messages_expected.get(t, 0))
             problems.append(Problem(ix.summary_start, None, "messages recovered differ from "
                                                             f"the Statistics counts: {diff}"))
+    # metadata the sequential read could not recover (a damaged config record makes a
+    # recovered trace nameless, which the period counts alone would not reveal)
+    present = {"summary": sc.summary is not None, "config": bool(sc.config)}
+    # every trace TraceWriter makes has a config record, whether or not the index read it
+    names = ["config"] + [n for n in (ix.metadata or {}) if n != "config"]
+    rep.metadata_lost = [n for n in names if not present.get(n, n in sc.metadata)]
 
     rep.problems = sorted(problems, key=lambda p: p.offset)
     rep.damaged = bool(
@@ -618,6 +627,10 @@ def _loss_text(rep: CheckReport) -> str:
         if outside > 0:
             lost.append(f"{outside} periods before k {rep.k_first} or after k {rep.k_last} "
                         f"(its Statistics count {rep.periods_expected})")
+    elif rep.k_first:
+        lost.append(f"{rep.k_first} periods before k {rep.k_first} (every run starts at k 0)")
+    if rep.metadata_lost:
+        lost.append("metadata record(s) " + ", ".join(rep.metadata_lost))
     if rep.bad_chunks:
         lost.append(f"{len(rep.bad_chunks)} unreadable chunk(s) at byte(s) "
                     + ", ".join(str(b.offset) for b in rep.bad_chunks[:8])
