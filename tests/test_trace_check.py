@@ -672,3 +672,25 @@ def test_a_lost_config_record_is_named_as_lost(source, tmp_path):
     assert rep.damaged and rep.metadata_lost == ["config"]
     assert any("lost metadata record(s) config" in e for e in event_texts(out))
     np.testing.assert_array_equal(bits(read_trace(out).rows), bits(rows))
+
+
+def test_damage_only_in_the_index_loses_no_chunk(source, tmp_path):
+    """A flipped byte in the summary's ChunkIndex damages the index, not the chunk: the file
+    is damaged, but no chunk is bad and nothing is reported lost."""
+    path, rows = source
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    ci = max(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    raw = struct.pack("<QQQQ", ci.message_start_time, ci.message_end_time,
+                      ci.chunk_start_offset, ci.chunk_length)
+    at = data.index(raw, summary_start_of(path))
+    data[at + 24] ^= 0x01                       # its chunk_length field
+    bad = tmp_path / "cidx.mcap"
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "rec.mcap"
+    rep = recover(bad, out)
+    assert rep.damaged and rep.bad_chunks == []
+    assert any("index of this chunk is wrong" in p.what for p in rep.problems)
+    assert any("lost nothing" in e for e in event_texts(out))
+    np.testing.assert_array_equal(bits(read_trace(out).rows), bits(rows))

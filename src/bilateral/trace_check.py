@@ -101,6 +101,7 @@ class CheckReport:
             + "; DataEnd " + (f"present ({crc[self.data_crc_ok]})" if self.data_end
                               else "MISSING")
             + "; summary " + (f"ok ({crc[self.summary_crc_ok]})" if self.summary_ok
+                              else "present but fails its CRC" if self.summary_crc_ok is False
                               else "MISSING or unreadable")
             + "; footer " + yn(self.footer_ok, "ok", "MISSING"))
         if self.truncated_at is not None:
@@ -539,6 +540,13 @@ def _check(path) -> tuple[CheckReport, TraceScan]:
     index_chunks = {c.offset: c for c in ix.chunks}
     for c in ix.chunks:
         if not c.ok:
+            seen = scan_chunks.get(c.offset)
+            if seen is not None and seen.ok:
+                # the chunk itself reads; what is damaged is the index's account of it, and
+                # no period is lost for that
+                problems.append(Problem(c.offset, c.length, f"the summary's index of this "
+                                                            f"chunk is wrong: {c.what}"))
+                continue
             b = bad.setdefault(c.offset, BadChunk(c.offset, c.length))
             b.length = b.length or c.length
             b.reasons.append(f"indexed read: {c.what}")
