@@ -694,3 +694,15 @@ def test_damage_only_in_the_index_loses_no_chunk(source, tmp_path):
     assert any("index of this chunk is wrong" in p.what for p in rep.problems)
     assert any("lost nothing" in e for e in event_texts(out))
     np.testing.assert_array_equal(bits(read_trace(out).rows), bits(rows))
+
+
+def test_bytes_appended_after_the_end_are_not_called_a_truncation(source, tmp_path):
+    path, rows = source
+    bad = tmp_path / "junk.mcap"
+    bad.write_bytes(path.read_bytes() + bytes(100))
+    rep = check(bad)
+    assert rep.damaged and rep.truncated_at is None and rep.bad_chunks == []
+    size = path.stat().st_size
+    assert any(p.what == f"100 bytes follow the closing magic at byte {size}"
+               for p in rep.problems)
+    np.testing.assert_array_equal(bits(read_trace(bad).rows), bits(rows))

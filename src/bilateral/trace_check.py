@@ -108,7 +108,9 @@ class CheckReport:
             out.append(f"  truncated at byte {self.truncated_at}")
         elif not self.data_end and not self.footer_ok:
             out.append("  incomplete: the file ends on a record boundary before DataEnd "
-                       "(the writer never closed it)")
+                       "(the writer never closed it)" if not self.problems else
+                       "  incomplete: no DataEnd and no Footer were found (see the problems "
+                       "below)")
         out.append(f"  chunks: {self.chunks_total} total, {self.chunks_readable} readable, "
                    f"{len(self.bad_chunks)} bad")
         for b in self.bad_chunks:

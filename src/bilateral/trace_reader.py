@@ -468,6 +468,19 @@ class TraceScan:
             if tail[:9] == _HEAD.pack(Opcode.FOOTER, 20) and tail[-8:] == _MAGIC:
                 self.footer_ok = True
                 return
+        if size - pos <= _SMALL_RECORD_LIMIT:
+            # bytes appended after a complete file are not a truncation: find its real end
+            f.seek(pos)
+            rest = f.read(size - pos)
+            j = rest.find(_HEAD.pack(Opcode.FOOTER, 20))
+            while j >= 0:
+                if rest[j + _FOOTER_TAIL - 8:j + _FOOTER_TAIL] == _MAGIC:
+                    end = pos + j + _FOOTER_TAIL
+                    self.footer_ok = True
+                    self.problems.append(Problem(end, size - end, (
+                        f"{size - end} bytes follow the closing magic at byte {end}")))
+                    return
+                j = rest.find(_HEAD.pack(Opcode.FOOTER, 20), j + 1)
         self.truncated_at = size
         self.problems.append(Problem(pos, size - pos, (
             f"file truncated at byte {size}: the summary section after DataEnd has no Footer "
