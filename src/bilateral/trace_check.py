@@ -147,7 +147,10 @@ class CheckReport:
             out.append("  indexed and sequential reads: agree")
         else:
             out.append("  indexed and sequential reads: DISAGREE")
-            out += [f"    {d}" for d in self.disagreements]
+            # one per chunk when the index's schema is damaged: the first few say it all
+            out += [f"    {d}" for d in self.disagreements[:10]]
+            if len(self.disagreements) > 10:
+                out.append(f"    ... and {len(self.disagreements) - 10} more (--json lists all)")
         if self.problems:
             out.append("  problems:")
             out += [f"    {p}" for p in self.problems]
