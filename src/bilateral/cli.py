@@ -457,7 +457,8 @@ def cmd_inspect(args) -> int:
             if tmp.exists():
                 tmp.unlink()
     if args.json:
-        print(json.dumps(insp.jsonable(doc), indent=1, allow_nan=False, default=_json_safe))
+        # a diverged run has NaN and Inf, which JSON cannot spell: they become null
+        print(json.dumps(_jsonable(doc), indent=1, allow_nan=False))
     else:
         for line in lines:
             print(line)
@@ -551,14 +552,6 @@ def cmd_layout(args) -> int:
     print(f"{out}: Foxglove layout (paper plots, loop timing, state, events); in Foxglove: "
           "Layouts -> Import from file...")
     return EXIT_OK
-
-
-def _json_safe(o):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 # ---- entry point ----------------------------------------------------------------------------

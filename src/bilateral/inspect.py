@@ -539,21 +539,6 @@ class TraceSummary:
         return out
 
 
-def jsonable(x):
-    """The report with every non-finite float as None: JSON has no NaN or Infinity, and a
-    diverging run does produce them (an impact speed read from a NaN velocity, an error
-    whose square overflows)."""
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def _dig(d, *keys):
     for key in keys:
         if not isinstance(d, dict) or key not in d:
