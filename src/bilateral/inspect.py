@@ -52,42 +52,6 @@ def batched(blocks: Iterable[np.ndarray], rows: int = BATCH_ROWS) -> Iterator[np
 # ---------------------------------------------------------------------------- accumulators
 
 
-class _Delayed:
-    """e[k] = gain * x[k - d] - y[k], streamed: RMS, max and where the max is.
-
-    The history is primed with the first sample, as the loop primes its delay lines, so the
-    error at start-up is what the controller actually saw.
-    """
-
-    def __init__(self, d: int, gain: float):
-        self.d, self.gain = int(d), float(gain)
-        self.hist: np.ndarray | None = None
-        self.sumsq, self.n = 0.0, 0
-        self.max, self.max_t, self.max_k = 0.0, None, None
-
-    def update(self, x: np.ndarray, y: np.ndarray, t: np.ndarray, k: np.ndarray,
-               mask: np.ndarray | None = None) -> None:
-        if self.hist is None:
-            self.hist = np.full(self.d, x[0])
-        xs = np.concatenate([self.hist, x])
-        e = self.gain * xs[: len(x)] - y
-        self.hist = xs[len(xs) - self.d:] if self.d else xs[:0]
-        good = np.isfinite(e) if mask is None else np.isfinite(e) & mask
-        if not good.any():
-            return
-        eg = np.where(good, e, 0.0)
-        self.sumsq += float(np.dot(eg, eg))
-        self.n += int(good.sum())
-        i = int(np.argmax(np.abs(eg)))
-        if abs(eg[i]) > self.max:
-            self.max, self.max_t, self.max_k = float(abs(eg[i])), float(t[i]), int(k[i])
-
-    def result(self) -> dict:
-        return {"rms": math.sqrt(self.sumsq / self.n) if self.n else None,
-                "max": self.max if self.n else None, "max_t": self.max_t, "max_k": self.max_k,
-                "samples": self.n}
-
-
 class _Histogram:
     """Non-negative integer nanosecond values in 1 us bins, with the exact max kept apart."""
 
@@ -335,11 +299,11 @@ class TraceSummary:
             # judge on what the trace has, whatever the driver said
             self.verdict.measured = not self.truth
             self.verdict.__post_init__()
-        self.pos_slave = [_Delayed(self.d1, self.alpha) for _ in range(n)]
-        self.pos_master = [_Delayed(self.d2, 1.0 / self.alpha) for _ in range(n)]
+        self.pos_slave = [summary.DelayedError(self.d1, self.alpha) for _ in range(n)]
+        self.pos_master = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
         # at rest f_e = -alpha f_h; the master feels the slave's force d2 periods late
-        self.force = [_Delayed(self.d2, 1.0 / self.alpha) for _ in range(n)]
-        self.force_contact = [_Delayed(self.d2, 1.0 / self.alpha) for _ in range(n)]
+        self.force = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
+        self.force_contact = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
         self.contacts = [_Contacts(wall, self.period, max(CONTACT_FORCE_FLOOR * noise, 1e-9))
                          for _ in range(n)]
         self.energy = _Energy()

@@ -31,6 +31,43 @@ POSITION_BOUND = 1.0e3   # rad; nothing on a teleoperator legitimately goes that
 GROWTH_FACTOR = 2.0      # quiet-tail velocity RMS growth that counts as instability
 
 
+class DelayedError:
+    """e[k] = gain * x[k - d] - y[k], streamed: RMS, max and where the max is.
+
+    The history is primed with the first sample, as the loop primes its delay lines, so the
+    error at start-up is what the controller actually saw.
+    """
+
+    def __init__(self, d: int, gain: float):
+        self.d, self.gain = int(d), float(gain)
+        self.hist: np.ndarray | None = None
+        self.sumsq, self.n = 0.0, 0
+        self.max, self.max_t, self.max_k = 0.0, None, None
+
+    def update(self, x: np.ndarray, y: np.ndarray, t: np.ndarray, k: np.ndarray,
+               mask: np.ndarray | None = None) -> None:
+        if self.hist is None:
+            self.hist = np.full(self.d, x[0])
+        xs = np.concatenate([self.hist, x])
+        e = self.gain * xs[: len(x)] - y
+        self.hist = xs[len(xs) - self.d:] if self.d else xs[:0]
+        good = np.isfinite(e) if mask is None else np.isfinite(e) & mask
+        if not good.any():
+            return
+        eg = np.where(good, e, 0.0)
+        self.sumsq += float(np.dot(eg, eg))
+        self.n += int(good.sum())
+        i = int(np.argmax(np.abs(eg)))
+        if abs(eg[i]) > self.max:
+            self.max, self.max_t, self.max_k = float(abs(eg[i])), float(t[i]), int(k[i])
+
+    def result(self) -> dict:
+        return {"rms": math.sqrt(self.sumsq / self.n) if self.n else None,
+                "max": self.max if self.n else None, "max_t": self.max_t, "max_k": self.max_k,
+                "samples": self.n}
+
+
+
 @dataclass
 class _Window:
     sumsq: float = 0.0
@@ -57,10 +94,6 @@ class RunSummary:
     min_q: list[float] = field(default_factory=lambda: [math.inf, math.inf])
     max_abs_q: float = 0.0
     nonfinite_t: float | None = None
-    err_sumsq: float = 0.0
-    err_n: int = 0
-    err_max: float = 0.0
-    err_max_t: float = 0.0
     contact_periods: int = 0
     contacts: int = 0
     peak_wall_force: float = 0.0
@@ -68,7 +101,7 @@ class RunSummary:
     impacts: list[tuple[float, float]] = field(default_factory=list)  # (t, speed) per impact
     _last_exit_t: float = -math.inf
     windows: list[_Window] = field(default_factory=list)
-    _tail_qm: np.ndarray | None = None
+    _tracking_err: list | None = None
     _in_contact: bool = False
 
     def __post_init__(self):
@@ -104,24 +137,12 @@ class RunSummary:
 
     def _tracking(self, rows):
         # e[k] = alpha q_m[k - d1] - q_s[k]: the slave is judged against what it was sent.
-        # The channel is primed with the first sample, and so is this history.
-        c, d = self._col, self.d1
-        if self._tail_qm is None:
-            self._tail_qm = [np.full(d, rows[0, c(self.qf, "master", j)]) for j in range(self.n_joints)]
-        for j in range(self.n_joints):
-            qm = rows[:, c(self.qf, "master", j)]
-            hist = np.concatenate([self._tail_qm[j], qm])
-            e = self.alpha * hist[: len(qm)] - rows[:, c(self.qf, "slave", j)]
-            good = np.isfinite(e)
-            if good.any():
-                eg = np.where(good, e, 0.0)
-                self.err_sumsq += float(np.dot(eg, eg))
-                self.err_n += int(good.sum())
-                i = int(np.argmax(np.abs(eg)))
-                if abs(eg[i]) > self.err_max:
-                    self.err_max = float(abs(eg[i]))
-                    self.err_max_t = float(rows[i, c("t")])
-            self._tail_qm[j] = hist[len(hist) - d:] if d else hist[:0]
+        c = self._col
+        if self._tracking_err is None:
+            self._tracking_err = [DelayedError(self.d1, self.alpha) for _ in range(self.n_joints)]
+        t, k = rows[:, c("t")], rows[:, c("k")]
+        for j, acc in enumerate(self._tracking_err):
+            acc.update(rows[:, c(self.qf, "master", j)], rows[:, c(self.qf, "slave", j)], t, k)
 
     def _contact(self, rows):
         if self.wall is None:
@@ -188,9 +209,7 @@ class RunSummary:
             "duration": n * self.period,
             "final_position": {},
             "peak_position": {},
-            "tracking_error_rms": math.sqrt(self.err_sumsq / self.err_n) if self.err_n else None,
-            "tracking_error_max": self.err_max,
-            "tracking_error_max_t": self.err_max_t,
+            **self._tracking_result(),
         }
         if self.last is not None:
             for side in record.SIDES:
@@ -210,6 +229,16 @@ class RunSummary:
             }
         out["verdict"], out["reason"] = self._verdict()
         return out
+
+    def _tracking_result(self) -> dict:
+        accs = self._tracking_err or []
+        n = sum(a.n for a in accs)
+        worst = max(accs, key=lambda a: a.max if a.n else -1.0, default=None)
+        return {"tracking_error_rms": math.sqrt(sum(a.sumsq for a in accs) / n) if n else None,
+                "tracking_error_max": worst.max if worst is not None and worst.n else 0.0,
+                # no error at all (a run at rest) has no place of its maximum: 0, as ever
+                "tracking_error_max_t": (worst.max_t if worst is not None
+                                         and worst.max_t is not None else 0.0)}
 
     def _verdict(self) -> tuple[str, str]:
         if self.nonfinite_t is not None:
