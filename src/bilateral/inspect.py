@@ -85,88 +85,6 @@ class _Histogram:
         return {str(int(i)): int(self.counts[i]) for i in nz}
 
 
-@dataclass
-class _Impact:
-    t: float
-    k: int
-    speed: float
-    peak_force: float = 0.0
-    contacts: int = 1        # entries into the wall, rebounds included
-    time_in_contact: float = 0.0
-    last_exit_t: float = math.inf
-
-    def to_dict(self) -> dict:
-        return {"t": self.t, "k": self.k, "speed": self.speed, "peak_force": self.peak_force,
-                "contacts": self.contacts, "time_in_contact": self.time_in_contact}
-
-
-class _Contacts:
-    """Wall impacts on the slave: entry speed and peak force, rebounds folded in.
-
-    With a wall in the config contact means q_s beyond it (the plant's own definition).  A
-    trace from hardware knows no wall position, so contact there is the environment force
-    above the force sensor's noise floor, which the config states up front (a threshold
-    learned from the run would need a second pass over the file).
-    """
-
-    def __init__(self, wall: float | None, period: float, force_floor: float):
-        self.wall, self.period, self.floor = wall, period, force_floor
-        self.impacts: list[_Impact] = []
-        self.inside = False
-        self.prev_v = 0.0
-        self.peak_force = 0.0
-        self.periods_in_contact = 0
-
-    def update(self, t, k, q, v, f) -> None:
-        if self.wall is not None:
-            inside = q > self.wall
-        else:
-            inside = np.abs(f) > self.floor
-        inside &= np.isfinite(f)
-        if not inside.any() and not self.inside:
-            self.prev_v = float(v[-1])
-            return
-        self.periods_in_contact += int(inside.sum())
-        prev = np.concatenate([[self.inside], inside[:-1]])
-        edges = np.flatnonzero(inside != prev)
-        af = np.abs(np.where(np.isfinite(f), f, 0.0))
-        # split the batch at each edge so peaks go to the impact they belong to
-        bounds = list(edges) + [len(t)]
-        start = 0
-        cur = self.impacts[-1] if self.impacts and self.inside else None
-        for b in bounds:
-            if cur is not None and b > start and inside[start]:
-                cur.peak_force = max(cur.peak_force, float(af[start:b].max()))
-                cur.time_in_contact += (b - start) * self.period
-                self.peak_force = max(self.peak_force, cur.peak_force)
-            if b == len(t):
-                break
-            if inside[b]:
-                speed = abs(float(v[b - 1] if b > 0 else self.prev_v))
-                last = self.impacts[-1] if self.impacts else None
-                if last is not None and t[b] - last.last_exit_t <= summary.REBOUND_S:
-                    last.contacts += 1
-                    cur = last
-                else:
-                    cur = _Impact(float(t[b]), int(k[b]), speed)
-                    self.impacts.append(cur)
-            elif self.impacts:
-                self.impacts[-1].last_exit_t = float(t[b])
-                cur = None
-            start = b
-        self.inside = bool(inside[-1])
-        self.prev_v = float(v[-1])
-
-    def result(self) -> dict:
-        return {"method": "slave position beyond the wall" if self.wall is not None
-                else "environment force above the noise floor",
-                "wall": self.wall, "force_threshold": None if self.wall is not None else self.floor,
-                "impacts": [i.to_dict() for i in self.impacts],
-                "contacts": sum(i.contacts for i in self.impacts),
-                "time_in_contact": self.periods_in_contact * self.period,
-                "peak_force": self.peak_force}
-
-
 class _Energy:
     """Work done on the plants, per source, streamed.
 
@@ -304,7 +222,7 @@ class TraceSummary:
         # at rest f_e = -alpha f_h; the master feels the slave's force d2 periods late
         self.force = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
         self.force_contact = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
-        self.contacts = [_Contacts(wall, self.period, max(CONTACT_FORCE_FLOOR * noise, 1e-9))
+        self.contacts = [summary.Contacts(wall, self.period, max(CONTACT_FORCE_FLOOR * noise, 1e-9))
                          for _ in range(n)]
         self.energy = _Energy()
         self.latency = _Histogram()

@@ -69,6 +69,89 @@ class DelayedError:
 
 
 @dataclass
+class Impact:
+    t: float
+    k: int
+    speed: float
+    peak_force: float = 0.0
+    contacts: int = 1        # entries into the wall, rebounds included
+    time_in_contact: float = 0.0
+    last_exit_t: float = math.inf
+
+    def to_dict(self) -> dict:
+        return {"t": self.t, "k": self.k, "speed": self.speed, "peak_force": self.peak_force,
+                "contacts": self.contacts, "time_in_contact": self.time_in_contact}
+
+
+class Contacts:
+    """Wall impacts on the slave: entry speed and peak force, rebounds folded in.
+
+    With a wall in the config contact means q_s beyond it (the plant's own definition).  A
+    trace from hardware knows no wall position, so contact there is the environment force
+    above the force sensor's noise floor, which the config states up front (a threshold
+    learned from the run would need a second pass over the file).
+    """
+
+    def __init__(self, wall: float | None, period: float, force_floor: float):
+        self.wall, self.period, self.floor = wall, period, force_floor
+        self.impacts: list[Impact] = []
+        self.inside = False
+        self.prev_v = 0.0
+        self.peak_force = 0.0
+        self.periods_in_contact = 0
+        self.entry_speeds: list[float] = []   # every entry, rebounds included
+
+    def update(self, t, k, q, v, f) -> None:
+        if self.wall is not None:
+            inside = q > self.wall
+        else:
+            inside = (np.abs(f) > self.floor) & np.isfinite(f)
+        if not inside.any() and not self.inside:
+            self.prev_v = float(v[-1])
+            return
+        self.periods_in_contact += int(inside.sum())
+        prev = np.concatenate([[self.inside], inside[:-1]])
+        edges = np.flatnonzero(inside != prev)
+        af = np.abs(np.where(np.isfinite(f), f, 0.0))
+        # split the batch at each edge so peaks go to the impact they belong to
+        bounds = list(edges) + [len(t)]
+        start = 0
+        cur = self.impacts[-1] if self.impacts and self.inside else None
+        for b in bounds:
+            if cur is not None and b > start and inside[start]:
+                cur.peak_force = max(cur.peak_force, float(af[start:b].max()))
+                cur.time_in_contact += (b - start) * self.period
+                self.peak_force = max(self.peak_force, cur.peak_force)
+            if b == len(t):
+                break
+            if inside[b]:
+                speed = abs(float(v[b - 1] if b > 0 else self.prev_v))
+                self.entry_speeds.append(speed)
+                last = self.impacts[-1] if self.impacts else None
+                if last is not None and t[b] - last.last_exit_t <= REBOUND_S:
+                    last.contacts += 1
+                    cur = last
+                else:
+                    cur = Impact(float(t[b]), int(k[b]), speed)
+                    self.impacts.append(cur)
+            elif self.impacts:
+                self.impacts[-1].last_exit_t = float(t[b])
+                cur = None
+            start = b
+        self.inside = bool(inside[-1])
+        self.prev_v = float(v[-1])
+
+    def result(self) -> dict:
+        return {"method": "slave position beyond the wall" if self.wall is not None
+                else "environment force above the noise floor",
+                "wall": self.wall, "force_threshold": None if self.wall is not None else self.floor,
+                "impacts": [i.to_dict() for i in self.impacts],
+                "contacts": sum(i.contacts for i in self.impacts),
+                "time_in_contact": self.periods_in_contact * self.period,
+                "peak_force": self.peak_force}
+
+
+@dataclass
 class _Window:
     sumsq: float = 0.0
     sumsq_rel: float = 0.0   # of the relative velocity alpha v_m - v_s
@@ -94,15 +177,9 @@ class RunSummary:
     min_q: list[float] = field(default_factory=lambda: [math.inf, math.inf])
     max_abs_q: float = 0.0
     nonfinite_t: float | None = None
-    contact_periods: int = 0
-    contacts: int = 0
-    peak_wall_force: float = 0.0
-    impact_speeds: list[float] = field(default_factory=list)
-    impacts: list[tuple[float, float]] = field(default_factory=list)  # (t, speed) per impact
-    _last_exit_t: float = -math.inf
+    _contacts: list | None = None    # one Contacts per joint when there is a wall
     windows: list[_Window] = field(default_factory=list)
     _tracking_err: list | None = None
-    _in_contact: bool = False
 
     def __post_init__(self):
         self.win_len = max(1, int(round(WINDOW_S / self.period)))
@@ -148,29 +225,12 @@ class RunSummary:
         if self.wall is None:
             return
         c = self._col
-        for j in range(self.n_joints):
-            qs = rows[:, c(self.qf, "slave", j)]
-            vs = rows[:, c(self.vf, "slave", j)]
-            fw = rows[:, c(self.ff, "slave", j)]
-            t = rows[:, c("t")]
-            inside = qs > self.wall
-            self.contact_periods += int(inside.sum())
-            if inside.any():
-                self.peak_wall_force = max(self.peak_wall_force, float(np.abs(fw[inside]).max()))
-            prev = np.concatenate([[self._in_contact], inside[:-1]])
-            entries = np.flatnonzero(inside & ~prev)
-            exits = np.flatnonzero(~inside & prev)
-            self.contacts += len(entries)
-            for i in sorted(list(entries) + list(exits)):
-                if inside[i]:
-                    speed = float(abs(vs[max(i - 1, 0)]))  # just before the wall was met
-                    self.impact_speeds.append(speed)
-                    # a re-entry soon after leaving is a rebound of the same impact
-                    if t[i] - self._last_exit_t > REBOUND_S:
-                        self.impacts.append((float(t[i]), speed))
-                else:
-                    self._last_exit_t = float(t[i])
-            self._in_contact = bool(inside[-1])
+        if self._contacts is None:
+            self._contacts = [Contacts(self.wall, self.period, 0.0) for _ in range(self.n_joints)]
+        t, k = rows[:, c("t")], rows[:, c("k")]
+        for j, acc in enumerate(self._contacts):
+            acc.update(t, k, rows[:, c(self.qf, "slave", j)], rows[:, c(self.vf, "slave", j)],
+                       rows[:, c(self.ff, "slave", j)])
 
     def _velocity_windows(self, rows):
         c = self._col
@@ -217,15 +277,17 @@ class RunSummary:
         for s, side in enumerate(record.SIDES):
             out["peak_position"][side] = self.peak_q[s]
         if self.wall is not None:
+            accs = self._contacts or []
+            impacts = sorted((i for a in accs for i in a.impacts), key=lambda i: i.t)
             out["contact"] = {
                 "wall": self.wall,
-                "contacts": self.contacts,
-                "time_in_contact": self.contact_periods * self.period,
-                "peak_force": self.peak_wall_force,
-                "impact_speeds": self.impact_speeds,
-                "impacts": len(self.impacts),
-                "impact_times": [t for t, _ in self.impacts],
-                "impact_speeds_first": [v for _, v in self.impacts],
+                "contacts": sum(i.contacts for i in impacts),
+                "time_in_contact": sum(a.periods_in_contact for a in accs) * self.period,
+                "peak_force": max((a.peak_force for a in accs), default=0.0),
+                "impact_speeds": [v for a in accs for v in a.entry_speeds],
+                "impacts": len(impacts),
+                "impact_times": [i.t for i in impacts],
+                "impact_speeds_first": [i.speed for i in impacts],
             }
         out["verdict"], out["reason"] = self._verdict()
         return out
