@@ -34,20 +34,37 @@ def run_cli(*args, check_rc=None):
     return p
 
 
+def simulated(tmp_path_factory, name, preset, *args):
+    path = tmp_path_factory.mktemp("inspect") / f"{name}.mcap"
+    run_cli("simulate", preset, *args, "--out", path, "-q", check_rc=0)
+    return path
+
+
+def rewrite(path, rows, tr, config_yaml=None, metadata=None):
+    """``rows`` written as a trace with ``tr``'s config (or ``config_yaml``)."""
+    with TraceWriter(path, n_joints=tr.n_joints, config_name=tr.config_name,
+                     config_hash=tr.config_hash,
+                     config_yaml=tr.config_yaml if config_yaml is None else config_yaml,
+                     metadata=metadata) as w:
+        w.write(rows)
+    return path
+
+
 @pytest.fixture(scope="module")
 def sim_trace(tmp_path_factory):
     """The paper-simulation preset, simulated whole (30 s, a wall contact, delays of 1)."""
-    path = tmp_path_factory.mktemp("inspect") / "ps.mcap"
-    run_cli("simulate", "paper-simulation", "--out", path, "-q", check_rc=0)
-    return path
+    return simulated(tmp_path_factory, "ps", "paper-simulation")
 
 
 @pytest.fixture(scope="module")
 def unstable_trace(tmp_path_factory):
-    path = tmp_path_factory.mktemp("inspect") / "unstable.mcap"
-    run_cli("simulate", "paper-simulation", "--set", "period=0.04", "--allow-unstable",
-            "--out", path, "-q", check_rc=0)
-    return path
+    return simulated(tmp_path_factory, "unstable", "paper-simulation", "--set", "period=0.04",
+                     "--allow-unstable")
+
+
+@pytest.fixture(scope="module")
+def experiment_trace(tmp_path_factory):
+    return simulated(tmp_path_factory, "pe", "paper-experiment")
 
 
 def schema():
@@ -309,10 +326,7 @@ def test_against_finds_an_injected_difference_at_its_sample(tmp_path, sim_trace)
     rows = tr.rows.copy()
     k_bad = 1234
     rows[k_bad, record.index("command", "slave")] += 0.25
-    other = tmp_path / "changed.mcap"
-    with TraceWriter(other, n_joints=1, config_name=tr.config_name,
-                     config_hash=tr.config_hash, config_yaml=tr.config_yaml) as w:
-        w.write(rows)
+    other = rewrite(tmp_path / "changed.mcap", rows, tr)
 
     p = run_cli("inspect", sim_trace, "--against", other, "--json", check_rc=1)
     cmp = json.loads(p.stdout)["comparison"]
@@ -340,9 +354,7 @@ def test_against_matches_periods_by_index_not_position(tmp_path, sim_trace):
     nan_rows = tr.rows.copy()
     nan_rows[:, record.index("q", "master")] = np.nan  # as hardware writes the truth
     for name, rows in (("dropped", tr.rows[keep]), ("nan", nan_rows)):
-        with TraceWriter(tmp_path / f"{name}.mcap", n_joints=1, config_name="x",
-                         config_hash="y", config_yaml="") as w:
-            w.write(rows)
+        rewrite(tmp_path / f"{name}.mcap", rows, tr)
     c = trace_diff.compare(sim_trace, tmp_path / "dropped.mcap")
     assert (c.matched, c.only_a, c.only_b) == (len(tr.rows) - 3, 3, 0)
     assert not c.differing and not c.same
@@ -477,22 +489,6 @@ def test_layout_command_writes_the_packaged_layout(tmp_path):
 
 
 # ------------------------------------------------------------------ traces from elsewhere
-
-
-def rewrite(path, rows, tr, config_yaml=None, metadata=None):
-    with TraceWriter(path, n_joints=tr.n_joints, config_name=tr.config_name,
-                     config_hash=tr.config_hash,
-                     config_yaml=tr.config_yaml if config_yaml is None else config_yaml,
-                     metadata=metadata) as w:
-        w.write(rows)
-    return path
-
-
-@pytest.fixture(scope="module")
-def experiment_trace(tmp_path_factory):
-    path = tmp_path_factory.mktemp("inspect") / "pe.mcap"
-    run_cli("simulate", "paper-experiment", "--out", path, "-q", check_rc=0)
-    return path
 
 
 def test_hardware_trace_without_a_wall_finds_contacts_by_force(tmp_path, experiment_trace):

@@ -27,34 +27,10 @@ from bilateral import config, record, sim
 from bilateral import summary as run_summary
 from bilateral.trace import Problem, TraceScan, TraceWriter, iter_rows, read_trace
 from bilateral.trace_check import check, recover
+from trace_rows import CONFIG, bits, make_rows
 
 K = record.index("k")
 T = record.index("t")
-CONFIG = dict(config_name="paper-simulation", config_hash="sha256:abc123",
-              config_yaml="period: 0.001\ngains: {Kp: 1.0}\n")
-
-
-def make_rows(n_joints: int, n_rows: int, seed: int = 0, *, jitter: bool = False) -> np.ndarray:
-    """Rows with every field in the range its record.py meaning allows (as in test_trace)."""
-    rng = np.random.default_rng(seed)
-    rows = rng.normal(scale=10.0, size=(n_rows, record.stride(n_joints)))
-    steps = rng.uniform(0.2, 3.0, n_rows) * 1e-3 if jitter else np.full(n_rows, 1e-3)
-    rows[:, K] = np.arange(n_rows)
-    rows[:, T] = np.cumsum(steps) - steps[0]
-    rows[:, record.index("wake_latency_ns")] = rng.integers(-2**40, 2**40, n_rows)
-    rows[:, record.index("compute_ns")] = rng.integers(0, 2**40, n_rows)
-    rows[:, record.index("overruns")] = rng.integers(0, 2**52, n_rows)
-    rows[:, record.index("fault")] = rng.integers(0, 2**32, n_rows)
-    rows[:, record.index("state")] = rng.integers(0, 256, n_rows)
-    for side in record.SIDES:
-        for j in range(n_joints):
-            rows[:, record.index("enc_reg", side, j, n_joints)] = rng.integers(0, 2**32, n_rows)
-    rows[rng.random(n_rows) < 0.1, record.index("q", "master", 0, n_joints)] = np.nan
-    return rows
-
-
-def bits(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a).view(np.uint64)
 
 
 # ------------------------------------------------------------------------------- sources
