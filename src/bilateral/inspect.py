@@ -211,12 +211,10 @@ class TraceSummary:
             self.d2 = _count(_dig(raw, "controller", "delay", "backward"))
             wall = _number(_dig(raw, "environment", "wall", "position"))
             noise = 0.0
-        self.verdict = (summary.for_config(cfg) if cfg is not None else summary.RunSummary(
-            n_joints=n, period=self.period, measured=not self.truth))
-        if cfg is not None and self.verdict.measured != (not self.truth):
-            # judge on what the trace has, whatever the driver said
-            self.verdict.measured = not self.truth
-            self.verdict.__post_init__()
+        # judged on what the trace has, whatever the driver said
+        self.verdict = (summary.for_config(cfg, measured=not self.truth) if cfg is not None
+                        else summary.RunSummary(n_joints=n, period=self.period,
+                                                measured=not self.truth))
         self.pos_slave = [summary.DelayedError(self.d1, self.alpha) for _ in range(n)]
         self.pos_master = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
         # at rest f_e = -alpha f_h; the master feels the slave's force d2 periods late

@@ -372,11 +372,13 @@ class RunSummary:
         return 1e-9
 
 
-def for_config(cfg) -> RunSummary:
+def for_config(cfg, measured: bool | None = None) -> RunSummary:
+    """The summary of a run of ``cfg``; ``measured`` (default: the driver is not the sim)
+    says whether to judge on the sensors rather than the plant's truth."""
     wall = cfg.environment.wall
     enc = cfg.sensors.encoder
     return RunSummary(
         n_joints=cfg.joints, period=cfg.period, alpha=cfg.controller.alpha,
         d1=cfg.controller.delay.forward, wall=wall.position if wall else None,
         encoder_step=(2 * math.pi / enc.counts_per_rev) if enc else None,
-        measured=cfg.driver != "sim")
+        measured=cfg.driver != "sim" if measured is None else measured)
