@@ -166,6 +166,9 @@ class Limits:
     command: float | None = None         # |tau| before saturation
     tracking_error: float | None = None  # |alpha q_m[k-d1] - q_s[k]| rad ...
     tracking_time: float = 0.1           # ... for longer than this, s
+    # while the coupling engages (start, and after a reset) no joint's master-slave relative
+    # speed may exceed this, rad/s: a far side that moved away is blended in, never jumped to
+    engage_velocity: float = 0.5
 
 
 OVERRUN_POLICIES = ("skip", "catch_up")
@@ -187,6 +190,12 @@ class RealTime:
     heartbeat_timeout: float = 0.5  # s of supervisor silence that faults the loop
     lock_memory: bool = True        # mlockall
     dma_latency: bool = True        # hold /dev/cpu_dma_latency at 0 while running
+    # s over which the coupling ramps in at start and after a reset (longer when
+    # limits.engage_velocity needs it)
+    engage_time: float = 0.5
+    # a wake this late (s) faults the loop: the drives held the last command through it.
+    # None: the drive watchdog (can.drive_watchdog_ms)
+    max_stall: float | None = None
 
 
 DRIVERS = ("sim", "can")
@@ -642,20 +651,23 @@ def _optional_positive(c: _Check, path: Key, v: Any) -> float | None:
 
 
 def _limits(c: _Check, path: Key, v: Any, period: float) -> Limits:
-    m = c.mapping(path, v, ("position", "velocity", "command", "tracking_error", "tracking_time"))
+    m = c.mapping(path, v, ("position", "velocity", "command", "tracking_error", "tracking_time",
+                            "engage_velocity"))
     return Limits(
         position=_optional_positive(c, path + ("position",), m.get("position")),
         velocity=_optional_positive(c, path + ("velocity",), m.get("velocity")),
         command=_optional_positive(c, path + ("command",), m.get("command")),
         tracking_error=_optional_positive(c, path + ("tracking_error",), m.get("tracking_error")),
         tracking_time=c.number(path + ("tracking_time",), m.get("tracking_time", 0.1), ge=0),
+        engage_velocity=c.number(path + ("engage_velocity",),
+                                 m.get("engage_velocity", Limits.engage_velocity), gt=0),
     )
 
 
 def _realtime(c: _Check, path: Key, v: Any, period: float) -> RealTime:
     m = c.mapping(path, v, ("priority", "cpu", "spin_us", "overrun_policy", "overrun_limit",
                             "period_limit_periods", "ring_capacity", "heartbeat_timeout",
-                            "lock_memory", "dma_latency"))
+                            "lock_memory", "dma_latency", "engage_time", "max_stall"))
     d = RealTime()
     cpu = m.get("cpu")
 
@@ -687,6 +699,8 @@ def _realtime(c: _Check, path: Key, v: Any, period: float) -> RealTime:
                                    m.get("heartbeat_timeout", d.heartbeat_timeout), gt=0),
         lock_memory=flag("lock_memory"),
         dma_latency=flag("dma_latency"),
+        engage_time=c.number(path + ("engage_time",), m.get("engage_time", d.engage_time), ge=0),
+        max_stall=_optional_positive(c, path + ("max_stall",), m.get("max_stall")),
     )
 
 
