@@ -178,6 +178,9 @@ class Supervisor:
             "period_limit_periods": cfg.rt.period_limit_periods,
             "tmax_ns": round(tmax * 1e9),
             "heartbeat_timeout_ns": round(cfg.rt.heartbeat_timeout * 1e9),
+            # the drives hold the last command through a stall: one past their watchdog faults
+            "max_stall_ns": round((cfg.rt.max_stall if cfg.rt.max_stall is not None
+                                   else cfg.can.drive_watchdog_ms * 1e-3) * 1e9),
             "max_periods": self.max_periods, "stop_periods": STOP_PERIODS,
             "lock_memory": int(cfg.rt.lock_memory), "ring_capacity": cfg.rt.ring_capacity,
         })
