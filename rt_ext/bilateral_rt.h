@@ -45,7 +45,9 @@ enum bl_fault {
     BL_FAULT_HEARTBEAT = 1u << 6, /* the supervisor went silent */
     BL_FAULT_ESTOP = 1u << 7,     /* e-stop engaged */
     BL_FAULT_PERIOD = 1u << 8,    /* measured period over the exact T_max, persistently */
-    BL_FAULT_DRIVER = 1u << 9     /* the driver reported an error */
+    BL_FAULT_DRIVER = 1u << 9,    /* the driver reported an error in this period */
+    BL_FAULT_STALL = 1u << 10     /* a wake later than max_stall: the drives held the last
+                                   * command through it */
 };
 
 /* Lifecycle states as the loop reports them (the supervisor adds CONFIGURED/ARMED). */
@@ -136,6 +138,7 @@ typedef struct {
     int n_joints;
     double period;
     bl_limits limits;
+    int reset_periods;      /* periods a reset request stays pending (>= 1), see bl_loop */
     int substeps;
     int flush_tiny;         /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
@@ -194,13 +197,37 @@ struct bl_loop;
 
 /* A bus driver, the loop's only view of the drives (python-can's BusABC in spirit):
  * read fills loop->meas for the sample at time t, write sends loop->applied, safe_stop
- * commands zero on every axis.  All three must be real-time safe.  Return 0 on success,
- * a nonzero fault code otherwise; the loop acts on it, nothing is thrown. */
+ * commands zero on every axis.  All of them must be real-time safe.  Return 0 on success,
+ * a nonzero fault code otherwise; the loop acts on it, nothing is thrown.
+ *
+ * What read()/write() return counts for the period it is returned in only: the loop ORs
+ * BL_FAULT_DRIVER into that period's active causes (a failed write() into the next period's,
+ * the one whose command it failed to deliver) and latches it like any other cause.  A driver
+ * whose drives are still unusable must therefore keep returning nonzero every period until
+ * recover() has brought them back; a driver that returns 0 again lets a reset clear the
+ * fault.
+ *
+ * recover (optional, NULL for the simulated plant): RT-safe, bounded work, no blocking.
+ * The loop calls it once per period, after read() and the safety check and before write(),
+ * while a reset request is pending (bl_loop.reset_pending > 0), a fault is latched, and no
+ * cause other than the driver's own (BL_FAULT_DRIVER) is active in that period.  Each
+ * call starts or continues the driver's own recovery; for CAN: the CiA 402 fault reset (a
+ * rising edge on controlword bit 7, 0x0080), then the shutdown / switch-on / enable-operation
+ * walk, all sent with zero command (the loop holds zero command on every axis while the
+ * fault is latched).  It returns 0 once the drives can be driven again (every drive in
+ * operation enabled, as read in this period), nonzero while still recovering or when
+ * recovery is impossible.  The loop clears the latched fault only in a period in which
+ * recover() returned 0 (or is NULL) AND no cause is active (no runner cause, no driver
+ * error from read()/write(), no safety check).  The first command after that is the
+ * gently engaging one (see BL_STATE_ENGAGING).  If the reset window runs out first, the
+ * request is dropped and the loop stays in fault: the driver may then stop its walk (the
+ * next reset request starts it again with a fresh rising edge). */
 typedef struct bl_driver {
     void *ctx;
     int (*read)(struct bl_driver *d, struct bl_loop *L, double t);
     int (*write)(struct bl_driver *d, struct bl_loop *L, double t);
     void (*safe_stop)(struct bl_driver *d, struct bl_loop *L);
+    int (*recover)(struct bl_driver *d, struct bl_loop *L);
 } bl_driver;
 
 typedef struct bl_loop {
@@ -210,11 +237,32 @@ typedef struct bl_loop {
     double f_star_now;      /* exogenous force at the current sample */
     double const_value, const_from, const_until; /* F* = const_value on [from, until) */
     int released[2];        /* the operator has let go of this side (from the sample on) */
-    /* safety: written by the thread running the loop; fault_external and the requests by
-     * the real-time runner (rt.c) just before bl_loop_period */
-    uint32_t fault_latched, fault_active, fault_external;
-    int tracking_count;
-    int reset_request;      /* leave fault at this period if no cause is active */
+    /* safety: written by the thread running the loop; fault_external, zero_command and the
+     * requests by the real-time runner (rt.c) just before bl_loop_period, or between
+     * lock-step batches (module.c Loop.command) */
+    uint32_t fault_latched, fault_active;
+    uint32_t fault_external; /* the runner's causes (heartbeat, e-stop, overrun, period,
+                              * stall), for this period; lock-step keeps them until changed */
+    uint32_t fault_write;   /* BL_FAULT_DRIVER if the last write() failed: active in the next
+                             * period, the one whose command it did not deliver */
+    int tracking_count;     /* consecutive tracking-error periods; counts only while the loop
+                             * commands (held at zero it would build a fault no reset could
+                             * clear) */
+    /* Reset: bl_loop_request_reset() sets reset_pending to p.reset_periods.  In each period
+     * with reset_pending > 0:
+     *  - no fault latched, or a cause other than BL_FAULT_DRIVER active (e-stop still
+     *    engaged, heartbeat lost, a limit still over, ...): the request is dropped
+     *    (reset_pending = 0) and the fault stays: releasing that cause later does not clear
+     *    it without a new request;
+     *  - otherwise drv.recover() is called (if any); when it returned 0 and no cause at all
+     *    is active, the latch is cleared and reset_pending = 0 (the fault is gone from this
+     *    very period's record);
+     *  - otherwise reset_pending counts down by one; at 0 the request has expired and the
+     *    loop stays in fault.
+     * So reset_pending == 0 after a request means it has been decided: fault_latched says
+     * how.  Written by the loop's thread; set by the runner (rt.c) or between lock-step
+     * batches (module.c Loop.command). */
+    int reset_pending;
     int zero_command;       /* stopping: hold zero command without a fault */
     int state;              /* enum bl_state */
     int inject_nan;         /* fault injection: the next force reading is NaN */
@@ -260,9 +308,10 @@ void bl_plant_only_sense(struct bl_loop *L, double t);
 void bl_plant_only_advance(struct bl_loop *L, double t, const double *applied, int n_sub);
 
 /* safety (loop.c) */
-uint32_t bl_safety_check(bl_loop *L, const double *rec);
+uint32_t bl_safety_check(bl_loop *L, const double *rec, int held);
 
 /* loop.c */
+void bl_loop_request_reset(bl_loop *L); /* RT-safe: a reset request, see reset_pending */
 int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
                  const double *profile_f);
 void bl_loop_reset(bl_loop *L);

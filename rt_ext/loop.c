@@ -148,6 +148,9 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
     L->drv.read = sim_read;
     L->drv.write = sim_write;
     L->drv.safe_stop = sim_safe_stop;
+    L->drv.recover = NULL; /* the simulated plant has nothing to recover */
+    if (L->p.reset_periods < 1)
+        L->p.reset_periods = 1;
     bl_loop_reset(L);
     return 0;
 }
@@ -160,9 +163,9 @@ void bl_loop_reset(bl_loop *L)
     int side, j;
     L->k = 0;
     L->profile_cursor = 0;
-    L->fault_latched = L->fault_active = L->fault_external = 0;
+    L->fault_latched = L->fault_active = L->fault_external = L->fault_write = 0;
     L->tracking_count = 0;
-    L->reset_request = L->zero_command = L->inject_nan = 0;
+    L->reset_pending = L->zero_command = L->inject_nan = 0;
     L->state = BL_STATE_RUNNING;
     L->const_value = NAN;
     L->const_from = L->const_until = 0.0;
@@ -193,9 +196,18 @@ static int over(double x, double limit)
     return limit > 0.0 && (x > limit || x < -limit);
 }
 
+/* A reset request: pending for p.reset_periods periods (see bl_loop.reset_pending).
+ * RT-safe. */
+void bl_loop_request_reset(bl_loop *L)
+{
+    L->reset_pending = L->p.reset_periods;
+}
+
 /* Fault causes present in this period's measurements and commands (the record's controller
- * columns).  Tracking keeps its counter here.  RT-safe. */
-uint32_t bl_safety_check(bl_loop *L, const double *rec)
+ * columns).  Tracking keeps its counter here, and only while the loop commands: `held` (zero
+ * command since the last period) means no tracking is being attempted, so an error then is
+ * no fault of the coupling and must not build one up.  RT-safe. */
+uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
 {
     const bl_params *p = &L->p;
     const bl_limits *lim = &p->limits;
@@ -216,7 +228,9 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec)
                 a |= BL_FAULT_COMMAND;
         }
     }
-    if (lim->tracking > 0.0) {
+    if (held) {
+        L->tracking_count = 0;
+    } else if (lim->tracking > 0.0) {
         /* against what the slave was sent: alpha q_m[k - d1] */
         const bl_delay_line *l = &L->line[BL_MASTER];
         int slot = l->head - p->ctl.d1;
@@ -244,8 +258,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     const bl_params *p = &L->p;
     const int n = p->n_joints;
     double t = (double)L->k * p->period;
-    uint32_t active;
-    int side, j, hold;
+    uint32_t active, drv = L->fault_write;
+    int side, j, hold, held = L->fault_latched || L->zero_command;
 
     rec[BL_F_K] = (double)L->k;
     rec[BL_F_T] = t;
@@ -255,10 +269,11 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
 
     /* The sim driver is called directly so the compiler can inline it: an indirect call
      * costs little, but it hides the whole plant from the optimiser. */
+    L->fault_write = 0;
     if (L->drv.read == sim_read)
         sim_read(&L->drv, L, t);
     else if (L->drv.read(&L->drv, L, t))
-        L->fault_external |= BL_FAULT_DRIVER;
+        drv |= BL_FAULT_DRIVER;
     if (L->inject_nan) {
         L->meas[BL_SLAVE][0].force_v = NAN;
         L->inject_nan = 0;
@@ -266,11 +281,22 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     bl_controller_step(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
                        L->command, rec);
 
-    active = L->fault_external | bl_safety_check(L, rec);
-    if (L->reset_request) {
-        if (active == 0) /* only once every cause has cleared */
-            L->fault_latched = 0;
-        L->reset_request = 0;
+    active = L->fault_external | drv | bl_safety_check(L, rec, held);
+    if (L->reset_pending > 0) {
+        if (!L->fault_latched || (active & ~(uint32_t)BL_FAULT_DRIVER)) {
+            /* nothing to reset, or a cause the drives cannot remove is still there: refused */
+            L->reset_pending = 0;
+        } else {
+            /* only the drives may still be in the way: let them recover, and clear once
+             * they are back and every cause has gone */
+            int busy = L->drv.recover ? L->drv.recover(&L->drv, L) : 0;
+            if (!busy && active == 0) {
+                L->fault_latched = 0;
+                L->reset_pending = 0;
+            } else {
+                L->reset_pending--;
+            }
+        }
     }
     L->fault_latched |= active;
     L->fault_active = active;
@@ -307,7 +333,7 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     if (L->drv.write == sim_write)
         sim_write(&L->drv, L, t);
     else if (L->drv.write(&L->drv, L, t))
-        L->fault_external |= BL_FAULT_DRIVER;
+        L->fault_write = BL_FAULT_DRIVER;
     L->k++;
 }
 

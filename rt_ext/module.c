@@ -125,7 +125,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     PyObject *spec, *plants, *pt = NULL, *pf = NULL;
     bl_params p;
     long long n_joints, substeps, seed_lo, seed_hi, d1, d2, velocity, actuation, has_enc,
-        bits, has_force, flush_tiny, tracking_periods;
+        bits, has_force, flush_tiny, tracking_periods, reset_periods;
     double *tbuf = NULL, *fbuf = NULL;
     Py_ssize_t np_ = 0;
     int rc;
@@ -159,9 +159,15 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
         get_double(spec, "limit_velocity", &p.limits.velocity) ||
         get_double(spec, "limit_command", &p.limits.command) ||
         get_double(spec, "limit_tracking", &p.limits.tracking) ||
-        get_int(spec, "tracking_periods", &tracking_periods))
+        get_int(spec, "tracking_periods", &tracking_periods) ||
+        get_int(spec, "reset_periods", &reset_periods))
         return -1;
+    if (reset_periods < 1 || reset_periods > 1000000000LL) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: reset_periods must be 1..1e9");
+        return -1;
+    }
     p.limits.tracking_periods = (int)tracking_periods;
+    p.reset_periods = (int)reset_periods;
     /* range checks before narrowing to int: 2**32 must not become 0 */
     if (n_joints < 1 || n_joints > BL_MAX_JOINTS || substeps < 1 || substeps > BL_MAX_SUBSTEPS ||
         d1 < 0 || d1 > 1000000 || d2 < 0 || d2 > 1000000 || velocity < 0 || velocity > 2 ||
@@ -307,6 +313,49 @@ static PyObject *Loop_reset(LoopObject *self, PyObject *unused)
     Py_RETURN_NONE;
 }
 
+/* command(estop=None, reset=False): between lock-step batches, what the real-time runner's
+ * mailbox does at a period boundary: estop=True/False engages or releases the e-stop cause
+ * (it stays until changed: lock-step has no runner recomputing it), reset=True is one reset
+ * request (pending for reset_periods periods).  Not while a batch or a runner owns the loop. */
+static PyObject *Loop_command(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"estop", "reset", NULL};
+    PyObject *estop = Py_None;
+    int reset = 0;
+    if (check_ready(self))
+        return NULL;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "|$Op", kwlist, &estop, &reset))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running: use RealTime.command");
+        return NULL;
+    }
+    if (estop != Py_None) {
+        int on = PyObject_IsTrue(estop);
+        if (on < 0)
+            return NULL;
+        if (on)
+            self->loop.fault_external |= BL_FAULT_ESTOP;
+        else
+            self->loop.fault_external &= ~(uint32_t)BL_FAULT_ESTOP;
+    }
+    if (reset)
+        bl_loop_request_reset(&self->loop);
+    Py_RETURN_NONE;
+}
+
+/* status(): the loop's safety state after the last period (lock-step). */
+static PyObject *Loop_status(LoopObject *self, PyObject *unused)
+{
+    (void)unused;
+    if (check_ready(self))
+        return NULL;
+    return Py_BuildValue("{s:K,s:I,s:I,s:i,s:i}", "periods", (unsigned long long)self->loop.k,
+                         "fault", (unsigned)self->loop.fault_latched, "fault_active",
+                         (unsigned)self->loop.fault_active, "state", self->loop.state,
+                         "reset_pending", self->loop.reset_pending);
+}
+
 static PyObject *Loop_get_k(LoopObject *self, void *c)
 {
     (void)c;
@@ -441,6 +490,9 @@ static PyMethodDef Loop_methods[] = {
     {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
      "run(out, n): n lock-step periods, records into out."},
     {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},
+    {"command", (PyCFunction)(void (*)(void))Loop_command, METH_VARARGS | METH_KEYWORDS,
+     "command(estop=None, reset=False): e-stop and reset between lock-step batches"},
+    {"status", (PyCFunction)Loop_status, METH_NOARGS, "fault, fault_active, state, reset_pending"},
     {NULL, NULL, 0, NULL}};
 
 static PyGetSetDef Loop_getset[] = {
@@ -639,7 +691,7 @@ static PyObject *RealTime_status(RealTimeObject *self, PyObject *unused)
     bl_status *st = &self->rt.st;
     (void)unused;
     return Py_BuildValue(
-        "{s:K,s:K,s:K,s:K,s:L,s:L,s:L,s:L,s:L,s:I,s:I,s:i,s:O,s:L}", "periods",
+        "{s:K,s:K,s:K,s:K,s:L,s:L,s:L,s:L,s:L,s:I,s:I,s:i,s:O,s:L,s:i,s:I,s:I}", "periods",
         (unsigned long long)atomic_load(&st->periods), "overruns",
         (unsigned long long)atomic_load(&st->overruns), "missed",
         (unsigned long long)atomic_load(&st->missed), "drops",
@@ -652,7 +704,10 @@ static PyObject *RealTime_status(RealTimeObject *self, PyObject *unused)
         (unsigned)atomic_load(&st->fault_latched), "fault_active",
         (unsigned)atomic_load(&st->fault_active), "state", (int)atomic_load(&st->state),
         "running", atomic_load(&st->running) ? Py_True : Py_False, "t_start_ns",
-        (long long)atomic_load(&self->rt.t_start_ns));
+        (long long)atomic_load(&self->rt.t_start_ns), "reset_pending",
+        (int)atomic_load(&st->reset_pending), "reset_seen",
+        (unsigned)atomic_load(&st->reset_seen), "reset_requested",
+        (unsigned)self->cmd.reset_count);
 }
 
 /* histogram(out): copy the wake-latency histogram (BL_HIST_BINS uint64 counts, 1 us bins). */
@@ -817,6 +872,7 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "FAULT_ESTOP", BL_FAULT_ESTOP) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_PERIOD", BL_FAULT_PERIOD) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_DRIVER", BL_FAULT_DRIVER) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_STALL", BL_FAULT_STALL) < 0 ||
         PyModule_AddIntConstant(m, "STATE_CONFIGURED", BL_STATE_CONFIGURED) < 0 ||
         PyModule_AddIntConstant(m, "STATE_ARMED", BL_STATE_ARMED) < 0 ||
         PyModule_AddIntConstant(m, "STATE_RUNNING", BL_STATE_RUNNING) < 0 ||

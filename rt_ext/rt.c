@@ -79,7 +79,7 @@ static void apply_command(bl_rt *R, const bl_command *c, bl_command *prev)
     L->p.ctl.kd = c->kd;
     L->p.ctl.pe = c->pe;
     if (c->reset_count != prev->reset_count)
-        L->reset_request = 1;
+        bl_loop_request_reset(L);
     if (c->inject_nan_count != prev->inject_nan_count)
         L->inject_nan = 1;
     *prev = *c;
@@ -196,6 +196,8 @@ static void *rt_main(void *arg)
         atomic_store_explicit(&st->fault_latched, L->fault_latched, memory_order_relaxed);
         atomic_store_explicit(&st->fault_active, L->fault_active, memory_order_relaxed);
         atomic_store_explicit(&st->state, L->state, memory_order_relaxed);
+        atomic_store_explicit(&st->reset_pending, L->reset_pending, memory_order_relaxed);
+        atomic_store_explicit(&st->reset_seen, prev.reset_count, memory_order_relaxed);
         atomic_store_explicit(&st->periods, L->k, memory_order_release);
 
         if (stopping && --stopping == 0)

@@ -53,6 +53,11 @@ typedef struct {
     _Atomic uint32_t fault_latched;    /* [rt] */
     _Atomic uint32_t fault_active;     /* [rt] */
     _Atomic int32_t state;             /* [rt] enum bl_state */
+    _Atomic int32_t reset_pending;     /* [rt] periods a reset request has left; 0: decided
+                                        * (or none), see bl_loop.reset_pending */
+    _Atomic uint32_t reset_seen;       /* [rt] the mailbox's reset_count the loop has taken:
+                                        * once it equals the count written, reset_pending
+                                        * speaks of that request */
     _Atomic int32_t running;           /* [rt] 1 while the thread is in its loop */
     _Atomic uint64_t sup_heartbeat;    /* [sup] incremented while the supervisor is alive */
     _Atomic uint64_t hist[BL_HIST_BINS]; /* [rt] wake latency histogram */

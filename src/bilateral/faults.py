@@ -15,6 +15,7 @@ FAULTS = {
     _rt.FAULT_ESTOP: "e-stop",
     _rt.FAULT_PERIOD: "measured period over the exact T_max",
     _rt.FAULT_DRIVER: "driver error",
+    _rt.FAULT_STALL: "stall (a wake later than rt.max_stall: the drives held the last command)",
 }
 
 STATES = {

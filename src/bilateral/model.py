@@ -24,6 +24,7 @@ class ModelError(BilateralError):
     exit_code = 2
 
 VELOCITY_CODES = {"exact": 0, "difference": 1, "filtered": 2}
+RESET_WINDOW_S = 1.0  # s a reset request stays pending (rt_ext/bilateral_rt.h, reset_pending)
 ACTUATION_CODES = {"immediate": 0, "next_sample": 1}
 
 
@@ -148,6 +149,9 @@ def loop_spec(cfg: Config) -> dict:
         "limit_command": cfg.limits.command or 0.0,
         "limit_tracking": cfg.limits.tracking_error or 0.0,
         "tracking_periods": max(1, math.ceil(cfg.limits.tracking_time / T - 1e-9)),
+        # how long a reset request waits for the drives to recover (a CiA 402 fault reset and
+        # state-machine walk takes a few periods per drive) before it is dropped
+        "reset_periods": max(1, math.ceil(RESET_WINDOW_S / T - 1e-9)),
         # The operator holds the master; the wall stands in front of the slave.
         "plant": [
             side(cfg.plant.master, op.stiffness, op.damping, None, True, op.release,

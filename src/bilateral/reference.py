@@ -20,8 +20,9 @@ MASK64 = (1 << 64) - 1
 VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = 0, 1, 2
 ACT_IMMEDIATE, ACT_NEXT_SAMPLE = 0, 1
 MAX_JOINTS = 16
-STATE_RUNNING, STATE_FAULT = 2, 5
+STATE_RUNNING, STATE_STOPPING, STATE_FAULT = 2, 3, 5
 FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY, FAULT_COMMAND, FAULT_TRACKING = 2, 4, 8, 16, 32
+FAULT_ESTOP, FAULT_DRIVER = 128, 512
 TINY = 1e-200
 
 
@@ -307,8 +308,24 @@ class Loop:
         self.ctl = [[JointController() for _ in range(n)] for _ in range(2)]
         self.lines = [DelayLine(s["d1"], n), DelayLine(s["d2"], n)]
         self.profile = Profile(s["profile_t"], s["profile_f"])
-        self.fault_latched = 0
+        self.fault_latched = self.fault_active = 0
+        self.fault_external = 0  # the runner's causes (Loop.command's e-stop in lock-step)
         self.tracking_count = 0
+        self.reset_pending = 0
+        self.zero_command = False
+        self.state = STATE_RUNNING
+
+    def command(self, estop=None, reset: bool = False) -> None:
+        """Between batches, like ``_rt.Loop.command``: e-stop on/off, one reset request."""
+        if estop is not None:
+            self.fault_external = (self.fault_external | FAULT_ESTOP if estop
+                                   else self.fault_external & ~FAULT_ESTOP)
+        if reset:
+            self.reset_pending = self.spec["reset_periods"]
+
+    def status(self) -> dict:
+        return {"periods": self.k, "fault": self.fault_latched, "fault_active": self.fault_active,
+                "state": self.state, "reset_pending": self.reset_pending}
 
     def period(self, rec) -> None:
         """read -> update -> write for one sample, filling one record row."""
@@ -354,11 +371,23 @@ class Loop:
                     else meas[i][j]["force_v"]) for j in range(n)] for i in range(2)]
 
         # safety: a latched fault puts zero on every axis in this very period
-        active = self.safety(q, v, tau, f_meas)
+        held = self.fault_latched != 0 or self.zero_command  # zero command since last period
+        active = self.fault_external | self.safety(q, v, tau, f_meas, held)
+        if self.reset_pending > 0:  # rt_ext/loop.c: the reset window (no driver to recover)
+            if not self.fault_latched or active & ~FAULT_DRIVER:
+                self.reset_pending = 0
+            elif active == 0:
+                self.fault_latched = 0
+                self.reset_pending = 0
+            else:
+                self.reset_pending -= 1
         self.fault_latched |= active
-        hold = self.fault_latched != 0
+        self.fault_active = active
+        hold = self.fault_latched != 0 or self.zero_command
+        self.state = (STATE_FAULT if self.fault_latched else
+                      STATE_STOPPING if self.zero_command else STATE_RUNNING)
         rec[record.HEADER.index("fault")] = float(self.fault_latched)
-        rec[record.HEADER.index("state")] = float(STATE_FAULT if hold else STATE_RUNNING)
+        rec[record.HEADER.index("state")] = float(self.state)
         if hold:
             command = [[0.0] * n for _ in range(2)]
 
@@ -397,7 +426,7 @@ class Loop:
                 side.advance(j, constant, fsub, applied[i][j], substeps)
         self.k += 1
 
-    def safety(self, q, v, tau, f_meas) -> int:
+    def safety(self, q, v, tau, f_meas, held: bool) -> int:
         """Fault causes in this period (rt_ext/loop.c bl_safety_check)."""
         s, n = self.spec, self.n
 
@@ -415,7 +444,9 @@ class Loop:
                     a |= FAULT_VELOCITY
                 if over(tau[i][j], s["limit_command"]):
                     a |= FAULT_COMMAND
-        if s["limit_tracking"] > 0.0:
+        if held:  # no tracking is attempted at zero command: nothing to count
+            self.tracking_count = 0
+        elif s["limit_tracking"] > 0.0:
             tracking = False
             for j in range(n):
                 qm_d, _ = self.lines[0].delayed(j)  # what the slave was sent
