@@ -92,12 +92,17 @@ class Progress:
 def cmd_simulate(args) -> int:
     from . import config as config_mod
     from . import plots, sim, summary
+    from .locks import Claims
+    from .staging import StagedOutput
     from .trace import TraceWriter
+    from .trace_writer import TraceWriteError
 
     cfg = config_mod.load(args.config, args.overrides)
     out = _writable(args.out or f"{cfg.name}.mcap", "--out")
     if args.plot:
         _writable(args.plot, "--plot")
+    if args.n_periods is not None and args.n_periods < 1:
+        raise ConfigError("--periods", 1, "periods", "must be at least 1")
     _check_model(cfg)
     from .supervisor import gate_or_refuse
 
@@ -105,21 +110,28 @@ def cmd_simulate(args) -> int:
     cfg, drive_note = _drive_critical_mode(cfg, gate)
     if drive_note:
         print(f"bilateral simulate: {drive_note}", file=sys.stderr)
-    if args.n_periods is not None and args.n_periods < 1:
-        raise ConfigError("--periods", 1, "periods", "must be at least 1")
     n_total = cfg.n_periods if args.n_periods is None else args.n_periods
 
+    # a lock-step run against `bilateral hil` drives that bus: it is claimed before anything
+    # opens it, and the output before anything is written
+    claims = Claims(*_bus_locks(cfg)).acquire()
+    staged = None if args.no_trace else StagedOutput(out).open()
+    if staged is not None and staged.kept_aside:
+        print(f"bilateral simulate: kept {staged.kept_aside}, the staging file of a run that "
+              "did not finish (`bilateral inspect` reads it, --recover repairs it)",
+              file=sys.stderr)
     acc = summary.for_config(cfg)
     envelope = plots.Envelope(cfg.joints) if args.plot else None
     progress = Progress(n_total, "simulate", enabled=not args.quiet)
-    meta = {"run": {"mode": "lock-step", "driver": "sim", "impl": args.impl,
+    meta = {"run": {"mode": "lock-step", "driver": cfg.driver, "impl": args.impl,
                     "scheduler": "none (virtual clock)", "bilateral": __version__}}
     writer = None
-    if not args.no_trace:
-        writer = TraceWriter(out, n_joints=cfg.joints, config_name=cfg.name,
-                             config_hash=cfg.hash(), config_yaml=cfg.to_yaml(), metadata=meta)
+    ok = False
     try:
-        if writer:
+        if staged is not None:
+            writer = TraceWriter(staged.file, n_joints=cfg.joints, config_name=cfg.name,
+                                 config_hash=cfg.hash(), config_yaml=cfg.to_yaml(),
+                                 metadata=meta)
             writer.log(0.0, "info", f"simulation of {cfg.name} ({cfg.hash()}) started: "
                        f"{n_total} periods of {cfg.period * 1e3:g} ms")
             writer.log(0.0, "info" if gate.ok else "warning",
@@ -142,11 +154,27 @@ def cmd_simulate(args) -> int:
             level = "info" if result["verdict"] == "stable" else "warning"
             writer.log(done * cfg.period, level, f"verdict: {result['verdict']}: {result['reason']}")
             writer.close(summary=result)
+        ok = True
+    except TraceWriteError as e:
+        progress.close()
+        raise TraceWriteError(f"{e}; the simulation was stopped"
+                              + _kept(staged, writer)) from None
     except BaseException:
         progress.close()
         if writer:
-            writer.close(summary=None)
+            try:
+                writer.close(summary=None)
+            except TraceWriteError:
+                pass
+        if staged is not None:
+            where = _kept(staged, writer)
+            if where:
+                print(f"bilateral simulate: stopped{where}", file=sys.stderr)
         raise
+    finally:
+        if staged is not None and ok:
+            staged.commit(success=True)
+        claims.release()
 
     if envelope:
         wall = cfg.environment.wall
@@ -154,6 +182,25 @@ def cmd_simulate(args) -> int:
                            wall=wall.position if wall else None)
     _print_summary(cfg, result, out if writer else None, args.plot, gate)
     return EXIT_OK
+
+
+def _kept(staged, writer) -> str:
+    """Put a failed command's partial trace where the staging rules say, and say where
+    ("" when nothing was recorded and the staging file was removed)."""
+    if staged is None:
+        return ""
+    if writer is None or writer.samples_written == 0:
+        staged.discard()
+        return ""
+    final = staged.commit(success=False)
+    return f"; the partial trace is {final}" if final else ""
+
+
+def _bus_locks(cfg) -> list:
+    """The single-instance locks a config's run needs before it may open its bus."""
+    from .locks import bus_lock
+
+    return [bus_lock(cfg.can.interface, cfg.can.channel)] if cfg.driver == "can" else []
 
 
 def _drive_critical_mode(cfg, gate):
@@ -344,7 +391,14 @@ def cmd_run(args) -> int:
     print(f"  verdict   {r['verdict'].upper()}: {r['reason']}")
     print(f"  loop      final state {loop['final_state']}"
           + (f", FAULT: {loop['fault_names']}" if loop["fault"] else ""))
-    print(f"  trace     {out}")
+    if sup.trace_path is not None:
+        note = "" if sup.trace_path == out else f" (not {out}: the run failed, and an " \
+            "existing file is never replaced by a failed run)"
+        print(f"  trace     {sup.trace_path}{note}")
+    if sup.write_error:
+        where = f"; the partial trace is {sup.trace_path}" if sup.trace_path else ""
+        print(f"bilateral run: {sup.write_error}; the loop was stopped safely (zero command)"
+              f"{where}", file=sys.stderr)
     return code
 
 

@@ -502,7 +502,9 @@ def nonlinear_check(cfg: Config, mode: str, T: float, rho: float) -> dict:
     from . import record, sim
 
     mc, (qm_eq, qs_eq) = mode_config(cfg, mode)
-    c = with_period(mc, T)
+    # Always the in-process plant: analysis never touches a bus (on a `driver: can` config
+    # this check once enabled the drives and ran one run at 1.1 T_max, unstable on purpose).
+    c = replace(with_period(mc, T), driver="sim")
     log_rho = abs(math.log(rho)) if rho > 0 and rho != 1 else 1e-3
     n = int(min(200_000, max(2_000, 12.0 / max(log_rho, 1e-9))))
     rows = sim.run(c, "c", n_periods=n)

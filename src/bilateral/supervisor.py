@@ -33,6 +33,7 @@ from .config import Config, ConfigError, with_overrides
 from .errors import BilateralError
 from .jsonsock import JsonLineServer, SocketInUse
 from .trace import TraceWriter
+from .trace_writer import TraceWriteError
 
 LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
 DRAIN_INTERVAL_S = 0.01
@@ -143,10 +144,19 @@ class Supervisor:
         self.last_row = None
         self._sock = None
         self.heartbeat_enabled = True   # tests switch it off to play a wedged supervisor
+        self.claims = None
+        self.staged = None
+        self.writer = None
+        self.rt = None
+        self.drives = None
+        self.write_error: str | None = None   # the trace could not be written: why
+        self.trace_path: Path | None = None    # where the trace ended up
 
     # -- lifecycle ---------------------------------------------------------------------------
 
-    def arm(self) -> None:
+    def check(self) -> None:
+        """Everything that can refuse the run without touching anything: the stability gate
+        and the real-time scheduling a real bus needs."""
         cfg = self.cfg
         self.gate = gate_or_refuse(cfg, self.opts.allow_unstable)
         rt_errno = _rt.probe_rt(cfg.rt.priority)
@@ -154,6 +164,34 @@ class Supervisor:
             raise Refused(f"refused: driver {cfg.driver!r} drives a real bus but SCHED_FIFO was "
                           f"refused ({os.strerror(rt_errno)}); fix the limits (see README, RT PC "
                           "setup) or pass --allow-soft-rt")
+
+    def claim(self) -> None:
+        """The single-instance locks, one per bus channel and one for the control socket,
+        taken before anything is opened: a refused second run sends no frame."""
+        from .locks import Claims, bus_lock, socket_lock
+
+        cfg = self.cfg
+        locks = [bus_lock(cfg.can.interface, cfg.can.channel)] if cfg.driver == "can" else []
+        locks.append(socket_lock(self.opts.socket_path or default_socket_path()))
+        self.claims = Claims(*locks).acquire()
+
+    def arm(self) -> None:
+        """Open the trace's staging file, build the loop, set the drives up (the first frame
+        on the bus), and create the real-time runner."""
+        from .staging import StagedOutput
+
+        cfg = self.cfg
+        self.staged = StagedOutput(self.opts.out).open()
+        if self.staged.kept_aside:
+            self.log(f"bilateral run: kept {self.staged.kept_aside}, the staging file of a run "
+                     "that did not finish (`bilateral inspect` reads it, --recover repairs it)")
+        self.writer = TraceWriter(
+            self.staged.file, n_joints=cfg.joints, config_name=cfg.name, config_hash=cfg.hash(),
+            config_yaml=cfg.to_yaml(),
+            metadata={"run": {"mode": "real-time", "driver": cfg.driver,
+                              "period_ns": str(round(cfg.period * 1e9)),
+                              "kernel": platform.uname().release,
+                              "preemption": kernel_preemption()}})
         T = cfg.period
         duration = cfg.duration if self.opts.duration is None else self.opts.duration
         self.max_periods = 0 if duration == 0 else max(1, round(duration / T))
@@ -185,13 +223,6 @@ class Supervisor:
             "lock_memory": int(cfg.rt.lock_memory), "ring_capacity": cfg.rt.ring_capacity,
         })
         self.dma = DmaLatencyHold(cfg.rt.dma_latency)
-        self.writer = TraceWriter(
-            self.opts.out, n_joints=cfg.joints, config_name=cfg.name, config_hash=cfg.hash(),
-            config_yaml=cfg.to_yaml(),
-            metadata={"run": {"mode": "real-time", "driver": cfg.driver,
-                              "period_ns": str(round(T * 1e9)),
-                              "kernel": platform.uname().release,
-                              "preemption": kernel_preemption()}})
         self.state = "armed"
 
     def start(self) -> None:
@@ -305,23 +336,23 @@ class Supervisor:
                     if f != prev_fault and f:
                         detail = (faults.describe_driver(self.loop.can_stats())
                                   if f & _rt.FAULT_DRIVER and self.drives else "")
-                        self.writer.log(rows[k, i_t], "error",
+                        self._write(self.writer.log, rows[k, i_t], "error",
                                         f"fault 0x{f:x}: {faults.describe(f)}"
                                         + (f" ({detail})" if detail else "")
                                         + "; safe state (zero command on every axis)")
                     elif f != prev_fault:
-                        self.writer.log(rows[k, i_t], "info", "fault cleared by reset")
+                        self._write(self.writer.log, rows[k, i_t], "info", "fault cleared by reset")
                     if s_ != prev_state:
-                        self.writer.log(rows[k, i_t], "info",
+                        self._write(self.writer.log, rows[k, i_t], "info",
                                         f"state: {faults.STATES.get(s_, s_)}")
                     prev_fault, prev_state = f, s_
-                self.writer.write(rows)
+                self._write(self.writer.write, rows)
                 self.acc.update(rows)
                 self.last_row = rows[-1]
             t_now = float(self.last_row[i_t]) if self.last_row is not None else 0.0
             while not self.events.q.empty():
                 level, msg = self.events.q.get()
-                self.writer.log(t_now, level, msg)
+                self._write(self.writer.log, t_now, level, msg)
             if not n:
                 if finishing:
                     return  # the loop has ended and the ring is empty
@@ -329,6 +360,19 @@ class Supervisor:
                 # one more pass after the loop ends: its last records may still be in the ring
                 finishing = not st["running"] and st["periods"] > 0
                 time.sleep(DRAIN_INTERVAL_S)
+
+    def _write(self, fn, *args) -> None:
+        """A trace write from the drain thread.  A full disk or an I/O error stops the loop
+        safely (zero command) and the run goes on draining, beating the heartbeat and
+        keeping the summary, without the trace."""
+        if self.write_error is not None:
+            return
+        try:
+            fn(*args)
+        except TraceWriteError as e:
+            self.write_error = str(e)
+            self.log(f"bilateral run: {e}: stopping the loop (zero command)")
+            self.request_stop()
 
     def _handle(self, req: dict) -> dict:
         cmd = req.get("cmd")
@@ -366,10 +410,12 @@ class Supervisor:
     # -- the run -------------------------------------------------------------------------------
 
     def run(self) -> int:
-        self.arm()
+        self.check()
+        self.claim()
         handlers = {}
         try:
             self._open_socket()
+            self.arm()
             if threading.current_thread() is threading.main_thread():
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     handlers[sig] = signal.signal(sig, lambda s, f: self.request_stop())
@@ -384,9 +430,13 @@ class Supervisor:
             for sig, h in handlers.items():
                 signal.signal(sig, h)
             self._close_socket()
-            self._finish()
+            try:
+                self._finish()
+            finally:
+                if self.claims is not None:
+                    self.claims.release()
         st = self.rt.status()
-        return 0 if st["fault"] == 0 else 1
+        return 0 if st["fault"] == 0 and not self.write_error else 1
 
     def _watch(self, drain: threading.Thread) -> None:
         last_status = time.monotonic()
@@ -421,7 +471,12 @@ class Supervisor:
 
     def _finish(self) -> None:
         """Stop the loop (it zeroes the command first), drain, close the trace."""
-        if getattr(self, "rt", None) is None:
+        if self.rt is None:
+            # refused or failed before the loop existed: nothing was recorded
+            if self.drives is not None:
+                self.drives.close()
+            if self.staged is not None:
+                self.staged.discard()
             return
         st = self.rt.status()
         if st["running"] or (st["periods"] == 0 and self.state in ("running", "stopping")):
@@ -433,7 +488,8 @@ class Supervisor:
         d = getattr(self, "_drain_thread", None)
         if d is not None:
             d.join()  # one consumer at a time: the ring is single-consumer
-        if self.state != "armed":
+        started = self.state != "armed"
+        if started:
             # drain what the loop left in the ring
             stride = record.stride(self.cfg.joints)
             buf = np.empty(4096 * stride)
@@ -442,7 +498,7 @@ class Supervisor:
                 if not n:
                     break
                 rows = buf[: n * stride].reshape(n, stride).copy()
-                self.writer.write(rows)
+                self._write(self.writer.write, rows)
                 self.acc.update(rows)
         self.state = "stopped"
         st = self.status()
@@ -468,13 +524,20 @@ class Supervisor:
             result["loop"]["fault_names"] += f" ({faults.describe_driver(self.loop.can_stats())})"
         if st["fault"]:
             result["verdict_loop"] = f"ended in fault: {st['fault_names']}"
-        if self.drives is not None:
-            result["can"] = self.loop.can_stats()
-            result["can"]["fault"] = faults.describe_driver(result["can"])
-            try:
-                self.drives.release()
-            finally:
-                self.drives.close()
         self.result = result
-        self.writer.close(summary=result)
-        self.dma.close()
+        try:
+            if self.drives is not None:
+                result["can"] = self.loop.can_stats()
+                result["can"]["fault"] = faults.describe_driver(result["can"])
+                try:
+                    self.drives.release()
+                finally:
+                    self.drives.close()
+        finally:
+            self._write(self.writer.close, result)
+            self.dma.close()
+            ok = st["fault"] == 0 and self.write_error is None
+            if started:
+                self.trace_path = self.staged.commit(success=ok)
+            else:
+                self.staged.discard()

@@ -35,11 +35,46 @@ from mcap.records import (
 )
 
 from . import record
+from .errors import BilateralError
 
 from .trace_format import LOG_SCHEMA, TOPICS, _HEADER_FIELDS, _INDEX_ENTRY, _JOINT_FIELDS, _JOINT_SCHEMA_NAME, _LEVELS, _LIBRARY, _LOG_SCHEMA_NAME, _MAGIC, _RESERVED_METADATA, _ROS1_NUMPY, _TIMING_SCHEMA_NAME, _json_default, _record_bytes, _record_dtype, _schema_dtype, _time_ns, joint_sample_schema, loop_timing_schema
 
 
 # ------------------------------------------------------------------------------------ writer
+
+
+class TraceWriteError(BilateralError):
+    """The trace file could not be written (a full disk, an I/O error): the run must stop
+    safely and say where the partial trace is."""
+
+
+class _Guarded:
+    """The trace's file, with every OSError turned into one TraceWriteError that names it."""
+
+    def __init__(self, f, name: str):
+        self._f, self._name = f, name
+
+    def _fail(self, e: OSError):
+        raise TraceWriteError(f"writing the trace {self._name} failed: "
+                              f"{e.strerror or e}") from e
+
+    def write(self, data) -> None:
+        try:
+            self._f.write(data)
+        except OSError as e:
+            self._fail(e)
+
+    def flush(self) -> None:
+        try:
+            self._f.flush()
+        except OSError as e:
+            self._fail(e)
+
+    def close(self) -> None:
+        try:
+            self._f.close()
+        except OSError as e:
+            self._fail(e)
 
 
 class TraceWriter:
@@ -103,10 +138,10 @@ class TraceWriter:
         self._build_layout(n)
 
         if hasattr(path, "write"):
-            self._file: BinaryIO = path
+            self._file: BinaryIO = _Guarded(path, getattr(path, "name", "<stream>"))
             self._owns_file = False
         else:
-            self._file = open(os.fspath(path), "wb")
+            self._file = _Guarded(open(os.fspath(path), "wb"), os.fspath(path))
             self._owns_file = True
         self._pos = 0
         self._data_crc = 0
