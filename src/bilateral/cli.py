@@ -403,50 +403,58 @@ def cmd_run(args) -> int:
 
 
 def cmd_ctl(args) -> int:
+    """Exit codes: 0 done; 1 no daemon, no reply within --timeout, busy, or the request
+    failed (e.g. a refused reset); 2 bad input (the message starts `ctl set:`); 3 refused by
+    the stability gate."""
     import json
-    import socket as socket_mod
 
+    from . import ctl_client, gate_worker
     from .supervisor import default_socket_path
 
     path = args.socket or default_socket_path()
+    timeout = args.timeout
+    if timeout is None:   # a set waits for the gate worker, which has a budget of its own
+        timeout = ctl_client.DEFAULT_TIMEOUT_S + (gate_worker.TIME_LIMIT_S + 5.0
+                                                  if args.action == "set" else 0.0)
+    if not (timeout > 0 and timeout < 1e6):
+        print(f"bilateral ctl: --timeout must be > 0 s, got {timeout:g}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     req: dict = {"cmd": args.action}
     if args.action == "estop":
         req["engage"] = not args.release
     if args.action == "set":
         if not args.assignment or "=" not in args.assignment:
-            raise ConfigError("ctl", 1, "set", "expected KEY=VALUE, e.g. controller.kp=7")
+            print("ctl set: expected KEY=VALUE, e.g. controller.kp=7", file=sys.stderr)
+            return EXIT_BAD_INPUT
         req["key"], req["value"] = args.assignment.split("=", 1)
-    s = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
-    s.settimeout(5.0)
+    elif args.assignment is not None:
+        print(f"bilateral ctl: {args.action} takes no KEY=VALUE", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
-        s.connect(path)
-        s.sendall((json.dumps(req) + "\n").encode())
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            data += chunk
-    except (FileNotFoundError, ConnectionRefusedError):
-        print(f"bilateral ctl: no bilateral run is listening on {path}", file=sys.stderr)
+        reply = ctl_client.request(path, req, timeout=timeout)
+    except ctl_client.CtlError as e:
+        print(f"bilateral ctl: {e}", file=sys.stderr)
         return EXIT_FAILED
-    finally:
-        s.close()
-    reply = json.loads(data.decode())
     if args.json:
         print(json.dumps(reply, indent=2))
-    elif args.action == "status" and reply.get("ok"):
+    elif args.action == "status" and reply.get("ok") and isinstance(reply.get("status"), dict):
         st = reply["status"]
-        print(f"state {st['state_name']}  periods {st['periods']}  overruns {st['overruns']}  "
-              f"missed {st['missed']}  drops {st['drops']}  latency last "
-              f"{st['last_latency_ns'] / 1e3:.0f} us max {st['max_latency_ns'] / 1e3:.0f} us  "
-              f"fault {st['fault_names']}")
+        print(f"state {st.get('state_name')}  periods {st.get('periods')}  overruns "
+              f"{st.get('overruns')}  missed {st.get('missed')}  drops {st.get('drops')}  "
+              f"latency last {st.get('last_latency_ns', 0) / 1e3:.0f} us max "
+              f"{st.get('max_latency_ns', 0) / 1e3:.0f} us  fault {st.get('fault_names')}")
     elif reply.get("ok"):
         print("ok" + (f": {reply['gate']}" if "gate" in reply else ""))
-    if not reply.get("ok"):
-        print(f"bilateral ctl: {reply.get('error', 'failed')}", file=sys.stderr)
-        return EXIT_REFUSED if "refused" in reply.get("error", "") else EXIT_FAILED
-    return EXIT_OK
+    if reply.get("ok"):
+        return EXIT_OK
+    error = " ".join(str(reply.get("error", "failed")).split())
+    reason = reply.get("reason")
+    if reason == "bad_input":
+        print(error if error.startswith("ctl ") else f"ctl {args.action}: {error}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"bilateral ctl: {error}", file=sys.stderr)
+    return EXIT_REFUSED if reason == "refused" else EXIT_FAILED
 
 
 # ---- inspect --------------------------------------------------------------------------------
@@ -690,6 +698,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("assignment", nargs="?", metavar="KEY=VALUE", help="for set, e.g. controller.kp=7")
     c.add_argument("--release", action="store_true", help="with estop: release it")
     c.add_argument("--socket", help="control socket path")
+    c.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="give up after this many seconds, retrying while the daemon is busy "
+                        "(default 5; 20 for set, which waits for the stability gate)")
     c.add_argument("--json", action="store_true", help="print the raw reply")
     c.set_defaults(func=cmd_ctl)
     return parser
@@ -723,6 +734,12 @@ def main(argv=None) -> int:
         return 130
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_FAILED
+    except OSError as e:
+        # a full disk, a vanished directory, a read-only file system: one line, and the
+        # staging rules (staging.py) have already kept or removed the partial output
+        where = f": {e.filename}" if e.filename else ""
+        print(f"bilateral {args.command}: {e.strerror or e}{where}", file=sys.stderr)
         return EXIT_FAILED
 
 

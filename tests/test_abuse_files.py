@@ -1,0 +1,185 @@
+"""Nothing lost, nothing overwritten (issue 10, item 6).
+
+Every case runs the real command line in a subprocess and then looks at the directory: the
+bytes of every file that was there before, what is new, and whether a trace that is left
+reads back (with mcap's own reader, through `bilateral inspect --check`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+
+def _cli(*args, cwd, timeout=300):
+    return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd)
+
+
+def _snapshot(d: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()}
+
+
+def _one_line(stderr: str) -> str:
+    lines = [x for x in stderr.strip().splitlines() if x.strip()]
+    assert "Traceback" not in stderr, stderr
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+def _messages(path: Path) -> int:
+    with open(path, "rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages(topics=["/master"]))
+
+
+def test_refused_run_leaves_an_existing_trace_as_it_was(tmp_path):
+    """A refused `run` once replaced a 1.66 MB trace with a 9 881-byte one."""
+    old = b"an existing trace the user wants to keep"
+    (tmp_path / "t.mcap").write_bytes(old)
+    before = _snapshot(tmp_path)
+    r = _cli("run", "paper-experiment", "--set", "period=0.008", "--out", "t.mcap",
+             "--socket", str(tmp_path / "s.sock"), "-q", cwd=tmp_path)
+    assert r.returncode == 3
+    assert "refused" in _one_line(r.stderr)
+    assert _snapshot(tmp_path) == before
+
+
+def test_a_run_that_faults_keeps_its_trace_beside_an_existing_one(tmp_path):
+    """A failed run never replaces a file: its trace goes beside it, complete."""
+    old = b"an older, good trace"
+    (tmp_path / "t.mcap").write_bytes(old)
+    r = _cli("run", "paper-experiment", "--set", "limits.position=0.05", "--duration", "3",
+             "--out", "t.mcap", "--socket", str(tmp_path / "s.sock"), "-q", cwd=tmp_path)
+    assert r.returncode == 1, r.stderr
+    assert (tmp_path / "t.mcap").read_bytes() == old
+    new = [p for p in tmp_path.iterdir() if p.name.startswith("t.") and p.name != "t.mcap"]
+    assert len(new) == 1 and new[0].suffix == ".mcap", sorted(os.listdir(tmp_path))
+    assert f"trace     {new[0].name}" in r.stdout
+    c = _cli("inspect", str(new[0]), "--check", "--json", cwd=tmp_path)
+    assert c.returncode == 0, c.stdout + c.stderr
+    doc = json.loads(c.stdout)
+    assert doc["faults"] and "position" in doc["faults"][0]["names"]
+
+
+def test_a_run_that_succeeds_replaces_its_older_trace(tmp_path):
+    (tmp_path / "t.mcap").write_bytes(b"old")
+    r = _cli("simulate", "paper-simulation", "--periods", "500", "--out", "t.mcap", "-q",
+             cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert sorted(os.listdir(tmp_path)) == ["t.mcap"]
+    assert _messages(tmp_path / "t.mcap") == 500
+
+
+def test_two_simulations_into_one_file_never_damage_it(tmp_path):
+    """Two `simulate` runs in one directory once wrote one file at once: both exit 0, and
+    100 of 217 chunks were bad.  Now the second is refused while the first writes."""
+    args = [sys.executable, "-m", "bilateral.cli", "simulate", "paper-experiment", "-q",
+            "--out", "t.mcap"]
+    procs = [subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [(p.wait(300), *p.communicate()) for p in procs]
+    codes = sorted(rc for rc, _, _ in results)
+    assert codes in ([0, 0], [0, 4]), results
+    for rc, _, err in results:
+        if rc == 4:
+            assert "another bilateral run is writing" in _one_line(err)
+    assert sorted(os.listdir(tmp_path)) == ["t.mcap"]
+    c = _cli("inspect", "t.mcap", "--check", cwd=tmp_path)
+    assert c.returncode == 0, c.stdout
+    assert _messages(tmp_path / "t.mcap") == 10000
+
+
+def test_sigkill_leaves_a_staging_file_that_inspect_reads_and_recover_repairs(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
+                             "--duration", "0", "--out", "k.mcap", "--socket",
+                             str(tmp_path / "s.sock"), "-q"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        staging = tmp_path / "k.mcap.partial"
+        end = time.monotonic() + 60
+        while time.monotonic() < end and (not staging.exists() or staging.stat().st_size < 50_000):
+            time.sleep(0.1)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    assert staging.exists() and not (tmp_path / "k.mcap").exists()
+    r = _cli("inspect", "k.mcap.partial", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["run"]["periods"] > 100
+    rec = _cli("inspect", "k.mcap.partial", "--recover", "fixed.mcap", cwd=tmp_path)
+    assert rec.returncode in (0, 1), rec.stderr
+    assert _cli("inspect", "fixed.mcap", "--check", cwd=tmp_path).returncode == 0
+    # the next run keeps the crashed run's staging file, moved aside, and says so
+    again = _cli("simulate", "paper-experiment", "--periods", "100", "--out", "k.mcap", "-q",
+                 cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    kept = [p for p in tmp_path.iterdir() if p.name.startswith("k.mcap.") and
+            p.name.endswith(".partial")]
+    assert len(kept) == 1 and "kept" in again.stderr
+    again_doc = json.loads(_cli("inspect", kept[0].name, "--json", cwd=tmp_path).stdout)
+    assert again_doc["run"]["periods"] == doc["run"]["periods"]
+
+
+# ---- a full disk -----------------------------------------------------------------------------
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A directory on a 256 KiB tmpfs: a trace of any length fills it."""
+    d = tmp_path / "small"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs to fill (needs root): {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_simulate_on_a_full_disk_says_so_in_one_line(full_disk):
+    r = _cli("simulate", "paper-experiment", "-q", cwd=full_disk)
+    assert r.returncode == 1
+    line = _one_line(r.stderr)
+    assert "No space left on device" in line and "paper-experiment.mcap" in line
+    left = sorted(os.listdir(full_disk))
+    # what was recorded is kept, readable up to its last complete chunk, never an empty file
+    assert left in ([], ["paper-experiment.mcap"]), left
+    if left:
+        assert "partial trace is" in line
+        assert _cli("inspect", left[0], "--json", cwd=full_disk).returncode == 0
+
+
+def test_run_on_a_full_disk_stops_safely_in_one_line(full_disk):
+    r = _cli("run", "paper-experiment", "--duration", "20", "-q", "--socket",
+             str(full_disk.parent / "s.sock"), cwd=full_disk)
+    assert r.returncode == 1
+    assert "Traceback" not in r.stderr
+    # the start-up report is on stderr too; the failure is one line of its own at the end
+    lines = [x for x in r.stderr.splitlines() if "No space left on device" in x]
+    assert lines[-1].endswith("stopped safely (zero command); the partial trace is "
+                              "paper-experiment.mcap"), lines
+    # the loop was stopped well before its 20 s: the full disk ended the run
+    assert "periods of 3 ms" in r.stdout
+    periods = int(r.stdout.split(" periods of")[0].split()[-1])
+    assert periods < 20 / 0.003 / 2
+
+
+def test_inspect_csv_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, full_disk):
+    assert _cli("simulate", "paper-experiment", "-q", "--out", "t.mcap",
+                cwd=tmp_path).returncode == 0
+    r = _cli("inspect", str(tmp_path / "t.mcap"), "--csv", str(full_disk / "t.csv"),
+             cwd=tmp_path)
+    assert r.returncode == 1
+    assert "No space left on device" in _one_line(r.stderr)
+    assert os.listdir(full_disk) == []
