@@ -53,7 +53,8 @@ enum bl_fault {
 /* Lifecycle states as the loop reports them (the supervisor adds CONFIGURED/ARMED). */
 enum bl_state {
     BL_STATE_CONFIGURED = 0, BL_STATE_ARMED = 1, BL_STATE_RUNNING = 2, BL_STATE_STOPPING = 3,
-    BL_STATE_STOPPED = 4, BL_STATE_FAULT = 5
+    BL_STATE_STOPPED = 4, BL_STATE_FAULT = 5,
+    BL_STATE_ENGAGING = 6   /* running, with an engagement offset still being removed */
 };
 
 enum bl_velocity { BL_VEL_EXACT = 0, BL_VEL_DIFFERENCE = 1, BL_VEL_FILTERED = 2 };
@@ -122,6 +123,19 @@ typedef struct {
  * step 4x slower here).  Flushing in software rather than with the FTZ/DAZ flags keeps the
  * result independent of the CPU and reproducible by the Python twin.  Nothing physical is
  * lost: 1e-200 of anything this loop measures is zero. */
+/* The engagement blend: o = o_start (1 - s(x)), x = periods since engagement / periods of
+ * the blend, s the minimum-jerk (quintic) step 10x^3 - 15x^4 + 6x^5.  A linear ramp starts
+ * and stops the relative motion with a jump in velocity, which rings the lightly damped
+ * coupled mode (on the paper rig the master-slave speed overshot a 0.5 rad/s ramp by 64%);
+ * s has zero velocity and acceleration at both ends.  Its peak slope is 15/8, so the blend
+ * is stretched to BL_ENGAGE_PEAK |o| / engage_step_max periods when that is longer.
+ * Horner form, one order of operations, which the twin repeats.  RT-safe. */
+#define BL_ENGAGE_PEAK 1.875
+static inline double bl_engage_profile(double x)
+{
+    return x * x * x * (10.0 + x * (-15.0 + 6.0 * x));
+}
+
 #define BL_TINY 1e-200
 static inline double bl_flush(double x, int on)
 {
@@ -139,6 +153,10 @@ typedef struct {
     double period;
     bl_limits limits;
     int reset_periods;      /* periods a reset request stays pending (>= 1), see bl_loop */
+    /* Gentle engagement (see bl_loop.offset): the offset goes to zero over engage_periods
+     * periods (rt.engage_time / T; <= 0: no engagement, the coupling is full at once), by at
+     * most engage_step_max rad per period (limits.engage_velocity * T; <= 0: no cap). */
+    double engage_periods, engage_step_max;
     int substeps;
     int flush_tiny;         /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
@@ -264,6 +282,23 @@ typedef struct bl_loop {
      * batches (module.c Loop.command). */
     int reset_pending;
     int zero_command;       /* stopping: hold zero command without a fault */
+    /* Gentle engagement, as dVRK aligns the arms before teleoperation.  Per joint an offset
+     * o (slave coordinates) enters eq. 18: the slave tracks alpha q_m[k-d1] + o, the master
+     * (q_s[k-d2] - o) / alpha.  While the loop holds zero command (and in period 0), o is
+     * captured every period as q_s - alpha q_m (measured), so when the coupling takes over
+     * (a reset clears the fault, or the run starts with the sides apart) it starts from
+     * zero position error instead of closing the gap at full Kp.  Then o is blended to zero
+     * (bl_engage_profile) over rt.engage_time, longer when needed for |do/dt| <=
+     * limits.engage_velocity, which bounds the master-slave relative speed the coupling
+     * asks for.  o is a precomputed exogenous signal, not a function of
+     * the state: the loop stays the analysed linear system (stability.py) plus a bounded
+     * exogenous input, so the stability analysis and T_max are unchanged.  Written by the
+     * loop's thread only. */
+    double offset[BL_MAX_JOINTS];
+    double offset_start[BL_MAX_JOINTS];   /* o when the coupling took over */
+    double offset_periods[BL_MAX_JOINTS]; /* periods the blend takes for this joint */
+    uint64_t engage_count;  /* periods since the coupling took over */
+    int engaging;           /* an offset is nonzero and being removed */
     int state;              /* enum bl_state */
     int inject_nan;         /* fault injection: the next force reading is NaN */
     int profile_cursor;
@@ -300,7 +335,8 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int relea
 void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
 void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                         bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
-                        double command[2][BL_MAX_JOINTS], double *rec);
+                        double command[2][BL_MAX_JOINTS], double *rec, double *offset,
+                        int capture);
 
 void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released,
                           double f, double u);

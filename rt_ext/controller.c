@@ -103,11 +103,13 @@ static double saturate(double u, double u_max)
 }
 
 /* One controller update for every joint of both sides: read the measurements, send this
- * sample over the channel, compute eq. 18 against the delayed far side, saturate.  Writes the
- * controller's columns of the record and the commands.  RT-safe. */
+ * sample over the channel, compute eq. 18 against the delayed far side (shifted by the
+ * engagement offset, see bl_loop.offset; capture: set it from this sample first), saturate.
+ * Writes the controller's columns of the record and the commands.  RT-safe. */
 void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                         bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
-                        double command[2][BL_MAX_JOINTS], double *rec)
+                        double command[2][BL_MAX_JOINTS], double *rec, double *offset,
+                        int capture)
 {
     const bl_controller_params *g = &p->ctl;
     const int n = p->n_joints;
@@ -132,6 +134,9 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
             r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v * p->sensor.sensitivity : m->force_v;
         }
     }
+    if (capture)
+        for (j = 0; j < n; j++)
+            offset[j] = q[BL_SLAVE][j] - g->alpha * q[BL_MASTER][j];
     for (j = 0; j < n; j++) {
         /* slot of the sample sent d periods ago: head - d, wrapped (d < len) */
         int sm = line[BL_MASTER].head - g->d1;
@@ -144,10 +149,11 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
         double qs_d = line[BL_SLAVE].q[ss * n + j], vs_d = line[BL_SLAVE].v[ss * n + j];
         double qm = q[BL_MASTER][j], vm = v[BL_MASTER][j];
         double qs = q[BL_SLAVE][j], vs = v[BL_SLAVE][j];
+        double o = offset[j]; /* 0 once engaged: then x - o == x, bit for bit */
         double tau_m = -g->kv * (vm - vs_d * p->inv_alpha) - (g->kd + g->pe) * vm -
-                       g->kp * (qm - qs_d * p->inv_alpha);
+                       g->kp * (qm - (qs_d - o) * p->inv_alpha);
         double tau_s = -g->kv * (vs - g->alpha * vm_d) - (g->kd + g->pe) * vs -
-                       g->kp * (qs - g->alpha * qm_d);
+                       g->kp * (qs - g->alpha * qm_d - o);
         command[BL_MASTER][j] = saturate(tau_m, g->u_max);
         command[BL_SLAVE][j] = saturate(tau_s, g->u_max);
         rec[BL_JCOL(BL_MASTER, j, n, BL_J_TAU)] = tau_m;

@@ -166,6 +166,11 @@ void bl_loop_reset(bl_loop *L)
     L->fault_latched = L->fault_active = L->fault_external = L->fault_write = 0;
     L->tracking_count = 0;
     L->reset_pending = L->zero_command = L->inject_nan = 0;
+    L->engaging = 0;
+    memset(L->offset, 0, sizeof L->offset);
+    memset(L->offset_start, 0, sizeof L->offset_start);
+    memset(L->offset_periods, 0, sizeof L->offset_periods);
+    L->engage_count = 0;
     L->state = BL_STATE_RUNNING;
     L->const_value = NAN;
     L->const_from = L->const_until = 0.0;
@@ -237,7 +242,9 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
         if (slot < 0)
             slot += l->len;
         for (j = 0; j < n; j++) {
-            double e = p->ctl.alpha * l->q[slot * n + j] - rec[BL_JCOL(BL_SLAVE, j, n, BL_J_Q_MEAS)];
+            /* against the reference eq. 18 uses, engagement offset included */
+            double e = p->ctl.alpha * l->q[slot * n + j] + L->offset[j] -
+                       rec[BL_JCOL(BL_SLAVE, j, n, BL_J_Q_MEAS)];
             if (over(e, lim->tracking) || e != e)
                 tracking = 1;
         }
@@ -260,6 +267,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     double t = (double)L->k * p->period;
     uint32_t active, drv = L->fault_write;
     int side, j, hold, held = L->fault_latched || L->zero_command;
+    /* the offset follows the sides while nothing is commanded, and at the start */
+    int capture = p->engage_periods > 0.0 && (held || L->k == 0);
 
     rec[BL_F_K] = (double)L->k;
     rec[BL_F_T] = t;
@@ -278,8 +287,18 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
         L->meas[BL_SLAVE][0].force_v = NAN;
         L->inject_nan = 0;
     }
+    if (L->engaging && !capture) {
+        int left = 0;
+        double i = (double)++L->engage_count;
+        for (j = 0; j < n; j++) {
+            double x = i / L->offset_periods[j];
+            L->offset[j] = x >= 1.0 ? 0.0 : L->offset_start[j] * (1.0 - bl_engage_profile(x));
+            left |= L->offset[j] != 0.0;
+        }
+        L->engaging = left;
+    }
     bl_controller_step(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
-                       L->command, rec);
+                       L->command, rec, L->offset, capture);
 
     active = L->fault_external | drv | bl_safety_check(L, rec, held);
     if (L->reset_pending > 0) {
@@ -301,8 +320,27 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     L->fault_latched |= active;
     L->fault_active = active;
     hold = L->fault_latched || L->zero_command;
-    L->state = L->fault_latched ? BL_STATE_FAULT
-                                : (L->zero_command ? BL_STATE_STOPPING : BL_STATE_RUNNING);
+    if (capture && !hold) {
+        /* the coupling takes over from here: blend the offset out over engage_periods, or
+         * longer where its peak rate would exceed engage_step_max */
+        int left = 0;
+        for (j = 0; j < n; j++) {
+            double o = isfinite(L->offset[j]) ? L->offset[j] : 0.0, m = p->engage_periods;
+            if (p->engage_step_max > 0.0 && BL_ENGAGE_PEAK * fabs(o) / p->engage_step_max > m)
+                m = BL_ENGAGE_PEAK * fabs(o) / p->engage_step_max;
+            L->offset[j] = L->offset_start[j] = o;
+            L->offset_periods[j] = m;
+            left |= o != 0.0;
+        }
+        L->engage_count = 0;
+        L->engaging = left;
+    } else if (hold) {
+        L->engaging = 0;
+    }
+    L->state = L->fault_latched  ? BL_STATE_FAULT
+               : L->zero_command ? BL_STATE_STOPPING
+               : L->engaging     ? BL_STATE_ENGAGING
+                                 : BL_STATE_RUNNING;
     rec[BL_F_FAULT] = (double)L->fault_latched;
     rec[BL_F_STATE] = (double)L->state;
 

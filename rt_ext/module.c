@@ -160,7 +160,9 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
         get_double(spec, "limit_command", &p.limits.command) ||
         get_double(spec, "limit_tracking", &p.limits.tracking) ||
         get_int(spec, "tracking_periods", &tracking_periods) ||
-        get_int(spec, "reset_periods", &reset_periods))
+        get_int(spec, "reset_periods", &reset_periods) ||
+        get_double(spec, "engage_periods", &p.engage_periods) ||
+        get_double(spec, "engage_step_max", &p.engage_step_max))
         return -1;
     if (reset_periods < 1 || reset_periods > 1000000000LL) {
         PyErr_SetString(PyExc_ValueError, "loop spec: reset_periods must be 1..1e9");
@@ -879,6 +881,7 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "STATE_STOPPING", BL_STATE_STOPPING) < 0 ||
         PyModule_AddIntConstant(m, "STATE_STOPPED", BL_STATE_STOPPED) < 0 ||
         PyModule_AddIntConstant(m, "STATE_FAULT", BL_STATE_FAULT) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_ENGAGING", BL_STATE_ENGAGING) < 0 ||
         PyModule_AddObject(m, "HEADER_FIELDS", names_tuple(header, BL_F_COUNT)) < 0 ||
         PyModule_AddObject(m, "JOINT_FIELDS", names_tuple(joint, BL_J_COUNT)) < 0 ||
         PyModule_AddIntConstant(m, "MAX_JOINTS", BL_MAX_JOINTS) < 0 ||

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bilateral import config, sim
+from bilateral import _rt, config, record, sim
 
 
 def assert_rows_agree(a, b):
@@ -18,6 +18,41 @@ def assert_rows_agree(a, b):
 def test_presets_agree_over_the_whole_run(preset):
     cfg = config.load(preset)
     assert_rows_agree(sim.run(cfg, "c"), sim.run(cfg, "python"))
+
+
+def _estop_reset_run(cfg, impl, t_estop, t_reset, t_end):
+    """A run with an e-stop and a reset between batches: both loops hold, capture the
+    engagement offset and blend it out the same way."""
+    loop = sim.make_loop(cfg, impl)
+    stride = record.stride(cfg.joints)
+    parts = []
+    for t0, t1, cmd in ((0.0, t_estop, {"estop": True}), (t_estop, t_reset,
+                                                          {"estop": False, "reset": True}),
+                        (t_reset, t_end, {})):
+        n = round(t1 / cfg.period) - round(t0 / cfg.period)
+        out = np.empty((n, stride))
+        loop.run(out, n)
+        parts.append(out)
+        loop.command(**cmd)
+    return np.concatenate(parts)
+
+
+@pytest.mark.parametrize("sets", [
+    [],
+    ["plant.master.q0=0.7", "controller.delay.forward=3", "controller.alpha=1.5",
+     "controller.velocity=difference", "controller.filter_cutoff=null",
+     "controller.actuation=next_sample", "limits.command=30"],
+])
+def test_engaging_runs_agree(sets):
+    # the e-stop in the first push, released with a reset while the operator still pushes:
+    # the loop captures the gap and blends it out (state engaging), and with q0 apart it
+    # engages at the start as well
+    cfg = config.load("paper-experiment", ["duration=9.0", *sets])
+    c = _estop_reset_run(cfg, "c", 2.5, 5.5, 9.0)
+    py = _estop_reset_run(cfg, "python", 2.5, 5.5, 9.0)
+    state = c[:, record.index("state")]
+    assert (state == _rt.STATE_ENGAGING).sum() > 500 and (state == _rt.STATE_FAULT).sum() > 500
+    np.testing.assert_array_equal(c, py)
 
 
 def _finite(lo, hi):
@@ -77,7 +112,10 @@ def configs(draw):
                    "velocity": draw(st.one_of(st.none(), _finite(0.1, 50))),
                    "command": draw(st.one_of(st.none(), _finite(0.1, 50))),
                    "tracking_error": draw(st.one_of(st.none(), _finite(0.01, 1))),
-                   "tracking_time": draw(_finite(0, 0.5))},
+                   "tracking_time": draw(_finite(0, 0.5)),
+                   # plants started apart engage gently (or at once, engage_time 0)
+                   "engage_velocity": draw(_finite(0.05, 5))},
+        "rt": {"engage_time": draw(st.sampled_from([0.0, 0.1 * 300 * period, 0.5]))},
     })
 
 

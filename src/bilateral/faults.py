@@ -25,6 +25,7 @@ STATES = {
     _rt.STATE_STOPPING: "stopping",
     _rt.STATE_STOPPED: "stopped",
     _rt.STATE_FAULT: "fault",
+    _rt.STATE_ENGAGING: "engaging",
 }
 
 

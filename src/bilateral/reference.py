@@ -20,7 +20,7 @@ MASK64 = (1 << 64) - 1
 VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = 0, 1, 2
 ACT_IMMEDIATE, ACT_NEXT_SAMPLE = 0, 1
 MAX_JOINTS = 16
-STATE_RUNNING, STATE_STOPPING, STATE_FAULT = 2, 3, 5
+STATE_RUNNING, STATE_STOPPING, STATE_FAULT, STATE_ENGAGING = 2, 3, 5, 6
 FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY, FAULT_COMMAND, FAULT_TRACKING = 2, 4, 8, 16, 32
 FAULT_ESTOP, FAULT_DRIVER = 128, 512
 TINY = 1e-200
@@ -29,6 +29,14 @@ TINY = 1e-200
 def flush(x: float, on) -> float:
     """States below 1e-200 are zero (rt_ext/bilateral_rt.h: the C loop avoids subnormals)."""
     return 0.0 if (on and -TINY < x < TINY) else x
+
+
+ENGAGE_PEAK = 1.875  # peak slope of engage_profile
+
+
+def engage_profile(x: float) -> float:
+    """Minimum-jerk step 10x^3 - 15x^4 + 6x^5 (bilateral_rt.h bl_engage_profile)."""
+    return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 
 
 # ---- noise: splitmix64 + Box-Muller (rt_ext/plant.c) ---------------------------------------
@@ -276,12 +284,13 @@ def saturate(u: float, u_max: float) -> float:
     return u_max if u > u_max else (-u_max if u < -u_max else u)
 
 
-def eq18(s: dict, qm, vm, qs, vs, qm_d, vm_d, qs_d, vs_d) -> tuple[float, float]:
-    """The paper's eq. 18 with position scaling alpha, as forces added to each plant."""
+def eq18(s: dict, qm, vm, qs, vs, qm_d, vm_d, qs_d, vs_d, o: float = 0.0) -> tuple[float, float]:
+    """The paper's eq. 18 with position scaling alpha, as forces added to each plant; the
+    slave tracks alpha q_m + o, the master (q_s - o) / alpha (o: the engagement offset)."""
     kp, kv, kd, pe, a = s["kp"], s["kv"], s["kd"], s["pe"], s["alpha"]
     inv_a = s["inv_alpha"]  # 1/alpha, as C multiplies rather than divides
-    tau_m = -kv * (vm - vs_d * inv_a) - (kd + pe) * vm - kp * (qm - qs_d * inv_a)
-    tau_s = -kv * (vs - a * vm_d) - (kd + pe) * vs - kp * (qs - a * qm_d)
+    tau_m = -kv * (vm - vs_d * inv_a) - (kd + pe) * vm - kp * (qm - (qs_d - o) * inv_a)
+    tau_s = -kv * (vs - a * vm_d) - (kd + pe) * vs - kp * (qs - a * qm_d - o)
     return tau_m, tau_s
 
 
@@ -314,6 +323,12 @@ class Loop:
         self.reset_pending = 0
         self.zero_command = False
         self.state = STATE_RUNNING
+        # gentle engagement (rt_ext/bilateral_rt.h, bl_loop.offset)
+        self.offset = [0.0] * n
+        self.offset_start = [0.0] * n
+        self.offset_periods = [0.0] * n
+        self.engage_count = 0
+        self.engaging = False
 
     def command(self, estop=None, reset: bool = False) -> None:
         """Between batches, like ``_rt.Loop.command``: e-stop on/off, one reset request."""
@@ -346,6 +361,17 @@ class Loop:
         meas = [[side.sense(j, f_now if side.p["has_profile"] and not side.released else 0.0)
                  for j in range(n)] for side in self.sides]
 
+        # the engagement offset follows the sides while nothing is commanded, and at start
+        held = self.fault_latched != 0 or self.zero_command  # zero command since last period
+        capture = s["engage_periods"] > 0.0 and (held or self.k == 0)
+        if self.engaging and not capture:
+            self.engage_count += 1
+            i = float(self.engage_count)
+            for j in range(n):
+                x = i / self.offset_periods[j]
+                self.offset[j] = 0.0 if x >= 1.0 else self.offset_start[j] * (1.0 - engage_profile(x))
+            self.engaging = any(o != 0.0 for o in self.offset)
+
         # update: measurements -> channel -> eq. 18 -> saturation
         first = not self.ctl[0][0].started
         q = [[0.0] * n for _ in range(2)]
@@ -358,20 +384,21 @@ class Loop:
                 c.q_prev = q[i][j]
                 c.started = True
             self.lines[i].push(first, q[i], v[i])
+        if capture:
+            self.offset = [q[1][j] - s["alpha"] * q[0][j] for j in range(n)]
         command = [[0.0] * n for _ in range(2)]
         tau = [[0.0] * n for _ in range(2)]
         for j in range(n):
             qm_d, vm_d = self.lines[0].delayed(j)
             qs_d, vs_d = self.lines[1].delayed(j)
             tau[0][j], tau[1][j] = eq18(s, q[0][j], v[0][j], q[1][j], v[1][j],
-                                        qm_d, vm_d, qs_d, vs_d)
+                                        qm_d, vm_d, qs_d, vs_d, self.offset[j])
             for i in range(2):
                 command[i][j] = saturate(tau[i][j], s["u_max"])
         f_meas = [[(meas[i][j]["force_v"] * s["sensitivity"] if s["has_force"]
                     else meas[i][j]["force_v"]) for j in range(n)] for i in range(2)]
 
         # safety: a latched fault puts zero on every axis in this very period
-        held = self.fault_latched != 0 or self.zero_command  # zero command since last period
         active = self.fault_external | self.safety(q, v, tau, f_meas, held)
         if self.reset_pending > 0:  # rt_ext/loop.c: the reset window (no driver to recover)
             if not self.fault_latched or active & ~FAULT_DRIVER:
@@ -384,8 +411,22 @@ class Loop:
         self.fault_latched |= active
         self.fault_active = active
         hold = self.fault_latched != 0 or self.zero_command
+        if capture and not hold:  # the coupling takes over: blend the offset out
+            for j in range(n):
+                o = self.offset[j] if math.isfinite(self.offset[j]) else 0.0
+                m = s["engage_periods"]
+                cap = s["engage_step_max"]
+                if cap > 0.0 and ENGAGE_PEAK * abs(o) / cap > m:
+                    m = ENGAGE_PEAK * abs(o) / cap
+                self.offset[j] = self.offset_start[j] = o
+                self.offset_periods[j] = m
+            self.engage_count = 0
+            self.engaging = any(o != 0.0 for o in self.offset)
+        elif hold:
+            self.engaging = False
         self.state = (STATE_FAULT if self.fault_latched else
-                      STATE_STOPPING if self.zero_command else STATE_RUNNING)
+                      STATE_STOPPING if self.zero_command else
+                      STATE_ENGAGING if self.engaging else STATE_RUNNING)
         rec[record.HEADER.index("fault")] = float(self.fault_latched)
         rec[record.HEADER.index("state")] = float(self.state)
         if hold:
@@ -450,7 +491,7 @@ class Loop:
             tracking = False
             for j in range(n):
                 qm_d, _ = self.lines[0].delayed(j)  # what the slave was sent
-                e = s["alpha"] * qm_d - q[1][j]
+                e = s["alpha"] * qm_d + self.offset[j] - q[1][j]
                 if over(e, s["limit_tracking"]) or e != e:
                     tracking = True
             self.tracking_count = self.tracking_count + 1 if tracking else 0
