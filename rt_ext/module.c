@@ -530,7 +530,7 @@ static int RealTime_init(RealTimeObject *self, PyObject *args, PyObject *kw)
     PyObject *loop, *d;
     bl_rt_params rp;
     long long period_ns, priority, cpu, spin_ns, catch_up, overrun_limit, plp, tmax_ns, hb_ns,
-        max_periods, stop_periods, lock_memory, ring_capacity;
+        max_periods, stop_periods, lock_memory, ring_capacity, max_stall_ns;
     if (!PyArg_ParseTupleAndKeywords(args, kw, "O!O!", kwlist, &LoopType, &loop, &PyDict_Type, &d))
         return -1;
     if (self->ready) {
@@ -551,6 +551,13 @@ static int RealTime_init(RealTimeObject *self, PyObject *args, PyObject *kw)
         get_int(d, "stop_periods", &stop_periods) || get_int(d, "lock_memory", &lock_memory) ||
         get_int(d, "ring_capacity", &ring_capacity))
         return -1;
+    {
+        /* optional: a runner built without it does not check stalls */
+        PyObject *ms = PyDict_GetItemString(d, "max_stall_ns");
+        max_stall_ns = 0;
+        if (ms && get_int(d, "max_stall_ns", &max_stall_ns))
+            return -1;
+    }
     if (period_ns <= 0 || ring_capacity < 2 || (ring_capacity & (ring_capacity - 1))) {
         PyErr_SetString(PyExc_ValueError, "RealTime: period_ns > 0 and a power-of-two ring needed");
         return -1;
@@ -565,6 +572,7 @@ static int RealTime_init(RealTimeObject *self, PyObject *args, PyObject *kw)
     rp.period_limit_periods = (int)plp;
     rp.tmax_ns = tmax_ns;
     rp.heartbeat_timeout_ns = hb_ns;
+    rp.max_stall_ns = max_stall_ns;
     rp.max_periods = (uint64_t)max_periods;
     rp.stop_periods = (int)stop_periods;
     rp.lock_memory = (int)lock_memory;

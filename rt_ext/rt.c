@@ -151,6 +151,14 @@ static void *rt_main(void *arg)
         }
         if (cmd.estop)
             ext |= BL_FAULT_ESTOP;
+        /* A stall (the whole process stopped, a host pause, a blocked page fault): the
+         * drives held the last command all through it.  Seen as a wake far past its
+         * deadline, or, when the stall hit the previous period's work and the skip policy
+         * re-phased past it, as a gap since the previous wake. */
+        if (rp->max_stall_ns > 0 &&
+            (lat > rp->max_stall_ns ||
+             (prev_wake && wake - prev_wake - rp->period_ns > rp->max_stall_ns)))
+            ext |= BL_FAULT_STALL;
         if (consecutive_overruns >= rp->overrun_limit)
             ext |= BL_FAULT_OVERRUN;
         if (prev_wake && cmd.tmax_ns > 0 && wake - prev_wake > cmd.tmax_ns)

@@ -73,6 +73,8 @@ typedef struct {
     int period_limit_periods;/* consecutive measured periods over tmax_ns that fault */
     int64_t tmax_ns;         /* exact T_max at start (the mailbox carries later values) */
     int64_t heartbeat_timeout_ns; /* <= 0: not checked */
+    int64_t max_stall_ns;    /* a wake this late, or this much longer than a period after
+                              * the last one, faults (BL_FAULT_STALL); <= 0: not checked */
     uint64_t max_periods;    /* 0: until told to stop */
     int stop_periods;        /* zero-command periods before the thread ends on a stop */
     int lock_memory;

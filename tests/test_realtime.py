@@ -267,6 +267,28 @@ def test_sigkill_leaves_a_trace_readable_to_its_last_chunk(tmp_path):
     np.testing.assert_array_equal(col(t.rows, "k"), np.arange(len(t.rows)))
 
 
+def test_a_stall_of_the_whole_process_faults(tmp_path):
+    # SIGSTOP stops every thread: on a rig the drives hold the last command meanwhile.  A
+    # 0.3 s stall (the issue saw 101 missed deadlines and no fault) is over the default
+    # rt.max_stall, the 50 ms drive watchdog; this VM's own 1-30 ms pauses are not.
+    p, out = _start_run(tmp_path, "--duration", "3")
+    try:
+        p.send_signal(signal.SIGSTOP)
+        time.sleep(0.3)
+    finally:
+        p.send_signal(signal.SIGCONT)
+    assert p.wait(timeout=30) == 1, p.stderr.read()      # ended in fault
+    t = read_trace(out)
+    fault = col(t.rows, "fault").astype(int)
+    k = _first(fault & _rt.FAULT_STALL)
+    assert k is not None and "stall" in t.summary["loop"]["fault_names"]
+    # the first period after the stall, which woke ~0.3 s late or after a 0.3 s gap
+    gap = np.diff(col(t.rows, "t"))[k - 1] + col(t.rows, "wake_latency_ns")[k] * 1e-9
+    assert gap > 0.2
+    assert (fault[:k] == 0).all()                        # no stall before it
+    assert_safe_from(t.rows, k, _rt.FAULT_STALL)
+
+
 def test_ctl_status_set_and_refusal(tmp_path):
     p, out = _start_run(tmp_path)
     sock = ["--socket", str(tmp_path / "sig.sock")]
