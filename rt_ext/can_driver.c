@@ -6,11 +6,20 @@
  * src/bilateral/can/protocol.py (checked by tests/test_protocol.py).
  *
  * Per period (read, then the controller, then write):
- *   read:  drain what arrived since last period (late TPDOs count as stale, EMCY and error
- *          frames act at once), send SYNC, then wait - bounded by wait_ns - for each drive's
- *          TPDO; fill the measurements; fault on a drive missing for K periods, an EMCY, a
- *          drive in fault or out of operation enabled, bus-off or error-passive.
+ *   read:  drain what arrived since last period (all of it stale now: EMCY and error frames
+ *          act at once), send SYNC, then wait - bounded by wait_ns - for each drive's TPDO
+ *          that echoes this SYNC's counter (one echoing an older SYNC is stale: it counts as
+ *          missing); fill the measurements; fault on a drive missing for K periods, an EMCY,
+ *          a drive in fault or out of operation enabled, bus-off or error-passive.
  *   write: one RPDO per drive with the command in uV; the drive applies it at the next SYNC.
+ *          Its controlword: enable operation (0x0F) while running; shutdown (0x06) while the
+ *          loop stops, so the drives leave operation enabled in-band while SYNC still runs
+ *          and no watchdog can trip on the silence after the last RPDO; the fault-reset walk
+ *          while recover() runs.
+ *   recover: the CiA 402 fault reset, driven by each drive's statusword (see bl_can_recover).
+ * read() does not fault on the states it commanded itself: ready to switch on / switched on
+ * while stopping, and the walk's states while recovering.  It still faults on a missing or
+ * stale TPDO, an EMCY, a drive in fault, bus-off and the rest.
  * All of it is RT-safe: non-blocking I/O, the only wait a poll() bounded by wait_ns.
  */
 #define _GNU_SOURCE
@@ -30,9 +39,17 @@
 #define COB_EMCY 0x080u
 #define COB_TPDO1 0x180u
 #define COB_RPDO1 0x200u
+#define CW_DISABLE_VOLTAGE 0x0000u
+#define CW_SHUTDOWN 0x0006u
+#define CW_SWITCH_ON 0x0007u
 #define CW_ENABLE_OPERATION 0x000Fu
+#define CW_FAULT_RESET 0x0080u
 #define SW_STATE_MASK 0x006Fu
 #define SW_OPERATION_ENABLED 0x0027u
+#define SW_SWITCHED_ON 0x0023u
+#define SW_READY_TO_SWITCH_ON 0x0021u
+#define SW_SOD_MASK 0x004Fu /* switch on disabled is told by the 0x4F bits only */
+#define SW_SWITCH_ON_DISABLED 0x0040u
 #define SW_FAULT 0x0008u
 
 static void fault(bl_can_driver *c, int kind, int node, uint32_t code)
@@ -58,8 +75,9 @@ static int find_drive(const bl_can_driver *c, uint32_t node, int *side, int *joi
     return 0;
 }
 
-/* One received frame.  fresh: it arrived after this period's SYNC.  RT-safe. */
-static void handle(bl_can_driver *c, const struct can_frame *f, int fresh)
+/* One received frame.  after_sync: it arrived after this period's SYNC (a TPDO must also
+ * echo this SYNC's counter to be fresh).  RT-safe. */
+static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
 {
     uint32_t id;
     int side, joint;
@@ -79,22 +97,24 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int fresh)
     id = f->can_id & CAN_SFF_MASK;
     if (id > COB_TPDO1 && id <= COB_TPDO1 + 0x7F && find_drive(c, id - COB_TPDO1, &side, &joint)) {
         uint16_t sw;
-        uint32_t reg;
+        uint32_t word;
         int16_t force;
         if (f->can_dlc != 8) {
             c->malformed++; /* counted and ignored: never trusted, never a crash */
             return;
         }
         memcpy(&sw, f->data, 2);
-        memcpy(&reg, f->data + 2, 4);
+        memcpy(&word, f->data + 2, 4);
         memcpy(&force, f->data + 6, 2);
-        if (!fresh) {
+        if (!after_sync || (uint8_t)(word >> BL_CAN_ENCODER_BITS) != c->sync_counter) {
+            /* an answer to an older SYNC: a sample from the past, whenever it arrived */
             c->stale++;
+            c->stale_run[side][joint] = 1;
             return;
         }
         c->fresh[side][joint] = 1;
         c->statusword[side][joint] = sw;
-        c->reg[side][joint] = reg;
+        c->reg[side][joint] = word & BL_CAN_ENCODER_MASK;
         c->force_raw[side][joint] = force;
         return;
     }
@@ -111,7 +131,9 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int fresh)
     c->other++;
 }
 
-static void drain(bl_can_driver *c, int fresh)
+/* Everything that has arrived.  Returns 0, or -1 when the bus is gone (end of stream: the
+ * virtual bus's hub died; or a receive error such as ENETDOWN on SocketCAN).  RT-safe. */
+static int drain(bl_can_driver *c, int after_sync)
 {
     struct can_frame f;
     ssize_t n;
@@ -120,10 +142,17 @@ static void drain(bl_can_driver *c, int fresh)
             c->malformed++;
             continue;
         }
-        handle(c, &f, fresh);
+        handle(c, &f, after_sync);
     }
-    if (n == 0) /* end of stream: the bus went away (the virtual bus's hub died) */
+    if (n == 0) {
         fault(c, BL_CAN_BUS_GONE, 0, 0);
+        return -1;
+    }
+    if (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR) {
+        fault(c, BL_CAN_BUS_GONE, 0, (uint32_t)errno);
+        return -1;
+    }
+    return 0;
 }
 
 /* Every drive that is still answering has answered.  A drive already given up on (missing
@@ -145,13 +174,34 @@ static void send_frame(bl_can_driver *c, uint32_t id, const void *data, int dlc)
     f.can_id = id;
     f.can_dlc = (uint8_t)dlc;
     memcpy(f.data, data, (size_t)dlc);
-    if (send(c->fd, &f, sizeof f, MSG_DONTWAIT) != (ssize_t)sizeof f) {
+    /* MSG_NOSIGNAL: a dead peer (the hub) is an EPIPE to count, never a SIGPIPE */
+    if (send(c->fd, &f, sizeof f, MSG_DONTWAIT | MSG_NOSIGNAL) != (ssize_t)sizeof f) {
         c->tx_errors++;
         if (errno != EAGAIN && errno != EWOULDBLOCK && errno != ENOBUFS)
             fault(c, BL_CAN_TX_ERROR, 0, (uint32_t)errno);
     } else {
         c->frames_tx++;
     }
+}
+
+/* A recovery walk is under way: recover() was called in this period or the last one (the
+ * loop calls it after read(), so read() sees the previous period's call).  RT-safe. */
+static int recovering(const bl_can_driver *c, const bl_loop *L)
+{
+    return c->recovering && L->k <= c->recover_k + 1;
+}
+
+/* May a drive that is not in operation enabled (and not in fault) be so in this period,
+ * because the driver itself told it to leave?  RT-safe. */
+static int commanded_state(const bl_can_driver *c, const bl_loop *L, uint16_t sw)
+{
+    uint16_t st = sw & SW_STATE_MASK;
+    int walk = st == SW_READY_TO_SWITCH_ON || st == SW_SWITCHED_ON;
+    if (L->zero_command) /* stopping: shutdown was sent */
+        return walk;
+    if (recovering(c, L))
+        return walk || (sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED;
+    return 0;
 }
 
 /* read: see the file comment.  RT-safe. */
@@ -161,13 +211,15 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
     int s, j;
     uint8_t counter = (uint8_t)(L->k % 240u + 1u);
     int64_t deadline;
+    int gone;
     (void)t;
     c->fault_now = 0;
-    drain(c, 0);
+    gone = drain(c, 0);
     memset(c->fresh, 0, sizeof c->fresh);
+    c->sync_counter = counter;
     send_frame(c, COB_SYNC, &counter, 1);
     deadline = bl_now_ns() + c->wait_ns;
-    while (!all_fresh(c)) {
+    while (!gone && !all_fresh(c)) { /* a dead bus answers poll() at once: no spinning on it */
         struct pollfd pfd = {c->fd, POLLIN, 0};
         int64_t left = deadline - bl_now_ns();
         struct timespec ts;
@@ -176,7 +228,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
         ts.tv_sec = (time_t)(left / 1000000000LL);
         ts.tv_nsec = (long)(left % 1000000000LL);
         if (ppoll(&pfd, 1, &ts, NULL) > 0)
-            drain(c, 1);
+            gone = drain(c, 1);
     }
     for (s = 0; s < 2; s++) {
         for (j = 0; j < c->n_joints; j++) {
@@ -184,14 +236,17 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
             uint16_t sw = c->statusword[s][j];
             if (c->fresh[s][j]) {
                 c->missing[s][j] = 0;
+                c->stale_run[s][j] = 0;
             } else if (++c->missing[s][j] >= c->missing_limit) {
-                fault(c, BL_CAN_TPDO_MISSING, c->node[s][j], (uint32_t)c->missing[s][j]);
+                fault(c, c->stale_run[s][j] ? BL_CAN_TPDO_STALE : BL_CAN_TPDO_MISSING,
+                      c->node[s][j], (uint32_t)c->missing[s][j]);
             }
             if (c->have_seen[s][j] || c->fresh[s][j]) {
                 c->have_seen[s][j] = 1;
                 if (sw & SW_FAULT)
                     fault(c, BL_CAN_DRIVE_FAULT, c->node[s][j], sw);
-                else if ((sw & SW_STATE_MASK) != SW_OPERATION_ENABLED)
+                else if ((sw & SW_STATE_MASK) != SW_OPERATION_ENABLED &&
+                         !commanded_state(c, L, sw))
                     fault(c, BL_CAN_NOT_ENABLED, c->node[s][j], sw);
             }
             /* the last values a drive sent stand in until it answers again */
@@ -205,6 +260,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
         }
     }
     c->periods++;
+    c->read_fault = c->fault_now;
     return c->fault_now;
 }
 
@@ -212,15 +268,19 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
 int bl_can_write(bl_driver *d, bl_loop *L, double t)
 {
     bl_can_driver *c = (bl_can_driver *)d->ctx;
-    int s, j;
+    int s, j, walk = recovering(c, L);
     uint8_t counter = (uint8_t)(L->k % 240u + 1u);
     (void)t;
     c->fault_now = 0;
     for (s = 0; s < 2; s++) {
         for (j = 0; j < c->n_joints; j++) {
             uint8_t data[8] = {0};
-            uint16_t cw = CW_ENABLE_OPERATION;
-            double uv = nearbyint(bl_wire_command(L->command[s][j]) * 1e6);
+            uint16_t cw = L->zero_command ? CW_SHUTDOWN
+                                          : walk ? c->cw_recover[s][j] : CW_ENABLE_OPERATION;
+            /* zero while stopping or walking, whatever the loop holds (it holds zero too) */
+            double uv = (L->zero_command || walk)
+                            ? 0.0
+                            : nearbyint(bl_wire_command(L->command[s][j]) * 1e6);
             int32_t cmd = (int32_t)(uv > 2147483647.0 ? 2147483647.0 : uv < -2147483647.0 ? -2147483647.0 : uv);
             memcpy(data, &cw, 2);
             memcpy(data + 2, &cmd, 4);
@@ -231,18 +291,85 @@ int bl_can_write(bl_driver *d, bl_loop *L, double t)
     return c->fault_now;
 }
 
-/* Zero command to every drive.  RT-safe. */
+/* Zero command to every drive, with shutdown: after the loop there is no SYNC to act on it,
+ * but a drive that takes it over anyway (or the 3+4 shortcut of CiA 402 some drives allow
+ * from 0x0F) must not be re-enabled by the loop's last frame.  RT-safe. */
 void bl_can_safe_stop(bl_driver *d, bl_loop *L)
 {
     bl_can_driver *c = (bl_can_driver *)d->ctx;
     int s, j;
+    uint8_t counter = (uint8_t)(L->k ? (L->k - 1u) % 240u + 1u : 0u);
     for (s = 0; s < 2; s++)
         for (j = 0; j < L->p.n_joints; j++) {
             uint8_t data[8] = {0};
-            uint16_t cw = CW_ENABLE_OPERATION;
+            uint16_t cw = CW_SHUTDOWN;
             memcpy(data, &cw, 2);
+            data[6] = counter;
             send_frame(c, COB_RPDO1 + (uint32_t)c->node[s][j], data, 8);
         }
+}
+
+/* recover: one step of the CiA 402 fault reset, per drive, from its statusword as read in
+ * this period (the loop calls it after read(), see bilateral_rt.h):
+ *   fault                -> 0x0080, a rising edge (0x0000 first when bit 7 was just high, so
+ *                           a drive whose cause persisted sees a new edge two periods on);
+ *   switch on disabled   -> shutdown 0x06;  ready to switch on -> switch on 0x07;
+ *   switched on          -> enable operation 0x0F;  operation enabled -> 0x0F, done;
+ *   quick stop active and anything else -> disable voltage 0x00 (to switch on disabled);
+ *   no fresh TPDO        -> repeat the last controlword.
+ * Each command goes out in this period's RPDO (write()), acts at the next SYNC, and the TPDO
+ * that answers that SYNC says where the drive is, so no state is ever skipped.  The loop
+ * bounds the walk (reset_periods).  Returns 0 once every drive is in operation enabled, as
+ * read fresh in this period, and read() found no cause in it: then the driver's latched cause
+ * is forgotten, so a later fault is reported as its own.  Nonzero otherwise.  RT-safe. */
+int bl_can_recover(bl_driver *d, bl_loop *L)
+{
+    bl_can_driver *c = (bl_can_driver *)d->ctx;
+    int s, j, ready = 1;
+    if (!(c->recovering && L->k == c->recover_k + 1)) {
+        /* a new request: start from what the drives were last sent */
+        for (s = 0; s < 2; s++)
+            for (j = 0; j < c->n_joints; j++)
+                c->cw_recover[s][j] = CW_ENABLE_OPERATION;
+    }
+    c->recovering = 1;
+    c->recover_k = L->k;
+    for (s = 0; s < 2; s++) {
+        for (j = 0; j < c->n_joints; j++) {
+            uint16_t sw = c->statusword[s][j], st = sw & SW_STATE_MASK;
+            uint16_t *cw = &c->cw_recover[s][j];
+            if (!c->fresh[s][j]) {
+                ready = 0;
+            } else if (sw & SW_FAULT) {
+                *cw = (*cw & CW_FAULT_RESET) ? CW_DISABLE_VOLTAGE : CW_FAULT_RESET;
+                if (*cw == CW_FAULT_RESET)
+                    c->fault_resets_sent++;
+                ready = 0;
+            } else if (st == SW_OPERATION_ENABLED) {
+                *cw = CW_ENABLE_OPERATION;
+            } else if ((sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED) {
+                *cw = CW_SHUTDOWN;
+                ready = 0;
+            } else if (st == SW_READY_TO_SWITCH_ON) {
+                *cw = CW_SWITCH_ON;
+                ready = 0;
+            } else if (st == SW_SWITCHED_ON) {
+                *cw = CW_ENABLE_OPERATION;
+                ready = 0;
+            } else {
+                *cw = CW_DISABLE_VOLTAGE;
+                ready = 0;
+            }
+        }
+    }
+    if (!ready || c->read_fault)
+        return 1;
+    c->recovering = 0;
+    c->recoveries++;
+    c->fault_kind = BL_CAN_OK;
+    c->fault_node = 0;
+    c->fault_code = 0;
+    return 0;
 }
 
 /* Not RT-safe (called once before the loop runs). */
@@ -253,4 +380,5 @@ void bl_can_attach(bl_loop *L, bl_can_driver *c)
     L->drv.read = bl_can_read;
     L->drv.write = bl_can_write;
     L->drv.safe_stop = bl_can_safe_stop;
+    L->drv.recover = bl_can_recover;
 }

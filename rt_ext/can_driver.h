@@ -1,5 +1,7 @@
 /* can_driver.h - state of the `can` driver (see can_driver.c).
- * [init] written before the loop runs; everything else only by the loop's thread. */
+ * [init] written before the loop runs (module.c, bl_can_attach); everything else only by the
+ * loop's thread.  Python reads the counters (Loop.can_stats) only while the loop is not
+ * running. */
 #ifndef BILATERAL_CAN_DRIVER_H
 #define BILATERAL_CAN_DRIVER_H
 
@@ -7,7 +9,7 @@
 
 #include "bilateral_rt.h"
 
-/* why the driver faulted the loop (first cause kept) */
+/* why the driver faulted the loop (first cause kept until a reset clears it) */
 enum bl_can_fault {
     BL_CAN_OK = 0,
     BL_CAN_TPDO_MISSING = 1,  /* a drive's TPDO missing for missing_limit periods */
@@ -17,8 +19,14 @@ enum bl_can_fault {
     BL_CAN_BUS_OFF = 5,
     BL_CAN_ERROR_PASSIVE = 6,
     BL_CAN_TX_ERROR = 7,
-    BL_CAN_BUS_GONE = 8
+    BL_CAN_BUS_GONE = 8,
+    BL_CAN_TPDO_STALE = 9     /* missing for the limit, and what came answered older SYNCs */
 };
+
+/* The TPDO's encoder word: the register in bits 0-23, the SYNC counter it answers in 24-31
+ * (src/bilateral/can/protocol.py, ENCODER_WIRE_BITS). */
+#define BL_CAN_ENCODER_BITS 24
+#define BL_CAN_ENCODER_MASK 0x00FFFFFFu
 
 typedef struct {
     int fd;                                /* [init] the python-can bus's fileno() */
@@ -26,21 +34,32 @@ typedef struct {
     int node[2][BL_MAX_JOINTS];            /* [init] node ids: [side][joint] */
     int64_t wait_ns;                       /* [init] longest wait for TPDOs after SYNC */
     int missing_limit;                     /* [init] */
-    int fresh[2][BL_MAX_JOINTS];
+    uint8_t sync_counter;                  /* the counter this period's SYNC carried */
+    int fresh[2][BL_MAX_JOINTS];           /* answered this period's SYNC */
     int have_seen[2][BL_MAX_JOINTS];
-    int missing[2][BL_MAX_JOINTS];
+    int missing[2][BL_MAX_JOINTS];         /* consecutive periods without a fresh TPDO */
+    int stale_run[2][BL_MAX_JOINTS];       /* of those, periods in which a stale one came */
     uint16_t statusword[2][BL_MAX_JOINTS];
     uint32_t reg[2][BL_MAX_JOINTS];
     int16_t force_raw[2][BL_MAX_JOINTS];
+    /* fault reset (recover): the controlword each drive is sent while it runs */
+    uint16_t cw_recover[2][BL_MAX_JOINTS];
+    int recovering;                        /* a walk is under way (recover() called in it) */
+    uint64_t recover_k;                    /* L->k of the last recover() call */
+    int read_fault;                        /* the last read() found a cause */
     int fault_now;
     int fault_kind, fault_node;
     uint32_t fault_code;
     uint64_t periods, frames_rx, frames_tx, malformed, stale, emcy, other, tx_errors;
+    uint64_t recoveries, fault_resets_sent;
 } bl_can_driver;
 
+/* Not RT-safe (once, before the loop runs). */
 void bl_can_attach(bl_loop *L, bl_can_driver *c);
+/* RT-safe, all four. */
 int bl_can_read(bl_driver *d, bl_loop *L, double t);
 int bl_can_write(bl_driver *d, bl_loop *L, double t);
 void bl_can_safe_stop(bl_driver *d, bl_loop *L);
+int bl_can_recover(bl_driver *d, bl_loop *L);
 
 #endif

@@ -38,6 +38,7 @@ class Ctl:
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.k = 0
         self.other: list[can.Message] = []   # every non-TPDO frame, in arrival order
+        self.echoes: list[tuple[int, int]] = []   # (counter of the SYNC sent, TPDO's echo)
 
     def send(self, can_id: int, data) -> float:
         t = time.monotonic()
@@ -69,7 +70,9 @@ class Ctl:
                 break
             node = m.arbitration_id - P.TPDO1_BASE
             if 1 <= node <= 127 and m.dlc == 8:
-                got[node] = (*P.TPDO1.unpack(m.data), time.monotonic() - t_sync)
+                sw, enc, echo, force = P.unpack_tpdo(m.data)
+                got[node] = (sw, enc, force, time.monotonic() - t_sync)
+                self.echoes.append((P.sync_counter(self.k - 1), echo))
             else:
                 self.other.append(m)
         return got
@@ -600,7 +603,7 @@ def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
             while len(got) < 2 and time.monotonic() < end:
                 m = bus.recv(0.5)
                 if m is not None and m.arbitration_id in (0x180 + M, 0x180 + S):
-                    got[m.arbitration_id - 0x180] = P.TPDO1.unpack(m.data)
+                    got[m.arbitration_id - 0x180] = P.unpack_tpdo(m.data)
             return got
 
         assert set(sync(0)) == {M, S}

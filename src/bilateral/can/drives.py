@@ -3,15 +3,25 @@
 python-can opens the bus; `canopen` does NMT and SDO (identity, heartbeat and watchdog
 settings, the CiA 402 enable sequence in order) while its notifier thread owns the bus.
 Then the notifier stops, the receive filters narrow to what the loop needs, and the C loop
-reads and writes frames on the bus's file descriptor with no Python per frame.  After the
-loop, the notifier starts again to disable the drives and stop them.
+reads and writes frames on the bus's file descriptor with no Python per frame.  The loop
+itself takes the drives out of operation enabled in-band when it stops (controlword shutdown
+while SYNC still runs); after it, the notifier starts again to confirm that by SDO (and
+shut down a drive that is still enabled), then NMT stop.
+
+A bus that dies (the virtual bus's hub gone, an interface down) never raises out of
+:meth:`Drives.release` or :meth:`Drives.close`: one line says so, and the caller goes on to
+close its trace.  No drive answering at set-up is one :class:`NoDriveError` line that names the
+bus, the node and how to start the emulator.
 """
 
 from __future__ import annotations
 
+import logging
+import sys
 import time
 from dataclasses import dataclass
 from importlib import resources
+from typing import Callable
 
 import can
 import canopen
@@ -25,6 +35,35 @@ class DriveError(BilateralError):
     """A drive did not answer or refused a step of the set-up; the message names it."""
 
     exit_code = 1
+
+
+class NoDriveError(DriveError):
+    """No drive answers on the bus at all: the rig is absent (off, unplugged, another bus), or
+    the emulator is not running.  Exit 1, like every run that cannot start for want of the rig."""
+
+
+# canopen and python-can report through `logging`.  With no handler configured anywhere,
+# Python's last-resort handler prints their warnings raw to stderr ("Transfer aborted by client
+# with code 0x05040000" before our own message about the same timeout).  A NullHandler is the
+# library convention: an application that configures logging still gets every record.
+for _name in ("canopen", "can"):
+    logging.getLogger(_name).addHandler(logging.NullHandler())
+
+
+class _BusErrors(can.Listener):
+    """Keeps the first receive error of canopen's notifier thread.  Handled errors do not
+    kill the thread with a traceback; the pause keeps a dead bus from spinning it."""
+
+    def __init__(self):
+        self.error: Exception | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        if self.error is None:
+            self.error = exc
+        time.sleep(0.05)
 
 
 def eds_path() -> str:
@@ -46,7 +85,7 @@ class DriveInfo:
 class Drives:
     """The rig's drives on one bus.  Use as a context manager around the loop's run."""
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, log: Callable[[str], None] | None = None):
         self.cfg = cfg
         n = cfg.joints
         self.master_nodes = [cfg.can.master_node + j for j in range(n)]
@@ -55,6 +94,21 @@ class Drives:
         self.network: canopen.Network | None = None
         self.nodes: dict[int, canopen.RemoteNode] = {}
         self.info: list[DriveInfo] = []
+        self.log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+        self.lost: str | None = None          # why the bus went away, once it has
+        self.released: dict[int, str] = {}    # node -> CiA 402 state release() found / left
+
+    @property
+    def where(self) -> str:
+        return f"{self.cfg.can.interface}:{self.cfg.can.channel}"
+
+    def _bus_lost(self, e: BaseException) -> None:
+        """The bus died under us: say it once, never raise (the trace must still close)."""
+        if self.lost is None:
+            self.lost = " ".join(str(e).split()) or type(e).__name__
+            self.log(f"bilateral: can: bus {self.where} lost ({self.lost}); the drives were "
+                     "not disabled by SDO: a drive that stops receiving RPDOs zeroes its "
+                     f"output within its watchdog ({self.cfg.can.drive_watchdog_ms} ms)")
 
     # -- opening and set-up --------------------------------------------------------------------
 
@@ -83,19 +137,41 @@ class Drives:
             return fn()
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
             raise DriveError(f"can: drive {node}: {what}: {e}") from None
+        except (can.CanError, OSError) as e:
+            raise DriveError(f"can: bus {self.where}: {what} for drive {node}: {e}") from None
+
+    def _hello(self, side: str, j: int, node: int) -> int:
+        """The first SDO to a node; no answer means no drive there: say what to do."""
+        sdo = self.nodes[node].sdo
+        try:
+            return sdo[p.OD_IDENTITY][1].raw
+        except canopen.SdoCommunicationError:
+            c = self.cfg.can
+            src = str(getattr(self.cfg, "source", "") or "CONFIG")
+            src = src.removeprefix("preset:")
+            raise NoDriveError(
+                f"can: no drive answers as node {node} ({side} joint {j}) on {self.where} (no "
+                f"SDO response in {c.sdo_timeout:g} s): is the rig powered and on this bus? "
+                f"Without the rig, start the emulated drives first: bilateral hil {src} "
+                f"--interface {c.interface} --channel {c.channel}") from None
 
     def setup(self) -> list[DriveInfo]:
         """NMT pre-operational, identity by SDO, heartbeat and watchdog, CiA 402 enable."""
         c = self.cfg.can
-        self.network.nmt.send_command(p.NMT_PRE_OPERATIONAL)
+        self._sdo(0, "NMT pre-operational",
+                  lambda: self.network.nmt.send_command(p.NMT_PRE_OPERATIONAL))
         time.sleep(0.02)
         enc_bits = self.cfg.sensors.encoder.register_bits
         self.info = []
         for side, j, node in self._sides():
             sdo = self.nodes[node].sdo
-            ident = [self._sdo(node, f"read identity 0x1018:{s}",
-                               lambda s=s: sdo[p.OD_IDENTITY][s].raw) for s in (1, 2, 3, 4)]
+            ident = [self._hello(side, j, node)]
+            ident += [self._sdo(node, f"read identity 0x1018:{s}",
+                                lambda s=s: sdo[p.OD_IDENTITY][s].raw) for s in (2, 3, 4)]
             bits = self._sdo(node, "read encoder bits 0x2011", lambda: sdo[p.OD_ENCODER_BITS].raw)
+            if bits > p.ENCODER_WIRE_BITS:
+                raise DriveError(f"can: drive {node} ({side} joint {j}): its encoder register has "
+                                 f"{bits} bits; the TPDO carries at most {p.ENCODER_WIRE_BITS}")
             if bits != enc_bits:
                 raise DriveError(f"can: drive {node} ({side} joint {j}): its encoder register has "
                                  f"{bits} bits, the config says sensors.encoder.register_bits = "
@@ -107,7 +183,7 @@ class Drives:
             self.info.append(DriveInfo(side, j, node, *ident, bits))
         for _, _, node in self._sides():
             self._enable(node)
-        self.network.nmt.send_command(p.NMT_START)
+        self._sdo(0, "NMT start", lambda: self.network.nmt.send_command(p.NMT_START))
         time.sleep(0.02)
         return self.info
 
@@ -151,27 +227,65 @@ class Drives:
         return fd
 
     def release(self) -> None:
-        """After the loop: canopen back on the bus, drives disabled and stopped."""
-        if self.network is None or self.bus is None:
+        """After the loop: canopen back on the bus; confirm by SDO that every drive has left
+        operation enabled (the loop's stop sends shutdown in-band; a run that ended without
+        it, lock-step or a forced stop, gets shutdown here), then NMT stop.  Never raises on
+        a dead bus: see :meth:`_bus_lost`.  :attr:`released` says what each drive was left in."""
+        if self.network is None or self.bus is None or self.lost is not None:
             return
-        self.bus.set_filters(None)
-        self.network.notifier = can.Notifier(self.bus, self.network.listeners, 1)
-        for _, _, node in self._sides():
-            try:
-                self.nodes[node].sdo[p.OD_CONTROLWORD].raw = p.CW_SHUTDOWN
-            except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
-                pass  # a silent drive zeroes itself on its own watchdog
-        self.network.nmt.send_command(p.NMT_STOP)
+        try:
+            for _ in range(100_000):   # stale frames; a dead bus raises here, before a thread
+                if self.bus.recv(0.0) is None:
+                    break
+            self.bus.set_filters(None)
+            if self.network.notifier is None:
+                self._errors = _BusErrors()
+                self.network.notifier = can.Notifier(
+                    self.bus, [*self.network.listeners, self._errors], 1)
+            for _, _, node in self._sides():
+                self.released[node] = self._confirm_disabled(node)
+            self.network.nmt.send_command(p.NMT_STOP)
+        except (can.CanError, OSError) as e:
+            self._bus_lost(e)
+            return
+        err = getattr(self, "_errors", None)
+        if err is not None and err.error is not None:
+            self._bus_lost(err.error)
+
+    def _confirm_disabled(self, node: int) -> str:
+        """The drive's state as found; "X -> Y (shutdown by SDO)" when it had to be told."""
+        sdo = self.nodes[node].sdo
+        try:
+            found = p.state_402(sdo[p.OD_STATUSWORD].raw)
+            if found not in ("operation enabled", "switched on", "quick stop active"):
+                return found
+            sdo[p.OD_CONTROLWORD].raw = p.CW_SHUTDOWN
+            return f"{found} -> {p.state_402(sdo[p.OD_STATUSWORD].raw)} (shutdown by SDO)"
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
+            return f"no answer ({e}): it zeroes itself on its own watchdog"
 
     def close(self) -> None:
-        if self.network is not None:
+        """Stop canopen's thread and shut the bus; never raises on a dead bus."""
+        net, bus = self.network, self.bus
+        self.network = self.bus = None
+        if net is None:
+            return
+        try:
+            for node in net.nodes.values():
+                if hasattr(node, "pdo"):
+                    node.pdo.stop()
+            if net.notifier is not None:
+                net.notifier.stop(1.0)
+                net.notifier = None
+        except (can.CanError, OSError) as e:
+            self._bus_lost(e)
+        finally:
+            net.bus = None
             try:
-                if self.network.notifier is None:
-                    self.network.notifier = can.Notifier(self.bus, [], 1)
-                self.network.disconnect()
-            finally:
-                self.network = None
-                self.bus = None
+                if bus is not None:
+                    bus.shutdown()
+            except (can.CanError, OSError) as e:
+                self._bus_lost(e)
 
     def __enter__(self):
         return self.open()

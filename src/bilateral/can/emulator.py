@@ -5,7 +5,7 @@ without motors.  All nodes share one ``_rt.Loop`` in plant-only mode, the very p
 in-process simulator integrates, so a lock-step run over the bus reproduces ``bilateral
 simulate`` to the bit when the controller sends the same commands.
 
-Per SYNC k (the k-th SYNC received since the first NMT start), in this order, as
+Per SYNC k (the k-th SYNC received since the session began), in this order, as
 ``protocol.py`` states it:
 
 1. k > 0: advance the plant from t_{k-1} with the outputs that were active: by exactly one
@@ -15,7 +15,19 @@ Per SYNC k (the k-th SYNC received since the first NMT start), in this order, as
    (controlword through the CiA 402 state machine, then the command); the output is the
    saturated command in "operation enabled", zero in every other state;
 3. sense the plant at t_k and answer each operational drive's TPDO1, right away, master
-   joints first then slave joints.
+   joints first then slave joints; the TPDO echoes the counter the SYNC carried.
+
+A session is one controller's run: it begins with the NMT start that finds no drive
+operational (each controller run ends with NMT stop, or begins with NMT pre-operational to all,
+so a crashed run's successor starts a session too).  A session starts the plant at q0 and the
+clock and the operator's force profile at zero, so every run sees the same world, whatever ran
+before it.  A drive leaving operational (NMT stop, pre-operational, reset) drops its command.
+
+A fault (over-current, RPDO watchdog) latches "fault" with zero output; a rising edge on
+controlword bit 7 takes the drive to "switch on disabled" only once the cause is gone, as a
+drive refuses a fault reset while its over-current or under-voltage condition persists.  A
+watchdog trip's cause is gone with the RPDO that carries the reset; an injected over-current
+is gone at once unless injected with ``"persist": true`` (then until ``recover``).
 
 Everything else (NMT, SDO through canopen, heartbeats, EMCY, fault injection) happens
 between SYNCs in the same thread, so per-SYNC work is a couple of C calls and a few frames.
@@ -66,7 +78,8 @@ IDLE_POLL_S = 0.05                # how soon run() notices stop() with a silent 
 SOD, RTSO, SO, OE, QSA, FAULT = ("switch on disabled", "ready to switch on", "switched on",
                                  "operation enabled", "quick stop active", "fault")
 
-FAULT_COMMANDS = ("drop", "delay", "malformed", "overcurrent", "silent", "recover", "clear")
+FAULT_COMMANDS = ("drop", "delay", "malformed", "overcurrent", "silent", "deaf", "recover",
+                  "clear")
 QUERY_COMMANDS = ("counters", "state", "stop")
 
 
@@ -112,7 +125,8 @@ class _SdoOnlyNode(canopen.LocalNode):
 
 NODE_COUNTERS = ("syncs", "tpdos_sent", "tpdos_dropped", "tpdos_malformed", "tpdos_delayed",
                  "rpdos_received", "rpdos_ignored", "rpdo_length_errors", "rpdo_counter_errors",
-                 "watchdog_trips", "emcys_sent", "heartbeats_sent", "sdo_requests")
+                 "watchdog_trips", "emcys_sent", "heartbeats_sent", "sdo_requests",
+                 "fault_resets", "fault_resets_refused")
 
 
 class _Drive:
@@ -131,12 +145,15 @@ class _Drive:
         self.wd_due = math.inf           # wall clock only
         self.last_enc = 0
         self.last_force_mv = 0
+        self.last_echo = 0
         self.pending = None              # (controlword, command uV, counter) for the next SYNC
         # injected faults
         self.drop = 0
         self.delay_s = 0.0
         self.malformed: deque = deque()
         self.silent = False
+        self.deaf = False                # hears no RPDO (its watchdog runs out), still talks
+        self.cause_active = False        # the fault's cause persists: a fault reset is refused
         self.reset_application(emu)
         self.reset_communication(emu)
 
@@ -200,7 +217,11 @@ class DriveEmulator:
         self.watchdog_ms, self.heartbeat_ms = int(watchdog_ms), int(heartbeat_ms)
         self.saturation = cfg.controller.saturation
         enc = cfg.sensors.encoder
-        self.encoder_bits = enc.register_bits if enc else 32
+        self.encoder_bits = enc.register_bits if enc else P.ENCODER_WIRE_BITS
+        if self.encoder_bits > P.ENCODER_WIRE_BITS:
+            raise ValueError(f"sensors.encoder.register_bits = {self.encoder_bits}: the TPDO "
+                             f"carries a {P.ENCODER_WIRE_BITS}-bit encoder register (its top "
+                             "byte echoes the SYNC counter)")
         self._loop = _rt.Loop(model.loop_spec(cfg))
         self._n = n
         self._h = cfg.period / cfg.environment.substeps
@@ -227,7 +248,7 @@ class DriveEmulator:
             self.network[d.node_id] = node
         self._reset_clock()
         self.counts = {"syncs": 0, "syncs_ignored": 0, "sync_counter_errors": 0,
-                       "frames_ignored": 0, "send_errors": 0}
+                       "frames_ignored": 0, "send_errors": 0, "sessions": 0}
         self._work_ns_total = 0
         self._work_ns_max = 0
         for f in faults or ():
@@ -302,7 +323,8 @@ class DriveEmulator:
                     "joint": d.joint, "nmt": d.nmt, "state": d.state,
                     "statusword": d.statusword, "command": d.command_uv / P.COMMAND_UV_PER_UNIT,
                     "output": d.output, "error_code": d.error_code,
-                    "watchdog_ms": d.wd_ms, "heartbeat_ms": d.hb_ms, "silent": d.silent}
+                    "watchdog_ms": d.wd_ms, "heartbeat_ms": d.hb_ms, "silent": d.silent,
+                    "deaf": d.deaf, "cause_active": d.cause_active}
 
     def can_filters(self) -> list[dict]:
         """python-can receive filters for exactly the frames the emulator acts on, for a bus
@@ -331,8 +353,10 @@ class DriveEmulator:
         (0: on time); ``{"cmd": "malformed", "node": N, "kind": "dlc", "n": 1, "dlc": 5}``: the
         next n TPDOs with a wrong length, or ``"kind": "id"`` (``"id": 0x7FF``): their payload on
         a garbage id instead; ``{"cmd": "overcurrent", "node": N}``: fault + EMCY 0x2310 (a
-        fault reset clears it); ``{"cmd": "silent", "node": N}``: the node drops off the bus (no
-        TPDO, heartbeat, EMCY or SDO; it hears nothing either, so its watchdog runs out);
+        fault reset clears it; with ``"persist": true`` only after ``recover``);
+        ``{"cmd": "silent", "node": N}``: the node drops off the bus (no TPDO, heartbeat, EMCY
+        or SDO; it hears nothing either, so its watchdog runs out); ``{"cmd": "deaf", "node":
+        N}``: it ignores RPDOs but goes on answering SYNC (its watchdog trips in plain sight);
         ``{"cmd": "recover", "node": N}`` / ``{"cmd": "clear"}``: end every injection on N / on
         all nodes; ``counters`` (``{"counters": per node, "totals": ...}``), ``state``
         (``{"nodes": {node: node_state}}``), ``stop``.  Returns ``{"ok": ...}``."""
@@ -371,7 +395,13 @@ class DriveEmulator:
                         raise ValueError(f"kind must be 'dlc' or 'id', not {kind!r}")
                     d.malformed.extend([spec] * _int(req, "n", 1, 0))
                 elif cmd == "overcurrent":
+                    persist = req.get("persist", False)
+                    if not isinstance(persist, bool):
+                        raise ValueError(f"persist must be true or false, got {persist!r}")
+                    d.cause_active = persist
                     self._fault(d, P.EMCY_OVER_CURRENT, ERR_REG_CURRENT, now)
+                elif cmd == "deaf":
+                    d.deaf = True
                 elif cmd == "silent":
                     d.silent = True
                     d.hb_due = math.inf
@@ -407,6 +437,7 @@ class DriveEmulator:
     def _recover(self, d: _Drive, now: float) -> None:
         d.drop, d.delay_s = 0, 0.0
         d.malformed.clear()
+        d.deaf = d.cause_active = False
         if d.silent:
             d.silent = False
             # back on the bus, not rebooted: heartbeats resume, no boot-up message
@@ -439,7 +470,10 @@ class DriveEmulator:
             return
         t0 = time.perf_counter_ns()
         k = self._k
-        if data and data[0] != P.sync_counter(k):
+        # the TPDOs echo what the SYNC carried: the controller's own count is the one that says
+        # which SYNC an answer belongs to
+        echo = data[0] if data else P.sync_counter(k)
+        if echo != P.sync_counter(k):
             self.counts["sync_counter_errors"] += 1
         if k:
             if self.lockstep:
@@ -470,10 +504,11 @@ class DriveEmulator:
             self.history.append((k, t, tuple(out)))
         for d in self.drives:
             base = 6 * d.index
-            d.last_enc = enc = int(out[base])
+            d.last_enc = enc = int(out[base]) & P.ENCODER_WIRE_MASK
             d.last_force_mv = force = P.quantize_force(out[base + 1])
             if d.nmt == P.HB_OPERATIONAL and not d.silent:
-                self._tpdo(d, P.TPDO1.pack(d.statusword, enc & 0xFFFFFFFF, force), now)
+                d.last_echo = echo
+                self._tpdo(d, P.pack_tpdo(d.statusword, enc, echo, force), now)
         dt = time.perf_counter_ns() - t0
         self._work_ns_total += dt
         if dt > self._work_ns_max:
@@ -502,7 +537,7 @@ class DriveEmulator:
         self._send(can_id, data)
 
     def _on_rpdo(self, d: _Drive, data, dlc: int, now: float) -> None:
-        if d.silent or d.nmt != P.HB_OPERATIONAL:
+        if d.silent or d.deaf or d.nmt != P.HB_OPERATIONAL:
             d.counts["rpdos_ignored"] += 1
             return
         if dlc != P.RPDO1.size:
@@ -524,9 +559,13 @@ class DriveEmulator:
             self.counts["frames_ignored"] += 1
             return
         cmd, target = data[0], data[1]
+        if cmd == P.NMT_START and not any(d.nmt == P.HB_OPERATIONAL for d in self.drives):
+            self._new_session(now)
         for d in self.drives:
             if target not in (0, d.node_id) or d.silent:
                 continue
+            if d.nmt == P.HB_OPERATIONAL and cmd != P.NMT_START:
+                self._leave_operational(d, now)
             if cmd == P.NMT_START:
                 d.nmt = P.HB_OPERATIONAL
                 self._started = True
@@ -543,6 +582,33 @@ class DriveEmulator:
             elif cmd == P.NMT_RESET_COMMUNICATION:
                 d.reset_communication(self)
                 self._boot(d, now)
+        if not any(d.nmt == P.HB_OPERATIONAL for d in self.drives):
+            self._started = False      # the session is over: the plant waits for the next one
+
+    def _new_session(self, now: float) -> None:
+        """A controller run begins: the plant at q0, the clock and the force profile at zero.
+        Drive states stay (the controller has just walked them by SDO)."""
+        self._loop.reset()
+        self._reset_clock()
+        self._delayed.clear()          # answers to the last session's SYNCs are not this one's
+        self.counts["sessions"] += 1
+        for d in self.drives:
+            d.pending = None
+            d.armed = False            # the watchdog runs from this session's first RPDO
+            d.wd_due = math.inf
+            d.rpdo_k = 0
+            self._update_output(d)
+            self._applied[d.index] = d.output
+
+    def _leave_operational(self, d: _Drive, now: float) -> None:
+        """PDOs end for this drive: it drops its command rather than hold the last one."""
+        d.command_uv = 0
+        d.pending = None
+        d.armed = False
+        d.wd_due = math.inf
+        self._update_output(d, now)
+        if self.lockstep or not self._started:
+            self._applied[d.index] = d.output
 
     def _boot(self, d: _Drive, now: float) -> None:
         d.nmt = P.HB_PRE_OPERATIONAL
@@ -589,7 +655,10 @@ class DriveEmulator:
         rising_reset = cw & P.CW_FAULT_RESET and not d.cw & P.CW_FAULT_RESET
         d.cw = cw
         if d.state == FAULT:
-            if rising_reset:
+            if rising_reset and d.cause_active:
+                d.counts["fault_resets_refused"] += 1
+            elif rising_reset:
+                d.counts["fault_resets"] += 1
                 d.state = SOD
                 d.error_code, d.error_register = 0, 0
                 self._emcy(d, P.EMCY_NO_ERROR)
@@ -682,8 +751,12 @@ class DriveEmulator:
                 return d.wd_ms
             if index == P.OD_ENCODER_BITS:
                 return self.encoder_bits
-            if index == 0x2012:
-                return d.last_enc & 0xFFFFFFFF
+            if index == P.OD_ENCODER_REGISTER:
+                return d.last_enc & P.ENCODER_WIRE_MASK
+            if index == P.OD_SYNC_ECHO:
+                return d.last_echo
+            if index == P.OD_MODES_OF_OPERATION_DISPLAY:
+                return MODE_VOLTAGE
             if index == 0x2013:
                 return d.last_force_mv
             if index == 0x2014:

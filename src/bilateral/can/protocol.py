@@ -1,8 +1,9 @@
 """The wire protocol: CANopen (CiA 301) with a CiA 402-style drive profile.
 
-This module is the one statement of the frame layout on the Python side; rt_ext/canopen.h
-is the C side, and tests/test_protocol.py checks that they agree.  The README's wire table is
-generated from ``TABLE`` below (``python -m bilateral.can.protocol``).
+This module is the one statement of the frame layout on the Python side; rt_ext/can_driver.c
+is the C side, and the tests that run the C loop against the emulator (which packs with this
+module) check that they agree.  The README's wire table is generated from ``TABLE`` below
+(``python -m bilateral.can.protocol``).
 
 Every frame is a classic CAN frame (11-bit id, up to 8 bytes), carried as Linux's
 ``struct can_frame``: 4-byte id, 1-byte length, 3 bytes padding, 8 data bytes, all
@@ -14,11 +15,28 @@ Per period k the controller (SYNC producer) does, in this order:
 2. each drive, on SYNC: advances its plant to the SYNC instant with the command that was
    active, makes active the command of the last RPDO it received (CiA 402 synchronous mode:
    a command takes effect at the next SYNC), samples its encoder and force sensor and answers
-   with its **TPDO**;
+   with its **TPDO**, which echoes the counter of the SYNC it answers;
 3. the controller waits (bounded) for every drive's TPDO, runs eq. 18, and sends each drive
    its **RPDO** with the new command, which that drive applies at SYNC k+1.
 
 So over CAN the actuation is always ``next_sample``: the config must say so.
+
+Freshness: a TPDO is this period's only if its echo is this period's SYNC counter.  Arrival
+time cannot say it: a TPDO held back for 3 periods arrives after a later SYNC like a fresh
+one.  One answering an older SYNC counts as missing (the C driver's ``stale`` counter).  The
+echo takes the top byte of the encoder word, so the wire's register is 24 bits wide
+(``ENCODER_WIRE_BITS``).  The controller unwraps the register by its signed difference
+modulo 2^register_bits, so any register of at most 24 bits crosses the wire unchanged: with
+``driver: can``, sensors.encoder.register_bits must be <= 24 (the drive's 0x2011 says its
+width; set-up refuses a mismatch).  The rig's 18-bit counter fits.
+
+Ending a run: while the loop stops (zero command, ``STOPPING``), the RPDOs carry controlword
+shutdown (0x06) and SYNC goes on, so every drive leaves operation enabled in-band before the
+cyclic traffic ends and no watchdog can trip on the silence after it.
+
+Fault reset (``bilateral ctl reset``): over the RPDO, with zero command, a rising edge on
+0x0080 for a drive in fault, then shutdown, switch on, enable operation, each sent once the
+drive's TPDO statusword shows the state before, all bounded in periods.
 """
 
 from __future__ import annotations
@@ -97,7 +115,10 @@ INT16_MAX, INT32_MAX = 32767, 2**31 - 1
 
 # ---- payload layouts -----------------------------------------------------------------------------
 RPDO1 = struct.Struct("<HiBx")    # controlword u16, command i32 (uV), sync counter u8, pad
-TPDO1 = struct.Struct("<HIh")     # statusword u16, encoder register u32, force i16 (mV)
+TPDO1 = struct.Struct("<HIh")     # statusword u16, encoder word u32 (see below), force i16 (mV)
+ENCODER_WIRE_BITS = 24            # the encoder word: register in bits 0-23 (bytes 2-4) ...
+ECHO_SHIFT = 24                   # ... and the SYNC counter it answers in bits 24-31 (byte 5)
+ENCODER_WIRE_MASK = (1 << ENCODER_WIRE_BITS) - 1
 EMCY = struct.Struct("<HB5s")     # error code u16, error register u8, manufacturer bytes
 CAN_FRAME = struct.Struct("<IB3x8s")  # Linux struct can_frame: id, dlc, pad, data
 
@@ -108,8 +129,12 @@ OD_HEARTBEAT_PRODUCER = 0x1017   # u16 ms
 OD_IDENTITY = 0x1018             # sub 1 vendor, 2 product, 3 revision, 4 serial
 OD_RPDO_WATCHDOG_MS = 0x2010     # u16 ms: command missing this long -> zero output, fault, EMCY
 OD_ENCODER_BITS = 0x2011         # u8: width of the encoder counter register
+OD_ENCODER_REGISTER = 0x2012    # u24: the register as sampled at the last SYNC
+OD_SYNC_ECHO = 0x2017            # u8: the counter of the SYNC the last TPDO answered
 OD_CONTROLWORD = 0x6040
 OD_STATUSWORD = 0x6041
+OD_MODES_OF_OPERATION = 0x6060
+OD_MODES_OF_OPERATION_DISPLAY = 0x6061
 
 
 def quantize_command(u: float) -> int:
@@ -127,6 +152,18 @@ def quantize_force(volts: float) -> int:
 def sync_counter(k: int) -> int:
     """CiA 301 SYNC counter for period k: 1..240."""
     return k % 240 + 1
+
+
+def pack_tpdo(statusword: int, register: int, echo: int, force_mv: int) -> bytes:
+    """TPDO1 payload: ``register`` is taken modulo 2^24, ``echo`` is the SYNC counter answered."""
+    return TPDO1.pack(statusword, (register & ENCODER_WIRE_MASK) | (echo & 0xFF) << ECHO_SHIFT,
+                      force_mv)
+
+
+def unpack_tpdo(data: bytes) -> tuple[int, int, int, int]:
+    """TPDO1 payload -> (statusword, encoder register, SYNC counter echoed, force mV)."""
+    sw, word, force = TPDO1.unpack(bytes(data))
+    return sw, word & ENCODER_WIRE_MASK, word >> ECHO_SHIFT, force
 
 
 @dataclass(frozen=True)
@@ -149,14 +186,17 @@ TABLE = (
         "0-1: error code u16 (0x2310 over-current, 0x8250 RPDO timeout); 2: error register u8; "
         "3-7: manufacturer", "-"),
     Row("TPDO1", "0x180 + node", "drive -> controller", 8,
-        "0-1: statusword u16 (0x6041); 2-5: encoder counter register u32 (raw, wraps at 2^bits); "
-        "6-7: force sensor i16", "counts; mV (1 mV, saturates at +-32.767 V)"),
+        "0-1: statusword u16 (0x6041); 2-4: encoder counter register u24 (raw, wraps at 2^bits, "
+        "bits <= 24); 5: counter of the SYNC it answers (1..240; any other is stale and counts "
+        "as missing); 6-7: force sensor i16", "counts; mV (1 mV, saturates at +-32.767 V)"),
     Row("RPDO1", "0x200 + node", "controller -> drive", 8,
         "0-1: controlword u16 (0x6040); 2-5: voltage command i32; 6: SYNC counter it answers; "
-        "7: 0", "uV (1 uV); applied at the next SYNC"),
+        "7: 0; controlword 0x0F while running, 0x06 while the loop stops, the fault-reset walk "
+        "(0x80 edge, 0x06, 0x07, 0x0F) on a reset", "uV (1 uV); applied at the next SYNC"),
     Row("SDO", "0x600 / 0x580 + node", "client <-> drive", 8,
         "CiA 301 expedited/segmented transfers (canopen library): identity 0x1018, heartbeat "
-        "0x1017, RPDO watchdog 0x2010, encoder bits 0x2011, controlword 0x6040, statusword 0x6041",
+        "0x1017, RPDO watchdog 0x2010, encoder bits 0x2011, controlword 0x6040, statusword "
+        "0x6041, modes of operation 0x6060 / display 0x6061 (-1: voltage mode)",
         "-"),
     Row("Heartbeat", "0x700 + node", "drive -> all", 1,
         "0: NMT state (0x00 boot-up, 0x04 stopped, 0x05 operational, 0x7F pre-operational)",

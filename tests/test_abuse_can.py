@@ -1,0 +1,519 @@
+"""Issue 10, the CAN side: each test reproduces a defect found by trying the rig as a user and
+as an attacker would, and failed before its fix.
+
+- a drive that faulted (EMCY over-current, RPDO watchdog trip) could never be reset;
+- TPDOs answering an older SYNC were taken as fresh;
+- the drive watchdog could trip at the end of an orderly run;
+- losing the virtual bus's hub lost the trace;
+- the emulator's plant and clock carried over from one controller run to the next;
+- no drive on the bus gave a stray canopen line and no hint;
+- the EDS lacked 0x6061.
+
+The drives are the emulator (`bilateral hil`), in this process on a thread where the test
+injects faults directly, or in its own process with its control socket.  Nothing here puts
+timing into pass/fail: bounds are counts of periods or generous.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+
+import can
+import canopen
+import numpy as np
+import pytest
+
+from bilateral import _rt, config, faults, record, sim
+from bilateral.can import protocol as P
+from bilateral.can.drives import Drives, NoDriveError
+from bilateral.can.emulator import EDS_PATH, DriveEmulator
+from bilateral.trace import read_trace
+
+RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
+PY = [sys.executable, "-m", "bilateral.cli"]
+M, S = 1, 2
+# the operator pushes from 0.1 s on, so the loop has something to do right after a reset
+PUSH = "operator.force.points=[[0,0],[0.05,0],[0.1,2.0],[60,2.0]]"
+FAULT = record.index("fault")
+
+
+def rig(channel: str, *sets: str):
+    return config.load(RIG, ["can.interface=bilateral", f"can.channel={channel}", *sets])
+
+
+@pytest.fixture
+def channel():
+    return f"a{uuid.uuid4().hex[:8]}"
+
+
+class Drives402:
+    """The emulated drives in this process, on a thread, on the bilateral virtual bus."""
+
+    def __init__(self, cfg, lockstep: bool = True, **kw):
+        self.bus = can.Bus(interface="bilateral", channel=cfg.can.channel)
+        self.emu = DriveEmulator(cfg, self.bus, cfg.can.master_node, cfg.can.slave_node,
+                                 lockstep=lockstep, watchdog_ms=cfg.can.drive_watchdog_ms, **kw)
+        self.bus.set_filters(self.emu.can_filters())
+        self.emu.start()
+
+    def close(self) -> None:
+        self.emu.stop()
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def drives():
+    made = []
+
+    def make(cfg, **kw):
+        d = Drives402(cfg, **kw)
+        made.append(d)
+        return d
+
+    yield make
+    for d in made:
+        d.close()
+
+
+class Controller:
+    """The C loop with its can driver, lock-step, driven a batch at a time."""
+
+    def __init__(self, cfg):
+        self.loop = sim.make_loop(cfg)
+        self.drives = sim.attach_can(cfg, self.loop, lockstep=True)
+        self.rows: list[np.ndarray] = []
+
+    def run(self, n: int) -> np.ndarray:
+        out = np.empty((n, record.stride(1)))
+        self.loop.run(out, n)
+        self.rows.append(out)
+        return out
+
+    def close(self) -> None:
+        self.drives.release()
+        self.drives.close()
+
+
+@pytest.fixture
+def controller():
+    made = []
+
+    def make(cfg):
+        c = Controller(cfg)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        c.close()
+
+
+class RpdoLog:
+    """An independent listener on the bus: every RPDO to one node, in order."""
+
+    def __init__(self, channel: str, node: int):
+        self.bus = can.Bus(interface="bilateral", channel=channel, can_filters=[
+            {"can_id": P.RPDO1_BASE + node, "can_mask": 0x7FF, "extended": False}])
+        self.reader = can.BufferedReader()
+        self.notifier = can.Notifier(self.bus, [self.reader], 0.1)
+
+    def controlwords(self) -> list[int]:
+        """The controlwords sent, consecutive repeats collapsed."""
+        out: list[int] = []
+        while (m := self.reader.get_message(0.2)) is not None:
+            cw = P.RPDO1.unpack(bytes(m.data))[0]
+            if not out or out[-1] != cw:
+                out.append(cw)
+        return out
+
+    def close(self) -> None:
+        self.notifier.stop(1.0)
+        self.bus.shutdown()
+
+
+# ---- drive faults can be cleared ---------------------------------------------------------------
+
+
+def _cleared_at(rows: np.ndarray) -> int:
+    """Index of the first row without a fault, after which none comes back."""
+    f = rows[:, FAULT]
+    assert f[0] != 0, "the fault should still be latched when the reset comes"
+    clear = np.flatnonzero(f == 0)
+    assert clear.size, "the reset never cleared the fault"
+    i = int(clear[0])
+    assert (f[i:] == 0).all(), "the fault came back after the reset"
+    return i
+
+
+def test_overcurrent_fault_is_reset_by_the_cia402_walk(channel, drives, controller):
+    cfg = rig(channel, "can.lockstep_timeout=0.5", PUSH)
+    d = drives(cfg)
+    log = RpdoLog(channel, S)
+    try:
+        c = controller(cfg)
+        assert (c.run(300)[:, FAULT] == 0).all()
+        d.emu.overcurrent(S)
+        c.run(50)
+        stats = c.loop.can_stats()
+        assert c.loop.status()["fault"] & _rt.FAULT_DRIVER
+        assert (stats["fault_kind"], stats["fault_node"], stats["fault_code"]) == (
+            2, S, P.EMCY_OVER_CURRENT)
+        held = c.run(100)                       # no reset: it stays in fault, at zero
+        assert (held[:, FAULT] != 0).all()
+        assert (held[:, record.index("command", "slave")] == 0).all()
+        c.loop.command(reset=True)
+        after = c.run(300)
+    finally:
+        cws = log.controlwords()
+        log.close()
+    i = _cleared_at(after)
+    # fault reset edge, shutdown, switch on, enable: one SYNC each, and a period to see it
+    assert i <= 8, i
+    assert c.loop.can_stats()["fault_kind"] == 0          # the latched cause is forgotten
+    # the walk, as the drive saw it on the wire, never skipping a state
+    assert cws == [P.CW_ENABLE_OPERATION, P.CW_FAULT_RESET, P.CW_SHUTDOWN, P.CW_SWITCH_ON,
+                   P.CW_ENABLE_OPERATION], [hex(x) for x in cws]
+    # and the loop drives again: the slave follows the pushed master
+    slave_cmd = after[i:, record.index("command", "slave")]
+    assert abs(slave_cmd).max() > 0.05
+    st = d.emu.node_state(S)
+    assert st["state"] == "operation enabled" and st["output"] != 0.0
+    assert d.emu.counters()[S]["fault_resets"] == 1
+
+
+def test_drive_watchdog_trip_is_reset_once_rpdos_arrive_again(channel, drives, controller):
+    cfg = rig(channel, "can.lockstep_timeout=0.5", PUSH)
+    d = drives(cfg)
+    c = controller(cfg)
+    c.run(200)
+    d.emu.inject({"cmd": "deaf", "node": M})     # it hears no RPDO: its watchdog runs out
+    rows = c.run(100)
+    assert d.emu.counters()[M]["watchdog_trips"] == 1
+    k = int(np.flatnonzero(rows[:, FAULT])[0])
+    stats = c.loop.can_stats()      # the drive's EMCY comes before its TPDO
+    assert (stats["fault_kind"], stats["fault_node"], stats["fault_code"]) == (
+        2, M, P.EMCY_RPDO_TIMEOUT)
+    # 50 ms watchdog = 50 SYNC periods in lock-step, then the EMCY in the next period
+    assert 48 <= k <= 53, k
+    c.loop.command(reset=True)                   # refused in effect: the drive cannot hear it
+    refused = c.run(1100)                        # longer than the reset window (1 s)
+    assert (refused[:, FAULT] != 0).all() and c.loop.status()["reset_pending"] == 0
+    d.emu.recover(M)
+    c.loop.command(reset=True)
+    after = c.run(300)
+    i = _cleared_at(after)
+    assert i <= 8
+    assert abs(after[i:, record.index("command", "slave")]).max() > 0.05
+    assert d.emu.node_state(M)["state"] == "operation enabled"
+
+
+def test_reset_waits_for_the_cause_to_clear(channel, drives, controller):
+    """An over-current that persists: the drive refuses the fault reset, so ctl reset does
+    not re-enable; once the cause is gone, the next reset does."""
+    cfg = rig(channel, "can.lockstep_timeout=0.5", PUSH)
+    d = drives(cfg)
+    c = controller(cfg)
+    c.run(100)
+    d.emu.inject({"cmd": "overcurrent", "node": S, "persist": True})
+    c.run(20)
+    c.loop.command(reset=True)
+    refused = c.run(1100)
+    assert (refused[:, FAULT] != 0).all()
+    assert d.emu.node_state(S)["state"] == "fault"
+    assert d.emu.counters()[S]["fault_resets_refused"] >= 2   # the walk retried the edge
+    assert d.emu.counters()[S]["fault_resets"] == 0
+    d.emu.recover(S)
+    c.loop.command(reset=True)
+    i = _cleared_at(c.run(200))
+    assert i <= 8 and d.emu.counters()[S]["fault_resets"] == 1
+
+
+def test_a_new_fault_after_a_reset_is_reported_as_itself(channel, drives, controller):
+    cfg = rig(channel, "can.lockstep_timeout=0.5", "can.tpdo_missing_limit=3", PUSH)
+    d = drives(cfg)
+    c = controller(cfg)
+    c.run(100)
+    d.emu.overcurrent(S)
+    c.run(10)
+    c.loop.command(reset=True)
+    _cleared_at(c.run(50))
+    d.emu.drop_tpdos(M, 5)
+    rows = c.run(20)
+    assert rows[:, FAULT].any()
+    stats = c.loop.can_stats()
+    assert (stats["fault_kind"], stats["fault_node"]) == (1, M)      # TPDO missing, not EMCY
+
+
+# ---- stale TPDOs ---------------------------------------------------------------------------
+
+
+def test_tpdo_carries_the_sync_counter_it_answers(channel, drives):
+    """The frame itself says which SYNC it answers, and canopen decodes it from the EDS."""
+    cfg = rig(channel)
+    d = drives(cfg)
+    net = canopen.Network()
+    net.connect(interface="bilateral", channel=channel)
+    try:
+        node = net.add_node(M, str(EDS_PATH))
+        node.tpdo.read(from_od=True)
+        names = [v.name for v in node.tpdo[1].map]
+        assert names == ["Statusword", "Encoder counter register", "SYNC counter echoed",
+                         "Force sensor"]
+        assert sum(v.length for v in node.tpdo[1].map) == 64
+        net.nmt.state = "OPERATIONAL"
+        time.sleep(0.05)
+        for counter in (7, 240, 1):
+            net.sync.transmit(counter)
+            node.tpdo[1].wait_for_reception(1.0)
+            assert node.tpdo[1]["SYNC counter echoed"].raw == counter
+            assert node.sdo[P.OD_SYNC_ECHO].raw == counter
+            reg = node.tpdo[1]["Encoder counter register"].raw
+            assert reg == node.sdo[P.OD_ENCODER_REGISTER].raw < 1 << 24
+    finally:
+        net.disconnect()
+    assert d.emu.totals()["tpdos_sent"] >= 3
+
+
+def test_register_wider_than_the_wire_is_refused():
+    cfg = config.load("paper-experiment", ["sensors.encoder.register_bits=28"])
+    with pytest.raises(ValueError, match="24-bit"):
+        DriveEmulator(cfg, can.Bus(interface="virtual", channel=uuid.uuid4().hex), M, S)
+
+
+class HilProcess:
+    """`bilateral hil` in its own process, with its fault-injection socket."""
+
+    def __init__(self, tmp_path, channel, lockstep, *extra):
+        self.control = str(tmp_path / f"emu-{uuid.uuid4().hex[:6]}.sock")
+        self.p = subprocess.Popen(
+            PY + ["hil", RIG, "--interface", "bilateral", "--channel", channel,
+                  "--lockstep" if lockstep else "--wallclock", "--control", self.control,
+                  *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 20
+        while not os.path.exists(self.control):
+            if self.p.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"emulator did not start: {self.p.stderr.read()}")
+            time.sleep(0.05)
+
+    def ask(self, **req):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(5)
+        s.connect(self.control)
+        s.sendall((json.dumps(req) + "\n").encode())
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+        s.close()
+        return json.loads(data)
+
+    def close(self) -> str:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+            try:
+                self.p.wait(5)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        return self.p.stderr.read()
+
+
+def _supervised(cfg, tmp_path, hook, duration):
+    from bilateral.supervisor import RunOptions, Supervisor
+
+    opts = RunOptions(out=tmp_path / f"r{uuid.uuid4().hex[:6]}.mcap", duration=duration,
+                      status=False, socket_path=str(tmp_path / f"{uuid.uuid4().hex[:6]}.sock"),
+                      on_running=hook)
+    lines: list[str] = []
+    sup = Supervisor(cfg, opts, log=lines.append)
+    code = sup.run()
+    return code, sup, read_trace(opts.out), lines
+
+
+def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
+    """TPDOs held back 3 ms (3 periods) arrive after a later SYNC, as fresh ones would; their
+    echo gives them away, and the loop faults on the drive within the missing limit."""
+    emu = HilProcess(tmp_path, channel, False)
+    limit = 50   # high: this VM's pauses must not fault the loop before the injection does
+    cfg = rig(channel, "rt.lock_memory=false", f"can.tpdo_missing_limit={limit}")
+    injected = {}
+
+    def hook(sup):
+        time.sleep(0.8)
+        injected["k"] = sup.status()["periods"]
+        emu.ask(cmd="delay", node=M, us=3000)
+
+    try:
+        code, sup, t, _ = _supervised(cfg, tmp_path, hook, 2.5)
+    finally:
+        emu.close()
+    assert code == 1
+    can_ = t.summary["can"]
+    assert (can_["fault_kind"], can_["fault_node"]) == (9, M), can_   # stale, node 1
+    assert can_["stale"] >= limit
+    k = int(np.flatnonzero(t.rows[:, FAULT])[0])
+    assert k >= injected["k"] and t.rows[k, FAULT].astype(int) & _rt.FAULT_DRIVER
+    msgs = [e["message"] for e in t.events if e["message"].startswith("fault")]
+    assert msgs and f"drive {M}" in msgs[0]
+    assert f"drive {M}" in t.summary["loop"]["fault_names"]
+    assert faults.describe_driver(can_).startswith(f"drive {M}: ")
+
+
+# ---- orderly stop ------------------------------------------------------------------------------
+
+
+def test_orderly_stop_disables_the_drives_in_band(tmp_path, channel):
+    """Many runs end; in each, the drives left operation enabled while SYNC still ran (the
+    SDO confirm finds them in ready to switch on), and no drive watchdog ever trips."""
+    emu = HilProcess(tmp_path, channel, False)
+    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50")
+    found = []
+    try:
+        for _ in range(6):
+            code, sup, t, _ = _supervised(cfg, tmp_path, None, 0.3)
+            assert code == 0, t.summary["loop"]
+            found.append(dict(sup.drives.released))
+        counters = emu.ask(cmd="counters")
+    finally:
+        emu.close()
+    assert found == [{M: "ready to switch on", S: "ready to switch on"}] * 6
+    assert counters["totals"]["watchdog_trips"] == 0
+    assert counters["totals"]["emcys_sent"] == 0
+
+
+# ---- losing the hub ----------------------------------------------------------------------------
+
+
+def test_losing_the_hub_keeps_the_trace(tmp_path, channel):
+    emu = HilProcess(tmp_path, channel, False)
+    out = tmp_path / "lost.mcap"
+    try:
+        run = subprocess.Popen(
+            PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
+                  f"can.channel={channel}", "--set", "can.tpdo_missing_limit=50",
+                  "--duration", "3", "-q", "--out", str(out), "--socket",
+                  str(tmp_path / "l.sock")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True)
+        deadline = time.monotonic() + 30
+        while not all(n["state"] == "operation enabled"
+                      for n in emu.ask(cmd="state")["nodes"].values()):
+            assert time.monotonic() < deadline and run.poll() is None, run.stderr.read()
+            time.sleep(0.05)
+        time.sleep(0.5)
+        probe = can.Bus(interface="bilateral", channel=channel)
+        hub_pid = probe.hub_pid
+        probe.shutdown()
+        os.kill(hub_pid, signal.SIGKILL)
+        _, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        emu.close()
+    assert run.returncode == 1, err
+    assert "Traceback" not in err, err
+    lost = [ln for ln in err.splitlines() if f"bus bilateral:{channel} lost" in ln]
+    assert len(lost) == 1, err
+    t = read_trace(out)
+    assert t.summary is not None and t.summary["loop"]["fault"] & _rt.FAULT_DRIVER
+    assert "bus" in t.summary["can"]["fault"]
+    r = subprocess.run(PY + ["inspect", str(out)], capture_output=True, text=True, timeout=60)
+    assert "Traceback" not in r.stderr and r.stdout.strip(), r.stderr
+
+
+# ---- a fresh emulator state for each controller run -------------------------------------------
+
+
+def test_each_controller_run_starts_the_emulator_afresh(channel, drives):
+    cfg = rig(channel, "duration=0.5", "can.lockstep_timeout=0.5", PUSH)
+    d = drives(cfg)
+    first = sim.run(cfg, "c")
+    second = sim.run(cfg, "c")
+    assert first.shape == second.shape == (500, record.stride(1))
+    assert abs(first[:, record.index("q_meas", "master")]).max() > 0.05   # something happened
+    for f in ("enc_reg", "q_meas", "f_meas", "command", "applied", "fault"):
+        for side in ((None,) if f == "fault" else record.SIDES):
+            i = record.index(f, side)
+            np.testing.assert_array_equal(first[:, i], second[:, i], err_msg=f"{f} {side}")
+    assert d.emu.totals()["sessions"] == 2 and d.emu.totals()["sync_counter_errors"] == 0
+
+
+def test_wall_clock_emulator_restarts_its_clock_for_a_new_run(channel, drives):
+    cfg = rig(channel)
+    d = drives(cfg, lockstep=False)
+    sync = can.Bus(interface="bilateral", channel=channel)
+    try:
+        for _ in range(2):
+            dr = Drives(cfg).open()
+            try:
+                dr.setup()
+                for k in range(5):
+                    sync.send(can.Message(arbitration_id=P.SYNC, data=[P.sync_counter(k)],
+                                          is_extended_id=False))
+                    time.sleep(0.1)
+                t = d.emu.inject({"cmd": "state"})["t"]
+                # 5 SYNCs 0.1 s apart: the plant clock is at ~0.4 s of this run, not the sum
+                assert 0.3 < t < 0.9, t
+            finally:
+                dr.release()
+                dr.close()
+    finally:
+        sync.shutdown()
+    assert d.emu.totals()["sessions"] == 2
+
+
+# ---- no drive on the bus ------------------------------------------------------------------------
+
+
+def test_no_drive_gives_one_line_with_the_hint(tmp_path, channel):
+    r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
+                             f"can.channel={channel}", "--set", "can.sdo_timeout=0.3", "-q",
+                             "--out", str(tmp_path / "none.mcap"), "--socket",
+                             str(tmp_path / "n.sock")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    line = lines[0]
+    assert f"bilateral:{channel}" in line and "node 1" in line and "bilateral hil " in line
+    assert "Transfer aborted" not in r.stderr and "Traceback" not in r.stderr
+
+
+def test_no_drive_is_a_bilateral_error(channel):
+    cfg = rig(channel, "can.sdo_timeout=0.2")
+    d = Drives(cfg).open()
+    try:
+        with pytest.raises(NoDriveError, match=r"node 1 \(master joint 0\)") as e:
+            d.setup()
+        assert e.value.exit_code == 1
+        assert "bilateral hil " in str(e.value)
+        assert f"rig.yaml --interface bilateral --channel {channel}" in str(e.value)
+    finally:
+        d.close()
+
+
+# ---- the EDS -----------------------------------------------------------------------------------
+
+
+def test_eds_has_modes_of_operation_display_and_the_emulator_answers_it(channel, drives):
+    od = canopen.import_od(str(EDS_PATH), 1)
+    assert P.OD_MODES_OF_OPERATION_DISPLAY in od
+    assert od[0x6061].name == "Modes of operation display" and od[0x6061].default == -1
+    cfg = rig(channel)
+    drives(cfg)
+    net = canopen.Network()
+    net.connect(interface="bilateral", channel=channel)
+    try:
+        node = canopen.BaseNode402(M, str(EDS_PATH))
+        net.add_node(node)
+        assert node.sdo[0x6061].raw == -1 == node.sdo[0x6060].raw
+    finally:
+        net.disconnect()
