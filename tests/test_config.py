@@ -282,13 +282,13 @@ def test_period_not_positive(tmp_path, period):
     ("1.0", "expected a whole number of samples, got 1.0"),
     ("true", "expected a whole number of samples, got true"),
     ("'1'", "expected a whole number of samples, got '1'"),
-    ("-1", "must be between 0 and 10000, got -1"),
-    ("10001", "must be between 0 and 10000, got 10001"),
+    ("-1", "must be between 0 and 32, got -1"),
+    ("33", "must be between 0 and 32, got 33: the cap on forward + backward is 32"),
 ])
 def test_bad_delay(tmp_path, bad, problem):
     text = edit("  delay: {forward: 1, backward: 1}", f"  delay:\n    forward: 0\n    backward: {bad}")
     err = expect_error(tmp_path, text, "controller.delay.backward", "backward:")
-    assert err.problem == problem
+    assert err.problem.startswith(problem)
 
 
 def test_missing_required_key(tmp_path):
@@ -533,7 +533,7 @@ finite = st.floats(min_value=0, max_value=1e9, allow_nan=False, allow_infinity=F
 
 
 @settings(max_examples=50, deadline=None)
-@given(kp=finite, kd=finite, forward=st.integers(0, 10000), seed=st.integers(0, 2**64 - 1))
+@given(kp=finite, kd=finite, forward=st.integers(0, 31), seed=st.integers(0, 2**64 - 1))
 def test_round_trip_property(kp, kd, forward, seed):
     cfg = with_overrides(load("paper-simulation"), [f"controller.kp={kp!r}", f"controller.kd={kd!r}",
                                                     f"controller.delay.forward={forward}",
