@@ -1,6 +1,6 @@
-# The paper's rig on the simulated plant, set up as the daemon runs it: the loop pinned to an
-# isolated CPU, spin wake-up, limits that fault to zero command.  Start from this for the
-# real rig (driver: can arrives with the bus driver).
+# The paper's rig on the in-process simulated plant, set up as the daemon runs it: the loop
+# pinned to an isolated CPU, spin wake-up, limits that fault to zero command.  It drives no
+# bus.  For the real rig start from rig.yaml (driver: can, 1 kHz, actuation next_sample).
 name: rig-sim
 period: 0.003
 duration: 30.0

@@ -1,7 +1,9 @@
 """`bilateral` command line: simulate (and, as they land, analyze, run, hil, inspect).
 
-Exit codes: 0 done; 1 the run itself failed; 2 bad input (config, arguments); 3 refused by
-the stability gate.  Every error is one line on stderr that names what is wrong and where.
+Exit codes: 0 done; 1 the run itself failed (a fault, an I/O error, no drive answering);
+2 bad input (config, arguments, a path that is not what it must be); 3 refused by the
+stability gate; 4 busy: another bilateral run holds the bus, the control socket or the output
+file.  Every error is one line on stderr that names what is wrong and where.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 from . import __version__
 from .errors import BilateralError, ConfigError
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED = 0, 1, 2, 3
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED, EXIT_BUSY = 0, 1, 2, 3, 4
 DEFAULT_PRESET = "paper-experiment"
 
 
@@ -180,7 +182,7 @@ def cmd_simulate(args) -> int:
         wall = cfg.environment.wall
         plots.paper_figure(envelope.series(), args.plot, title=cfg.name,
                            wall=wall.position if wall else None)
-    _print_summary(cfg, result, out if writer else None, args.plot, gate)
+    _print_summary(cfg, result, out if writer else None, args.plot, gate, drive_note)
     return EXIT_OK
 
 
@@ -213,18 +215,22 @@ def _drive_critical_mode(cfg, gate):
         return cfg, ""
     bp = cfg.operator.force.breakpoints()
     last = max([t1 for (t0, f0), (t1, f1) in zip(bp, bp[1:]) if f1 != f0], default=0.0)
-    t = last if last < 0.9 * cfg.duration else 0.5 * cfg.duration
+    # a profile constant from t = 0 (a step at 0) has its last change at 0: letting go then
+    # would mean the operator never pushed at all
+    t = last if 0 < last < 0.9 * cfg.duration else 0.5 * cfg.duration
     op = dataclasses.replace(cfg.operator, release=t)
     return (dataclasses.replace(cfg, operator=op),
             f"the unstable mode is {gate.mode}: the operator lets go at t = {t:g} s so the run "
             "shows it (set operator.release to choose the time)")
 
 
-def _print_summary(cfg, r: dict, trace_path, plot_path, gate) -> None:
+def _print_summary(cfg, r: dict, trace_path, plot_path, gate, drive_note: str = "") -> None:
     p = print
     p(f"{cfg.name}: {r['periods']} periods of {cfg.period * 1e3:g} ms ({r['duration']:g} s), "
       f"config {cfg.hash()}")
     p(f"  gate      {'passed' if gate.ok else 'OVERRIDDEN (--allow-unstable)'}: {gate.message}")
+    if drive_note:
+        p(f"  operator  {drive_note}")
     fp, pk = r["final_position"], r["peak_position"]
     p(f"  position  final  master {fp['master']:+.4f}  slave {fp['slave']:+.4f} rad")
     p(f"            peak   master {pk['master']:+.4f}  slave {pk['slave']:+.4f} rad")
@@ -504,6 +510,8 @@ def cmd_inspect(args) -> int:
                           f"must be finite and >= 0, got {args.tolerance:g}")
     if args.joint < 0:
         raise ConfigError("--joint", 1, "joint", f"must be >= 0, got {args.joint}")
+    if args.fields is not None and not args.against:
+        raise ConfigError("--fields", 1, "fields", "only with --against")
 
     # Outputs are written beside their target and renamed into place only once everything
     # succeeded: a failure never leaves half a CSV or a stale figure behind.
@@ -559,16 +567,37 @@ def _inspect(args, path, other, staged, insp, plots):
     if checking:
         from . import trace_check
 
+        failed = None
         try:
-            rep = (trace_check.recover(path, staged["recover"]) if args.recover
-                   else trace_check.check(path))
+            if args.recover:
+                try:
+                    rep = trace_check.recover(path, staged["recover"])
+                except (ValueError, RuntimeError) as e:
+                    # nothing survived, or the new file did not check clean: no output,
+                    # and the damage report of the source still says what is there
+                    failed = str(e).removeprefix(f"{path}: ").splitlines()[0]
+                    if staged["recover"].exists():
+                        staged["recover"].unlink()
+                    rep = trace_check.check(path)
+            else:
+                rep = trace_check.check(path)
         except ValueError as e:
             raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
         doc["check"] = rep.to_dict()
         lines += ["  " + line for line in rep.lines()]
         if args.recover:
-            lines.append(f"  recovered {args.recover}")
-        if rep.damaged:
+            # the exit code answers what was asked: --recover succeeds when the recovered
+            # trace is written and checks clean (recover verifies it), however damaged the
+            # source was; --check alone fails on damage
+            doc["recovery"] = {"out": args.recover, "written": failed is None,
+                               "error": failed}
+            if failed is None:
+                lines.append(f"  recovered {args.recover}: a complete trace that checks clean"
+                             + ("; the damage above is the source's" if rep.damaged else ""))
+            else:
+                lines.append(f"  recovery FAILED: {failed}; {args.recover} not written")
+                code = EXIT_FAILED
+        elif rep.damaged:
             code = EXIT_FAILED
     if report is None:
         # only the check could run; it says why the file is unusable
@@ -577,7 +606,9 @@ def _inspect(args, path, other, staged, insp, plots):
         from . import trace_diff
 
         try:
-            cmp = trace_diff.compare(path, other, args.tolerance)
+            cmp = trace_diff.compare(path, other, args.tolerance, fields=args.fields or "present")
+        except trace_diff.FieldsError as e:
+            raise ConfigError("--fields", 1, "fields", str(e))
         except ValueError as e:
             raise ConfigError(other, 0, "--against", str(e).removeprefix(f"{other}: "))
         doc["comparison"] = cmp.to_dict()
@@ -679,10 +710,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "period (exit 1 when they differ)")
     i.add_argument("--tolerance", type=float, default=0.0,
                    help="with --against: absolute difference still counted equal (default 0)")
+    i.add_argument("--fields", metavar="measured|all|LIST", default=None,
+                   help="with --against: which fields to compare: the fields present in both "
+                        "traces (default: a bus trace has no plant truth q, v, f_ext, f_star), "
+                        "measured (all but the truth), all, or names such as q_meas,command "
+                        "or slave.command[0]")
     i.add_argument("--check", action="store_true", help="check the file's integrity, also "
                    "reading it without its index (exit 1 when damaged)")
     i.add_argument("--recover", metavar="OUT", help="write what can be recovered of a damaged "
-                   "trace as a new, complete trace (implies --check)")
+                   "trace as a new, complete trace (implies --check; exit 0 when it is written "
+                   "and checks clean)")
     i.set_defaults(func=cmd_inspect)
 
     lay = sub.add_parser("layout", help="write the Foxglove layout with the paper's plots")

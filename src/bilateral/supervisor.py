@@ -37,6 +37,9 @@ from .trace_writer import TraceWriteError
 
 LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
 DRAIN_INTERVAL_S = 0.01
+# A SIGKILL loses the chunk in progress plus what the drain had not yet taken: 0.2 s of
+# samples + one drain interval keeps the README's 0.25 s bound (bench/bench_sigkill.py)
+RUN_CHUNK_SECONDS = 0.2
 STOP_PERIODS = 5          # zero-command periods before the loop ends on a stop
 
 
@@ -187,7 +190,7 @@ class Supervisor:
                      "that did not finish (`bilateral inspect` reads it, --recover repairs it)")
         self.writer = TraceWriter(
             self.staged.file, n_joints=cfg.joints, config_name=cfg.name, config_hash=cfg.hash(),
-            config_yaml=cfg.to_yaml(),
+            config_yaml=cfg.to_yaml(), chunk_seconds=RUN_CHUNK_SECONDS,
             metadata={"run": {"mode": "real-time", "driver": cfg.driver,
                               "period_ns": str(round(cfg.period * 1e9)),
                               "kernel": platform.uname().release,
@@ -278,31 +281,58 @@ class Supervisor:
         self.rt.command(estop=int(engage))
         self.events.put("warning", "e-stop " + ("engaged" if engage else "released"))
 
-    def reset(self) -> dict:
+    def reset(self, wait: float = 2.0) -> dict:
+        """Ask the loop to clear its latched fault and report what happened: the loop holds a
+        request pending while a driver recovers, so wait (at most ``wait`` s) until the fault
+        clears or the loop drops the request."""
+        before = self.rt.status()["fault"]
         self.rt.command(reset=1)
-        self.events.put("info", "reset requested")
-        time.sleep(3 * self.cfg.period + 0.005)
-        st = self.rt.status()
-        return {"fault": st["fault"], "cleared": st["fault"] == 0,
-                "active": faults.describe(st["fault_active"])}
+        deadline = time.monotonic() + wait
+        time.sleep(3 * self.cfg.period + 0.005)   # the loop reads its mailbox once a period
+        while True:
+            st = self.rt.status()
+            if st["fault"] == 0 or not st.get("reset_pending", 0) \
+                    or time.monotonic() >= deadline:
+                break
+            time.sleep(min(0.01, max(0.0, deadline - time.monotonic())))
+        cleared = st["fault"] == 0
+        active = faults.describe(st["fault_active"] or st["fault"]) if not cleared else "none"
+        if cleared and before:
+            engage = getattr(self.cfg.rt, "engage_time", 0.0)
+            self.events.put("info", f"fault cleared by reset ({faults.describe(before)}); "
+                            + (f"the coupling re-engages over rt.engage_time = {engage:g} s"
+                               if engage else "the coupling re-engages at once "
+                                              "(rt.engage_time = 0)"))
+        elif cleared:
+            self.events.put("info", "reset: no fault to clear")
+        else:
+            self.events.put("warning", f"reset refused: still in fault: {active}")
+        return {"fault": st["fault"], "cleared": cleared, "active": active,
+                "pending": bool(st.get("reset_pending", 0))}
 
     def set_value(self, key: str, value: str) -> dict:
+        """Check ``key=value`` in the gate worker (out of this process: its parse and gate
+        cost what the value makes them cost) and apply the gains it accepts.  The reply's
+        ``reason`` is bad_input, refused or failed when it is not applied."""
+        import dataclasses
+
+        from . import gate_worker
+
         if key not in LIVE_KEYS:
-            return {"ok": False, "error": f"{key}: only {', '.join(LIVE_KEYS)} can change while "
-                                          "running"}
-        try:
-            new = with_overrides(self.cfg, [f"{key}={value}"])
-        except ConfigError as e:
-            return {"ok": False, "error": str(e)}
-        g = stability.gate(new)
-        if not g.ok:
-            return {"ok": False, "error": f"refused by the stability gate: {g.message}"}
-        c = new.controller
-        tmax = round(g.T_max * 1e9) if math.isfinite(g.T_max) else 0
+            return {"ok": False, "reason": "bad_input",
+                    "error": f"ctl set: {gate_worker._key(key)}: only {', '.join(LIVE_KEYS)} "
+                             "can change while running"}
+        r = gate_worker.check(self.cfg, key, value)
+        if not r["ok"]:
+            return r
+        new = dataclasses.replace(self.cfg, controller=dataclasses.replace(
+            self.cfg.controller, **r["controller"]))
+        c, tmax_s = new.controller, r["T_max"]
+        tmax = round(tmax_s * 1e9) if math.isfinite(tmax_s) else 0
         self.rt.command(kp=c.kp, kv=c.kv, kd=c.kd, pe=c.pe, tmax_ns=tmax)
         self.cfg = new
-        self.events.put("info", f"set {key}={value}: {g.message}")
-        return {"ok": True, "gate": g.message}
+        self.events.put("info", f"set {key}={getattr(c, key.split('.')[-1]):g}: {r['gate']}")
+        return {"ok": True, "gate": r["gate"]}
 
     def status(self) -> dict:
         st = self.rt.status()
@@ -374,32 +404,78 @@ class Supervisor:
             self.log(f"bilateral run: {e}: stopping the loop (zero command)")
             self.request_stop()
 
-    def _handle(self, req: dict) -> dict:
+    def _handle(self, req: dict):
+        """One control-socket request, on the socket's selector thread: e-stop, status and stop
+        are answered here at once; reset and set (which wait, or run the gate) go to a
+        thread of their own, one of each at a time, and their reply follows when done."""
         cmd = req.get("cmd")
+        if getattr(self, "rt", None) is None:
+            return {"ok": False, "reason": "failed",
+                    "error": "the run is still starting: the loop is not armed yet"}
         if cmd == "status":
             return {"ok": True, "status": self.status()}
         if cmd == "estop":
             self.estop(bool(req.get("engage", True)))
             return {"ok": True}
-        if cmd == "reset":
-            r = self.reset()
-            return {"ok": r["cleared"], **r,
-                    **({} if r["cleared"] else {"error": f"still in fault: active cause "
-                                                         f"{r['active']}"})}
-        if cmd == "set":
-            return self.set_value(str(req.get("key", "")), str(req.get("value", "")))
         if cmd == "stop":
             self.request_stop()
             return {"ok": True}
-        return {"ok": False, "error": f"unknown command {cmd!r} (status, estop, reset, set, stop)"}
+        if cmd == "reset":
+            def reset():
+                r = self.reset()
+                return {"ok": r["cleared"], **r,
+                        **({} if r["cleared"] else {
+                            "reason": "failed",
+                            "error": f"reset refused: still in fault: {r['active']}"})}
+            return self._in_background("reset", reset)
+        if cmd == "set":
+            key, value = str(req.get("key", "")), str(req.get("value", ""))
+            if key not in LIVE_KEYS:   # cheap: no need for a thread to say no
+                return self.set_value(key, value)
+            return self._in_background("set", lambda: self.set_value(key, value))
+        return {"ok": False, "reason": "bad_input",
+                "error": f"unknown command {str(cmd)[:40]!r} (status, estop, reset, set, stop)"}
+
+    def _in_background(self, kind: str, fn):
+        """Run ``fn`` on a thread of its own and return the Future of its reply; a second
+        request of the same kind while one runs is refused as busy."""
+        from concurrent.futures import Future
+
+        busy = self.__dict__.setdefault("_busy", set())   # written on the selector thread only
+        if kind in busy:
+            return {"ok": False, "reason": "busy",
+                    "error": f"busy: another {kind} is in progress; try again when it is done"}
+        busy.add(kind)
+        fut: Future = Future()
+
+        def work():
+            try:
+                reply = fn()
+            except Exception as e:   # a bug: one line to the client, the run goes on
+                reply = {"ok": False, "reason": "failed",
+                         "error": f"{kind}: internal error: {type(e).__name__}: {e}"}
+            busy.discard(kind)
+            fut.set_result(reply)
+
+        threading.Thread(target=work, name=f"bilateral-ctl-{kind}", daemon=True).start()
+        return fut
 
     def _open_socket(self) -> None:
+        """Claim the control socket: before anything touches the bus or the trace, so that a
+        refusal costs nothing.  A live socket of another run: SocketInUse (exit 1); a path
+        that is not a socket, or cannot be one: SocketPathError (exit 2).  Neither deletes
+        anything."""
+        from .jsonsock import SocketPathError
+
         path = self.opts.socket_path or default_socket_path()
         try:
-            self._sock = JsonLineServer(path, self._handle, name="bilateral-ctl")
-        except SocketInUse:
-            raise Refused(f"refused: another bilateral run is listening on {path} "
-                          "(--socket PATH for a second one)") from None
+            self._sock = JsonLineServer(path, self._handle, name="bilateral-ctl", mode=0o600,
+                                        log=self.log)
+        except SocketInUse as e:
+            raise SocketInUse(f"refused: {e} (another bilateral run? --socket PATH for a "
+                              "second one)") from None
+        except SocketPathError as e:
+            raise SocketPathError(f"--socket: {e}") from None
         self.socket_path = path
 
     def _close_socket(self) -> None:
