@@ -372,20 +372,24 @@ def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
 
 
 def test_orderly_stop_disables_the_drives_in_band(tmp_path, channel):
-    """Many runs end; in each, the drives left operation enabled while SYNC still ran (the
-    SDO confirm finds them in ready to switch on), and no drive watchdog ever trips."""
+    """Many runs end; in each, the drives left operation enabled while SYNC still ran (their
+    answer to the last SYNC says ready to switch on, and the SDO confirm after the loop finds
+    them there), and no drive watchdog ever trips, however long the gap before that SDO."""
     emu = HilProcess(tmp_path, channel, False)
     cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50")
-    found = []
+    at_last_sync, confirmed = [], []
     try:
         for _ in range(6):
             code, sup, t, _ = _supervised(cfg, tmp_path, None, 0.3)
             assert code == 0, t.summary["loop"]
-            found.append(dict(sup.drives.released))
+            nodes = emu.ask(cmd="state")["nodes"].values()
+            at_last_sync.append(sorted(n["tpdo_state"] for n in nodes))
+            confirmed.append(dict(sup.drives.released))
         counters = emu.ask(cmd="counters")
     finally:
         emu.close()
-    assert found == [{M: "ready to switch on", S: "ready to switch on"}] * 6
+    assert at_last_sync == [["ready to switch on"] * 2] * 6
+    assert confirmed == [{M: "ready to switch on", S: "ready to switch on"}] * 6
     assert counters["totals"]["watchdog_trips"] == 0
     assert counters["totals"]["emcys_sent"] == 0
 

@@ -146,6 +146,7 @@ class _Drive:
         self.last_enc = 0
         self.last_force_mv = 0
         self.last_echo = 0
+        self.last_sw = None              # statusword of the last TPDO: the state at the last SYNC
         self.pending = None              # (controlword, command uV, counter) for the next SYNC
         # injected faults
         self.drop = 0
@@ -324,7 +325,8 @@ class DriveEmulator:
                     "statusword": d.statusword, "command": d.command_uv / P.COMMAND_UV_PER_UNIT,
                     "output": d.output, "error_code": d.error_code,
                     "watchdog_ms": d.wd_ms, "heartbeat_ms": d.hb_ms, "silent": d.silent,
-                    "deaf": d.deaf, "cause_active": d.cause_active}
+                    "deaf": d.deaf, "cause_active": d.cause_active,
+                    "tpdo_state": None if d.last_sw is None else P.state_402(d.last_sw)}
 
     def can_filters(self) -> list[dict]:
         """python-can receive filters for exactly the frames the emulator acts on, for a bus
@@ -507,7 +509,7 @@ class DriveEmulator:
             d.last_enc = enc = int(out[base]) & P.ENCODER_WIRE_MASK
             d.last_force_mv = force = P.quantize_force(out[base + 1])
             if d.nmt == P.HB_OPERATIONAL and not d.silent:
-                d.last_echo = echo
+                d.last_echo, d.last_sw = echo, d.statusword
                 self._tpdo(d, P.pack_tpdo(d.statusword, enc, echo, force), now)
         dt = time.perf_counter_ns() - t0
         self._work_ns_total += dt
