@@ -358,13 +358,18 @@ def test_against_matches_periods_by_index_not_position(tmp_path, sim_trace):
     c = trace_diff.compare(sim_trace, tmp_path / "dropped.mcap")
     assert (c.matched, c.only_a, c.only_b) == (len(tr.rows) - 3, 3, 0)
     assert not c.differing and not c.same
-    c = trace_diff.compare(sim_trace, tmp_path / "nan.mcap")
+    # every field compared: NaN against a number is an infinite difference
+    c = trace_diff.compare(sim_trace, tmp_path / "nan.mcap", fields="all")
     (f,) = c.differing
     assert f.name == "master.q[0]" and f.max_abs == math.inf
     # rows where the first trace had exactly 0 also differ: every period
     assert f.n_differ == len(tr.rows) and f.first_k == 0
     c = trace_diff.compare(tmp_path / "nan.mcap", tmp_path / "nan.mcap")
     assert c.same
+    # by default a truth field one trace does not have is left out, and said so
+    c = trace_diff.compare(sim_trace, tmp_path / "nan.mcap")
+    assert c.same and not c.differing
+    assert [n for n, _ in c.left_out] == ["master.q[0]"] and "nan.mcap" in c.left_out[0][1]
 
 
 # -------------------------------------------------------------------------------------- json
@@ -623,7 +628,10 @@ def test_check_and_recover_a_truncated_and_a_corrupted_trace(tmp_path, sim_trace
 
     # --recover: a complete, clean trace of every surviving period, bit for bit
     fixed = tmp_path / "fixed.mcap"
-    run_cli("inspect", corrupt, "--recover", fixed, check_rc=1)
+    # a successful recovery exits 0; the source's damage is still in the report
+    p = run_cli("inspect", corrupt, "--recover", fixed, "--json", check_rc=0)
+    doc = json.loads(p.stdout)
+    assert doc["check"]["damaged"] is True and doc["recovery"]["written"] is True
     run_cli("inspect", fixed, "--check", check_rc=0)
     got = read_trace(fixed)
     keep = (rows[:, record.index("k")] < k0) | (rows[:, record.index("k")] > k1)

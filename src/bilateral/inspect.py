@@ -146,20 +146,6 @@ class _Energy:
                 "controller_final_tenth": self.controller - base}
 
 
-@dataclass
-class _Fault:
-    t: float
-    k: int
-    word: int
-    names: str
-    periods_to_zero: int | None = None
-    cleared_t: float | None = None
-
-    def to_dict(self) -> dict:
-        return {"t": self.t, "k": self.k, "word": self.word, "names": self.names,
-                "periods_to_zero_command": self.periods_to_zero, "cleared_t": self.cleared_t}
-
-
 # ------------------------------------------------------------------------------ the summary
 
 
@@ -199,6 +185,8 @@ class TraceSummary:
             fs = cfg.sensors.force
             # the sensor's noise is in N; f_meas is N times the sensitivity (plant.c)
             noise = fs.noise_std * fs.sensitivity if fs is not None else 0.0
+            # a one-count dither of its ADC is no contact either
+            adc = summary.FORCE_STEP_N * fs.sensitivity if fs is not None else 0.0
         else:
             # the config does not validate (e.g. a trace from another version): take what
             # the raw YAML still says, and fall back to the samples for the period
@@ -210,7 +198,7 @@ class TraceSummary:
             self.d1 = _count(_dig(raw, "controller", "delay", "forward"))
             self.d2 = _count(_dig(raw, "controller", "delay", "backward"))
             wall = _number(_dig(raw, "environment", "wall", "position"))
-            noise = 0.0
+            noise = adc = 0.0
         # judged on what the trace has, whatever the driver said
         self.verdict = (summary.for_config(cfg, measured=not self.truth) if cfg is not None
                         else summary.RunSummary(n_joints=n, period=self.period,
@@ -220,12 +208,13 @@ class TraceSummary:
         # at rest f_e = -alpha f_h; the master feels the slave's force d2 periods late
         self.force = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
         self.force_contact = [summary.DelayedError(self.d2, 1.0 / self.alpha) for _ in range(n)]
-        self.contacts = [summary.Contacts(wall, self.period, max(CONTACT_FORCE_FLOOR * noise, 1e-9))
+        self.contacts = [summary.Contacts(wall, self.period,
+                                          max(CONTACT_FORCE_FLOOR * noise, adc, 1e-9))
                          for _ in range(n)]
         self.energy = _Energy()
         self.latency = _Histogram()
         self.compute = _Histogram()
-        self.faults: list[_Fault] = []
+        self.faults = self.verdict.fault_log = summary.Faults(n)   # one log for both
         self.rows = 0
         self.first: np.ndarray | None = None
         self.last: np.ndarray | None = None
@@ -236,8 +225,6 @@ class TraceSummary:
         self.late = 0
         self.backwards = 0       # k not increasing: a trace joined from two runs
         self.realtime_data = False   # any wake latency or compute time recorded
-        self.fault_prev = 0
-        self.pending_zero: _Fault | None = None
         self.states: dict[int, int] = {}
 
     def _c(self, f, side=None, j=0):
@@ -250,7 +237,6 @@ class TraceSummary:
         k = rows[:, c("k")]
         t = rows[:, c("t")]
         self._timing(rows, k, t)
-        self._faults(rows, k, t)
         q, v, f = self.sig["q"], self.sig["v"], self.sig["f"]
         for j in range(self.n):
             qm, qs = rows[:, c(q, "master", j)], rows[:, c(q, "slave", j)]
@@ -302,30 +288,6 @@ class TraceSummary:
         self.compute.update(rows[:, c("compute_ns")])
         for s, cnt in zip(*np.unique(rows[:, c("state")], return_counts=True)):
             self.states[int(s)] = self.states.get(int(s), 0) + int(cnt)
-
-    def _faults(self, rows, k, t) -> None:
-        c = self._c
-        word = rows[:, c("fault")]
-        cmd = np.abs(rows[:, [c("command", s, j) for s in record.SIDES
-                              for j in range(self.n)]]).max(axis=1)
-        prev = np.concatenate([[self.fault_prev], word[:-1]])
-        for i in np.flatnonzero(word != prev):
-            w, p = int(word[i]), int(prev[i])
-            if w & ~p:  # a new cause: a fault begins (or worsens)
-                self.faults.append(_Fault(float(t[i]), int(k[i]), w, faults.describe(w)))
-            if w == 0:
-                for fl in self.faults:
-                    if fl.cleared_t is None:
-                        fl.cleared_t = float(t[i])
-        # how many periods until every command is zero, for each fault not yet settled
-        for fl in self.faults:
-            if fl.periods_to_zero is not None:
-                continue
-            start = max(0, int(np.searchsorted(k, fl.k)))
-            zero = np.flatnonzero(cmd[start:] == 0.0)
-            if len(zero):
-                fl.periods_to_zero = int(k[start + zero[0]] - fl.k)
-        self.fault_prev = int(word[-1])
 
     # -- the report
 
@@ -386,7 +348,7 @@ class TraceSummary:
             "timing": timing,
             "events": [{"t": e["t"], "level": e["level"], "message": e["message"]}
                        for e in events],
-            "faults": [f.to_dict() for f in self.faults],
+            "faults": self.faults.result(),
             "transparency": {
                 "alpha": self.alpha, "forward_delay": self.d1, "backward_delay": self.d2,
                 "position_slave": [p.result() for p in self.pos_slave],
@@ -396,7 +358,8 @@ class TraceSummary:
             },
             "contacts": [cc.result() for cc in self.contacts],
             "energy": self.energy.result(float(first[c("t")]), float(last[c("t")])),
-            "verdict": {"verdict": v["verdict"], "reason": v["reason"]},
+            "verdict": {"verdict": v["verdict"], "reason": v["reason"],
+                        "detail": v["verdict_detail"]},
             "integrity": {"problems": [_problem_dict(p) for p in problems]},
         }
         if ctx.cfg is None and not v["reason"].startswith(("the state became", "a position")):
@@ -404,16 +367,16 @@ class TraceSummary:
             out["verdict"] = {"verdict": "inconclusive", "reason": (
                 f"the trace's config is not usable, so only a non-finite or unbounded state "
                 f"could be judged; neither happened (the samples alone say: {v['verdict']}, "
-                f"{v['reason']})")}
+                f"{v['reason']})"), "detail": v["verdict_detail"]}
         word = int(last[c("fault")])
         if word:
-            since = next((f.t for f in self.faults if f.cleared_t is None), None)
+            since = next((f.t for f in self.faults.faults if f.cleared_t is None), None)
             out["verdict"]["loop"] = (f"the loop ended in fault (safe state, zero command): "
                                       f"{faults.describe(word)}"
                                       + (f", since t = {since:.3f} s" if since is not None else ""))
-        elif self.faults:
-            out["verdict"]["loop"] = (f"{len(self.faults)} fault(s), all cleared by reset; the "
-                                      "loop ended without a fault")
+        elif self.faults.faults:
+            out["verdict"]["loop"] = (f"{len(self.faults.faults)} fault(s), all cleared by reset; "
+                                      "the loop ended without a fault")
         stored = (ctx.stored_summary or {}).get("verdict")
         out["verdict"]["stored"] = stored
         return out

@@ -5,8 +5,20 @@ run's clock is not a simulation's, and a dropped period must not shift every lat
 Both files stream in step, so the comparison runs in the memory of a few chunks.
 
 For every field the report gives the largest difference, where it is (k and t in the first
-trace), both values there, and the first period that differs.  NaN equals NaN (hardware
-traces carry NaN for the plant's truth); NaN against a number is an infinite difference.
+trace), both values there, and the first period that differs.  NaN equals NaN; NaN against a
+number is an infinite difference.
+
+Which fields are compared (``fields``):
+
+* ``"present"`` (the default): every field, except the plant's truth (``q``, ``v``, ``f_ext``,
+  ``f_star``) where one trace has none of it: a trace from a bus carries NaN there in every
+  period, so a HIL trace against its simulation compares what both actually recorded.  The
+  fields left out are listed with the reason.  A measured or computed field that is NaN
+  throughout one trace is still a difference: a sensor that delivered nothing is news;
+* ``"measured"``: every field but the truth ones, whatever the traces hold;
+* ``"all"``: every field; a NaN truth against a simulated one differs everywhere;
+* a list of names: record fields (``q_meas``: both sides, every joint) or columns
+  (``slave.command[0]``, ``k``).
 """
 
 from __future__ import annotations
@@ -20,6 +32,45 @@ from . import record, trace
 
 # Fields that differ between any two real-time runs: reported, not counted as a difference.
 TIMING_FIELDS = ("wake_latency_ns", "compute_ns")
+# The plant's truth and the exogenous force: only a simulation knows them (NaN on a bus).
+TRUTH_FIELDS = ("q", "v", "f_ext", "f_star")
+SELECTIONS = ("present", "measured", "all")
+
+
+class FieldsError(ValueError):
+    """A field selection that names no field of the traces."""
+
+
+def select_columns(spec, n_joints: int) -> list[str]:
+    """The column names that ``spec`` (``"present"``, ``"measured"``, ``"all"``, or a list or a
+    comma-separated string of field and column names) names; ``present`` starts from all of
+    them and leaves out the absent truth later.  ValueError names an unknown name."""
+    names = record.column_names(n_joints)
+    if spec is None or spec in ("present", "all"):
+        return names
+    if spec == "measured":
+        return [n for n in names if _base(n) not in TRUTH_FIELDS]
+    items = [x.strip() for x in (spec.split(",") if isinstance(spec, str) else spec)]
+    items = [x for x in items if x]
+    if not items:
+        raise FieldsError("no field named; give present, measured, all or field names")
+    out: list[str] = []
+    for item in items:
+        if item in names:
+            match = [item]
+        elif item in record.JOINT:
+            match = [n for n in names if _base(n) == item]
+        else:
+            raise FieldsError(f"unknown field {item!r}: a record field ("
+                             + ", ".join(record.HEADER + record.JOINT)
+                             + f") or a column such as slave.command[0] (joints 0..{n_joints - 1})")
+        out += [m for m in match if m not in out]
+    return [n for n in names if n in out]   # record order
+
+
+def _base(name: str) -> str:
+    """``slave.q_meas[0]`` -> ``q_meas``; header fields are their own base."""
+    return name.split(".", 1)[-1].split("[")[0]
 
 
 @dataclass
@@ -56,6 +107,11 @@ class Comparison:
     only_b: int = 0
     fields: list[FieldDiff] = field(default_factory=list)
     joints: tuple[int, int] = (0, 0)
+    selection: str = "present"
+    # (column, why) of each field not compared: absent truth, or not selected
+    left_out: list[tuple[str, str]] = field(default_factory=list)
+    # while comparing: per trace, which compared columns held any number in a matched period
+    seen: list | None = field(default=None, repr=False)
 
     @property
     def differing(self) -> list[FieldDiff]:
@@ -63,7 +119,8 @@ class Comparison:
 
     @property
     def same(self) -> bool:
-        """Equal within the tolerance on every field but the timing ones, period for period."""
+        """Equal within the tolerance on every compared field but the timing ones, period
+        for period."""
         return (self.only_a == 0 and self.only_b == 0 and self.matched > 0
                 and self.joints[0] == self.joints[1]
                 and not any(f.n_differ for f in self.fields
@@ -73,7 +130,9 @@ class Comparison:
         return {"a": self.a, "b": self.b, "tolerance": self.tolerance,
                 "periods_matched": self.matched, "periods_only_in_a": self.only_a,
                 "periods_only_in_b": self.only_b, "same": self.same,
-                "joints": list(self.joints),
+                "joints": list(self.joints), "selection": self.selection,
+                "fields_compared": len(self.fields),
+                "left_out": [{"field": n, "why": why} for n, why in self.left_out],
                 "fields": [f.to_dict() for f in self.fields]}
 
     def lines(self) -> list[str]:
@@ -86,6 +145,7 @@ class Comparison:
         if not self.matched:
             out.append("          no period is in both traces: nothing to compare")
             return out
+        out += _left_out_lines(self.left_out)
         if not diff:
             out.append(f"          every field equal over the matched periods (tolerance "
                        f"{self.tolerance:g})"
@@ -159,7 +219,25 @@ class _Stream:
         return n
 
 
-def compare(path_a, path_b, tolerance: float = 0.0) -> Comparison:
+def _left_out_lines(left_out) -> list[str]:
+    if not left_out:
+        return []
+    # grouped by reason, fields named once per base name: "q, v (master, slave)"
+    groups: dict[str, list[str]] = {}
+    for name, why in left_out:
+        groups.setdefault(why, []).append(name)
+    out = []
+    for why, names in groups.items():
+        bases: dict[str, list[str]] = {}
+        for n in names:
+            bases.setdefault(_base(n), []).append(n)
+        text = ", ".join(b if len(ns) > 1 else ns[0] for b, ns in bases.items())
+        out.append(f"          left out ({len(names)} columns): {text}: {why}")
+    return out
+
+
+def compare(path_a, path_b, tolerance: float = 0.0, fields="present") -> Comparison:
+    """Compare two traces period by period; ``fields`` as in the module docstring."""
     if not (tolerance >= 0 and math.isfinite(tolerance)):
         raise ValueError(f"tolerance must be finite and >= 0, got {tolerance!r}")
     a, b = _Stream(path_a), _Stream(path_b)
@@ -170,12 +248,19 @@ def compare(path_a, path_b, tolerance: float = 0.0) -> Comparison:
             raise ValueError(f"{p}: the trace holds no complete period")
     na = (a.blocks[0].shape[1] - len(record.HEADER)) // (2 * len(record.JOINT))
     nb = (b.blocks[0].shape[1] - len(record.HEADER)) // (2 * len(record.JOINT))
-    cmp = Comparison(str(path_a), str(path_b), tolerance, joints=(na, nb))
     n = min(na, nb)  # the joints both have are compared; the rest is reported as missing
-    names = record.column_names(n)
+    label = fields if isinstance(fields, str) and fields in SELECTIONS else (
+        ",".join(fields) if not isinstance(fields, str) else fields)
+    cmp = Comparison(str(path_a), str(path_b), tolerance, joints=(na, nb), selection=label)
+    names = select_columns(fields, n)
+    chosen = set(names)
+    cmp.left_out = [(c, f"not selected (--fields {label})")
+                    for c in record.column_names(n) if c not in chosen]
     cols_a = [_col(name, na) for name in names]
     cols_b = [_col(name, nb) for name in names]
     cmp.fields = [FieldDiff(name) for name in names]
+    # which columns hold any number, per trace, over the matched periods
+    cmp.seen = [np.zeros(len(names), bool), np.zeros(len(names), bool)]
     ik, it = record.index("k"), record.index("t")
     def prune() -> None:
         # rows before the other side's first k have no partner (k only grows in a trace):
@@ -211,7 +296,23 @@ def compare(path_a, path_b, tolerance: float = 0.0) -> Comparison:
             continue
         if b.empty():
             b.fill()
+    if fields == "present" or fields is None:
+        _leave_out_absent_truth(cmp)
+    cmp.seen = None
     return cmp
+
+
+def _leave_out_absent_truth(cmp: Comparison) -> None:
+    keep, gone = [], []
+    for f, seen_a, seen_b in zip(cmp.fields, *cmp.seen):
+        if _base(f.name) in TRUTH_FIELDS and not (seen_a and seen_b):
+            where = " and ".join(p for p, s in ((cmp.a, seen_a), (cmp.b, seen_b)) if not s)
+            gone.append((f.name, f"NaN in every matched period of {where} (no plant truth: "
+                                 "a trace from a bus); --fields all compares them"))
+        else:
+            keep.append(f)
+    cmp.fields = keep
+    cmp.left_out = gone + cmp.left_out
 
 
 def _col(name: str, n_joints: int) -> int:
@@ -233,6 +334,8 @@ def _update(cmp: Comparison, sa, sb, cols_a, cols_b, ik, it) -> None:
         return
     A = sa[ia][:, cols_a]
     B = sb[ib][:, cols_b]
+    cmp.seen[0] |= ~np.isnan(A).all(axis=0)
+    cmp.seen[1] |= ~np.isnan(B).all(axis=0)
     with np.errstate(invalid="ignore", over="ignore"):
         d = np.abs(A - B)
     nan_a, nan_b = np.isnan(A), np.isnan(B)
