@@ -188,7 +188,7 @@ static void send_frame(bl_can_driver *c, uint32_t id, const void *data, int dlc)
  * loop calls it after read(), so read() sees the previous period's call).  RT-safe. */
 static int recovering(const bl_can_driver *c, const bl_loop *L)
 {
-    return c->recovering && L->k <= c->recover_k + 1;
+    return c->recovering && (L->k == c->recover_k || L->k == c->recover_k + 1);
 }
 
 /* May a drive that is not in operation enabled (and not in fault) be so in this period,

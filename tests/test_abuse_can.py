@@ -251,6 +251,47 @@ def test_a_new_fault_after_a_reset_is_reported_as_itself(channel, drives, contro
     assert (stats["fault_kind"], stats["fault_node"]) == (1, M)      # TPDO missing, not EMCY
 
 
+@pytest.mark.parametrize("fault,node,clear", [
+    ({"cmd": "overcurrent"}, S, None),
+    ({"cmd": "deaf"}, M, {"cmd": "recover"}),        # its RPDO watchdog trips
+])
+def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, fault, node,
+                                                            clear):
+    """What `bilateral ctl reset` does, in a real-time run against wall-clock drives."""
+    emu = HilProcess(tmp_path, channel, False)
+    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50", PUSH)
+    seen = {}
+
+    def hook(sup):
+        time.sleep(0.6)
+        emu.ask(node=node, **fault)
+        end = time.monotonic() + 5
+        while not sup.rt.status()["fault"] and time.monotonic() < end:
+            time.sleep(0.01)
+        seen["faulted"] = sup.rt.status()["fault"]
+        time.sleep(0.2)
+        if clear:
+            emu.ask(node=node, **clear)
+        seen["reset"] = sup.reset()
+
+    try:
+        code, sup, t, _ = _supervised(cfg, tmp_path, hook, 3.0)
+        counters = emu.ask(cmd="counters")["counters"][str(node)]
+        state = emu.ask(cmd="state")["nodes"][str(node)]
+    finally:
+        emu.close()
+    assert seen["faulted"] & _rt.FAULT_DRIVER
+    assert seen["reset"]["cleared"], seen["reset"]
+    assert code == 0
+    f = t.rows[:, FAULT]
+    k0 = int(np.flatnonzero(f)[0])
+    k1 = k0 + int(np.flatnonzero(f[k0:] == 0)[0])
+    assert (f[k1:] == 0).all()
+    assert abs(t.rows[k1:, record.index("command", "slave")]).max() > 0.05   # drives again
+    assert counters["fault_resets"] == 1
+    assert state["tpdo_state"] == "ready to switch on"        # and the run ended in-band
+
+
 # ---- stale TPDOs ---------------------------------------------------------------------------
 
 
