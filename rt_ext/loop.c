@@ -356,9 +356,11 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
                 r[BL_J_COMMAND] = 0.0;
             }
             /* next_sample: what a drive in synchronous mode does, applying at the next SYNC
-             * the command it received in this period. */
-            L->applied[side][j] =
-                p->ctl.actuation == BL_ACT_NEXT_SAMPLE ? c->u_prev : L->command[side][j];
+             * the command it received in this period.  Recorded as the drive takes it: in
+             * whole uV and within int32 (the wire), which clamps at +-2147.48 V even with no
+             * saturation configured; the drivers' rounding of it again changes nothing. */
+            L->applied[side][j] = bl_wire_command(
+                p->ctl.actuation == BL_ACT_NEXT_SAMPLE ? c->u_prev : L->command[side][j]);
             c->u_prev = L->command[side][j];
             r[BL_J_Q] = m->q_true;
             r[BL_J_V] = m->v_true;

@@ -69,7 +69,34 @@ def test_saturation(impl):
         assert np.abs(tau).max() > 5.0            # the raw command does exceed the limit
         assert np.abs(cmd).max() == 5.0           # and the drive never sees more than 5 V
         np.testing.assert_array_equal(cmd, np.clip(tau, -5, 5))
-        np.testing.assert_array_equal(app, cmd)   # immediate actuation
+        # immediate actuation, as the drive takes it: in whole uV
+        np.testing.assert_array_equal(app, np.round(cmd * 1e6) / 1e6)
+        assert np.abs(app - cmd).max() <= 0.5e-6
+
+
+def test_applied_is_what_the_drive_applied(impl):
+    # No saturation configured, but the drive takes int32 uV: it clamps at +-2147.483647 V.
+    # The trace's `applied` must say so (it used to record the controller's 5000 V), and it
+    # must be the input that really moved the plant: one exact ZOH step from the recorded
+    # state with the recorded `applied` gives the next recorded state.
+    from bilateral import config
+
+    cfg = config.load("paper-experiment", [
+        "controller.saturation=null", "controller.kp=10000", "plant.master.q0=0.5",
+        "rt.engage_time=0", "limits.position=null", "limits.velocity=null",
+        "limits.tracking_error=null", "operator.force={type: none}", "environment.wall=null",
+        "sensors.encoder=null", "sensors.force=null"])
+    rows = sim.run(cfg, impl, n_periods=2)
+    limit = 2147483647 / 1e6
+    for side, plant, kh, bh in (("master", cfg.plant.master, cfg.operator.stiffness,
+                                 cfg.operator.damping), ("slave", cfg.plant.slave, 0.0, 0.0)):
+        cmd, app = col(rows, "command", side), col(rows, "applied", side)
+        assert abs(cmd[0]) == pytest.approx(5000.0)         # Kp x 0.5 rad, not saturated
+        assert abs(app[0]) == limit and np.sign(app[0]) == np.sign(cmd[0])
+        phi, gam = model.zoh(*model.side_matrices(plant.mass, plant.damping, kh, bh), cfg.period)
+        x1 = phi @ [col(rows, "q", side)[0], col(rows, "v", side)[0]] + gam * app[0]
+        np.testing.assert_allclose(x1, [col(rows, "q", side)[1], col(rows, "v", side)[1]],
+                                   rtol=1e-12)
 
 
 def test_next_sample_actuation_delays_the_command_by_one_period(impl):
@@ -78,7 +105,7 @@ def test_next_sample_actuation_delays_the_command_by_one_period(impl):
     for side in record.SIDES:
         cmd, app = col(rows, "command", side), col(rows, "applied", side)
         assert app[0] == 0.0
-        np.testing.assert_array_equal(app[1:], cmd[:-1])
+        np.testing.assert_array_equal(app[1:], np.round(cmd[:-1] * 1e6) / 1e6)  # in uV
 
 
 def _gain(run_filter, a, f, period, n=4000):

@@ -439,7 +439,9 @@ class Loop:
                 c, m = self.ctl[i][j], meas[i][j]
                 if hold:
                     c.u_prev = 0.0
-                applied[i][j] = c.u_prev if s["actuation"] == ACT_NEXT_SAMPLE else command[i][j]
+                # as the drive takes it: whole uV within int32 (rt_ext/loop.c)
+                applied[i][j] = wire_command(c.u_prev if s["actuation"] == ACT_NEXT_SAMPLE
+                                             else command[i][j])
                 c.u_prev = command[i][j]
                 base = H + (i * n + j) * J
                 rec[base + col["q"]] = m["q_true"]
