@@ -369,7 +369,8 @@ class Loop:
             i = float(self.engage_count)
             for j in range(n):
                 x = i / self.offset_periods[j]
-                self.offset[j] = 0.0 if x >= 1.0 else self.offset_start[j] * (1.0 - engage_profile(x))
+                self.offset[j] = (0.0 if x >= 1.0 else
+                                  self.offset_start[j] * (1.0 - engage_profile(x)))
             self.engaging = any(o != 0.0 for o in self.offset)
 
         # update: measurements -> channel -> eq. 18 -> saturation
