@@ -49,7 +49,11 @@ class Logger:
         self.proc = subprocess.Popen(
             [sys.executable, "-u", "-m", "can.logger", "-i", "bilateral", "-c", channel],
             stdout=self._out, stderr=subprocess.STDOUT)
-        self._probe()
+        try:
+            self._probe()
+        except BaseException:
+            self.stop()   # never leave a logger (and its hub) behind
+            raise
 
     def _probe(self) -> None:
         """Send probe frames until the logger has printed one: it is listening."""
