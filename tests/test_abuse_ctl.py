@@ -69,7 +69,8 @@ class Daemon:
         return r["status"]
 
     def stderr(self) -> str:
-        self._err.flush()
+        if not self._err.closed:
+            self._err.flush()
         return self.err_path.read_text()
 
     def peak_rss_kb(self) -> int:
@@ -108,7 +109,40 @@ def ctl(*argv: str) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
+def estop_becomes(daemon: Daemon, engaged: bool, bound: float = 2.0) -> bool:
+    """Whether the loop's active e-stop bit reads ``engaged`` within ``bound`` s: it reads its
+    mailbox once a period (3 ms); a loaded VM gets 2 s."""
+    deadline = time.monotonic() + bound
+    while True:
+        if bool(daemon.status()["fault_active"] & _rt.FAULT_ESTOP) == engaged:
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.003)
+
+
 # ---- flooding clients --------------------------------------------------------------------------
+
+BURST = r"""
+import json, select, socket, sys
+counts = {"connects": 0, "refused": 0}
+while not select.select([sys.stdin], [], [], 0)[0]:
+    held = []
+    for _ in range(2000):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.setblocking(False)
+        try:
+            s.connect(sys.argv[1])
+            counts["connects"] += 1
+        except OSError:
+            counts["refused"] += 1
+        held.append(s)
+    select.select([sys.stdin], [], [], 0.1)
+    for s in held:
+        s.close()
+print(json.dumps(counts))
+"""
+
 
 class Flood:
     """Local clients doing what a careless or hostile one would, each on its own thread, until
@@ -144,20 +178,15 @@ class Flood:
         return s
 
     def connect_burst(self):
-        """Bursts of 300 connections that never send, held open, then dropped."""
-        while not self.stop.is_set():
-            held = []
-            for _ in range(300):
-                s = self._sock()
-                try:
-                    s.connect(self.path)
-                    self.count("burst connects")
-                except OSError:
-                    self.count("burst connects refused (backlog full)")
-                held.append(s)
-            self.stop.wait(0.2)
-            for s in held:
-                s.close()
+        """Another process opening connections as fast as it can, 2000 at a time, holding
+        them and never sending: the burst that found a backlog of 4 full (18 of 20 `ctl
+        status` failed with BlockingIOError)."""
+        p = subprocess.Popen([sys.executable, "-c", BURST, self.path], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+        self.stop.wait()
+        out, _ = p.communicate("", timeout=60)
+        for k, v in json.loads(out).items():
+            self.count(f"burst {k}", v)
 
     def slow_writers(self):
         """20 clients trickling one byte every 20 ms of a line that never ends."""
@@ -195,6 +224,8 @@ class Flood:
                 reply = s.recv(65536)
                 if b"longer than" in reply:
                     self.count("long lines refused")
+                elif not reply:   # an idle partial line: dropped to make room for the burst
+                    self.count("long lines dropped")
                 else:
                     self.count("long lines other reply")
             except OSError:
@@ -243,16 +274,10 @@ def test_every_estop_gets_through_a_flood_and_the_loop_keeps_its_heartbeat(daemo
             code, _, err = ctl("estop", *([] if engage else ["--release"]), "--socket", daemon.sock)
             codes.append(code)
             lines.append(err)
-            # the loop reads its mailbox once a period (3 ms); a loaded VM gets 2 s
-            deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline:
-                active = bool(daemon.status()["fault_active"] & _rt.FAULT_ESTOP)
-                if active == engage:
-                    took_effect += 1
-                    break
-                time.sleep(0.003)
+            took_effect += estop_becomes(daemon, engage)
         time.sleep(0.5)
     counts = flood.counts
+    print(counts)
     st = daemon.status()
     hwm_kb = daemon.peak_rss_kb()
     code = daemon.stop()
@@ -262,8 +287,7 @@ def test_every_estop_gets_through_a_flood_and_the_loop_keeps_its_heartbeat(daemo
     assert not st["fault"] & _rt.FAULT_HEARTBEAT, st
     assert "Traceback" not in log and "BrokenPipe" not in log, log[-3000:]
     # the flood happened, and each abuse got its answer
-    assert counts.get("burst connects", 0) + counts.get(
-        "burst connects refused (backlog full)", 0) >= 1000, counts
+    assert counts.get("burst connects", 0) + counts.get("burst refused", 0) >= 4000, counts
     assert counts.get("hang ups", 0) >= 20, counts
     assert counts.get("long lines refused", 0) >= 1, counts
     assert counts.get("long lines other reply", 0) == 0, counts
@@ -286,12 +310,15 @@ def test_a_second_set_while_one_is_checked_is_refused_as_busy(daemon):
         time.sleep(0.05)
         b.sendall(b'{"cmd": "set", "key": "controller.kp", "value": "5"}\n')
         rb = json.loads(b.makefile().readline())
+        busy_code, _, busy_err = ctl("set", "controller.kp=4", "--socket", daemon.sock)
         # the e-stop path is not behind the gate: served while the set is still checked
         code, _, _ = ctl("estop", "--socket", daemon.sock)
+        engaged = estop_becomes(daemon, True)
         ra = json.loads(a.makefile().readline())
     assert ra["ok"], ra
     assert not rb["ok"] and rb["reason"] == "busy", rb
-    assert code == 0
+    assert busy_code == 4 and "busy" in busy_err, busy_err
+    assert code == 0 and engaged
 
 
 def test_ctl_exit_codes_and_messages(daemon, tmp_path):
@@ -384,7 +411,7 @@ def test_socket_of_a_live_run_is_refused_and_left_serving(tmp_path):
     server = JsonLineServer(path, lambda req: {"ok": True, "pong": 1})
     try:
         r = _run_on(tmp_path, path)
-        assert r.returncode == 1, r.stderr
+        assert r.returncode == 4, r.stderr   # busy, like the run's other single-instance claims
         _one_clean_line(r)
         assert "refused" in r.stderr and "listening" in r.stderr
         assert ctl_client.request(path, {"cmd": "ping"}, 5.0) == {"ok": True, "pong": 1}

@@ -409,9 +409,9 @@ def cmd_run(args) -> int:
 
 
 def cmd_ctl(args) -> int:
-    """Exit codes: 0 done; 1 no daemon, no reply within --timeout, busy, or the request
-    failed (e.g. a refused reset); 2 bad input (the message starts `ctl set:`); 3 refused by
-    the stability gate."""
+    """Exit codes: 0 done; 1 no daemon, no reply within --timeout, or the request failed
+    (e.g. a refused reset); 2 bad input (the message starts `ctl set:`); 3 refused by the
+    stability gate; 4 busy (another `set` or `reset` is in progress: try again)."""
     import json
 
     from . import ctl_client, gate_worker
@@ -460,7 +460,7 @@ def cmd_ctl(args) -> int:
               file=sys.stderr)
         return EXIT_BAD_INPUT
     print(f"bilateral ctl: {error}", file=sys.stderr)
-    return EXIT_REFUSED if reason == "refused" else EXIT_FAILED
+    return {"refused": EXIT_REFUSED, "busy": EXIT_BUSY}.get(reason, EXIT_FAILED)
 
 
 # ---- inspect --------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import json
 import socket
+import struct
 import time
 
 from .errors import BilateralError
@@ -92,8 +93,14 @@ class _NoReply(Exception):
 def _once(path: str, line: bytes, deadline: float) -> dict:
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
-        s.settimeout(max(1e-3, deadline - time.monotonic()))
+        # A blocking connect with a send timeout waits in the kernel for room in a full
+        # backlog and is woken by the daemon's next accept(); a non-blocking one would fail
+        # at once (EAGAIN) and race the other clients by polling.
+        wait = max(1e-3, deadline - time.monotonic())
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO,
+                     struct.pack("ll", int(wait), int(wait % 1 * 1e6)))
         s.connect(path)
+        s.settimeout(max(1e-3, deadline - time.monotonic()))
         s.sendall(line)
         data = bytearray()
         while not data.endswith(b"\n"):

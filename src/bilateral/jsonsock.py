@@ -49,9 +49,10 @@ _TURN = 32                  # accepts, and requests per connection, before servi
 
 
 class SocketInUse(BilateralError):
-    """Another live process already listens on the path."""
+    """Another live process already listens on the path (exit code 4, busy, as for the
+    other single-instance refusals of `bilateral run`)."""
 
-    exit_code = 1
+    exit_code = 4
 
 
 class SocketPathError(BilateralError):

@@ -462,7 +462,7 @@ class Supervisor:
 
     def _open_socket(self) -> None:
         """Claim the control socket: before anything touches the bus or the trace, so that a
-        refusal costs nothing.  A live socket of another run: SocketInUse (exit 1); a path
+        refusal costs nothing.  A live socket of another run: SocketInUse (exit 4, busy); a path
         that is not a socket, or cannot be one: SocketPathError (exit 2).  Neither deletes
         anything."""
         from .jsonsock import SocketPathError
