@@ -375,7 +375,7 @@ def _run_on(tmp_path, sock_path) -> subprocess.CompletedProcess:
     return subprocess.run(PY + ["run", "paper-experiment", "--set", "rt.lock_memory=false",
                                 "--duration", "0.2", "-q", "--out", str(tmp_path / "t.mcap"),
                                 "--socket", str(sock_path)],
-                          capture_output=True, text=True, timeout=60)
+                          check=False, capture_output=True, text=True, timeout=60)
 
 
 def _one_clean_line(r):

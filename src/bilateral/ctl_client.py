@@ -107,7 +107,7 @@ def _once(path: str, line: bytes, deadline: float) -> dict:
             s.settimeout(max(1e-3, deadline - time.monotonic()))
             try:
                 chunk = s.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 raise _NoReply() from None
             if not chunk:
                 raise _Dropped("the connection was closed before a reply")
@@ -124,4 +124,6 @@ def _once(path: str, line: bytes, deadline: float) -> dict:
         raise CtlError(f"{path}: a reply that is not a JSON object: not a bilateral run?")
     if reply.get("error") == "busy: too many connections":
         raise _Dropped("the daemon had too many connections")
+    if reply.get("reason") == "starting":   # not served yet, so safe to send again
+        raise _Dropped(str(reply.get("error", "the run is still starting")))
     return reply

@@ -33,8 +33,8 @@ import socket
 import stat
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future
-from typing import Callable
 
 from .errors import BilateralError
 
@@ -62,7 +62,7 @@ class SocketPathError(BilateralError):
 
 
 class _Conn:
-    __slots__ = ("sock", "inbuf", "outbuf", "pending", "eof", "close_after", "closed", "events")
+    __slots__ = ("close_after", "closed", "eof", "events", "inbuf", "outbuf", "pending", "sock")
 
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -164,7 +164,7 @@ class JsonLineServer:
     ``log``, if given, gets one line for a handler that raised (a bug); clients that misbehave
     or go away are not logged."""
 
-    def __init__(self, path: str, handler: Callable[[dict], "dict | Future"], mode: int = 0o600,
+    def __init__(self, path: str, handler: Callable[[dict], dict | Future], mode: int = 0o600,
                  name: str = "control", max_line: int = MAX_LINE,
                  max_connections: int = MAX_CONNECTIONS, log: Callable[[str], None] | None = None):
         self.path, self.handler, self.log = path, handler, log

@@ -410,7 +410,8 @@ class Supervisor:
         thread of their own, one of each at a time, and their reply follows when done."""
         cmd = req.get("cmd")
         if getattr(self, "rt", None) is None:
-            return {"ok": False, "reason": "failed",
+            # `ctl` retries this until its deadline: the drive set-up can take seconds
+            return {"ok": False, "reason": "starting",
                     "error": "the run is still starting: the loop is not armed yet"}
         if cmd == "status":
             return {"ok": True, "status": self.status()}
