@@ -213,7 +213,7 @@ def _offset_run(cfg, T, mode, n):
     """Full nonlinear C simulation (quantisation, saturation, noise) in `mode` from a 0.1 rad
     master-slave offset, set up here by overrides rather than by the code under test."""
     sets = ["operator.force={type: none}", f"period={float(T)!r}", "plant.slave.q0=0.0",
-            "plant.master.q0=0.1", "environment.wall=null"]
+            "plant.master.q0=0.1", "environment.wall=null", "rt.engage_time=0"]
     if mode.startswith("released"):
         sets += ["operator.stiffness=0", "operator.damping=0"]
     c = config.with_overrides(cfg, sets)
@@ -250,7 +250,7 @@ def test_linear_simulation_decays_at_the_predicted_rate():
     # ideal sensors, no saturation: the C loop is then exactly the analysed linear system
     cfg = config.load("paper-simulation", ["sensors.encoder=null", "sensors.force=null",
                                            "operator.force={type: none}", "environment.wall=null",
-                                           "plant.master.q0=0.1"])
+                                           "plant.master.q0=0.1", "rt.engage_time=0"])
     loop = LinearLoop.from_config(cfg)
     rho = stability.spectral_radius(loop, cfg.period, "held-free")
     rows = sim.run(cfg, "c", n_periods=6000)
@@ -383,7 +383,9 @@ def test_c_loop_evolves_by_the_analysed_matrix(sets, mode):
     # state increments must obey dx[k+1] = A dx[k] (increments cancel the constant inputs:
     # the wall's K_e q_w, the equilibrium offsets)
     base = ["sensors.encoder=null", "sensors.force=null", "controller.saturation=null",
-            "operator.force={type: none}", "plant.master.q0=0.3", "plant.slave.q0=-0.2"]
+            "operator.force={type: none}", "plant.master.q0=0.3", "plant.slave.q0=-0.2",
+            # the raw response to the start offset, which the start-up blend would absorb
+            "rt.engage_time=0"]
     base += (["environment.wall={position: -100.0, stiffness: 30.0, damping: 0.5}"]
              if mode.endswith("contact") else ["environment.wall=null"])
     if mode.startswith("released"):
@@ -447,7 +449,9 @@ def test_allow_unstable_shows_the_divergence_without_help(tmp_path):
     (["simulate", "--plot", "/nonexistent/dir/x.png", "--no-trace"], "--plot:1: plot:"),
     (["analyze", "--map", "period=0:0.01:5"], "--map:1: period:"),
     (["analyze", "--map", "controller.kpp=1:2:3"], "--map:1: controller.kpp:"),
-    (["simulate", "--set", "environment.wall.stiffness=1e300", "--no-trace"], "bilateral: config: plant.slave"),
+    # once refused only by the model, with no file:line; now by the schema's range
+    (["simulate", "--set", "environment.wall.stiffness=1e300", "--no-trace"],
+     "--set:1: environment.wall.stiffness: must be at most"),
 ])
 def test_bad_outputs_and_axes_are_one_line_exit_2(args, prefix):
     r = run_cli(*args)

@@ -486,7 +486,9 @@ def mode_config(cfg: Config, mode: str) -> tuple[Config, tuple[float, float]]:
         if wall is not None:
             sets += ["environment.wall=null"]
     sets += [f"operator.force={{type: step, start: 0.0, amplitude: {force!r}}}",
-             f"plant.slave.q0={qs!r}", f"plant.master.q0={qm + 0.1!r}", "operator.release=null"]
+             f"plant.slave.q0={qs!r}", f"plant.master.q0={qm + 0.1!r}", "operator.release=null",
+             # the check measures the loop's own decay from the offset: no start-up blend
+             "rt.engage_time=0"]
     return config_mod.with_overrides(cfg, sets), (qm, qs)
 
 
