@@ -5,6 +5,7 @@ these tests assert structure (every period present, bounds in periods) and only 
 timing, never a latency figure."""
 
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -261,7 +262,9 @@ def test_sigkill_leaves_a_trace_readable_to_its_last_chunk(tmp_path):
     p, out = _start_run(tmp_path)
     p.kill()
     p.wait(timeout=20)
-    t = read_trace(out)
+    # the run was writing its staging file; only a run that ends renames it into place
+    assert not os.path.exists(out)
+    t = read_trace(str(out) + ".partial")
     assert not t.complete
     assert len(t.rows) > 100          # about a second at 3 ms, minus at most one chunk
     np.testing.assert_array_equal(col(t.rows, "k"), np.arange(len(t.rows)))
