@@ -33,6 +33,7 @@ CAN_CAUSES = {
     1: "TPDO missing", 2: "EMCY", 3: "drive in fault (statusword)",
     4: "drive left operation enabled (statusword)", 5: "bus-off", 6: "error-passive",
     7: "transmit error", 8: "bus gone (end of stream)",
+    9: "TPDO stale (answers an older SYNC)",
 }
 
 
@@ -44,7 +45,7 @@ def describe_driver(stats: dict | None) -> str:
     what = CAN_CAUSES.get(kind, f"cause {kind}")
     node = f"drive {stats['fault_node']}: " if stats["fault_node"] else "bus: "
     code = stats["fault_code"]
-    detail = {1: f" for {code} periods", 2: f" 0x{code:04x}", 3: f" 0x{code:04x}",
+    detail = {1: f" for {code} periods", 9: f" for {code} periods", 2: f" 0x{code:04x}", 3: f" 0x{code:04x}",
               4: f" 0x{code:04x}"}.get(kind, "")
     if kind == 2:
         from .can import protocol

@@ -928,6 +928,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bilateral hil: --nodes wants two node ids M,S, got {args.nodes!r}",
               file=sys.stderr)
         return 2
+    enc = cfg.sensors.encoder
+    if enc is not None and enc.register_bits > P.ENCODER_WIRE_BITS:
+        # bad input, said before the bus is opened
+        print(f"bilateral hil: sensors.encoder.register_bits: the TPDO carries a "
+              f"{P.ENCODER_WIRE_BITS}-bit encoder register (its top byte echoes the SYNC "
+              f"counter); use at most {P.ENCODER_WIRE_BITS}, got {enc.register_bits}",
+              file=sys.stderr)
+        return 2
     try:
         bus = can.Bus(interface=interface, channel=channel)
     except (can.CanError, OSError, ImportError, ValueError) as e:
