@@ -466,22 +466,25 @@ def test_trace_cut_off_by_sigkill_is_still_explained(tmp_path):
     import time
 
     out = tmp_path / "killed.mcap"
+    staging = tmp_path / "killed.mcap.partial"   # renamed to out only when the run ends
     p = subprocess.Popen([*CLI, "run", "paper-experiment", "--duration", "0", "-q", "--out",
                           str(out), "--socket", str(tmp_path / "s.sock")],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+        while time.monotonic() < deadline and (not staging.exists()
+                                               or staging.stat().st_size < 200_000):
             time.sleep(0.1)
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait(timeout=20)
-    r = json.loads(run_cli("inspect", out, "--json", check_rc=0).stdout)
+    assert not out.exists()
+    r = json.loads(run_cli("inspect", staging, "--json", check_rc=0).stdout)
     assert r["run"]["complete"] is False
     assert r["run"]["scheduler"].startswith(("SCHED_FIFO", "SCHED_OTHER"))
     assert r["run"]["periods"] > 100 and r["timing"]["periods_absent"] == 0
     assert r["verdict"]["stored"] is None
-    assert "INCOMPLETE" in run_cli("inspect", out, check_rc=0).stdout
+    assert "INCOMPLETE" in run_cli("inspect", staging, check_rc=0).stdout
 
 
 def test_layout_command_writes_the_packaged_layout(tmp_path):

@@ -583,6 +583,10 @@ def _inspect(args, path, other, staged, insp, plots):
                 rep = trace_check.check(path)
         except ValueError as e:
             raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
+        if args.recover and failed is None and report is None:
+            # a trace of no period is no recovery
+            failed = "no complete period survived: nothing to recover"
+            staged["recover"].unlink(missing_ok=True)
         doc["check"] = rep.to_dict()
         lines += ["  " + line for line in rep.lines()]
         if args.recover:

@@ -448,7 +448,8 @@ class RunSummary:
                                     f"{tail_rms[-1]:.3g} rad/s in {span_g:.2g} s"), detail
         if peak == 0.0:
             return "stable", "finite and bounded, and nothing moved", detail
-        floor_note = (f" (the quantisation floor, {floor:.3g} rad/s)"
+        floor_note = (f", at or below {floor:.3g} rad/s, what the rig's resolution alone "
+                      f"sustains ({max(sources, key=sources.get)})"
                       if threshold == floor and floor > SETTLE_FRACTION * peak else "")
         if self.measured:
             # a real rig: the operator's force is not known, so motion at the end may be the
