@@ -15,10 +15,18 @@ class ConfigError(BilateralError):
     1-based; 0 means the value had no line (it came from a dict).
     """
 
+    # A key path or a problem can echo what the user wrote (a 200 kB key, a deep path): cut
+    # them, so the one line stays readable.  File names are paths and are kept whole.
+    MAX_KEY = 200
+    MAX_PROBLEM = 600
+
     def __init__(self, file: str, line: int, key: str, problem: str):
         # One line, always: the message goes to terminals, logs and editors' quickfix lists.
         file, key = (s if s.isprintable() else repr(s) for s in (str(file), str(key)))
         problem = " ".join(str(problem).split())
+        key = key if len(key) <= self.MAX_KEY else key[: self.MAX_KEY - 3] + "..."
+        if len(problem) > self.MAX_PROBLEM:
+            problem = problem[: self.MAX_PROBLEM - 3] + "..."
         super().__init__(file, line, key, problem)
         self.file = file
         self.line = line
