@@ -227,8 +227,12 @@ def test_overrun_and_stretched_period_faults(tmp_path, sets, bit):
     k = _first(col(rows, "fault").astype(int) & bit)
     assert k is not None
     ov = col(rows, "overruns")
-    first_over = _first(ov > 0)
-    assert k - first_over <= 3 + 1                       # K consecutive, acted on next period
+    # the streak of overrunning periods that ends at the fault (a host pause earlier in the
+    # run may add an unrelated overrun, which is not this streak's start)
+    first_over = k
+    while first_over > 0 and ov[first_over - 1] > 0:
+        first_over -= 1
+    assert 0 < k - first_over <= 3 + 1                   # K consecutive, acted on next period
     assert_safe_from(rows, k, bit)
     assert _fault_event(t, bit)
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _rt, faults, model, record, stability, summary
-from .config import Config, ConfigError, with_overrides
+from .config import Config
 from .errors import BilateralError
 from .jsonsock import JsonLineServer, SocketInUse
 from .trace import TraceWriter
@@ -148,6 +148,8 @@ class Supervisor:
         self._sock = None
         self.heartbeat_enabled = True   # tests switch it off to play a wedged supervisor
         self.claims = None
+        self._arming = threading.Lock()   # orders an early e-stop with the runner's creation
+        self._early_estop = False          # written under _arming by the socket thread
         self.staged = None
         self.writer = None
         self.rt = None
@@ -210,7 +212,7 @@ class Supervisor:
                                 f"0x{d.vendor:x} product 0x{d.product:x} revision {d.revision} "
                                 f"serial {d.serial}, encoder {d.encoder_bits} bits: operation "
                                 "enabled")
-        self.rt = _rt.RealTime(self.loop, {
+        rt = _rt.RealTime(self.loop, {
             "period_ns": round(T * 1e9), "priority": cfg.rt.priority,
             "cpu": -1 if cfg.rt.cpu is None else cfg.rt.cpu,
             "spin_ns": round(cfg.rt.spin_us * 1e3),
@@ -225,6 +227,11 @@ class Supervisor:
             "max_periods": self.max_periods, "stop_periods": STOP_PERIODS,
             "lock_memory": int(cfg.rt.lock_memory), "ring_capacity": cfg.rt.ring_capacity,
         })
+        with self._arming:
+            # an e-stop that came while the drives were being set up holds from period 0
+            if self._early_estop:
+                rt.command(estop=1)
+            self.rt = rt
         self.dma = DmaLatencyHold(cfg.rt.dma_latency)
         self.state = "armed"
 
@@ -288,13 +295,15 @@ class Supervisor:
         before = self.rt.status()["fault"]
         self.rt.command(reset=1)
         deadline = time.monotonic() + wait
-        time.sleep(3 * self.cfg.period + 0.005)   # the loop reads its mailbox once a period
         while True:
             st = self.rt.status()
-            if st["fault"] == 0 or not st.get("reset_pending", 0) \
+            # decided once the loop has taken this request (its mailbox is read once a
+            # period, later when the host pauses) and no longer holds it pending
+            taken = st["reset_seen"] == st["reset_requested"]
+            if (taken and (st["fault"] == 0 or not st["reset_pending"])) \
                     or time.monotonic() >= deadline:
                 break
-            time.sleep(min(0.01, max(0.0, deadline - time.monotonic())))
+            time.sleep(min(0.005, max(0.0, deadline - time.monotonic())))
         cleared = st["fault"] == 0
         active = faults.describe(st["fault_active"] or st["fault"]) if not cleared else "none"
         if cleared and before:
@@ -308,7 +317,7 @@ class Supervisor:
         else:
             self.events.put("warning", f"reset refused: still in fault: {active}")
         return {"fault": st["fault"], "cleared": cleared, "active": active,
-                "pending": bool(st.get("reset_pending", 0))}
+                "pending": bool(st["reset_pending"])}
 
     def set_value(self, key: str, value: str) -> dict:
         """Check ``key=value`` in the gate worker (out of this process: its parse and gate
@@ -371,7 +380,10 @@ class Supervisor:
                                         + (f" ({detail})" if detail else "")
                                         + "; safe state (zero command on every axis)")
                     elif f != prev_fault:
-                        self._write(self.writer.log, rows[k, i_t], "info", "fault cleared by reset")
+                        # the reset's own event says why and how it re-engages; this one
+                        # marks the sample
+                        self._write(self.writer.log, rows[k, i_t], "info",
+                                    f"fault cleared at k = {int(rows[k, record.index('k')])}")
                     if s_ != prev_state:
                         self._write(self.writer.log, rows[k, i_t], "info",
                                         f"state: {faults.STATES.get(s_, s_)}")
@@ -409,7 +421,17 @@ class Supervisor:
         are answered here at once; reset and set (which wait, or run the gate) go to a
         thread of their own, one of each at a time, and their reply follows when done."""
         cmd = req.get("cmd")
-        if getattr(self, "rt", None) is None:
+        if cmd == "estop" and self.rt is None:
+            with self._arming:
+                if self.rt is None:
+                    # the drives may already be enabled during set-up: an e-stop must not
+                    # wait for the loop; it is latched and holds from the loop's first period
+                    self._early_estop = bool(req.get("engage", True))
+                    self.events.put("warning", "e-stop " + (
+                        "engaged during start-up: the loop starts in fault" if self._early_estop
+                        else "released during start-up"))
+                    return {"ok": True, "latched": True}
+        if self.rt is None:
             # `ctl` retries this until its deadline: the drive set-up can take seconds
             return {"ok": False, "reason": "starting",
                     "error": "the run is still starting: the loop is not armed yet"}
