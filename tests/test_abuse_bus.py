@@ -19,6 +19,8 @@ from pathlib import Path
 import can
 import pytest
 
+from bilateral import _rt, record
+
 ROOT = Path(__file__).resolve().parents[1]
 RIG = str(ROOT / "hil" / "rig.yaml")
 PROBE_ID = 0x7E5   # a COB-ID nothing of ours uses (LSS range)
@@ -194,3 +196,44 @@ def test_second_run_on_a_live_bus_sends_no_frame_and_the_live_run_goes_on(tmp_pa
         hil.communicate(timeout=30)
     assert first.returncode == 0, err
     assert "FAULT" not in out
+
+
+def test_estop_during_drive_setup_holds_from_the_first_period(tmp_path, channel):
+    """E-stop gets through even before the loop exists: the drive set-up (SDO, the CiA 402
+    walk) enables the drives seconds before the first period, and an e-stop sent then used to
+    be answered 'still starting' until the client gave up."""
+    from bilateral.ctl_client import request
+    from bilateral.trace import read_trace
+
+    hil = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "hil", RIG, "--channel",
+                            channel, "--wallclock"], stderr=subprocess.PIPE, text=True)
+    sock = tmp_path / "e.sock"
+    run = None
+    try:
+        time.sleep(1.0)
+        run = subprocess.Popen(
+            [sys.executable, "-m", "bilateral.cli", "run", RIG, "--set", f"can.channel={channel}",
+             "--duration", "2", "--socket", str(sock), "--out", str(tmp_path / "e.mcap"), "-q",
+             "--allow-soft-rt"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        end = time.monotonic() + 60
+        while not sock.exists():
+            assert time.monotonic() < end and run.poll() is None, run.communicate()
+            time.sleep(0.002)
+        reply = request(str(sock), {"cmd": "estop", "engage": True}, timeout=10)
+        assert reply["ok"], reply
+        out, err = run.communicate(timeout=120)
+    finally:
+        if run is not None and run.poll() is None:
+            run.kill()
+        hil.terminate()
+        hil.communicate(timeout=30)
+    assert run.returncode == 1, err          # ended in the e-stop fault
+    assert reply.get("latched"), "the e-stop arrived after set-up: the test did not test it"
+    t = read_trace(tmp_path / "e.mcap")
+    rows = t.rows
+    fault = rows[:, record.index("fault")].astype(int)
+    # it came during set-up: the loop never ran a period with the coupling on
+    assert len(rows) > 100 and (fault & _rt.FAULT_ESTOP != 0).all()
+    for side in ("master", "slave"):
+        assert (rows[:, record.index("command", side, 0, 1)] == 0).all()
+    assert any("e-stop engaged during start-up" in e["message"] for e in t.events)
