@@ -125,13 +125,15 @@ def test_a_slow_but_stable_loop_is_inconclusive_until_its_time_constant_has_pass
     slope = np.polyfit(np.arange(len(w)) * summary.WINDOW_S, np.log(w), 1)[0]
     assert d["time_constant"] == pytest.approx(-1 / slope, rel=0.1)
     assert d["periods_needed"] * cfg.period >= summary.SETTLE_TAUS * d["time_constant"]
-    # run as long as it asked for: settled
-    long = config.with_overrides(cfg, [f"duration={d['periods_needed'] * cfg.period}"])
-    acc = summary.for_config(long)
-    for b in sim.batches(long, "c", long.n_periods):
-        acc.update(b)
-    r = acc.result()
-    assert r["verdict"] == "stable", r["reason"]
+    # the run length it asks for is the right one to within a quarter: shorter, still not
+    # settled; longer, settled
+    for factor, want in ((0.8, "inconclusive"), (1.25, "stable")):
+        long = config.with_overrides(cfg, [f"duration={factor * d['periods_needed'] * cfg.period}"])
+        acc = summary.for_config(long)
+        for b in sim.batches(long, "c", long.n_periods):
+            acc.update(b)
+        r = acc.result()
+        assert r["verdict"] == want, (factor, r["reason"])
 
 
 # --------------------------------------------------------------- the quantisation floor

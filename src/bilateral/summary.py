@@ -42,9 +42,9 @@ POSITION_BOUND = 1.0e3   # rad; nothing on a teleoperator legitimately goes that
 GROWTH_FACTOR = 2.0      # quiet-tail velocity RMS growth that counts as instability
 MIN_QUIET_WINDOWS = 4    # constant-force windows needed before a motion can be judged
 DECAY_FACTOR = 0.5       # the later half of the quiet tail at most this of the earlier: dying out
-SETTLE_TAUS = 3.0        # the quiet stretch a linear mode of time constant tau needs to show settling
+SETTLE_TAUS = 3.0        # quiet time constants of the slowest linear mode needed to judge settling
 COMMAND_STEP = 1e-6      # the command's resolution on the wire: int32 microvolts (plant.c)
-FORCE_STEP_N = 1e-3      # the force sensor's ADC step: int16 millinewtons (plant.c)
+FORCE_STEP_N = 1e-3      # the force reading's step on the wire: int16 thousandths (plant.c)
 ABSOLUTE_FLOOR = 1e-9    # rad/s, when the config (and so the plant) is unknown
 
 
@@ -476,7 +476,7 @@ class RunSummary:
                      f"{100.0 * final_rms / peak:.3g}% of its peak {peak:.3g} rad/s (threshold "
                      f"{100 * SETTLE_FRACTION:g}%{floor_note})")
         if len(tail) < MIN_QUIET_WINDOWS:
-            need = _windows_needed(i_quiet + MIN_QUIET_WINDOWS - 1, i_quiet)
+            need = _windows_needed(i_quiet, i_quiet + MIN_QUIET_WINDOWS)
             detail["periods_needed"] = need * self.win_len
             return "inconclusive", (
                 f"the run is too short to judge: the operator's force has been constant (and the "
@@ -492,26 +492,32 @@ class RunSummary:
             detail["mode"], detail["time_constant"] = mode, tau
         if decay is not None:
             # extrapolate the decay seen to the first window below the threshold
-            more = max(1, math.ceil(math.log(seg[-1] / threshold) / decay))
-            need = _windows_needed(len(full) - 1 + more, i_quiet)
+            more = (1 if seg[-1] <= threshold
+                    else max(1, math.ceil(math.log(seg[-1] / threshold) / decay)))
+            need = _windows_needed(len(full) - 1 + more)
             detail["periods_needed"] = need * self.win_len
             return "inconclusive", (
                 f"the run is too short to judge: the motion is still dying out but has not "
                 f"settled ({unsettled}); since the operator's force became constant at "
                 f"t = {t_quiet:.3g} s it fell by a factor e every {T_win / decay:.2g} s, so it "
-                f"would settle about {more * T_win:.2g} s after the end: a run of at least "
+                f"would settle about {more * T_win:.2g} s after the end: a run of about "
                 f"{need * self.win_len} periods ({need * T_win:.4g} s) with the force constant "
                 f"from t = {t_quiet:.3g} s is needed"), detail
         if tau is not None and math.isfinite(tau) and quiet_s < SETTLE_TAUS * tau:
             # the data show no clear decay yet, but the linearised loop decays this slowly:
             # a stretch shorter than a few time constants cannot tell
-            need = _windows_needed(i_quiet + math.ceil(SETTLE_TAUS * tau / T_win), i_quiet)
+            # and, at the model's rate from where the motion is now, when it is below the
+            # threshold
+            more = (1 if rms[-1] <= threshold
+                    else max(1, math.ceil(math.log(rms[-1] / threshold) * tau / T_win)))
+            need = _windows_needed(len(full) - 1 + more,
+                                   i_quiet + math.ceil(SETTLE_TAUS * tau / T_win))
             detail["periods_needed"] = need * self.win_len
             return "inconclusive", (
                 f"the run is too short to judge: {unsettled}; the linearised loop is stable in "
                 f"mode {mode}, but its slowest motion decays only by a factor e every "
                 f"{tau:.3g} s, and the operator's force has been constant for {quiet_s:.3g} s, "
-                f"less than {SETTLE_TAUS:g} of those: a run of at least {need * self.win_len} "
+                f"less than {SETTLE_TAUS:g} of those: a run of about {need * self.win_len} "
                 f"periods ({need * T_win:.4g} s) with the force constant from t = "
                 f"{t_quiet:.3g} s is needed"), detail
         why = (f"; the linearised loop is unstable in mode {mode}" if tau == math.inf
@@ -551,11 +557,11 @@ def _n_final(n_windows: int) -> int:
     return max(1, int(round(n_windows * FINAL_FRACTION)))
 
 
-def _windows_needed(first_settled: int, first_quiet: int) -> int:
-    """Fewest windows N whose final stretch starts at or after ``first_settled`` (and within
-    the quiet tail that began at window ``first_quiet``)."""
-    n = first_settled + 1
-    while n - _n_final(n) < max(first_settled, first_quiet):
+def _windows_needed(first_settled: int, at_least: int = 0) -> int:
+    """Fewest windows N (at least ``at_least``) whose final stretch, ``FINAL_FRACTION`` of
+    them, starts at or after window ``first_settled``."""
+    n = max(first_settled + 1, at_least)
+    while n - _n_final(n) < first_settled:
         n += 1
     return n
 
