@@ -30,3 +30,40 @@ def test_allow_unstable_never_silently_lets_go_at_the_start(tmp_path):
     events = [e for e in t.events if "lets go" in e["message"]]
     assert len(events) == 1 and "t = 2 s" in events[0]["message"]
     assert yaml.safe_load(t.config_yaml)["operator"]["release"] == 2.0
+
+
+def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
+    """The run's own summary omitted faults that were cleared, and showed a refused reset
+    only as 'reset requested'."""
+    import time
+
+    sock = str(tmp_path / "c.sock")
+    run = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
+                            "--duration", "4", "--socket", sock, "--out", "c.mcap", "-q"],
+                           cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    try:
+        end = time.monotonic() + 30
+        while not Path(sock).exists():
+            assert time.monotonic() < end and run.poll() is None
+            time.sleep(0.05)
+        def call(*a):
+            return _cli(*a, "--socket", sock, cwd=tmp_path, timeout=60)
+
+        assert call("ctl", "estop").returncode == 0
+        refused = call("ctl", "reset")            # the e-stop is still engaged
+        assert refused.returncode == 1 and "reset refused" in refused.stderr
+        assert call("ctl", "estop", "--release").returncode == 0
+        assert call("ctl", "reset").returncode == 0
+        out, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, err
+    lines = [x for x in out.splitlines() if x.strip().startswith("fault ")]
+    assert len(lines) == 1 and "e-stop" in lines[0] and "cleared at t =" in lines[0], out
+    t = read_trace(tmp_path / "c.mcap")
+    msgs = [e["message"] for e in t.events]
+    assert any(m.startswith("reset refused: still in fault: e-stop") for m in msgs), msgs
+    assert not any(m == "reset requested" for m in msgs)
+    assert t.summary["faults"][0]["cleared_k"] is not None

@@ -397,6 +397,11 @@ def cmd_run(args) -> int:
     print(f"  verdict   {r['verdict'].upper()}: {r['reason']}")
     print(f"  loop      final state {loop['final_state']}"
           + (f", FAULT: {loop['fault_names']}" if loop["fault"] else ""))
+    for f in r.get("faults", []):
+        # every fault of the run, the cleared ones too: a reset does not hide what happened
+        end = (f"cleared at t = {f['cleared_t']:.3f} s" if f["cleared_k"] is not None
+               else "not cleared")
+        print(f"  fault     t = {f['t']:.3f} s (k {f['k']}): {f['names']}; {end}")
     if sup.trace_path is not None:
         note = "" if sup.trace_path == out else f" (not {out}: the run failed, and an " \
             "existing file is never replaced by a failed run)"
