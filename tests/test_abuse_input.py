@@ -137,8 +137,9 @@ CASES = {
                                 "controller.kp", "through aliases"),
     "file over the size limit": Case(file_with("big.yaml", BIG), where="big.yaml:1", key="<file>",
                                      problem="larger than 256 KiB"),
-    "not UTF-8": Case(file_with("latin.yaml", NOT_UTF8), where="latin.yaml:" +
-                      str(SIMULATION.count("\n") + 1), key="<file>", problem="not UTF-8", cli=False),
+    "not UTF-8": Case(file_with("latin.yaml", NOT_UTF8),
+                      where=f"latin.yaml:{SIMULATION.count(chr(10)) + 1}", key="<file>",
+                      problem="not UTF-8", cli=False),
 }
 
 
@@ -295,6 +296,40 @@ def test_load_dict_is_bounded_too():
         config.load_dict(data)
 
 
+def test_load_text_bounds_an_embedded_config():
+    """A trace carries its config as YAML text; a crafted trace must not hang the reader."""
+    assert config.load_text(config.load("paper-simulation").to_yaml(), "t.mcap:config") == \
+        config.load("paper-simulation")
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match=r"^t\.mcap:config:\d+: controller\.kp.*through aliases"):
+        config.load_text(BOMB, "t.mcap:config")
+    with pytest.raises(ConfigError, match=r"^t\.mcap:config:1: <file>: larger than 256 KiB"):
+        config.load_text(BIG, "t.mcap:config")
+    assert time.monotonic() - t0 < BOUND_S
+
+
+@pytest.mark.parametrize("d1, d2", [(32, 0), (0, 32), (16, 16)])
+def test_the_c_loop_runs_every_delay_up_to_the_cap(d1, d2):
+    """The cap is the analysis's, not the loop's: rt_ext takes delays up to 1e6.  At the cap
+    the C loop agrees bit for bit with its Python twin, and eq. 18 sees the far side exactly
+    d1 (d2) samples late: with Kv = Kd = Pe = 0, tau_s[k] = -Kp (q_s[k] - q_m[k - d1])."""
+    kp = 2.0
+    cfg = config.load("paper-simulation", [
+        f"controller.delay.forward={d1}", f"controller.delay.backward={d2}", f"controller.kp={kp}",
+        "controller.kv=0", "controller.kd=0", "controller.pe=0", "controller.velocity=exact",
+        "plant.master.q0=0.5", "rt.engage_time=0", "duration=3"])
+    c = np.concatenate(list(sim.batches(cfg, "c")))
+    py = np.concatenate(list(sim.batches(cfg, "python")))
+    assert np.array_equal(c, py, equal_nan=True)
+    col = {(f, side): c[:, record.index(f, side, 0, 1)] for f in ("q_meas", "tau")
+           for side in ("master", "slave")}
+    qm, qs = col["q_meas", "master"], col["q_meas", "slave"]
+    k = np.arange(max(d1, d2), len(c))
+    assert np.allclose(col["tau", "slave"][k], -kp * (qs[k] - qm[k - d1]), rtol=0, atol=1e-12)
+    assert np.allclose(col["tau", "master"][k], -kp * (qm[k] - qs[k - d2]), rtol=0, atol=1e-12)
+    assert np.ptp(qm) > 1e-3   # the sides moved: the check is not 0 == 0
+
+
 # --- a property over mutated presets -------------------------------------------------------
 
 PRESET_DATA = {p: yaml.safe_load((PRESETS / f"{p}.yaml").read_text())
@@ -355,7 +390,8 @@ NUMBERS = st.sampled_from([1e300, -1e300, 5e-324, -5e-324, 1e-300, 0, -0.0, -1, 
                            10**30, 2**64, -(2**63), math.nan, math.inf, -math.inf, 1e9, 1e-12,
                            1e-5, 33, 1000, 10_000]) | st.floats() | st.integers()
 STRINGS = st.sampled_from(["a" * 300, "../../escaped", ".hidden", "x/y", "nul\x00l", "",
-                           DIGITS_TOKEN, "1" * 70, "2001-02-30", "0x" + "f" * 60]) | st.text(max_size=20)
+                           DIGITS_TOKEN, "1" * 70, "2001-02-30", "0x" + "f" * 60]) | \
+    st.text(max_size=20)
 SHAPES = st.sampled_from([True, None, [], {}, [1, 2], {"a": 1}, [[0, 0]], {"type": "table"}]) | \
     st.integers(1, 7).map(_bomb) | st.integers(20, 60).map(_deep) | st.just("__cyclic__")
 

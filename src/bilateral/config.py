@@ -3,6 +3,11 @@
 Every raw value remembers where it was written (file and line, or which ``--set``), so any
 problem is reported as one line ``file:line: key.path: problem`` that an editor can jump to.
 The model behind the fields is in DESIGN.md; the presets in ``presets/`` are worked examples.
+
+Input is bounded before anything else sees it (the limits under "Bounds on input" below): only
+regular files of at most 256 KiB, read without blocking; YAML at most 32 levels deep and 50 000
+values, aliases expanded; numbers of at most 64 characters and in the ranges the model, the
+analysis and the C loop compute with; d1 + d2 <= 32 samples; run names that are safe file names.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from .errors import ConfigError
 __all__ = [
     "ConfigError", "Plant", "Plants", "Delay", "Controller", "ForceProfile", "Operator", "Wall",
     "Environment", "Encoder", "ForceSensor", "Sensors", "Config",
-    "preset_names", "load", "load_dict", "with_overrides",
+    "preset_names", "load", "load_text", "load_dict", "with_overrides",
 ]
 
 VELOCITY_MODES = ("exact", "difference", "filtered")
@@ -48,7 +53,7 @@ MAX_SET_BYTES = 64 * 1024      # one --set / ctl set value
 # billion-laughs document expands exponentially, and the walk that records each value's line
 # stops here instead.  A 256 KiB force table is about 42 000 values.
 MAX_NODES = 50_000
-MAX_DEPTH = 32                 # the deepest key path of the schema is 6 (operator.force.points[i][j])
+MAX_DEPTH = 32   # the schema's deepest key path has 6 parts (operator.force.points[i][j])
 MAX_NUMBER_CHARS = 64          # a 2**64 seed has 20 digits; 5000 digits hit Python's int limit
 MAX_KEY_CHARS = 200
 
@@ -59,7 +64,7 @@ MAX_KEY_CHARS = 200
 MIN_PERIOD, MAX_PERIOD = 1e-5, 1.0   # s: 100 kHz to 1 Hz
 MAX_PERIODS = 10**9                  # duration / period
 BIG = 1e12        # gains, masses, damping, stiffness, forces, sensor coefficients, thresholds
-SMALL = 1e-12     # the smallest mass, gain, time constant, sensitivity or arm (reciprocals are taken)
+SMALL = 1e-12     # smallest mass, gain, time constant, sensitivity, arm (reciprocals taken)
 MAX_POSITION = 1e9   # rad (and rad/s for v0): an encoder's home count q0 * counts/rad stays < 2**62
 MAX_TIME = 1e9       # s: force-profile times and release
 MIN_ALPHA, MAX_ALPHA = 1e-6, 1e6     # position scaling
