@@ -460,14 +460,16 @@ def _build(data: dict, origins: _Origins, overrides: Sequence[str], source: str,
 def _copy(v: Any, origins: _Origins) -> Any:
     """A deep copy of plain data, bounded like a YAML document (a dict from a socket or a
     cyclic one must fail as a ConfigError, not as a RecursionError)."""
-    budget = [MAX_NODES]
+    # twice the document bound: a config accepted from a file of MAX_NODES values comes back
+    # through to_dict() with its defaults filled in, and with_overrides must still take it
+    budget = [2 * MAX_NODES]
 
     def copy(x, path):
         budget[0] -= 1
         if budget[0] < 0 or len(path) > MAX_DEPTH:
             file, line = origins.of_value(path)
             what = (f"nested deeper than {MAX_DEPTH} levels" if len(path) > MAX_DEPTH
-                    else f"more than {MAX_NODES} values")
+                    else f"more than {2 * MAX_NODES} values")
             raise ConfigError(file, line, _dotted(path[:MAX_DEPTH]), what)
         if isinstance(x, dict):
             return {k: copy(y, path + (k,)) for k, y in x.items()}
