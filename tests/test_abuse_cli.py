@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -67,3 +68,18 @@ def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
     assert any(m.startswith("reset refused: still in fault: e-stop") for m in msgs), msgs
     assert not any(m == "reset requested" for m in msgs)
     assert t.summary["faults"][0]["cleared_k"] is not None
+
+
+def test_analyze_says_when_a_check_cannot_run_instead_of_blaming_a_set(tmp_path):
+    """A valid config whose contact equilibrium lies outside the model's ranges (the
+    operator's stiffness near the bound) made the nonlinear check build overrides the schema
+    refuses, and the message named a --set the user never gave."""
+    r = _cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", "--json",
+             cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    v = json.loads(r.stdout)["validation"]
+    assert [x["outcome"] for x in v] == ["not run", "not run"]
+    assert all("outside the model's range" in x["measure"] for x in v)
+    text = _cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", cwd=tmp_path)
+    assert text.returncode == 0 and "Traceback" not in text.stderr
+    assert text.stdout.count("not run") == 2

@@ -353,6 +353,9 @@ def _print_analysis(cfg, r: dict) -> None:
         p(f"  validation, full nonlinear simulation in mode {r['critical_mode']} "
           "from a 0.1 rad master-slave offset:")
         for v in r["validation"]:
+            if v["agrees_with_linear"] is None:
+                p(f"      {v['factor']:g} T_max: not run: {v['measure']}")
+                continue
             agree = "agrees with" if v["agrees_with_linear"] else "DISAGREES with"
             p(f"      {v['factor']:g} T_max = {v['period'] * 1e3:.4g} ms (rho {v['spectral_radius']:.6f}):"
               f" {v['outcome']} over {v['periods']} periods; {v['measure']}; {agree} the "

@@ -431,11 +431,18 @@ def _context(scan, path: str) -> Context:
         from . import config as config_mod
 
         try:
-            raw = yaml.safe_load(text)
-            raw = raw if isinstance(raw, dict) else {}
-            cfg = config_mod.load_dict(raw, source=f"{path}:config")
-        except (ConfigError, yaml.YAMLError) as e:
+            # the same bounds as a config file: a trace is input like any other
+            cfg = config_mod.load_text(text, f"{path}:config")
+        except ConfigError as e:
             err = str(e).splitlines()[0]
+        if cfg is None:
+            # for the lenient reading of alpha, delays and the wall; a hostile document is
+            # refused by size above, and aliases are shared (not expanded) by safe_load
+            try:
+                raw = yaml.safe_load(text) if len(text) <= config_mod.MAX_BYTES else {}
+            except (yaml.YAMLError, RecursionError, ValueError):
+                raw = {}
+            raw = raw if isinstance(raw, dict) else {}
     else:
         err = "the trace has no config metadata"
     startup = dict(scan.metadata.get("startup", {}))

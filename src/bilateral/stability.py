@@ -29,6 +29,7 @@ import numpy as np
 
 from . import model
 from .config import Config
+from .errors import ConfigError
 
 MODES = ("held-free", "held-contact", "released-free", "released-contact")
 ASSUMPTIONS_EXACT = (
@@ -572,7 +573,19 @@ def analyze(cfg: Config, validate: bool = True) -> dict:
             if T > loop.max_period():
                 continue
             rho = spectral_radius(loop, T, g.mode)
-            res = nonlinear_check(cfg, g.mode, T, rho)
+            try:
+                res = nonlinear_check(cfg, g.mode, T, rho)
+            except ConfigError as e:
+                # the mode's equilibrium (it grows like the wall stiffness over Kp) lies
+                # outside what the model computes with: say the check was not run, rather
+                # than blame a --set the user never gave
+                checks.append({"mode": g.mode, "period": T, "periods": 0, "factor": factor,
+                               "spectral_radius": rho, "outcome": "not run",
+                               "measure": f"the mode's equilibrium is outside the model's "
+                                          f"range ({e.key}: {e.problem})",
+                               "first_rms": None, "last_rms": None, "growth": None,
+                               "agrees_with_linear": None})
+                continue
             res["factor"] = factor
             res["spectral_radius"] = rho
             res["agrees_with_linear"] = (res["outcome"] == "bounded, decayed") == (rho < 1.0)
