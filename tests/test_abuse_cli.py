@@ -83,3 +83,14 @@ def test_analyze_says_when_a_check_cannot_run_instead_of_blaming_a_set(tmp_path)
     text = _cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", cwd=tmp_path)
     assert text.returncode == 0 and "Traceback" not in text.stderr
     assert text.stdout.count("not run") == 2
+
+
+def test_a_can_rig_with_a_register_wider_than_the_tpdo_is_bad_input(tmp_path):
+    """The TPDO carries 24 register bits and the SYNC-counter echo: a wider register would
+    be cut on the wire, so the config says so before anything opens a bus."""
+    r = _cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set",
+             "sensors.encoder.register_bits=32", cwd=tmp_path)
+    assert r.returncode == 2
+    line = r.stderr.strip()
+    assert "\n" not in line and ":1: sensors.encoder.register_bits: driver can" in line
+    assert "at most 24" in line

@@ -929,6 +929,13 @@ def _check_can(c: _Check, cfg: "Config") -> None:
     if cfg.sensors.encoder is None or cfg.sensors.force is None:
         c.fail(("sensors",), "driver can: drives report encoder counts and a force reading; "
                "configure sensors.encoder and sensors.force")
+    from .can.protocol import ENCODER_WIRE_BITS
+
+    if cfg.sensors.encoder.register_bits > ENCODER_WIRE_BITS:
+        c.fail(("sensors", "encoder", "register_bits"),
+               f"driver can: the TPDO carries a {ENCODER_WIRE_BITS}-bit encoder register (its "
+               f"top byte echoes the SYNC counter, so a stale TPDO is seen); use at most "
+               f"{ENCODER_WIRE_BITS}, got {cfg.sensors.encoder.register_bits}")
     n = cfg.joints
     a = set(range(cfg.can.master_node, cfg.can.master_node + n))
     b = set(range(cfg.can.slave_node, cfg.can.slave_node + n))
