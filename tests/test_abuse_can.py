@@ -445,7 +445,8 @@ def test_losing_the_hub_keeps_the_trace(tmp_path, channel):
         run = subprocess.Popen(
             PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
                   f"can.channel={channel}", "--set", "can.tpdo_missing_limit=50",
-                  "--duration", "3", "-q", "--out", str(out), "--socket",
+                  # until stopped: a run whose bus has gone must end by itself
+                  "--duration", "0", "-q", "--out", str(out), "--socket",
                   str(tmp_path / "l.sock")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True)
         deadline = time.monotonic() + 30
@@ -467,6 +468,7 @@ def test_losing_the_hub_keeps_the_trace(tmp_path, channel):
     assert "Traceback" not in err, err
     lost = [ln for ln in err.splitlines() if f"bus bilateral:{channel} lost" in ln]
     assert len(lost) == 1, err
+    assert "the bus has gone: stopping the run" in err
     t = read_trace(out)
     assert t.summary is not None and t.summary["loop"]["fault"] & _rt.FAULT_DRIVER
     assert "bus" in t.summary["can"]["fault"]

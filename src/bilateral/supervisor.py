@@ -40,6 +40,7 @@ DRAIN_INTERVAL_S = 0.01
 # A SIGKILL loses the chunk in progress plus what the drain had not yet taken: 0.2 s of
 # samples + one drain interval keeps the README's 0.25 s bound (bench/bench_sigkill.py)
 RUN_CHUNK_SECONDS = 0.2
+BUS_GONE = next(k for k, v in faults.CAN_CAUSES.items() if v.startswith("bus gone"))
 STOP_PERIODS = 5          # zero-command periods before the loop ends on a stop
 
 
@@ -537,6 +538,14 @@ class Supervisor:
         st = self.rt.status()
         return 0 if st["fault"] == 0 and not self.write_error else 1
 
+    def _bus_gone(self) -> bool:
+        """The CAN driver has faulted with the bus gone (the socket closed: the virtual bus's
+        hub died, or the interface went away).  The first cause is latched by the loop's
+        thread and only read here."""
+        if self.drives is None or not self.rt.status()["fault"] & _rt.FAULT_DRIVER:
+            return False
+        return self.loop.can_stats()["fault_kind"] == BUS_GONE
+
     def _watch(self, drain: threading.Thread) -> None:
         last_status = time.monotonic()
         hist_prev = np.zeros(_rt.HIST_BINS, dtype=np.uint64)
@@ -549,6 +558,11 @@ class Supervisor:
                     and not self._forced:
                 self.log("bilateral run: stop did not finish in time: forcing it")
                 self.request_stop(force=True)
+            if self._stop_at is None and self._bus_gone():
+                # nothing can be driven or reset over a bus that has gone: end the run (a
+                # daemon with --duration 0 would otherwise sit in fault forever)
+                self.log("bilateral run: the bus has gone: stopping the run")
+                self.request_stop()
             if self.opts.status and now - last_status >= 1.0:
                 last_status = now
                 self.rt.histogram(hist)
