@@ -13,10 +13,8 @@ in periods and seconds.
 from __future__ import annotations
 
 import argparse
-import json
 import random
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -25,22 +23,12 @@ import time
 from pathlib import Path
 
 from bilateral import config
+from bilateral.ctl_client import request
 from bilateral.trace_reader import iter_rows
 
 
 def status(path: str) -> dict:
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.settimeout(2.0)
-    s.connect(path)
-    s.sendall(b'{"cmd": "status"}\n')
-    data = b""
-    while not data.endswith(b"\n"):
-        chunk = s.recv(65536)
-        if not chunk:
-            break
-        data += chunk
-    s.close()
-    return json.loads(data)["status"]
+    return request(path, {"cmd": "status"}, timeout=5)["status"]
 
 
 def one(cfg_name: str, d: Path, i: int, rng: random.Random) -> tuple[int, int]:

@@ -16,10 +16,8 @@ timing into pass/fail: bounds are counts of periods or generous.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -35,6 +33,7 @@ from bilateral.can import protocol as P
 from bilateral.can.drives import Drives, NoDriveError
 from bilateral.can.emulator import EDS_PATH, DriveEmulator
 from bilateral.trace import read_trace
+from hil_process import HilProcess
 
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
 PY = [sys.executable, "-m", "bilateral.cli"]
@@ -326,46 +325,6 @@ def test_register_wider_than_the_wire_is_refused():
     cfg = config.load("paper-experiment", ["sensors.encoder.register_bits=28"])
     with pytest.raises(ValueError, match="24-bit"):
         DriveEmulator(cfg, can.Bus(interface="virtual", channel=uuid.uuid4().hex), M, S)
-
-
-class HilProcess:
-    """`bilateral hil` in its own process, with its fault-injection socket."""
-
-    def __init__(self, tmp_path, channel, lockstep, *extra):
-        self.control = str(tmp_path / f"emu-{uuid.uuid4().hex[:6]}.sock")
-        self.p = subprocess.Popen(
-            PY + ["hil", RIG, "--interface", "bilateral", "--channel", channel,
-                  "--lockstep" if lockstep else "--wallclock", "--control", self.control,
-                  *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 20
-        while not os.path.exists(self.control):
-            if self.p.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"emulator did not start: {self.p.stderr.read()}")
-            time.sleep(0.05)
-
-    def ask(self, **req):
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.settimeout(5)
-        s.connect(self.control)
-        s.sendall((json.dumps(req) + "\n").encode())
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            data += chunk
-        s.close()
-        return json.loads(data)
-
-    def close(self) -> str:
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGINT)
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        return self.p.stderr.read()
 
 
 def _supervised(cfg, tmp_path, hook, duration):

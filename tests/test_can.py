@@ -1,9 +1,7 @@
 """The loop over CAN: controller (C loop, can driver) and the drive emulator in separate
 processes on the virtual bus, and the same suite on SocketCAN where a vcan exists."""
 
-import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -15,6 +13,7 @@ import pytest
 
 from bilateral import _rt, config, record, sim
 from bilateral.trace import read_trace
+from hil_process import HilProcess
 
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
 PY = [sys.executable, "-m", "bilateral.cli"]
@@ -34,40 +33,6 @@ BUSES = [("bilateral", None),
              reason=f"SocketCAN suite skipped: {_socketcan_available()}"))]
 
 
-class Emulator:
-    """`bilateral hil` in its own process, with its fault-injection socket."""
-
-    def __init__(self, tmp_path, interface, channel, lockstep, extra=()):
-        self.control = str(tmp_path / f"emu-{uuid.uuid4().hex[:6]}.sock")
-        args = PY + ["hil", RIG, "--interface", interface, "--channel", channel,
-                     "--lockstep" if lockstep else "--wallclock", "--control", self.control, *extra]
-        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 20
-        while not os.path.exists(self.control):
-            if self.p.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"emulator did not start: {self.p.stderr.read()}")
-            time.sleep(0.05)
-
-    def ask(self, **req):
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.settimeout(5)
-        s.connect(self.control)
-        s.sendall((json.dumps(req) + "\n").encode())
-        data = b""
-        while not data.endswith(b"\n"):
-            data += s.recv(65536)
-        s.close()
-        return json.loads(data)
-
-    def close(self):
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGINT)
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-
-
 @pytest.fixture
 def channel():
     return f"t{uuid.uuid4().hex[:8]}"
@@ -80,7 +45,7 @@ def rig(interface, channel, *sets):
 @pytest.mark.parametrize("interface,chan", BUSES)
 def test_lockstep_over_the_bus_matches_the_in_process_sim(tmp_path, channel, interface, chan):
     channel = chan or channel
-    emu = Emulator(tmp_path, interface, channel, lockstep=True)
+    emu = HilProcess(tmp_path, channel, True, interface=interface)
     try:
         cfg = rig(interface, channel, "duration=3")
         over_bus = sim.run(cfg, "c")
@@ -113,7 +78,7 @@ def _batches_with(cfg, injections):
     ({"cmd": "overcurrent"}, 2, 2),              # EMCY (and the statusword fault)
 ])
 def test_injected_drive_faults_end_in_the_safe_state(tmp_path, channel, inject, node, cause):
-    emu = Emulator(tmp_path, "bilateral", channel, lockstep=True)
+    emu = HilProcess(tmp_path, channel, True)
     limit = 3
     cfg = rig("bilateral", channel, "duration=1", "can.lockstep_timeout=0.2",
               f"can.tpdo_missing_limit={limit}")
@@ -133,7 +98,7 @@ def test_injected_drive_faults_end_in_the_safe_state(tmp_path, channel, inject, 
 
 
 def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
-    emu = Emulator(tmp_path, "bilateral", channel, lockstep=True)
+    emu = HilProcess(tmp_path, channel, True)
     cfg = rig("bilateral", channel, "duration=0.6", "can.lockstep_timeout=0.2",
               "can.tpdo_missing_limit=5")
     captured = {}
@@ -163,7 +128,7 @@ def test_realtime_run_through_the_emulator(tmp_path, channel):
     # missing-TPDO limit is raised to the drives' 50 ms watchdog: this VM's host pauses (up to
     # 30 ms) and the Python hub and emulator can hold TPDOs back for that long, which the
     # rig's SocketCAN and firmware drives do not
-    emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
+    emu = HilProcess(tmp_path, channel, False)
     out = tmp_path / "rt.mcap"
     try:
         r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
@@ -192,7 +157,7 @@ def test_realtime_run_through_the_emulator(tmp_path, channel):
 
 
 def test_controller_killed_drives_zero_within_their_watchdog(tmp_path, channel):
-    emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
+    emu = HilProcess(tmp_path, channel, False)
     try:
         p = subprocess.Popen(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
                                    f"can.channel={channel}", "--duration", "0", "-q", "--out",
@@ -223,7 +188,7 @@ def test_controller_killed_drives_zero_within_their_watchdog(tmp_path, channel):
 def test_bus_off_faults_the_loop(tmp_path, channel):
     import can
 
-    emu = Emulator(tmp_path, "bilateral", channel, lockstep=True)
+    emu = HilProcess(tmp_path, channel, True)
     cfg = rig("bilateral", channel, "duration=0.6", "can.lockstep_timeout=0.2")
     other = can.Bus(interface="bilateral", channel=channel)
     try:
@@ -240,7 +205,7 @@ def test_bus_off_faults_the_loop(tmp_path, channel):
 def test_realtime_trace_names_the_drive_and_the_cause(tmp_path, channel):
     from bilateral.supervisor import RunOptions, Supervisor
 
-    emu = Emulator(tmp_path, "bilateral", channel, lockstep=False)
+    emu = HilProcess(tmp_path, channel, False)
     cfg = rig("bilateral", channel, "rt.lock_memory=false")
 
     def hook(sup):
