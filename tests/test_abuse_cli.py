@@ -94,3 +94,14 @@ def test_a_can_rig_with_a_register_wider_than_the_tpdo_is_bad_input(tmp_path):
     line = r.stderr.strip()
     assert "\n" not in line and ":1: sensors.encoder.register_bits: driver can" in line
     assert "at most 24" in line
+
+
+def test_the_stall_bound_is_the_drive_watchdog_on_a_bus_and_off_in_process():
+    from bilateral import config
+    from bilateral.supervisor import max_stall
+
+    rig = str(ROOT / "hil" / "rig.yaml")
+    assert max_stall(config.load(rig)) == 0.05
+    assert max_stall(config.load(rig, ["can.drive_watchdog_ms=20"])) == 0.02
+    assert max_stall(config.load("paper-experiment")) == 0.0
+    assert max_stall(config.load("paper-experiment", ["rt.max_stall=0.1"])) == 0.1

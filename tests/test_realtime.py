@@ -276,9 +276,9 @@ def test_sigkill_leaves_a_trace_readable_to_its_last_chunk(tmp_path):
 
 def test_a_stall_of_the_whole_process_faults(tmp_path):
     # SIGSTOP stops every thread: on a rig the drives hold the last command meanwhile.  A
-    # 0.3 s stall (the issue saw 101 missed deadlines and no fault) is over the default
-    # rt.max_stall, the 50 ms drive watchdog; this VM's own 1-30 ms pauses are not.
-    p, out = _start_run(tmp_path, "--duration", "3")
+    # 0.3 s stall (the issue saw 101 missed deadlines and no fault) is over rt.max_stall at
+    # the 50 ms drive watchdog (a bus run's default); this VM's own 1-30 ms pauses are not.
+    p, out = _start_run(tmp_path, "--duration", "3", "--set", "rt.max_stall=0.05")
     try:
         p.send_signal(signal.SIGSTOP)
         time.sleep(0.3)

@@ -248,7 +248,8 @@ class RealTime:
     # limits.engage_velocity needs it)
     engage_time: float = 0.5
     # a wake this late (s) faults the loop: the drives held the last command through it.
-    # None: the drive watchdog (can.drive_watchdog_ms)
+    # None: the drive watchdog (can.drive_watchdog_ms) on a bus; none on the sim driver,
+    # whose plant stalls with the loop (supervisor.max_stall)
     max_stall: float | None = None
 
 

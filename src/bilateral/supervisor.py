@@ -58,6 +58,15 @@ def gate_or_refuse(cfg: Config, allow_unstable: bool) -> "stability.GateResult":
     return g
 
 
+def max_stall(cfg: Config) -> float:
+    """The wake delay (s) that faults the loop; 0: none.  Drives hold the last command
+    through a stall, so by default one past their watchdog faults; the in-process plant
+    stalls with the loop, so on `sim` only a configured rt.max_stall applies."""
+    if cfg.rt.max_stall is not None:
+        return cfg.rt.max_stall
+    return cfg.can.drive_watchdog_ms * 1e-3 if cfg.driver == "can" else 0.0
+
+
 def default_socket_path() -> str:
     run = os.environ.get("XDG_RUNTIME_DIR")
     if run and os.path.isdir(run):
@@ -222,9 +231,7 @@ class Supervisor:
             "period_limit_periods": cfg.rt.period_limit_periods,
             "tmax_ns": round(tmax * 1e9),
             "heartbeat_timeout_ns": round(cfg.rt.heartbeat_timeout * 1e9),
-            # the drives hold the last command through a stall: one past their watchdog faults
-            "max_stall_ns": round((cfg.rt.max_stall if cfg.rt.max_stall is not None
-                                   else cfg.can.drive_watchdog_ms * 1e-3) * 1e9),
+            "max_stall_ns": round(max_stall(cfg) * 1e9),
             "max_periods": self.max_periods, "stop_periods": STOP_PERIODS,
             "lock_memory": int(cfg.rt.lock_memory), "ring_capacity": cfg.rt.ring_capacity,
         })
