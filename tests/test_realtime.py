@@ -41,7 +41,7 @@ def test_bounded_run_at_1khz_keeps_every_period(tmp_path):
     r = subprocess.run(PY + ["run", "paper-experiment", "--set", "period=0.001", "--duration", "2",
                              "-q", "--out", str(out), "--socket", str(tmp_path / "s.sock")],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr     # the summary on stdout names a fault
     t = read_trace(out)
     k = col(t.rows, "k")
     np.testing.assert_array_equal(k, np.arange(len(k)))          # no gap in the period index
