@@ -58,6 +58,8 @@ static void fault(bl_can_driver *c, int kind, int node, uint32_t code)
         c->fault_kind = kind;
         c->fault_node = node;
         c->fault_code = code;
+        atomic_store_explicit(&c->fault_pub, BL_CAN_FAULT_PUB(kind, node, code),
+                              memory_order_relaxed);
     }
     c->fault_now = 1;
 }
@@ -81,7 +83,7 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
 {
     uint32_t id;
     int side, joint;
-    c->frames_rx++;
+    BL_BUMP(c->frames_rx);
     if (f->can_id & CAN_ERR_FLAG) {
         if (f->can_id & CAN_ERR_BUSOFF)
             fault(c, BL_CAN_BUS_OFF, 0, f->can_id);
@@ -91,7 +93,7 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
         return;
     }
     if (f->can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG)) {
-        c->malformed++; /* nothing of ours is extended or remote */
+        BL_BUMP(c->malformed); /* nothing of ours is extended or remote */
         return;
     }
     id = f->can_id & CAN_SFF_MASK;
@@ -100,7 +102,7 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
         uint32_t word;
         int16_t force;
         if (f->can_dlc != 8) {
-            c->malformed++; /* counted and ignored: never trusted, never a crash */
+            BL_BUMP(c->malformed); /* counted and ignored: never trusted, never a crash */
             return;
         }
         memcpy(&sw, f->data, 2);
@@ -108,7 +110,7 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
         memcpy(&force, f->data + 6, 2);
         if (!after_sync || (uint8_t)(word >> BL_CAN_ENCODER_BITS) != c->sync_counter) {
             /* an answer to an older SYNC: a sample from the past, whenever it arrived */
-            c->stale++;
+            BL_BUMP(c->stale);
             c->stale_run[side][joint] = 1;
             return;
         }
@@ -122,13 +124,13 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
         uint16_t code = 0;
         if (f->can_dlc >= 2)
             memcpy(&code, f->data, 2);
-        c->emcy++;
+        BL_BUMP(c->emcy);
         if (code != 0) /* 0x0000 is "error reset / no error" */
             fault(c, BL_CAN_EMCY, (int)(id - COB_EMCY), code);
         return;
     }
     /* SYNC echoes, other nodes' RPDOs, heartbeats, SDO: not the loop's business */
-    c->other++;
+    BL_BUMP(c->other);
 }
 
 /* Everything that has arrived.  Returns 0, or -1 when the bus is gone (end of stream: the
@@ -139,7 +141,7 @@ static int drain(bl_can_driver *c, int after_sync)
     ssize_t n;
     while ((n = recv(c->fd, &f, sizeof f, MSG_DONTWAIT)) > 0) {
         if ((size_t)n != sizeof f) {
-            c->malformed++;
+            BL_BUMP(c->malformed);
             continue;
         }
         handle(c, &f, after_sync);
@@ -176,11 +178,11 @@ static void send_frame(bl_can_driver *c, uint32_t id, const void *data, int dlc)
     memcpy(f.data, data, (size_t)dlc);
     /* MSG_NOSIGNAL: a dead peer (the hub) is an EPIPE to count, never a SIGPIPE */
     if (send(c->fd, &f, sizeof f, MSG_DONTWAIT | MSG_NOSIGNAL) != (ssize_t)sizeof f) {
-        c->tx_errors++;
+        BL_BUMP(c->tx_errors);
         if (errno != EAGAIN && errno != EWOULDBLOCK && errno != ENOBUFS)
             fault(c, BL_CAN_TX_ERROR, 0, (uint32_t)errno);
     } else {
-        c->frames_tx++;
+        BL_BUMP(c->frames_tx);
     }
 }
 
@@ -259,7 +261,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
             m->f_star = NAN;
         }
     }
-    c->periods++;
+    BL_BUMP(c->periods);
     c->read_fault = c->fault_now;
     return c->fault_now;
 }
@@ -343,7 +345,7 @@ int bl_can_recover(bl_driver *d, bl_loop *L)
             } else if (sw & SW_FAULT) {
                 *cw = (*cw & CW_FAULT_RESET) ? CW_DISABLE_VOLTAGE : CW_FAULT_RESET;
                 if (*cw == CW_FAULT_RESET)
-                    c->fault_resets_sent++;
+                    BL_BUMP(c->fault_resets_sent);
                 ready = 0;
             } else if (st == SW_OPERATION_ENABLED) {
                 *cw = CW_ENABLE_OPERATION;
@@ -365,10 +367,11 @@ int bl_can_recover(bl_driver *d, bl_loop *L)
     if (!ready || c->read_fault)
         return 1;
     c->recovering = 0;
-    c->recoveries++;
+    BL_BUMP(c->recoveries);
     c->fault_kind = BL_CAN_OK;
     c->fault_node = 0;
     c->fault_code = 0;
+    atomic_store_explicit(&c->fault_pub, 0, memory_order_relaxed);
     return 0;
 }
 

@@ -1,10 +1,12 @@
 /* can_driver.h - state of the `can` driver (see can_driver.c).
- * [init] written before the loop runs (module.c, bl_can_attach); everything else only by the
- * loop's thread.  Python reads the counters (Loop.can_stats) only while the loop is not
- * running. */
+ * [init] written before the loop runs (module.c, bl_can_attach); everything else is written
+ * only by the loop's thread.  [pub] fields are atomics the loop's thread publishes for other
+ * threads (Loop.can_stats, called by the supervisor's drain and main threads while the loop
+ * runs); the rest is read by the loop's thread alone. */
 #ifndef BILATERAL_CAN_DRIVER_H
 #define BILATERAL_CAN_DRIVER_H
 
+#include <stdatomic.h>
 #include <stdint.h>
 
 #include "bilateral_rt.h"
@@ -48,11 +50,23 @@ typedef struct {
     uint64_t recover_k;                    /* L->k of the last recover() call */
     int read_fault;                        /* the last read() found a cause */
     int fault_now;
-    int fault_kind, fault_node;
+    int fault_kind, fault_node;            /* the first cause, kept until a recovery */
     uint32_t fault_code;
-    uint64_t periods, frames_rx, frames_tx, malformed, stale, emcy, other, tx_errors;
-    uint64_t recoveries, fault_resets_sent;
+    /* [pub] the same three packed (kind | node << 8 | code << 16), stored whenever they
+     * change, so a reader never sees the kind of one fault with the code of another */
+    _Atomic uint64_t fault_pub;
+    /* [pub] counters: one writer, so each is bumped by a relaxed load and store (BL_BUMP),
+     * with no locked read-modify-write on the real-time path */
+    _Atomic uint64_t periods, frames_rx, frames_tx, malformed, stale, emcy, other, tx_errors;
+    _Atomic uint64_t recoveries, fault_resets_sent;
 } bl_can_driver;
+
+/* count one on a [pub] counter.  RT-safe; the loop's thread only. */
+#define BL_BUMP(x) \
+    atomic_store_explicit(&(x), atomic_load_explicit(&(x), memory_order_relaxed) + 1, \
+                          memory_order_relaxed)
+#define BL_CAN_FAULT_PUB(kind, node, code) \
+    ((uint64_t)(uint8_t)(kind) | (uint64_t)(uint8_t)(node) << 8 | (uint64_t)(uint32_t)(code) << 16)
 
 /* Not RT-safe (once, before the loop runs). */
 void bl_can_attach(bl_loop *L, bl_can_driver *c);

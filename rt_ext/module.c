@@ -352,6 +352,11 @@ static PyObject *Loop_status(LoopObject *self, PyObject *unused)
     (void)unused;
     if (check_ready(self))
         return NULL;
+    if (self->rt_busy) { /* the runner's thread writes these: use RealTime.status() */
+        PyErr_SetString(PyExc_RuntimeError, "Loop.status() is for lock-step runs; a RealTime "
+                                            "runner owns this loop: use RealTime.status()");
+        return NULL;
+    }
     return Py_BuildValue("{s:K,s:I,s:I,s:i,s:i}", "periods", (unsigned long long)self->loop.k,
                          "fault", (unsigned)self->loop.fault_latched, "fault_active",
                          (unsigned)self->loop.fault_active, "state", self->loop.state,
@@ -471,15 +476,19 @@ static PyObject *Loop_attach_can(LoopObject *self, PyObject *args)
 
 static PyObject *Loop_can_stats(LoopObject *self, PyObject *unused)
 {
+    /* the driver's [pub] atomics: safe while the loop runs on another thread */
     bl_can_driver *c = &self->can;
+    uint64_t f = atomic_load_explicit(&c->fault_pub, memory_order_relaxed);
+#define PUB(x) (unsigned long long)atomic_load_explicit(&c->x, memory_order_relaxed)
     (void)unused;
-    return Py_BuildValue("{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:i,s:i,s:I}", "periods",
-                         (unsigned long long)c->periods, "frames_rx", (unsigned long long)c->frames_rx,
-                         "frames_tx", (unsigned long long)c->frames_tx, "malformed",
-                         (unsigned long long)c->malformed, "stale", (unsigned long long)c->stale,
-                         "emcy", (unsigned long long)c->emcy, "other", (unsigned long long)c->other,
-                         "tx_errors", (unsigned long long)c->tx_errors, "fault_kind", c->fault_kind,
-                         "fault_node", c->fault_node, "fault_code", (unsigned)c->fault_code);
+    return Py_BuildValue("{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:i,s:i,s:I}", "periods",
+                         PUB(periods), "frames_rx", PUB(frames_rx), "frames_tx", PUB(frames_tx),
+                         "malformed", PUB(malformed), "stale", PUB(stale), "emcy", PUB(emcy),
+                         "other", PUB(other), "tx_errors", PUB(tx_errors), "recoveries",
+                         PUB(recoveries), "fault_resets_sent", PUB(fault_resets_sent),
+                         "fault_kind", (int)(f & 0xFF), "fault_node", (int)(f >> 8 & 0xFF),
+                         "fault_code", (unsigned)(f >> 16 & 0xFFFFFFFFu));
+#undef PUB
 }
 
 static PyMethodDef Loop_methods[] = {
@@ -699,6 +708,9 @@ static PyObject *RealTime_join(RealTimeObject *self, PyObject *args)
 static PyObject *RealTime_status(RealTimeObject *self, PyObject *unused)
 {
     bl_status *st = &self->rt.st;
+    /* read first (acquire; the runner stores it last with release), so the fault word and
+     * reset_pending below are at least those of the period that took this reset request */
+    unsigned reset_seen = (unsigned)atomic_load_explicit(&st->reset_seen, memory_order_acquire);
     (void)unused;
     return Py_BuildValue(
         "{s:K,s:K,s:K,s:K,s:L,s:L,s:L,s:L,s:L,s:I,s:I,s:i,s:O,s:L,s:i,s:I,s:I}", "periods",
@@ -715,8 +727,7 @@ static PyObject *RealTime_status(RealTimeObject *self, PyObject *unused)
         (unsigned)atomic_load(&st->fault_active), "state", (int)atomic_load(&st->state),
         "running", atomic_load(&st->running) ? Py_True : Py_False, "t_start_ns",
         (long long)atomic_load(&self->rt.t_start_ns), "reset_pending",
-        (int)atomic_load(&st->reset_pending), "reset_seen",
-        (unsigned)atomic_load(&st->reset_seen), "reset_requested",
+        (int)atomic_load(&st->reset_pending), "reset_seen", reset_seen, "reset_requested",
         (unsigned)self->cmd.reset_count);
 }
 

@@ -154,10 +154,10 @@ static void *rt_main(void *arg)
         /* A stall (the whole process stopped, a host pause, a blocked page fault): the
          * drives held the last command all through it.  Seen as a wake far past its
          * deadline, or, when the stall hit the previous period's work and the skip policy
-         * re-phased past it, as a gap since the previous wake. */
+         * re-phased past it, as a gap since the previous wake.  The gap is compared whole,
+         * as a drive's watchdog compares the time since its last command. */
         if (rp->max_stall_ns > 0 &&
-            (lat > rp->max_stall_ns ||
-             (prev_wake && wake - prev_wake - rp->period_ns > rp->max_stall_ns)))
+            (lat > rp->max_stall_ns || (prev_wake && wake - prev_wake > rp->max_stall_ns)))
             ext |= BL_FAULT_STALL;
         if (consecutive_overruns >= rp->overrun_limit)
             ext |= BL_FAULT_OVERRUN;
@@ -173,7 +173,10 @@ static void *rt_main(void *arg)
 
         if ((cmd.stop || cmd.force_stop || (rp->max_periods && L->k >= rp->max_periods)) &&
             !stopping)
-            stopping = cmd.force_stop ? 1 : (rp->stop_periods > 0 ? rp->stop_periods : 1);
+            /* even a forced stop runs two zero-command periods: a synchronous drive applies
+             * a command at the next SYNC, so the zero (and CAN's in-band shutdown) sent in
+             * the first takes effect only at the SYNC of the second */
+            stopping = cmd.force_stop ? 2 : (rp->stop_periods > 1 ? rp->stop_periods : 2);
         L->zero_command = stopping > 0;
         L->fault_external = ext;
 
@@ -205,7 +208,9 @@ static void *rt_main(void *arg)
         atomic_store_explicit(&st->fault_active, L->fault_active, memory_order_relaxed);
         atomic_store_explicit(&st->state, L->state, memory_order_relaxed);
         atomic_store_explicit(&st->reset_pending, L->reset_pending, memory_order_relaxed);
-        atomic_store_explicit(&st->reset_seen, prev.reset_count, memory_order_relaxed);
+        /* last, with release: a reader that acquires reset_seen first sees the fault word and
+         * reset_pending of the period that took that request (RealTime_status) */
+        atomic_store_explicit(&st->reset_seen, prev.reset_count, memory_order_release);
         atomic_store_explicit(&st->periods, L->k, memory_order_release);
 
         if (stopping && --stopping == 0)
