@@ -183,3 +183,54 @@ def test_inspect_csv_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, ful
     assert r.returncode == 1
     assert "No space left on device" in _one_line(r.stderr)
     assert os.listdir(full_disk) == []
+
+
+@pytest.mark.parametrize("kind", ["fifo", "chardev", "symlink"])
+def test_outputs_never_replace_what_is_not_a_regular_file(tmp_path, kind):
+    """`--out` (and inspect's outputs) replaced whatever was at the target: as root,
+    `--out /dev/null` turned the device node into a 720 KB file."""
+    target = tmp_path / "t.mcap"
+    if kind == "fifo":
+        os.mkfifo(target)
+    elif kind == "chardev":
+        try:
+            os.mknod(target, 0o666 | __import__("stat").S_IFCHR, os.makedev(1, 3))
+        except PermissionError:
+            pytest.skip("mknod needs root")
+    else:
+        (tmp_path / "precious.txt").write_text("keep me")
+        target.symlink_to("precious.txt")
+    before = os.lstat(target)
+    r = _cli("simulate", "paper-simulation", "--periods", "100", "--out", str(target), "-q",
+             cwd=tmp_path)
+    assert r.returncode == 2
+    assert "not a regular file" in _one_line(r.stderr)
+    after = os.lstat(target)
+    assert (after.st_mode, after.st_ino) == (before.st_mode, before.st_ino)
+    assert sorted(os.listdir(tmp_path)) in (["t.mcap"], ["precious.txt", "t.mcap"])
+    ok = _cli("simulate", "paper-simulation", "--periods", "100", "--out", "ok.mcap", "-q",
+              cwd=tmp_path)
+    assert ok.returncode == 0
+    c = _cli("inspect", "ok.mcap", "--csv", str(target), cwd=tmp_path)
+    assert c.returncode == 2 and "not a regular file" in _one_line(c.stderr)
+    assert os.lstat(target).st_ino == before.st_ino
+
+
+def test_inspect_of_a_fifo_is_refused_not_blocked_on(tmp_path):
+    os.mkfifo(tmp_path / "f.mcap")
+    r = _cli("inspect", "f.mcap", cwd=tmp_path, timeout=60)
+    assert r.returncode == 2 and "is a FIFO" in _one_line(r.stderr)
+
+
+def test_a_simulation_that_ends_in_fault_fails_and_keeps_the_older_trace(tmp_path):
+    """`simulate` that ended in fault exited 0, printed no fault and replaced --out."""
+    (tmp_path / "keep.mcap").write_bytes(b"older")
+    r = _cli("simulate", "paper-simulation", "--set", "limits.position=0.001", "--out",
+             "keep.mcap", "-q", cwd=tmp_path)
+    assert r.returncode == 1
+    assert "ended in fault (position limit)" in _one_line(r.stderr)
+    assert (tmp_path / "keep.mcap").read_bytes() == b"older"
+    fault = [x for x in r.stdout.splitlines() if x.strip().startswith("fault ")]
+    assert len(fault) == 1 and "position limit; not cleared" in fault[0]
+    beside = [p for p in tmp_path.iterdir() if p.name != "keep.mcap"]
+    assert len(beside) == 1 and f"trace     {beside[0].name}" in r.stdout

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import stat
 
 import numpy as np
 import sys
@@ -43,11 +44,26 @@ def _writable(path, option: str) -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
         raise ConfigError(option, 1, option.lstrip("-"), f"{p} is a directory, not a file")
+    if os.path.lexists(p) and not stat.S_ISREG(os.lstat(p).st_mode):
+        # an output replaces a regular file only: never a device (as root, --out /dev/null
+        # once replaced the device node), a FIFO, a socket, or a symlink
+        kind = _file_kind(os.lstat(p).st_mode)
+        raise ConfigError(option, 1, option.lstrip("-"),
+                          f"{p} is {kind}, not a regular file; outputs never replace one")
     if not parent.is_dir():
         raise ConfigError(option, 1, option.lstrip("-"), f"no such directory {parent}")
     if not os.access(parent, os.W_OK):
         raise ConfigError(option, 1, option.lstrip("-"), f"cannot write in {parent}")
     return p
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISLNK, "a symlink"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory")):
+        if test(mode):
+            return name
+    return "not a regular file"
 
 
 def _check_model(cfg) -> None:
@@ -93,7 +109,7 @@ class Progress:
 
 def cmd_simulate(args) -> int:
     from . import config as config_mod
-    from . import plots, sim, summary
+    from . import plots, record, sim, summary
     from .locks import Claims
     from .staging import StagedOutput
     from .trace import TraceWriter
@@ -142,7 +158,9 @@ def cmd_simulate(args) -> int:
             if drive_note:
                 writer.log(0.0, "warning", drive_note)
         done = 0
+        last_fault = 0
         for rows in sim.batches(cfg, args.impl, n_total):
+            last_fault = int(rows[-1, record.index("fault")]) if len(rows) else last_fault
             acc.update(rows)
             if writer:
                 writer.write(rows)
@@ -174,15 +192,24 @@ def cmd_simulate(args) -> int:
                 print(f"bilateral simulate: stopped{where}", file=sys.stderr)
         raise
     finally:
+        final = None
         if staged is not None and ok:
-            staged.commit(success=True)
+            # a run that ended in fault failed: its trace never replaces an existing file
+            final = staged.commit(success=last_fault == 0)
         claims.release()
 
     if envelope:
         wall = cfg.environment.wall
         plots.paper_figure(envelope.series(), args.plot, title=cfg.name,
                            wall=wall.position if wall else None)
-    _print_summary(cfg, result, out if writer else None, args.plot, gate, drive_note)
+    _print_summary(cfg, result, final, args.plot, gate, drive_note)
+    if last_fault:
+        from . import faults
+
+        print(f"bilateral simulate: the loop ended in fault ({faults.describe(last_fault)}): "
+              "zero command from the fault on" + (f"; the trace is {final}" if final else ""),
+              file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -241,10 +268,15 @@ def _print_summary(cfg, r: dict, trace_path, plot_path, gate, drive_note: str = 
         c = r["contact"]
         speeds = ", ".join(f"{s:.2f}" for s in c["impact_speeds_first"][:6])
         more = " ..." if len(c["impact_speeds_first"]) > 6 else ""
+        speeds = f"impact speeds {speeds}{more} rad/s" if speeds else "no impact"
         p(f"  contact   wall at {c['wall']:g} rad: {c['impacts']} impacts ({c['contacts']} "
           f"contacts with rebounds), {c['time_in_contact']:.2f} s in contact, peak force "
-          f"{c['peak_force']:.4g}; impact speeds {speeds}{more} rad/s")
+          f"{c['peak_force']:.4g}; {speeds}")
     p(f"  verdict   {r['verdict'].upper()}: {r['reason']}")
+    for f in r.get("faults", []):
+        end = (f"cleared at t = {f['cleared_t']:.3f} s" if f["cleared_k"] is not None
+               else "not cleared")
+        p(f"  fault     t = {f['t']:.3f} s (k {f['k']}): {f['names']}; {end}")
     if trace_path:
         p(f"  trace     {trace_path}")
     if plot_path:
@@ -481,6 +513,9 @@ def _trace_arg(path: str, option: str, damaged_ok: bool = False) -> str:
         raise ConfigError(path, 0, option, "no such file")
     if p.is_dir():
         raise ConfigError(path, 0, option, "is a directory, not a trace file")
+    if not stat.S_ISREG(p.stat().st_mode):
+        # a FIFO would block the reader forever, a device never ends
+        raise ConfigError(path, 0, option, f"is {_file_kind(p.stat().st_mode)}, not a trace file")
     if not damaged_ok:
         with open(p, "rb") as f:
             if f.read(8) != b"\x89MCAP0\r\n":

@@ -20,6 +20,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import stat
 import time
 from pathlib import Path
 
@@ -112,7 +113,7 @@ class StagedOutput:
                 pass  # a full disk at close: what reached the file is what there is
         if not self.path.exists():
             return None
-        if success:
+        if success and self._replaceable():
             os.replace(self.path, self.target)
             self.final = self.target
         elif _link_no_clobber(self.path, self.target):
@@ -124,6 +125,14 @@ class StagedOutput:
                 return self.path
             self.final = aside
         return self.final
+
+    def _replaceable(self) -> bool:
+        """The target is free or a regular file (checked again here: something else may have
+        appeared there while the run ran; then the trace goes beside it instead)."""
+        try:
+            return stat.S_ISREG(os.lstat(self.target).st_mode)
+        except FileNotFoundError:
+            return True
 
     def discard(self) -> None:
         """Remove the staging file (nothing worth keeping was recorded)."""
