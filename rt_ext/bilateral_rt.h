@@ -123,14 +123,23 @@ typedef struct {
  * step 4x slower here).  Flushing in software rather than with the FTZ/DAZ flags keeps the
  * result independent of the CPU and reproducible by the Python twin.  Nothing physical is
  * lost: 1e-200 of anything this loop measures is zero. */
-/* The engagement blend: o = o_start (1 - s(x)), x = periods since engagement / periods of
- * the blend, s the minimum-jerk (quintic) step 10x^3 - 15x^4 + 6x^5.  A linear ramp starts
- * and stops the relative motion with a jump in velocity, which rings the lightly damped
- * coupled mode (on the paper rig the master-slave speed overshot a 0.5 rad/s ramp by 64%);
- * s has zero velocity and acceleration at both ends.  Its peak slope is 15/8, so the blend
- * is stretched to BL_ENGAGE_PEAK |o| / engage_step_max periods when that is longer.
+/* The engagement blend: o = o_start (1 - s(x)), x = c / (periods of the blend), c the blend
+ * clock (periods in which it was allowed to advance, see bl_loop.offset), s the minimum-jerk
+ * (quintic) step 10x^3 - 15x^4 + 6x^5.  A linear ramp starts and stops the relative motion
+ * with a jump in velocity, which rings the lightly damped coupled mode (on the paper rig the
+ * master-slave speed overshot a 0.5 rad/s ramp by 64%); s has zero velocity and acceleration
+ * at both ends.  Its peak slope is BL_ENGAGE_PEAK = 15/8, and the blend is stretched to
+ * BL_ENGAGE_PEAK |o| / (BL_ENGAGE_RATE engage_step_max) periods when that is longer than
+ * engage_periods: its planned peak rate is BL_ENGAGE_RATE (0.6) times limits.engage_velocity,
+ * not all of it.  The rest is the coupled mode's margin: the plants follow the offset with
+ * lag and overshoot, and on the paper rig (mode 2.6 Hz, damping ratio ~0.03, hand off) a
+ * blend planned at the full limit measured 1.54x the limit in relative speed; planned at 0.6
+ * of it the worst of gaps 0.3-3 rad and limits 0.5-5 rad/s is 0.95x (tests/test_engage.py).
+ * A blend as short as rt.engage_time = 0.5 s is barely two periods of that mode, which is
+ * where the overshoot is largest (1.6x the planned rate); a longer blend is near 1.05x.
  * Horner form, one order of operations, which the twin repeats.  RT-safe. */
 #define BL_ENGAGE_PEAK 1.875
+#define BL_ENGAGE_RATE 0.6
 static inline double bl_engage_profile(double x)
 {
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x));
@@ -154,8 +163,10 @@ typedef struct {
     bl_limits limits;
     int reset_periods;      /* periods a reset request stays pending (>= 1), see bl_loop */
     /* Gentle engagement (see bl_loop.offset): the offset goes to zero over engage_periods
-     * periods (rt.engage_time / T; <= 0: no engagement, the coupling is full at once), by at
-     * most engage_step_max rad per period (limits.engage_velocity * T; <= 0: no cap). */
+     * periods (rt.engage_time / T; <= 0: no engagement, the coupling is full at once), planned
+     * at most BL_ENGAGE_RATE engage_step_max rad per period, and held in periods whose
+     * relative speed is over engage_step_max / T (engage_step_max = limits.engage_velocity
+     * T; <= 0: neither cap nor gate). */
     double engage_periods, engage_step_max;
     int substeps;
     int flush_tiny;         /* apply bl_flush to the states (on except in the benchmark) */
@@ -288,16 +299,30 @@ typedef struct bl_loop {
      * captured every period as q_s - alpha q_m (measured), so when the coupling takes over
      * (a reset clears the fault, or the run starts with the sides apart) it starts from
      * zero position error instead of closing the gap at full Kp.  Then o is blended to zero
-     * (bl_engage_profile) over rt.engage_time, longer when needed for |do/dt| <=
-     * limits.engage_velocity, which bounds the master-slave relative speed the coupling
-     * asks for.  o is a precomputed exogenous signal, not a function of
-     * the state: the loop stays the analysed linear system (stability.py) plus a bounded
-     * exogenous input, so the stability analysis and T_max are unchanged.  Written by the
-     * loop's thread only. */
+     * (bl_engage_profile) by a clock that advances one period only in a period in which
+     * every joint's measured relative speed |v_s - alpha v_m| (this period's velocity
+     * estimates, before eq. 18 uses o) is within limits.engage_velocity; in any other
+     * period the clock, and o with it, holds.  So the engagement never adds relative motion
+     * on top of a relative motion that is already too fast (the operator's hand pulling the
+     * master, or the coupled mode's own overshoot), and the blend's planned rate is derated
+     * (BL_ENGAGE_RATE) so that on its own it stays within the limit.  All joints hold
+     * together, so a multi-joint blend stays on its planned path.
+     *
+     * Why the stability analysis (stability.py, T_max) still holds: whatever the gate
+     * does, o is the planned curve o_start (1 - s(c/m)) at a clock c that only stops or
+     * moves forward by one period, so o stays in [0, o_start] (per joint), moves only
+     * towards zero, by at most the planned peak rate per period, and its total variation
+     * is |o_start|.  The loop is therefore the analysed linear system driven by a bounded
+     * input of bounded variation, not a new feedback law: the gate can delay the blend but
+     * never reverse or amplify it.  The blend ends (o exactly 0, state running) once the
+     * clock has advanced m periods; it does not end while the operator keeps the sides
+     * moving apart faster than the limit, and then the state stays engaging.
+     * Written by the loop's thread only. */
     double offset[BL_MAX_JOINTS];
     double offset_start[BL_MAX_JOINTS];   /* o when the coupling took over */
     double offset_periods[BL_MAX_JOINTS]; /* periods the blend takes for this joint */
-    uint64_t engage_count;  /* periods since the coupling took over */
+    uint64_t engage_count;  /* the blend clock: periods it advanced since the coupling
+                             * took over */
     int engaging;           /* an offset is nonzero and being removed */
     int state;              /* enum bl_state */
     int inject_nan;         /* fault injection: the next force reading is NaN */
@@ -333,10 +358,12 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int relea
 
 /* controller.c */
 void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
-void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
-                        bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
-                        double command[2][BL_MAX_JOINTS], double *rec, double *offset,
-                        int capture);
+void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
+                           bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
+                           double q[2][BL_MAX_JOINTS], double v[2][BL_MAX_JOINTS], double *rec);
+void bl_controller_output(const bl_params *p, bl_delay_line line[2],
+                          const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
+                          const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
 
 void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released,
                           double f, double u);

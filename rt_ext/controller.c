@@ -102,18 +102,16 @@ static double saturate(double u, double u_max)
     return u;
 }
 
-/* One controller update for every joint of both sides: read the measurements, send this
- * sample over the channel, compute eq. 18 against the delayed far side (shifted by the
- * engagement offset, see bl_loop.offset; capture: set it from this sample first), saturate.
- * Writes the controller's columns of the record and the commands.  RT-safe. */
-void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
-                        bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
-                        double command[2][BL_MAX_JOINTS], double *rec, double *offset,
-                        int capture)
+/* The measuring half of one controller update, for every joint of both sides: read the
+ * measurements into q, v (positions and velocity estimates, the record's q_meas, v_est), and
+ * send this sample over the channel.  Split from bl_controller_output so the loop can act on
+ * this period's v (the engagement's gate, see bl_loop.offset) before eq. 18 uses the offset.
+ * RT-safe. */
+void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
+                           bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
+                           double q[2][BL_MAX_JOINTS], double v[2][BL_MAX_JOINTS], double *rec)
 {
-    const bl_controller_params *g = &p->ctl;
     const int n = p->n_joints;
-    double q[2][BL_MAX_JOINTS], v[2][BL_MAX_JOINTS];
     int side, j, first = !ctl[0][0].started;
 
     for (side = 0; side < 2; side++) {
@@ -134,9 +132,19 @@ void bl_controller_step(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
             r[BL_J_F_MEAS] = p->sensor.has_force ? m->force_v * p->sensor.sensitivity : m->force_v;
         }
     }
-    if (capture)
-        for (j = 0; j < n; j++)
-            offset[j] = q[BL_SLAVE][j] - g->alpha * q[BL_MASTER][j];
+}
+
+/* The output half: eq. 18 against the delayed far side, shifted by the engagement offset
+ * (see bl_loop.offset), then saturation.  Writes the commands and the record's tau and
+ * command columns.  RT-safe. */
+void bl_controller_output(const bl_params *p, bl_delay_line line[2],
+                          const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
+                          const double *offset, double command[2][BL_MAX_JOINTS], double *rec)
+{
+    const bl_controller_params *g = &p->ctl;
+    const int n = p->n_joints;
+    int j;
+
     for (j = 0; j < n; j++) {
         /* slot of the sample sent d periods ago: head - d, wrapped (d < len) */
         int sm = line[BL_MASTER].head - g->d1;

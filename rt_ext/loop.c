@@ -267,6 +267,7 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     double t = (double)L->k * p->period;
     uint32_t active, drv = L->fault_write;
     int side, j, hold, held = L->fault_latched || L->zero_command;
+    double q[2][BL_MAX_JOINTS], v[2][BL_MAX_JOINTS]; /* this period's measurements */
     /* the offset follows the sides while nothing is commanded, and at the start */
     int capture = p->engage_periods > 0.0 && (held || L->k == 0);
 
@@ -287,18 +288,32 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
         L->meas[BL_SLAVE][0].force_v = NAN;
         L->inject_nan = 0;
     }
-    if (L->engaging && !capture) {
-        int left = 0;
-        double i = (double)++L->engage_count;
+    bl_controller_measure(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
+                          q, v, rec);
+    if (capture) {
+        for (j = 0; j < n; j++)
+            L->offset[j] = q[BL_SLAVE][j] - p->ctl.alpha * q[BL_MASTER][j];
+    } else if (L->engaging) {
+        /* the blend clock advances only if no joint is over the relative speed limit in
+         * this period (see bl_loop.offset); over it, o holds */
+        int fast = 0;
         for (j = 0; j < n; j++) {
-            double x = i / L->offset_periods[j];
-            L->offset[j] = x >= 1.0 ? 0.0 : L->offset_start[j] * (1.0 - bl_engage_profile(x));
-            left |= L->offset[j] != 0.0;
+            double dv = v[BL_SLAVE][j] - p->ctl.alpha * v[BL_MASTER][j];
+            fast |= p->engage_step_max > 0.0 && fabs(dv) * p->period > p->engage_step_max;
         }
-        L->engaging = left;
+        if (!fast) {
+            int left = 0;
+            double i = (double)++L->engage_count;
+            for (j = 0; j < n; j++) {
+                double x = i / L->offset_periods[j];
+                L->offset[j] = x >= 1.0 ? 0.0 : L->offset_start[j] * (1.0 - bl_engage_profile(x));
+                left |= L->offset[j] != 0.0;
+            }
+            L->engaging = left;
+        }
     }
-    bl_controller_step(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
-                       L->command, rec, L->offset, capture);
+    bl_controller_output(p, L->line, (const double(*)[BL_MAX_JOINTS])q,
+                         (const double(*)[BL_MAX_JOINTS])v, L->offset, L->command, rec);
 
     active = L->fault_external | drv | bl_safety_check(L, rec, held);
     if (L->reset_pending > 0) {
@@ -322,12 +337,13 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     hold = L->fault_latched || L->zero_command;
     if (capture && !hold) {
         /* the coupling takes over from here: blend the offset out over engage_periods, or
-         * longer where its peak rate would exceed engage_step_max */
+         * longer where its peak rate would exceed BL_ENGAGE_RATE engage_step_max */
         int left = 0;
         for (j = 0; j < n; j++) {
             double o = isfinite(L->offset[j]) ? L->offset[j] : 0.0, m = p->engage_periods;
-            if (p->engage_step_max > 0.0 && BL_ENGAGE_PEAK * fabs(o) / p->engage_step_max > m)
-                m = BL_ENGAGE_PEAK * fabs(o) / p->engage_step_max;
+            double cap = BL_ENGAGE_RATE * p->engage_step_max;
+            if (cap > 0.0 && BL_ENGAGE_PEAK * fabs(o) / cap > m)
+                m = BL_ENGAGE_PEAK * fabs(o) / cap;
             L->offset[j] = L->offset_start[j] = o;
             L->offset_periods[j] = m;
             left |= o != 0.0;

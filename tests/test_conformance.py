@@ -55,6 +55,29 @@ def test_engaging_runs_agree(sets):
     np.testing.assert_array_equal(c, py)
 
 
+@pytest.mark.parametrize("sets", [
+    # the hand's spring pulls the master 3 rad back: the gate holds the blend (175 periods)
+    ["plant.master.q0=3.0", "limits.engage_velocity=0.5"],
+    # difference velocity, scaled and delayed: the estimate jumps a count at a time
+    ["plant.master.q0=-1.5", "controller.velocity=difference", "controller.filter_cutoff=null",
+     "controller.alpha=0.8", "controller.delay.backward=2", "limits.engage_velocity=0.3"],
+])
+def test_engaging_runs_whose_blend_holds_agree(sets):
+    # the blend clock's gate reads this period's velocity estimates: both loops must hold in
+    # the same periods and end the blend in the same one
+    cfg = config.load("paper-experiment", ["operator.force={type: none}", *sets])
+    n = round(20.0 / cfg.period)
+    c = sim.run(cfg, "c", n_periods=n)
+    py = sim.run(cfg, "python", n_periods=n)
+    state = c[:, record.index("state")]
+    eng = state == _rt.STATE_ENGAGING
+    v = c[:, record.index("v_est", "slave")] - cfg.controller.alpha * c[:, record.index(
+        "v_est", "master")]
+    assert (eng & (np.abs(v) > cfg.limits.engage_velocity)).sum() > 20
+    assert eng[0] and state[-1] == _rt.STATE_RUNNING
+    np.testing.assert_array_equal(c, py)
+
+
 def _finite(lo, hi):
     return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 

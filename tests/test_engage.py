@@ -4,20 +4,27 @@ The slam: an e-stop engaged while the operator pushes, the master runs ~3 rad ah
 e-stop is released and reset given while the operator is still pushing.  Closing that gap at
 full Kp drove the slave into the wall at several times a normal run's speed.  With the
 engagement blend the coupling starts from the sides where they are and brings them
-together no faster than limits.engage_velocity.  Everything here is lock-step (virtual
+together: the blend is planned at 0.6 x limits.engage_velocity, and its clock holds in every
+period in which a joint's measured relative speed is over the limit (rt_ext/bilateral_rt.h,
+bl_loop.offset).  In free space with the hand off the relative speed stays within 1.05 x the
+limit (the sweep below); with the hand on, what the operator does is the operator's, and the
+blend only never adds to it.  Everything here is lock-step (virtual
 clock, bit-identical every run); Loop.command injects the e-stop and the reset between
 batches, as the real-time runner's mailbox does at a period boundary.
 """
 
+import math
+
 import numpy as np
 import pytest
 
-from bilateral import _rt, config, record, sim
+from bilateral import _rt, config, model, record, sim
 
 # the preset's first push (2.2 V from 3 s), held on so the operator is still pushing after
 # the reset and the slave reaches the wall under the re-engaged coupling
 PUSH = "operator.force.points=[[0,0],[2,0],[3,2.2],[30,2.2]]"
-T_ESTOP, T_RESET, T_END = 2.5, 5.5, 20.0
+# the blend of the 2.8 rad gap takes 3.125 x 2.8 / 0.5 = 17.6 s, plus the periods it holds
+T_ESTOP, T_RESET, T_END = 2.5, 5.5, 30.0
 
 
 def col(rows, f, side=None):
@@ -48,6 +55,28 @@ def scenario(sets=(), t_estop=T_ESTOP, t_reset=T_RESET, t_end=T_END, impl="c", e
     after_reset = loop.status()
     run(round((t_end - t_reset) / T) - 1)
     return cfg, np.concatenate(parts), after_reset
+
+
+def relative_speed(cfg, rows, field="v"):
+    """v_s - alpha v_m per period: the plant's truth ("v") or the loop's estimate ("v_est")."""
+    return col(rows, field, "slave") - cfg.controller.alpha * col(rows, field, "master")
+
+
+def fast(cfg, rows):
+    """The periods the loop's gate calls over the limit, by the loop's own arithmetic:
+    |v_s - alpha v_m| (its velocity estimates) x T > limits.engage_velocity x T."""
+    cap = model.loop_spec(cfg)["engage_step_max"]
+    return np.abs(relative_speed(cfg, rows, "v_est")) * cfg.period > cap
+
+
+def apart(gap, v_e, hand=True, extra=()):
+    """paper-experiment in free space, started with the master `gap` rad ahead, no operator
+    force; hand off: no grip spring or damper on the master either."""
+    sets = [f"plant.master.q0={gap}", "operator.force={type: none}", "environment.wall=null",
+            f"limits.engage_velocity={v_e}", *extra]
+    if not hand:
+        sets += ["operator.stiffness=0", "operator.damping=0"]
+    return config.load("paper-experiment", sets)
 
 
 def impacts(cfg, rows, k0):
@@ -108,21 +137,22 @@ def test_relative_speed_stays_within_engage_velocity_while_engaging(engaged):
     state = col(rows, "state")
     eng = np.flatnonzero(state == _rt.STATE_ENGAGING)
     assert len(eng) > 0 and eng[0] == round(T_RESET / cfg.period)
-    rel = col(rows, "v", "slave") - cfg.controller.alpha * col(rows, "v", "master")
-    # in free space: the wall stops the slave whatever the coupling asks, so contact is
-    # the environment's doing, not the blend's
-    free = eng[col(rows, "q", "slave")[eng] <= cfg.environment.wall.position]
-    # The blend bounds the reference's rate; the plants follow it with the coupled mode's
-    # lag (here 0.51 rad/s against 0.5; 0.54 from a standing start below), the "plus the
-    # dynamics' transient" of the issue, so 10% is allowed, plus the relative speed the
-    # sides already had when the coupling took over, which no controller undoes at once.
+    assert state[eng[-1] + 1] == _rt.STATE_RUNNING and (np.diff(eng) == 1).all()
     v_e = cfg.limits.engage_velocity
-    assert np.abs(rel[free]).max() <= 1.1 * v_e + abs(rel[eng[0]])
-    # the blend is longer than engage_time because of the cap: 2.8 rad at 0.5 rad/s
-    assert len(eng) * cfg.period > cfg.rt.engage_time
-    assert len(eng) * cfg.period == pytest.approx(
-        1.875 * abs(col(rows, "q_meas", "slave")[eng[0]] - col(rows, "q_meas", "master")[eng[0]])
-        / v_e, rel=0.01)
+    # measured 0.43 rad/s against 0.5 (0.62 before the derating and the gate), the operator
+    # pushing all the while
+    assert np.abs(relative_speed(cfg, rows)[eng]).max() <= 1.05 * v_e
+    # The blend's length, from the loop's own numbers: the first engaging period captures o,
+    # then the clock advances in every period that is not over the limit until it reaches
+    # m = 1.875 |o| / (0.6 x engage_velocity x T) periods (m > rt.engage_time / T here),
+    # and holds in every one that is.
+    k0 = eng[0]
+    o = col(rows, "q_meas", "slave")[k0] - cfg.controller.alpha * col(rows, "q_meas", "master")[k0]
+    m = 1.875 * abs(o) / (0.6 * model.loop_spec(cfg)["engage_step_max"])
+    assert m * cfg.period > cfg.rt.engage_time
+    held = int(fast(cfg, rows)[eng[1:]].sum())
+    assert held > 0        # the operator's push does outrun the limit now and then
+    assert len(eng) == math.ceil(m) + held
 
 
 def test_the_full_coupling_is_back_at_the_end(engaged, normal):
@@ -136,12 +166,11 @@ def test_the_full_coupling_is_back_at_the_end(engaged, normal):
 def test_start_with_the_sides_apart_blends_in():
     sets = ["plant.master.q0=1.0", "operator.force={type: none}", "environment.wall=null"]
     cfg = config.load("paper-experiment", sets)
-    rows = sim.run(cfg, "c", n_periods=round(6.0 / cfg.period))
+    rows = sim.run(cfg, "c", n_periods=round(9.0 / cfg.period))
     state = col(rows, "state")
     assert state[0] == _rt.STATE_ENGAGING and state[-1] == _rt.STATE_RUNNING
     eng = np.flatnonzero(state == _rt.STATE_ENGAGING)
-    rel = col(rows, "v", "slave") - col(rows, "v", "master")
-    assert np.abs(rel[eng]).max() <= 1.1 * cfg.limits.engage_velocity
+    assert np.abs(relative_speed(cfg, rows)[eng]).max() <= 1.05 * cfg.limits.engage_velocity
     assert np.abs(col(rows, "command", "slave")).max() < 0.5   # no 8.4 V kick at the start
     assert abs(col(rows, "q", "master")[-1] - col(rows, "q", "slave")[-1]) < 0.01
     # control: without the blend the first command is Kp times the gap, saturated
@@ -151,10 +180,59 @@ def test_start_with_the_sides_apart_blends_in():
     assert (col(rows0, "state") == _rt.STATE_RUNNING).all()
 
 
-def test_equal_start_positions_do_not_engage():
-    cfg = config.load("paper-experiment")
-    rows = sim.run(cfg, "c", n_periods=500)
-    assert (col(rows, "state") == _rt.STATE_RUNNING).all()
+@pytest.mark.parametrize("v_e", [0.5, 2.0, 5.0])
+@pytest.mark.parametrize("gap", [0.3, 1.0, 3.0])
+def test_free_space_relative_speed_is_bounded(gap, v_e):
+    # Nothing but the engagement moves anything: the hand is off, no force, no wall.  The
+    # review measured 1.2x the limit here at a 1 rad gap and 2 or 5 rad/s (blend planned at
+    # the full limit, no gate); the worst of this sweep is now 0.88x (gap 1, 5 rad/s).
+    cfg = apart(gap, v_e, hand=False)
+    plan = max(cfg.rt.engage_time, 3.125 * gap / v_e)   # 1.875 / 0.6: the derated blend
+    rows = sim.run(cfg, "c", n_periods=round((plan + 3.0) / cfg.period))
+    state = col(rows, "state")
+    eng = np.flatnonzero(state == _rt.STATE_ENGAGING)
+    assert eng[0] == 0 and state[-1] == _rt.STATE_RUNNING
+    # the whole run, the ringing after the blend included: it is the engagement's too
+    rel = np.abs(relative_speed(cfg, rows))
+    assert rel.max() <= 1.05 * v_e
+    # and not a blend slowed to a crawl: at least half the limit is used at the larger gaps
+    if plan > cfg.rt.engage_time:
+        assert rel.max() >= 0.5 * v_e
+    assert len(eng) * cfg.period <= 1.2 * plan
+    # coupled at the end: with the hand off the coupled mode still rings (damping ratio
+    # ~0.03), but about the sides together
+    gap_end = col(rows, "q", "slave") - col(rows, "q", "master")
+    assert abs(gap_end[-round(1.0 / cfg.period):].mean()) < 0.01
+
+
+def test_with_the_hand_on_the_blend_holds_while_the_relative_speed_is_over():
+    # The operator's grip spring pulls the master 3 rad back towards the hand from the first
+    # period; the relative speed that causes (2.3x the limit) is the operator's, not the
+    # engagement's, so the promise is that the blend never adds to it: in every period whose
+    # measured relative speed is over the limit, o does not move towards zero.  The twin is
+    # stepped one period at a time to read o, and must give the C loop's rows bit for bit.
+    cfg = apart(3.0, 0.5, hand=True)
+    n = round(21.0 / cfg.period)
+    rows = sim.run(cfg, "c", n_periods=n)
+    twin = sim.make_loop(cfg, "python")
+    row = [0.0] * record.stride(cfg.joints)
+    o = np.empty(n)
+    py = np.empty_like(rows)
+    for k in range(n):
+        twin.period(row)
+        py[k] = row
+        o[k] = twin.offset[0]
+    np.testing.assert_array_equal(rows, py)
+    state = col(rows, "state")
+    eng = np.flatnonzero(state == _rt.STATE_ENGAGING)
+    assert eng[0] == 0 and state[-1] == _rt.STATE_RUNNING and o[-1] == 0.0
+    over = fast(cfg, rows)
+    held = eng[1:][over[eng[1:]]]
+    assert len(held) > 100                                    # the gate is exercised
+    assert (np.abs(o[held]) >= np.abs(o[held - 1])).all()    # o holds in each of them
+    # and in every other engaging period the clock moves it on towards zero
+    moved = eng[1:][~over[eng[1:]]]
+    assert (np.abs(o[moved]) < np.abs(o[moved - 1])).all()
 
 
 # ---- faults that cannot clear ----------------------------------------------------------------

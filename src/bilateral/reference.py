@@ -32,6 +32,7 @@ def flush(x: float, on) -> float:
 
 
 ENGAGE_PEAK = 1.875  # peak slope of engage_profile
+ENGAGE_RATE = 0.6  # the blend's planned peak rate, in limits.engage_velocity (bl_engage_profile)
 
 
 def engage_profile(x: float) -> float:
@@ -364,15 +365,6 @@ class Loop:
         # the engagement offset follows the sides while nothing is commanded, and at start
         held = self.fault_latched != 0 or self.zero_command  # zero command since last period
         capture = s["engage_periods"] > 0.0 and (held or self.k == 0)
-        if self.engaging and not capture:
-            self.engage_count += 1
-            i = float(self.engage_count)
-            for j in range(n):
-                x = i / self.offset_periods[j]
-                self.offset[j] = (0.0 if x >= 1.0 else
-                                  self.offset_start[j] * (1.0 - engage_profile(x)))
-            self.engaging = any(o != 0.0 for o in self.offset)
-
         # update: measurements -> channel -> eq. 18 -> saturation
         first = not self.ctl[0][0].started
         q = [[0.0] * n for _ in range(2)]
@@ -387,6 +379,20 @@ class Loop:
             self.lines[i].push(first, q[i], v[i])
         if capture:
             self.offset = [q[1][j] - s["alpha"] * q[0][j] for j in range(n)]
+        elif self.engaging:
+            # the blend clock advances only if no joint's measured relative speed is over the
+            # limit in this period (rt_ext/bilateral_rt.h, bl_loop.offset); over it, o holds
+            cap = s["engage_step_max"]
+            fast = any(cap > 0.0 and abs(v[1][j] - s["alpha"] * v[0][j]) * T > cap
+                       for j in range(n))
+            if not fast:
+                self.engage_count += 1
+                i = float(self.engage_count)
+                for j in range(n):
+                    x = i / self.offset_periods[j]
+                    self.offset[j] = (0.0 if x >= 1.0 else
+                                      self.offset_start[j] * (1.0 - engage_profile(x)))
+                self.engaging = any(o != 0.0 for o in self.offset)
         command = [[0.0] * n for _ in range(2)]
         tau = [[0.0] * n for _ in range(2)]
         for j in range(n):
@@ -416,7 +422,7 @@ class Loop:
             for j in range(n):
                 o = self.offset[j] if math.isfinite(self.offset[j]) else 0.0
                 m = s["engage_periods"]
-                cap = s["engage_step_max"]
+                cap = ENGAGE_RATE * s["engage_step_max"]
                 if cap > 0.0 and ENGAGE_PEAK * abs(o) / cap > m:
                     m = ENGAGE_PEAK * abs(o) / cap
                 self.offset[j] = self.offset_start[j] = o
