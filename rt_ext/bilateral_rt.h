@@ -118,11 +118,6 @@ typedef struct {
     double u_max;           /* saturation; <= 0 means none */
 } bl_controller_params;
 
-/* States smaller than this are set to zero.  A decaying filter or velocity state otherwise
- * walks into subnormal numbers, each operation on which costs ~100 cycles on x86 (it made a
- * step 4x slower here).  Flushing in software rather than with the FTZ/DAZ flags keeps the
- * result independent of the CPU and reproducible by the Python twin.  Nothing physical is
- * lost: 1e-200 of anything this loop measures is zero. */
 /* The engagement blend: o = o_start (1 - s(x)), x = c / (periods of the blend), c the blend
  * clock (periods in which it was allowed to advance, see bl_loop.offset), s the minimum-jerk
  * (quintic) step 10x^3 - 15x^4 + 6x^5.  A linear ramp starts and stops the relative motion
@@ -133,10 +128,14 @@ typedef struct {
  * engage_periods: its planned peak rate is BL_ENGAGE_RATE (0.6) times limits.engage_velocity,
  * not all of it.  The rest is the coupled mode's margin: the plants follow the offset with
  * lag and overshoot, and on the paper rig (mode 2.6 Hz, damping ratio ~0.03, hand off) a
- * blend planned at the full limit measured 1.54x the limit in relative speed; planned at 0.6
- * of it the worst of gaps 0.3-3 rad and limits 0.5-5 rad/s is 0.95x (tests/test_engage.py).
+ * blend planned at the full limit measured up to 1.54x the limit in relative speed; planned
+ * at 0.6 of it, with the gate, the worst of gaps 0.3-3 rad and limits 0.5-5 rad/s was 0.95x
+ * (0.90x on tests/test_engage.py's coarser sweep, which asserts 1.05x).
  * A blend as short as rt.engage_time = 0.5 s is barely two periods of that mode, which is
  * where the overshoot is largest (1.6x the planned rate); a longer blend is near 1.05x.
+ * The derating is calibrated on that mode: a rig with a slower or less damped coupled mode
+ * needs a longer rt.engage_time, and the gate below cannot make up for it (it stops the
+ * blend adding motion, but cannot take back momentum the mode already has).
  * Horner form, one order of operations, which the twin repeats.  RT-safe. */
 #define BL_ENGAGE_PEAK 1.875
 #define BL_ENGAGE_RATE 0.6
@@ -145,6 +144,11 @@ static inline double bl_engage_profile(double x)
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x));
 }
 
+/* States smaller than this are set to zero.  A decaying filter or velocity state otherwise
+ * walks into subnormal numbers, each operation on which costs ~100 cycles on x86 (it made a
+ * step 4x slower here).  Flushing in software rather than with the FTZ/DAZ flags keeps the
+ * result independent of the CPU and reproducible by the Python twin.  Nothing physical is
+ * lost: 1e-200 of anything this loop measures is zero. */
 #define BL_TINY 1e-200
 static inline double bl_flush(double x, int on)
 {

@@ -139,7 +139,7 @@ def test_relative_speed_stays_within_engage_velocity_while_engaging(engaged):
     assert len(eng) > 0 and eng[0] == round(T_RESET / cfg.period)
     assert state[eng[-1] + 1] == _rt.STATE_RUNNING and (np.diff(eng) == 1).all()
     v_e = cfg.limits.engage_velocity
-    # measured 0.43 rad/s against 0.5 (0.62 before the derating and the gate), the operator
+    # measured 0.43 rad/s against 0.5 (0.74 before the derating and the gate), the operator
     # pushing all the while
     assert np.abs(relative_speed(cfg, rows)[eng]).max() <= 1.05 * v_e
     # The blend's length, from the loop's own numbers: the first engaging period captures o,
@@ -185,7 +185,8 @@ def test_start_with_the_sides_apart_blends_in():
 def test_free_space_relative_speed_is_bounded(gap, v_e):
     # Nothing but the engagement moves anything: the hand is off, no force, no wall.  The
     # review measured 1.2x the limit here at a 1 rad gap and 2 or 5 rad/s (blend planned at
-    # the full limit, no gate); the worst of this sweep is now 0.88x (gap 1, 5 rad/s).
+    # the full limit, no gate); the worst of this sweep is now 0.90x (gap 0.3 rad at 2 rad/s:
+    # the 0.5 s engage_time blend is barely two periods of the coupled mode).
     cfg = apart(gap, v_e, hand=False)
     plan = max(cfg.rt.engage_time, 3.125 * gap / v_e)   # 1.875 / 0.6: the derated blend
     rows = sim.run(cfg, "c", n_periods=round((plan + 3.0) / cfg.period))
