@@ -157,14 +157,17 @@ static int drain(bl_can_driver *c, int after_sync)
     return 0;
 }
 
-/* Every drive that is still answering has answered.  A drive already given up on (missing
- * for the limit) is not waited for again: a dead node must not cost the wait every period. */
+/* Every drive has answered this period's SYNC.  A drive already given up on (missing for
+ * the limit) is still waited for: its late answers would otherwise always be drained as
+ * stale at the next period, it could never be seen fresh again, and a reset could never
+ * clear its fault.  The wait stays bounded by wait_ns, and the loop is in fault (zero
+ * command) while a drive is given up, so a dead node costs only idle time.  RT-safe. */
 static int all_fresh(const bl_can_driver *c)
 {
     int s, j;
     for (s = 0; s < 2; s++)
         for (j = 0; j < c->n_joints; j++)
-            if (!c->fresh[s][j] && c->missing[s][j] < c->missing_limit)
+            if (!c->fresh[s][j])
                 return 0;
     return 1;
 }

@@ -291,6 +291,42 @@ def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, f
     assert state["tpdo_state"] == "ready to switch on"        # and the run ended in-band
 
 
+def test_reset_after_every_drive_dropped_out_re_enables_them(tmp_path, channel):
+    """After a TPDO dropout on every drive, `ctl reset` was refused for good though the drives
+    were healthy (a reviewer's run on a loaded machine): a drive given up on was no longer
+    waited for, so its answers could be drained as stale at the next period, it could never
+    be seen fresh again, and no reset could clear its fault.  Whether the answer came in time
+    was timing: on an idle machine this test passed before the fix too, so it guards the
+    behaviour rather than reproducing the race."""
+    emu = HilProcess(tmp_path, channel, False)
+    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=3", PUSH)
+    seen = []
+
+    def hook(sup):
+        for _ in range(3):
+            time.sleep(0.4)
+            for node in (M, S):
+                emu.ask(cmd="drop", node=node, n=8)
+            end = time.monotonic() + 5
+            while not sup.rt.status()["fault"] and time.monotonic() < end:
+                time.sleep(0.01)
+            kind = sup.loop.can_stats()["fault_kind"]
+            time.sleep(0.2)   # the dropout is over long before
+            seen.append((kind, sup.reset()))
+
+    try:
+        code, sup, t, _ = _supervised(cfg, tmp_path, hook, 4.0)
+    finally:
+        emu.close()
+    assert len(seen) == 3
+    for kind, reset in seen:
+        assert kind == 1 and reset["cleared"], seen              # TPDO missing, then cleared
+    f = t.rows[:, FAULT]
+    after = np.arange(len(f)) > np.flatnonzero(f)[0]
+    cmd = np.abs(t.rows[:, record.index("command", "slave")])
+    assert cmd[after & (f == 0)].max() > 0.05                     # it drives again
+
+
 # ---- stale TPDOs ---------------------------------------------------------------------------
 
 
