@@ -258,7 +258,8 @@ def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, f
                                                             clear):
     """What `bilateral ctl reset` does, in a real-time run against wall-clock drives."""
     emu = HilProcess(tmp_path, channel, False)
-    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50", PUSH)
+    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50", PUSH,
+              "limits.engage_gap=100")   # about the drives, not the gap check
     seen = {}
 
     def hook(sup):
@@ -299,7 +300,10 @@ def test_reset_after_every_drive_dropped_out_re_enables_them(tmp_path, channel):
     was timing: on an idle machine this test passed before the fix too, so it guards the
     behaviour rather than reproducing the race."""
     emu = HilProcess(tmp_path, channel, False)
-    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=3", PUSH)
+    # the operator keeps pushing while the loop is in fault: the gap check would refuse a
+    # reset once the master is far ahead; this test is about the drives, so it is wide
+    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=3", PUSH,
+              "limits.engage_gap=100")
     seen = []
 
     def hook(sup):

@@ -105,3 +105,67 @@ def test_the_stall_bound_is_the_drive_watchdog_on_a_bus_and_off_in_process():
     assert max_stall(config.load(rig, ["can.drive_watchdog_ms=20"])) == 0.02
     assert max_stall(config.load("paper-experiment")) == 0.0
     assert max_stall(config.load("paper-experiment", ["rt.max_stall=0.1"])) == 0.1
+
+
+def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
+    """A reset with the master 8.9 rad from the slave was accepted: while the coupling
+    engaged, the slave followed the master's return shifted by the gap, 9 rad into a place
+    the run never went.  The reset is refused until the handle is back within
+    limits.engage_gap, as dVRK aligns before it teleoperates."""
+    import time
+
+    import numpy as np
+
+    sock = str(tmp_path / "g.sock")
+    # e-stopped before the first push (2-3 s), the master is pushed on alone: at 5.5 s the
+    # slave has coasted to about 3 rad and the master is at about 4.4 (gap about -1.4)
+    run = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
+                            "--duration", "6.5", "--socket", sock, "--out", "g.mcap", "-q",
+                            "--set", "limits.engage_gap=0.5"],
+                           cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+
+    def call(*a):
+        return _cli(*a, "--socket", sock, cwd=tmp_path, timeout=60)
+
+    try:
+        end = time.monotonic() + 30
+        while not Path(sock).exists():
+            assert time.monotonic() < end and run.poll() is None
+            time.sleep(0.05)
+        assert call("ctl", "estop").returncode == 0
+        time.sleep(5.0)
+        assert call("ctl", "estop", "--release").returncode == 0
+        far = call("ctl", "reset")
+        run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert far.returncode == 1 and "limits.engage_gap 0.5 rad" in far.stderr, far.stderr
+    assert "bring the handle back" in far.stderr
+    t = read_trace(tmp_path / "g.mcap")
+    estop = (t.rows[:, 5].astype(int) & 0x80) != 0
+    assert estop[int(np.flatnonzero(estop)[0]):].all()   # it never re-engaged
+    msgs = [e["message"] for e in t.events]
+    assert sum(m.startswith("reset refused: joint 0: the slave is") for m in msgs) == 1
+
+
+def test_the_gap_check_reads_every_joint_of_the_last_period():
+    import numpy as np
+
+    from bilateral import config, record
+    from bilateral.supervisor import RunOptions, Supervisor
+
+    cfg = config.load("paper-experiment", ["joints=2", "controller.alpha=2",
+                                           "limits.engage_gap=0.3"])
+    sup = Supervisor(cfg, RunOptions(out=Path("unused.mcap")))
+    assert sup._gap_too_large() == ""                 # nothing drained yet: no refusal
+    row = np.zeros(record.stride(2))
+    sup.last_row = row
+    row[record.index("q_meas", "master", 1, 2)] = 1.0
+    row[record.index("q_meas", "slave", 1, 2)] = 2.2  # alpha q_m = 2: a gap of 0.2
+    assert sup._gap_too_large() == ""
+    row[record.index("q_meas", "slave", 1, 2)] = 1.6  # a gap of -0.4
+    assert sup._gap_too_large().startswith("joint 1: the slave is -0.4 rad")
+    row[record.index("q_meas", "slave", 1, 2)] = float("nan")
+    assert sup._gap_too_large().startswith("joint 1:")

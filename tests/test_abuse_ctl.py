@@ -46,9 +46,13 @@ class Daemon:
         self.out = tmp_path / "run.mcap"
         self.err_path = tmp_path / "run.err"
         self._err = open(self.err_path, "w")
-        # rt.lock_memory=false: the shared VM's memory is not this test's to lock
+        # rt.lock_memory=false: the shared VM's memory is not this test's to lock;
+        # limits.engage_gap wide: these tests reset whenever the socket lets them, while the
+        # preset's operator may have pushed the master away (tests/test_abuse_cli.py checks
+        # the gap)
         self.proc = subprocess.Popen(
-            PY + ["run", "paper-experiment", "--set", "rt.lock_memory=false", "--duration", "0",
+            PY + ["run", "paper-experiment", "--set", "rt.lock_memory=false",
+                  "--set", "limits.engage_gap=100", "--duration", "0",
                   "-q", "--out", str(self.out), "--socket", self.sock, *extra],
             stdout=subprocess.DEVNULL, stderr=self._err)
         deadline = time.monotonic() + 60

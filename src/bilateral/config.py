@@ -220,9 +220,14 @@ class Limits:
     command: float | None = None         # |tau| before saturation
     tracking_error: float | None = None  # |alpha q_m[k-d1] - q_s[k]| rad ...
     tracking_time: float = 0.1           # ... for longer than this, s
-    # while the coupling engages (start, and after a reset) no joint's master-slave relative
-    # speed may exceed this, rad/s: a far side that moved away is blended in, never jumped to
+    # while the coupling engages (start, and after a reset) the far side is blended in, never
+    # jumped to: the blend is planned at 0.6 x this (rad/s) and holds while the measured
+    # master-slave relative speed is over it
     engage_velocity: float = 0.5
+    # a reset is refused while any joint's gap |q_s - alpha q_m| is over this (rad): while it
+    # engages the slave follows the master's motion shifted by the gap, so the gap bounds how
+    # far the slave can be from where the master puts it; the operator brings the handle back
+    engage_gap: float = 1.0
 
 
 OVERRUN_POLICIES = ("skip", "catch_up")
@@ -951,7 +956,7 @@ def _optional_positive(c: _Check, path: Key, v: Any, hi: float = BIG) -> float |
 
 def _limits(c: _Check, path: Key, v: Any, period: float) -> Limits:
     m = c.mapping(path, v, ("position", "velocity", "command", "tracking_error", "tracking_time",
-                            "engage_velocity"))
+                            "engage_velocity", "engage_gap"))
     return Limits(
         position=_optional_positive(c, path + ("position",), m.get("position")),
         velocity=_optional_positive(c, path + ("velocity",), m.get("velocity")),
@@ -963,6 +968,8 @@ def _limits(c: _Check, path: Key, v: Any, period: float) -> Limits:
         engage_velocity=c.number(path + ("engage_velocity",),
                                  m.get("engage_velocity", Limits.engage_velocity), gt=0,
                                  lo=MIN_ENGAGE_VELOCITY, hi=MAX_ENGAGE_VELOCITY, unit=" rad/s"),
+        engage_gap=c.number(path + ("engage_gap",), m.get("engage_gap", Limits.engage_gap),
+                            gt=0, hi=MAX_POSITION, unit=" rad"),
     )
 
 

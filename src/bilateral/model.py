@@ -153,7 +153,8 @@ def loop_spec(cfg: Config) -> dict:
         # state-machine walk takes a few periods per drive) before it is dropped
         "reset_periods": max(1, math.ceil(RESET_WINDOW_S / T - 1e-9)),
         # gentle engagement (rt_ext/bilateral_rt.h, bl_loop.offset): the start/reset offset
-        # goes to zero over engage_time, at most engage_velocity rad/s; 0 periods: none
+        # goes to zero over engage_time, planned at 0.6 x engage_velocity and held while the
+        # measured relative speed is over engage_velocity (loop.c); 0 periods: none
         "engage_periods": cfg.rt.engage_time / T,
         "engage_step_max": cfg.limits.engage_velocity * T,
         # The operator holds the master; the wall stands in front of the slave.

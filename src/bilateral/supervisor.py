@@ -301,6 +301,13 @@ class Supervisor:
         request pending while a driver recovers, so wait (at most ``wait`` s) until the fault
         clears or the loop drops the request."""
         before = self.rt.status()["fault"]
+        too_far = self._gap_too_large() if before else ""
+        if too_far:
+            # dVRK aligns before it teleoperates: the coupling re-engages only near the far side
+            msg = f"reset refused: {too_far}"
+            self.events.put("warning", msg)
+            return {"fault": before, "cleared": False, "active": faults.describe(before),
+                    "pending": False, "error": msg}
         self.rt.command(reset=1)
         deadline = time.monotonic() + wait
         while True:
@@ -326,6 +333,24 @@ class Supervisor:
             self.events.put("warning", f"reset refused: still in fault: {active}")
         return {"fault": st["fault"], "cleared": cleared, "active": active,
                 "pending": bool(st["reset_pending"])}
+
+    def _gap_too_large(self) -> str:
+        """Why the sides are too far apart to re-engage ("" when they are not), from the last
+        period the drain has seen: while it engages the slave follows the master's motion
+        shifted by the gap, so a gap over limits.engage_gap would put the slave that far from
+        where the master commands it."""
+        row, n = self.last_row, self.cfg.joints
+        if row is None:
+            return ""
+        alpha, limit = self.cfg.controller.alpha, self.cfg.limits.engage_gap
+        for j in range(n):
+            gap = (row[record.index("q_meas", "slave", j, n)]
+                   - alpha * row[record.index("q_meas", "master", j, n)])
+            if not abs(gap) <= limit:
+                return (f"joint {j}: the slave is {gap:+.3g} rad from where the master puts it "
+                        f"(limits.engage_gap {limit:g} rad); bring the handle back toward the "
+                        "slave and reset again")
+        return ""
 
     def set_value(self, key: str, value: str) -> dict:
         """Check ``key=value`` in the gate worker (out of this process: its parse and gate
@@ -457,7 +482,8 @@ class Supervisor:
                 return {"ok": r["cleared"], **r,
                         **({} if r["cleared"] else {
                             "reason": "failed",
-                            "error": f"reset refused: still in fault: {r['active']}"})}
+                            "error": r.get("error")
+                            or f"reset refused: still in fault: {r['active']}"})}
             return self._in_background("reset", reset)
         if cmd == "set":
             key, value = str(req.get("key", "")), str(req.get("value", ""))
