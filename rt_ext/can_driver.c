@@ -3,7 +3,7 @@
  * python-can opens the bus (SocketCAN, or the project's virtual bus) and sets its receive
  * filters; this driver then reads and writes Linux `struct can_frame`s on that bus's file
  * descriptor with no Python per frame.  The frame layout is the one of
- * src/bilateral/can/protocol.py (checked by tests/test_protocol.py).
+ * src/bilateral/can/protocol.py (checked by tests/test_can.py and tests/test_abuse_can.py).
  *
  * Per period (read, then the controller, then write):
  *   read:  drain what arrived since last period (all of it stale now: EMCY and error frames
@@ -202,7 +202,7 @@ static int commanded_state(const bl_can_driver *c, const bl_loop *L, uint16_t sw
 {
     uint16_t st = sw & SW_STATE_MASK;
     int walk = st == SW_READY_TO_SWITCH_ON || st == SW_SWITCHED_ON;
-    if (L->zero_command) /* stopping: shutdown was sent */
+    if (L->zero_command || (c->recovering && !recovering(c, L))) /* shutdown was sent */
         return walk;
     if (recovering(c, L))
         return walk || (sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED;
@@ -274,16 +274,22 @@ int bl_can_write(bl_driver *d, bl_loop *L, double t)
 {
     bl_can_driver *c = (bl_can_driver *)d->ctx;
     int s, j, walk = recovering(c, L);
+    /* a walk the loop gave up on (its reset window ran out, or an e-stop came during it):
+     * enable operation would take a drive the walk left in switched on straight to operation
+     * enabled without the walk, so every drive is held in shutdown until a new reset walks
+     * them up again */
+    int abandoned = c->recovering && !walk;
     uint8_t counter = (uint8_t)(L->k % 240u + 1u);
     (void)t;
     c->fault_now = 0;
     for (s = 0; s < 2; s++) {
         for (j = 0; j < c->n_joints; j++) {
             uint8_t data[8] = {0};
-            uint16_t cw = L->zero_command ? CW_SHUTDOWN
-                                          : walk ? c->cw_recover[s][j] : CW_ENABLE_OPERATION;
+            uint16_t cw = (L->zero_command || abandoned) ? CW_SHUTDOWN
+                          : walk                         ? c->cw_recover[s][j]
+                                                         : CW_ENABLE_OPERATION;
             /* zero while stopping or walking, whatever the loop holds (it holds zero too) */
-            double uv = (L->zero_command || walk)
+            double uv = (L->zero_command || walk || abandoned)
                             ? 0.0
                             : nearbyint(bl_wire_command(L->command[s][j]) * 1e6);
             int32_t cmd = (int32_t)(uv > 2147483647.0 ? 2147483647.0 : uv < -2147483647.0 ? -2147483647.0 : uv);

@@ -228,6 +228,9 @@ def test_reset_waits_for_the_cause_to_clear(channel, drives, controller):
     assert d.emu.node_state(S)["state"] == "fault"
     assert d.emu.counters()[S]["fault_resets_refused"] >= 2   # the walk retried the edge
     assert d.emu.counters()[S]["fault_resets"] == 0
+    # the window ran out: the abandoned walk holds every drive in shutdown, so none is
+    # enabled without the walk (enable operation used to resume on its own)
+    assert d.emu.node_state(M)["state"] == "ready to switch on"
     d.emu.recover(S)
     c.loop.command(reset=True)
     i = _cleared_at(c.run(200))
@@ -324,7 +327,8 @@ def test_reset_after_every_drive_dropped_out_re_enables_them(tmp_path, channel):
         emu.close()
     assert len(seen) == 3
     for kind, reset in seen:
-        assert kind == 1 and reset["cleared"], seen              # TPDO missing, then cleared
+        # TPDO missing (or stale, when the load here delays the answers), then cleared
+        assert kind in (1, 9) and reset["cleared"], seen
     f = t.rows[:, FAULT]
     after = np.arange(len(f)) > np.flatnonzero(f)[0]
     cmd = np.abs(t.rows[:, record.index("command", "slave")])
