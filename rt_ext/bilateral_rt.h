@@ -4,8 +4,11 @@
  * it can run on a thread that never takes the GIL.  Only module.c binds it to Python.
  *
  * Ownership of fields (in the spirit of LinuxCNC HAL): every params struct is written by the
- * non-real-time side before the loop starts and is read-only afterwards; every state struct
- * is written only by the thread that runs bl_loop_period().
+ * non-real-time side before the loop starts and is read-only afterwards, except the live
+ * gains (ctl.kp, kv, kd, pe), which the thread that runs bl_loop_period() writes from the
+ * mailbox at a period boundary (rt.c, apply_command); every state struct is written only by
+ * that thread.  Other threads read the loop only through rt.h's atomics and the can
+ * driver's [pub] fields.
  *
  * The pure-Python twin, src/bilateral/reference.py, mirrors every function here operation
  * for operation (same order of floating-point operations), which is why the conformance

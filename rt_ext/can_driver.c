@@ -52,6 +52,7 @@
 #define SW_SWITCH_ON_DISABLED 0x0040u
 #define SW_FAULT 0x0008u
 
+/* Record a cause for this period (the first cause is kept).  RT-safe. */
 static void fault(bl_can_driver *c, int kind, int node, uint32_t code)
 {
     if (!c->fault_kind) { /* keep the first cause: it is the one that explains the rest */
@@ -64,6 +65,7 @@ static void fault(bl_can_driver *c, int kind, int node, uint32_t code)
     c->fault_now = 1;
 }
 
+/* Which side and joint a node id is.  RT-safe: at most 2 x 16 compares. */
 static int find_drive(const bl_can_driver *c, uint32_t node, int *side, int *joint)
 {
     int s, j;
@@ -133,19 +135,28 @@ static void handle(bl_can_driver *c, const struct can_frame *f, int after_sync)
     BL_BUMP(c->other);
 }
 
-/* Everything that has arrived.  Returns 0, or -1 when the bus is gone (end of stream: the
- * virtual bus's hub died; or a receive error such as ENETDOWN on SocketCAN).  RT-safe. */
+/* At most this many frames per drain: the virtual bus has no bit rate, so a flooding peer
+ * could otherwise hold the loop's thread here past its period.  What is left waits in the
+ * socket for the next drain (a TPDO among it is told stale by its SYNC-counter echo). */
+#define BL_CAN_DRAIN_MAX 256
+
+/* What has arrived, up to BL_CAN_DRAIN_MAX frames.  Returns 0, or -1 when the bus is gone
+ * (end of stream: the virtual bus's hub died; or a receive error such as ENETDOWN on
+ * SocketCAN).  RT-safe. */
 static int drain(bl_can_driver *c, int after_sync)
 {
     struct can_frame f;
     ssize_t n;
-    while ((n = recv(c->fd, &f, sizeof f, MSG_DONTWAIT)) > 0) {
+    int left = BL_CAN_DRAIN_MAX;
+    while (left-- > 0 && (n = recv(c->fd, &f, sizeof f, MSG_DONTWAIT)) > 0) {
         if ((size_t)n != sizeof f) {
             BL_BUMP(c->malformed);
             continue;
         }
         handle(c, &f, after_sync);
     }
+    if (left < 0)
+        return 0; /* the cap, not the end of what is queued */
     if (n == 0) {
         fault(c, BL_CAN_BUS_GONE, 0, 0);
         return -1;
@@ -172,6 +183,8 @@ static int all_fresh(const bl_can_driver *c)
     return 1;
 }
 
+/* One frame out, non-blocking: a full socket buffer counts a tx error, never waits.
+ * RT-safe. */
 static void send_frame(bl_can_driver *c, uint32_t id, const void *data, int dlc)
 {
     struct can_frame f;

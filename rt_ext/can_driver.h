@@ -40,7 +40,7 @@ typedef struct {
     int fresh[2][BL_MAX_JOINTS];           /* answered this period's SYNC */
     int have_seen[2][BL_MAX_JOINTS];
     int missing[2][BL_MAX_JOINTS];         /* consecutive periods without a fresh TPDO */
-    int stale_run[2][BL_MAX_JOINTS];       /* of those, periods in which a stale one came */
+    int stale_run[2][BL_MAX_JOINTS];       /* 1: a stale one came since the last fresh one */
     uint16_t statusword[2][BL_MAX_JOINTS];
     uint32_t reg[2][BL_MAX_JOINTS];
     int16_t force_raw[2][BL_MAX_JOINTS];

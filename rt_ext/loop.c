@@ -196,6 +196,7 @@ void bl_loop_free(bl_loop *L)
 
 /* ---- safety ----------------------------------------------------------------------------- */
 
+/* |x| over a limit that is checked (> 0).  RT-safe. */
 static int over(double x, double limit)
 {
     return limit > 0.0 && (x > limit || x < -limit);

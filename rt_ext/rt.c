@@ -63,6 +63,8 @@ static void prefault_stack(void)
         buf[i] = 0;
 }
 
+/* Fault injection (inject_busy_ns): burn the time a slow period would take.  RT-safe: it
+ * spins on the clock, no system call but clock_gettime. */
 static void busy_wait(int64_t ns)
 {
     int64_t end = bl_now_ns() + ns;
@@ -70,6 +72,7 @@ static void busy_wait(int64_t ns)
         ;
 }
 
+/* Take a mailbox command into the loop at a period boundary.  RT-safe. */
 static void apply_command(bl_rt *R, const bl_command *c, bl_command *prev)
 {
     bl_loop *L = R->L;
@@ -85,6 +88,7 @@ static void apply_command(bl_rt *R, const bl_command *c, bl_command *prev)
     *prev = *c;
 }
 
+/* Latency into the status atomics and the histogram.  RT-safe. */
 static void record_latency(bl_status *st, int64_t lat)
 {
     int64_t us = lat / 1000;

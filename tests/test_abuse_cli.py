@@ -169,3 +169,14 @@ def test_the_gap_check_reads_every_joint_of_the_last_period():
     assert sup._gap_too_large().startswith("joint 1: the slave is -0.4 rad")
     row[record.index("q_meas", "slave", 1, 2)] = float("nan")
     assert sup._gap_too_large().startswith("joint 1:")
+
+
+def test_a_stall_bound_below_two_periods_is_bad_input(tmp_path):
+    """The stall check compares the gap between wakes: a bound below two periods would fault
+    on ordinary jitter (rt.max_stall=1e-4 at T = 3 ms tripped on any 100 us late wake)."""
+    r = _cli("analyze", "paper-experiment", "--set", "rt.max_stall=0.001", "--no-validate",
+             cwd=tmp_path)
+    assert r.returncode == 2 and "rt.max_stall: must be at least two periods" in r.stderr
+    r = _cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set", "can.drive_watchdog_ms=1",
+             "--no-validate", cwd=tmp_path)
+    assert r.returncode == 2 and "can.drive_watchdog_ms: must be at least two periods" in r.stderr

@@ -935,6 +935,10 @@ def _check_can(c: _Check, cfg: "Config") -> None:
     if cfg.sensors.encoder is None or cfg.sensors.force is None:
         c.fail(("sensors",), "driver can: drives report encoder counts and a force reading; "
                "configure sensors.encoder and sensors.force")
+    if cfg.rt.max_stall is None and cfg.can.drive_watchdog_ms * 1e-3 < 2 * cfg.period:
+        c.fail(("can", "drive_watchdog_ms"), f"must be at least two periods "
+               f"({2e3 * cfg.period:g} ms): the drives would trip between two SYNCs, and it is "
+               "the loop's stall bound (rt.max_stall)")
     from .can.protocol import ENCODER_WIRE_BITS
 
     if cfg.sensors.encoder.register_bits > ENCODER_WIRE_BITS:
@@ -1012,9 +1016,18 @@ def _realtime(c: _Check, path: Key, v: Any, period: float) -> RealTime:
         dma_latency=flag("dma_latency"),
         engage_time=c.number(path + ("engage_time",), m.get("engage_time", d.engage_time), ge=0,
                              hi=MAX_RT_SECONDS, unit=" s"),
-        max_stall=None if max_stall is None else c.number(
-            path + ("max_stall",), max_stall, gt=0, hi=MAX_RT_SECONDS, unit=" s"),
+        max_stall=None if max_stall is None else _max_stall(c, path, max_stall, period),
     )
+
+
+def _max_stall(c: _Check, path: Key, v: Any, period: float) -> float:
+    x = c.number(path + ("max_stall",), v, gt=0, hi=MAX_RT_SECONDS, unit=" s")
+    if x < 2 * period:
+        # the loop compares the gap between wakes, one period when all is well: below two
+        # periods ordinary wake jitter would fault it
+        c.fail(path + ("max_stall",), f"must be at least two periods ({2 * period:g} s), "
+               f"got {x:g}")
+    return x
 
 
 def _controller(c: _Check, path: Key, v: Any, period: float) -> Controller:
