@@ -180,3 +180,14 @@ def test_a_stall_bound_below_two_periods_is_bad_input(tmp_path):
     r = _cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set", "can.drive_watchdog_ms=1",
              "--no-validate", cwd=tmp_path)
     assert r.returncode == 2 and "can.drive_watchdog_ms: must be at least two periods" in r.stderr
+
+
+def test_ctl_bad_input_is_exit_2_before_any_connection(tmp_path):
+    """A socket path too long for AF_UNIX and a `set` value over the request limit were
+    exit 1 (a failure), where `run` calls the same path bad input."""
+    long_path = str(tmp_path / ("x" * 120))
+    r = _cli("ctl", "status", "--socket", long_path, cwd=tmp_path)
+    assert r.returncode == 2 and "at most 107" in r.stderr.strip()
+    r = _cli("ctl", "set", "controller.kp=" + "1" * 70_000, "--socket",
+             str(tmp_path / "none.sock"), cwd=tmp_path)
+    assert r.returncode == 2 and r.stderr.startswith("ctl set: the assignment is longer than")

@@ -181,7 +181,8 @@ def test_inspect_csv_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, ful
     r = _cli("inspect", str(tmp_path / "t.mcap"), "--csv", str(full_disk / "t.csv"),
              cwd=tmp_path)
     assert r.returncode == 1
-    assert "No space left on device" in _one_line(r.stderr)
+    line = _one_line(r.stderr)
+    assert "No space left on device" in line and str(full_disk / "t.csv") in line
     assert os.listdir(full_disk) == []
 
 

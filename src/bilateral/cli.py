@@ -458,6 +458,10 @@ def cmd_ctl(args) -> int:
     from .supervisor import default_socket_path
 
     path = args.socket or default_socket_path()
+    if len(os.fsencode(path)) > 107:   # sun_path holds 108 bytes with its terminating NUL
+        print(f"bilateral ctl: --socket: the path is {len(os.fsencode(path))} bytes; a Unix "
+              "socket path has at most 107", file=sys.stderr)
+        return EXIT_BAD_INPUT
     timeout = args.timeout
     if timeout is None:   # a set waits for the gate worker, which has a budget of its own
         timeout = ctl_client.DEFAULT_TIMEOUT_S + (gate_worker.TIME_LIMIT_S + 5.0
@@ -473,6 +477,13 @@ def cmd_ctl(args) -> int:
             print("ctl set: expected KEY=VALUE, e.g. controller.kp=7", file=sys.stderr)
             return EXIT_BAD_INPUT
         req["key"], req["value"] = args.assignment.split("=", 1)
+        from .config import MAX_SET_BYTES
+
+        if len(args.assignment.encode()) > MAX_SET_BYTES:
+            # said here, as bad input: the daemon would only see an over-long request line
+            print(f"ctl set: the assignment is longer than {MAX_SET_BYTES // 1024} KiB",
+                  file=sys.stderr)
+            return EXIT_BAD_INPUT
     elif args.assignment is not None:
         print(f"bilateral ctl: {args.action} takes no KEY=VALUE", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -561,7 +572,12 @@ def cmd_inspect(args) -> int:
     staged = {opt: out.with_name(f".{out.name}.{os.getpid()}.partial")
               for opt, out in outputs.items()}
     try:
-        code, lines, doc = _inspect(args, path, other, staged, insp, plots)
+        try:
+            code, lines, doc = _inspect(args, path, other, staged, insp, plots)
+        except OSError as e:
+            if e.filename is None and outputs:   # a write failed: say which outputs it was
+                e.filename = ", ".join(str(getattr(args, o)) for o in outputs)
+            raise
         for opt, tmp in staged.items():
             if tmp.exists():
                 os.replace(tmp, outputs[opt])
@@ -688,7 +704,11 @@ def cmd_layout(args) -> int:
     from .foxglove import LAYOUT_PATH
 
     out = _writable(args.out, "--out")
-    out.write_bytes(LAYOUT_PATH.read_bytes())
+    try:
+        out.write_bytes(LAYOUT_PATH.read_bytes())
+    except OSError as e:
+        e.filename = e.filename or str(out)
+        raise
     print(f"{out}: Foxglove layout (paper plots, loop timing, state, events); in Foxglove: "
           "Layouts -> Import from file...")
     return EXIT_OK
