@@ -27,15 +27,32 @@
 
 /* ---- sample record layout (must match src/bilateral/record.py) ------------------------- */
 enum bl_header_field {
-    BL_F_K, BL_F_T, BL_F_WAKE_LATENCY_NS, BL_F_COMPUTE_NS, BL_F_OVERRUNS, BL_F_FAULT,
-    BL_F_STATE, BL_F_COUNT
+    BL_F_K,
+    BL_F_T,
+    BL_F_WAKE_LATENCY_NS,
+    BL_F_COMPUTE_NS,
+    BL_F_OVERRUNS,
+    BL_F_FAULT,
+    BL_F_STATE,
+    BL_F_COUNT
 };
 enum bl_joint_field {
-    BL_J_Q, BL_J_V, BL_J_Q_MEAS, BL_J_V_EST, BL_J_ENC_REG, BL_J_TAU, BL_J_COMMAND,
-    BL_J_APPLIED, BL_J_F_EXT, BL_J_F_MEAS, BL_J_F_STAR, BL_J_COUNT
+    BL_J_Q,
+    BL_J_V,
+    BL_J_Q_MEAS,
+    BL_J_V_EST,
+    BL_J_ENC_REG,
+    BL_J_TAU,
+    BL_J_COMMAND,
+    BL_J_APPLIED,
+    BL_J_F_EXT,
+    BL_J_F_MEAS,
+    BL_J_F_STAR,
+    BL_J_COUNT
 };
-#define BL_STRIDE(n) (BL_F_COUNT + 2 * (n) * BL_J_COUNT)
-#define BL_JCOL(side, joint, n, field) (BL_F_COUNT + ((side) * (n) + (joint)) * BL_J_COUNT + (field))
+#define BL_STRIDE(n) (BL_F_COUNT + 2 * (n)*BL_J_COUNT)
+#define BL_JCOL(side, joint, n, field)                                                             \
+    (BL_F_COUNT + ((side) * (n) + (joint)) * BL_J_COUNT + (field))
 
 /* Fault word bits.  A fault latches and puts every axis at zero command. */
 enum bl_fault {
@@ -55,9 +72,13 @@ enum bl_fault {
 
 /* Lifecycle states as the loop reports them (the supervisor adds CONFIGURED/ARMED). */
 enum bl_state {
-    BL_STATE_CONFIGURED = 0, BL_STATE_ARMED = 1, BL_STATE_RUNNING = 2, BL_STATE_STOPPING = 3,
-    BL_STATE_STOPPED = 4, BL_STATE_FAULT = 5,
-    BL_STATE_ENGAGING = 6   /* running, with an engagement offset still being removed */
+    BL_STATE_CONFIGURED = 0,
+    BL_STATE_ARMED = 1,
+    BL_STATE_RUNNING = 2,
+    BL_STATE_STOPPING = 3,
+    BL_STATE_STOPPED = 4,
+    BL_STATE_FAULT = 5,
+    BL_STATE_ENGAGING = 6 /* running, with an engagement offset still being removed */
 };
 
 enum bl_velocity { BL_VEL_EXACT = 0, BL_VEL_DIFFERENCE = 1, BL_VEL_FILTERED = 2 };
@@ -81,13 +102,13 @@ typedef struct {
     double ground_k, ground_b;
     int has_wall;
     double wall_q, wall_k, wall_b;
-    int has_profile;        /* the exogenous force table applies to this side */
-    int has_release;        /* the hand lets go at release_t: ground and profile vanish */
+    int has_profile; /* the exogenous force table applies to this side */
+    int has_release; /* the hand lets go at release_t: ground and profile vanish */
     double release_t;
     double q0, v0;
-    bl_zoh step[2];         /* [mode] over the whole period T */
-    bl_zoh sub[2];          /* [mode] over one sub-step h = T / substeps */
-    bl_zoh step_rel[2];     /* the same with the grounded spring-damper released */
+    bl_zoh step[2];     /* [mode] over the whole period T */
+    bl_zoh sub[2];      /* [mode] over one sub-step h = T / substeps */
+    bl_zoh step_rel[2]; /* the same with the grounded spring-damper released */
     bl_zoh sub_rel[2];
 } bl_plant_params;
 
@@ -102,23 +123,23 @@ typedef struct {
 typedef struct {
     int has_encoder;
     double rad_per_count;
-    int register_bits;      /* 2..32 */
-    int64_t home[2];        /* [side] count at the start position: the register is read
+    int register_bits; /* 2..32 */
+    int64_t home[2];   /* [side] count at the start position: the register is read
                              * relative to it, so a start far from zero is not mistaken for a
                              * wrapped one */
     int has_force;
-    double sensitivity;     /* plant force units (V on the rig) per N at the handle */
-    double arm;             /* m, lever from joint to handle (reporting only) */
-    double noise_std;       /* N */
+    double sensitivity; /* plant force units (V on the rig) per N at the handle */
+    double arm;         /* m, lever from joint to handle (reporting only) */
+    double noise_std;   /* N */
 } bl_sensor_params;
 
 typedef struct {
     double kp, kv, kd, pe, alpha;
-    int d1, d2;             /* delays in samples: master->slave, slave->master */
-    int velocity;           /* enum bl_velocity */
-    double filter_a;        /* pole of the one-pole smoother, see controller.c */
-    int actuation;          /* enum bl_actuation */
-    double u_max;           /* saturation; <= 0 means none */
+    int d1, d2;      /* delays in samples: master->slave, slave->master */
+    int velocity;    /* enum bl_velocity */
+    double filter_a; /* pole of the one-pole smoother, see controller.c */
+    int actuation;   /* enum bl_actuation */
+    double u_max;    /* saturation; <= 0 means none */
 } bl_controller_params;
 
 /* The engagement blend: o = o_start (1 - s(x)), x = c / (periods of the blend), c the blend
@@ -161,14 +182,14 @@ static inline double bl_flush(double x, int on)
 /* Fault thresholds; a value <= 0 disables that check. */
 typedef struct {
     double position, velocity, command, tracking;
-    int tracking_periods;   /* consecutive periods over the tracking threshold that fault */
+    int tracking_periods; /* consecutive periods over the tracking threshold that fault */
 } bl_limits;
 
 typedef struct {
     int n_joints;
     double period;
     bl_limits limits;
-    int reset_periods;      /* periods a reset request stays pending (>= 1), see bl_loop */
+    int reset_periods; /* periods a reset request stays pending (>= 1), see bl_loop */
     /* Gentle engagement (see bl_loop.offset): the offset goes to zero over engage_periods
      * periods (rt.engage_time / T; <= 0: no engagement, the coupling is full at once), planned
      * at most BL_ENGAGE_RATE engage_step_max rad per period, and held in periods whose
@@ -176,7 +197,7 @@ typedef struct {
      * T; <= 0: neither cap nor gate). */
     double engage_periods, engage_step_max;
     int substeps;
-    int flush_tiny;         /* apply bl_flush to the states (on except in the benchmark) */
+    int flush_tiny; /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
     bl_controller_params ctl;
     bl_plant_params plant[2];
@@ -191,23 +212,23 @@ typedef struct {
 
 typedef struct {
     uint64_t state;
-    int has_spare;          /* Box-Muller's second normal, kept for the next draw */
+    int has_spare; /* Box-Muller's second normal, kept for the next draw */
     double spare;
 } bl_rng;
 
 /* One joint of one side: the simulated plant and its sensors (the drive's half). */
 typedef struct {
     double q, v;
-    bl_rng rng;             /* force-sensor noise stream */
+    bl_rng rng; /* force-sensor noise stream */
 } bl_plant_joint;
 
 /* What a driver delivers for one joint each period: the drive's view of the world. */
 typedef struct {
-    uint32_t enc_reg;       /* raw counter register */
-    double q_ideal;         /* used when there is no encoder */
-    double v_true;          /* only a simulated plant can give it (velocity `exact`) */
-    double force_v;         /* force sensor output, V (or plant units when ideal) */
-    double f_ext, f_star;   /* truth, for the trace only */
+    uint32_t enc_reg;     /* raw counter register */
+    double q_ideal;       /* used when there is no encoder */
+    double v_true;        /* only a simulated plant can give it (velocity `exact`) */
+    double force_v;       /* force sensor output, V (or plant units when ideal) */
+    double f_ext, f_star; /* truth, for the trace only */
     double q_true;
 } bl_measurement;
 
@@ -215,17 +236,17 @@ typedef struct {
 typedef struct {
     int started;
     uint32_t reg_prev;
-    int64_t count;          /* unwrapped encoder count */
-    double q_prev;          /* previous measured position, for the backward difference */
+    int64_t count; /* unwrapped encoder count */
+    double q_prev; /* previous measured position, for the backward difference */
     double v_filt;
-    double u_prev;          /* last command, for next-sample actuation */
+    double u_prev; /* last command, for next-sample actuation */
 } bl_ctl_joint;
 
 /* Delay line of (position, velocity) samples sent across the channel. */
 typedef struct {
-    int len;                /* d + 1 */
-    int head;               /* slot of the newest sample */
-    double *q;              /* [len * n_joints] */
+    int len;   /* d + 1 */
+    int head;  /* slot of the newest sample */
+    double *q; /* [len * n_joints] */
     double *v;
 } bl_delay_line;
 
@@ -269,19 +290,19 @@ typedef struct bl_driver {
 typedef struct bl_loop {
     bl_params p;
     bl_driver drv;
-    uint64_t k;             /* periods done */
-    double f_star_now;      /* exogenous force at the current sample */
+    uint64_t k;                                  /* periods done */
+    double f_star_now;                           /* exogenous force at the current sample */
     double const_value, const_from, const_until; /* F* = const_value on [from, until) */
-    int released[2];        /* the operator has let go of this side (from the sample on) */
+    int released[2]; /* the operator has let go of this side (from the sample on) */
     /* safety: written by the thread running the loop; fault_external, zero_command and the
      * requests by the real-time runner (rt.c) just before bl_loop_period, or between
      * lock-step batches (module.c Loop.command) */
     uint32_t fault_latched, fault_active;
     uint32_t fault_external; /* the runner's causes (heartbeat, e-stop, overrun, period,
                               * stall), for this period; lock-step keeps them until changed */
-    uint32_t fault_write;   /* BL_FAULT_DRIVER if the last write() failed: active in the next
+    uint32_t fault_write;    /* BL_FAULT_DRIVER if the last write() failed: active in the next
                              * period, the one whose command it did not deliver */
-    int tracking_count;     /* consecutive tracking-error periods; counts only while the loop
+    int tracking_count;      /* consecutive tracking-error periods; counts only while the loop
                              * commands (held at zero it would build a fault no reset could
                              * clear) */
     /* Reset: bl_loop_request_reset() sets reset_pending to p.reset_periods.  In each period
@@ -299,7 +320,7 @@ typedef struct bl_loop {
      * how.  Written by the loop's thread; set by the runner (rt.c) or between lock-step
      * batches (module.c Loop.command). */
     int reset_pending;
-    int zero_command;       /* stopping: hold zero command without a fault */
+    int zero_command; /* stopping: hold zero command without a fault */
     /* Gentle engagement, as dVRK aligns the arms before teleoperation.  Per joint an offset
      * o (slave coordinates) enters eq. 18: the slave tracks alpha q_m[k-d1] + o, the master
      * (q_s[k-d2] - o) / alpha.  While the loop holds zero command (and in period 0), o is
@@ -328,20 +349,20 @@ typedef struct bl_loop {
     double offset[BL_MAX_JOINTS];
     double offset_start[BL_MAX_JOINTS];   /* o when the coupling took over */
     double offset_periods[BL_MAX_JOINTS]; /* periods the blend takes for this joint */
-    uint64_t engage_count;  /* the blend clock: periods it advanced since the coupling
+    uint64_t engage_count;                /* the blend clock: periods it advanced since the coupling
                              * took over */
-    int engaging;           /* an offset is nonzero and being removed */
-    int state;              /* enum bl_state */
-    int inject_nan;         /* fault injection: the next force reading is NaN */
+    int engaging;                         /* an offset is nonzero and being removed */
+    int state;                            /* enum bl_state */
+    int inject_nan;                       /* fault injection: the next force reading is NaN */
     int profile_cursor;
     bl_plant_joint plant[2][BL_MAX_JOINTS];
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
-    bl_delay_line line[2];  /* [BL_MASTER] carries master data to the slave, and vice versa */
+    bl_delay_line line[2]; /* [BL_MASTER] carries master data to the slave, and vice versa */
     double applied[2][BL_MAX_JOINTS];
     bl_measurement meas[2][BL_MAX_JOINTS];
     double command[2][BL_MAX_JOINTS];
     double fsub[BL_MAX_SUBSTEPS]; /* exogenous force at each sub-step midpoint of a period */
-    double *storage;        /* one allocation for the delay lines and the profile copy */
+    double *storage;              /* one allocation for the delay lines and the profile copy */
 } bl_loop;
 
 /* ---- functions -------------------------------------------------------------------------- */
@@ -358,8 +379,8 @@ double bl_profile_eval(const bl_profile *pr, int *cursor, double t);
 double bl_profile_constant_until(const bl_profile *pr, int cursor, double t0, double v0);
 double bl_plant_external_force(const bl_plant_params *pp, const bl_plant_joint *j, double f_star,
                                int released);
-void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star,
-                    int released, bl_measurement *m);
+void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_star, int released,
+                    bl_measurement *m);
 void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int released,
                       int force_constant, const double *fsub, double u);
 
@@ -372,8 +393,8 @@ void bl_controller_output(const bl_params *p, bl_delay_line line[2],
                           const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
 
-void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released,
-                          double f, double u);
+void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released, double f,
+                          double u);
 void bl_plant_only_sense(struct bl_loop *L, double t);
 void bl_plant_only_advance(struct bl_loop *L, double t, const double *applied, int n_sub);
 
@@ -382,8 +403,7 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec, int held);
 
 /* loop.c */
 void bl_loop_request_reset(bl_loop *L); /* RT-safe: a reset request, see reset_pending */
-int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
-                 const double *profile_f);
+int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const double *profile_f);
 void bl_loop_reset(bl_loop *L);
 void bl_loop_free(bl_loop *L);
 void bl_loop_period(bl_loop *L, double *rec);

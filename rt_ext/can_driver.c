@@ -263,8 +263,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
                 c->have_seen[s][j] = 1;
                 if (sw & SW_FAULT)
                     fault(c, BL_CAN_DRIVE_FAULT, c->node[s][j], sw);
-                else if ((sw & SW_STATE_MASK) != SW_OPERATION_ENABLED &&
-                         !commanded_state(c, L, sw))
+                else if ((sw & SW_STATE_MASK) != SW_OPERATION_ENABLED && !commanded_state(c, L, sw))
                     fault(c, BL_CAN_NOT_ENABLED, c->node[s][j], sw);
             }
             /* the last values a drive sent stand in until it answers again */
@@ -305,7 +304,9 @@ int bl_can_write(bl_driver *d, bl_loop *L, double t)
             double uv = (L->zero_command || walk || abandoned)
                             ? 0.0
                             : nearbyint(bl_wire_command(L->command[s][j]) * 1e6);
-            int32_t cmd = (int32_t)(uv > 2147483647.0 ? 2147483647.0 : uv < -2147483647.0 ? -2147483647.0 : uv);
+            int32_t cmd = (int32_t)(uv > 2147483647.0    ? 2147483647.0
+                                    : uv < -2147483647.0 ? -2147483647.0
+                                                         : uv);
             memcpy(data, &cw, 2);
             memcpy(data + 2, &cmd, 4);
             data[6] = counter;

@@ -41,8 +41,8 @@ static inline __attribute__((always_inline)) int sim_write(bl_driver *d, bl_loop
     if (!(L->f_star_now == L->const_value && t >= L->const_from && t < L->const_until)) {
         L->const_value = L->f_star_now;
         L->const_from = t;
-        L->const_until = bl_profile_constant_until(&p->profile, L->profile_cursor, t,
-                                                   L->f_star_now);
+        L->const_until =
+            bl_profile_constant_until(&p->profile, L->profile_cursor, t, L->f_star_now);
     }
     constant = t + p->period <= L->const_until;
     if (constant) {
@@ -50,8 +50,8 @@ static inline __attribute__((always_inline)) int sim_write(bl_driver *d, bl_loop
     } else {
         double h = p->period / (double)p->substeps;
         for (s = 0; s < p->substeps; s++)
-            L->fsub[s] = bl_profile_eval(&p->profile, &L->profile_cursor,
-                                         t + ((double)s + 0.5) * h);
+            L->fsub[s] =
+                bl_profile_eval(&p->profile, &L->profile_cursor, t + ((double)s + 0.5) * h);
     }
     for (side = 0; side < 2; side++)
         for (j = 0; j < p->n_joints; j++)
@@ -99,8 +99,8 @@ void bl_plant_only_advance(bl_loop *L, double t, const double *applied, int n_su
             L->fsub[0] = bl_profile_eval(&p->profile, &L->profile_cursor, ts + 0.5 * h);
             for (side = 0; side < 2; side++)
                 for (j = 0; j < p->n_joints; j++)
-                    bl_plant_advance_sub(p, side, &L->plant[side][j], L->released[side],
-                                         L->fsub[0], L->applied[side][j]);
+                    bl_plant_advance_sub(p, side, &L->plant[side][j], L->released[side], L->fsub[0],
+                                         L->applied[side][j]);
         }
     }
 }
@@ -109,8 +109,7 @@ void bl_plant_only_advance(bl_loop *L, double t, const double *applied, int n_su
 
 /* Copy the params, allocate the delay lines and the profile table, reset the state.
  * Returns 0, or -1 when out of memory or the params are out of range.  Not RT-safe. */
-int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t,
-                 const double *profile_f)
+int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const double *profile_f)
 {
     size_t n = (size_t)p->n_joints, need;
     double *m;
@@ -289,8 +288,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
         L->meas[BL_SLAVE][0].force_v = NAN;
         L->inject_nan = 0;
     }
-    bl_controller_measure(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas,
-                          q, v, rec);
+    bl_controller_measure(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas, q, v,
+                          rec);
     if (capture) {
         for (j = 0; j < n; j++)
             L->offset[j] = q[BL_SLAVE][j] - p->ctl.alpha * q[BL_MASTER][j];

@@ -19,9 +19,9 @@ typedef struct {
     PyObject_HEAD
     bl_loop loop;
     int ready;
-    int rt_busy;            /* a RealTime runner owns the loop: lock-step runs are refused */
-    bl_can_driver can;      /* the `can` driver's state, once attached */
-    PyObject *bus;          /* the python-can bus whose fd the driver uses (kept alive) */
+    int rt_busy;       /* a RealTime runner owns the loop: lock-step runs are refused */
+    bl_can_driver can; /* the `can` driver's state, once attached */
+    PyObject *bus;     /* the python-can bus whose fd the driver uses (kept alive) */
 } LoopObject;
 
 /* ---- dict helpers: every failure names the key, so a bad spec is easy to trace ---------- */
@@ -124,8 +124,8 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     static char *kwlist[] = {"spec", NULL};
     PyObject *spec, *plants, *pt = NULL, *pf = NULL;
     bl_params p;
-    long long n_joints, substeps, seed_lo, seed_hi, d1, d2, velocity, actuation, has_enc,
-        bits, has_force, flush_tiny, tracking_periods, reset_periods;
+    long long n_joints, substeps, seed_lo, seed_hi, d1, d2, velocity, actuation, has_enc, bits,
+        has_force, flush_tiny, tracking_periods, reset_periods;
     double *tbuf = NULL, *fbuf = NULL;
     Py_ssize_t np_ = 0;
     int rc;
@@ -142,14 +142,14 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
     }
     memset(&p, 0, sizeof p);
     if (get_int(spec, "n_joints", &n_joints) || get_double(spec, "period", &p.period) ||
-        get_int(spec, "substeps", &substeps) || get_int(spec, "flush_tiny", &flush_tiny) || get_int(spec, "seed_lo", &seed_lo) ||
-        get_int(spec, "seed_hi", &seed_hi) || get_double(spec, "kp", &p.ctl.kp) ||
-        get_double(spec, "kv", &p.ctl.kv) || get_double(spec, "kd", &p.ctl.kd) ||
-        get_double(spec, "pe", &p.ctl.pe) || get_double(spec, "alpha", &p.ctl.alpha) ||
-        get_int(spec, "d1", &d1) || get_int(spec, "d2", &d2) ||
-        get_int(spec, "velocity", &velocity) || get_double(spec, "filter_a", &p.ctl.filter_a) ||
-        get_int(spec, "actuation", &actuation) || get_double(spec, "u_max", &p.ctl.u_max) ||
-        get_int(spec, "has_encoder", &has_enc) ||
+        get_int(spec, "substeps", &substeps) || get_int(spec, "flush_tiny", &flush_tiny) ||
+        get_int(spec, "seed_lo", &seed_lo) || get_int(spec, "seed_hi", &seed_hi) ||
+        get_double(spec, "kp", &p.ctl.kp) || get_double(spec, "kv", &p.ctl.kv) ||
+        get_double(spec, "kd", &p.ctl.kd) || get_double(spec, "pe", &p.ctl.pe) ||
+        get_double(spec, "alpha", &p.ctl.alpha) || get_int(spec, "d1", &d1) ||
+        get_int(spec, "d2", &d2) || get_int(spec, "velocity", &velocity) ||
+        get_double(spec, "filter_a", &p.ctl.filter_a) || get_int(spec, "actuation", &actuation) ||
+        get_double(spec, "u_max", &p.ctl.u_max) || get_int(spec, "has_encoder", &has_enc) ||
         get_double(spec, "rad_per_count", &p.sensor.rad_per_count) ||
         get_int(spec, "register_bits", &bits) || get_int(spec, "has_force", &has_force) ||
         get_double(spec, "sensitivity", &p.sensor.sensitivity) ||
@@ -286,7 +286,8 @@ static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
     if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K", kwlist, &buf, &n))
         return NULL;
     stride = (size_t)BL_STRIDE(self->loop.p.n_joints);
-    if (n > ((size_t)-1 / sizeof(double)) / stride || (size_t)buf.len < n * stride * sizeof(double)) {
+    if (n > ((size_t)-1 / sizeof(double)) / stride ||
+        (size_t)buf.len < n * stride * sizeof(double)) {
         PyBuffer_Release(&buf);
         PyErr_Format(PyExc_ValueError, "out holds %zd bytes, %zu periods need %zu", buf.len,
                      (size_t)n, (size_t)(n * stride * sizeof(double)));
@@ -389,7 +390,8 @@ static PyObject *Loop_sense(LoopObject *self, PyObject *args)
     n = self->loop.p.n_joints;
     if ((size_t)buf.len < (size_t)(2 * n * 6) * sizeof(double) || self->rt_busy) {
         PyBuffer_Release(&buf);
-        PyErr_SetString(PyExc_ValueError, "sense: out needs 12 * n_joints doubles (and an idle loop)");
+        PyErr_SetString(PyExc_ValueError,
+                        "sense: out needs 12 * n_joints doubles (and an idle loop)");
         return NULL;
     }
     bl_plant_only_sense(&self->loop, t);
@@ -448,7 +450,8 @@ static PyObject *Loop_attach_can(LoopObject *self, PyObject *args)
     }
     if (fd < 0 || !(wait_s >= 0) || limit < 1 || PySequence_Size(mn) != self->loop.p.n_joints ||
         PySequence_Size(sn) != self->loop.p.n_joints) {
-        PyErr_SetString(PyExc_ValueError, "attach_can: fd >= 0, wait >= 0, limit >= 1, one node per joint");
+        PyErr_SetString(PyExc_ValueError,
+                        "attach_can: fd >= 0, wait >= 0, limit >= 1, one node per joint");
         return NULL;
     }
     memset(&self->can, 0, sizeof self->can);
@@ -485,9 +488,9 @@ static PyObject *Loop_can_stats(LoopObject *self, PyObject *unused)
                          PUB(periods), "frames_rx", PUB(frames_rx), "frames_tx", PUB(frames_tx),
                          "malformed", PUB(malformed), "stale", PUB(stale), "emcy", PUB(emcy),
                          "other", PUB(other), "tx_errors", PUB(tx_errors), "recoveries",
-                         PUB(recoveries), "fault_resets_sent", PUB(fault_resets_sent),
-                         "fault_kind", (int)(f & 0xFF), "fault_node", (int)(f >> 8 & 0xFF),
-                         "fault_code", (unsigned)(f >> 16 & 0xFFFFFFFFu));
+                         PUB(recoveries), "fault_resets_sent", PUB(fault_resets_sent), "fault_kind",
+                         (int)(f & 0xFF), "fault_node", (int)(f >> 8 & 0xFF), "fault_code",
+                         (unsigned)(f >> 16 & 0xFFFFFFFFu));
 #undef PUB
 }
 
@@ -530,7 +533,7 @@ typedef struct {
     bl_rt rt;
     LoopObject *loop;
     int ready;
-    bl_command cmd;          /* the supervisor's copy of what it last wrote */
+    bl_command cmd; /* the supervisor's copy of what it last wrote */
 } RealTimeObject;
 
 static int RealTime_init(RealTimeObject *self, PyObject *args, PyObject *kw)
@@ -645,13 +648,15 @@ static PyObject *RealTime_start(RealTimeObject *self, PyObject *unused)
  * inject_nan=): write the mailbox; the loop applies it at its next period boundary. */
 static PyObject *RealTime_command(RealTimeObject *self, PyObject *args, PyObject *kw)
 {
-    static char *kwlist[] = {"kp", "kv", "kd", "pe", "estop", "stop", "force_stop", "reset",
-                             "inject_busy_ns", "inject_nan", "tmax_ns", NULL};
+    static char *kwlist[] = {"kp",         "kv",      "kd",
+                             "pe",         "estop",   "stop",
+                             "force_stop", "reset",   "inject_busy_ns",
+                             "inject_nan", "tmax_ns", NULL};
     bl_command c = self->cmd;
     int estop = -1, stop = -1, force = -1, reset = 0, nan = 0;
     long long busy = -1, tmax = -1;
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "|$ddddiiipLpL", kwlist, &c.kp, &c.kv, &c.kd,
-                                     &c.pe, &estop, &stop, &force, &reset, &busy, &nan, &tmax))
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "|$ddddiiipLpL", kwlist, &c.kp, &c.kv, &c.kd, &c.pe,
+                                     &estop, &stop, &force, &reset, &busy, &nan, &tmax))
         return NULL;
     if (tmax >= 0)
         c.tmax_ns = tmax;
@@ -712,23 +717,23 @@ static PyObject *RealTime_status(RealTimeObject *self, PyObject *unused)
      * reset_pending below are at least those of the period that took this reset request */
     unsigned reset_seen = (unsigned)atomic_load_explicit(&st->reset_seen, memory_order_acquire);
     (void)unused;
-    return Py_BuildValue(
-        "{s:K,s:K,s:K,s:K,s:L,s:L,s:L,s:L,s:L,s:I,s:I,s:i,s:O,s:L,s:i,s:I,s:I}", "periods",
-        (unsigned long long)atomic_load(&st->periods), "overruns",
-        (unsigned long long)atomic_load(&st->overruns), "missed",
-        (unsigned long long)atomic_load(&st->missed), "drops",
-        (unsigned long long)atomic_load(&self->rt.ring.drops), "last_latency_ns",
-        (long long)atomic_load(&st->last_latency_ns), "max_latency_ns",
-        (long long)atomic_load(&st->max_latency_ns), "last_compute_ns",
-        (long long)atomic_load(&st->last_compute_ns), "max_compute_ns",
-        (long long)atomic_load(&st->max_compute_ns), "last_period_ns",
-        (long long)atomic_load(&st->last_period_ns), "fault",
-        (unsigned)atomic_load(&st->fault_latched), "fault_active",
-        (unsigned)atomic_load(&st->fault_active), "state", (int)atomic_load(&st->state),
-        "running", atomic_load(&st->running) ? Py_True : Py_False, "t_start_ns",
-        (long long)atomic_load(&self->rt.t_start_ns), "reset_pending",
-        (int)atomic_load(&st->reset_pending), "reset_seen", reset_seen, "reset_requested",
-        (unsigned)self->cmd.reset_count);
+    return Py_BuildValue("{s:K,s:K,s:K,s:K,s:L,s:L,s:L,s:L,s:L,s:I,s:I,s:i,s:O,s:L,s:i,s:I,s:I}",
+                         "periods", (unsigned long long)atomic_load(&st->periods), "overruns",
+                         (unsigned long long)atomic_load(&st->overruns), "missed",
+                         (unsigned long long)atomic_load(&st->missed), "drops",
+                         (unsigned long long)atomic_load(&self->rt.ring.drops), "last_latency_ns",
+                         (long long)atomic_load(&st->last_latency_ns), "max_latency_ns",
+                         (long long)atomic_load(&st->max_latency_ns), "last_compute_ns",
+                         (long long)atomic_load(&st->last_compute_ns), "max_compute_ns",
+                         (long long)atomic_load(&st->max_compute_ns), "last_period_ns",
+                         (long long)atomic_load(&st->last_period_ns), "fault",
+                         (unsigned)atomic_load(&st->fault_latched), "fault_active",
+                         (unsigned)atomic_load(&st->fault_active), "state",
+                         (int)atomic_load(&st->state), "running",
+                         atomic_load(&st->running) ? Py_True : Py_False, "t_start_ns",
+                         (long long)atomic_load(&self->rt.t_start_ns), "reset_pending",
+                         (int)atomic_load(&st->reset_pending), "reset_seen", reset_seen,
+                         "reset_requested", (unsigned)self->cmd.reset_count);
 }
 
 /* histogram(out): copy the wake-latency histogram (BL_HIST_BINS uint64 counts, 1 us bins). */
@@ -869,9 +874,9 @@ PyMODINIT_FUNC PyInit__rt(void)
     /* Field names in the order of the enums in bilateral_rt.h; record.py must agree. */
     static const char *const header[BL_F_COUNT] = {
         "k", "t", "wake_latency_ns", "compute_ns", "overruns", "fault", "state"};
-    static const char *const joint[BL_J_COUNT] = {"q",       "v",       "q_meas", "v_est",
-                                                  "enc_reg", "tau",     "command", "applied",
-                                                  "f_ext",   "f_meas",  "f_star"};
+    static const char *const joint[BL_J_COUNT] = {"q",       "v",      "q_meas",  "v_est",
+                                                  "enc_reg", "tau",    "command", "applied",
+                                                  "f_ext",   "f_meas", "f_star"};
     PyObject *m;
     if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0)
         return NULL;

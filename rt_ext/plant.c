@@ -202,8 +202,8 @@ static inline double total_input(const bl_plant_params *pp, int mode, double u, 
  * step is taken; otherwise the period is sub-stepped and the contact state re-read at each
  * sub-step start.  RT-safe: at most BL_MAX_SUBSTEPS iterations. */
 /* One sub-step h = T/substeps with command u and exogenous force f.  RT-safe. */
-void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released,
-                          double f, double u)
+void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released, double f,
+                          double u)
 {
     const bl_plant_params *pp = &p->plant[side];
     const bl_zoh *sub = released ? pp->sub_rel : pp->sub;

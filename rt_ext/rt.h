@@ -16,77 +16,77 @@
 #define BL_HIST_BINS 2048 /* wake-latency histogram: 1 us bins, the last one is "or more" */
 
 typedef struct {
-    size_t stride;                        /* [init] doubles per record */
-    uint64_t capacity;                    /* [init] power of two */
-    double *buf;                          /* [init] storage; records written by [rt] */
-    _Alignas(64) _Atomic uint64_t head;   /* [rt] */
-    _Alignas(64) _Atomic uint64_t tail;   /* [sup] */
-    _Alignas(64) _Atomic uint64_t drops;  /* [rt] */
+    size_t stride;                       /* [init] doubles per record */
+    uint64_t capacity;                   /* [init] power of two */
+    double *buf;                         /* [init] storage; records written by [rt] */
+    _Alignas(64) _Atomic uint64_t head;  /* [rt] */
+    _Alignas(64) _Atomic uint64_t tail;  /* [sup] */
+    _Alignas(64) _Atomic uint64_t drops; /* [rt] */
 } bl_ring;
 
 /* What the supervisor can ask of the loop, applied at a period boundary. */
 typedef struct {
     double kp, kv, kd, pe;
-    int32_t estop;          /* engaged while nonzero */
-    int32_t stop;           /* stop: zero command, then end the thread */
-    int32_t force_stop;     /* end now (after zero command) */
-    uint32_t reset_count;   /* each increment is one reset request */
-    int64_t inject_busy_ns; /* fault injection: busy-wait this long in every period */
+    int32_t estop;             /* engaged while nonzero */
+    int32_t stop;              /* stop: zero command, then end the thread */
+    int32_t force_stop;        /* end now (after zero command) */
+    uint32_t reset_count;      /* each increment is one reset request */
+    int64_t inject_busy_ns;    /* fault injection: busy-wait this long in every period */
     uint32_t inject_nan_count; /* fault injection: each increment makes one NaN reading */
-    int64_t tmax_ns;        /* exact T_max for these gains; <= 0: not checked */
+    int64_t tmax_ns;           /* exact T_max for these gains; <= 0: not checked */
 } bl_command;
 
 typedef struct {
-    _Atomic uint32_t seq;   /* [sup] even: stable, odd: being written */
-    bl_command cmd;         /* [sup] */
+    _Atomic uint32_t seq; /* [sup] even: stable, odd: being written */
+    bl_command cmd;       /* [sup] */
 } bl_mailbox;
 
 typedef struct {
-    _Atomic uint64_t periods;          /* [rt] */
-    _Atomic uint64_t overruns;         /* [rt] periods whose work ended past the next deadline */
-    _Atomic uint64_t missed;           /* [rt] deadlines skipped by the skip policy */
-    _Atomic int64_t last_latency_ns;   /* [rt] */
-    _Atomic int64_t max_latency_ns;    /* [rt] */
-    _Atomic int64_t last_compute_ns;   /* [rt] */
-    _Atomic int64_t max_compute_ns;    /* [rt] */
-    _Atomic int64_t last_period_ns;    /* [rt] wake to wake */
-    _Atomic uint32_t fault_latched;    /* [rt] */
-    _Atomic uint32_t fault_active;     /* [rt] */
-    _Atomic int32_t state;             /* [rt] enum bl_state */
-    _Atomic int32_t reset_pending;     /* [rt] periods a reset request has left; 0: decided
+    _Atomic uint64_t periods;            /* [rt] */
+    _Atomic uint64_t overruns;           /* [rt] periods whose work ended past the next deadline */
+    _Atomic uint64_t missed;             /* [rt] deadlines skipped by the skip policy */
+    _Atomic int64_t last_latency_ns;     /* [rt] */
+    _Atomic int64_t max_latency_ns;      /* [rt] */
+    _Atomic int64_t last_compute_ns;     /* [rt] */
+    _Atomic int64_t max_compute_ns;      /* [rt] */
+    _Atomic int64_t last_period_ns;      /* [rt] wake to wake */
+    _Atomic uint32_t fault_latched;      /* [rt] */
+    _Atomic uint32_t fault_active;       /* [rt] */
+    _Atomic int32_t state;               /* [rt] enum bl_state */
+    _Atomic int32_t reset_pending;       /* [rt] periods a reset request has left; 0: decided
                                         * (or none), see bl_loop.reset_pending */
-    _Atomic uint32_t reset_seen;       /* [rt] the mailbox's reset_count the loop has taken:
+    _Atomic uint32_t reset_seen;         /* [rt] the mailbox's reset_count the loop has taken:
                                         * once it equals the count written, reset_pending
                                         * speaks of that request */
-    _Atomic int32_t running;           /* [rt] 1 while the thread is in its loop */
-    _Atomic uint64_t sup_heartbeat;    /* [sup] incremented while the supervisor is alive */
+    _Atomic int32_t running;             /* [rt] 1 while the thread is in its loop */
+    _Atomic uint64_t sup_heartbeat;      /* [sup] incremented while the supervisor is alive */
     _Atomic uint64_t hist[BL_HIST_BINS]; /* [rt] wake latency histogram */
 } bl_status;
 
 typedef struct {
     int64_t period_ns;
-    int priority;            /* SCHED_FIFO priority; <= 0: do not ask for it */
-    int cpu;                 /* < 0: no affinity */
-    int64_t spin_ns;         /* > 0: sleep until this long before the deadline, then spin */
-    int catch_up;            /* overrun policy: 1 catch up, 0 skip and re-phase */
-    int overrun_limit;       /* consecutive overruns that fault */
-    int period_limit_periods;/* consecutive measured periods over tmax_ns that fault */
-    int64_t tmax_ns;         /* exact T_max at start (the mailbox carries later values) */
+    int priority;                 /* SCHED_FIFO priority; <= 0: do not ask for it */
+    int cpu;                      /* < 0: no affinity */
+    int64_t spin_ns;              /* > 0: sleep until this long before the deadline, then spin */
+    int catch_up;                 /* overrun policy: 1 catch up, 0 skip and re-phase */
+    int overrun_limit;            /* consecutive overruns that fault */
+    int period_limit_periods;     /* consecutive measured periods over tmax_ns that fault */
+    int64_t tmax_ns;              /* exact T_max at start (the mailbox carries later values) */
     int64_t heartbeat_timeout_ns; /* <= 0: not checked */
-    int64_t max_stall_ns;    /* a wake this late, or this much longer than a period after
+    int64_t max_stall_ns;         /* a wake this late, or this much longer than a period after
                               * the last one, faults (BL_FAULT_STALL); <= 0: not checked */
-    uint64_t max_periods;    /* 0: until told to stop */
-    int stop_periods;        /* zero-command periods before the thread ends on a stop */
+    uint64_t max_periods;         /* 0: until told to stop */
+    int stop_periods;             /* zero-command periods before the thread ends on a stop */
     int lock_memory;
 } bl_rt_params;
 
 typedef struct {
-    bl_loop *L;              /* [init] the loop; the thread owns its state while running */
-    bl_rt_params rp;         /* [init] */
+    bl_loop *L;      /* [init] the loop; the thread owns its state while running */
+    bl_rt_params rp; /* [init] */
     bl_ring ring;
     bl_mailbox mbox;
     bl_status st;
-    double *rec;             /* [init] scratch record */
+    double *rec; /* [init] scratch record */
     pthread_t thread;
     int started;
     /* what start() obtained, for the start-up report [init, written by start] */
