@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The real-time core alone, without Python: built with -Werror, then again under
+# AddressSanitizer and UndefinedBehaviorSanitizer, and tests/c/test_loop.c run on both builds.
+#   bash tests/c/run.sh
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
+src="rt_ext/controller.c rt_ext/plant.c rt_ext/loop.c rt_ext/ring.c rt_ext/rt.c rt_ext/can_driver.c"
+# the same arithmetic flags as setup.py: the C test checks the numbers the extension computes
+flags="-std=c11 -Wall -Wextra -Werror -Wno-missing-field-initializers -ffp-contract=off -fno-fast-math -Irt_ext"
+# shellcheck disable=SC2086
+gcc $flags -O2 tests/c/test_loop.c $src -lm -lpthread -o "$out/test_loop"
+"$out/test_loop"
+# shellcheck disable=SC2086
+gcc $flags -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined -fno-sanitize-recover=all \
+    tests/c/test_loop.c $src -lm -lpthread -o "$out/test_loop_san"
+ASAN_OPTIONS=detect_leaks=1:abort_on_error=0 UBSAN_OPTIONS=print_stacktrace=1 "$out/test_loop_san"
+echo "C core: -Werror build and ASan+UBSan build clean, test_loop passed on both"

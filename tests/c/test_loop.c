@@ -1,0 +1,180 @@
+/* test_loop.c - the real-time core on its own, without Python: built and run by .ci/run with
+ * -Werror, and again under AddressSanitizer and UndefinedBehaviorSanitizer.
+ *
+ * Each check compares against something independent of the code under test:
+ *   1. a free mass-damper (zero gains) against its closed-form solution;
+ *   2. two equal plants coupled by eq. 18 with no dissipation terms: the coupling forces are
+ *      equal and opposite, so q_m + q_s moves as one free mass-damper from rest (it stays put),
+ *      while the difference decays (the configuration is inside the exact stability limit);
+ *   3. the SPSC ring: what goes in comes out in order, and a full ring drops and counts;
+ *   4. the seqlock mailbox: a written command reads back whole.
+ * Exit status 0 when every check holds; each failure prints one line.
+ */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "bilateral_rt.h"
+#include "rt.h"
+
+static int failures;
+
+#define CHECK(cond, ...)                                                                           \
+    do {                                                                                           \
+        if (!(cond)) {                                                                             \
+            failures++;                                                                            \
+            printf("FAIL %s:%d: ", __FILE__, __LINE__);                                            \
+            printf(__VA_ARGS__);                                                                   \
+            printf("\n");                                                                          \
+        }                                                                                          \
+    } while (0)
+
+/* Exact ZOH of m q'' + b q' = u over dt, x = (q, v), written out by hand (not by the code
+ * under test, which takes its matrices from Python's scipy). */
+static void zoh(double m, double b, double dt, bl_zoh *z)
+{
+    double a = b / m, e = exp(-a * dt);
+    z->phi[0] = 1.0;
+    z->phi[1] = (1.0 - e) / a;
+    z->phi[2] = 0.0;
+    z->phi[3] = e;
+    z->gam[0] = (dt - (1.0 - e) / a) / b;
+    z->gam[1] = (1.0 - e) / b;
+}
+
+static void plant(bl_plant_params *pp, double m, double b, double T, double q0, double v0)
+{
+    int mode;
+    memset(pp, 0, sizeof *pp);
+    pp->mass = m;
+    pp->damping = b;
+    pp->q0 = q0;
+    pp->v0 = v0;
+    for (mode = 0; mode < 2; mode++) {
+        zoh(m, b, T, &pp->step[mode]);
+        zoh(m, b, T, &pp->sub[mode]);
+        pp->step_rel[mode] = pp->step[mode];
+        pp->sub_rel[mode] = pp->sub[mode];
+    }
+}
+
+static void params(bl_params *p, double kp, double q0m, double v0m)
+{
+    const double T = 0.003, m = 1.217 / 19.34, b = 1.0 / 19.34; /* the paper's rig */
+    memset(p, 0, sizeof *p);
+    p->n_joints = 1;
+    p->period = T;
+    p->substeps = 1;
+    p->flush_tiny = 1;
+    p->reset_periods = 1;
+    p->ctl.kp = kp;
+    p->ctl.alpha = 1.0;
+    p->ctl.velocity = BL_VEL_EXACT;
+    p->ctl.actuation = BL_ACT_IMMEDIATE;
+    p->sensor.sensitivity = 1.0;
+    plant(&p->plant[BL_MASTER], m, b, T, q0m, v0m);
+    plant(&p->plant[BL_SLAVE], m, b, T, 0.0, 0.0);
+}
+
+static void test_free_plant_is_the_closed_form(void)
+{
+    bl_params p;
+    bl_loop L;
+    double rec[BL_STRIDE(1)];
+    const double a = (1.0 / 19.34) / (1.217 / 19.34), v0 = 1.0;
+    uint64_t k;
+    params(&p, 0.0, 0.0, v0);
+    CHECK(bl_loop_init(&L, &p, NULL, NULL) == 0, "bl_loop_init refused a valid loop");
+    for (k = 0; k < 2000; k++) {
+        double t = (double)k * p.period;
+        bl_loop_period(&L, rec);
+        double q = rec[BL_JCOL(BL_MASTER, 0, 1, BL_J_Q)], v = rec[BL_JCOL(BL_MASTER, 0, 1, BL_J_V)];
+        double q_exact = v0 * (1.0 - exp(-a * t)) / a, v_exact = v0 * exp(-a * t);
+        if (fabs(q - q_exact) > 1e-9 || fabs(v - v_exact) > 1e-9) {
+            CHECK(0, "free plant at k %llu: q %.12g v %.12g, closed form %.12g %.12g",
+                  (unsigned long long)k, q, v, q_exact, v_exact);
+            break;
+        }
+        CHECK(rec[BL_JCOL(BL_MASTER, 0, 1, BL_J_COMMAND)] == 0.0, "zero gains, nonzero command");
+    }
+    CHECK(rec[BL_F_K] == 1999.0, "the record's k is %g, not 1999", rec[BL_F_K]);
+    bl_loop_free(&L);
+}
+
+static void test_coupling_forces_are_equal_and_opposite(void)
+{
+    bl_params p;
+    bl_loop L;
+    double rec[BL_STRIDE(1)], d0 = 0.0, d = 0.0;
+    uint64_t k;
+    params(&p, 8.4, 0.1, 0.0);
+    CHECK(bl_loop_init(&L, &p, NULL, NULL) == 0, "bl_loop_init refused a valid loop");
+    for (k = 0; k < 4000; k++) {
+        bl_loop_period(&L, rec);
+        double qm = rec[BL_JCOL(BL_MASTER, 0, 1, BL_J_Q)],
+               qs = rec[BL_JCOL(BL_SLAVE, 0, 1, BL_J_Q)];
+        double tm = rec[BL_JCOL(BL_MASTER, 0, 1, BL_J_TAU)];
+        double ts = rec[BL_JCOL(BL_SLAVE, 0, 1, BL_J_TAU)];
+        if (k == 0)
+            d0 = qm - qs;
+        d = qm - qs;
+        if (fabs(tm + ts) > 1e-12 || fabs(qm + qs - 0.1) > 1e-9) {
+            CHECK(0, "k %llu: tau_m + tau_s = %.3g, q_m + q_s = %.12g (want 0.1)",
+                  (unsigned long long)k, tm + ts, qm + qs);
+            break;
+        }
+    }
+    /* only the motors' own friction damps it (Kv = Kd = Pe = 0): about 3% is left at 12 s */
+    CHECK(fabs(d) < 0.1 * fabs(d0), "the master-slave gap did not decay: %g from %g", d, d0);
+    CHECK(L.state == BL_STATE_RUNNING && L.fault_latched == 0, "state %d fault 0x%x", L.state,
+          L.fault_latched);
+    bl_loop_free(&L);
+}
+
+static void test_ring_keeps_order_and_counts_drops(void)
+{
+    bl_ring r;
+    double rec[3], out[3 * 64];
+    uint64_t i, n;
+    CHECK(bl_ring_init(&r, 3, 64) == 0, "bl_ring_init refused capacity 64");
+    for (i = 0; i < 100; i++) {
+        rec[0] = (double)i;
+        rec[1] = -(double)i;
+        rec[2] = 0.5;
+        bl_ring_push(&r, rec);
+    }
+    n = bl_ring_pop(&r, out, 64);
+    CHECK(n + atomic_load(&r.drops) == 100, "popped %llu + dropped %llu != pushed 100",
+          (unsigned long long)n, (unsigned long long)atomic_load(&r.drops));
+    for (i = 0; i < n; i++)
+        if (out[3 * i] != (double)i || out[3 * i + 1] != -(double)i) {
+            CHECK(0, "record %llu out of order: %g", (unsigned long long)i, out[3 * i]);
+            break;
+        }
+    CHECK(bl_ring_pop(&r, out, 64) == 0, "an emptied ring gave more");
+    bl_ring_free(&r);
+}
+
+static void test_mailbox_round_trip(void)
+{
+    bl_mailbox mb;
+    bl_command c, got;
+    memset(&mb, 0, sizeof mb);
+    memset(&c, 0, sizeof c);
+    c.kp = 8.4;
+    c.estop = 1;
+    c.reset_count = 7;
+    bl_mailbox_write(&mb, &c);
+    CHECK(bl_mailbox_read(&mb, &got) == 1, "a written mailbox read as unchanged");
+    CHECK(got.kp == 8.4 && got.estop == 1 && got.reset_count == 7, "mailbox lost a field");
+}
+
+int main(void)
+{
+    test_free_plant_is_the_closed_form();
+    test_coupling_forces_are_equal_and_opposite();
+    test_ring_keeps_order_and_counts_drops();
+    test_mailbox_round_trip();
+    printf("%s\n", failures ? "test_loop: FAILED" : "test_loop: 4 checks passed");
+    return failures != 0;
+}
