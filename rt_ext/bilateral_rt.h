@@ -20,8 +20,25 @@
 #include <stddef.h>
 #include <stdint.h>
 
+/* ---- the contract with Python: every limit and scale here is exported by _rt (module.c)
+ * and used from there by the Python side; tests/test_contract.py compares the two. ---------- */
 #define BL_MAX_JOINTS 16
 #define BL_MAX_SUBSTEPS 1000
+#define BL_MAX_DELAY 1000000   /* samples, each way: what the delay lines can hold */
+#define BL_MIN_REGISTER_BITS 2 /* encoder counter register width */
+#define BL_MAX_REGISTER_BITS 32
+#define BL_MAX_COUNT_PERIODS 1000000000 /* period counts held in a C int (tracking, reset) */
+/* the wire: command in whole uV in an int32, force in whole mN in an int16 (plant.c) */
+#define BL_WIRE_COMMAND_STEPS_PER_V 1e6
+#define BL_WIRE_COMMAND_MAX_STEPS 2147483647.0
+#define BL_WIRE_FORCE_STEPS_PER_N 1e3
+#define BL_WIRE_FORCE_MAX_STEPS 32767.0
+/* CiA 301 SYNC counter: period k carries k mod 240 + 1, so it is never 0 ("no counter") */
+#define BL_SYNC_COUNTER_MAX 240u
+static inline uint8_t bl_sync_counter(uint64_t k)
+{
+    return (uint8_t)(k % BL_SYNC_COUNTER_MAX + 1u);
+}
 #define BL_MASTER 0
 #define BL_SLAVE 1
 

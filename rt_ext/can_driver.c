@@ -227,7 +227,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
 {
     bl_can_driver *c = (bl_can_driver *)d->ctx;
     int s, j;
-    uint8_t counter = (uint8_t)(L->k % 240u + 1u);
+    uint8_t counter = bl_sync_counter(L->k);
     int64_t deadline;
     int gone;
     (void)t;
@@ -268,7 +268,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
             }
             /* the last values a drive sent stand in until it answers again */
             m->enc_reg = c->reg[s][j];
-            m->force_v = (double)c->force_raw[s][j] / 1000.0;
+            m->force_v = (double)c->force_raw[s][j] / BL_WIRE_FORCE_STEPS_PER_N;
             m->q_ideal = NAN;
             m->v_true = NAN; /* velocity `exact` is refused for this driver */
             m->q_true = NAN;
@@ -291,7 +291,7 @@ int bl_can_write(bl_driver *d, bl_loop *L, double t)
      * enabled without the walk, so every drive is held in shutdown until a new reset walks
      * them up again */
     int abandoned = c->recovering && !walk;
-    uint8_t counter = (uint8_t)(L->k % 240u + 1u);
+    uint8_t counter = bl_sync_counter(L->k);
     (void)t;
     c->fault_now = 0;
     for (s = 0; s < 2; s++) {
@@ -301,12 +301,14 @@ int bl_can_write(bl_driver *d, bl_loop *L, double t)
                           : walk                         ? c->cw_recover[s][j]
                                                          : CW_ENABLE_OPERATION;
             /* zero while stopping or walking, whatever the loop holds (it holds zero too) */
-            double uv = (L->zero_command || walk || abandoned)
-                            ? 0.0
-                            : nearbyint(bl_wire_command(L->command[s][j]) * 1e6);
-            int32_t cmd = (int32_t)(uv > 2147483647.0    ? 2147483647.0
-                                    : uv < -2147483647.0 ? -2147483647.0
-                                                         : uv);
+            double uv =
+                (L->zero_command || walk || abandoned)
+                    ? 0.0
+                    : nearbyint(bl_wire_command(L->command[s][j]) * BL_WIRE_COMMAND_STEPS_PER_V);
+            /* bl_wire_command already clamps; this keeps the cast defined whatever it gets */
+            int32_t cmd = (int32_t)(uv > BL_WIRE_COMMAND_MAX_STEPS    ? BL_WIRE_COMMAND_MAX_STEPS
+                                    : uv < -BL_WIRE_COMMAND_MAX_STEPS ? -BL_WIRE_COMMAND_MAX_STEPS
+                                                                      : uv);
             memcpy(data, &cw, 2);
             memcpy(data + 2, &cmd, 4);
             data[6] = counter;
@@ -323,7 +325,7 @@ void bl_can_safe_stop(bl_driver *d, bl_loop *L)
 {
     bl_can_driver *c = (bl_can_driver *)d->ctx;
     int s, j;
-    uint8_t counter = (uint8_t)(L->k ? (L->k - 1u) % 240u + 1u : 0u);
+    uint8_t counter = L->k ? bl_sync_counter(L->k - 1u) : 0u;
     for (s = 0; s < 2; s++)
         for (j = 0; j < L->p.n_joints; j++) {
             uint8_t data[8] = {0};

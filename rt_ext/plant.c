@@ -108,12 +108,12 @@ static double wire_round(double x, double scale, double limit)
 
 double bl_wire_command(double u)
 {
-    return wire_round(u, 1e6, 2147483647.0);
+    return wire_round(u, BL_WIRE_COMMAND_STEPS_PER_V, BL_WIRE_COMMAND_MAX_STEPS);
 }
 
 double bl_wire_force(double volts)
 {
-    return wire_round(volts, 1e3, 32767.0);
+    return wire_round(volts, BL_WIRE_FORCE_STEPS_PER_N, BL_WIRE_FORCE_MAX_STEPS);
 }
 
 /* ---- plant ------------------------------------------------------------------------------ */

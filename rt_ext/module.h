@@ -1,0 +1,48 @@
+/* module.h - private to the CPython binding (module*.c): the Python types over the core.
+ *
+ * Only these files include Python.h.  Nothing in them runs in the real-time path: they turn a
+ * spec dict into plain structs once, and the run methods release the GIL around the C loop.
+ * Not RT-safe, all of it.
+ */
+#ifndef BILATERAL_MODULE_H
+#define BILATERAL_MODULE_H
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include "bilateral_rt.h"
+#include "can_driver.h"
+#include "rt.h"
+
+/* _rt.Loop: the loop, lock-step or handed to a RealTime runner. */
+typedef struct {
+    PyObject_HEAD
+    bl_loop loop;
+    int ready;
+    int rt_busy;       /* a RealTime runner owns the loop: lock-step runs are refused */
+    bl_can_driver can; /* the `can` driver's state, once attached */
+    PyObject *bus;     /* the python-can bus whose fd the driver uses (kept alive) */
+} LoopObject;
+
+/* _rt.RealTime: the hard-period runner of a Loop. */
+
+typedef struct {
+    PyObject_HEAD
+    bl_rt rt;
+    LoopObject *loop;
+    int ready;
+    bl_command cmd; /* the supervisor's copy of what it last wrote */
+} RealTimeObject;
+
+extern PyTypeObject LoopType, RealTimeType;
+
+/* The loop spec (bilateral.model.loop_spec) into params and the force table; on success the
+ * caller owns *t and *f (PyMem_Free).  0, or -1 with a Python exception that names the key. */
+int bl_spec_parse(PyObject *spec, bl_params *p, double **t, double **f);
+
+/* An integer from a dict; the error names the key (module_spec.c). */
+int bl_py_get_int(PyObject *d, const char *key, long long *out);
+/* 0 when the Loop is initialised, else -1 with RuntimeError (module_loop.c). */
+int bl_py_loop_ready(LoopObject *self);
+
+#endif

@@ -1,0 +1,311 @@
+/* module_loop.c - _rt.Loop: the C loop as a Python type (lock-step runs, the can driver's
+ * attachment, and the plant-only API the drive emulator uses).  Not RT-safe, all of it: the
+ * run method releases the GIL around bl_loop_run_lockstep.
+ */
+#include <math.h>
+
+#include "module.h"
+
+static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"spec", NULL};
+    PyObject *spec;
+    bl_params p;
+    double *tbuf, *fbuf;
+    int rc;
+
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "O!", kwlist, &PyDict_Type, &spec))
+        return -1;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return -1;
+    }
+    if (self->ready) {
+        bl_loop_free(&self->loop);
+        self->ready = 0;
+    }
+    if (bl_spec_parse(spec, &p, &tbuf, &fbuf))
+        return -1;
+    rc = bl_loop_init(&self->loop, &p, tbuf, fbuf);
+    PyMem_Free(tbuf);
+    PyMem_Free(fbuf);
+    if (rc) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: bl_loop_init refused it (out of memory?)");
+        return -1;
+    }
+    self->ready = 1;
+    return 0;
+}
+
+static void Loop_dealloc(LoopObject *self)
+{
+    Py_XDECREF(self->bus);
+    if (self->ready)
+        bl_loop_free(&self->loop);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+int bl_py_loop_ready(LoopObject *self)
+{
+    if (!self->ready) {
+        PyErr_SetString(PyExc_RuntimeError, "Loop is not initialised");
+        return -1;
+    }
+    return 0;
+}
+
+/* run(out, n): n lock-step periods into the writable float64 buffer. */
+static PyObject *Loop_run(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"out", "n", NULL};
+    Py_buffer buf;
+    unsigned long long n;
+    size_t stride;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running in real time");
+        return NULL;
+    }
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "w*K", kwlist, &buf, &n))
+        return NULL;
+    stride = (size_t)BL_STRIDE(self->loop.p.n_joints);
+    if (n > ((size_t)-1 / sizeof(double)) / stride ||
+        (size_t)buf.len < n * stride * sizeof(double)) {
+        PyBuffer_Release(&buf);
+        PyErr_Format(PyExc_ValueError, "out holds %zd bytes, %zu periods need %zu", buf.len,
+                     (size_t)n, (size_t)(n * stride * sizeof(double)));
+        return NULL;
+    }
+    /* the GIL is released for the run, so nothing else may touch the loop meanwhile */
+    self->rt_busy = 1;
+    Py_BEGIN_ALLOW_THREADS
+    bl_loop_run_lockstep(&self->loop, n, (double *)buf.buf);
+    Py_END_ALLOW_THREADS
+    self->rt_busy = 0;
+    PyBuffer_Release(&buf);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Loop_reset(LoopObject *self, PyObject *unused)
+{
+    (void)unused;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return NULL;
+    }
+    bl_loop_reset(&self->loop);
+    Py_RETURN_NONE;
+}
+
+/* command(estop=None, reset=False): between lock-step batches, what the real-time runner's
+ * mailbox does at a period boundary: estop=True/False engages or releases the e-stop cause
+ * (it stays until changed: lock-step has no runner recomputing it), reset=True is one reset
+ * request (pending for reset_periods periods).  Not while a batch or a runner owns the loop. */
+static PyObject *Loop_command(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"estop", "reset", NULL};
+    PyObject *estop = Py_None;
+    int reset = 0;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "|$Op", kwlist, &estop, &reset))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running: use RealTime.command");
+        return NULL;
+    }
+    if (estop != Py_None) {
+        int on = PyObject_IsTrue(estop);
+        if (on < 0)
+            return NULL;
+        if (on)
+            self->loop.fault_external |= BL_FAULT_ESTOP;
+        else
+            self->loop.fault_external &= ~(uint32_t)BL_FAULT_ESTOP;
+    }
+    if (reset)
+        bl_loop_request_reset(&self->loop);
+    Py_RETURN_NONE;
+}
+
+/* status(): the loop's safety state after the last period (lock-step). */
+static PyObject *Loop_status(LoopObject *self, PyObject *unused)
+{
+    (void)unused;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (self->rt_busy) { /* the runner's thread writes these: use RealTime.status() */
+        PyErr_SetString(PyExc_RuntimeError, "Loop.status() is for lock-step runs; a RealTime "
+                                            "runner owns this loop: use RealTime.status()");
+        return NULL;
+    }
+    return Py_BuildValue("{s:K,s:I,s:I,s:i,s:i}", "periods", (unsigned long long)self->loop.k,
+                         "fault", (unsigned)self->loop.fault_latched, "fault_active",
+                         (unsigned)self->loop.fault_active, "state", self->loop.state,
+                         "reset_pending", self->loop.reset_pending);
+}
+
+static PyObject *Loop_get_k(LoopObject *self, void *c)
+{
+    (void)c;
+    return PyLong_FromUnsignedLongLong(self->loop.k);
+}
+
+static PyObject *Loop_get_stride(LoopObject *self, void *c)
+{
+    (void)c;
+    return PyLong_FromLong(BL_STRIDE(self->loop.p.n_joints));
+}
+
+/* sense(t, out): the plant's drive-side readings at t, for the drive emulator.  out gets,
+ * per side then joint, 6 float64: encoder register, force sensor (V), q, v, f_ext, f*. */
+static PyObject *Loop_sense(LoopObject *self, PyObject *args)
+{
+    double t;
+    Py_buffer buf;
+    int side, j, n;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (!PyArg_ParseTuple(args, "dw*", &t, &buf))
+        return NULL;
+    n = self->loop.p.n_joints;
+    if ((size_t)buf.len < (size_t)(2 * n * 6) * sizeof(double) || self->rt_busy) {
+        PyBuffer_Release(&buf);
+        PyErr_SetString(PyExc_ValueError,
+                        "sense: out needs 12 * n_joints doubles (and an idle loop)");
+        return NULL;
+    }
+    bl_plant_only_sense(&self->loop, t);
+    for (side = 0; side < 2; side++)
+        for (j = 0; j < n; j++) {
+            const bl_measurement *m = &self->loop.meas[side][j];
+            double *o = (double *)buf.buf + (side * n + j) * 6;
+            o[0] = (double)m->enc_reg;
+            o[1] = m->force_v;
+            o[2] = m->q_true;
+            o[3] = m->v_true;
+            o[4] = m->f_ext;
+            o[5] = m->f_star;
+        }
+    PyBuffer_Release(&buf);
+    Py_RETURN_NONE;
+}
+
+/* advance(t, applied, n_sub=-1): hold `applied` (2 * n_joints float64, master joints first)
+ * and integrate from t: one period (n_sub < 0) or n_sub sub-steps of T/substeps. */
+static PyObject *Loop_advance(LoopObject *self, PyObject *args)
+{
+    double t;
+    Py_buffer buf;
+    int n_sub = -1, n;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (!PyArg_ParseTuple(args, "dy*|i", &t, &buf, &n_sub))
+        return NULL;
+    n = self->loop.p.n_joints;
+    if ((size_t)buf.len < (size_t)(2 * n) * sizeof(double) || self->rt_busy || n_sub > 100000000) {
+        PyBuffer_Release(&buf);
+        PyErr_SetString(PyExc_ValueError, "advance: applied needs 2 * n_joints doubles");
+        return NULL;
+    }
+    bl_plant_only_advance(&self->loop, t, (const double *)buf.buf, n_sub);
+    PyBuffer_Release(&buf);
+    Py_RETURN_NONE;
+}
+
+/* attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit): from now on the
+ * loop reads and writes CANopen frames on fd (the bus's fileno(); the bus object is kept
+ * alive).  Not while running. */
+static PyObject *Loop_attach_can(LoopObject *self, PyObject *args)
+{
+    PyObject *bus, *mn, *sn;
+    int fd, limit, j;
+    double wait_s;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (!PyArg_ParseTuple(args, "OiOOdi", &bus, &fd, &mn, &sn, &wait_s, &limit))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return NULL;
+    }
+    if (fd < 0 || !(wait_s >= 0) || limit < 1 || PySequence_Size(mn) != self->loop.p.n_joints ||
+        PySequence_Size(sn) != self->loop.p.n_joints) {
+        PyErr_SetString(PyExc_ValueError,
+                        "attach_can: fd >= 0, wait >= 0, limit >= 1, one node per joint");
+        return NULL;
+    }
+    memset(&self->can, 0, sizeof self->can);
+    self->can.fd = fd;
+    self->can.wait_ns = (int64_t)(wait_s * 1e9);
+    self->can.missing_limit = limit;
+    for (j = 0; j < self->loop.p.n_joints; j++) {
+        PyObject *a = PySequence_GetItem(mn, j), *b = PySequence_GetItem(sn, j);
+        long na = a ? PyLong_AsLong(a) : -1, nb = b ? PyLong_AsLong(b) : -1;
+        Py_XDECREF(a);
+        Py_XDECREF(b);
+        if (na < 1 || na > 127 || nb < 1 || nb > 127) {
+            PyErr_Clear();
+            PyErr_SetString(PyExc_ValueError, "attach_can: node ids are 1..127");
+            return NULL;
+        }
+        self->can.node[0][j] = (int)na;
+        self->can.node[1][j] = (int)nb;
+    }
+    Py_INCREF(bus);
+    Py_XSETREF(self->bus, bus);
+    bl_can_attach(&self->loop, &self->can);
+    Py_RETURN_NONE;
+}
+
+static PyObject *Loop_can_stats(LoopObject *self, PyObject *unused)
+{
+    /* the driver's [pub] atomics: safe while the loop runs on another thread */
+    bl_can_driver *c = &self->can;
+    uint64_t f = atomic_load_explicit(&c->fault_pub, memory_order_relaxed);
+#define PUB(x) (unsigned long long)atomic_load_explicit(&c->x, memory_order_relaxed)
+    (void)unused;
+    return Py_BuildValue("{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:i,s:i,s:I}", "periods",
+                         PUB(periods), "frames_rx", PUB(frames_rx), "frames_tx", PUB(frames_tx),
+                         "malformed", PUB(malformed), "stale", PUB(stale), "emcy", PUB(emcy),
+                         "other", PUB(other), "tx_errors", PUB(tx_errors), "recoveries",
+                         PUB(recoveries), "fault_resets_sent", PUB(fault_resets_sent), "fault_kind",
+                         (int)(f & 0xFF), "fault_node", (int)(f >> 8 & 0xFF), "fault_code",
+                         (unsigned)(f >> 16 & 0xFFFFFFFFu));
+#undef PUB
+}
+
+static PyMethodDef Loop_methods[] = {
+    {"attach_can", (PyCFunction)Loop_attach_can, METH_VARARGS,
+     "attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit)"},
+    {"can_stats", (PyCFunction)Loop_can_stats, METH_NOARGS, "the can driver's counters"},
+    {"sense", (PyCFunction)Loop_sense, METH_VARARGS, "sense(t, out): drive-side readings at t"},
+    {"advance", (PyCFunction)Loop_advance, METH_VARARGS,
+     "advance(t, applied, n_sub=-1): integrate the plant from t"},
+    {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
+     "run(out, n): n lock-step periods, records into out."},
+    {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},
+    {"command", (PyCFunction)(void (*)(void))Loop_command, METH_VARARGS | METH_KEYWORDS,
+     "command(estop=None, reset=False): e-stop and reset between lock-step batches"},
+    {"status", (PyCFunction)Loop_status, METH_NOARGS, "fault, fault_active, state, reset_pending"},
+    {NULL, NULL, 0, NULL}};
+
+static PyGetSetDef Loop_getset[] = {
+    {"k", (getter)Loop_get_k, NULL, "periods done", NULL},
+    {"stride", (getter)Loop_get_stride, NULL, "float64 values per record", NULL},
+    {NULL, NULL, NULL, NULL, NULL}};
+
+PyTypeObject LoopType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bilateral._rt.Loop",
+    .tp_basicsize = sizeof(LoopObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The C loop: Loop(spec) with the dict built by bilateral.model.loop_spec().",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Loop_init,
+    .tp_dealloc = (destructor)Loop_dealloc,
+    .tp_methods = Loop_methods,
+    .tp_getset = Loop_getset,
+};

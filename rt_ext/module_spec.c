@@ -1,0 +1,245 @@
+/* module_spec.c - the loop spec dict into bl_params: one table of {key, offset, type, lo, hi}
+ * instead of a chain of getters, so every key's type and range is stated once, next to the
+ * others.  The ranges are what the C core can run (the config's schema is narrower where the
+ * analysis needs it: config.py states those).  Not RT-safe.
+ */
+#include <float.h>
+#include <math.h>
+#include <stddef.h>
+
+#include "module.h"
+
+/* ---- dict helpers: every failure names the key, so a bad spec is easy to trace ---------- */
+
+static int get_double(PyObject *d, const char *key, double *out)
+{
+    PyObject *v = PyDict_GetItemString(d, key);
+    if (!v) {
+        PyErr_Format(PyExc_KeyError, "loop spec: missing key '%s'", key);
+        return -1;
+    }
+    *out = PyFloat_AsDouble(v);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "loop spec: '%s' must be a number", key);
+        return -1;
+    }
+    return 0;
+}
+
+int bl_py_get_int(PyObject *d, const char *key, long long *out)
+{
+    PyObject *v = PyDict_GetItemString(d, key);
+    if (!v) {
+        PyErr_Format(PyExc_KeyError, "loop spec: missing key '%s'", key);
+        return -1;
+    }
+    *out = PyLong_AsLongLong(v);
+    if (*out == -1 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "loop spec: '%s' must be an integer", key);
+        return -1;
+    }
+    return 0;
+}
+
+static int get_doubles(PyObject *d, const char *key, double *out, Py_ssize_t n)
+{
+    PyObject *v = PyDict_GetItemString(d, key), *seq;
+    Py_ssize_t i;
+    if (!v) {
+        PyErr_Format(PyExc_KeyError, "loop spec: missing key '%s'", key);
+        return -1;
+    }
+    seq = PySequence_Fast(v, "sequence expected");
+    if (!seq)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(seq) != n) {
+        Py_DECREF(seq);
+        PyErr_Format(PyExc_ValueError, "loop spec: '%s' must have %zd numbers", key, n);
+        return -1;
+    }
+    for (i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (out[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    return 0;
+}
+
+static int get_zoh(PyObject *d, const char *key, bl_zoh z[2])
+{
+    double v[12];
+    int m;
+    if (get_doubles(d, key, v, 12) < 0)
+        return -1;
+    for (m = 0; m < 2; m++) {
+        memcpy(z[m].phi, v + 6 * m, 4 * sizeof(double));
+        memcpy(z[m].gam, v + 6 * m + 4, 2 * sizeof(double));
+    }
+    return 0;
+}
+
+static int parse_plant(PyObject *d, bl_plant_params *pp)
+{
+    long long has_wall, has_profile, has_release;
+    if (!PyDict_Check(d)) {
+        PyErr_SetString(PyExc_TypeError, "loop spec: plant entries must be dicts");
+        return -1;
+    }
+    if (get_double(d, "mass", &pp->mass) || get_double(d, "damping", &pp->damping) ||
+        get_double(d, "ground_k", &pp->ground_k) || get_double(d, "ground_b", &pp->ground_b) ||
+        bl_py_get_int(d, "has_wall", &has_wall) || get_double(d, "wall_q", &pp->wall_q) ||
+        get_double(d, "wall_k", &pp->wall_k) || get_double(d, "wall_b", &pp->wall_b) ||
+        bl_py_get_int(d, "has_profile", &has_profile) || get_double(d, "q0", &pp->q0) ||
+        get_double(d, "v0", &pp->v0) || get_zoh(d, "step", pp->step) ||
+        get_zoh(d, "sub", pp->sub) || bl_py_get_int(d, "has_release", &has_release) ||
+        get_double(d, "release_t", &pp->release_t) || get_zoh(d, "step_rel", pp->step_rel) ||
+        get_zoh(d, "sub_rel", pp->sub_rel))
+        return -1;
+    pp->has_wall = (int)has_wall;
+    pp->has_profile = (int)has_profile;
+    pp->has_release = (int)has_release;
+    return 0;
+}
+
+typedef enum { SPEC_DOUBLE, SPEC_INT } spec_type;
+
+typedef struct {
+    const char *key;
+    size_t offset; /* into bl_params */
+    spec_type type;
+    double lo, hi; /* inclusive; doubles must also be finite */
+} spec_field;
+
+#define SPEC_D(key, member, lo, hi)                                                                \
+    {                                                                                              \
+        key, offsetof(bl_params, member), SPEC_DOUBLE, lo, hi                                      \
+    }
+#define SPEC_I(key, member, lo, hi)                                                                \
+    {                                                                                              \
+        key, offsetof(bl_params, member), SPEC_INT, lo, hi                                         \
+    }
+#define ANY DBL_MAX
+
+static const spec_field fields[] = {
+    SPEC_I("n_joints", n_joints, 1, BL_MAX_JOINTS),
+    SPEC_D("period", period, DBL_MIN, ANY),
+    SPEC_I("substeps", substeps, 1, BL_MAX_SUBSTEPS),
+    SPEC_I("flush_tiny", flush_tiny, 0, 1),
+    SPEC_D("kp", ctl.kp, 0, ANY),
+    SPEC_D("kv", ctl.kv, 0, ANY),
+    SPEC_D("kd", ctl.kd, 0, ANY),
+    SPEC_D("pe", ctl.pe, 0, ANY),
+    SPEC_D("alpha", ctl.alpha, DBL_MIN, ANY),
+    SPEC_I("d1", ctl.d1, 0, BL_MAX_DELAY),
+    SPEC_I("d2", ctl.d2, 0, BL_MAX_DELAY),
+    SPEC_I("velocity", ctl.velocity, BL_VEL_EXACT, BL_VEL_FILTERED),
+    SPEC_D("filter_a", ctl.filter_a, -ANY, ANY),
+    SPEC_I("actuation", ctl.actuation, BL_ACT_IMMEDIATE, BL_ACT_NEXT_SAMPLE),
+    SPEC_D("u_max", ctl.u_max, -ANY, ANY),
+    SPEC_I("has_encoder", sensor.has_encoder, 0, 1),
+    SPEC_D("rad_per_count", sensor.rad_per_count, -ANY, ANY),
+    SPEC_I("register_bits", sensor.register_bits, BL_MIN_REGISTER_BITS, BL_MAX_REGISTER_BITS),
+    SPEC_I("has_force", sensor.has_force, 0, 1),
+    SPEC_D("sensitivity", sensor.sensitivity, -ANY, ANY),
+    SPEC_D("arm", sensor.arm, -ANY, ANY),
+    SPEC_D("noise_std", sensor.noise_std, 0, ANY),
+    SPEC_D("limit_position", limits.position, -ANY, ANY),
+    SPEC_D("limit_velocity", limits.velocity, -ANY, ANY),
+    SPEC_D("limit_command", limits.command, -ANY, ANY),
+    SPEC_D("limit_tracking", limits.tracking, -ANY, ANY),
+    SPEC_I("tracking_periods", limits.tracking_periods, 1, BL_MAX_COUNT_PERIODS),
+    SPEC_I("reset_periods", reset_periods, 1, BL_MAX_COUNT_PERIODS),
+    SPEC_D("engage_periods", engage_periods, -ANY, ANY),
+    SPEC_D("engage_step_max", engage_step_max, -ANY, ANY),
+};
+
+static int read_field(PyObject *spec, const spec_field *f, bl_params *p)
+{
+    char *at = (char *)p + f->offset;
+    if (f->type == SPEC_DOUBLE) {
+        double x;
+        if (get_double(spec, f->key, &x))
+            return -1;
+        if (!isfinite(x) || x < f->lo || x > f->hi) {
+            PyErr_Format(PyExc_ValueError, "loop spec: '%s' = %R is out of range", f->key,
+                         PyDict_GetItemString(spec, f->key));
+            return -1;
+        }
+        *(double *)at = x;
+    } else {
+        long long x; /* range-checked before narrowing to int: 2**32 must not become 0 */
+        if (bl_py_get_int(spec, f->key, &x))
+            return -1;
+        if ((double)x < f->lo || (double)x > f->hi) {
+            PyErr_Format(PyExc_ValueError, "loop spec: '%s' = %lld is out of range %.0f..%.0f",
+                         f->key, x, f->lo, f->hi);
+            return -1;
+        }
+        *(int *)at = (int)x;
+    }
+    return 0;
+}
+
+int bl_spec_parse(PyObject *spec, bl_params *p, double **t, double **f)
+{
+    PyObject *plants, *pt, *pf;
+    long long seed_lo, seed_hi;
+    Py_ssize_t np_;
+    size_t i;
+    memset(p, 0, sizeof *p);
+    *t = *f = NULL;
+    for (i = 0; i < sizeof fields / sizeof fields[0]; i++)
+        if (read_field(spec, &fields[i], p))
+            return -1;
+    if (bl_py_get_int(spec, "seed_lo", &seed_lo) || bl_py_get_int(spec, "seed_hi", &seed_hi))
+        return -1;
+    p->seed = ((uint64_t)seed_hi << 32) | (uint64_t)(uint32_t)seed_lo;
+    {
+        double home[2];
+        if (get_doubles(spec, "enc_home", home, 2))
+            return -1;
+        if (!(fabs(home[0]) < 4e18 && fabs(home[1]) < 4e18)) {
+            PyErr_SetString(PyExc_ValueError, "loop spec: enc_home out of range");
+            return -1;
+        }
+        p->sensor.home[0] = (int64_t)home[0];
+        p->sensor.home[1] = (int64_t)home[1];
+    }
+
+    plants = PyDict_GetItemString(spec, "plant");
+    if (!plants || !PyList_Check(plants) || PyList_GET_SIZE(plants) != 2) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: 'plant' must be a list [master, slave]");
+        return -1;
+    }
+    if (parse_plant(PyList_GET_ITEM(plants, 0), &p->plant[0]) ||
+        parse_plant(PyList_GET_ITEM(plants, 1), &p->plant[1]))
+        return -1;
+
+    pt = PyDict_GetItemString(spec, "profile_t");
+    pf = PyDict_GetItemString(spec, "profile_f");
+    if (!pt || !pf) {
+        PyErr_SetString(PyExc_KeyError, "loop spec: missing 'profile_t'/'profile_f'");
+        return -1;
+    }
+    np_ = PySequence_Size(pt);
+    if (np_ < 0 || PySequence_Size(pf) != np_) {
+        PyErr_SetString(PyExc_ValueError, "loop spec: profile_t and profile_f differ in length");
+        return -1;
+    }
+    *t = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
+    *f = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
+    if (!*t || !*f || get_doubles(spec, "profile_t", *t, np_) ||
+        get_doubles(spec, "profile_f", *f, np_)) {
+        PyMem_Free(*t);
+        PyMem_Free(*f);
+        *t = *f = NULL;
+        if (!PyErr_Occurred())
+            PyErr_NoMemory();
+        return -1;
+    }
+    p->profile.n = (int)np_;
+    return 0;
+}
