@@ -1,0 +1,100 @@
+"""Type stub of bilateral._rt, the C core (rt_ext/).  The constants are the contract with the
+Python side (rt_ext/bilateral_rt.h; tests/test_contract.py compares the two)."""
+
+from collections.abc import Sequence
+from typing import Any
+
+Buffer = Any  # a writable float64 buffer (numpy array); collections.abc.Buffer is 3.12+
+
+ACT_IMMEDIATE: int
+ACT_NEXT_SAMPLE: int
+CAN_BUS_GONE: int
+CAN_BUS_OFF: int
+CAN_DRIVE_FAULT: int
+CAN_EMCY: int
+CAN_ENCODER_BITS: int
+CAN_ERROR_PASSIVE: int
+CAN_NOT_ENABLED: int
+CAN_TPDO_MISSING: int
+CAN_TPDO_STALE: int
+CAN_TX_ERROR: int
+FAULT_COMMAND: int
+FAULT_DRIVER: int
+FAULT_ESTOP: int
+FAULT_HEARTBEAT: int
+FAULT_NONFINITE: int
+FAULT_OVERRUN: int
+FAULT_PERIOD: int
+FAULT_POSITION: int
+FAULT_STALL: int
+FAULT_TRACKING: int
+FAULT_VELOCITY: int
+HEADER_FIELDS: tuple[str, ...]
+HIST_BINS: int
+JOINT_FIELDS: tuple[str, ...]
+MAX_COUNT_PERIODS: int
+MAX_DELAY: int
+MAX_JOINTS: int
+MAX_REGISTER_BITS: int
+MAX_SUBSTEPS: int
+MIN_REGISTER_BITS: int
+MODE_CONTACT: int
+MODE_FREE: int
+STATE_ARMED: int
+STATE_CONFIGURED: int
+STATE_ENGAGING: int
+STATE_FAULT: int
+STATE_RUNNING: int
+STATE_STOPPED: int
+STATE_STOPPING: int
+SYNC_COUNTER_MAX: int
+TINY: float
+VEL_DIFFERENCE: int
+VEL_EXACT: int
+VEL_FILTERED: int
+WIRE_COMMAND_MAX_STEPS: float
+WIRE_COMMAND_STEPS_PER_V: float
+WIRE_FORCE_MAX_STEPS: float
+WIRE_FORCE_STEPS_PER_N: float
+
+def probe_rt(priority: int, /) -> int:
+    """0 when a thread can get SCHED_FIFO at this priority, else the errno."""
+
+def filter_run(a: float, x: Buffer, y: Buffer, y0: float, /) -> None:
+    """The controller's velocity smoother over a float64 buffer, into y."""
+
+def gauss(seed: int, stream: int, out: Buffer, /) -> None:
+    """The sensor noise stream (splitmix64 + Box-Muller) into a float64 buffer."""
+
+class Loop:
+    """The C loop: Loop(spec) with the dict built by bilateral.model.loop_spec()."""
+
+    k: int
+    stride: int
+    def __init__(self, spec: dict[str, Any]) -> None: ...
+    def run(self, out: Buffer, n: int) -> None:
+        """n lock-step periods (GIL released), records into out[n * stride]."""
+    def reset(self) -> None: ...
+    def command(self, estop: bool | None = None, reset: bool = False) -> None:
+        """E-stop and reset between lock-step batches."""
+    def status(self) -> dict[str, int]:
+        """Lock-step only: periods, fault, fault_active, state, reset_pending."""
+    def sense(self, t: float, out: Buffer, /) -> None: ...
+    def advance(self, t: float, applied: Buffer, n_sub: int = -1, /) -> None: ...
+    def attach_can(self, bus: Any, fd: int, master_nodes: Sequence[int],
+                   slave_nodes: Sequence[int], wait_s: float, missing_limit: int, /) -> None: ...
+    def can_stats(self) -> dict[str, int]:
+        """The can driver's published counters and first fault cause (safe while it runs)."""
+
+class RealTime:
+    """The hard-period runner of a Loop: RealTime(loop, params)."""
+
+    def __init__(self, loop: Loop, params: dict[str, int]) -> None: ...
+    def start(self) -> dict[str, int]: ...
+    def command(self, **fields: float) -> None:
+        """Write the mailbox: kp, kv, kd, pe, tmax_ns, estop, stop, force_stop, reset, ..."""
+    def heartbeat(self) -> None: ...
+    def drain(self, out: Buffer, /) -> int: ...
+    def join(self, timeout: float = -1, /) -> bool: ...
+    def status(self) -> dict[str, Any]: ...
+    def histogram(self, out: Buffer, /) -> None: ...
