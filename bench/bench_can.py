@@ -40,7 +40,7 @@ def emulator(channel, mode):
 def rt(tmp, seconds, sets):
     out = os.path.join(tmp, f"{uuid.uuid4().hex[:6]}.mcap")
     subprocess.run(CLI + ["run", RIG, "-q", "--duration", str(seconds), "--out", out,
-                          "--socket", out + ".sock", *sum((["--set", s] for s in sets), [])],
+                          "--socket", out + ".sock", *[a for s in sets for a in ("--set", s)]],
                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=120)
     t = read_trace(out)
     return t.column("compute_ns") / 1e3, t.summary.get("can", {}), len(t.rows)
@@ -76,12 +76,16 @@ def main():
         sim_rate = len(rows) / (time.perf_counter() - t0)
 
     print(f"real time, 1 kHz, {a.seconds:g} s: the loop's time per period (wake to RPDOs sent)")
-    print(f"  sim driver (baseline)    p50 {np.percentile(base, 50):7.1f} us  p99 {np.percentile(base, 99):7.1f} us")
-    print(f"  can driver + emulator    p50 {np.percentile(comp, 50):7.1f} us  p99 {np.percentile(comp, 99):7.1f} us"
+    print(f"  sim driver (baseline)    p50 {np.percentile(base, 50):7.1f} us"
+          f"  p99 {np.percentile(base, 99):7.1f} us")
+    print(f"  can driver + emulator    p50 {np.percentile(comp, 50):7.1f} us"
+          f"  p99 {np.percentile(comp, 99):7.1f} us"
           f"  (round trip SYNC -> TPDO -> RPDO)")
-    print(f"  late TPDOs (after the {config.load(RIG).can.tpdo_wait_us:g} us wait): {stats.get('stale')} "
+    print(f"  late TPDOs (after the {config.load(RIG).can.tpdo_wait_us:g} us wait): "
+          f"{stats.get('stale')} "
           f"of {2 * n}; periods {n}")
-    print(f"lock-step: over the bus {bus_rate:,.0f} periods/s, in-process sim {sim_rate:,.0f} periods/s "
+    print(f"lock-step: over the bus {bus_rate:,.0f} periods/s, "
+          f"in-process sim {sim_rate:,.0f} periods/s "
           f"({sim_rate / bus_rate:,.0f}x)")
 
 

@@ -94,7 +94,10 @@ def drive(bus, periods: int) -> tuple[float, list[float]]:
     want = {P.TPDO1_BASE + M, P.TPDO1_BASE + S}
     lat = []
     send, recv = bus.send, bus.recv
-    mk = lambda cid, data: can.Message(arbitration_id=cid, data=data, is_extended_id=False)
+
+    def mk(cid, data):
+        return can.Message(arbitration_id=cid, data=data, is_extended_id=False)
+
     t_start = time.perf_counter()
     for k in range(periods):
         counter = P.sync_counter(k)
@@ -190,7 +193,7 @@ def c_controller_run(periods: int) -> dict | None:
         if not hasattr(_rt.Loop, "attach_can"):
             return None
         cfg = config.load(rig)
-    except Exception:
+    except Exception:  # noqa: BLE001 - no rig or no CAN in this build: skip, do not fail
         return None
     channel = f"bench-{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen([sys.executable, "-c", EMULATOR, "bilateral", channel],
@@ -222,7 +225,10 @@ def paced_run(responder: str, periods: int, period: float, wait: float) -> dict:
     ctl = can.Bus(interface="bilateral", channel=channel)
     proc = subprocess.Popen([sys.executable, "-c", code, "bilateral", channel],
                             stderr=subprocess.PIPE)
-    mk = lambda cid, data: can.Message(arbitration_id=cid, data=data, is_extended_id=False)
+
+    def mk(cid, data):
+        return can.Message(arbitration_id=cid, data=data, is_extended_id=False)
+
     want = {P.TPDO1_BASE + M, P.TPDO1_BASE + S}
     late = run = longest = 0
     try:
@@ -281,7 +287,7 @@ def main() -> None:
         if kind == "bilateral":
             try:
                 can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:6]}").shutdown()
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001 - any failure means: not available
                 print(f"bilateral: not available ({e})")
                 continue
         res = {}

@@ -66,7 +66,8 @@ def lsim_rate(cfg, n):
 
 
 def main():
-    print(f"machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}")
+    print(f"machine: {platform.machine()} {platform.processor() or ''} "
+          f"python {platform.python_version()}")
     for preset in ("paper-simulation", "paper-experiment"):
         cfg = config.load(preset)
         spec = model.loop_spec(cfg)

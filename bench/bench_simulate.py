@@ -28,7 +28,8 @@ def median_time(cmd, cwd):
 def main():
     with tempfile.TemporaryDirectory() as d:
         base = median_time([sys.executable, "-c", "pass"], d)
-        imp = median_time([sys.executable, "-c", "import bilateral.cli, bilateral.sim, bilateral.trace"], d)
+        imp = median_time([sys.executable, "-c",
+                           "import bilateral.cli, bilateral.sim, bilateral.trace"], d)
         sim = median_time([sys.executable, "-m", "bilateral.cli", "simulate", "paper-experiment",
                            "-q", "--out", os.path.join(d, "t.mcap")], d)
         size = os.path.getsize(os.path.join(d, "t.mcap"))

@@ -30,8 +30,9 @@ def main():
     for preset in ("paper-experiment", "paper-simulation"):
         cfg = config.load(preset)
         loop = stability.LinearLoop.from_config(cfg)
-        one = median_time(lambda: stability.spectral_radius(loop, cfg.period, "released-free"), 50)
-        full = median_time(lambda: stability.limits(cfg))
+        one = median_time(lambda loop=loop, cfg=cfg:
+                          stability.spectral_radius(loop, cfg.period, "released-free"), 50)
+        full = median_time(lambda cfg=cfg: stability.limits(cfg))
         print(f"{preset}: exact T_max, all {len(loop.modes())} modes: {full * 1e3:7.1f} ms "
               f"(one spectral radius {one * 1e6:.0f} us; {full / one:.0f} evaluations' worth)")
 

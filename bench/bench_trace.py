@@ -26,8 +26,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from bilateral import record  # noqa: E402
-from bilateral.trace import TraceWriter, read_trace  # noqa: E402
+from bilateral import record
+from bilateral.trace import TraceWriter, read_trace
 
 
 def make_rows(n_joints: int, n: int) -> np.ndarray:

@@ -32,9 +32,11 @@ def main():
                 cells = [ms(r["modes"].get(m, {}).get("T_max")) if m in r["modes"] else "-"
                          for m in stability.MODES]
                 sims = " / ".join(v["outcome"] for v in (r["validation"] or []))
-                mark = " (preset)" if (d == cfg_default(preset)[0] and act == cfg_default(preset)[1]) else ""
+                is_preset = d == cfg_default(preset)[0] and act == cfg_default(preset)[1]
+                mark = " (preset)" if is_preset else ""
                 print(f"| {preset}{mark} | {d} | {act} | {ms(r['eq21_T_max']['min'])} | "
-                      + " | ".join(cells) + f" | {ms(r['T_max'])} ({r['critical_mode']}) | {sims} |")
+                      + " | ".join(cells)
+                      + f" | {ms(r['T_max'])} ({r['critical_mode']}) | {sims} |")
 
 
 def cfg_default(preset):

@@ -9,13 +9,14 @@ file.  Every error is one line on stderr that names what is wrong and where.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import stat
-
-import numpy as np
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from . import __version__
 from .errors import BilateralError, ConfigError
@@ -172,7 +173,8 @@ def cmd_simulate(args) -> int:
         result = acc.result()
         if writer:
             level = "info" if result["verdict"] == "stable" else "warning"
-            writer.log(done * cfg.period, level, f"verdict: {result['verdict']}: {result['reason']}")
+            writer.log(done * cfg.period, level,
+                       f"verdict: {result['verdict']}: {result['reason']}")
             writer.close(summary=result)
         ok = True
     except TraceWriteError as e:
@@ -241,7 +243,7 @@ def _drive_critical_mode(cfg, gate):
     if gate.ok or not gate.mode.startswith("released") or cfg.operator.release is not None:
         return cfg, ""
     bp = cfg.operator.force.breakpoints()
-    last = max([t1 for (t0, f0), (t1, f1) in zip(bp, bp[1:]) if f1 != f0], default=0.0)
+    last = max([t1 for (t0, f0), (t1, f1) in itertools.pairwise(bp) if f1 != f0], default=0.0)
     # a profile constant from t = 0 (a step at 0) has its last change at 0: letting go then
     # would mean the operator never pushed at all
     t = last if 0 < last < 0.9 * cfg.duration else 0.5 * cfg.duration
@@ -389,7 +391,8 @@ def _print_analysis(cfg, r: dict) -> None:
                 p(f"      {v['factor']:g} T_max: not run: {v['measure']}")
                 continue
             agree = "agrees with" if v["agrees_with_linear"] else "DISAGREES with"
-            p(f"      {v['factor']:g} T_max = {v['period'] * 1e3:.4g} ms (rho {v['spectral_radius']:.6f}):"
+            p(f"      {v['factor']:g} T_max = {v['period'] * 1e3:.4g} ms "
+              f"(rho {v['spectral_radius']:.6f}):"
               f" {v['outcome']} over {v['periods']} periods; {v['measure']}; {agree} the "
               "linear analysis")
     if "suggest" in r:
@@ -399,7 +402,8 @@ def _print_analysis(cfg, r: dict) -> None:
         kp = f"{s['kp']:.5g}" if s["kp"] is not None else s["kp_note"]
         p(f"      largest Kp at {cfg.period * 1e3:g} ms: {kp}")
     if "map" in r:
-        p(f"  map: {' x '.join(r['map']['axes'])}, {r['map']['points']} points -> {r['map']['plot']}")
+        p(f"  map: {' x '.join(r['map']['axes'])}, {r['map']['points']} points -> "
+          f"{r['map']['plot']}")
 
 
 # ---- run and ctl ------------------------------------------------------------------------------
@@ -614,7 +618,7 @@ def _inspect(args, path, other, staged, insp, plots):
     except ValueError as e:
         why = str(e).removeprefix(f"{path}: ")
         if not checking:
-            raise ConfigError(path, 0, "trace", why)
+            raise ConfigError(path, 0, "trace", why) from None
         # the integrity report is what a user of --check needs most when nothing is left to
         # summarise (a run killed within its first chunk, a destroyed start)
         report = None
@@ -641,7 +645,7 @@ def _inspect(args, path, other, staged, insp, plots):
             else:
                 rep = trace_check.check(path)
         except ValueError as e:
-            raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: "))
+            raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: ")) from None
         if args.recover and failed is None and report is None:
             # a trace of no period is no recovery
             failed = "no complete period survived: nothing to recover"
@@ -671,9 +675,10 @@ def _inspect(args, path, other, staged, insp, plots):
         try:
             cmp = trace_diff.compare(path, other, args.tolerance, fields=args.fields or "present")
         except trace_diff.FieldsError as e:
-            raise ConfigError("--fields", 1, "fields", str(e))
+            raise ConfigError("--fields", 1, "fields", str(e)) from None
         except ValueError as e:
-            raise ConfigError(other, 0, "--against", str(e).removeprefix(f"{other}: "))
+            raise ConfigError(other, 0, "--against",
+                              str(e).removeprefix(f"{other}: ")) from None
         doc["comparison"] = cmp.to_dict()
         lines += cmp.lines()
         if not cmp.same:
@@ -799,7 +804,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("ctl", help="talk to a running `bilateral run`")
     c.add_argument("action", choices=("status", "estop", "reset", "set", "stop"))
-    c.add_argument("assignment", nargs="?", metavar="KEY=VALUE", help="for set, e.g. controller.kp=7")
+    c.add_argument("assignment", nargs="?", metavar="KEY=VALUE",
+                   help="for set, e.g. controller.kp=7")
     c.add_argument("--release", action="store_true", help="with estop: release it")
     c.add_argument("--socket", help="control socket path")
     c.add_argument("--timeout", type=float, default=None, metavar="S",

@@ -19,10 +19,11 @@ import math
 import os
 import re
 import stat
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, is_dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, NoReturn, Sequence
+from typing import Any, NoReturn
 
 import yaml
 
@@ -270,9 +271,9 @@ class Can:
     master_node: int = 1             # node ids; joint j of a side is base + j
     slave_node: int = 2
     tpdo_wait_us: float = 800.0      # real time: longest wait for the TPDOs after SYNC
-    lockstep_timeout: float = 2.0    # lock-step: how long to wait for a TPDO before counting it missing
+    lockstep_timeout: float = 2.0    # lock-step: wait this long for a TPDO, then count it missing
     tpdo_missing_limit: int = 3      # consecutive periods a drive may miss before the loop faults
-    drive_watchdog_ms: int = 50      # written to the drives (0x2010): command missing -> zero, fault
+    drive_watchdog_ms: int = 50      # written to the drives (0x2010): no command -> zero, fault
     heartbeat_ms: int = 100          # written to the drives (0x1017)
     sdo_timeout: float = 1.0         # s, per SDO transfer during set-up
 
@@ -655,7 +656,8 @@ class _Walk:
                                       f"keys must be strings, got {_got(key)}")
                 if key in out:
                     raise ConfigError(*where, _dotted(path + (key,)),
-                                      f"duplicate key (first on line {origins.keys[path + (key,)][1]})")
+                                      "duplicate key (first on line "
+                                      f"{origins.keys[path + (key,)][1]})")
                 origins.keys[path + (key,)] = where
                 out[key] = self.node(value_node, path + (key,), enclosing)
             return out
@@ -716,7 +718,8 @@ def _apply_overrides(data: dict, origins: _Origins, overrides: Sequence[str],
                 origins.replace(tuple(parts[: j + 1]), {}, where)
             elif not isinstance(node[part], dict):
                 raise ConfigError(label, i, key,
-                                  f"{'.'.join(parts[: j + 1])} is {_got(node[part])}, not a mapping")
+                                  f"{'.'.join(parts[: j + 1])} is {_got(node[part])}, "
+                                  "not a mapping")
             node = node[part]
         node[parts[-1]] = value
         origins.replace(tuple(parts), value, where)
@@ -755,7 +758,7 @@ def _got(v: Any) -> str:
         return _short(v)
     try:
         text = repr(v)
-    except Exception:   # a foreign object from load_dict: its repr is not ours to trust
+    except Exception:  # noqa: BLE001 - a foreign object from load_dict: its repr is not ours
         return f"a {type(v).__name__}"
     return text if len(text) <= 40 else text[:37] + "..."
 
@@ -784,7 +787,8 @@ class _Check:
                           at=self.origins.of_key(path + (k,)))
         for k in required:
             if k not in value:
-                self.fail(path + (k,), f"missing required key{context}", at=self.origins.of_key(path))
+                self.fail(path + (k,), f"missing required key{context}",
+                          at=self.origins.of_key(path))
         return value
 
     def number(self, path: Key, v: Any, *, gt: float | None = None, ge: float | None = None,
@@ -923,7 +927,7 @@ def _can(c: _Check, path: Key, v: Any) -> Can:
     )
 
 
-def _check_can(c: _Check, cfg: "Config") -> None:
+def _check_can(c: _Check, cfg: Config) -> None:
     """What the CAN path cannot do, said before anything opens a bus."""
     ctl = cfg.controller
     if ctl.actuation != "next_sample":
@@ -993,7 +997,8 @@ def _realtime(c: _Check, path: Key, v: Any, period: float) -> RealTime:
     spin = c.number(path + ("spin_us",), m.get("spin_us", d.spin_us), ge=0)
     if spin * 1e-6 >= period:
         c.fail(path + ("spin_us",), f"must be below the period ({period * 1e6:g} us), got {spin:g}")
-    ring = c.integer(path + ("ring_capacity",), m.get("ring_capacity", d.ring_capacity), 16, 1 << 24)
+    ring = c.integer(path + ("ring_capacity",), m.get("ring_capacity", d.ring_capacity),
+                     16, 1 << 24)
     if ring & (ring - 1):
         c.fail(path + ("ring_capacity",), f"must be a power of two, got {ring}")
     max_stall = m.get("max_stall")
@@ -1001,7 +1006,8 @@ def _realtime(c: _Check, path: Key, v: Any, period: float) -> RealTime:
         priority=c.integer(path + ("priority",), m.get("priority", d.priority), 1, 99),
         cpu=None if cpu is None else c.integer(path + ("cpu",), cpu, 0, 4095),
         spin_us=spin,
-        overrun_policy=c.choice(path + ("overrun_policy",), m.get("overrun_policy", d.overrun_policy),
+        overrun_policy=c.choice(path + ("overrun_policy",),
+                                m.get("overrun_policy", d.overrun_policy),
                                 OVERRUN_POLICIES),
         overrun_limit=c.integer(path + ("overrun_limit",), m.get("overrun_limit", d.overrun_limit),
                                 1, 1_000_000),
@@ -1080,7 +1086,8 @@ _PHYSICAL_FORM = ("mass", "damping")
 
 def _plants(c: _Check, path: Key, v: Any) -> Plants:
     m = c.mapping(path, v, ("master", "slave"), ("master", "slave"))
-    return Plants(_plant(c, path + ("master",), m["master"]), _plant(c, path + ("slave",), m["slave"]))
+    return Plants(_plant(c, path + ("master",), m["master"]),
+                  _plant(c, path + ("slave",), m["slave"]))
 
 
 def _plant(c: _Check, path: Key, v: Any) -> Plant:
@@ -1162,7 +1169,8 @@ def _force(c: _Check, path: Key, v: Any) -> ForceProfile:
     if kind == "table":
         pts = m["points"]
         if not isinstance(pts, (list, tuple)) or not pts:
-            c.fail(path + ("points",), f"expected a non-empty list of [time, force] pairs, got {_got(pts)}")
+            c.fail(path + ("points",),
+                   f"expected a non-empty list of [time, force] pairs, got {_got(pts)}")
         points = []
         for i, p in enumerate(pts):
             pp = path + ("points", i)
@@ -1187,7 +1195,8 @@ def _environment(c: _Check, path: Key, v: Any) -> Environment:
                                       hi=MAX_POSITION, unit=" rad"),
                     stiffness=c.number(wp + ("stiffness",), w["stiffness"], ge=0, hi=BIG),
                     damping=c.number(wp + ("damping",), w["damping"], ge=0, hi=BIG))
-    return Environment(wall=wall, substeps=c.integer(path + ("substeps",), m.get("substeps", 10), 1, 1000))
+    return Environment(wall=wall, substeps=c.integer(path + ("substeps",), m.get("substeps", 10),
+                                                     1, 1000))
 
 
 def _sensors(c: _Check, path: Key, v: Any) -> Sensors:
@@ -1200,7 +1209,8 @@ def _sensors(c: _Check, path: Key, v: Any) -> Sensors:
         # The C core keeps counts in 32-bit registers.
         encoder = Encoder(counts_per_rev=c.integer(ep + ("counts_per_rev",), e["counts_per_rev"],
                                                    1, 2**31 - 1),
-                          register_bits=c.integer(ep + ("register_bits",), e["register_bits"], 2, 32))
+                          register_bits=c.integer(ep + ("register_bits",), e["register_bits"],
+                                                  2, 32))
     force = m.get("force")
     if force is not None:
         fp = path + ("force",)

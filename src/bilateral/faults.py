@@ -45,8 +45,8 @@ def describe_driver(stats: dict | None) -> str:
     what = CAN_CAUSES.get(kind, f"cause {kind}")
     node = f"drive {stats['fault_node']}: " if stats["fault_node"] else "bus: "
     code = stats["fault_code"]
-    detail = {1: f" for {code} periods", 9: f" for {code} periods", 2: f" 0x{code:04x}", 3: f" 0x{code:04x}",
-              4: f" 0x{code:04x}"}.get(kind, "")
+    detail = {1: f" for {code} periods", 9: f" for {code} periods", 2: f" 0x{code:04x}",
+              3: f" 0x{code:04x}", 4: f" 0x{code:04x}"}.get(kind, "")
     if kind == 2:
         from .can import protocol
 

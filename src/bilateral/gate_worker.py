@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     except RecursionError:
         reply = {"ok": False, "reason": "bad_input",
                  "error": f"{LABEL}: {key}: the value is nested too deeply"}
-    except Exception as e:   # one line back to the daemon, never a traceback
+    except Exception as e:  # noqa: BLE001 - one line back to the daemon, never a traceback
         reply = {"ok": False, "reason": "failed",
                  "error": f"{LABEL}: {key}: {type(e).__name__}: {str(e)[:200]}"}
     sys.stdout.write(json.dumps(reply) + "\n")

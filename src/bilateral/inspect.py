@@ -13,8 +13,8 @@ Which signals are judged: a simulated trace carries the plant's truth (``q``, ``
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
 
 import numpy as np
 import yaml
@@ -286,7 +286,7 @@ class TraceSummary:
         self.latency.update(lat)
         self.late += int((lat > LATE_NS).sum())
         self.compute.update(rows[:, c("compute_ns")])
-        for s, cnt in zip(*np.unique(rows[:, c("state")], return_counts=True)):
+        for s, cnt in zip(*np.unique(rows[:, c("state")], return_counts=True), strict=True):
             self.states[int(s)] = self.states.get(int(s), 0) + int(cnt)
 
     # -- the report
@@ -503,10 +503,11 @@ class CsvExport:
     the trace's values bit for bit; integer fields are written as integers, NaN as ``nan``.
     """
 
-    INTEGER = {"k", "wake_latency_ns", "compute_ns", "overruns", "fault", "state", "enc_reg"}
+    INTEGER = frozenset({"k", "wake_latency_ns", "compute_ns", "overruns", "fault", "state",
+                         "enc_reg"})
 
     def __init__(self, out, n_joints: int):
-        self.file = open(out, "w", newline="")
+        self.file = open(out, "w", newline="")  # noqa: SIM115 - close() closes it
         names = record.column_names(n_joints)
         self.int_cols = [i for i, n in enumerate(names)
                          if n.split("[")[0].split(".")[-1] in self.INTEGER]
@@ -597,7 +598,8 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
             p(f"            ... {len(ev) - max_events} more (--json lists all)")
     a, d1, d2 = tr["alpha"], tr["forward_delay"], tr["backward_delay"]
     for j, (ps, pm_, fo, fc) in enumerate(zip(tr["position_slave"], tr["position_master"],
-                                              tr["force"], tr["force_in_contact"])):
+                                              tr["force"], tr["force_in_contact"],
+                                              strict=True)):
         jn = f" joint {j}" if len(tr["position_slave"]) > 1 else ""
         p(f"  tracking{jn}  slave  {a:g} q_m[k-{d1}] - q_s[k]: RMS {_num(ps['rms'])} rad, "
           f"max {_num(ps['max'])} rad at {_t(ps['max_t'])}")

@@ -207,7 +207,7 @@ class JsonLineServer:
         next in line.  That client is dropped and the error logged once."""
         try:
             fn(*args)
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 - the docstring says why
             self._internal(e)
             c = args[0] if isinstance(args[0], _Conn) else getattr(args[0], "data", None)
             if isinstance(c, _Conn):
@@ -332,7 +332,7 @@ class JsonLineServer:
             return
         try:
             reply = self.handler(req)
-        except Exception as e:   # a bug in the handler: the server must go on serving
+        except Exception as e:  # noqa: BLE001 - a bug in the handler: serving goes on
             reply = self._internal(e)
         if isinstance(reply, Future):
             c.pending = reply
@@ -369,7 +369,7 @@ class JsonLineServer:
                 continue
             try:
                 reply = f.result()
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001 - as in _request: serving goes on
                 reply = self._internal(e)
             self._queue(c, reply)
             self._pump(c)

@@ -46,7 +46,7 @@ class Lock:
         self.path, self.what = path, what
         self.fd: int | None = None
 
-    def acquire(self) -> "Lock":
+    def acquire(self) -> Lock:
         d = os.path.dirname(self.path)
         try:
             os.makedirs(d, mode=0o1777 if d.startswith(("/run/lock", "/var/lock")) else 0o700,
@@ -106,7 +106,7 @@ class Claims:
         self.locks = locks
         self.held: list[Lock] = []
 
-    def acquire(self) -> "Claims":
+    def acquire(self) -> Claims:
         try:
             for lk in self.locks:
                 self.held.append(lk.acquire())

@@ -152,8 +152,8 @@ def paper_figure(series: dict, path, *, title: str = "", wall: float | None = No
     ax[2].set_xlabel("time (s)")
     ax[2].set_title("Fig. 5 - master and slave forces", fontsize=10, loc="left")
 
-    for i, a in enumerate(ax):
-        for te, label in faults:
+    for a in ax:
+        for te, _ in faults:
             a.axvline(te, color="tab:purple", ls="--", lw=0.9,
                       label="fault" if te == faults[0][0] else None)
         a.grid(alpha=0.3)

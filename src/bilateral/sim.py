@@ -7,7 +7,7 @@ batch: ``Loop.run`` releases the GIL and runs the whole batch in C.
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 

@@ -21,6 +21,7 @@ to show how much those matter.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, replace
 from functools import lru_cache
@@ -83,7 +84,7 @@ class LinearLoop:
     has_wall: bool
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "LinearLoop":
+    def from_config(cls, cfg: Config) -> LinearLoop:
         c, w = cfg.controller, cfg.environment.wall
         return cls(
             m_m=cfg.plant.master.mass, b_m=cfg.plant.master.damping,
@@ -308,7 +309,8 @@ def _resonances(loop: LinearLoop, mode: str, lo: float, hi: float) -> list[float
     unstable bands sit there, and a geometric grid can step over them."""
     held, contact = mode.startswith("held"), mode.endswith("contact")
     out = []
-    for m, b, k, bg in ((loop.m_m, loop.b_m, loop.op_k if held else 0.0, loop.op_b if held else 0.0),
+    for m, b, k, bg in ((loop.m_m, loop.b_m, loop.op_k if held else 0.0,
+                         loop.op_b if held else 0.0),
                         (loop.m_s, loop.b_s, loop.wall_k if contact else 0.0,
                          loop.wall_b if contact else 0.0)):
         lam = np.linalg.eigvals(model.side_matrices(m, b, k, bg)[0])
@@ -336,17 +338,18 @@ def find_limit(loop: LinearLoop, mode: str, period: float, scan=None) -> Limit:
     if scan:
         lo, hi = scan
     n = max(8, int(SCAN_POINTS_PER_DECADE * math.log10(hi / lo)) + 1)
-    grid = sorted(set([float(T) for T in np.geomspace(lo, hi, n)] + _resonances(loop, mode, lo, hi)))
+    grid = sorted(set([float(T) for T in np.geomspace(lo, hi, n)]
+                      + _resonances(loop, mode, lo, hi)))
     rho = lambda T: spectral_radius(loop, T, mode)  # noqa: E731
     r = [rho(T) for T in grid]
     # refine intervals that come close to the boundary without crossing it on the grid
     extra = []
-    for a, b, ra, rb in zip(grid, grid[1:], r, r[1:]):
+    for (a, b), (ra, rb) in zip(itertools.pairwise(grid), itertools.pairwise(r), strict=True):
         # rising toward 1 (at small T the radius falls away from 1 and needs nothing)
         if _is_stable(ra) and _is_stable(rb) and rb > 0.98 and rb > ra:
             extra += [float(x) for x in np.geomspace(a, b, 5)[1:-1]]
     if extra:
-        pts = sorted(zip(grid + extra, r + [rho(T) for T in extra]))
+        pts = sorted(zip(grid + extra, r + [rho(T) for T in extra], strict=True))
         grid, r = [p[0] for p in pts], [p[1] for p in pts]
     n = len(grid)
     stable = [_is_stable(x) for x in r]
@@ -395,7 +398,7 @@ def eq21(cfg: Config) -> dict:
     for side in ("master", "slave"):
         b = getattr(cfg.plant, side).damping
         slack = b - 2 * c.kd + 2 * c.pe + 2 * c.kv
-        if c.kp > 0:
+        if c.kp > 0:  # noqa: SIM108 - one nested ternary would hide the two cases
             t = slack / c.kp if slack > 0 else 0.0
         else:
             t = math.inf if slack > 0 else 0.0
@@ -431,7 +434,7 @@ class GateResult:
 def gate(cfg: Config, lims: dict[str, Limit] | None = None) -> GateResult:
     """Refuse a period at or above the exact T_max of any mode."""
     lims = lims or limits(cfg)
-    worst = min(lims.values(), key=lambda l: l.T_max)
+    worst = min(lims.values(), key=lambda lim: lim.T_max)
     T = cfg.period
     margin = 1.0 - T / worst.T_max if worst.T_max > 0 and not math.isinf(worst.T_max) else (
         1.0 if math.isinf(worst.T_max) else -math.inf)
@@ -533,7 +536,8 @@ def nonlinear_check(cfg: Config, mode: str, T: float, rho: float) -> dict:
                else "bounded, did not decay")
     notes = []
     sat = c.controller.saturation
-    if sat is not None and np.any(np.abs(rows[:, record.index("command", "slave", 0, c.joints)]) >= sat):
+    if sat is not None and np.any(
+            np.abs(rows[:, record.index("command", "slave", 0, c.joints)]) >= sat):
         notes.append("the command saturated")
     if mode.endswith("contact") and np.any(qs <= c.environment.wall.position):
         notes.append("the slave left the wall")
@@ -556,7 +560,7 @@ def analyze(cfg: Config, validate: bool = True) -> dict:
         "eq21_assumptions": list(ASSUMPTIONS_EQ21),
         "kd_rule": kd_rule(cfg),
         "kd_rule_ok": kd_rule(cfg)["ok"],
-        "modes": {m: l.to_dict() for m, l in lims.items()},
+        "modes": {m: lim.to_dict() for m, lim in lims.items()},
         "T_max": None if math.isinf(g.T_max) else g.T_max,
         "critical_mode": g.mode,
         "margin": g.margin if math.isfinite(g.margin) else None,

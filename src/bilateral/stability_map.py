@@ -32,7 +32,7 @@ class Axis:
         return np.linspace(self.lo, self.hi, self.n)
 
     @classmethod
-    def parse(cls, text: str, index: int) -> "Axis":
+    def parse(cls, text: str, index: int) -> Axis:
         """``KEY=LO:HI:N``; errors name the --map argument like --set errors do."""
         def bad(problem):
             return ConfigError("--map", index, text.split("=", 1)[0] or "<axis>", problem)
@@ -81,7 +81,8 @@ def _apply(cfg: Config, key: str, value: float) -> Config | None:
     if key == "period":
         return replace(cfg, period=float(value))
     current = _lookup(cfg, key)
-    text = str(int(round(value))) if isinstance(current, int) else repr(float(value))
+    # value is a NumPy scalar off the axis grid, and round() of one stays a float before NumPy 2
+    text = str(int(round(value))) if isinstance(current, int) else repr(float(value))  # noqa: RUF046
     try:
         return config_mod.with_overrides(cfg, [f"{key}={text}"])
     except ConfigError:
@@ -123,7 +124,7 @@ def _point_1d(args):
                for m in loop.modes()}
         return i, rho, stability.eq21(c)["min"]
     lims = stability.limits(c)
-    return i, {m: l.T_max for m, l in lims.items()}, stability.eq21(c)["min"]
+    return i, {m: lim.T_max for m, lim in lims.items()}, stability.eq21(c)["min"]
 
 
 def _pool_map(fn, jobs, progress=None):
@@ -244,7 +245,7 @@ def _stable_up_to(cfg: Config, T_lim: float) -> bool:
 def suggest(cfg: Config, margin: float = 0.8, lims=None) -> dict:
     """Largest period, and largest Kp at the configured period, with T <= margin * T_max."""
     lims = lims or stability.limits(cfg)
-    t_max = min(l.T_max for l in lims.values())
+    t_max = min(lim.T_max for lim in lims.values())
     period = margin * t_max if math.isfinite(t_max) else None
     need = cfg.period / margin
 

@@ -70,11 +70,11 @@ class StagedOutput:
         self.file = None
         self.final: Path | None = None
 
-    def open(self) -> "StagedOutput":
+    def open(self) -> StagedOutput:
         for _ in range(3):
             try:
                 # opened through open() so the file object's name is the path, for messages
-                self.file = open(self.path, "wb", opener=_exclusive)
+                self.file = open(self.path, "wb", opener=_exclusive)  # noqa: SIM115 - ours to close
             except FileExistsError:
                 self._existing()
                 continue

@@ -264,8 +264,10 @@ class RunSummary:
     fault_log: Faults | None = None   # every fault onset and when it cleared
 
     def __post_init__(self):
-        self.win_len = max(1, int(round(WINDOW_S / self.period)))
-        self.qf, self.vf, self.ff = ("q_meas", "v_est", "f_meas") if self.measured else ("q", "v", "f_ext")
+        # period may be a NumPy scalar, and round() of one stays a float before NumPy 2
+        self.win_len = max(1, int(round(WINDOW_S / self.period)))  # noqa: RUF046
+        self.qf, self.vf, self.ff = (("q_meas", "v_est", "f_meas") if self.measured
+                                     else ("q", "v", "f_ext"))
 
     def _col(self, f, side=None, j=0):
         return record.index(f, side, j, self.n_joints)
@@ -554,7 +556,7 @@ class RunSummary:
 
 
 def _n_final(n_windows: int) -> int:
-    return max(1, int(round(n_windows * FINAL_FRACTION)))
+    return max(1, round(n_windows * FINAL_FRACTION))
 
 
 def _windows_needed(first_settled: int, at_least: int = 0) -> int:

@@ -48,7 +48,7 @@ class Refused(BilateralError):
     exit_code = 3
 
 
-def gate_or_refuse(cfg: Config, allow_unstable: bool) -> "stability.GateResult":
+def gate_or_refuse(cfg: Config, allow_unstable: bool) -> stability.GateResult:
     """The exact analysis decides before anything moves (`bilateral analyze` explains it);
     the one place `simulate` and `run` refuse an unstable period."""
     g = stability.gate(cfg)
@@ -100,7 +100,8 @@ class _Events:
 
 def kernel_preemption() -> str:
     v = platform.uname().version
-    if os.path.exists("/sys/kernel/realtime") and open("/sys/kernel/realtime").read().strip() == "1":
+    rt_flag = Path("/sys/kernel/realtime")
+    if rt_flag.exists() and rt_flag.read_text().strip() == "1":
         return "PREEMPT_RT (/sys/kernel/realtime = 1)"
     for tag in ("PREEMPT_RT", "PREEMPT_DYNAMIC", "PREEMPT"):
         if tag in v:
@@ -276,7 +277,8 @@ class Supervisor:
             self.log(f"bilateral run: {k.replace('_', ' ')}: {v}")
         if info["rt_fallback"]:
             self.log("bilateral run: WARNING: NO REAL-TIME SCHEDULING: periods may stretch")
-        self.events.put(level, "start-up: " + "; ".join(f"{k}: {v}" for k, v in self.startup.items()))
+        self.events.put(level, "start-up: "
+                        + "; ".join(f"{k}: {v}" for k, v in self.startup.items()))
 
     # -- requests (any thread) -----------------------------------------------------------------
 
@@ -403,7 +405,8 @@ class Supervisor:
                 f_prev = np.concatenate([[prev_fault], rows[:-1, i_fault]])
                 s_prev = np.concatenate([[-1 if prev_state is None else prev_state],
                                          rows[:-1, i_state]])
-                for k in np.flatnonzero((rows[:, i_fault] != f_prev) | (rows[:, i_state] != s_prev)):
+                changed = (rows[:, i_fault] != f_prev) | (rows[:, i_state] != s_prev)
+                for k in np.flatnonzero(changed):
                     f, s_ = int(rows[k, i_fault]), int(rows[k, i_state])
                     if f != prev_fault and f:
                         detail = (faults.describe_driver(self.loop.can_stats())
@@ -508,7 +511,7 @@ class Supervisor:
         def work():
             try:
                 reply = fn()
-            except Exception as e:   # a bug: one line to the client, the run goes on
+            except Exception as e:  # noqa: BLE001 - a bug: one line to the client, the run goes on
                 reply = {"ok": False, "reason": "failed",
                          "error": f"{kind}: internal error: {type(e).__name__}: {e}"}
             busy.discard(kind)

@@ -8,13 +8,13 @@ callers never need to know which file a name lives in.
 
 from __future__ import annotations
 
-from .trace_format import (  # noqa: F401 - re-exported
+from .trace_format import (  # re-exported
     LOG_SCHEMA,
     TOPICS,
     joint_sample_schema,
     loop_timing_schema,
 )
-from .trace_reader import (  # noqa: F401 - re-exported
+from .trace_reader import (  # re-exported
     ChunkInfo,
     Problem,
     Trace,
@@ -22,7 +22,7 @@ from .trace_reader import (  # noqa: F401 - re-exported
     iter_rows,
     read_trace,
 )
-from .trace_writer import TraceWriter  # noqa: F401 - re-exported
+from .trace_writer import TraceWriter  # re-exported
 
 __all__ = [
     "TraceWriter",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import json
 import os
 import struct
@@ -440,7 +441,8 @@ def _read_indexed_metadata(f, size: int, summary, out: _IndexRead) -> None:
                                      f"{mi.name!r}")
         except Exception as e:  # noqa: BLE001
             out.problems.append(Problem(mi.offset, mi.length,
-                                        f"metadata index entry {mi.name!r} is wrong: {type(e).__name__}: {e}"))
+                                        f"metadata index entry {mi.name!r} is wrong: "
+                                        f"{type(e).__name__}: {e}"))
             continue
         out.metadata[m.name] = dict(m.metadata)
 
@@ -466,7 +468,7 @@ class _Runs:
         breaks = np.flatnonzero(d != 1)
         starts = np.concatenate(([0], breaks + 1))
         ends = np.concatenate((breaks, [len(k) - 1]))
-        self.runs += [(int(k[a]), int(k[b])) for a, b in zip(starts, ends)]
+        self.runs += [(int(k[a]), int(k[b])) for a, b in zip(starts, ends, strict=True)]
 
     def merged(self) -> list[tuple[int, int]]:
         out: list[list[int]] = []
@@ -523,7 +525,7 @@ def _check(path) -> tuple[CheckReport, TraceScan]:
     rep.duplicate_periods = runs.dupes
     if merged:
         rep.k_first, rep.k_last = merged[0][0], merged[-1][1]
-        rep.k_gaps = [(a[1] + 1, b[0] - 1) for a, b in zip(merged, merged[1:])]
+        rep.k_gaps = [(a[1] + 1, b[0] - 1) for a, b in itertools.pairwise(merged)]
     problems = list(sc.problems) + ix.problems
 
     if sc.data_end is not None:

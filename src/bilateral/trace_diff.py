@@ -304,7 +304,7 @@ def compare(path_a, path_b, tolerance: float = 0.0, fields="present") -> Compari
 
 def _leave_out_absent_truth(cmp: Comparison) -> None:
     keep, gone = [], []
-    for f, seen_a, seen_b in zip(cmp.fields, *cmp.seen):
+    for f, seen_a, seen_b in zip(cmp.fields, *cmp.seen, strict=True):
         if _base(f.name) in TRUTH_FIELDS and not (seen_a and seen_b):
             where = " and ".join(p for p, s in ((cmp.a, seen_a), (cmp.b, seen_b)) if not s)
             gone.append((f.name, f"NaN in every matched period of {where} (no plant truth: "

@@ -16,8 +16,8 @@ import json
 import os
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -36,9 +36,24 @@ from mcap.records import (
 )
 
 from . import record
-
-from .trace_format import TOPICS, _HEADER_FIELDS, _HEAD_BYTES, _INDEX_ENTRY, _JOINT_FIELDS, _JOINT_SCHEMA_NAME, _LEN_BYTES, _LEVEL_NAMES, _LOG_SCHEMA_NAME, _MAGIC, _MSG_HEADER_SIZE, _REC_HEAD, _TIMING_SCHEMA_NAME, _payload_dtype, _record_bytes, _record_dtype
-
+from .trace_format import (
+    _HEAD_BYTES,
+    _HEADER_FIELDS,
+    _INDEX_ENTRY,
+    _JOINT_FIELDS,
+    _JOINT_SCHEMA_NAME,
+    _LEN_BYTES,
+    _LEVEL_NAMES,
+    _LOG_SCHEMA_NAME,
+    _MAGIC,
+    _MSG_HEADER_SIZE,
+    _REC_HEAD,
+    _TIMING_SCHEMA_NAME,
+    TOPICS,
+    _payload_dtype,
+    _record_bytes,
+    _record_dtype,
+)
 
 # ------------------------------------------------------------------------------------ reader
 
@@ -229,7 +244,7 @@ class TraceScan:
 
     def blocks(self) -> Iterator[np.ndarray]:
         opened = (contextlib.nullcontext(self.source) if hasattr(self.source, "read")
-                  else open(self.path, "rb"))
+                  else open(self.path, "rb"))  # noqa: SIM115 - entered just below
         with opened as f:
             self.size = _size_of(f)
             # The summary repeats every Schema and Channel record: read them first, so a

@@ -36,9 +36,28 @@ from mcap.records import (
 
 from . import record
 from .errors import BilateralError
-
-from .trace_format import LOG_SCHEMA, TOPICS, _HEADER_FIELDS, _INDEX_ENTRY, _JOINT_FIELDS, _JOINT_SCHEMA_NAME, _LEVELS, _LIBRARY, _LOG_SCHEMA_NAME, _MAGIC, _RESERVED_METADATA, _ROS1_NUMPY, _TIMING_SCHEMA_NAME, _json_default, _record_bytes, _record_dtype, _schema_dtype, _time_ns, joint_sample_schema, loop_timing_schema
-
+from .trace_format import (
+    _HEADER_FIELDS,
+    _INDEX_ENTRY,
+    _JOINT_FIELDS,
+    _JOINT_SCHEMA_NAME,
+    _LEVELS,
+    _LIBRARY,
+    _LOG_SCHEMA_NAME,
+    _MAGIC,
+    _RESERVED_METADATA,
+    _ROS1_NUMPY,
+    _TIMING_SCHEMA_NAME,
+    LOG_SCHEMA,
+    TOPICS,
+    _json_default,
+    _record_bytes,
+    _record_dtype,
+    _schema_dtype,
+    _time_ns,
+    joint_sample_schema,
+    loop_timing_schema,
+)
 
 # ------------------------------------------------------------------------------------ writer
 
@@ -141,7 +160,8 @@ class TraceWriter:
             self._file: BinaryIO = _Guarded(path, getattr(path, "name", "<stream>"))
             self._owns_file = False
         else:
-            self._file = _Guarded(open(os.fspath(path), "wb"), os.fspath(path))
+            # closed by close(), since _owns_file
+            self._file = _Guarded(open(os.fspath(path), "wb"), os.fspath(path))  # noqa: SIM115
             self._owns_file = True
         self._pos = 0
         self._data_crc = 0
@@ -510,7 +530,7 @@ class TraceWriter:
             Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)))
         self._file.write(_MAGIC)
 
-    def __enter__(self) -> "TraceWriter":
+    def __enter__(self) -> TraceWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:

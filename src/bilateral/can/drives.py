@@ -19,9 +19,9 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
-from typing import Callable
 
 import can
 import canopen
@@ -112,7 +112,7 @@ class Drives:
 
     # -- opening and set-up --------------------------------------------------------------------
 
-    def open(self) -> "Drives":
+    def open(self) -> Drives:
         c = self.cfg.can
         try:
             self.bus = can.Bus(interface=c.interface, channel=c.channel, receive_own_messages=False)
@@ -167,8 +167,9 @@ class Drives:
             sdo = self.nodes[node].sdo
             ident = [self._hello(side, j, node)]
             ident += [self._sdo(node, f"read identity 0x1018:{s}",
-                                lambda s=s: sdo[p.OD_IDENTITY][s].raw) for s in (2, 3, 4)]
-            bits = self._sdo(node, "read encoder bits 0x2011", lambda: sdo[p.OD_ENCODER_BITS].raw)
+                                lambda s=s, sdo=sdo: sdo[p.OD_IDENTITY][s].raw) for s in (2, 3, 4)]
+            bits = self._sdo(node, "read encoder bits 0x2011",
+                             lambda sdo=sdo: sdo[p.OD_ENCODER_BITS].raw)
             if bits > p.ENCODER_WIRE_BITS:
                 raise DriveError(f"can: drive {node} ({side} joint {j}): its encoder register has "
                                  f"{bits} bits; the TPDO carries at most {p.ENCODER_WIRE_BITS}")
@@ -177,9 +178,10 @@ class Drives:
                                  f"{bits} bits, the config says sensors.encoder.register_bits = "
                                  f"{enc_bits}")
             self._sdo(node, "write heartbeat 0x1017",
-                      lambda: setattr(sdo[p.OD_HEARTBEAT_PRODUCER], "raw", c.heartbeat_ms))
+                      lambda sdo=sdo: setattr(sdo[p.OD_HEARTBEAT_PRODUCER], "raw", c.heartbeat_ms))
             self._sdo(node, "write watchdog 0x2010",
-                      lambda: setattr(sdo[p.OD_RPDO_WATCHDOG_MS], "raw", c.drive_watchdog_ms))
+                      lambda sdo=sdo: setattr(sdo[p.OD_RPDO_WATCHDOG_MS], "raw",
+                                              c.drive_watchdog_ms))
             self.info.append(DriveInfo(side, j, node, *ident, bits))
         for _, _, node in self._sides():
             self._enable(node)
@@ -197,7 +199,8 @@ class Drives:
         sdo = self.nodes[node].sdo
         state = p.state_402(self._statusword(node))
         if state == "fault":
-            self._sdo(node, "fault reset", lambda: setattr(sdo[p.OD_CONTROLWORD], "raw", p.CW_FAULT_RESET))
+            self._sdo(node, "fault reset",
+                      lambda: setattr(sdo[p.OD_CONTROLWORD], "raw", p.CW_FAULT_RESET))
             self._sdo(node, "fault reset", lambda: setattr(sdo[p.OD_CONTROLWORD], "raw", 0))
         for cw, want in p.ENABLE_SEQUENCE:
             self._sdo(node, f"controlword 0x{cw:04x}",

@@ -49,8 +49,9 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import can
 import canopen
@@ -58,8 +59,8 @@ from canopen.sdo import SdoAbortedError
 
 from .. import __version__, model
 from ..config import Config
-from ..jsonsock import JsonLineServer
 from ..errors import BilateralError, ConfigError
+from ..jsonsock import JsonLineServer
 from . import protocol as P
 
 __all__ = ["DriveEmulator", "EDS_PATH", "FAULT_COMMANDS", "main"]
@@ -132,7 +133,7 @@ NODE_COUNTERS = ("syncs", "tpdos_sent", "tpdos_dropped", "tpdos_malformed", "tpd
 class _Drive:
     """One drive node: CiA 402 state, its share of the plant, its injected faults."""
 
-    def __init__(self, emu: "DriveEmulator", node_id: int, side: int, joint: int, index: int):
+    def __init__(self, emu: DriveEmulator, node_id: int, side: int, joint: int, index: int):
         self.node_id, self.side, self.joint, self.index = node_id, side, joint, index
         self.tpdo_id = P.TPDO1_BASE + node_id
         self.rpdo_id = P.RPDO1_BASE + node_id
@@ -158,7 +159,7 @@ class _Drive:
         self.reset_application(emu)
         self.reset_communication(emu)
 
-    def reset_application(self, emu: "DriveEmulator") -> None:
+    def reset_application(self, emu: DriveEmulator) -> None:
         self.state = SOD
         self.cw = 0
         self.command_uv = 0
@@ -173,10 +174,10 @@ class _Drive:
         self.wd_due = math.inf
         self.set_watchdog(emu, emu.watchdog_ms)
 
-    def reset_communication(self, emu: "DriveEmulator") -> None:
+    def reset_communication(self, emu: DriveEmulator) -> None:
         self.hb_ms = emu.heartbeat_ms
 
-    def set_watchdog(self, emu: "DriveEmulator", ms: int) -> None:
+    def set_watchdog(self, emu: DriveEmulator, ms: int) -> None:
         self.wd_ms = int(ms)
         self.wd_s = self.wd_ms / 1000.0
         # lock-step measures the timeout in SYNC periods so runs are deterministic
@@ -277,7 +278,7 @@ class DriveEmulator:
                 with self._lock:
                     self._dispatch(msg)
 
-    def start(self) -> "DriveEmulator":
+    def start(self) -> DriveEmulator:
         """Run in a daemon thread (for tests and embedding)."""
         self._stop.clear()
         self._thread = threading.Thread(target=self.run, name="drive-emulator", daemon=True)
@@ -290,7 +291,7 @@ class DriveEmulator:
         if t is not None and t is not threading.current_thread():
             t.join(timeout)
 
-    def __enter__(self) -> "DriveEmulator":
+    def __enter__(self) -> DriveEmulator:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -490,10 +491,10 @@ class DriveEmulator:
         applied = self._applied
         for d in self.drives:
             d.counts["syncs"] += not d.silent
-            if d.armed and d.pending is None:
-                if (k - d.rpdo_k > d.wd_periods + 1e-9 if self.lockstep
-                        else now - d.rpdo_wall > d.wd_s):
-                    self._watchdog_trip(d, now)
+            if d.armed and d.pending is None and (
+                    k - d.rpdo_k > d.wd_periods + 1e-9 if self.lockstep
+                    else now - d.rpdo_wall > d.wd_s):
+                self._watchdog_trip(d, now)
             if d.pending is not None:
                 cw, d.command_uv, d.counter_answered = d.pending
                 d.pending = None

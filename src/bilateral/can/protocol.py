@@ -108,7 +108,7 @@ EMCY_NAMES = {EMCY_NO_ERROR: "no error", EMCY_OVER_CURRENT: "over-current",
               EMCY_RPDO_TIMEOUT: "RPDO timeout (command watchdog)",
               EMCY_HEARTBEAT: "heartbeat consumer timeout"}
 
-# ---- scaling --------------------------------------------------------------------------------------
+# ---- scaling --------------------------------------------------------------------------------
 COMMAND_UV_PER_UNIT = 1_000_000   # RPDO command: int32 in microvolts (1 uV resolution)
 FORCE_MV_PER_UNIT = 1_000         # TPDO force sensor: int16 in millivolts (1 mV, +-32.767 V)
 INT16_MAX, INT32_MAX = 32767, 2**31 - 1

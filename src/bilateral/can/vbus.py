@@ -31,18 +31,30 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import can
 from can import BusABC, BusState, CanProtocol, Message
 
 from bilateral.can import hub
-from bilateral.can.hub import (CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_BUSOFF, CAN_ERR_CRTL,
-                               CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE,
-                               CAN_ERR_CRTL_RX_WARNING, CAN_ERR_CRTL_TX_PASSIVE,
-                               CAN_ERR_CRTL_TX_WARNING, CAN_ERR_FLAG, CAN_ERR_RESTARTED,
-                               CAN_MAX_DLEN, CAN_RTR_FLAG, CAN_SFF_MASK, ERROR_FRAMES,
-                               PROTOCOL_VERSION)
+from bilateral.can.hub import (
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_ACTIVE,
+    CAN_ERR_CRTL_RX_PASSIVE,
+    CAN_ERR_CRTL_RX_WARNING,
+    CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_CRTL_TX_WARNING,
+    CAN_ERR_FLAG,
+    CAN_ERR_RESTARTED,
+    CAN_MAX_DLEN,
+    CAN_RTR_FLAG,
+    CAN_SFF_MASK,
+    ERROR_FRAMES,
+    PROTOCOL_VERSION,
+)
 from bilateral.can.protocol import CAN_FRAME
 
 __all__ = ["BilateralVirtualBus", "message_to_frame", "frame_to_message", "ERROR_KINDS"]
@@ -84,7 +96,7 @@ def frame_to_message(frame: bytes, timestamp: float, channel: Any = None) -> Mes
                    dlc=dlc, data=data[:dlc])
 
 
-def _wire_filters(filters) -> Optional[list]:
+def _wire_filters(filters) -> list | None:
     if not filters:
         return None
     return [[int(f["can_id"]), int(f["can_mask"]),
@@ -114,7 +126,7 @@ def _start_hub(channel: str, timeout: float) -> None:
             f"{proc.stderr.decode(errors='replace').strip()}")
 
 
-def _wait(sock: socket.socket, event: int, timeout: Optional[float]) -> bool:
+def _wait(sock: socket.socket, event: int, timeout: float | None) -> bool:
     # poll, not select: select() fails outright on fds >= 1024 in fd-heavy processes.  One
     # poll object per call, because CPython refuses concurrent poll() on a shared one.
     p = select.poll()
@@ -167,7 +179,7 @@ class BilateralVirtualBus(BusABC):
     # ---- joining ------------------------------------------------------------------------
     def _join(self, own: bool, filters, timeout: float):
         deadline = time.monotonic() + timeout
-        last: Optional[BaseException] = None
+        last: BaseException | None = None
         while (left := deadline - time.monotonic()) > 0:
             ctl = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
             data = None
@@ -228,7 +240,7 @@ class BilateralVirtualBus(BusABC):
         return reply
 
     # ---- python-can interface -------------------------------------------------------------
-    def send(self, msg: Message, timeout: Optional[float] = None) -> None:
+    def send(self, msg: Message, timeout: float | None = None) -> None:
         """Send one frame; ``timeout=None`` blocks while this node's send queue is full, a
         number waits at most that long and then raises CanOperationError."""
         frame = message_to_frame(msg)
@@ -248,7 +260,7 @@ class BilateralVirtualBus(BusABC):
             raise can.CanOperationError(f"Failed to transmit: {exc}",
                                         getattr(exc, "errno", None)) from exc
 
-    def _recv_internal(self, timeout: Optional[float]):
+    def _recv_internal(self, timeout: float | None):
         sock = self._data
         try:
             try:
