@@ -58,13 +58,15 @@ def loop(seconds, spin_us):
     buf = np.empty(4096 * stride)
     compute = []
     while True:
+        # asked before the drain: once the loop has stopped, an empty drain means the ring is
+        # empty for good (a second drain here used to overwrite buf, losing its rows)
+        stopped = not rt.status()["running"] and rt.status()["periods"] > 0
         n = rt.drain(buf)
         if n:
             rows = buf[: n * stride].reshape(n, stride)
             compute.append(rows[:, record.index("compute_ns")].copy())
-        elif not rt.status()["running"] and rt.status()["periods"] > 0:
-            if not rt.drain(buf):
-                break
+        elif stopped:
+            break
         time.sleep(0.01)
     rt.join(-1)
     dma.close()
