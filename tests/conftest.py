@@ -1,5 +1,22 @@
 """Shared fixtures.  ``impl`` runs a test against the C core and against its Python twin
-(markupsafe's pattern), so every behavioural test checks both implementations."""
+(markupsafe's pattern).
+
+Not every behavioural test checks both implementations.  These do:
+
+- ``impl``: test_sensors.py (all but the two below), test_statics.py, and test_zoh.py's
+  plant-in-the-loop test;
+- both by their own means, comparing C and twin: test_conformance.py (whole runs, row for row),
+  test_sensors.py's filter-corner (parametrised c/python) and noise-stream tests,
+  test_engage.py's held-blend and refused-reset tests, test_abuse_input.py's delays-up-to-the-cap
+  test, and test_cli.py's twin-trace test.
+
+Every other test (engagement scenarios, real time, CAN, HIL, traces, inspect, stability) runs the
+C core alone; test_conformance.py is what ties the twin to it.
+
+Markers (registered in pyproject.toml): ``realtime`` runs the real-time loop, ``bus`` uses the
+virtual CAN bus or an emulator, ``slow`` is left out of the fast run, ``python -m pytest -m "not
+slow"``.
+"""
 
 import pytest
 
@@ -15,3 +32,16 @@ def make_config(base="paper-simulation", **over):
     """A preset with dotted-key overrides given as keyword arguments (dots as __)."""
     sets = [f"{k.replace('__', '.')}={v}" for k, v in over.items()]
     return config.load(base, sets)
+
+
+def pytest_collection_modifyitems(items):
+    # test_docs.py's runnable examples are one test over every `sh runnable` block in the docs,
+    # so a block's markers follow what it runs, and stay right as the docs change
+    for item in items:
+        if getattr(item, "originalname", None) != "test_runnable_example":
+            continue
+        body = str(item.callspec.params.get("body", ""))
+        if "bilateral run" in body:
+            item.add_marker(pytest.mark.realtime)
+        if "bilateral hil" in body or "bilateral.can.hub" in body:
+            item.add_marker(pytest.mark.bus)

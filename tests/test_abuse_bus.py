@@ -103,6 +103,7 @@ def channel():
     return f"abuse-{uuid.uuid4().hex[:8]}"
 
 
+@pytest.mark.bus
 def test_analyze_of_a_can_config_sends_no_frame(tmp_path, channel):
     """`analyze` once ran its nonlinear check through the CAN driver: SDO set-up, drives
     enabled, 282 606 SYNCs.  Now its validation runs on the in-process plant only."""
@@ -118,6 +119,9 @@ def test_analyze_of_a_can_config_sends_no_frame(tmp_path, channel):
     assert sorted(os.listdir(tmp_path)) == ["bus.log"]
 
 
+@pytest.mark.bus
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_gate_refused_run_and_simulate_send_no_frame(tmp_path, channel):
     """A run the gate refuses (T far above T_max) never opens the bus."""
     log = Logger(channel, tmp_path / "bus.log")
@@ -147,6 +151,9 @@ def _wait_running(sock: str, proc, timeout=60.0) -> dict:
     raise AssertionError("the first run never came up")
 
 
+@pytest.mark.bus
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_second_run_on_a_live_bus_sends_no_frame_and_the_live_run_goes_on(tmp_path, channel):
     """A second `run` used to do the whole drive set-up (NMT, SDO, the CiA 402 walk, NMT
     stop) before it found the socket in use, and the live run faulted with `drive 1: TPDO
@@ -198,6 +205,9 @@ def test_second_run_on_a_live_bus_sends_no_frame_and_the_live_run_goes_on(tmp_pa
     assert "FAULT" not in out
 
 
+@pytest.mark.bus
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_estop_during_drive_setup_holds_from_the_first_period(tmp_path, channel):
     """E-stop gets through even before the loop exists: the drive set-up (SDO, the CiA 402
     walk) enables the drives seconds before the first period, and an e-stop sent then used to

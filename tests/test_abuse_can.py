@@ -35,6 +35,8 @@ from bilateral.can.emulator import EDS_PATH, DriveEmulator
 from bilateral.trace import read_trace
 from hil_process import HilProcess
 
+pytestmark = pytest.mark.bus
+
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
 PY = [sys.executable, "-m", "bilateral.cli"]
 M, S = 1, 2
@@ -151,6 +153,7 @@ def _cleared_at(rows: np.ndarray) -> int:
     return i
 
 
+@pytest.mark.slow
 def test_overcurrent_fault_is_reset_by_the_cia402_walk(channel, drives, controller):
     cfg = rig(channel, "can.lockstep_timeout=0.5", PUSH)
     d = drives(cfg)
@@ -187,6 +190,7 @@ def test_overcurrent_fault_is_reset_by_the_cia402_walk(channel, drives, controll
     assert d.emu.counters()[S]["fault_resets"] == 1
 
 
+@pytest.mark.slow
 def test_drive_watchdog_trip_is_reset_once_rpdos_arrive_again(channel, drives, controller):
     cfg = rig(channel, "can.lockstep_timeout=0.5", PUSH)
     d = drives(cfg)
@@ -213,6 +217,7 @@ def test_drive_watchdog_trip_is_reset_once_rpdos_arrive_again(channel, drives, c
     assert d.emu.node_state(M)["state"] == "operation enabled"
 
 
+@pytest.mark.slow
 def test_reset_waits_for_the_cause_to_clear(channel, drives, controller):
     """An over-current that persists: the drive refuses the fault reset, so ctl reset does
     not re-enable; once the cause is gone, the next reset does."""
@@ -237,6 +242,7 @@ def test_reset_waits_for_the_cause_to_clear(channel, drives, controller):
     assert i <= 8 and d.emu.counters()[S]["fault_resets"] == 1
 
 
+@pytest.mark.slow
 def test_a_new_fault_after_a_reset_is_reported_as_itself(channel, drives, controller):
     cfg = rig(channel, "can.lockstep_timeout=0.5", "can.tpdo_missing_limit=3", PUSH)
     d = drives(cfg)
@@ -257,6 +263,8 @@ def test_a_new_fault_after_a_reset_is_reported_as_itself(channel, drives, contro
     ({"cmd": "overcurrent"}, S, None),
     ({"cmd": "deaf"}, M, {"cmd": "recover"}),        # its RPDO watchdog trips
 ])
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, fault, node,
                                                             clear):
     """What `bilateral ctl reset` does, in a real-time run against wall-clock drives."""
@@ -295,6 +303,8 @@ def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, f
     assert state["tpdo_state"] == "ready to switch on"        # and the run ended in-band
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_reset_after_every_drive_dropped_out_re_enables_them(tmp_path, channel):
     """After a TPDO dropout on every drive, `ctl reset` was refused for good though the drives
     were healthy (a reviewer's run on a loaded machine): a drive given up on was no longer
@@ -383,6 +393,8 @@ def _supervised(cfg, tmp_path, hook, duration):
     return code, sup, read_trace(opts.out), lines
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
     """TPDOs held back 3 ms (3 periods) arrive after a later SYNC, as fresh ones would; their
     echo gives them away, and the loop faults on the drive within the missing limit."""
@@ -415,6 +427,8 @@ def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
 # ---- orderly stop ------------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_orderly_stop_disables_the_drives_in_band(tmp_path, channel):
     """Many runs end; in each, the drives left operation enabled while SYNC still ran (their
     answer to the last SYNC says ready to switch on, and the SDO confirm after the loop finds
@@ -441,6 +455,8 @@ def test_orderly_stop_disables_the_drives_in_band(tmp_path, channel):
 # ---- losing the hub ----------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_losing_the_hub_keeps_the_trace(tmp_path, channel):
     emu = HilProcess(tmp_path, channel, False)
     out = tmp_path / "lost.mcap"
@@ -482,6 +498,7 @@ def test_losing_the_hub_keeps_the_trace(tmp_path, channel):
 # ---- a fresh emulator state for each controller run -------------------------------------------
 
 
+@pytest.mark.slow
 def test_each_controller_run_starts_the_emulator_afresh(channel, drives):
     cfg = rig(channel, "duration=0.5", "can.lockstep_timeout=0.5", PUSH)
     d = drives(cfg)
@@ -496,6 +513,7 @@ def test_each_controller_run_starts_the_emulator_afresh(channel, drives):
     assert d.emu.totals()["sessions"] == 2 and d.emu.totals()["sync_counter_errors"] == 0
 
 
+@pytest.mark.slow
 def test_wall_clock_emulator_restarts_its_clock_for_a_new_run(channel, drives):
     cfg = rig(channel)
     d = drives(cfg, lockstep=False)
@@ -523,6 +541,8 @@ def test_wall_clock_emulator_restarts_its_clock_for_a_new_run(channel, drives):
 # ---- no drive on the bus ------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_no_drive_gives_one_line_with_the_hint(tmp_path, channel):
     r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
                              f"can.channel={channel}", "--set", "can.sdo_timeout=0.3", "-q",
@@ -537,6 +557,7 @@ def test_no_drive_gives_one_line_with_the_hint(tmp_path, channel):
     assert "Transfer aborted" not in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_no_drive_is_a_bilateral_error(channel):
     cfg = rig(channel, "can.sdo_timeout=0.2")
     d = Drives(cfg).open()

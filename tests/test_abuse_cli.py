@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from bilateral.trace import read_trace
@@ -33,6 +34,8 @@ def test_allow_unstable_never_silently_lets_go_at_the_start(tmp_path):
     assert yaml.safe_load(t.config_yaml)["operator"]["release"] == 2.0
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
     """The run's own summary omitted faults that were cleared, and showed a refused reset
     only as 'reset requested'."""
@@ -70,6 +73,7 @@ def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
     assert t.summary["faults"][0]["cleared_k"] is not None
 
 
+@pytest.mark.slow
 def test_analyze_says_when_a_check_cannot_run_instead_of_blaming_a_set(tmp_path):
     """A valid config whose contact equilibrium lies outside the model's ranges (the
     operator's stiffness near the bound) made the nonlinear check build overrides the schema
@@ -107,6 +111,8 @@ def test_the_stall_bound_is_the_drive_watchdog_on_a_bus_and_off_in_process():
     assert max_stall(config.load("paper-experiment", ["rt.max_stall=0.1"])) == 0.1
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
     """A reset with the master 8.9 rad from the slave was accepted: while the coupling
     engaged, the slave followed the master's return shifted by the gap, 9 rad into a place
@@ -150,6 +156,7 @@ def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
     assert sum(m.startswith("reset refused: joint 0: the slave is") for m in msgs) == 1
 
 
+@pytest.mark.realtime
 def test_the_gap_check_reads_every_joint_of_the_last_period():
     import numpy as np
 
@@ -171,6 +178,7 @@ def test_the_gap_check_reads_every_joint_of_the_last_period():
     assert sup._gap_too_large().startswith("joint 1:")
 
 
+@pytest.mark.slow
 def test_a_stall_bound_below_two_periods_is_bad_input(tmp_path):
     """The stall check compares the gap between wakes: a bound below two periods would fault
     on ordinary jitter (rt.max_stall=1e-4 at T = 3 ms tripped on any 100 us late wake)."""
@@ -182,6 +190,7 @@ def test_a_stall_bound_below_two_periods_is_bad_input(tmp_path):
     assert r.returncode == 2 and "can.drive_watchdog_ms: must be at least two periods" in r.stderr
 
 
+@pytest.mark.slow
 def test_ctl_bad_input_is_exit_2_before_any_connection(tmp_path):
     """A socket path too long for AF_UNIX and a `set` value over the request limit were
     exit 1 (a failure), where `run` calls the same path bad input."""

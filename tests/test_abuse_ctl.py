@@ -265,6 +265,8 @@ class Flood:
             self.stop.wait(0.05)
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_every_estop_gets_through_a_flood_and_the_loop_keeps_its_heartbeat(daemon):
     """100 `ctl estop` / `ctl estop --release`, alternating, while other clients burst-connect,
     trickle, send over-long lines, hang up, and run alias-bomb and valid `set`s in parallel:
@@ -304,6 +306,8 @@ def test_every_estop_gets_through_a_flood_and_the_loop_keeps_its_heartbeat(daemo
     assert daemon.out.exists()
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_a_second_set_while_one_is_checked_is_refused_as_busy(daemon):
     a, b = (socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(2))
     with a, b:
@@ -325,6 +329,8 @@ def test_a_second_set_while_one_is_checked_is_refused_as_busy(daemon):
     assert code == 0 and engaged
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_ctl_exit_codes_and_messages(daemon, tmp_path):
     s = ["--socket", daemon.sock]
     code, out, _ = ctl("status", *s)
@@ -355,6 +361,8 @@ def test_ctl_exit_codes_and_messages(daemon, tmp_path):
     assert code == 1 and "no bilateral run" in err and time.monotonic() - t0 < 4.0
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_reset_reports_a_refusal_and_a_clearance(daemon):
     s = ["--socket", daemon.sock]
     assert ctl("estop", *s)[0] == 0
@@ -387,6 +395,8 @@ def _one_clean_line(r):
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_socket_on_a_regular_file_is_refused_and_the_file_kept(tmp_path):
     f = tmp_path / "precious.txt"
     f.write_bytes(b"lab notes\n" * 100)
@@ -398,6 +408,7 @@ def test_socket_on_a_regular_file_is_refused_and_the_file_kept(tmp_path):
     assert not (tmp_path / "t.mcap").exists()
 
 
+@pytest.mark.realtime
 def test_socket_on_a_directory_is_refused_without_a_traceback(tmp_path):
     d = tmp_path / "adir"
     d.mkdir()
@@ -410,6 +421,7 @@ def test_socket_on_a_directory_is_refused_without_a_traceback(tmp_path):
     assert not (tmp_path / "t.mcap").exists()
 
 
+@pytest.mark.realtime
 def test_socket_of_a_live_run_is_refused_and_left_serving(tmp_path):
     path = str(tmp_path / "live.sock")
     server = JsonLineServer(path, lambda req: {"ok": True, "pong": 1})
@@ -453,6 +465,8 @@ def test_stale_socket_is_replaced_and_others_are_not(tmp_path):
     assert (tmp_path / "precious").read_text() == "keep" and link.is_symlink()
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_socket_is_mode_0600_from_the_start(tmp_path, daemon):
     assert stat.S_IMODE(os.stat(daemon.sock).st_mode) == 0o600
     # and under a permissive umask too

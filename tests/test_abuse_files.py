@@ -40,6 +40,7 @@ def _messages(path: Path) -> int:
         return sum(1 for _ in make_reader(f).iter_messages(topics=["/master"]))
 
 
+@pytest.mark.realtime
 def test_refused_run_leaves_an_existing_trace_as_it_was(tmp_path):
     """A refused `run` once replaced a 1.66 MB trace with a 9 881-byte one."""
     old = b"an existing trace the user wants to keep"
@@ -52,6 +53,8 @@ def test_refused_run_leaves_an_existing_trace_as_it_was(tmp_path):
     assert _snapshot(tmp_path) == before
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_a_run_that_faults_keeps_its_trace_beside_an_existing_one(tmp_path):
     """A failed run never replaces a file: its trace goes beside it, complete."""
     old = b"an older, good trace"
@@ -69,6 +72,7 @@ def test_a_run_that_faults_keeps_its_trace_beside_an_existing_one(tmp_path):
     assert doc["faults"] and "position" in doc["faults"][0]["names"]
 
 
+@pytest.mark.slow
 def test_a_run_that_succeeds_replaces_its_older_trace(tmp_path):
     (tmp_path / "t.mcap").write_bytes(b"old")
     r = _cli("simulate", "paper-simulation", "--periods", "500", "--out", "t.mcap", "-q",
@@ -78,6 +82,7 @@ def test_a_run_that_succeeds_replaces_its_older_trace(tmp_path):
     assert _messages(tmp_path / "t.mcap") == 500
 
 
+@pytest.mark.slow
 def test_two_simulations_into_one_file_never_damage_it(tmp_path):
     """Two `simulate` runs in one directory once wrote one file at once: both exit 0, and
     100 of 217 chunks were bad.  Now the second is refused while the first writes."""
@@ -97,6 +102,8 @@ def test_two_simulations_into_one_file_never_damage_it(tmp_path):
     assert _messages(tmp_path / "t.mcap") == 10000
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_sigkill_leaves_a_staging_file_that_inspect_reads_and_recover_repairs(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
                              "--duration", "0", "--out", "k.mcap", "--socket",
@@ -147,6 +154,7 @@ def full_disk(tmp_path):
         subprocess.run(["umount", "-l", str(d)], capture_output=True)
 
 
+@pytest.mark.slow
 def test_simulate_on_a_full_disk_says_so_in_one_line(full_disk):
     r = _cli("simulate", "paper-experiment", "-q", cwd=full_disk)
     assert r.returncode == 1
@@ -160,6 +168,8 @@ def test_simulate_on_a_full_disk_says_so_in_one_line(full_disk):
         assert _cli("inspect", left[0], "--json", cwd=full_disk).returncode == 0
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_run_on_a_full_disk_stops_safely_in_one_line(full_disk):
     r = _cli("run", "paper-experiment", "--duration", "20", "-q", "--socket",
              str(full_disk.parent / "s.sock"), cwd=full_disk)
@@ -175,6 +185,7 @@ def test_run_on_a_full_disk_stops_safely_in_one_line(full_disk):
     assert periods < 20 / 0.003 / 2
 
 
+@pytest.mark.slow
 def test_inspect_csv_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, full_disk):
     assert _cli("simulate", "paper-experiment", "-q", "--out", "t.mcap",
                 cwd=tmp_path).returncode == 0
@@ -187,6 +198,7 @@ def test_inspect_csv_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, ful
 
 
 @pytest.mark.parametrize("kind", ["fifo", "chardev", "symlink"])
+@pytest.mark.slow
 def test_outputs_never_replace_what_is_not_a_regular_file(tmp_path, kind):
     """`--out` (and inspect's outputs) replaced whatever was at the target: as root,
     `--out /dev/null` turned the device node into a 720 KB file."""
@@ -223,6 +235,7 @@ def test_inspect_of_a_fifo_is_refused_not_blocked_on(tmp_path):
     assert r.returncode == 2 and "is a FIFO" in _one_line(r.stderr)
 
 
+@pytest.mark.slow
 def test_a_simulation_that_ends_in_fault_fails_and_keeps_the_older_trace(tmp_path):
     """`simulate` that ended in fault exited 0, printed no fault and replaced --out."""
     (tmp_path / "keep.mcap").write_bytes(b"older")

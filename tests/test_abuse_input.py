@@ -177,6 +177,7 @@ def check_line(line: str, case: Case) -> None:
 
 
 @pytest.mark.parametrize("name", [n for n, c in CASES.items() if c.cli])
+@pytest.mark.slow
 def test_bad_input_is_one_located_line_exit_2_and_writes_nothing(tmp_path, name):
     case = CASES[name]
     cwd, spec = prepare(case, tmp_path)
@@ -236,6 +237,7 @@ def test_config_load_refuses_within_the_bound(tmp_path, name):
     check_line(message, Case(case.spec, where=where, key=case.key, problem=case.problem))
 
 
+@pytest.mark.slow
 def test_bounds_leave_the_presets_and_a_long_force_table_alone(tmp_path):
     """The limits are far from what a real configuration needs: a 10 000-point force table
     (about 180 KiB, 30 000 values) and d1 + d2 = 32 load."""
@@ -426,6 +428,7 @@ def mutated_preset(draw):
 @settings(max_examples=200, deadline=None, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(text=mutated_preset())
+@pytest.mark.slow
 def test_any_mutated_preset_loads_and_builds_or_is_one_located_line(text):
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "mutant.yaml")

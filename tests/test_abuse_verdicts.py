@@ -60,6 +60,7 @@ def summarise(cfg, rows):
 # ------------------------------------------------------------------------ a run cut short
 
 
+@pytest.mark.slow
 def test_a_stable_run_cut_short_is_inconclusive_and_says_how_long_it_needs(tmp_path):
     cut = tmp_path / "cut.mcap"
     p = run_cli("simulate", "paper-experiment", "--periods", "5600", "--out", cut, "-q",
@@ -184,6 +185,8 @@ def test_a_free_slave_held_at_the_command_rounding_is_stable_not_unstable(tmp_pa
 # ----------------------------------------------------------------- faults in the summary
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_the_run_summary_lists_every_fault_onset_and_when_it_cleared(tmp_path):
     from bilateral.supervisor import RunOptions, Supervisor
 
@@ -273,6 +276,8 @@ def hil_pair(tmp_path_factory):
     return d / "hil.mcap", d / "sim.mcap"
 
 
+@pytest.mark.bus
+@pytest.mark.slow
 def test_against_a_hil_trace_compares_what_both_recorded(hil_pair, tmp_path):
     hil, simp = hil_pair
     a, b = read_trace(hil).rows, read_trace(simp).rows
@@ -331,6 +336,8 @@ def test_against_a_hil_trace_compares_what_both_recorded(hil_pair, tmp_path):
     (("--fields", ","), "--fields:1: fields: no field named"),
     (("--fields", "slave.q[3]"), "unknown field 'slave.q[3]'"),
 ])
+@pytest.mark.bus
+@pytest.mark.slow
 def test_bad_fields_are_one_line_exit_2(hil_pair, args, needle):
     hil, simp = hil_pair
     p = run_cli("inspect", hil, "--against", simp, *args, check_rc=2)
@@ -342,6 +349,7 @@ def test_bad_fields_are_one_line_exit_2(hil_pair, args, needle):
 # ------------------------------------------------------------------------- --recover
 
 
+@pytest.mark.slow
 def test_recover_exits_0_when_the_recovered_trace_checks_clean_and_1_when_it_fails(tmp_path):
     src = tmp_path / "pe.mcap"
     run_cli("simulate", "paper-simulation", "--periods", "3000", "--out", src, "-q",

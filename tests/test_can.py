@@ -15,6 +15,8 @@ from bilateral import _rt, config, record, sim
 from bilateral.trace import read_trace
 from hil_process import HilProcess
 
+pytestmark = pytest.mark.bus
+
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
 PY = [sys.executable, "-m", "bilateral.cli"]
 
@@ -43,6 +45,7 @@ def rig(interface, channel, *sets):
 
 
 @pytest.mark.parametrize("interface,chan", BUSES)
+@pytest.mark.slow
 def test_lockstep_over_the_bus_matches_the_in_process_sim(tmp_path, channel, interface, chan):
     channel = chan or channel
     emu = HilProcess(tmp_path, channel, True, interface=interface)
@@ -77,6 +80,7 @@ def _batches_with(cfg, injections):
     ({"cmd": "silent"}, 1, 1),                   # a drive gone silent: TPDO missing
     ({"cmd": "overcurrent"}, 2, 2),              # EMCY (and the statusword fault)
 ])
+@pytest.mark.slow
 def test_injected_drive_faults_end_in_the_safe_state(tmp_path, channel, inject, node, cause):
     emu = HilProcess(tmp_path, channel, True)
     limit = 3
@@ -97,6 +101,7 @@ def test_injected_drive_faults_end_in_the_safe_state(tmp_path, channel, inject, 
     np.testing.assert_array_equal(rows[:, record.index("k")], np.arange(len(rows)))
 
 
+@pytest.mark.slow
 def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
     emu = HilProcess(tmp_path, channel, True)
     cfg = rig("bilateral", channel, "duration=0.6", "can.lockstep_timeout=0.2",
@@ -123,6 +128,8 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
     assert (out[:, record.index("fault")] == 0).all()  # two missed TPDOs < the limit of 5
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_realtime_run_through_the_emulator(tmp_path, channel):
     # the whole paper-experiment scenario (three pushes onto the wall, 30 s) at 1 kHz.  The
     # missing-TPDO limit is raised to the drives' 50 ms watchdog: this VM's host pauses (up to
@@ -156,6 +163,8 @@ def test_realtime_run_through_the_emulator(tmp_path, channel):
     np.testing.assert_array_equal(t.column("k"), np.arange(n))
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_controller_killed_drives_zero_within_their_watchdog(tmp_path, channel):
     emu = HilProcess(tmp_path, channel, False)
     try:
@@ -202,6 +211,8 @@ def test_bus_off_faults_the_loop(tmp_path, channel):
     assert (rows[k:, record.index("command", "slave")] == 0).all()
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_realtime_trace_names_the_drive_and_the_cause(tmp_path, channel):
     from bilateral.supervisor import RunOptions, Supervisor
 

@@ -18,6 +18,7 @@ def run_cli(*args, cwd=None):
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_simulate_writes_a_trace_the_mcap_reader_reads(tmp_path):
     out = tmp_path / "t.mcap"
     r = run_cli("simulate", "paper-simulation", "--out", str(out))

@@ -534,6 +534,7 @@ finite = st.floats(min_value=0, max_value=1e9, allow_nan=False, allow_infinity=F
 
 @settings(max_examples=50, deadline=None)
 @given(kp=finite, kd=finite, forward=st.integers(0, 31), seed=st.integers(0, 2**64 - 1))
+@pytest.mark.slow
 def test_round_trip_property(kp, kd, forward, seed):
     cfg = with_overrides(load("paper-simulation"), [f"controller.kp={kp!r}", f"controller.kd={kd!r}",
                                                     f"controller.delay.forward={forward}",
@@ -547,6 +548,7 @@ def test_round_trip_property(kp, kd, forward, seed):
 
 @settings(max_examples=200, deadline=None)
 @given(text=st.text(max_size=30))
+@pytest.mark.slow
 def test_any_override_is_accepted_or_a_config_error(text):
     for override in (text, f"controller.kp={text}", f"plant.master={text}"):
         try:

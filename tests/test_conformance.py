@@ -144,6 +144,7 @@ def configs(draw):
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cfg=configs())
+@pytest.mark.slow
 def test_random_configs_agree(cfg):
     c = sim.run(cfg, "c")
     py = sim.run(cfg, "python")

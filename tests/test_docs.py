@@ -195,6 +195,7 @@ def test_there_are_runnable_examples_in_the_readme_and_in_docs():
 
 
 @pytest.mark.parametrize("body", RUNNABLE)
+@pytest.mark.slow
 def test_runnable_example(body, tmp_path):
     env = dict(os.environ)
     # `bilateral` and `python` are this interpreter's, whether or not its venv is activated

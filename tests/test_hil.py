@@ -133,6 +133,8 @@ def state(tpdo) -> str:
 # ---- the third-party master ------------------------------------------------------------------
 
 
+@pytest.mark.bus
+@pytest.mark.slow
 def test_canopen_master_reads_identity_and_decodes_tpdo_with_the_eds(rig):
     r = rig(heartbeat_ms=20)
     net = canopen.Network()
@@ -174,6 +176,7 @@ def test_canopen_master_reads_identity_and_decodes_tpdo_with_the_eds(rig):
 # ---- CiA 402 ---------------------------------------------------------------------------------
 
 
+@pytest.mark.bus
 def test_enable_sequence_in_order_reaches_operation_enabled(rig):
     r = rig()
     c = r.ctl
@@ -201,6 +204,7 @@ def test_enable_sequence_in_order_reaches_operation_enabled(rig):
     (P.CW_SWITCH_ON, P.CW_ENABLE_OPERATION),        # no shutdown first
     (P.CW_SHUTDOWN, P.CW_ENABLE_OPERATION, P.CW_ENABLE_OPERATION),   # switch on skipped
 ])
+@pytest.mark.bus
 def test_a_skipped_state_does_not_enable(rig, sequence):
     r = rig()
     r.ctl.nmt(P.NMT_START)
@@ -211,6 +215,7 @@ def test_a_skipped_state_does_not_enable(rig, sequence):
     assert r.emu.applied()[0] == 0.0
 
 
+@pytest.mark.bus
 def test_fault_reset_is_a_rising_edge(rig):
     r = rig()
     r.enable()
@@ -262,6 +267,7 @@ def test_state_machine_table():
 # ---- lock-step -------------------------------------------------------------------------------
 
 
+@pytest.mark.bus
 def test_lockstep_reproduces_the_in_process_run(rig):
     """300 periods by hand: SYNC, both TPDOs, both RPDOs with the commands the in-process run
     applied.  The plant must be the simulator's, bit for bit (the wire's 1 uV is the sim
@@ -303,6 +309,7 @@ def test_lockstep_reproduces_the_in_process_run(rig):
     assert cnt["sync_counter_errors"] == 0 and cnt["rpdo_counter_errors"] == 0
 
 
+@pytest.mark.bus
 def test_rpdo_acts_at_the_next_sync_not_the_current_one(rig):
     r = rig(history=10)
     r.enable()                               # SYNCs 0..2 at rest, zero command
@@ -331,6 +338,7 @@ def test_rpdo_acts_at_the_next_sync_not_the_current_one(rig):
 
 
 @pytest.mark.parametrize("watchdog_ms", [50, 48])   # 16.7 periods and exactly 16
+@pytest.mark.bus
 def test_watchdog_trips_once_within_the_timeout(rig, watchdog_ms):
     r = rig(watchdog_ms=watchdog_ms)
     r.enable()
@@ -358,6 +366,7 @@ def test_watchdog_trips_once_within_the_timeout(rig, watchdog_ms):
     assert [c["watchdog_trips"] for c in r.emu.counters().values()] == [1, 1]
 
 
+@pytest.mark.bus
 def test_watchdog_on_the_wall_clock_needs_no_sync(rig):
     r = rig(lockstep=False, watchdog_ms=40)
     r.enable()
@@ -376,6 +385,7 @@ def test_watchdog_on_the_wall_clock_needs_no_sync(rig):
     assert r.emu.node_state(M)["state"] == "fault" and r.emu.applied() == [0.0, 0.0]
 
 
+@pytest.mark.bus
 def test_watchdog_leaves_a_disabled_drive_alone(rig):
     r = rig(watchdog_ms=30)
     r.enable()
@@ -389,6 +399,7 @@ def test_watchdog_leaves_a_disabled_drive_alone(rig):
     assert state(got[S]) == "fault" and c.emcys(S) == [P.EMCY_RPDO_TIMEOUT]
 
 
+@pytest.mark.bus
 def test_wall_clock_advances_by_real_time(rig):
     r = rig(lockstep=False, history=10)
     c = r.ctl
@@ -410,6 +421,8 @@ def test_wall_clock_advances_by_real_time(rig):
 # ---- NMT and heartbeat -----------------------------------------------------------------------
 
 
+@pytest.mark.bus
+@pytest.mark.slow
 def test_heartbeat_at_the_configured_period_and_nmt_stop_silences_pdos(rig):
     r = rig(heartbeat_ms=20)
     c = r.ctl
@@ -454,6 +467,8 @@ def test_heartbeat_at_the_configured_period_and_nmt_stop_silences_pdos(rig):
 # ---- fault injection -------------------------------------------------------------------------
 
 
+@pytest.mark.bus
+@pytest.mark.slow
 def test_each_fault_injection_is_observable_on_the_bus(rig):
     r = rig(heartbeat_ms=20, watchdog_ms=0)
     c, emu = r.ctl, r.emu
@@ -505,6 +520,7 @@ def test_each_fault_injection_is_observable_on_the_bus(rig):
     assert cnt["tpdos_dropped"] == 3 and cnt["tpdos_malformed"] == 2 and cnt["tpdos_delayed"] == 1
 
 
+@pytest.mark.bus
 def test_silent_node_times_out_its_watchdog_without_a_word(rig):
     r = rig(watchdog_ms=30)
     r.enable()
@@ -520,6 +536,7 @@ def test_silent_node_times_out_its_watchdog_without_a_word(rig):
     assert r.emu.counters()[S]["rpdos_ignored"] == 15
 
 
+@pytest.mark.bus
 def test_control_socket_takes_json_lines(rig, tmp_path):
     r = rig()
     r.enable()
@@ -555,6 +572,7 @@ def test_control_socket_takes_json_lines(rig, tmp_path):
 # ---- the command line and the cross-process bus --------------------------------------------
 
 
+@pytest.mark.bus
 def test_main_rejects_bad_input(capsys):
     assert main(["--help"]) == 0
     assert main(["no-such-preset", "--interface", "virtual"]) == 2
@@ -573,6 +591,8 @@ def _bilateral_bus_available() -> str:
 
 
 @pytest.mark.skipif(bool(_bilateral_bus_available()), reason=_bilateral_bus_available() or "-")
+@pytest.mark.bus
+@pytest.mark.slow
 def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
     channel = f"hil-{uuid.uuid4().hex[:8]}"
     ctl_path = str(tmp_path / "ctl.sock")
@@ -632,6 +652,8 @@ def _c_can_driver_missing() -> str:
 
 
 @pytest.mark.skipif(bool(_c_can_driver_missing()), reason=_c_can_driver_missing() or "-")
+@pytest.mark.bus
+@pytest.mark.slow
 def test_c_loop_over_the_bus_is_the_in_process_run(tmp_path):
     """The whole contract at once: the C loop's can driver, lock-step, against `bilateral hil`
     in another process, closes the same loop bit for bit as the in-process simulation."""

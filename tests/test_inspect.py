@@ -87,6 +87,7 @@ def rms_max(e):
 # ------------------------------------------------------------------- summary from the samples
 
 
+@pytest.mark.slow
 def test_summary_matches_values_computed_from_the_samples(sim_trace):
     tr = read_trace(sim_trace)
     cfg = config.load("paper-simulation")
@@ -191,6 +192,7 @@ def test_streamed_in_small_batches_gives_the_same_summary(sim_trace, monkeypatch
     close(whole, small)
 
 
+@pytest.mark.slow
 def test_unstable_run_is_reported_unstable(unstable_trace):
     p = run_cli("inspect", unstable_trace, "--json", check_rc=0)
     r = json.loads(p.stdout)
@@ -267,6 +269,7 @@ def png_size(path):
     return struct.unpack(">II", data[16:24])
 
 
+@pytest.mark.slow
 def test_plots_are_pngs_of_the_expected_size(tmp_path, sim_trace):
     rows, _ = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
     out = tmp_path / "inspect.png"
@@ -306,6 +309,7 @@ def test_envelope_keeps_every_extreme():
     assert tq[np.argmax(yq)] <= 77.777 < tq[np.argmax(yq)] + env.width * 1e-3 + 1e-9
 
 
+@pytest.mark.slow
 def test_csv_has_every_field_of_every_period_bit_for_bit(tmp_path, sim_trace):
     out = tmp_path / "t.csv"
     run_cli("inspect", sim_trace, "--csv", out, check_rc=0)
@@ -321,6 +325,7 @@ def test_csv_has_every_field_of_every_period_bit_for_bit(tmp_path, sim_trace):
 # ----------------------------------------------------------------------------------- against
 
 
+@pytest.mark.slow
 def test_against_finds_an_injected_difference_at_its_sample(tmp_path, sim_trace):
     tr = read_trace(sim_trace)
     rows = tr.rows.copy()
@@ -345,6 +350,7 @@ def test_against_finds_an_injected_difference_at_its_sample(tmp_path, sim_trace)
     run_cli("inspect", sim_trace, "--against", sim_trace, check_rc=0)
 
 
+@pytest.mark.slow
 def test_against_matches_periods_by_index_not_position(tmp_path, sim_trace):
     from bilateral import trace_diff
 
@@ -375,6 +381,7 @@ def test_against_matches_periods_by_index_not_position(tmp_path, sim_trace):
 # -------------------------------------------------------------------------------------- json
 
 
+@pytest.mark.slow
 def test_json_validates_against_the_schema_in_the_repo(sim_trace, unstable_trace):
     s = schema()
     v = jsonschema.Draft202012Validator(s)
@@ -424,6 +431,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, sim_trace, args, needle):
 # --------------------------------------------------------------------- real real-time traces
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_realtime_run_with_an_estop_explained(tmp_path):
     import time
 
@@ -461,6 +470,8 @@ def test_realtime_run_with_an_estop_explained(tmp_path):
     assert "fault     t = " in text and "zero command 0 periods later" in text
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_trace_cut_off_by_sigkill_is_still_explained(tmp_path):
     import signal
     import time
@@ -499,6 +510,7 @@ def test_layout_command_writes_the_packaged_layout(tmp_path):
 # ------------------------------------------------------------------ traces from elsewhere
 
 
+@pytest.mark.slow
 def test_hardware_trace_without_a_wall_finds_contacts_by_force(tmp_path, experiment_trace):
     """A rig's trace: no plant truth, and no wall in the config.  Contact is then the
     measured environment force above the sensor's noise floor, and the impacts found must be
@@ -556,6 +568,7 @@ def test_a_fault_that_clears_is_not_reported_as_the_ending(tmp_path, experiment_
     assert "all cleared" in r["verdict"]["loop"]
 
 
+@pytest.mark.slow
 def test_nonfinite_values_become_null_in_json(tmp_path, experiment_trace):
     tr = read_trace(experiment_trace)
     rows = tr.rows.copy()
@@ -568,6 +581,7 @@ def test_nonfinite_values_become_null_in_json(tmp_path, experiment_trace):
     assert imp["k"] == truth_k and imp["speed"] is None
 
 
+@pytest.mark.slow
 def test_against_refuses_to_call_different_joint_counts_equal(tmp_path, sim_trace):
     p2 = tmp_path / "j2.mcap"
     run_cli("simulate", "paper-simulation", "--set", "joints=2", "--periods", "500",
@@ -596,6 +610,7 @@ def chunk_spans(path):
     return out
 
 
+@pytest.mark.slow
 def test_check_and_recover_a_truncated_and_a_corrupted_trace(tmp_path, sim_trace):
     data = Path(sim_trace).read_bytes()
     rows = read_trace(sim_trace).rows

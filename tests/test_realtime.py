@@ -19,6 +19,8 @@ from bilateral import _rt, config, faults, record, sim
 from bilateral.supervisor import RunOptions, Supervisor
 from bilateral.trace import read_trace
 
+pytestmark = pytest.mark.realtime
+
 PY = [sys.executable, "-m", "bilateral.cli"]
 
 
@@ -36,6 +38,7 @@ def run_inprocess(tmp_path, sets=(), duration=1.0, hook=None, preset="paper-expe
     return sup, code, read_trace(opts.out), cfg
 
 
+@pytest.mark.slow
 def test_bounded_run_at_1khz_keeps_every_period(tmp_path):
     out = tmp_path / "r.mcap"
     r = subprocess.run(PY + ["run", "paper-experiment", "--set", "period=0.001", "--duration", "2",
@@ -54,6 +57,7 @@ def test_bounded_run_at_1khz_keeps_every_period(tmp_path):
     assert "scheduler" in t.summary["startup"]
 
 
+@pytest.mark.slow
 def test_lockstep_and_realtime_give_the_same_controller_outputs(tmp_path):
     sup, code, t, cfg = run_inprocess(tmp_path, duration=1.5)
     assert code == 0
@@ -67,6 +71,7 @@ def test_lockstep_and_realtime_give_the_same_controller_outputs(tmp_path):
     assert (col(t.rows[n:], "state") == _rt.STATE_STOPPING).all()
 
 
+@pytest.mark.slow
 def test_period_holds_while_python_hogs_the_gil(tmp_path):
     stop = threading.Event()
 
@@ -120,6 +125,7 @@ def _fault_event(t, bit):
     (["limits.velocity=1.0"], _rt.FAULT_VELOCITY, "v_est"),
     (["limits.command=0.5"], _rt.FAULT_COMMAND, "tau"),
 ])
+@pytest.mark.slow
 def test_limit_faults_trip_in_the_same_period(tmp_path, sets, bit, field):
     sup, code, t, cfg = run_inprocess(tmp_path, sets, duration=4.5)
     assert code == 1
@@ -135,6 +141,7 @@ def test_limit_faults_trip_in_the_same_period(tmp_path, sets, bit, field):
     assert _fault_event(t, bit) and faults.FAULTS[bit] in t.summary["loop"]["fault_names"]
 
 
+@pytest.mark.slow
 def test_tracking_fault_trips_after_its_time_limit(tmp_path):
     sets = ["limits.tracking_error=0.05", "limits.tracking_time=0.03"]
     sup, code, t, cfg = run_inprocess(tmp_path, sets, duration=4.5)
@@ -170,6 +177,7 @@ def test_nonfinite_input_trips_in_the_same_period(tmp_path):
     assert _fault_event(t, _rt.FAULT_NONFINITE)
 
 
+@pytest.mark.slow
 def test_estop_trips_at_the_next_period_and_reset_needs_the_cause_cleared(tmp_path):
     results = {}
 
@@ -195,6 +203,7 @@ def test_estop_trips_at_the_next_period_and_reset_needs_the_cause_cleared(tmp_pa
     assert code == 0  # it ended running, not in fault
 
 
+@pytest.mark.slow
 def test_heartbeat_loss_trips_within_the_timeout(tmp_path):
     marks = {}
 
@@ -218,6 +227,7 @@ def test_heartbeat_loss_trips_within_the_timeout(tmp_path):
     (["rt.overrun_limit=3", "rt.period_limit_periods=1000"], _rt.FAULT_OVERRUN),
     (["rt.overrun_limit=1000", "rt.period_limit_periods=3"], _rt.FAULT_PERIOD),
 ])
+@pytest.mark.slow
 def test_overrun_and_stretched_period_faults(tmp_path, sets, bit):
     # the period's work made to take 8 ms at T = 3 ms (T_max 6.2 ms): every period overruns
     # and every measured period exceeds T_max
@@ -250,6 +260,7 @@ def _start_run(tmp_path, *extra):
     return p, out
 
 
+@pytest.mark.slow
 def test_sigterm_leaves_a_complete_trace_with_summary(tmp_path):
     p, out = _start_run(tmp_path)
     p.send_signal(signal.SIGTERM)
@@ -262,6 +273,7 @@ def test_sigterm_leaves_a_complete_trace_with_summary(tmp_path):
     np.testing.assert_array_equal(col(t.rows, "k"), np.arange(len(t.rows)))
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_a_trace_readable_to_its_last_chunk(tmp_path):
     p, out = _start_run(tmp_path)
     p.kill()
@@ -274,6 +286,7 @@ def test_sigkill_leaves_a_trace_readable_to_its_last_chunk(tmp_path):
     np.testing.assert_array_equal(col(t.rows, "k"), np.arange(len(t.rows)))
 
 
+@pytest.mark.slow
 def test_a_stall_of_the_whole_process_faults(tmp_path):
     # SIGSTOP stops every thread: on a rig the drives hold the last command meanwhile.  A
     # 0.3 s stall (the issue saw 101 missed deadlines and no fault) is over rt.max_stall at
@@ -296,6 +309,7 @@ def test_a_stall_of_the_whole_process_faults(tmp_path):
     assert_safe_from(t.rows, k, _rt.FAULT_STALL)
 
 
+@pytest.mark.slow
 def test_ctl_status_set_and_refusal(tmp_path):
     p, out = _start_run(tmp_path)
     sock = ["--socket", str(tmp_path / "sig.sock")]

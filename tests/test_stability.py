@@ -124,6 +124,7 @@ def loops(draw):
 
 @settings(max_examples=80, deadline=None)
 @given(lt=loops(), mode=st.sampled_from(stability.MODES))
+@pytest.mark.slow
 def test_independent_construction_on_random_loops(lt, mode):
     loop, T = lt
     ours = stability.spectral_radius(loop, T, mode)
@@ -280,6 +281,7 @@ def run_cli(*args):
                           text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_analyze_json_has_the_promised_keys():
     r = run_cli("analyze", "paper-experiment", "--json", "--suggest")
     assert r.returncode == 0, r.stderr
@@ -296,6 +298,7 @@ def test_analyze_json_has_the_promised_keys():
     assert d["suggest"]["period"] == pytest.approx(0.8 * d["T_max"])
 
 
+@pytest.mark.slow
 def test_suggested_kp_keeps_the_margin():
     from bilateral import stability_map
 
@@ -311,6 +314,7 @@ def test_suggested_kp_keeps_the_margin():
     assert cfg.period > 0.8 * t_max(s["kp"] * 1.01)
 
 
+@pytest.mark.slow
 def test_gate_refuses_and_allow_unstable_shows_the_divergence(tmp_path):
     out = tmp_path / "u.mcap"
     # 9 ms: spectral radius 1.0017 once the operator lets go at 23.5 s (released-free)
@@ -332,6 +336,7 @@ def test_gate_refuses_and_allow_unstable_shows_the_divergence(tmp_path):
     assert any("overridden" in e["message"] for e in t.events)
 
 
+@pytest.mark.slow
 def test_map_2d_png(tmp_path):
     png = tmp_path / "m.png"
     r = run_cli("analyze", "paper-experiment", "--no-validate", "--map", "period=0.001:0.009:8",
@@ -411,6 +416,7 @@ def test_kp_zero_is_marginal_and_refused():
     assert not g.ok and "marginally stable" in g.message
 
 
+@pytest.mark.slow
 def test_narrow_aliasing_band_is_found():
     # a stiff wall on the slave: unstable only in a band about 2 ms wide near T = pi/omega_wall,
     # which a plain geometric scan (4% steps) stepped over (the review's counter-example)

@@ -37,6 +37,7 @@ def write_trace(path, rows, n_joints, *, batch=1000, events=(), summary=None, **
        batch=st.integers(1, 700), jitter=st.booleans(),
        chunk_seconds=st.sampled_from([0.0005, 0.01, 0.25, 5.0]),
        compression=st.sampled_from(["zstd", "lz4", "none"]))
+@pytest.mark.slow
 def test_round_trip_rows_exact(tmp_path, seed, n_joints, n_rows, batch, jitter, chunk_seconds,
                                compression):
     rows = make_rows(n_joints, n_rows, seed, jitter=jitter)
@@ -248,6 +249,7 @@ def test_event_payload_is_foxglove_log(sample_file):
 
 
 @pytest.mark.parametrize("chunk_seconds,jitter", [(0.25, False), (0.1, True), (0.0015, True)])
+@pytest.mark.slow
 def test_chunks_bounded_in_time(tmp_path, chunk_seconds, jitter):
     rows = make_rows(1, 5000, seed=3, jitter=jitter)
     events = [(float(t), "info", "e") for t in rows[::397, record.index("t")] + 1e-4]

@@ -282,6 +282,7 @@ def test_damaged_message_index_loses_nothing(source):
 @settings(max_examples=40, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(where=st.floats(0.0, 1.0, exclude_max=True), xor=st.integers(1, 255))
+@pytest.mark.slow
 def test_any_damaged_byte_loses_at_most_its_chunk(tmp_path_factory, where, xor):
     """One corrupted byte anywhere after the definitions: the reader never raises, returns
     only rows that were written, loses at most the chunk holding that byte, and check calls
@@ -389,6 +390,7 @@ def test_unclosed_file_is_incomplete_not_truncated(tmp_path):
 
 
 @pytest.mark.parametrize("damage", ["chunk", "length", "truncated"])
+@pytest.mark.slow
 def test_recover_writes_a_clean_trace(source, damage, tmp_path):
     path, rows = source
     orig = read_trace(path)
@@ -564,6 +566,7 @@ def first_definition_offsets(path):
 
 @pytest.mark.parametrize("where", ["schema name", "schema text", "channel length",
                                    "magic", "first 4 KiB"])
+@pytest.mark.slow
 def test_damaged_start_still_recovers_every_period(source, tmp_path, where):
     """The summary repeats the Schema and Channel records: a damaged copy at the start must
     not make intact chunks undecodable."""

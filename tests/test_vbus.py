@@ -23,6 +23,8 @@ import time
 import can
 import pytest
 
+pytestmark = pytest.mark.bus
+
 FRAME = struct.Struct("<IB3x8s")      # Linux struct can_frame, independent of protocol.py
 EFF, RTR, ERR = 0x80000000, 0x40000000, 0x20000000
 _ids = itertools.count()
@@ -134,6 +136,7 @@ def test_entry_point_and_detected_configs(open_bus):
     assert bus.stats() == {"sent": 0, "received": 0, "dropped": 0, "invalid": 0}
 
 
+@pytest.mark.slow
 def test_hub_exits_after_last_node_and_is_restarted(open_bus):
     from bilateral.can.vbus import BilateralVirtualBus
 
@@ -151,6 +154,7 @@ def test_hub_exits_after_last_node_and_is_restarted(open_bus):
 
 
 # ---- cross-process broadcast ---------------------------------------------------------------
+@pytest.mark.slow
 def test_broadcast_across_processes_order_and_bytes():
     """Three peer processes start together on a channel with no hub (so they race to start
     it), then each sends 1000 frames in lock-step rounds of 50 (so no queue can overflow and
@@ -230,6 +234,7 @@ def test_b2b_frames_identical_as_messages_and_raw(b2b):
     assert [read_raw(raw.fileno(), 2) for _ in B2B_FRAMES] == B2B_FRAMES
 
 
+@pytest.mark.slow
 def test_b2b_own_frames_echoed_only_when_asked(b2b):
     quiet, echo, other = b2b(), b2b(receive_own_messages=True), b2b()
     quiet.send(frame_to_msg(pack(0x10, b"q")))
@@ -244,6 +249,7 @@ FILTER_MIX = [pack(0x100, b"a"), pack(0x1F0, b"b"), pack(0x200, b"c"), pack(RTR 
               pack(EFF | 0x1ABCFFFF, b"g")]
 
 
+@pytest.mark.slow
 def test_b2b_filters_apply_to_raw_fd_readers(b2b):
     tx = b2b()
     rx = b2b(can_filters=[{"can_id": 0x100, "can_mask": 0x700, "extended": False}])
