@@ -1,4 +1,4 @@
-"""How much of a run a SIGKILL loses: the README's bound on trace loss, measured.
+"""How much of a run a SIGKILL loses: the bound on trace loss in docs/traces.md, measured.
 
     python bench/bench_sigkill.py [--runs 10] [--config paper-experiment]
 

@@ -1,4 +1,4 @@
-"""The README's comparison of eq. 21 with the exact limit, per preset and variant.
+"""The comparison of eq. 21 in docs/stability.md with the exact limit, per preset and variant.
 
     python bench/limits_table.py
 

@@ -168,17 +168,21 @@ static int drain(bl_can_driver *c, int after_sync)
     return 0;
 }
 
-/* Every drive has answered this period's SYNC.  A drive already given up on (missing for
- * the limit) is still waited for: its late answers would otherwise always be drained as
- * stale at the next period, it could never be seen fresh again, and a reset could never
- * clear its fault.  The wait stays bounded by wait_ns, and the loop is in fault (zero
- * command) while a drive is given up, so a dead node costs only idle time.  RT-safe. */
-static int all_fresh(const bl_can_driver *c)
+/* A drive given up on (missing for the limit) is waited for too, but only this long: its
+ * late answers would otherwise always be drained as stale at the next period, it could never
+ * be seen fresh again, and no reset could clear its fault; yet in lock-step, where the wait
+ * for a live drive is can.lockstep_timeout (seconds), a dead node must not cost that every
+ * period.  A drive that answers at all answers well within it. */
+#define BL_CAN_GIVEN_UP_WAIT_NS 2000000LL
+
+/* Every drive has answered this period's SYNC; with given_up 0, every drive not given up
+ * on.  RT-safe. */
+static int all_fresh(const bl_can_driver *c, int given_up)
 {
     int s, j;
     for (s = 0; s < 2; s++)
         for (j = 0; j < c->n_joints; j++)
-            if (!c->fresh[s][j])
+            if (!c->fresh[s][j] && (given_up || c->missing[s][j] < c->missing_limit))
                 return 0;
     return 1;
 }
@@ -228,7 +232,7 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
     bl_can_driver *c = (bl_can_driver *)d->ctx;
     int s, j;
     uint8_t counter = bl_sync_counter(L->k);
-    int64_t deadline;
+    int64_t deadline, given_up_deadline;
     int gone;
     (void)t;
     c->fault_now = 0;
@@ -236,10 +240,16 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
     memset(c->fresh, 0, sizeof c->fresh);
     c->sync_counter = counter;
     send_frame(c, COB_SYNC, &counter, 1);
-    deadline = bl_now_ns() + c->wait_ns;
-    while (!gone && !all_fresh(c)) { /* a dead bus answers poll() at once: no spinning on it */
+    {
+        int64_t now = bl_now_ns();
+        deadline = now + c->wait_ns;
+        given_up_deadline =
+            now + (c->wait_ns < BL_CAN_GIVEN_UP_WAIT_NS ? c->wait_ns : BL_CAN_GIVEN_UP_WAIT_NS);
+    }
+    while (!gone && !all_fresh(c, 1)) { /* a dead bus answers poll() at once: no spinning on it */
         struct pollfd pfd = {c->fd, POLLIN, 0};
-        int64_t left = deadline - bl_now_ns();
+        int64_t now = bl_now_ns();
+        int64_t left = (all_fresh(c, 0) ? given_up_deadline : deadline) - now;
         struct timespec ts;
         if (left <= 0)
             break;

@@ -27,6 +27,7 @@ from typing import Any, NoReturn
 
 import yaml
 
+from . import _rt
 from .errors import ConfigError
 
 __all__ = [
@@ -264,7 +265,7 @@ DRIVERS = ("sim", "can")
 
 @dataclass(frozen=True)
 class Can:
-    """The `can` driver: CANopen drives on a bus python-can opens (README, wire protocol)."""
+    """The `can` driver: CANopen drives on a bus python-can opens (docs/can.md, wire protocol)."""
 
     interface: str = "bilateral"     # python-can interface: bilateral (virtual) | socketcan | ...
     channel: str = "vcan0"
@@ -880,7 +881,7 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         name=name,
         period=period,
         duration=duration,
-        joints=c.integer(("joints",), top.get("joints", 1), 1, 16),
+        joints=c.integer(("joints",), top.get("joints", 1), 1, _rt.MAX_JOINTS),
         seed=c.integer(("seed",), top.get("seed", 0), 0, 2**64 - 1),
         controller=_controller(c, ("controller",), top["controller"], period),
         plant=_plants(c, ("plant",), top["plant"]),
@@ -1196,7 +1197,7 @@ def _environment(c: _Check, path: Key, v: Any) -> Environment:
                     stiffness=c.number(wp + ("stiffness",), w["stiffness"], ge=0, hi=BIG),
                     damping=c.number(wp + ("damping",), w["damping"], ge=0, hi=BIG))
     return Environment(wall=wall, substeps=c.integer(path + ("substeps",), m.get("substeps", 10),
-                                                     1, 1000))
+                                                     1, _rt.MAX_SUBSTEPS))
 
 
 def _sensors(c: _Check, path: Key, v: Any) -> Sensors:
@@ -1210,7 +1211,7 @@ def _sensors(c: _Check, path: Key, v: Any) -> Sensors:
         encoder = Encoder(counts_per_rev=c.integer(ep + ("counts_per_rev",), e["counts_per_rev"],
                                                    1, 2**31 - 1),
                           register_bits=c.integer(ep + ("register_bits",), e["register_bits"],
-                                                  2, 32))
+                                                  _rt.MIN_REGISTER_BITS, _rt.MAX_REGISTER_BITS))
     force = m.get("force")
     if force is not None:
         fp = path + ("force",)

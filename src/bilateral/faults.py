@@ -30,10 +30,12 @@ STATES = {
 
 
 CAN_CAUSES = {
-    1: "TPDO missing", 2: "EMCY", 3: "drive in fault (statusword)",
-    4: "drive left operation enabled (statusword)", 5: "bus-off", 6: "error-passive",
-    7: "transmit error", 8: "bus gone (end of stream)",
-    9: "TPDO stale (answers an older SYNC)",
+    _rt.CAN_TPDO_MISSING: "TPDO missing", _rt.CAN_EMCY: "EMCY",
+    _rt.CAN_DRIVE_FAULT: "drive in fault (statusword)",
+    _rt.CAN_NOT_ENABLED: "drive left operation enabled (statusword)",
+    _rt.CAN_BUS_OFF: "bus-off", _rt.CAN_ERROR_PASSIVE: "error-passive",
+    _rt.CAN_TX_ERROR: "transmit error", _rt.CAN_BUS_GONE: "bus gone (end of stream)",
+    _rt.CAN_TPDO_STALE: "TPDO stale (answers an older SYNC)",
 }
 
 

@@ -14,6 +14,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
+from . import _rt
 from .config import Config
 from .errors import BilateralError
 
@@ -23,9 +24,10 @@ class ModelError(BilateralError):
 
     exit_code = 2
 
-VELOCITY_CODES = {"exact": 0, "difference": 1, "filtered": 2}
+VELOCITY_CODES = {"exact": _rt.VEL_EXACT, "difference": _rt.VEL_DIFFERENCE,
+                  "filtered": _rt.VEL_FILTERED}
 RESET_WINDOW_S = 1.0  # s a reset request stays pending (rt_ext/bilateral_rt.h, reset_pending)
-ACTUATION_CODES = {"immediate": 0, "next_sample": 1}
+ACTUATION_CODES = {"immediate": _rt.ACT_IMMEDIATE, "next_sample": _rt.ACT_NEXT_SAMPLE}
 
 
 def side_matrices(mass: float, damping: float, k: float, b: float) -> tuple[np.ndarray, np.ndarray]:

@@ -14,16 +14,20 @@ from __future__ import annotations
 
 import math
 
-from . import record
+from . import _rt, record
 
 MASK64 = (1 << 64) - 1
-VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = 0, 1, 2
-ACT_IMMEDIATE, ACT_NEXT_SAMPLE = 0, 1
-MAX_JOINTS = 16
-STATE_RUNNING, STATE_STOPPING, STATE_FAULT, STATE_ENGAGING = 2, 3, 5, 6
-FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY, FAULT_COMMAND, FAULT_TRACKING = 2, 4, 8, 16, 32
-FAULT_ESTOP, FAULT_DRIVER = 128, 512
-TINY = 1e-200
+# the C core's codes, limits and scales: the contract (rt_ext/bilateral_rt.h), not a copy
+VEL_EXACT, VEL_DIFFERENCE, VEL_FILTERED = _rt.VEL_EXACT, _rt.VEL_DIFFERENCE, _rt.VEL_FILTERED
+ACT_IMMEDIATE, ACT_NEXT_SAMPLE = _rt.ACT_IMMEDIATE, _rt.ACT_NEXT_SAMPLE
+MAX_JOINTS = _rt.MAX_JOINTS
+STATE_RUNNING, STATE_STOPPING = _rt.STATE_RUNNING, _rt.STATE_STOPPING
+STATE_FAULT, STATE_ENGAGING = _rt.STATE_FAULT, _rt.STATE_ENGAGING
+FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY = (_rt.FAULT_NONFINITE, _rt.FAULT_POSITION,
+                                                   _rt.FAULT_VELOCITY)
+FAULT_COMMAND, FAULT_TRACKING = _rt.FAULT_COMMAND, _rt.FAULT_TRACKING
+FAULT_ESTOP, FAULT_DRIVER = _rt.FAULT_ESTOP, _rt.FAULT_DRIVER
+TINY = _rt.TINY
 
 
 def flush(x: float, on) -> float:
@@ -198,11 +202,11 @@ def _wire_round(x: float, scale: float, limit: float) -> float:
 
 
 def wire_command(u: float) -> float:
-    return _wire_round(u, 1e6, 2147483647.0)
+    return _wire_round(u, _rt.WIRE_COMMAND_STEPS_PER_V, _rt.WIRE_COMMAND_MAX_STEPS)
 
 
 def wire_force(volts: float) -> float:
-    return _wire_round(volts, 1e3, 32767.0)
+    return _wire_round(volts, _rt.WIRE_FORCE_STEPS_PER_N, _rt.WIRE_FORCE_MAX_STEPS)
 
 
 def _zoh_modes(flat: list[float]):

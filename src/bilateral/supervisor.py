@@ -38,7 +38,7 @@ from .trace_writer import TraceWriteError
 LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
 DRAIN_INTERVAL_S = 0.01
 # A SIGKILL loses the chunk in progress plus what the drain had not yet taken: 0.2 s of
-# samples + one drain interval keeps the README's 0.25 s bound (bench/bench_sigkill.py)
+# samples + one drain interval keeps the 0.25 s bound of docs/traces.md (bench/bench_sigkill.py)
 RUN_CHUNK_SECONDS = 0.2
 BUS_GONE = next(k for k, v in faults.CAN_CAUSES.items() if v.startswith("bus gone"))
 STOP_PERIODS = 5          # zero-command periods before the loop ends on a stop
@@ -178,8 +178,8 @@ class Supervisor:
         rt_errno = _rt.probe_rt(cfg.rt.priority)
         if cfg.driver != "sim" and rt_errno and not self.opts.allow_soft_rt:
             raise Refused(f"refused: driver {cfg.driver!r} drives a real bus but SCHED_FIFO was "
-                          f"refused ({os.strerror(rt_errno)}); fix the limits (see README, RT PC "
-                          "setup) or pass --allow-soft-rt")
+                          f"refused ({os.strerror(rt_errno)}); fix the limits (see "
+                          "docs/real-time.md, RT PC setup) or pass --allow-soft-rt")
 
     def claim(self) -> None:
         """The single-instance locks, one per bus channel and one for the control socket,

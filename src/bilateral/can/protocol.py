@@ -2,7 +2,7 @@
 
 This module is the one statement of the frame layout on the Python side; rt_ext/can_driver.c
 is the C side, and the tests that run the C loop against the emulator (which packs with this
-module) check that they agree.  The README's wire table is generated from ``TABLE`` below
+module) check that they agree.  The wire table of docs/can.md is generated from ``TABLE`` below
 (``python -m bilateral.can.protocol``).
 
 Every frame is a classic CAN frame (11-bit id, up to 8 bytes), carried as Linux's
@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+
+from .. import _rt
 
 # ---- COB-IDs (CiA 301 predefined connection set) ---------------------------------------------
 NMT = 0x000
@@ -109,14 +111,15 @@ EMCY_NAMES = {EMCY_NO_ERROR: "no error", EMCY_OVER_CURRENT: "over-current",
               EMCY_HEARTBEAT: "heartbeat consumer timeout"}
 
 # ---- scaling --------------------------------------------------------------------------------
-COMMAND_UV_PER_UNIT = 1_000_000   # RPDO command: int32 in microvolts (1 uV resolution)
-FORCE_MV_PER_UNIT = 1_000         # TPDO force sensor: int16 in millivolts (1 mV, +-32.767 V)
-INT16_MAX, INT32_MAX = 32767, 2**31 - 1
+# the C core's (rt_ext/bilateral_rt.h, exported by _rt): one statement for both sides
+COMMAND_UV_PER_UNIT = round(_rt.WIRE_COMMAND_STEPS_PER_V)  # RPDO command: int32 in uV (1 uV)
+FORCE_MV_PER_UNIT = round(_rt.WIRE_FORCE_STEPS_PER_N)      # TPDO force: int16 in mV (1 mV)
+INT16_MAX, INT32_MAX = round(_rt.WIRE_FORCE_MAX_STEPS), round(_rt.WIRE_COMMAND_MAX_STEPS)
 
 # ---- payload layouts -----------------------------------------------------------------------------
 RPDO1 = struct.Struct("<HiBx")    # controlword u16, command i32 (uV), sync counter u8, pad
 TPDO1 = struct.Struct("<HIh")     # statusword u16, encoder word u32 (see below), force i16 (mV)
-ENCODER_WIRE_BITS = 24            # the encoder word: register in bits 0-23 (bytes 2-4) ...
+ENCODER_WIRE_BITS = _rt.CAN_ENCODER_BITS  # the encoder word: register in bits 0-23 (bytes 2-4)...
 ECHO_SHIFT = 24                   # ... and the SYNC counter it answers in bits 24-31 (byte 5)
 ENCODER_WIRE_MASK = (1 << ENCODER_WIRE_BITS) - 1
 EMCY = struct.Struct("<HB5s")     # error code u16, error register u8, manufacturer bytes
@@ -151,7 +154,7 @@ def quantize_force(volts: float) -> int:
 
 def sync_counter(k: int) -> int:
     """CiA 301 SYNC counter for period k: 1..240."""
-    return k % 240 + 1
+    return k % _rt.SYNC_COUNTER_MAX + 1
 
 
 def pack_tpdo(statusword: int, register: int, echo: int, force_mv: int) -> bytes:
