@@ -382,14 +382,17 @@ typedef struct bl_loop {
     double *storage;              /* one allocation for the delay lines and the profile copy */
 } bl_loop;
 
-/* ---- functions -------------------------------------------------------------------------- */
+/* ---- functions --------------------------------------------------------------------------
+ * Each says whether it is real-time safe: RT-safe ones do bounded work with no allocation, no
+ * blocking system call, no logging and no Python, and may run inside a period. */
 
-/* rng.c-like helpers live in plant.c. RT-safe. */
+/* The noise stream (plant.c): splitmix64 and Box-Muller.  RT-safe, all three. */
 void bl_rng_seed(bl_rng *r, uint64_t seed, uint64_t stream);
 uint64_t bl_rng_next(bl_rng *r);
 double bl_rng_gauss(bl_rng *r);
 
-/* plant.c */
+/* plant.c: the wire rounding, the force table, the plant and its sensors.  RT-safe, all
+ * (the table lookups walk from a cursor, bounded by the table's length). */
 double bl_wire_command(double u);
 double bl_wire_force(double volts);
 double bl_profile_eval(const bl_profile *pr, int *cursor, double t);
@@ -401,7 +404,8 @@ void bl_plant_sense(const bl_params *p, int side, bl_plant_joint *j, double f_st
 void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int released,
                       int force_constant, const double *fsub, double u);
 
-/* controller.c */
+/* controller.c: eq. 18.  RT-safe, all (bl_filter_run is arithmetic over the caller's
+ * buffer, for the conformance tests). */
 void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
 void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                            bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
@@ -410,20 +414,24 @@ void bl_controller_output(const bl_params *p, bl_delay_line line[2],
                           const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
 
+/* The plant alone (plant.c, loop.c), for the drive emulator.  RT-safe, all three. */
 void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released, double f,
                           double u);
 void bl_plant_only_sense(struct bl_loop *L, double t);
 void bl_plant_only_advance(struct bl_loop *L, double t, const double *applied, int n_sub);
 
-/* safety (loop.c) */
+/* safety (loop.c).  RT-safe. */
 uint32_t bl_safety_check(bl_loop *L, const double *rec, int held);
 
 /* loop.c */
 void bl_loop_request_reset(bl_loop *L); /* RT-safe: a reset request, see reset_pending */
+/* Not RT-safe: allocates the delay lines and the force table (once, before the loop runs). */
 int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const double *profile_f);
+/* Not RT-safe: touches every state byte (no allocation); between runs only. */
 void bl_loop_reset(bl_loop *L);
-void bl_loop_free(bl_loop *L);
-void bl_loop_period(bl_loop *L, double *rec);
+void bl_loop_free(bl_loop *L);                /* Not RT-safe: frees what bl_loop_init took. */
+void bl_loop_period(bl_loop *L, double *rec); /* RT-safe: the period body. */
+/* RT-safe: n periods back to back on the virtual clock (called without the GIL). */
 void bl_loop_run_lockstep(bl_loop *L, uint64_t n, double *out);
 
 #endif

@@ -95,17 +95,21 @@ typedef struct {
     _Atomic int64_t t_start_ns; /* [rt] monotonic time of period 0's deadline */
 } bl_rt;
 
-int bl_ring_init(bl_ring *r, size_t stride, uint64_t capacity);
-void bl_ring_free(bl_ring *r);
-int bl_ring_push(bl_ring *r, const double *rec);
-uint64_t bl_ring_pop(bl_ring *r, double *out, uint64_t max);
-void bl_mailbox_write(bl_mailbox *m, const bl_command *c);
-int bl_mailbox_read(bl_mailbox *m, bl_command *out);
+/* ring.c */
+int bl_ring_init(bl_ring *r, size_t stride, uint64_t capacity); /* Not RT-safe: allocates. */
+void bl_ring_free(bl_ring *r);                                  /* Not RT-safe. */
+int bl_ring_push(bl_ring *r, const double *rec); /* RT-safe [rt]: a full ring drops, counts */
+uint64_t bl_ring_pop(bl_ring *r, double *out, uint64_t max); /* wait-free [sup], the drain */
+void bl_mailbox_write(bl_mailbox *m, const bl_command *c);   /* wait-free [sup] */
+int bl_mailbox_read(bl_mailbox *m, bl_command *out);         /* RT-safe [rt]: one try, 0 if torn */
 
+/* rt.c */
+/* Not RT-safe: allocates the ring and the scratch record. */
 int bl_rt_init(bl_rt *R, bl_loop *L, const bl_rt_params *rp, uint64_t ring_capacity);
+/* Not RT-safe: mlockall, pthread_create, the scheduler and affinity calls. */
 int bl_rt_start(bl_rt *R);
-int bl_rt_join(bl_rt *R, int64_t timeout_ns);
-void bl_rt_free(bl_rt *R);
-int64_t bl_now_ns(void);
+int bl_rt_join(bl_rt *R, int64_t timeout_ns); /* Not RT-safe: waits for the thread. */
+void bl_rt_free(bl_rt *R);                    /* Not RT-safe. */
+int64_t bl_now_ns(void);                      /* RT-safe: clock_gettime(CLOCK_MONOTONIC). */
 
 #endif
