@@ -5,14 +5,14 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 import uuid
+
+from cli_runner import PY
 
 from bilateral.ctl_client import request
 
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
-PY = [sys.executable, "-m", "bilateral.cli"]
 
 
 class HilProcess:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import can
 import pytest
+from cli_runner import PY, run_cli
 
 from bilateral import _rt, record
 
@@ -30,16 +31,15 @@ def _bus_available() -> str:
     try:
         can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:8]}").shutdown()
         return ""
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001  any failure to open the bus means: skip, saying why
         return f"the virtual bus is not available: {type(e).__name__}: {e}"
 
 
 pytestmark = pytest.mark.skipif(bool(_bus_available()), reason=_bus_available() or "-")
 
 
-def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], capture_output=True,
-                          text=True, timeout=kw.pop("timeout", 180), **kw)
+def _cli(*args, cwd=None, timeout=180):
+    return run_cli(*args, cwd=cwd, timeout=timeout)
 
 
 class Logger:
@@ -47,7 +47,7 @@ class Logger:
 
     def __init__(self, channel: str, path: Path):
         self.channel, self.path = channel, path
-        self._out = open(path, "w")
+        self._out = open(path, "w")  # noqa: SIM115  the logger child writes it until stop()
         self.proc = subprocess.Popen(
             [sys.executable, "-u", "-m", "can.logger", "-i", "bilateral", "-c", channel],
             stdout=self._out, stderr=subprocess.STDOUT)
@@ -158,14 +158,14 @@ def test_second_run_on_a_live_bus_sends_no_frame_and_the_live_run_goes_on(tmp_pa
     """A second `run` used to do the whole drive set-up (NMT, SDO, the CiA 402 walk, NMT
     stop) before it found the socket in use, and the live run faulted with `drive 1: TPDO
     missing`.  Now it is refused by the bus lock before it opens anything."""
-    hil = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "hil", RIG, "--channel",
+    hil = subprocess.Popen([*PY, "hil", RIG, "--channel",
                             channel, "--wallclock"], stderr=subprocess.PIPE, text=True)
     first = None
     sock1 = str(tmp_path / "one.sock")
     try:
         time.sleep(1.0)
         first = subprocess.Popen(
-            [sys.executable, "-m", "bilateral.cli", "run", RIG, "--set", f"can.channel={channel}",
+            [*PY, "run", RIG, "--set", f"can.channel={channel}",
              "--duration", "0", "--socket", sock1, "--out", str(tmp_path / "one.mcap"), "-q",
              "--allow-soft-rt"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             cwd=tmp_path)
@@ -215,14 +215,14 @@ def test_estop_during_drive_setup_holds_from_the_first_period(tmp_path, channel)
     from bilateral.ctl_client import request
     from bilateral.trace import read_trace
 
-    hil = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "hil", RIG, "--channel",
+    hil = subprocess.Popen([*PY, "hil", RIG, "--channel",
                             channel, "--wallclock"], stderr=subprocess.PIPE, text=True)
     sock = tmp_path / "e.sock"
     run = None
     try:
         time.sleep(1.0)
         run = subprocess.Popen(
-            [sys.executable, "-m", "bilateral.cli", "run", RIG, "--set", f"can.channel={channel}",
+            [*PY, "run", RIG, "--set", f"can.channel={channel}",
              "--duration", "2", "--socket", str(sock), "--out", str(tmp_path / "e.mcap"), "-q",
              "--allow-soft-rt"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         end = time.monotonic() + 60
@@ -231,7 +231,7 @@ def test_estop_during_drive_setup_holds_from_the_first_period(tmp_path, channel)
             time.sleep(0.002)
         reply = request(str(sock), {"cmd": "estop", "engage": True}, timeout=10)
         assert reply["ok"], reply
-        out, err = run.communicate(timeout=120)
+        _out, err = run.communicate(timeout=120)
     finally:
         if run is not None and run.poll() is None:
             run.kill()

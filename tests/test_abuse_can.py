@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 import uuid
 
@@ -27,18 +26,18 @@ import can
 import canopen
 import numpy as np
 import pytest
+from cli_runner import PY
+from hil_process import HilProcess
 
 from bilateral import _rt, config, faults, record, sim
 from bilateral.can import protocol as P
 from bilateral.can.drives import Drives, NoDriveError
 from bilateral.can.emulator import EDS_PATH, DriveEmulator
 from bilateral.trace import read_trace
-from hil_process import HilProcess
 
 pytestmark = pytest.mark.bus
 
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
-PY = [sys.executable, "-m", "bilateral.cli"]
 M, S = 1, 2
 # the operator pushes from 0.1 s on, so the loop has something to do right after a reset
 PUSH = "operator.force.points=[[0,0],[0.05,0],[0.1,2.0],[60,2.0]]"
@@ -286,7 +285,7 @@ def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, f
         seen["reset"] = sup.reset()
 
     try:
-        code, sup, t, _ = _supervised(cfg, tmp_path, hook, 3.0)
+        code, _sup, t, _ = _supervised(cfg, tmp_path, hook, 3.0)
         counters = emu.ask(cmd="counters")["counters"][str(node)]
         state = emu.ask(cmd="state")["nodes"][str(node)]
     finally:
@@ -332,7 +331,7 @@ def test_reset_after_every_drive_dropped_out_re_enables_them(tmp_path, channel):
             seen.append((kind, sup.reset()))
 
     try:
-        code, sup, t, _ = _supervised(cfg, tmp_path, hook, 4.0)
+        _code, _sup, t, _ = _supervised(cfg, tmp_path, hook, 4.0)
     finally:
         emu.close()
     assert len(seen) == 3
@@ -409,7 +408,7 @@ def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
         emu.ask(cmd="delay", node=M, us=3000)
 
     try:
-        code, sup, t, _ = _supervised(cfg, tmp_path, hook, 2.5)
+        code, _sup, t, _ = _supervised(cfg, tmp_path, hook, 2.5)
     finally:
         emu.close()
     assert code == 1

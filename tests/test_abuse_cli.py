@@ -4,26 +4,21 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from cli_runner import PY, run_cli
 
 from bilateral.trace import read_trace
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cli(*args, cwd, timeout=300):
-    return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd)
-
-
 def test_allow_unstable_never_silently_lets_go_at_the_start(tmp_path):
     """`simulate --allow-unstable` set operator.release = 0 on a config whose force profile
     never changes: the operator let go before the run began, and only stderr said so."""
-    r = _cli("simulate", str(ROOT / "hil" / "rig-sim.yaml"), "--set", "period=0.008",
+    r = run_cli("simulate", str(ROOT / "hil" / "rig-sim.yaml"), "--set", "period=0.008",
              "--set", "duration=4", "--allow-unstable", "-q", "--out", "u.mcap", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     note = [x for x in r.stdout.splitlines() if x.strip().startswith("operator")]
@@ -42,7 +37,7 @@ def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
     import time
 
     sock = str(tmp_path / "c.sock")
-    run = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
+    run = subprocess.Popen([*PY, "run", "paper-experiment",
                             "--duration", "4", "--socket", sock, "--out", "c.mcap", "-q"],
                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
@@ -52,7 +47,7 @@ def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
             assert time.monotonic() < end and run.poll() is None
             time.sleep(0.05)
         def call(*a):
-            return _cli(*a, "--socket", sock, cwd=tmp_path, timeout=60)
+            return run_cli(*a, "--socket", sock, cwd=tmp_path, timeout=60)
 
         assert call("ctl", "estop").returncode == 0
         refused = call("ctl", "reset")            # the e-stop is still engaged
@@ -78,13 +73,13 @@ def test_analyze_says_when_a_check_cannot_run_instead_of_blaming_a_set(tmp_path)
     """A valid config whose contact equilibrium lies outside the model's ranges (the
     operator's stiffness near the bound) made the nonlinear check build overrides the schema
     refuses, and the message named a --set the user never gave."""
-    r = _cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", "--json",
+    r = run_cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", "--json",
              cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     v = json.loads(r.stdout)["validation"]
     assert [x["outcome"] for x in v] == ["not run", "not run"]
     assert all("outside the model's range" in x["measure"] for x in v)
-    text = _cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", cwd=tmp_path)
+    text = run_cli("analyze", "paper-simulation", "--set", "operator.stiffness=1e11", cwd=tmp_path)
     assert text.returncode == 0 and "Traceback" not in text.stderr
     assert text.stdout.count("not run") == 2
 
@@ -92,7 +87,7 @@ def test_analyze_says_when_a_check_cannot_run_instead_of_blaming_a_set(tmp_path)
 def test_a_can_rig_with_a_register_wider_than_the_tpdo_is_bad_input(tmp_path):
     """The TPDO carries 24 register bits and the SYNC-counter echo: a wider register would
     be cut on the wire, so the config says so before anything opens a bus."""
-    r = _cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set",
+    r = run_cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set",
              "sensors.encoder.register_bits=32", cwd=tmp_path)
     assert r.returncode == 2
     line = r.stderr.strip()
@@ -125,14 +120,14 @@ def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
     sock = str(tmp_path / "g.sock")
     # e-stopped before the first push (2-3 s), the master is pushed on alone: at 5.5 s the
     # slave has coasted to about 3 rad and the master is at about 4.4 (gap about -1.4)
-    run = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
+    run = subprocess.Popen([*PY, "run", "paper-experiment",
                             "--duration", "6.5", "--socket", sock, "--out", "g.mcap", "-q",
                             "--set", "limits.engage_gap=0.5"],
                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
 
     def call(*a):
-        return _cli(*a, "--socket", sock, cwd=tmp_path, timeout=60)
+        return run_cli(*a, "--socket", sock, cwd=tmp_path, timeout=60)
 
     try:
         end = time.monotonic() + 30
@@ -182,10 +177,10 @@ def test_the_gap_check_reads_every_joint_of_the_last_period():
 def test_a_stall_bound_below_two_periods_is_bad_input(tmp_path):
     """The stall check compares the gap between wakes: a bound below two periods would fault
     on ordinary jitter (rt.max_stall=1e-4 at T = 3 ms tripped on any 100 us late wake)."""
-    r = _cli("analyze", "paper-experiment", "--set", "rt.max_stall=0.001", "--no-validate",
+    r = run_cli("analyze", "paper-experiment", "--set", "rt.max_stall=0.001", "--no-validate",
              cwd=tmp_path)
     assert r.returncode == 2 and "rt.max_stall: must be at least two periods" in r.stderr
-    r = _cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set", "can.drive_watchdog_ms=1",
+    r = run_cli("analyze", str(ROOT / "hil" / "rig.yaml"), "--set", "can.drive_watchdog_ms=1",
              "--no-validate", cwd=tmp_path)
     assert r.returncode == 2 and "can.drive_watchdog_ms: must be at least two periods" in r.stderr
 
@@ -195,8 +190,8 @@ def test_ctl_bad_input_is_exit_2_before_any_connection(tmp_path):
     """A socket path too long for AF_UNIX and a `set` value over the request limit were
     exit 1 (a failure), where `run` calls the same path bad input."""
     long_path = str(tmp_path / ("x" * 120))
-    r = _cli("ctl", "status", "--socket", long_path, cwd=tmp_path)
+    r = run_cli("ctl", "status", "--socket", long_path, cwd=tmp_path)
     assert r.returncode == 2 and "at most 107" in r.stderr.strip()
-    r = _cli("ctl", "set", "controller.kp=" + "1" * 70_000, "--socket",
+    r = run_cli("ctl", "set", "controller.kp=" + "1" * 70_000, "--socket",
              str(tmp_path / "none.sock"), cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.startswith("ctl set: the assignment is longer than")

@@ -25,11 +25,10 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_runner import PY
 
 from bilateral import _rt, cli, ctl_client
 from bilateral.jsonsock import JsonLineServer, SocketInUse, SocketPathError
-
-PY = [sys.executable, "-m", "bilateral.cli"]
 
 
 def alias_bomb(levels: int = 6, width: int = 9) -> str:
@@ -45,7 +44,7 @@ class Daemon:
         self.sock = str(tmp_path / "ctl.sock")
         self.out = tmp_path / "run.mcap"
         self.err_path = tmp_path / "run.err"
-        self._err = open(self.err_path, "w")
+        self._err = open(self.err_path, "w")  # noqa: SIM115  the run's stderr, for its life
         # rt.lock_memory=false: the shared VM's memory is not this test's to lock;
         # limits.engage_gap wide: these tests reset whenever the socket lets them, while the
         # preset's operator may have pushed the master away (tests/test_abuse_cli.py checks
@@ -78,9 +77,10 @@ class Daemon:
         return self.err_path.read_text()
 
     def peak_rss_kb(self) -> int:
-        for line in open(f"/proc/{self.proc.pid}/status"):
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
+        with open(f"/proc/{self.proc.pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
         return 0
 
     def stop(self) -> int:

@@ -11,28 +11,16 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from cli_runner import PY, one_line, run_cli
 from mcap.reader import make_reader
-
-
-def _cli(*args, cwd, timeout=300):
-    return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd)
 
 
 def _snapshot(d: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()}
-
-
-def _one_line(stderr: str) -> str:
-    lines = [x for x in stderr.strip().splitlines() if x.strip()]
-    assert "Traceback" not in stderr, stderr
-    assert len(lines) == 1, stderr
-    return lines[0]
 
 
 def _messages(path: Path) -> int:
@@ -46,10 +34,10 @@ def test_refused_run_leaves_an_existing_trace_as_it_was(tmp_path):
     old = b"an existing trace the user wants to keep"
     (tmp_path / "t.mcap").write_bytes(old)
     before = _snapshot(tmp_path)
-    r = _cli("run", "paper-experiment", "--set", "period=0.008", "--out", "t.mcap",
+    r = run_cli("run", "paper-experiment", "--set", "period=0.008", "--out", "t.mcap",
              "--socket", str(tmp_path / "s.sock"), "-q", cwd=tmp_path)
     assert r.returncode == 3
-    assert "refused" in _one_line(r.stderr)
+    assert "refused" in one_line(r.stderr)
     assert _snapshot(tmp_path) == before
 
 
@@ -59,14 +47,14 @@ def test_a_run_that_faults_keeps_its_trace_beside_an_existing_one(tmp_path):
     """A failed run never replaces a file: its trace goes beside it, complete."""
     old = b"an older, good trace"
     (tmp_path / "t.mcap").write_bytes(old)
-    r = _cli("run", "paper-experiment", "--set", "limits.position=0.05", "--duration", "3",
+    r = run_cli("run", "paper-experiment", "--set", "limits.position=0.05", "--duration", "3",
              "--out", "t.mcap", "--socket", str(tmp_path / "s.sock"), "-q", cwd=tmp_path)
     assert r.returncode == 1, r.stderr
     assert (tmp_path / "t.mcap").read_bytes() == old
     new = [p for p in tmp_path.iterdir() if p.name.startswith("t.") and p.name != "t.mcap"]
     assert len(new) == 1 and new[0].suffix == ".mcap", sorted(os.listdir(tmp_path))
     assert f"trace     {new[0].name}" in r.stdout
-    c = _cli("inspect", str(new[0]), "--check", "--json", cwd=tmp_path)
+    c = run_cli("inspect", str(new[0]), "--check", "--json", cwd=tmp_path)
     assert c.returncode == 0, c.stdout + c.stderr
     doc = json.loads(c.stdout)
     assert doc["faults"] and "position" in doc["faults"][0]["names"]
@@ -75,7 +63,7 @@ def test_a_run_that_faults_keeps_its_trace_beside_an_existing_one(tmp_path):
 @pytest.mark.slow
 def test_a_run_that_succeeds_replaces_its_older_trace(tmp_path):
     (tmp_path / "t.mcap").write_bytes(b"old")
-    r = _cli("simulate", "paper-simulation", "--periods", "500", "--out", "t.mcap", "-q",
+    r = run_cli("simulate", "paper-simulation", "--periods", "500", "--out", "t.mcap", "-q",
              cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert sorted(os.listdir(tmp_path)) == ["t.mcap"]
@@ -86,7 +74,7 @@ def test_a_run_that_succeeds_replaces_its_older_trace(tmp_path):
 def test_two_simulations_into_one_file_never_damage_it(tmp_path):
     """Two `simulate` runs in one directory once wrote one file at once: both exit 0, and
     100 of 217 chunks were bad.  Now the second is refused while the first writes."""
-    args = [sys.executable, "-m", "bilateral.cli", "simulate", "paper-experiment", "-q",
+    args = [*PY, "simulate", "paper-experiment", "-q",
             "--out", "t.mcap"]
     procs = [subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(2)]
@@ -95,9 +83,9 @@ def test_two_simulations_into_one_file_never_damage_it(tmp_path):
     assert codes in ([0, 0], [0, 4]), results
     for rc, _, err in results:
         if rc == 4:
-            assert "another bilateral run is writing" in _one_line(err)
+            assert "another bilateral run is writing" in one_line(err)
     assert sorted(os.listdir(tmp_path)) == ["t.mcap"]
-    c = _cli("inspect", "t.mcap", "--check", cwd=tmp_path)
+    c = run_cli("inspect", "t.mcap", "--check", cwd=tmp_path)
     assert c.returncode == 0, c.stdout
     assert _messages(tmp_path / "t.mcap") == 10000
 
@@ -105,7 +93,7 @@ def test_two_simulations_into_one_file_never_damage_it(tmp_path):
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_sigkill_leaves_a_staging_file_that_inspect_reads_and_recover_repairs(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "bilateral.cli", "run", "paper-experiment",
+    proc = subprocess.Popen([*PY, "run", "paper-experiment",
                              "--duration", "0", "--out", "k.mcap", "--socket",
                              str(tmp_path / "s.sock"), "-q"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -119,21 +107,21 @@ def test_sigkill_leaves_a_staging_file_that_inspect_reads_and_recover_repairs(tm
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
     assert staging.exists() and not (tmp_path / "k.mcap").exists()
-    r = _cli("inspect", "k.mcap.partial", "--json", cwd=tmp_path)
+    r = run_cli("inspect", "k.mcap.partial", "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["run"]["periods"] > 100
-    rec = _cli("inspect", "k.mcap.partial", "--recover", "fixed.mcap", cwd=tmp_path)
+    rec = run_cli("inspect", "k.mcap.partial", "--recover", "fixed.mcap", cwd=tmp_path)
     assert rec.returncode in (0, 1), rec.stderr
-    assert _cli("inspect", "fixed.mcap", "--check", cwd=tmp_path).returncode == 0
+    assert run_cli("inspect", "fixed.mcap", "--check", cwd=tmp_path).returncode == 0
     # the next run keeps the crashed run's staging file, moved aside, and says so
-    again = _cli("simulate", "paper-experiment", "--periods", "100", "--out", "k.mcap", "-q",
+    again = run_cli("simulate", "paper-experiment", "--periods", "100", "--out", "k.mcap", "-q",
                  cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     kept = [p for p in tmp_path.iterdir() if p.name.startswith("k.mcap.") and
             p.name.endswith(".partial")]
     assert len(kept) == 1 and "kept" in again.stderr
-    again_doc = json.loads(_cli("inspect", kept[0].name, "--json", cwd=tmp_path).stdout)
+    again_doc = json.loads(run_cli("inspect", kept[0].name, "--json", cwd=tmp_path).stdout)
     assert again_doc["run"]["periods"] == doc["run"]["periods"]
 
 
@@ -155,23 +143,23 @@ def full_disk(tmp_path):
 
 
 @pytest.mark.slow
-def test_simulate_on_a_full_disk_says_so_in_one_line(full_disk):
-    r = _cli("simulate", "paper-experiment", "-q", cwd=full_disk)
+def test_simulate_on_a_full_disk_says_so_inone_line(full_disk):
+    r = run_cli("simulate", "paper-experiment", "-q", cwd=full_disk)
     assert r.returncode == 1
-    line = _one_line(r.stderr)
+    line = one_line(r.stderr)
     assert "No space left on device" in line and "paper-experiment.mcap" in line
     left = sorted(os.listdir(full_disk))
     # what was recorded is kept, readable up to its last complete chunk, never an empty file
     assert left in ([], ["paper-experiment.mcap"]), left
     if left:
         assert "partial trace is" in line
-        assert _cli("inspect", left[0], "--json", cwd=full_disk).returncode == 0
+        assert run_cli("inspect", left[0], "--json", cwd=full_disk).returncode == 0
 
 
 @pytest.mark.realtime
 @pytest.mark.slow
-def test_run_on_a_full_disk_stops_safely_in_one_line(full_disk):
-    r = _cli("run", "paper-experiment", "--duration", "20", "-q", "--socket",
+def test_run_on_a_full_disk_stops_safely_inone_line(full_disk):
+    r = run_cli("run", "paper-experiment", "--duration", "20", "-q", "--socket",
              str(full_disk.parent / "s.sock"), cwd=full_disk)
     assert r.returncode == 1
     assert "Traceback" not in r.stderr
@@ -187,12 +175,12 @@ def test_run_on_a_full_disk_stops_safely_in_one_line(full_disk):
 
 @pytest.mark.slow
 def test_inspect_csv_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, full_disk):
-    assert _cli("simulate", "paper-experiment", "-q", "--out", "t.mcap",
+    assert run_cli("simulate", "paper-experiment", "-q", "--out", "t.mcap",
                 cwd=tmp_path).returncode == 0
-    r = _cli("inspect", str(tmp_path / "t.mcap"), "--csv", str(full_disk / "t.csv"),
+    r = run_cli("inspect", str(tmp_path / "t.mcap"), "--csv", str(full_disk / "t.csv"),
              cwd=tmp_path)
     assert r.returncode == 1
-    line = _one_line(r.stderr)
+    line = one_line(r.stderr)
     assert "No space left on device" in line and str(full_disk / "t.csv") in line
     assert os.listdir(full_disk) == []
 
@@ -214,35 +202,35 @@ def test_outputs_never_replace_what_is_not_a_regular_file(tmp_path, kind):
         (tmp_path / "precious.txt").write_text("keep me")
         target.symlink_to("precious.txt")
     before = os.lstat(target)
-    r = _cli("simulate", "paper-simulation", "--periods", "100", "--out", str(target), "-q",
+    r = run_cli("simulate", "paper-simulation", "--periods", "100", "--out", str(target), "-q",
              cwd=tmp_path)
     assert r.returncode == 2
-    assert "not a regular file" in _one_line(r.stderr)
+    assert "not a regular file" in one_line(r.stderr)
     after = os.lstat(target)
     assert (after.st_mode, after.st_ino) == (before.st_mode, before.st_ino)
     assert sorted(os.listdir(tmp_path)) in (["t.mcap"], ["precious.txt", "t.mcap"])
-    ok = _cli("simulate", "paper-simulation", "--periods", "100", "--out", "ok.mcap", "-q",
+    ok = run_cli("simulate", "paper-simulation", "--periods", "100", "--out", "ok.mcap", "-q",
               cwd=tmp_path)
     assert ok.returncode == 0
-    c = _cli("inspect", "ok.mcap", "--csv", str(target), cwd=tmp_path)
-    assert c.returncode == 2 and "not a regular file" in _one_line(c.stderr)
+    c = run_cli("inspect", "ok.mcap", "--csv", str(target), cwd=tmp_path)
+    assert c.returncode == 2 and "not a regular file" in one_line(c.stderr)
     assert os.lstat(target).st_ino == before.st_ino
 
 
 def test_inspect_of_a_fifo_is_refused_not_blocked_on(tmp_path):
     os.mkfifo(tmp_path / "f.mcap")
-    r = _cli("inspect", "f.mcap", cwd=tmp_path, timeout=60)
-    assert r.returncode == 2 and "is a FIFO" in _one_line(r.stderr)
+    r = run_cli("inspect", "f.mcap", cwd=tmp_path, timeout=60)
+    assert r.returncode == 2 and "is a FIFO" in one_line(r.stderr)
 
 
 @pytest.mark.slow
 def test_a_simulation_that_ends_in_fault_fails_and_keeps_the_older_trace(tmp_path):
     """`simulate` that ended in fault exited 0, printed no fault and replaced --out."""
     (tmp_path / "keep.mcap").write_bytes(b"older")
-    r = _cli("simulate", "paper-simulation", "--set", "limits.position=0.001", "--out",
+    r = run_cli("simulate", "paper-simulation", "--set", "limits.position=0.001", "--out",
              "keep.mcap", "-q", cwd=tmp_path)
     assert r.returncode == 1
-    assert "ended in fault (position limit)" in _one_line(r.stderr)
+    assert "ended in fault (position limit)" in one_line(r.stderr)
     assert (tmp_path / "keep.mcap").read_bytes() == b"older"
     fault = [x for x in r.stdout.splitlines() if x.strip().startswith("fault ")]
     assert len(fault) == 1 and "position limit; not cleared" in fault[0]

@@ -17,15 +17,15 @@ import math
 import os
 import re
 import subprocess
-import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
+import cli_runner
 import numpy as np
 import pytest
 import yaml
@@ -156,8 +156,7 @@ def snapshot(root: Path) -> dict:
 
 def run_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     try:
-        return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], cwd=cwd,
-                              capture_output=True, text=True, timeout=HANG_S)
+        return cli_runner.run_cli(*args, cwd=cwd, timeout=HANG_S)
     except subprocess.TimeoutExpired:
         pytest.fail(f"bilateral {' '.join(a[:60] for a in args)} hung for over {HANG_S:g} s")
 

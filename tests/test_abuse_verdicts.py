@@ -17,35 +17,26 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import PY, run_cli
 
 from bilateral import _rt, config, faults, record, sim, stability, summary
 from bilateral.trace import TraceWriter, read_trace
 
-CLI = [sys.executable, "-m", "bilateral.cli"]
 RIG = str(Path(__file__).resolve().parent.parent / "hil" / "rig.yaml")
 TRUTH = ("q", "v", "f_ext", "f_star")
-
-
-def run_cli(*args, check_rc=None, cwd=None):
-    p = subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300,
-                       cwd=cwd)
-    if check_rc is not None:
-        assert p.returncode == check_rc, (p.returncode, p.stdout[-3000:], p.stderr[-3000:])
-    return p
 
 
 def window_rms(rows, cfg, t0=0.0):
     """Velocity RMS (both sides' truth) over consecutive 0.5 s windows from t0."""
     t = rows[:, record.index("t")]
     v2 = sum(rows[:, record.index("v", s)] ** 2 for s in record.SIDES)
-    n = int(round(summary.WINDOW_S / cfg.period))
+    n = round(summary.WINDOW_S / cfg.period)
     v2 = v2[t >= t0 - 1e-12]
     m = len(v2) // n
     return np.sqrt(v2[: m * n].reshape(m, n).mean(axis=1))
@@ -163,7 +154,7 @@ def test_a_free_slave_held_at_the_command_rounding_is_stable_not_unstable(tmp_pa
     # the defect, from the rows: what is left moves at more than 5% of the run's peak (the
     # old settle test's threshold), so that test called it unstable ...
     w = window_rms(rows, cfg)
-    final = w[-int(round(0.1 * len(w))):].max()
+    final = w[-round(0.1 * len(w)):].max()
     assert final > summary.SETTLE_FRACTION * w.max()
     # ... but it is below what half a command step held on each plant sustains: 0.5 uV over
     # the damping b = 1 / 19.34 V s/rad of the preset's M(s) = 19.34 / (1.217 s + 1)
@@ -216,7 +207,7 @@ def test_the_run_summary_lists_every_fault_onset_and_when_it_cleared(tmp_path):
     onsets = np.flatnonzero((word & ~prev) != 0)
     assert len(onsets) >= 1
     assert [f["k"] for f in stored] == [int(k[i]) for i in onsets]
-    for f, i in zip(stored, onsets):
+    for f, i in zip(stored, onsets, strict=True):
         assert f["word"] == word[i] and f["names"] == faults.describe(int(word[i]))
         assert f["t"] == t[i]
         zero = np.flatnonzero(word[i:] == 0)
@@ -238,7 +229,7 @@ class Emulator:
 
     def __init__(self, tmp_path, channel):
         self.control = str(tmp_path / f"emu-{uuid.uuid4().hex[:6]}.sock")
-        self.p = subprocess.Popen([*CLI, "hil", RIG, "--interface", "bilateral", "--channel",
+        self.p = subprocess.Popen([*PY, "hil", RIG, "--interface", "bilateral", "--channel",
                                    channel, "--lockstep", "--control", self.control],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 20

@@ -4,21 +4,20 @@ processes on the virtual bus, and the same suite on SocketCAN where a vcan exist
 import os
 import socket
 import subprocess
-import sys
 import time
 import uuid
 
 import numpy as np
 import pytest
+from cli_runner import PY
+from hil_process import HilProcess
 
 from bilateral import _rt, config, record, sim
 from bilateral.trace import read_trace
-from hil_process import HilProcess
 
 pytestmark = pytest.mark.bus
 
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
-PY = [sys.executable, "-m", "bilateral.cli"]
 
 
 def _socketcan_available():

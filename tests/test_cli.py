@@ -2,9 +2,8 @@
 
 import struct
 from pathlib import Path
-import subprocess
-import sys
 
+import cli_runner
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -14,8 +13,7 @@ from bilateral.trace import read_trace
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=120)
+    return cli_runner.run_cli(*args, cwd=cwd, timeout=120)
 
 
 @pytest.mark.slow
@@ -32,7 +30,8 @@ def test_simulate_writes_a_trace_the_mcap_reader_reads(tmp_path):
         counts = summary.statistics.channel_message_counts
         by_topic = {summary.channels[cid].topic: n for cid, n in counts.items()}
         cfg = config.load("paper-simulation")
-        assert by_topic["/master"] == by_topic["/slave"] == by_topic["/loop/timing"] == cfg.n_periods
+        assert (by_topic["/master"] == by_topic["/slave"] == by_topic["/loop/timing"]
+                == cfg.n_periods)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert meta["config"]["hash"] == cfg.hash()
         assert config.load_dict(__import__("yaml").safe_load(meta["config"]["yaml"])) == cfg
@@ -52,7 +51,8 @@ def test_same_config_same_bytes(tmp_path):
 
 def test_twin_gives_the_same_trace(tmp_path):
     a, b = tmp_path / "c.mcap", tmp_path / "py.mcap"
-    assert cli.main(["simulate", "paper-simulation", "--out", str(a), "-q", "--periods", "800"]) == 0
+    assert cli.main(["simulate", "paper-simulation", "--out", str(a), "-q",
+                     "--periods", "800"]) == 0
     assert cli.main(["simulate", "paper-simulation", "--out", str(b), "-q", "--periods", "800",
                      "--impl", "python"]) == 0
     np.testing.assert_array_equal(read_trace(a).rows, read_trace(b).rows)
@@ -108,7 +108,8 @@ def test_bad_config_file_is_one_line_exit_2_and_no_trace(tmp_path, old, new, key
     (["no-such-preset"], "no-such-preset:1: preset:"),
     (["paper-simulation", "--set", "controller.kp=abc"], "--set:1: controller.kp:"),
     (["paper-simulation", "--set", "period=1", "--set", "joints=99"], "--set:2: joints:"),
-    (["paper-simulation", "--set", "controller.delay.backward=true"], "--set:1: controller.delay.backward:"),
+    (["paper-simulation", "--set", "controller.delay.backward=true"],
+     "--set:1: controller.delay.backward:"),
     (["paper-simulation", "--set", "nonsense"], "--set:1:"),
 ])
 def test_bad_preset_or_override_is_one_line_exit_2(tmp_path, args, expected):

@@ -1,4 +1,5 @@
-"""Config loading: presets, round trips, overrides, and errors located as file:line: key: problem."""
+"""Config loading: presets, round trips, overrides, and errors located as
+file:line: key: problem."""
 
 from __future__ import annotations
 
@@ -84,7 +85,8 @@ def test_paper_simulation():
     assert cfg.controller.saturation is None
     assert cfg.environment.wall == config.Wall(4.0, 1000.0, 1.0)
     assert cfg.sensors == config.Sensors(None, None)
-    assert cfg.operator.force.breakpoints() == ((10.0, 0.0), (10.0, 60.0), (20.0, 60.0), (20.0, 0.0))
+    assert cfg.operator.force.breakpoints() == ((10.0, 0.0), (10.0, 60.0), (20.0, 60.0),
+                                                (20.0, 0.0))
 
 
 def test_paper_experiment():
@@ -223,7 +225,8 @@ def test_load_dict_does_not_mutate():
 
 
 def test_unknown_key_suggests(tmp_path):
-    err = expect_error(tmp_path, edit("  kv: 1.0", "  kv: 1.0\n  kpp: 1.0"), "controller.kpp", "kpp:")
+    err = expect_error(tmp_path, edit("  kv: 1.0", "  kv: 1.0\n  kpp: 1.0"), "controller.kpp",
+                       "kpp:")
     assert "did you mean 'kp'?" in err.problem
     assert "allowed: kp, kv, kd, pe, alpha" in err.problem
 
@@ -286,7 +289,8 @@ def test_period_not_positive(tmp_path, period):
     ("33", "must be between 0 and 32, got 33: the cap on forward + backward is 32"),
 ])
 def test_bad_delay(tmp_path, bad, problem):
-    text = edit("  delay: {forward: 1, backward: 1}", f"  delay:\n    forward: 0\n    backward: {bad}")
+    text = edit("  delay: {forward: 1, backward: 1}",
+                f"  delay:\n    forward: 0\n    backward: {bad}")
     err = expect_error(tmp_path, text, "controller.delay.backward", "backward:")
     assert err.problem.startswith(problem)
 
@@ -314,7 +318,8 @@ def test_bad_enum(tmp_path, key, old, new):
     err = expect_error(tmp_path, edit(old, new), key, new.strip())
     assert "expected one of" in err.problem
     if key == "controller.velocity":
-        assert "exact, difference, filtered" in err.problem and "did you mean 'difference'" in err.problem
+        assert "exact, difference, filtered" in err.problem
+        assert "did you mean 'difference'" in err.problem
     else:
         assert "immediate, next_sample" in err.problem
 
@@ -393,7 +398,8 @@ def test_environment_and_sensor_errors(tmp_path, key, old, new):
 FORCES = {
     "step": "  force: {type: step, start: 1.0, amplitude: 2.0}",
     "ramp": "  force: {type: ramp, start: 1.0, end: 2.0, amplitude: 2.0}",
-    "table": "  force:\n    type: table\n    points:\n      - [0.0, 0.0]\n      - [1.0, 1.0]\n      - [1.0, 0.0]",
+    "table": ("  force:\n    type: table\n    points:\n      - [0.0, 0.0]\n      - [1.0, 1.0]\n"
+              "      - [1.0, 0.0]"),
 }
 
 
@@ -410,7 +416,8 @@ def test_force_profiles(tmp_path, kind):
     ("  force: {type: pulse}", "operator.force.type", "force:", "expected one of none, step"),
     ("  force: {type: none, start: 1}", "operator.force.start", "force:", "for type 'none'"),
     ("  force: {type: step, amplitude: 1}", "operator.force.start", "force:", "missing"),
-    ("  force: {type: step, start: 2, end: 2, amplitude: 1}", "operator.force.end", "force:", "after"),
+    ("  force: {type: step, start: 2, end: 2, amplitude: 1}", "operator.force.end", "force:",
+     "after"),
     ("  force: {type: step, start: -1, amplitude: 1}", "operator.force.start", "force:", ">= 0"),
     ("  force: {type: ramp, start: 0, amplitude: 1}", "operator.force.end", "force:", "missing"),
     ("  force: {type: table, points: []}", "operator.force.points", "force:", "non-empty"),
@@ -489,7 +496,8 @@ def test_error_types():
     (["controller.kpp=1"], "--set:1: controller.kpp: unknown key (did you mean 'kp'?)"),
     (["controller.kp.x=1"], "--set:1: controller.kp.x: controller.kp is 1.0, not a mapping"),
     (["controller.kp=[1"], "--set:1: controller.kp: value '[1': invalid YAML"),
-    (["controller.delay.forward=1.5"], "--set:1: controller.delay.forward: expected a whole number"),
+    (["controller.delay.forward=1.5"],
+     "--set:1: controller.delay.forward: expected a whole number"),
     (["controller.velocity=fast"], "--set:1: controller.velocity: expected one of"),
     (["controller.velocity=filtered"], "--set:1: controller.filter_cutoff: required"),
     (["period=0"], "--set:1: period: must be > 0"),
@@ -505,7 +513,8 @@ def test_set_errors(overrides, expected):
 def test_set_error_for_nyquist():
     with pytest.raises(ConfigError) as info:
         load("paper-experiment", ["controller.filter_cutoff=200"])
-    assert str(info.value).startswith("--set:1: controller.filter_cutoff: must be below the Nyquist")
+    assert str(info.value).startswith(
+        "--set:1: controller.filter_cutoff: must be below the Nyquist")
 
 
 def test_file_errors_still_point_at_file(tmp_path):
@@ -536,9 +545,9 @@ finite = st.floats(min_value=0, max_value=1e9, allow_nan=False, allow_infinity=F
 @given(kp=finite, kd=finite, forward=st.integers(0, 31), seed=st.integers(0, 2**64 - 1))
 @pytest.mark.slow
 def test_round_trip_property(kp, kd, forward, seed):
-    cfg = with_overrides(load("paper-simulation"), [f"controller.kp={kp!r}", f"controller.kd={kd!r}",
-                                                    f"controller.delay.forward={forward}",
-                                                    f"seed={seed}"])
+    cfg = with_overrides(load("paper-simulation"),
+                         [f"controller.kp={kp!r}", f"controller.kd={kd!r}",
+                          f"controller.delay.forward={forward}", f"seed={seed}"])
     assert (cfg.controller.kp, cfg.controller.kd, cfg.controller.delay.forward, cfg.seed) == (
         kp, kd, forward, seed)
     assert load_dict(cfg.to_dict()) == cfg

@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_runner import PY
 
 from bilateral import cli, config
 
@@ -70,7 +71,7 @@ def test_the_rig_config_the_setup_text_names_is_a_can_rig_the_gate_accepts(tmp_p
     cfg = config.load(str(ROOT / path), [f"can.interface={interface}", f"can.channel={channel}"])
     assert cfg.driver == "can"
     # analyze never opens a bus, so this is safe on any machine
-    r = subprocess.run([sys.executable, "-m", "bilateral.cli", "analyze", str(ROOT / path),
+    r = subprocess.run([*PY, "analyze", str(ROOT / path),
                         "--set", f"can.interface={interface}", "--set", f"can.channel={channel}",
                         "--no-validate"], capture_output=True, text=True, cwd=tmp_path,
                        timeout=300)

@@ -156,7 +156,7 @@ def test_relative_speed_stays_within_engage_velocity_while_engaging(engaged):
 
 
 def test_the_full_coupling_is_back_at_the_end(engaged, normal):
-    cfg, rows, _ = engaged
+    _cfg, rows, _ = engaged
     assert col(rows, "state")[-1] == _rt.STATE_RUNNING
     # same constant push, same wall: the same equilibrium as the run that was never stopped
     for side in record.SIDES:

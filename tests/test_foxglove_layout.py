@@ -12,10 +12,10 @@ import json
 import math
 import re
 import subprocess
-import sys
 from typing import Any
 
 import pytest
+from cli_runner import PY
 from mcap.reader import make_reader
 from mcap_ros1.decoder import DecoderFactory
 
@@ -92,7 +92,7 @@ def trace(tmp_path_factory) -> dict[str, Any]:
     """Schema name and first few decoded messages of every topic of a short simulated trace."""
     out = tmp_path_factory.mktemp("foxglove") / "t.mcap"
     run = subprocess.run(
-        [sys.executable, "-m", "bilateral.cli", "simulate", "paper-simulation",
+        [*PY, "simulate", "paper-simulation",
          "--periods", "200", "--out", str(out), "-q"],
         capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr

@@ -8,6 +8,7 @@ crossed the bus, except where a plant value has no frame (q), read from the emul
 from __future__ import annotations
 
 import array
+import itertools
 import json
 import os
 import socket
@@ -22,7 +23,7 @@ import can
 import canopen
 import pytest
 
-from bilateral import _rt, config, model, record, sim
+from bilateral import _rt, config, ctl_client, model, record, sim
 from bilateral.can import protocol as P
 from bilateral.can.emulator import EDS_PATH, ControlServer, DriveEmulator, main, next_state
 
@@ -414,7 +415,7 @@ def test_wall_clock_advances_by_real_time(rig):
     h = T / CFG.environment.substeps
     assert ts[0] == 0.0
     assert all(abs(t / h - round(t / h)) < 1e-6 for t in ts)        # whole sub-steps
-    assert all(0.008 < b - a < 0.030 for a, b in zip(ts, ts[1:]))    # ~10 ms, not T
+    assert all(0.008 < b - a < 0.030 for a, b in itertools.pairwise(ts))    # ~10 ms, not T
     assert abs(ts[-1] - elapsed) < 0.015
 
 
@@ -434,7 +435,7 @@ def test_heartbeat_at_the_configured_period_and_nmt_stop_silences_pdos(rig):
 
     hb = beats(0.3)
     for n in (M, S):
-        gaps = [b[0] - a[0] for a, b in zip(hb[n][1:], hb[n][2:])]
+        gaps = [b[0] - a[0] for a, b in itertools.pairwise(hb[n][1:])]
         assert len(gaps) >= 8 and abs(statistics.median(gaps) - 0.020) < 0.004
         assert hb[n][0][1] == P.HB_BOOTUP                       # power-on
         assert {s for _, s in hb[n][1:]} == {P.HB_PRE_OPERATIONAL}
@@ -456,7 +457,7 @@ def test_heartbeat_at_the_configured_period_and_nmt_stop_silences_pdos(rig):
     finally:
         net.disconnect()
     hb = beats(0.4)
-    gaps = [b[0] - a[0] for a, b in zip(hb[S], hb[S][1:])]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(hb[S])]
     assert abs(statistics.median(gaps) - 0.050) < 0.006
     # reset node: boot-up, then pre-operational heartbeats
     c.nmt(P.NMT_RESET_NODE, M)
@@ -509,7 +510,7 @@ def test_each_fault_injection_is_observable_on_the_bus(rig):
         node = net.add_node(M, str(EDS_PATH))
         node.sdo.RESPONSE_TIMEOUT = 0.1
         with pytest.raises(canopen.sdo.SdoCommunicationError):
-            node.sdo[0x1018][4].raw
+            node.sdo[0x1018][4].raw  # noqa: B018  reading .raw is the SDO upload that must fail
         emu.recover(M)
         assert node.sdo[0x1018][4].raw == M
     finally:
@@ -586,7 +587,7 @@ def _bilateral_bus_available() -> str:
     try:
         can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:8]}").shutdown()
         return ""
-    except Exception as e:   # the plugin is another engineer's work in progress
+    except Exception as e:  # noqa: BLE001  any failure to open the bus means: skip, saying why
         return f"interface 'bilateral' not available: {type(e).__name__}: {e}"
 
 
@@ -627,11 +628,7 @@ def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
             return got
 
         assert set(sync(0)) == {M, S}
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.connect(ctl_path)
-        s.sendall(b'{"cmd": "drop", "node": 1, "n": 1}\n')
-        assert json.loads(s.makefile().readline()) == {"ok": True}
-        s.close()
+        assert ctl_client.request(ctl_path, {"cmd": "drop", "node": 1, "n": 1}) == {"ok": True}
         assert set(sync(1)) == {S}
         assert set(sync(2)) == {M, S}
     finally:

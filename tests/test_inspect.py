@@ -8,7 +8,6 @@ import json
 import math
 import struct
 import subprocess
-import sys
 from importlib import resources
 from pathlib import Path
 
@@ -16,22 +15,15 @@ import jsonschema
 import numpy as np
 import pytest
 import yaml
+from cli_runner import PY, run_cli
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
-from bilateral import config, inspect as insp, plots, record, summary
+from bilateral import config, plots, record, summary
+from bilateral import inspect as insp
 from bilateral.trace import TraceWriter, read_trace
-
-CLI = [sys.executable, "-m", "bilateral.cli"]
-
-
-def run_cli(*args, check_rc=None):
-    p = subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300)
-    if check_rc is not None:
-        assert p.returncode == check_rc, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
-    return p
 
 
 def simulated(tmp_path_factory, name, preset, *args):
@@ -138,7 +130,7 @@ def test_summary_matches_values_computed_from_the_samples(sim_trace):
     assert c["contacts"] == len(entries)
     assert c["time_in_contact"] == pytest.approx(inside.sum() * T)
     vs = col("v", "slave")
-    for g, imp in zip(groups, c["impacts"]):
+    for g, imp in zip(groups, c["impacts"], strict=True):
         end = exits[exits > g[-1]]
         stop = end[0] if len(end) else len(t)
         assert imp["t"] == t[g[0]]
@@ -159,7 +151,8 @@ def test_summary_matches_values_computed_from_the_samples(sim_trace):
     # ... and a physical check of the whole: the work done on the plants equals the kinetic
     # energy gained plus what their damping dissipated (b v^2, integrated from the samples)
     m, b = 0.5, 1.0  # M(s) = 2/(s + 2), DESIGN.md
-    assert cfg.plant.master.mass == pytest.approx(m) and cfg.plant.master.damping == pytest.approx(b)
+    assert cfg.plant.master.mass == pytest.approx(m)
+    assert cfg.plant.master.damping == pytest.approx(b)
     ke = sum(0.5 * m * (col("v", s)[-1] ** 2 - col("v", s)[0] ** 2) for s in record.SIDES)
     diss = sum(float(np.trapezoid(b * col("v", s) ** 2, t)) for s in record.SIDES)
     work = en["controller_net"] + en["operator"] + en["environment"]
@@ -182,7 +175,7 @@ def test_streamed_in_small_batches_gives_the_same_summary(sim_trace, monkeypatch
                 close(x[key], y[key], f"{path}.{key}")
         elif isinstance(x, list):
             assert len(x) == len(y), path
-            for i, (u, v) in enumerate(zip(x, y)):
+            for i, (u, v) in enumerate(zip(x, y, strict=True)):
                 close(u, v, f"{path}[{i}]")
         elif isinstance(x, float):
             assert x == pytest.approx(y, rel=1e-9, abs=1e-12), path
@@ -238,7 +231,7 @@ def rt_like_trace(path, sim_path, seed=3):
 
 
 def test_realtime_timing_faults_and_gaps_from_the_samples(tmp_path, sim_trace):
-    rows, lat = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
+    _rows, lat = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
     r, _, _ = insp.inspect_trace(tmp_path / "rt.mcap")
     tm = r["timing"]
     assert r["run"]["scheduler"] == "SCHED_FIFO priority 80"
@@ -271,7 +264,7 @@ def png_size(path):
 
 @pytest.mark.slow
 def test_plots_are_pngs_of_the_expected_size(tmp_path, sim_trace):
-    rows, _ = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
+    _rows, _ = rt_like_trace(tmp_path / "rt.mcap", sim_trace)
     out = tmp_path / "inspect.png"
     p = run_cli("inspect", tmp_path / "rt.mcap", "--plot", out, check_rc=0)
     assert png_size(out) == plots.figure_size_px(4)
@@ -478,7 +471,7 @@ def test_trace_cut_off_by_sigkill_is_still_explained(tmp_path):
 
     out = tmp_path / "killed.mcap"
     staging = tmp_path / "killed.mcap.partial"   # renamed to out only when the run ends
-    p = subprocess.Popen([*CLI, "run", "paper-experiment", "--duration", "0", "-q", "--out",
+    p = subprocess.Popen([*PY, "run", "paper-experiment", "--duration", "0", "-q", "--out",
                           str(out), "--socket", str(tmp_path / "s.sock")],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -530,7 +523,7 @@ def test_hardware_trace_without_a_wall_finds_contacts_by_force(tmp_path, experim
     sigma = 0.01 * 4.054   # noise_std (N) x sensitivity (V/N): the preset's sensor
     assert c["force_threshold"] == pytest.approx(6 * sigma)
     assert len(c["impacts"]) == len(c_true["impacts"]) == 3
-    for got, want in zip(c["impacts"], c_true["impacts"]):
+    for got, want in zip(c["impacts"], c_true["impacts"], strict=True):
         assert abs(got["t"] - want["t"]) < 0.1
         assert got["peak_force"] == pytest.approx(want["peak_force"], rel=0.05, abs=6 * sigma)
     assert c["time_in_contact"] == pytest.approx(c_true["time_in_contact"], rel=0.1)

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from cli_runner import PY
 
 from bilateral import _rt, config, faults, record, sim
 from bilateral.supervisor import RunOptions, Supervisor
@@ -21,7 +22,6 @@ from bilateral.trace import read_trace
 
 pytestmark = pytest.mark.realtime
 
-PY = [sys.executable, "-m", "bilateral.cli"]
 
 
 def col(rows, f, side=None, j=0):
@@ -86,7 +86,7 @@ def test_period_holds_while_python_hogs_the_gil(tmp_path):
         th.start()
     try:
         t0 = time.monotonic()
-        sup, code, t, cfg = run_inprocess(tmp_path, ["period=0.001"], duration=2.0)
+        sup, _code, t, _cfg = run_inprocess(tmp_path, ["period=0.001"], duration=2.0)
         wall = time.monotonic() - t0
     finally:
         stop.set()
@@ -127,7 +127,7 @@ def _fault_event(t, bit):
 ])
 @pytest.mark.slow
 def test_limit_faults_trip_in_the_same_period(tmp_path, sets, bit, field):
-    sup, code, t, cfg = run_inprocess(tmp_path, sets, duration=4.5)
+    _sup, code, t, _cfg = run_inprocess(tmp_path, sets, duration=4.5)
     assert code == 1
     rows = t.rows
     limit = float(sets[0].split("=")[1])
@@ -144,7 +144,7 @@ def test_limit_faults_trip_in_the_same_period(tmp_path, sets, bit, field):
 @pytest.mark.slow
 def test_tracking_fault_trips_after_its_time_limit(tmp_path):
     sets = ["limits.tracking_error=0.05", "limits.tracking_time=0.03"]
-    sup, code, t, cfg = run_inprocess(tmp_path, sets, duration=4.5)
+    _sup, _code, t, cfg = run_inprocess(tmp_path, sets, duration=4.5)
     rows = t.rows
     e = col(rows, "q_meas", "master") - col(rows, "q_meas", "slave")  # d1 = 0, alpha = 1
     over = np.abs(e) > 0.05
@@ -168,7 +168,7 @@ def _after(delay, fn):
 
 
 def test_nonfinite_input_trips_in_the_same_period(tmp_path):
-    sup, code, t, cfg = run_inprocess(tmp_path, duration=1.0,
+    _sup, _code, t, _cfg = run_inprocess(tmp_path, duration=1.0,
                                       hook=_after(0.3, lambda s: s.rt.command(inject_nan=1)))
     rows = t.rows
     k = _first(~np.isfinite(col(rows, "f_meas", "slave")))
@@ -191,7 +191,7 @@ def test_estop_trips_at_the_next_period_and_reset_needs_the_cause_cleared(tmp_pa
         results["still"] = s.status()["fault"]   # releasing alone does not clear it
         results["after_release"] = s.reset()
 
-    sup, code, t, cfg = run_inprocess(tmp_path, duration=1.5, hook=hook)
+    _sup, code, t, _cfg = run_inprocess(tmp_path, duration=1.5, hook=hook)
     assert results["while_engaged"]["cleared"] is False
     assert results["still"] & _rt.FAULT_ESTOP
     assert results["after_release"]["cleared"] is True
@@ -212,7 +212,7 @@ def test_heartbeat_loss_trips_within_the_timeout(tmp_path):
         marks["k"] = s.rt.status()["periods"]
         s.heartbeat_enabled = False
 
-    sup, code, t, cfg = run_inprocess(tmp_path, ["rt.heartbeat_timeout=0.1"], duration=1.2,
+    _sup, _code, t, cfg = run_inprocess(tmp_path, ["rt.heartbeat_timeout=0.1"], duration=1.2,
                                       hook=hook)
     rows = t.rows
     k = _first(col(rows, "fault").astype(int) & _rt.FAULT_HEARTBEAT)
@@ -231,8 +231,8 @@ def test_heartbeat_loss_trips_within_the_timeout(tmp_path):
 def test_overrun_and_stretched_period_faults(tmp_path, sets, bit):
     # the period's work made to take 8 ms at T = 3 ms (T_max 6.2 ms): every period overruns
     # and every measured period exceeds T_max
-    sup, code, t, cfg = run_inprocess(tmp_path, sets, duration=1.0,
-                                      hook=_after(0.2, lambda s: s.rt.command(inject_busy_ns=8_000_000)))
+    busy = _after(0.2, lambda s: s.rt.command(inject_busy_ns=8_000_000))
+    _sup, _code, t, _cfg = run_inprocess(tmp_path, sets, duration=1.0, hook=busy)
     rows = t.rows
     k = _first(col(rows, "fault").astype(int) & bit)
     assert k is not None
@@ -249,8 +249,8 @@ def test_overrun_and_stretched_period_faults(tmp_path, sets, bit):
 
 def _start_run(tmp_path, *extra):
     out = tmp_path / "sig.mcap"
-    p = subprocess.Popen(PY + ["run", "paper-experiment", "--duration", "0", "-q", "--out", str(out),
-                               "--socket", str(tmp_path / "sig.sock"), *extra],
+    p = subprocess.Popen(PY + ["run", "paper-experiment", "--duration", "0", "-q",
+                               "--out", str(out), "--socket", str(tmp_path / "sig.sock"), *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 20
     while not (tmp_path / "sig.sock").exists():
@@ -269,7 +269,8 @@ def test_sigterm_leaves_a_complete_trace_with_summary(tmp_path):
     assert t.complete and t.summary is not None
     assert t.summary["loop"]["final_state"] == "stopped"
     last = t.rows[-5:]
-    assert (col(last, "command", "master") == 0).all() and (col(last, "command", "slave") == 0).all()
+    assert (col(last, "command", "master") == 0).all()
+    assert (col(last, "command", "slave") == 0).all()
     np.testing.assert_array_equal(col(t.rows, "k"), np.arange(len(t.rows)))
 
 
@@ -314,7 +315,8 @@ def test_ctl_status_set_and_refusal(tmp_path):
     p, out = _start_run(tmp_path)
     sock = ["--socket", str(tmp_path / "sig.sock")]
     try:
-        r = subprocess.run(PY + ["ctl", "status", *sock], capture_output=True, text=True, timeout=20)
+        r = subprocess.run(PY + ["ctl", "status", *sock], capture_output=True, text=True,
+                           timeout=20)
         assert r.returncode == 0 and "state running" in r.stdout, r.stderr
         r = subprocess.run(PY + ["ctl", "set", "controller.kp=6", *sock], capture_output=True,
                            text=True, timeout=30)

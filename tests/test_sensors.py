@@ -5,10 +5,9 @@ import math
 
 import numpy as np
 import pytest
+from conftest import make_config
 
 from bilateral import _rt, model, record, reference, sim
-
-from conftest import make_config
 
 RES = 2 * math.pi / 4096
 
@@ -65,7 +64,8 @@ def test_saturation(impl):
     cfg = make_config("paper-experiment", controller__kp=200)
     rows = sim.run(cfg, impl, n_periods=3000)
     for side in record.SIDES:
-        tau, cmd, app = col(rows, "tau", side), col(rows, "command", side), col(rows, "applied", side)
+        tau, cmd = col(rows, "tau", side), col(rows, "command", side)
+        app = col(rows, "applied", side)
         assert np.abs(tau).max() > 5.0            # the raw command does exceed the limit
         assert np.abs(cmd).max() == 5.0           # and the drive never sees more than 5 V
         np.testing.assert_array_equal(cmd, np.clip(tau, -5, 5))

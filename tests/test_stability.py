@@ -3,18 +3,16 @@ own figure, and the nonlinear simulation."""
 
 import json
 import math
-import subprocess
-import sys
 
 import control
 import numpy as np
 import pytest
+from cli_runner import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bilateral import config, model, record, sim, stability
 from bilateral.stability import LinearLoop
-
 
 # ---- a second construction: python-control blocks --------------------------------------------
 
@@ -33,7 +31,8 @@ def control_poles(loop: LinearLoop, T: float, mode: str) -> np.ndarray:
         return control.ss(np.zeros((0, 0)), np.zeros((0, D.shape[1])), np.zeros((D.shape[0], 0)),
                           D, dt=T, inputs=inputs, outputs=outputs, name=name)
 
-    pm = plant(loop.m_m, loop.b_m, loop.op_k if held else 0, loop.op_b if held else 0, "um", "qm", "vm")
+    pm = plant(loop.m_m, loop.b_m, loop.op_k if held else 0, loop.op_b if held else 0,
+               "um", "qm", "vm")
     ps = plant(loop.m_s, loop.b_s, loop.wall_k if contact else 0, loop.wall_b if contact else 0,
                "us", "qs", "vs")
 
@@ -55,8 +54,10 @@ def control_poles(loop: LinearLoop, T: float, mode: str) -> np.ndarray:
 
     a, kp, kv, kdp = loop.alpha, loop.kp, loop.kv, loop.kd + loop.pe
     # tau_m = -Kv(e_m - e_s,d/a) - (Kd+Pe) e_m - Kp(q_m - q_s,d/a), and the mirror for the slave
-    ctl_m = static([[-kp, -(kv + kdp), kp / a, kv / a]], ["qm", "em", "qsd", "esd"], "taum", "ctl_m")
-    ctl_s = static([[-kp, -(kv + kdp), kp * a, kv * a]], ["qs", "es", "qmd", "emd"], "taus", "ctl_s")
+    ctl_m = static([[-kp, -(kv + kdp), kp / a, kv / a]], ["qm", "em", "qsd", "esd"], "taum",
+                   "ctl_m")
+    ctl_s = static([[-kp, -(kv + kdp), kp * a, kv * a]], ["qs", "es", "qmd", "emd"], "taus",
+                   "ctl_s")
     act_d = 1 if loop.actuation == "next_sample" else 0
     blocks = [pm, ps, estimator("qm", "vm", "em"), estimator("qs", "vs", "es"),
               delay(loop.d1, "qm", "qmd"), delay(loop.d1, "em", "emd"),
@@ -147,7 +148,7 @@ def test_eq21_gives_the_papers_6_ms_for_the_rig():
     assert round(got["min"] * 1e3) == 6  # the paper's "T = 0.006 s"
 
 
-# ---- closed forms ---------------------------------------------------------------------------------
+# ---- closed forms ------------------------------------------------------------------------------
 
 def jury_t_max(m, b, kp, kv, kdp):
     """Released, free, symmetric sides, exact velocity, no delay, immediate actuation.
@@ -276,11 +277,6 @@ def test_non_monotone_windows_are_reported_and_real():
     assert radius_from_control(loop, 0.5 * (lim.T_max + lo), "held-contact") > 1
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "bilateral.cli", *args], capture_output=True,
-                          text=True, timeout=300)
-
-
 @pytest.mark.slow
 def test_analyze_json_has_the_promised_keys():
     r = run_cli("analyze", "paper-experiment", "--json", "--suggest")
@@ -308,7 +304,7 @@ def test_suggested_kp_keeps_the_margin():
 
     def t_max(kp):
         c = replace(cfg, controller=replace(cfg.controller, kp=kp))
-        return min(l.T_max for l in stability.limits(c).values())
+        return min(lim.T_max for lim in stability.limits(c).values())
 
     assert cfg.period <= 0.8 * t_max(s["kp"]) * (1 + 1e-4)
     assert cfg.period > 0.8 * t_max(s["kp"] * 1.01)
@@ -379,8 +375,8 @@ def _states(cfg, rows, loop):
     ["controller.velocity=filtered", "controller.filter_cutoff=20"],
     ["controller.actuation=next_sample", "controller.alpha=2.0"],
     ["controller.delay.forward=3", "controller.delay.backward=0", "controller.velocity=exact"],
-    ["controller.velocity=filtered", "controller.filter_cutoff=30", "controller.actuation=next_sample",
-     "controller.delay.forward=2", "controller.alpha=1.5"],
+    ["controller.velocity=filtered", "controller.filter_cutoff=30",
+     "controller.actuation=next_sample", "controller.delay.forward=2", "controller.alpha=1.5"],
 ])
 @pytest.mark.parametrize("mode", stability.MODES)
 def test_c_loop_evolves_by_the_analysed_matrix(sets, mode):
@@ -403,7 +399,8 @@ def test_c_loop_evolves_by_the_analysed_matrix(sets, mode):
     err = D[1:] - D[:-1] @ A.T
     # the one thing the linear model leaves out here: the drive receives the command in
     # whole microvolts, a rounding of at most 0.5 uV per period, through each plant's Gamma
-    gam = max(np.abs(model.zoh(*model.side_matrices(p.mass, p.damping, 10.0, 1.0), cfg.period)[1]).max()
+    gam = max(np.abs(model.zoh(*model.side_matrices(p.mass, p.damping, 10.0, 1.0),
+                               cfg.period)[1]).max()
               for p in (cfg.plant.master, cfg.plant.slave))
     assert np.abs(err).max() <= 1e-9 * np.abs(D).max() + 4 * 0.5e-6 * gam
 
@@ -432,10 +429,12 @@ def test_narrow_aliasing_band_is_found():
     assert lim.windows and lim.windows[0][0] >= max(band) * (1 - 1e-5)  # and stable above it
 
 
-@pytest.mark.parametrize("preset,period", [("paper-simulation", 0.0003), ("paper-experiment", 3e-5)])
+@pytest.mark.parametrize("preset,period",
+                         [("paper-simulation", 0.0003), ("paper-experiment", 3e-5)])
 def test_t_max_does_not_depend_on_how_small_the_period_is(preset, period):
-    ref = min(l.T_max for l in stability.limits(config.load(preset)).values())
-    small = min(l.T_max for l in stability.limits(config.load(preset, [f"period={period}"])).values())
+    ref = min(lim.T_max for lim in stability.limits(config.load(preset)).values())
+    small = min(lim.T_max
+                for lim in stability.limits(config.load(preset, [f"period={period}"])).values())
     assert small == pytest.approx(ref, rel=1e-5)
 
 

@@ -9,7 +9,7 @@ def test_contact_steady_state_matches_the_statics(impl):
     # The preset's 10 s push leaves a slow mode (time constant ~1.3 s) 0.2% from rest; hold
     # the same push for 60 s so the comparison is with the true rest state.
     cfg = config.load("paper-simulation", ["operator.force.end=70", "duration=70"])
-    n = int(round(69.99 / cfg.period))
+    n = round(69.99 / cfg.period)
     rows = sim.run(cfg, impl, n_periods=n)
     last = rows[-1]
 

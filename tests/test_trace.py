@@ -14,10 +14,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import NonSeekingReader, SeekingReader, make_reader
 from mcap.stream_reader import StreamReader
+from trace_rows import CONFIG, bits, make_rows
 
 from bilateral import record
 from bilateral.trace import TraceWriter, iter_rows, read_trace
-from trace_rows import CONFIG, bits, make_rows
+
 
 def write_trace(path, rows, n_joints, *, batch=1000, events=(), summary=None, **kw):
     with TraceWriter(path, n_joints=n_joints, **CONFIG, **kw) as w:
@@ -32,7 +33,8 @@ def write_trace(path, rows, n_joints, *, batch=1000, events=(), summary=None, **
 # ------------------------------------------------------------------------------ round trip
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**32 - 1), n_joints=st.integers(1, 4), n_rows=st.integers(1, 1500),
        batch=st.integers(1, 700), jitter=st.booleans(),
        chunk_seconds=st.sampled_from([0.0005, 0.01, 0.25, 5.0]),
@@ -187,7 +189,8 @@ def test_mcap_reader_sees_every_message_as_specified(sample_file):
         schema, message = by_topic["/loop/timing"][i]
         d = unpack(schema.data.decode(), message.data)
         assert [d[f] for f in record.HEADER] == [
-            int(v) if f != "t" else v for f, v in zip(record.HEADER, rows[i, :len(record.HEADER)])]
+            int(v) if f != "t" else v
+            for f, v in zip(record.HEADER, rows[i, :len(record.HEADER)], strict=True)]
 
 
 def test_mcap_ros1_decoder_agrees(sample_file):
@@ -226,7 +229,7 @@ def test_event_payload_is_foxglove_log(sample_file):
     path, _, _ = sample_file
     with open(path, "rb") as f:
         reader = make_reader(f)
-        (schema, channel, message), = list(reader.iter_messages(topics=["/events"]))
+        (schema, _channel, message), = list(reader.iter_messages(topics=["/events"]))
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     js = json.loads(schema.data)
     body = json.loads(message.data)
@@ -300,11 +303,11 @@ def test_same_bytes_every_run(tmp_path, compression):
 def test_exception_inside_with_leaves_readable_file(tmp_path):
     rows = make_rows(1, 2500)
     path = tmp_path / "x.mcap"
-    with pytest.raises(RuntimeError, match="plant exploded"):
-        with TraceWriter(path, n_joints=1, **CONFIG) as w:
-            w.write(rows[:1000])
-            w.write(rows[1000:])
-            raise RuntimeError("plant exploded")
+    with (pytest.raises(RuntimeError, match="plant exploded"),
+          TraceWriter(path, n_joints=1, **CONFIG) as w):
+        w.write(rows[:1000])
+        w.write(rows[1000:])
+        raise RuntimeError("plant exploded")
     tr = read_trace(path)
     assert tr.complete
     assert np.array_equal(bits(tr.rows), bits(rows))

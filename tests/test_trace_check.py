@@ -6,15 +6,16 @@ events each chunk holds) and from the rows that were written, never from the cod
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 import struct
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import PY
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
@@ -22,12 +23,12 @@ from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk, Footer, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
+from trace_rows import CONFIG, bits, make_rows
 
 from bilateral import config, record, sim
 from bilateral import summary as run_summary
 from bilateral.trace import Problem, TraceScan, TraceWriter, iter_rows, read_trace
 from bilateral.trace_check import check, recover
-from trace_rows import CONFIG, bits, make_rows
 
 K = record.index("k")
 T = record.index("t")
@@ -44,7 +45,7 @@ def write_random(path, n_rows=4000, seed=11):
     with TraceWriter(path, n_joints=2, **CONFIG, metadata={"run": {"driver": "sim"}},
                      chunk_seconds=0.1) as w:
         bounds = sorted(set(marks) | set(range(0, n_rows, 500)) | {n_rows})
-        for a, b in zip(bounds, bounds[1:]):
+        for a, b in itertools.pairwise(bounds):
             if a in marks:
                 w.log(float(t[a]), "info", marks[a])
             w.write(rows[a:b])
@@ -223,7 +224,7 @@ def test_chunk_failing_only_its_crc_is_skipped(tmp_path):
     path = tmp_path / "raw.mcap"
     with TraceWriter(path, n_joints=1, **CONFIG, compression="none") as w:
         w.write(rows)
-    (ci, ks, _), chunks = middle_chunk(path)
+    (ci, ks, _), _chunks = middle_chunk(path)
     data = bytearray(path.read_bytes())
     data[ci.chunk_start_offset + ci.chunk_length - 3] ^= 0x01  # in the last message's payload
     path.write_bytes(bytes(data))
@@ -260,7 +261,7 @@ def test_damaged_message_index_loses_nothing(source):
     """A message index under a wrong channel id would still cover its chunk; the reader must
     notice it points at another channel's messages and walk the chunk instead."""
     path, rows = source
-    (ci, ks, _), chunks = middle_chunk(path)
+    (ci, _ks, _), _chunks = middle_chunk(path)
     with open(path, "rb") as f:
         channels = make_reader(f).get_summary().channels
     master = next(cid for cid, c in channels.items() if c.topic == "/master")
@@ -394,7 +395,7 @@ def test_unclosed_file_is_incomplete_not_truncated(tmp_path):
 def test_recover_writes_a_clean_trace(source, damage, tmp_path):
     path, rows = source
     orig = read_trace(path)
-    (ci, ks, _), chunks = middle_chunk(path)
+    (ci, ks, _), _chunks = middle_chunk(path)
     data = bytearray(path.read_bytes())
     if damage == "chunk":
         data[ci.chunk_start_offset + 70] ^= 0xFF
@@ -595,7 +596,7 @@ def test_damaged_start_still_recovers_every_period(source, tmp_path, where):
             if where == "first 4 KiB" and ci.chunk_start_offset < 4096]
     want = without(rows, np.concatenate(lost)) if lost else rows
     np.testing.assert_array_equal(bits(got.rows), bits(want))
-    p = subprocess.run([sys.executable, "-m", "bilateral.cli", "inspect", str(bad), "--check"],
+    p = subprocess.run([*PY, "inspect", str(bad), "--check"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 1, p.stderr
     assert "DAMAGED" in p.stdout
@@ -605,7 +606,7 @@ def test_repeated_message_index_offset_loses_no_period(source, tmp_path):
     """A damaged index entry repeating another's offset still sums to the chunk's size; the
     reader must see that the records do not tile the chunk and walk it instead."""
     path, rows = source
-    (ci, ks, _), _ = middle_chunk(path)
+    (ci, _ks, _), _ = middle_chunk(path)
     data = bytearray(path.read_bytes())
     at = ci.message_index_offsets[min(ci.message_index_offsets)]
     # entry 1 of that channel's index gets entry 0's offset

@@ -446,7 +446,7 @@ def _peer(channel, index, nodes, rounds, burst):
                     raise TimeoutError(f"round {r}: have {[len(v) for v in got.values()]}")
         while take(0.2) is not None:          # nothing more may come (no echo, no extras)
             pass
-    except Exception as exc:                   # report, don't hang the test
+    except Exception as exc:  # noqa: BLE001  report it to the parent; don't hang the test
         error = repr(exc)
     print(json.dumps({"got": got, "extra": extra, "error": error, "stats": bus.stats()}),
           flush=True)

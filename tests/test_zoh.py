@@ -4,13 +4,12 @@ import math
 
 import numpy as np
 import pytest
+from conftest import make_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.signal import cont2discrete
 
 from bilateral import model, record, sim
-
-from conftest import make_config
 
 
 @settings(max_examples=60, deadline=None)
@@ -37,7 +36,8 @@ def test_zoh_matches_first_order_closed_form(m, b, dt):
     np.testing.assert_allclose(gam[1], one_minus_e / b, rtol=1e-9)
     # q's input gain (dt - tc(1 - e))/b cancels badly for small b; compare with its series
     x = b * dt / m
-    series = dt * dt / (2 * m) * (1 - x / 3 + x * x / 12) if x < 1e-3 else (dt - tc * one_minus_e) / b
+    series = (dt * dt / (2 * m) * (1 - x / 3 + x * x / 12) if x < 1e-3
+              else (dt - tc * one_minus_e) / b)
     np.testing.assert_allclose(gam[0], series, rtol=1e-7)
 
 
