@@ -15,6 +15,17 @@ from bilateral.ctl_client import request
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
 
 
+def bilateral_bus_unavailable() -> str:
+    """Why the project's virtual CAN bus cannot be opened here ("" when it can)."""
+    import can
+
+    try:
+        can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:8]}").shutdown()
+        return ""
+    except Exception as e:  # noqa: BLE001  any failure to open the bus means: skip, saying why
+        return f"the virtual bus (interface 'bilateral') is not available: {type(e).__name__}: {e}"
+
+
 class HilProcess:
     def __init__(self, tmp_path, channel, lockstep, *extra, interface="bilateral"):
         self.control = str(tmp_path / f"emu-{uuid.uuid4().hex[:6]}.sock")

@@ -19,6 +19,7 @@ from pathlib import Path
 import can
 import pytest
 from cli_runner import PY, run_cli
+from hil_process import bilateral_bus_unavailable
 
 from bilateral import _rt, record
 
@@ -27,15 +28,8 @@ RIG = str(ROOT / "hil" / "rig.yaml")
 PROBE_ID = 0x7E5   # a COB-ID nothing of ours uses (LSS range)
 
 
-def _bus_available() -> str:
-    try:
-        can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:8]}").shutdown()
-        return ""
-    except Exception as e:  # noqa: BLE001  any failure to open the bus means: skip, saying why
-        return f"the virtual bus is not available: {type(e).__name__}: {e}"
-
-
-pytestmark = pytest.mark.skipif(bool(_bus_available()), reason=_bus_available() or "-")
+_NO_BUS = bilateral_bus_unavailable()
+pytestmark = pytest.mark.skipif(bool(_NO_BUS), reason=_NO_BUS or "-")
 
 
 def _cli(*args, cwd=None, timeout=180):

@@ -22,6 +22,7 @@ import uuid
 import can
 import canopen
 import pytest
+from hil_process import bilateral_bus_unavailable
 
 from bilateral import _rt, config, ctl_client, model, record, sim
 from bilateral.can import protocol as P
@@ -583,15 +584,10 @@ def test_main_rejects_bad_input(capsys):
     assert "unknown preset" in err and "--nodes" in err and "distinct" in err
 
 
-def _bilateral_bus_available() -> str:
-    try:
-        can.Bus(interface="bilateral", channel=f"probe-{uuid.uuid4().hex[:8]}").shutdown()
-        return ""
-    except Exception as e:  # noqa: BLE001  any failure to open the bus means: skip, saying why
-        return f"interface 'bilateral' not available: {type(e).__name__}: {e}"
 
 
-@pytest.mark.skipif(bool(_bilateral_bus_available()), reason=_bilateral_bus_available() or "-")
+
+@pytest.mark.skipif(bool(bilateral_bus_unavailable()), reason=bilateral_bus_unavailable() or "-")
 @pytest.mark.bus
 @pytest.mark.slow
 def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
@@ -640,7 +636,7 @@ def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
 
 
 def _c_can_driver_missing() -> str:
-    why = _bilateral_bus_available()
+    why = bilateral_bus_unavailable()
     if why:
         return why
     if not hasattr(_rt.Loop, "attach_can"):

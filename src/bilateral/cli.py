@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import BilateralError, ConfigError
+from .errors import BilateralError, Busy, ConfigError
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED, EXIT_BUSY = 0, 1, 2, 3, 4
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED = 0, 1, 2, 3
+EXIT_BUSY = Busy.exit_code
 DEFAULT_PRESET = "paper-experiment"
 
 
@@ -111,7 +112,7 @@ class Progress:
 def cmd_simulate(args) -> int:
     from . import config as config_mod
     from . import plots, record, sim, summary
-    from .locks import Claims
+    from .locks import Claims, run_locks
     from .staging import StagedOutput
     from .trace import TraceWriter
     from .trace_writer import TraceWriteError
@@ -133,7 +134,7 @@ def cmd_simulate(args) -> int:
 
     # a lock-step run against `bilateral hil` drives that bus: it is claimed before anything
     # opens it, and the output before anything is written
-    claims = Claims(*_bus_locks(cfg)).acquire()
+    claims = Claims(*run_locks(cfg)).acquire()
     staged = None if args.no_trace else StagedOutput(out).open()
     if staged is not None and staged.kept_aside:
         print(f"bilateral simulate: kept {staged.kept_aside}, the staging file of a run that "
@@ -225,13 +226,6 @@ def _kept(staged, writer) -> str:
         return ""
     final = staged.commit(success=False)
     return f"; the partial trace is {final}" if final else ""
-
-
-def _bus_locks(cfg) -> list:
-    """The single-instance locks a config's run needs before it may open its bus."""
-    from .locks import bus_lock
-
-    return [bus_lock(cfg.can.interface, cfg.can.channel)] if cfg.driver == "can" else []
 
 
 def _drive_critical_mode(cfg, gate):

@@ -7,6 +7,13 @@ class BilateralError(Exception):
     """Base of every error bilateral raises deliberately (as opposed to a bug)."""
 
 
+class Busy(BilateralError):
+    """Another bilateral process holds what this one needs: the bus channel, the control
+    socket or the output file (exit code 4)."""
+
+    exit_code = 4
+
+
 class ConfigError(BilateralError):
     """A configuration problem, located as ``file:line: key.path: problem``.
 

@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 
-from .errors import BilateralError
+from .errors import BilateralError, Busy
 
 MAX_LINE = 64 * 1024        # bytes per request line; a `set` value is a few characters
 MAX_CONNECTIONS = 128       # open at once; each holds at most MAX_LINE + one read of buffer
@@ -48,11 +48,9 @@ BACKLOG = max(socket.SOMAXCONN, 65535)
 _TURN = 32                  # accepts, and requests per connection, before serving the others
 
 
-class SocketInUse(BilateralError):
-    """Another live process already listens on the path (exit code 4, busy, as for the
-    other single-instance refusals of `bilateral run`)."""
-
-    exit_code = 4
+class SocketInUse(Busy):
+    """Another live process already listens on the path (busy, as for the other
+    single-instance refusals of `bilateral run`)."""
 
 
 class SocketPathError(BilateralError):

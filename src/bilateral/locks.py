@@ -16,13 +16,7 @@ import hashlib
 import os
 import re
 
-from .errors import BilateralError
-
-
-class Busy(BilateralError):
-    """Another bilateral process holds the bus, the control socket or the output file."""
-
-    exit_code = 4
+from .errors import BilateralError, Busy
 
 
 def lock_dir() -> str:
@@ -48,9 +42,14 @@ class Lock:
 
     def acquire(self) -> Lock:
         d = os.path.dirname(self.path)
+        shared = d.startswith(("/run/lock", "/var/lock"))
         try:
-            os.makedirs(d, mode=0o1777 if d.startswith(("/run/lock", "/var/lock")) else 0o700,
-                        exist_ok=True)
+            if not os.path.isdir(d):
+                os.makedirs(d, mode=0o700, exist_ok=True)
+                if shared:
+                    # like /run/lock itself: every user's runs lock here (the umask would have
+                    # left it writable by its creator alone); sticky, so none removes another's
+                    os.chmod(d, 0o1777)
             # O_NOFOLLOW: a hostile local user's symlink in a shared directory must not make
             # us truncate or lock some other file
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
@@ -88,6 +87,15 @@ def bus_lock(interface: str, channel: str) -> Lock:
     """The lock of one bus channel (e.g. socketcan can0, or the virtual bus's vcan0)."""
     return Lock(os.path.join(lock_dir(), f"bus-{_safe(interface)}-{_safe(channel)}.lock"),
                 f"the bus {interface}:{channel}")
+
+
+def run_locks(cfg, socket_path: str | None = None) -> list[Lock]:
+    """The locks a run of ``cfg`` takes before it opens anything: its bus channel (a
+    ``driver: can`` config) and, for the daemon, its control socket."""
+    locks = [bus_lock(cfg.can.interface, cfg.can.channel)] if cfg.driver == "can" else []
+    if socket_path is not None:
+        locks.append(socket_lock(socket_path))
+    return locks
 
 
 def socket_lock(socket_path: str) -> Lock:

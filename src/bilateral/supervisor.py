@@ -184,12 +184,10 @@ class Supervisor:
     def claim(self) -> None:
         """The single-instance locks, one per bus channel and one for the control socket,
         taken before anything is opened: a refused second run sends no frame."""
-        from .locks import Claims, bus_lock, socket_lock
+        from .locks import Claims, run_locks
 
-        cfg = self.cfg
-        locks = [bus_lock(cfg.can.interface, cfg.can.channel)] if cfg.driver == "can" else []
-        locks.append(socket_lock(self.opts.socket_path or default_socket_path()))
-        self.claims = Claims(*locks).acquire()
+        path = self.opts.socket_path or default_socket_path()
+        self.claims = Claims(*run_locks(self.cfg, path)).acquire()
 
     def arm(self) -> None:
         """Open the trace's staging file, build the loop, set the drives up (the first frame
