@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -195,3 +196,19 @@ def test_ctl_bad_input_is_exit_2_before_any_connection(tmp_path):
     r = run_cli("ctl", "set", "controller.kp=" + "1" * 70_000, "--socket",
              str(tmp_path / "none.sock"), cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.startswith("ctl set: the assignment is longer than")
+
+
+def test_a_lock_file_planted_as_a_hard_link_is_refused_and_its_target_kept(tmp_path):
+    """Lock files live in a shared directory: a hostile local user's hard link there must not
+    make a run truncate the file it points at."""
+    from bilateral.errors import BilateralError
+    from bilateral.locks import Lock
+
+    victim = tmp_path / "victim"
+    victim.write_text("keep me")
+    os.link(victim, tmp_path / "bus.lock")
+    with pytest.raises(BilateralError, match="not a plain file"):
+        Lock(str(tmp_path / "bus.lock"), "the bus").acquire()
+    assert victim.read_text() == "keep me"
+    with Lock(str(tmp_path / "own.lock"), "the bus"):
+        assert (tmp_path / "own.lock").read_text().strip() == str(os.getpid())

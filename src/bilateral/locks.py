@@ -15,6 +15,7 @@ import fcntl
 import hashlib
 import os
 import re
+import stat
 
 from .errors import BilateralError, Busy
 
@@ -52,10 +53,19 @@ class Lock:
                     os.chmod(d, 0o1777)
             # O_NOFOLLOW: a hostile local user's symlink in a shared directory must not make
             # us truncate or lock some other file
+            if os.path.islink(d):
+                raise OSError(0, "its directory is a symlink")
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
         except OSError as e:
             raise BilateralError(f"cannot create the lock {self.path} for {self.what}: "
                                  f"{e.strerror}") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            # a FIFO, a device, or a hard link someone planted to another file: it is not ours
+            # to truncate (nor to block on)
+            os.close(fd)
+            raise BilateralError(f"refused: the lock {self.path} for {self.what} is not a plain "
+                                 "file of its own; remove it")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
