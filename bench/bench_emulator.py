@@ -37,8 +37,8 @@ import uuid
 import can
 
 from bilateral import config
-from bilateral.can import protocol as P
-from bilateral.can.emulator import DriveEmulator
+from bilateral.bus.can import protocol as P
+from bilateral.hil.can_emulator import DriveEmulator
 
 M, S = 1, 2
 SW_OE = P.SW_VALUE["operation enabled"]
@@ -62,7 +62,7 @@ ECHO = textwrap.dedent("""
 
 EMULATOR = textwrap.dedent("""
     import sys
-    from bilateral.can.emulator import main
+    from bilateral.hil.can_emulator import main
     sys.exit(main(["paper-experiment", "--interface", sys.argv[1], "--channel", sys.argv[2],
                    "--watchdog-ms", "0", "--heartbeat-ms", "0"]))
 """)

@@ -8,7 +8,7 @@ and one a tenth as long, then runs each of these in a fresh process, ``--runs`` 
   inspect    `bilateral inspect TRACE --json` (the whole summary, as a user runs it)
   plot       the same with `--plot` (the streamed min/max envelope and the figure)
   read       trace.iter_rows over the file and nothing else (the decoding baseline)
-  import     `import bilateral.inspect` and exit (the memory every process starts with)
+  import     `import bilateral.inspect.report` and exit (the memory every process starts with)
   check      (with --check, once) trace_check.check: the indexed read by mcap's own library
              plus the sequential one
 
@@ -48,7 +48,7 @@ elif what == "read":
     from bilateral.trace import iter_rows
     n = sum(len(b) for b in iter_rows(path))
 else:
-    import bilateral.inspect
+    import bilateral.inspect.report
 dt = time.perf_counter() - t0
 print(dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from bilateral import _rt, config, model, record
-from bilateral.supervisor import DmaLatencyHold
+from bilateral.rt.supervisor import DmaLatencyHold
 
 
 def pct(hist, p):

@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 
 from bilateral import config
-from bilateral.ctl_client import request
-from bilateral.trace_reader import iter_rows
+from bilateral.rt.control_client import request
+from bilateral.trace.reader import iter_rows
 
 
 def status(path: str) -> dict:

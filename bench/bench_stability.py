@@ -12,7 +12,9 @@ import os
 import statistics
 import time
 
-from bilateral import config, stability, stability_map
+from bilateral import config
+from bilateral.analysis import maps as stability_map
+from bilateral.analysis import stability
 
 REPEATS = 5
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 
-from bilateral import config, stability
+from bilateral import config
+from bilateral.analysis import stability
 
 
 def ms(t):

@@ -43,5 +43,5 @@ def pytest_collection_modifyitems(items):
         body = str(item.callspec.params.get("body", ""))
         if "bilateral run" in body:
             item.add_marker(pytest.mark.realtime)
-        if "bilateral hil" in body or "bilateral.can.hub" in body:
+        if "bilateral hil" in body or "bilateral.bus.can.hub" in body:
             item.add_marker(pytest.mark.bus)

@@ -10,7 +10,7 @@ import uuid
 
 from cli_runner import PY
 
-from bilateral.ctl_client import request
+from bilateral.rt.control_client import request
 
 RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig.yaml")
 

@@ -206,7 +206,7 @@ def test_estop_during_drive_setup_holds_from_the_first_period(tmp_path, channel)
     """E-stop gets through even before the loop exists: the drive set-up (SDO, the CiA 402
     walk) enables the drives seconds before the first period, and an e-stop sent then used to
     be answered 'still starting' until the client gave up."""
-    from bilateral.ctl_client import request
+    from bilateral.rt.control_client import request
     from bilateral.trace import read_trace
 
     hil = subprocess.Popen([*PY, "hil", RIG, "--channel",

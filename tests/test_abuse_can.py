@@ -29,10 +29,11 @@ import pytest
 from cli_runner import PY
 from hil_process import HilProcess
 
-from bilateral import _rt, config, faults, record, sim
-from bilateral.can import protocol as P
-from bilateral.can.drives import Drives, NoDriveError
-from bilateral.can.emulator import EDS_PATH, DriveEmulator
+from bilateral import _rt, bus, config, record, sim
+from bilateral.bus.can import protocol as P
+from bilateral.bus.can.drives import Drives, NoDriveError
+from bilateral.hil.can_emulator import EDS_PATH, DriveEmulator
+from bilateral.rt import faults
 from bilateral.trace import read_trace
 
 pytestmark = pytest.mark.bus
@@ -87,7 +88,7 @@ class Controller:
 
     def __init__(self, cfg):
         self.loop = sim.make_loop(cfg)
-        self.drives = sim.attach_can(cfg, self.loop, lockstep=True)
+        self.drives = bus.driver(cfg).attach(cfg, self.loop, lockstep=True)
         self.rows: list[np.ndarray] = []
 
     def run(self, n: int) -> np.ndarray:
@@ -382,7 +383,7 @@ def test_register_wider_than_the_wire_is_refused():
 
 
 def _supervised(cfg, tmp_path, hook, duration):
-    from bilateral.supervisor import RunOptions, Supervisor
+    from bilateral.rt.supervisor import RunOptions, Supervisor
 
     opts = RunOptions(out=tmp_path / f"r{uuid.uuid4().hex[:6]}.mcap", duration=duration,
                       status=False, socket_path=str(tmp_path / f"{uuid.uuid4().hex[:6]}.sock"),

@@ -98,7 +98,7 @@ def test_a_can_rig_with_a_register_wider_than_the_tpdo_is_bad_input(tmp_path):
 
 def test_the_stall_bound_is_the_drive_watchdog_on_a_bus_and_off_in_process():
     from bilateral import config
-    from bilateral.supervisor import max_stall
+    from bilateral.rt.supervisor import max_stall
 
     rig = str(ROOT / "hil" / "rig.yaml")
     assert max_stall(config.load(rig)) == 0.05
@@ -121,8 +121,10 @@ def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
     sock = str(tmp_path / "g.sock")
     # e-stopped before the first push (2-3 s), the master is pushed on alone: at 5.5 s the
     # slave has coasted to about 3 rad and the master is at about 4.4 (gap about -1.4)
+    # a long run, ended by `ctl stop` below: the test's own client calls take time on a
+    # loaded machine, and the reset must reach a run that is still going
     run = subprocess.Popen([*PY, "run", "paper-experiment",
-                            "--duration", "6.5", "--socket", sock, "--out", "g.mcap", "-q",
+                            "--duration", "60", "--socket", sock, "--out", "g.mcap", "-q",
                             "--set", "limits.engage_gap=0.5"],
                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
@@ -139,6 +141,7 @@ def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
         time.sleep(5.0)
         assert call("ctl", "estop", "--release").returncode == 0
         far = call("ctl", "reset")
+        assert call("ctl", "stop").returncode == 0
         run.communicate(timeout=60)
     finally:
         if run.poll() is None:
@@ -157,7 +160,7 @@ def test_the_gap_check_reads_every_joint_of_the_last_period():
     import numpy as np
 
     from bilateral import config, record
-    from bilateral.supervisor import RunOptions, Supervisor
+    from bilateral.rt.supervisor import RunOptions, Supervisor
 
     cfg = config.load("paper-experiment", ["joints=2", "controller.alpha=2",
                                            "limits.engage_gap=0.3"])
@@ -202,7 +205,7 @@ def test_a_lock_file_planted_as_a_hard_link_is_refused_and_its_target_kept(tmp_p
     """Lock files live in a shared directory: a hostile local user's hard link there must not
     make a run truncate the file it points at."""
     from bilateral.errors import BilateralError
-    from bilateral.locks import Lock
+    from bilateral.rt.locks import Lock
 
     victim = tmp_path / "victim"
     victim.write_text("keep me")

@@ -27,8 +27,9 @@ from pathlib import Path
 import pytest
 from cli_runner import PY
 
-from bilateral import _rt, cli, ctl_client
-from bilateral.jsonsock import JsonLineServer, SocketInUse, SocketPathError
+from bilateral import _rt, cli
+from bilateral.rt import control_client as ctl_client
+from bilateral.rt.control_server import JsonLineServer, SocketInUse, SocketPathError
 
 
 def alias_bomb(levels: int = 6, width: int = 9) -> str:

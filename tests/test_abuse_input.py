@@ -32,10 +32,11 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bilateral import config, model, record, sim, stability
+from bilateral import config, model, record, sim
+from bilateral.analysis import stability
 from bilateral.config import ConfigError
 
-PRESETS = Path(config.__file__).parent / "presets"
+PRESETS = Path(str(config._presets()))
 SIMULATION = (PRESETS / "paper-simulation.yaml").read_text()
 EXPERIMENT = (PRESETS / "paper-experiment.yaml").read_text()
 BOUND_S = 5.0       # the bound for refusing a bad input

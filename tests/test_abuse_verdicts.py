@@ -25,7 +25,10 @@ import numpy as np
 import pytest
 from cli_runner import PY, run_cli
 
-from bilateral import _rt, config, faults, record, sim, stability, summary
+from bilateral import _rt, config, record, sim
+from bilateral.analysis import stability
+from bilateral.inspect import summary
+from bilateral.rt import faults
 from bilateral.trace import TraceWriter, read_trace
 
 RIG = str(Path(__file__).resolve().parent.parent / "hil" / "rig.yaml")
@@ -179,7 +182,7 @@ def test_a_free_slave_held_at_the_command_rounding_is_stable_not_unstable(tmp_pa
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_the_run_summary_lists_every_fault_onset_and_when_it_cleared(tmp_path):
-    from bilateral.supervisor import RunOptions, Supervisor
+    from bilateral.rt.supervisor import RunOptions, Supervisor
 
     cfg = config.load("paper-experiment", ["rt.lock_memory=false"])
     out = tmp_path / "rt.mcap"
@@ -215,7 +218,7 @@ def test_the_run_summary_lists_every_fault_onset_and_when_it_cleared(tmp_path):
     assert stored[0]["word"] & _rt.FAULT_ESTOP
     assert word[-1] == 0         # cleared: the loop ended without a fault, and still it is listed
     # the same list as inspect recomputes from the samples
-    from bilateral import inspect as insp
+    from bilateral.inspect import report as insp
 
     r, _, _ = insp.inspect_trace(out)
     assert r["faults"] == stored

@@ -12,7 +12,7 @@ import pytest
 from cli_runner import PY
 from hil_process import HilProcess
 
-from bilateral import _rt, config, record, sim
+from bilateral import _rt, bus, config, record, sim
 from bilateral.trace import read_trace
 
 pytestmark = pytest.mark.bus
@@ -113,7 +113,7 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
 
     try:
         loop = sim.make_loop(cfg)
-        d = sim.attach_can(cfg, loop, lockstep=True)
+        d = bus.driver(cfg).attach(cfg, loop, lockstep=True)
         out = np.empty((600, record.stride(1)))
         loop.run(out[:300], 300)
         inject()
@@ -213,7 +213,7 @@ def test_bus_off_faults_the_loop(tmp_path, channel):
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_realtime_trace_names_the_drive_and_the_cause(tmp_path, channel):
-    from bilateral.supervisor import RunOptions, Supervisor
+    from bilateral.rt.supervisor import RunOptions, Supervisor
 
     emu = HilProcess(tmp_path, channel, False)
     cfg = rig("bilateral", channel, "rt.lock_memory=false")

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bilateral import cli, config, plots, sim
+from bilateral import cli, config, sim
+from bilateral.inspect import plots
 from bilateral.trace import read_trace
 
 
@@ -74,7 +75,7 @@ def test_default_runs_the_embedded_preset(tmp_path):
     assert (tmp_path / f"{cli.DEFAULT_PRESET}.mcap").exists()
 
 
-PRESET_FILE = Path(config.__file__).parent / "presets" / "paper-simulation.yaml"
+PRESET_FILE = Path(str(config._presets())) / "paper-simulation.yaml"
 
 BAD = [
     # (line of the preset to replace, its replacement, key the error must name)

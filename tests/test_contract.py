@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bilateral import _rt, config, faults, model, record, reference
-from bilateral.can import protocol
+from bilateral import _rt, config, model, record, reference
+from bilateral.bus.can import protocol
+from bilateral.rt import faults
 
 
 def test_the_record_layout_is_the_c_one():

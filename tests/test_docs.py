@@ -14,7 +14,7 @@
   - the commands of one block run in order in one fresh temp dir, each with a 120 s timeout.
   Mark only what takes seconds, touches no bus and needs no root.
 - Every relative link and anchor in them resolves, the repo paths they name exist, and the wire
-  table in docs/can.md is what ``python -m bilateral.can.protocol`` prints.
+  table in docs/can.md is what ``python -m bilateral.bus.can.protocol`` prints.
 """
 
 from __future__ import annotations
@@ -289,7 +289,7 @@ def test_every_repo_path_the_docs_name_exists():
 
 
 def test_the_wire_table_is_what_the_protocol_module_prints():
-    r = subprocess.run([sys.executable, "-m", "bilateral.can.protocol"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "bilateral.bus.can.protocol"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     table = r.stdout.strip("\n")
@@ -300,5 +300,5 @@ def test_the_wire_table_is_what_the_protocol_module_prints():
     i = lines.index(first)
     doc_table = "\n".join(lines[i:i + table.count("\n") + 1])
     assert doc_table == table, "docs/can.md's wire table differs from " \
-                               "`python -m bilateral.can.protocol`; paste its output"
+                               "`python -m bilateral.bus.can.protocol`; paste its output"
     assert not lines[i + table.count("\n") + 1].startswith("|"), "extra rows after the table"

@@ -1,4 +1,4 @@
-"""The drive emulator (bilateral.can.emulator) seen from the bus, as the C controller sees it.
+"""The drive emulator (bilateral.hil.can_emulator) seen from the bus, as the C controller sees it.
 
 The emulator runs in a thread on python-can's in-process ``virtual`` bus; the "controller" here
 is a few lines of python-can (and canopen for the third-party view).  Every check reads what
@@ -24,9 +24,10 @@ import canopen
 import pytest
 from hil_process import bilateral_bus_unavailable
 
-from bilateral import _rt, config, ctl_client, model, record, sim
-from bilateral.can import protocol as P
-from bilateral.can.emulator import EDS_PATH, ControlServer, DriveEmulator, main, next_state
+from bilateral import _rt, config, model, record, sim
+from bilateral.bus.can import protocol as P
+from bilateral.hil.can_emulator import EDS_PATH, ControlServer, DriveEmulator, main, next_state
+from bilateral.rt import control_client as ctl_client
 
 M, S = 1, 2
 CFG = config.load("paper-experiment", ["controller.actuation=next_sample"])
@@ -595,7 +596,7 @@ def test_emulator_in_a_subprocess_over_the_bilateral_bus(tmp_path):
     ctl_path = str(tmp_path / "ctl.sock")
     code = textwrap.dedent(f"""
         import sys
-        from bilateral.can.emulator import main
+        from bilateral.hil.can_emulator import main
         sys.exit(main(["paper-experiment", "--interface", "bilateral", "--channel", {channel!r},
                        "--heartbeat-ms", "20", "--control", {ctl_path!r}]))
     """)
@@ -653,7 +654,7 @@ def test_c_loop_over_the_bus_is_the_in_process_run(tmp_path):
     channel = f"hil-{uuid.uuid4().hex[:8]}"
     sets = ["controller.actuation=next_sample", "plant.master.q0=0.5",
             "operator.force.points=[[0,0],[0.5,0],[0.6,3.0],[2,3.0]]"]
-    code = ("import sys\nfrom bilateral.can.emulator import main\n"
+    code = ("import sys\nfrom bilateral.hil.can_emulator import main\n"
             f"sys.exit(main(['paper-experiment', '--interface', 'bilateral', '--channel', "
             f"{channel!r}] + [a for s in {sets!r} for a in ('--set', s)]))")
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE)

@@ -21,8 +21,9 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
-from bilateral import config, plots, record, summary
-from bilateral import inspect as insp
+from bilateral import config, record
+from bilateral.inspect import plots, summary
+from bilateral.inspect import report as insp
 from bilateral.trace import TraceWriter, read_trace
 
 
@@ -345,7 +346,7 @@ def test_against_finds_an_injected_difference_at_its_sample(tmp_path, sim_trace)
 
 @pytest.mark.slow
 def test_against_matches_periods_by_index_not_position(tmp_path, sim_trace):
-    from bilateral import trace_diff
+    from bilateral.trace import diff as trace_diff
 
     tr = read_trace(sim_trace)
     keep = np.ones(len(tr.rows), bool)
@@ -430,7 +431,7 @@ def test_realtime_run_with_an_estop_explained(tmp_path):
     import time
 
     from bilateral import _rt
-    from bilateral.supervisor import RunOptions, Supervisor
+    from bilateral.rt.supervisor import RunOptions, Supervisor
 
     cfg = config.load("paper-experiment", ["rt.lock_memory=false"])
     out = tmp_path / "rt.mcap"

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 from cli_runner import PY
 
-from bilateral import _rt, config, faults, record, sim
-from bilateral.supervisor import RunOptions, Supervisor
+from bilateral import _rt, config, record, sim
+from bilateral.rt import faults
+from bilateral.rt.supervisor import RunOptions, Supervisor
 from bilateral.trace import read_trace
 
 pytestmark = pytest.mark.realtime

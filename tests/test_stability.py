@@ -11,8 +11,9 @@ from cli_runner import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bilateral import config, model, record, sim, stability
-from bilateral.stability import LinearLoop
+from bilateral import config, model, record, sim
+from bilateral.analysis import stability
+from bilateral.analysis.stability import LinearLoop
 
 # ---- a second construction: python-control blocks --------------------------------------------
 
@@ -296,7 +297,7 @@ def test_analyze_json_has_the_promised_keys():
 
 @pytest.mark.slow
 def test_suggested_kp_keeps_the_margin():
-    from bilateral import stability_map
+    from bilateral.analysis import maps as stability_map
 
     cfg = config.load("paper-experiment")
     s = stability_map.suggest(cfg, 0.8)

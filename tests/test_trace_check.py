@@ -26,9 +26,9 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from trace_rows import CONFIG, bits, make_rows
 
 from bilateral import config, record, sim
-from bilateral import summary as run_summary
+from bilateral.inspect import summary as run_summary
 from bilateral.trace import Problem, TraceScan, TraceWriter, iter_rows, read_trace
-from bilateral.trace_check import check, recover
+from bilateral.trace.check import check, recover
 
 K = record.index("k")
 T = record.index("t")

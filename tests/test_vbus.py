@@ -125,7 +125,7 @@ def open_bus():
 
 # ---- plugin basics --------------------------------------------------------------------------
 def test_entry_point_and_detected_configs(open_bus):
-    from bilateral.can.vbus import BilateralVirtualBus
+    from bilateral.bus.can.vbus import BilateralVirtualBus
 
     ch = unique_channel()
     bus = open_bus(ch)
@@ -138,7 +138,7 @@ def test_entry_point_and_detected_configs(open_bus):
 
 @pytest.mark.slow
 def test_hub_exits_after_last_node_and_is_restarted(open_bus):
-    from bilateral.can.vbus import BilateralVirtualBus
+    from bilateral.bus.can.vbus import BilateralVirtualBus
 
     ch = unique_channel()
     a = can.Bus(interface="bilateral", channel=ch)

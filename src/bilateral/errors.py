@@ -1,20 +1,45 @@
-"""The exceptions bilateral raises on purpose: catch BilateralError to catch them all."""
+"""The exceptions bilateral raises on purpose, and the exit codes every command shares.
+
+Catch BilateralError to catch them all.  Each error carries the exit code the CLI returns
+for it; a subsystem's own error (``model.ModelError``, ``bus.can.drives.DriveError``, ...)
+subclasses one of these and takes its code from here.
+"""
 
 from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_FAILED = 1        # the command ran and something failed: a fault, a drive, a check
+EXIT_BAD_INPUT = 2     # config, CLI, file or value: one line names what and where
+EXIT_REFUSED = 3       # the stability gate (or `analyze`) says unstable; nothing moved
+EXIT_BUSY = 4          # another bilateral process holds the bus, the socket or the file
 
 
 class BilateralError(Exception):
     """Base of every error bilateral raises deliberately (as opposed to a bug)."""
+
+    exit_code = EXIT_FAILED
+
+
+class BadInput(BilateralError):
+    """Input that cannot be used as given (exit code 2)."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class Refused(BilateralError):
+    """The stability gate refused the configuration before anything moved (exit code 3)."""
+
+    exit_code = EXIT_REFUSED
 
 
 class Busy(BilateralError):
     """Another bilateral process holds what this one needs: the bus channel, the control
     socket or the output file (exit code 4)."""
 
-    exit_code = 4
+    exit_code = EXIT_BUSY
 
 
-class ConfigError(BilateralError):
+class ConfigError(BadInput):
     """A configuration problem, located as ``file:line: key.path: problem``.
 
     ``file`` is the path as the user gave it, ``"--set"`` for a command-line override (then

@@ -16,13 +16,11 @@ from scipy.linalg import expm
 
 from . import _rt
 from .config import Config
-from .errors import BilateralError
+from .errors import BadInput
 
 
-class ModelError(BilateralError):
+class ModelError(BadInput):
     """A valid config whose numbers make no usable discrete model."""
-
-    exit_code = 2
 
 VELOCITY_CODES = {"exact": _rt.VEL_EXACT, "difference": _rt.VEL_DIFFERENCE,
                   "filtered": _rt.VEL_FILTERED}

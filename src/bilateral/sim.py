@@ -11,7 +11,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from . import model, record, reference
+from . import bus, model, record, reference
 from .config import Config
 
 BATCH = 4096
@@ -37,11 +37,10 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
     loop = make_loop(cfg, impl)
     total = cfg.n_periods if n_periods is None else n_periods
     stride = record.stride(cfg.joints)
-    drives = None
-    if cfg.driver == "can":
-        if impl != "c":
-            raise ValueError("the can driver runs in the C loop only")
-        drives = attach_can(cfg, loop, lockstep=True)
+    drv = bus.driver(cfg)
+    if drv.real_bus and impl != "c":
+        raise ValueError(f"the {drv.name} driver runs in the C loop only")
+    drives = drv.attach(cfg, loop, lockstep=True)
     try:
         done = 0
         while done < total:
@@ -54,25 +53,6 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
         if drives is not None:
             drives.release()
             drives.close()
-
-
-def attach_can(cfg: Config, loop, lockstep: bool):
-    """Open the bus, set the drives up and let the loop take the bus's fd.
-
-    Lock-step waits for each TPDO up to can.lockstep_timeout (the emulator sets the pace);
-    real time waits at most can.tpdo_wait_us."""
-    from .can.drives import Drives
-
-    d = Drives(cfg).open()
-    try:
-        d.setup()
-        fd = d.take_over()
-        wait = cfg.can.lockstep_timeout if lockstep else cfg.can.tpdo_wait_us * 1e-6
-        loop.attach_can(d.bus, fd, d.master_nodes, d.slave_nodes, wait, cfg.can.tpdo_missing_limit)
-    except BaseException:
-        d.close()
-        raise
-    return d
 
 
 def run(cfg: Config, impl: str = "c", n_periods: int | None = None) -> np.ndarray:

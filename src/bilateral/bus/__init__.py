@@ -1,0 +1,55 @@
+"""The bus drivers: how the loop reaches its drives.
+
+A driver is one entry in ``DRIVERS``.  ``sim`` is the in-process plant and needs no bus;
+``can`` is CANopen on SocketCAN or the virtual bus (``bus/can/``).  Each entry says what the
+run must lock before it opens anything, how long the drives hold a command through a stall,
+and how to attach the drives to a ``_rt.Loop``.  The set-up runs in Python with a
+well-kept library (``canopen`` for CAN); the loop's cycles then run in C on the bus's file
+descriptor, with no Python per frame.
+
+Adding a driver (see docs/architecture.md): a package beside ``can/`` with an ``attach``
+that returns a handle with ``info``, ``release()`` and ``close()``, an entry here, and its
+name in the config's ``driver`` choices (``tests/test_contract.py`` checks they agree).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Driver:
+    name: str
+    # the drives are real (or emulated) devices on a bus, not the in-process plant
+    real_bus: bool
+    # (interface, channel) that two runs must not share; None: nothing to lock
+    channel: Callable[[Any], tuple[str, str] | None]
+    # how long (s) the drives hold the last command when frames stop; 0: they stall with
+    # the loop (the in-process plant)
+    watchdog: Callable[[Any], float]
+    # open the bus, set the drives up and hand the loop the bus; returns the drives' handle
+    # (None for sim).  lockstep: the drives set the pace (simulate), not the clock.
+    attach: Callable[[Any, Any, bool], Any]
+
+
+def _attach_can(cfg, loop, lockstep: bool):
+    from .can import attach
+
+    return attach(cfg, loop, lockstep)
+
+
+DRIVERS: dict[str, Driver] = {
+    "sim": Driver("sim", real_bus=False, channel=lambda cfg: None,
+                  watchdog=lambda cfg: 0.0, attach=lambda cfg, loop, lockstep: None),
+    "can": Driver("can", real_bus=True,
+                  channel=lambda cfg: (cfg.can.interface, cfg.can.channel),
+                  watchdog=lambda cfg: cfg.can.drive_watchdog_ms * 1e-3,
+                  attach=_attach_can),
+}
+
+
+def driver(cfg) -> Driver:
+    """The driver ``cfg.driver`` names (the config has already checked the name)."""
+    return DRIVERS[cfg.driver]

@@ -1,0 +1,508 @@
+"""The hub of one virtual CAN channel: ``python -m bilateral.bus.can.hub CHANNEL``.
+
+This kernel has no vcan, so the virtual bus (``bilateral.bus.can.vbus``) needs something that
+plays the role of the kernel's CAN core: one process per channel that every node connects to
+and that fans each frame out to the other nodes.  ``BilateralVirtualBus`` starts it on demand;
+running it by hand (in the foreground) is only useful for debugging.
+
+Address: the Linux *abstract* Unix socket ``"\\0bilateral-vcan-" + CHANNEL``, SOCK_SEQPACKET.
+Abstract names vanish with the process that bound them, so a crashed hub leaves nothing stale
+behind, and bind() settles the race between nodes that each started a hub: the loser gets
+EADDRINUSE and exits.
+
+Wire protocol (one SOCK_SEQPACKET message each; JSON objects are UTF-8):
+
+* Each node opens two connections.  The *control* connection starts with
+  ``{"op": "hello", "v": 1, "receive_own_messages": bool, "filters": [[can_id, can_mask,
+  extended], ...] | null}`` and gets ``{"ok": true, "id": N, "token": HEX, "hub_pid": P}``.
+* The *data* connection's first message is ``{"op": "attach", "v": 1, "token": HEX}``; the hub
+  answers on it with ``{"ok": true, "id": N}``.  From then on every message in either direction
+  is exactly one 16-byte Linux ``struct can_frame`` (``<IB3x8s``), nothing else, so C code can
+  read()/write() the socket as it would a CAN_RAW socket.
+* Later control requests, each answered by one reply ``{"ok": true, ...}`` or
+  ``{"ok": false, "error": TEXT}``: ``set`` (``receive_own_messages`` and/or ``filters``),
+  ``stats`` (this node's ``sent``/``received``/``dropped``/``invalid``), ``hub`` (all nodes), and
+  ``inject_error`` (``kind``: one of ``ERROR_FRAMES``).  Before acting on a control request the
+  hub first forwards whatever that node has already written on its data connection, so a
+  request is ordered after the node's earlier frames (stats count them; an injected error
+  follows them).
+
+Delivery is vcan's: a frame reaches every other node whose filters accept it (its sender too
+if it asked for its own messages), and all nodes see frames in the one order the hub handled
+them, hence each sender's order.  Error frames (CAN_ERR_FLAG) bypass the id filters, as on a
+SocketCAN socket whose error mask is all ones (python-can's default).
+
+The hub is one thread and never blocks: every send is non-blocking.  A node whose queue is full
+loses that frame, and the loss is counted in its ``dropped``; a node that has gone away is
+removed.  A slow or dead node therefore never delays anyone else.  The queue is the hub-side
+socket's send buffer (``SNDBUF_BYTES``, a few hundred frames), like a CAN_RAW socket's receive
+buffer.
+
+This module must stay stdlib-only and quick to import: it is started from a node's
+constructor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import json
+import os
+import secrets
+import select
+import socket
+import struct
+import sys
+import time
+
+from .protocol import CAN_FRAME
+
+PROTOCOL_VERSION = 1
+ADDRESS_PREFIX = b"\0bilateral-vcan-"
+MAX_CHANNEL_BYTES = 108 - len(ADDRESS_PREFIX)   # sun_path is 108 bytes
+FRAME_SIZE = CAN_FRAME.size                       # 16
+
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_SFF_MASK = 0x000007FF
+CAN_EFF_MASK = 0x1FFFFFFF
+CAN_MAX_DLEN = 8
+
+# <linux/can/error.h>
+CAN_ERR_DLC = 8
+CAN_ERR_CRTL = 0x00000004
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+
+
+def _error_frame(cls: int, data1: int = 0) -> bytes:
+    return CAN_FRAME.pack(CAN_ERR_FLAG | cls, CAN_ERR_DLC, bytes([0, data1, 0, 0, 0, 0, 0, 0]))
+
+
+# What a SocketCAN driver delivers for each state change.  "bus-off" and "error-passive" are
+# the faults; the others exist so a test can bring the node back.
+ERROR_FRAMES = {
+    "bus-off": _error_frame(CAN_ERR_BUSOFF),
+    "error-passive": _error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE),
+    "error-warning": _error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING),
+    "error-active": _error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE),
+    "restarted": _error_frame(CAN_ERR_RESTARTED),
+}
+
+# Requested hub-side send buffer per data connection; Linux doubles it, so 212992 bytes, its
+# usual default, about 280 queued frames.  Fixed rather than inherited so that how much a
+# stalled node can absorb does not depend on the machine's wmem_default.
+SNDBUF_BYTES = 106496
+IDLE_EXIT_S = 2.0          # linger after the last node leaves, so back-to-back opens reuse us
+HANDSHAKE_TIMEOUT_S = 5.0  # a connection that never says hello/attach is dropped
+BATCH = 256                # frames taken from one node before looking at the others
+CTL_MAX = 1 << 16
+_DATA_RECV = 128           # > 16, so an oversized message (a canfd_frame, say) shows as such
+
+EXIT_LISTENING = 0
+EXIT_IN_USE = 3            # another hub holds the name: fine, connect to it
+
+_SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+
+
+def address(channel: str) -> bytes:
+    name = str(channel).encode()
+    if not name or b"\0" in name or len(name) > MAX_CHANNEL_BYTES:
+        raise ValueError(f"channel name must be 1..{MAX_CHANNEL_BYTES} bytes without NUL: "
+                         f"{channel!r}")
+    return ADDRESS_PREFIX + name
+
+
+def compile_filters(filters):
+    """Wire filters -> tuple of (can_id & mask, mask, want_eff) or None (= accept all).
+
+    ``want_eff`` is None when the filter has no "extended" key.  Matching mirrors python-can's
+    ``BusABC._matches_filters`` on the arbitration id as python-can's socketcan parser would
+    extract it (11 bits for standard frames, 29 for extended)."""
+    if not filters:
+        return None
+    out = []
+    for f in filters:
+        can_id, can_mask, ext = f
+        can_id, can_mask = int(can_id), int(can_mask)
+        want = None if ext is None else (CAN_EFF_FLAG if ext else 0)
+        out.append((can_id & can_mask, can_mask, want))
+    return tuple(out)
+
+
+def accepts(filters, word: int) -> bool:
+    if filters is None or word & CAN_ERR_FLAG:
+        return True
+    eff = word & CAN_EFF_FLAG
+    arb = word & (CAN_EFF_MASK if eff else CAN_SFF_MASK)
+    for can_id, mask, want in filters:
+        if want is not None and want != eff:
+            continue
+        if arb & mask == can_id:
+            return True
+    return False
+
+
+class _Client:
+    __slots__ = ("id", "pid", "ctl", "data", "token", "own", "filters", "wire_filters",
+                 "sent", "received", "dropped", "invalid")
+
+    def __init__(self, cid, pid, ctl, token):
+        self.id, self.pid, self.ctl, self.token = cid, pid, ctl, token
+        self.data = None
+        self.own = False
+        self.filters = None
+        self.wire_filters = None
+        self.sent = self.received = self.dropped = self.invalid = 0
+
+    def counters(self):
+        return {"sent": self.sent, "received": self.received, "dropped": self.dropped,
+                "invalid": self.invalid}
+
+
+def _peer_pid(sock) -> int:
+    try:
+        creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+        return struct.unpack("3i", creds)[0]
+    except OSError:
+        return 0
+
+
+class Hub:
+    def __init__(self, channel: str, listener: socket.socket, idle_exit_s: float = IDLE_EXIT_S):
+        self.channel = channel
+        self.listener = listener
+        self.idle_exit_s = idle_exit_s
+        self.ep = select.epoll()
+        self.handlers = {}           # fd -> (kind, object)
+        self.pending = {}            # fd -> (socket, accepted at)
+        self.clients = {}            # id -> _Client
+        self.by_token = {}           # token -> _Client awaiting its data connection
+        self.receivers = []          # attached clients, in attach order
+        self.next_id = 1
+        self.started = time.time()
+        self.idle_since = time.monotonic()
+        listener.setblocking(False)
+        self._watch(listener, "listen", listener)
+
+    # ---- bookkeeping ---------------------------------------------------------------------
+    def _watch(self, sock, kind, obj):
+        self.handlers[sock.fileno()] = (kind, obj)
+        self.ep.register(sock.fileno(), select.EPOLLIN)
+
+    def _unwatch(self, sock):
+        fd = sock.fileno()
+        if fd >= 0 and self.handlers.pop(fd, None) is not None:
+            self.ep.unregister(fd)
+        sock.close()
+
+    def _remove(self, c: _Client):
+        if self.clients.pop(c.id, None) is None:
+            return
+        self.by_token.pop(c.token, None)
+        if c in self.receivers:
+            self.receivers.remove(c)
+        self._unwatch(c.ctl)
+        if c.data is not None:
+            self._unwatch(c.data)
+        if not self.clients:
+            self.idle_since = time.monotonic()
+
+    # ---- frames --------------------------------------------------------------------------
+    def broadcast(self, frame: bytes, sender=None):
+        word = int.from_bytes(frame[:4], "little")
+        dead = None
+        for c in self.receivers:
+            if c is sender and not c.own:
+                continue
+            if c.filters is not None and not accepts(c.filters, word):
+                continue
+            try:
+                c.data.send(frame, _SEND_FLAGS)
+            except BlockingIOError:
+                c.dropped += 1
+                continue
+            except OSError:
+                (dead := dead or []).append(c)
+                continue
+            c.received += 1
+        if dead:
+            for c in dead:
+                self._remove(c)
+
+    def _pump(self, c: _Client, limit: int) -> None:
+        """Forward up to ``limit`` frames that ``c`` has written, stopping when none are left."""
+        data = c.data
+        for _ in range(limit):
+            try:
+                frame = data.recv(_DATA_RECV, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
+            except OSError:
+                self._remove(c)
+                return
+            if not frame:            # EOF: the node closed its fd or died
+                self._remove(c)
+                return
+            if len(frame) != FRAME_SIZE or frame[4] > CAN_MAX_DLEN:
+                c.invalid += 1       # the writer cannot be told (no EINVAL here); count it
+                continue
+            c.sent += 1
+            self.broadcast(frame, c)
+            if c.data is None or c.id not in self.clients:
+                return
+
+    # ---- connections ---------------------------------------------------------------------
+    def _accept(self):
+        while True:
+            try:
+                sock, _ = self.listener.accept()
+            except BlockingIOError:
+                return
+            except OSError:
+                # Out of fds, say: the connection stays queued and the listener readable, so
+                # back off briefly instead of spinning on it.
+                time.sleep(0.01)
+                return
+            sock.setblocking(False)
+            self.pending[sock.fileno()] = (sock, time.monotonic())
+            self._watch(sock, "pending", sock)
+
+    @staticmethod
+    def _reply(sock, obj) -> bool:
+        try:
+            sock.send(json.dumps(obj).encode(), _SEND_FLAGS)
+            return True
+        except OSError:
+            return False
+
+    def _first_message(self, sock):
+        fd = sock.fileno()
+        try:
+            raw = sock.recv(CTL_MAX, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return
+        except OSError:
+            raw = b""
+        del self.pending[fd]
+        if not raw:
+            self._unwatch(sock)
+            return
+        try:
+            req = json.loads(raw)
+            op = req["op"]
+            if req.get("v") != PROTOCOL_VERSION:
+                raise ValueError(f"protocol version {req.get('v')!r}, hub speaks "
+                                 f"{PROTOCOL_VERSION}")
+        except (ValueError, KeyError, TypeError) as exc:
+            self._reply(sock, {"ok": False, "error": f"bad handshake: {exc}"})
+            self._unwatch(sock)
+            return
+        if op == "hello":
+            try:
+                filters = compile_filters(req.get("filters"))
+            except (ValueError, TypeError) as exc:
+                self._reply(sock, {"ok": False, "error": f"bad filters: {exc}"})
+                self._unwatch(sock)
+                return
+            c = _Client(self.next_id, _peer_pid(sock), sock, secrets.token_hex(16))
+            self.next_id += 1
+            c.own = bool(req.get("receive_own_messages", False))
+            c.filters, c.wire_filters = filters, req.get("filters") or None
+            self.clients[c.id] = c
+            self.by_token[c.token] = c
+            self.handlers[fd] = ("ctl", c)
+            if not self._reply(sock, {"ok": True, "id": c.id, "token": c.token,
+                                      "hub_pid": os.getpid()}):
+                self._remove(c)
+        elif op == "attach":
+            c = self.by_token.pop(req.get("token"), None)
+            if c is None or c.data is not None:
+                self._reply(sock, {"ok": False, "error": "unknown token"})
+                self._unwatch(sock)
+                return
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF_BYTES)
+            c.data = sock
+            self.handlers[fd] = ("data", c)
+            # After this reply the connection carries frames only; joining the receivers
+            # here, in the hub's single order, is what makes "constructed, then on the bus".
+            if self._reply(sock, {"ok": True, "id": c.id}):
+                self.receivers.append(c)
+            else:
+                self._remove(c)
+        else:
+            self._reply(sock, {"ok": False, "error": f"first message must be hello or attach, "
+                                                     f"not {op!r}"})
+            self._unwatch(sock)
+
+    def _control(self, c: _Client):
+        try:
+            raw = c.ctl.recv(CTL_MAX, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return
+        except OSError:
+            raw = b""
+        if not raw:
+            self._remove(c)
+            return
+        if c.data is not None:
+            self._pump(c, 1 << 20)
+            if c.id not in self.clients:
+                return
+        try:
+            req = json.loads(raw)
+            reply = self._handle(c, req)
+        except (ValueError, KeyError, TypeError) as exc:
+            reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        # The node waits for this reply, so its queue has room; if not, it is broken.
+        if not self._reply(c.ctl, reply):
+            self._remove(c)
+
+    def _handle(self, c: _Client, req) -> dict:
+        op = req["op"]
+        if op == "set":
+            if "filters" in req:
+                filters = compile_filters(req["filters"])
+                c.filters, c.wire_filters = filters, req["filters"] or None
+            if "receive_own_messages" in req:
+                c.own = bool(req["receive_own_messages"])
+            return {"ok": True}
+        if op == "stats":
+            return {"ok": True, "id": c.id, **c.counters()}
+        if op == "hub":
+            return {"ok": True, "channel": self.channel, "hub_pid": os.getpid(),
+                    "uptime_s": time.time() - self.started,
+                    "clients": [{"id": x.id, "pid": x.pid, "attached": x.data is not None,
+                                 "receive_own_messages": x.own, "filters": x.wire_filters,
+                                 **x.counters()} for x in self.clients.values()]}
+        if op == "inject_error":
+            frame = ERROR_FRAMES.get(req["kind"])
+            if frame is None:
+                raise ValueError(f"unknown error kind {req['kind']!r}; "
+                                 f"one of {sorted(ERROR_FRAMES)}")
+            # A bus-level event: every node sees it, the injecting one included.
+            self.broadcast(frame, None)
+            return {"ok": True}
+        raise ValueError(f"unknown op {op!r}")
+
+    # ---- loop ----------------------------------------------------------------------------
+    def _timeout(self, now):
+        waits = []
+        if not self.clients and not self.pending:
+            waits.append(self.idle_since + self.idle_exit_s - now)
+        if self.pending:
+            waits.append(min(t for _, t in self.pending.values()) + HANDSHAKE_TIMEOUT_S - now)
+        return max(0.0, min(waits)) if waits else -1
+
+    def serve(self) -> None:
+        while True:
+            now = time.monotonic()
+            for fd, (sock, t) in list(self.pending.items()):
+                if now - t > HANDSHAKE_TIMEOUT_S:
+                    del self.pending[fd]
+                    self._unwatch(sock)
+            if (not self.clients and not self.pending
+                    and now - self.idle_since >= self.idle_exit_s):
+                # One last look for a node that connected just now; one that connects after
+                # this sees ECONNRESET or ECONNREFUSED and starts a new hub.
+                self._accept()
+                if not self.pending:
+                    self.listener.close()
+                    return
+                continue
+            try:
+                events = self.ep.poll(self._timeout(now))
+            except InterruptedError:
+                continue
+            for fd, _ in events:
+                h = self.handlers.get(fd)
+                if h is None:
+                    continue
+                kind, obj = h
+                if kind == "data":
+                    if obj.id in self.clients:
+                        self._pump(obj, BATCH)
+                elif kind == "ctl":
+                    if obj.id in self.clients:
+                        self._control(obj)
+                elif kind == "pending":
+                    if fd in self.pending:
+                        self._first_message(obj)
+                else:
+                    self._accept()
+
+
+def bind(channel: str) -> socket.socket | None:
+    """The listening socket for ``channel``, or None when another hub already has it."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        sock.bind(address(channel))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            return None
+        raise
+    sock.listen(128)
+    return sock
+
+
+def _daemonize() -> None:
+    """Fork; the parent exits at once (so whoever started us can reap it), the child goes on
+    with stdio on /dev/null and no hold on the starter's cwd."""
+    if os.fork():
+        os._exit(EXIT_LISTENING)
+    devnull = os.open(os.devnull, os.O_RDWR)
+    for fd in (0, 1, 2):
+        os.dup2(devnull, fd)
+    os.close(devnull)
+    os.chdir("/")
+
+
+def realtime_priority(priority: int) -> bool:
+    """The hub stands in for the wire: let it preempt ordinary work, as a CAN controller
+    would, when the process may (root or RLIMIT_RTPRIO); never required.  The garbage
+    collector's pauses are the other source of milliseconds here: freeze what exists."""
+    import gc
+
+    gc.freeze()
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (PermissionError, OSError, AttributeError):
+        return False
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bilateral.bus.can.hub",
+                                 description="Hub of one bilateral virtual CAN channel.")
+    ap.add_argument("channel")
+    ap.add_argument("--detach", action="store_true",
+                    help="bind, then fork into the background and exit 0 (3 if a hub for "
+                         "CHANNEL already runs); what BilateralVirtualBus uses")
+    ap.add_argument("--idle-exit", type=float, default=IDLE_EXIT_S, metavar="S",
+                    help="exit S seconds after the last node left (default %(default)s)")
+    args = ap.parse_args(argv)
+    listener = bind(args.channel)
+    if listener is None:
+        if not args.detach:
+            print(f"a hub for channel {args.channel!r} is already running", file=sys.stderr)
+        return EXIT_IN_USE
+    # Bound before forking: when the starter sees our exit status, the name already accepts.
+    if args.detach:
+        _daemonize()
+    realtime_priority(60)
+    try:
+        Hub(args.channel, listener, args.idle_exit).serve()
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,453 @@
+"""A JSON-lines control socket: the one used by `bilateral run` (for `bilateral ctl`) and by
+`bilateral hil` (for fault injection).  One reply line per request line; a connection may
+carry any number of requests.  Served from a daemon thread, never from a real-time one.
+
+The server exists so that an e-stop always gets through, whatever other local clients do:
+
+* one selector thread, non-blocking sockets, no thread per client: a client that connects and
+  never sends, or sends one byte a second, holds no thread and blocks no one;
+* a listen backlog as deep as the kernel allows, and each new connection read at once (a
+  client's request is usually in the socket before it is accepted), so a burst of connects
+  costs a retry at worst (see ``ctl_client``), never a refusal;
+* at most ``max_connections`` open; past that the least recently active idle one is dropped;
+* request lines of at most ``max_line`` bytes (the daemon's memory is mlocked): a longer one
+  gets an error reply and the connection is closed;
+* the handler answers light requests inline; for a heavy one it returns a
+  ``concurrent.futures.Future`` and the reply goes out when it completes, while the thread
+  goes on serving everyone else;
+* a client that goes away is not an error: nothing is logged.
+
+The socket file is mode 0600 before anyone can connect (bind, chmod, then listen), and the
+server deletes only a stale socket (a socket file of this user that refuses connections),
+never a regular file, a directory or a live socket.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import json
+import os
+import selectors
+import socket
+import stat
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+
+from ..errors import BadInput, Busy
+
+MAX_LINE = 64 * 1024        # bytes per request line; a `set` value is a few characters
+MAX_CONNECTIONS = 128       # open at once; each holds at most MAX_LINE + one read of buffer
+MAX_REPLY_BUFFER = 1 << 20  # a client that sends and never reads is dropped past this
+READ_SIZE = 64 * 1024
+# The kernel caps the backlog at net.core.somaxconn (4096 on current kernels); asking for more
+# than SOMAXCONN gets whatever that sysctl was raised to.
+BACKLOG = max(socket.SOMAXCONN, 65535)
+_TURN = 32                  # accepts, and requests per connection, before serving the others
+
+
+class SocketInUse(Busy):
+    """Another live process already listens on the path (busy, as for the other
+    single-instance refusals of `bilateral run`)."""
+
+
+class SocketPathError(BadInput):
+    """The path cannot be a control socket: it is something else, or cannot be created."""
+
+
+class _Conn:
+    __slots__ = ("close_after", "closed", "eof", "events", "inbuf", "outbuf", "pending", "sock")
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.inbuf = bytearray()
+        self.outbuf = bytearray()
+        self.pending: Future | None = None   # a heavy request's reply, not yet ready
+        self.eof = False            # no more reading: the peer closed, or we are closing
+        self.close_after = False    # close once outbuf is flushed
+        self.closed = False
+        self.events = 0             # what the selector watches for (0: not registered)
+
+
+def _describe(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISREG(mode):
+        return "a regular file"
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    return "not a socket"
+
+
+def bind_unix(path: str, mode: int = 0o600, backlog: int = BACKLOG) -> tuple[socket.socket, tuple]:
+    """A listening AF_UNIX socket at ``path`` with file mode ``mode``, and the (st_dev, st_ino)
+    of its file.  Replaces only a stale socket of this user; raises SocketInUse for a live one,
+    SocketPathError for anything else at the path or a path that cannot be bound."""
+    for attempt in range(3):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            s.bind(path)
+        except OSError as e:
+            s.close()
+            if e.errno == errno.EADDRINUSE and attempt < 2:
+                _remove_stale(path)
+                continue
+            if e.errno == errno.EADDRINUSE:
+                raise SocketInUse(f"{path} keeps being re-created by another process") from None
+            raise SocketPathError(f"{path}: cannot create the control socket: "
+                                  f"{e.strerror or e}") from None
+        try:
+            # before listen() nobody can connect, so the mode is right before it matters
+            os.chmod(path, mode)
+            st = os.lstat(path)
+            s.listen(backlog)
+        except OSError as e:
+            s.close()
+            raise SocketPathError(f"{path}: cannot set up the control socket: "
+                                  f"{e.strerror or e}") from None
+        return s, (st.st_dev, st.st_ino)
+    raise AssertionError("unreachable")
+
+
+def _remove_stale(path: str) -> None:
+    """Unlink ``path`` if, and only if, it is a socket of ours that nobody listens on."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return   # gone meanwhile: bind again
+    except OSError as e:
+        raise SocketPathError(f"{path}: {e.strerror}") from None
+    if not stat.S_ISSOCK(st.st_mode):
+        raise SocketPathError(f"{path} exists and is {_describe(st.st_mode)}, not a socket: "
+                              "refusing to replace it; give another path") from None
+    if st.st_uid != os.geteuid():
+        raise SocketInUse(f"{path} is a socket of uid {st.st_uid}, not ours: refusing to "
+                          "replace it; give another path")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.setblocking(False)
+    try:
+        probe.connect(path)
+    except ConnectionRefusedError:
+        pass     # nobody listening: left behind by a process that died
+    except FileNotFoundError:
+        return
+    except BlockingIOError:
+        raise SocketInUse(f"another process is listening on {path}") from None
+    except OSError as e:
+        raise SocketInUse(f"{path}: a socket that cannot be probed ({e.strerror}): refusing "
+                          "to replace it") from None
+    else:
+        raise SocketInUse(f"another process is listening on {path}")
+    finally:
+        probe.close()
+    try:
+        again = os.lstat(path)
+        if (again.st_dev, again.st_ino) == (st.st_dev, st.st_ino):
+            os.unlink(path)
+    except FileNotFoundError:
+        pass
+    except OSError as e:
+        raise SocketPathError(f"{path}: cannot remove the stale socket: {e.strerror}") from None
+
+
+class JsonLineServer:
+    """Serve ``handler(request: dict) -> dict | Future[dict]`` on a Unix socket at ``path``.
+
+    ``log``, if given, gets one line for a handler that raised (a bug); clients that misbehave
+    or go away are not logged."""
+
+    def __init__(self, path: str, handler: Callable[[dict], dict | Future], mode: int = 0o600,
+                 name: str = "control", max_line: int = MAX_LINE,
+                 max_connections: int = MAX_CONNECTIONS, log: Callable[[str], None] | None = None):
+        self.path, self.handler, self.log = path, handler, log
+        self.max_line, self.max_connections = max_line, max_connections
+        self._sock, self._ident = bind_unix(path, mode)
+        self._sock.setblocking(False)
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self._sock, selectors.EVENT_READ, None)
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        # least recently active first: the one dropped when the table is full
+        self._conns: collections.OrderedDict[_Conn, None] = collections.OrderedDict()
+        self._ready: set[_Conn] = set()        # complete lines waiting for their turn
+        self._done: collections.deque = collections.deque()   # (conn, future) from workers
+        self._closing = False
+        self.dropped = 0            # connections dropped to make room (for tests and status)
+        self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
+        self._thread.start()
+
+    # -- the selector thread ---------------------------------------------------------------
+
+    def _serve(self) -> None:
+        try:
+            while not self._closing:
+                for key, ev in self._sel.select(0 if self._ready else None):
+                    self._guarded(self._event, key, ev)
+                for c in list(self._ready):
+                    self._ready.discard(c)
+                    if not c.closed:
+                        self._guarded(self._pump, c)
+        finally:
+            for c in list(self._conns):
+                self._drop(c)
+            self._sel.close()
+
+    def _guarded(self, fn, *args) -> None:
+        """A bug met while serving one client must not stop the server: an e-stop may be
+        next in line.  That client is dropped and the error logged once."""
+        try:
+            fn(*args)
+        except Exception as e:  # noqa: BLE001 - the docstring says why
+            self._internal(e)
+            c = args[0] if isinstance(args[0], _Conn) else getattr(args[0], "data", None)
+            if isinstance(c, _Conn):
+                self._drop(c)
+
+    def _event(self, key, ev) -> None:
+        if key.data is None:
+            self._accept()
+        elif key.data == "wake":
+            self._drain_wake()
+        else:
+            c = key.data
+            if ev & selectors.EVENT_READ:
+                self._read(c)
+            if not c.closed:
+                self._pump(c)
+
+    def _accept(self) -> None:
+        for _ in range(_TURN):
+            try:
+                s, _ = self._sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:
+                if e.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
+                    # out of descriptors: make room, the pending client is taken next turn
+                    if not self._evict():
+                        time.sleep(0.01)
+                    return
+                return   # closed under us
+            s.setblocking(False)
+            if len(self._conns) >= self.max_connections and not self._evict():
+                try:   # every connection has a request in flight: this one must wait its turn
+                    s.send(b'{"ok": false, "error": "busy: too many connections"}\n')
+                except OSError:
+                    pass
+                s.close()
+                continue
+            c = _Conn(s)
+            self._conns[c] = None
+            self._read(c)       # its request is usually there already: serve it now
+            if not c.closed:
+                self._pump(c)
+
+    def _evict(self) -> bool:
+        for c in self._conns:
+            if c.pending is None and not c.outbuf and b"\n" not in c.inbuf:
+                self.dropped += 1
+                self._drop(c)
+                return True
+        return False
+
+    def _read(self, c: _Conn) -> None:
+        try:
+            data = c.sock.recv(READ_SIZE)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._drop(c)
+            return
+        if not data:
+            c.eof = True
+            return
+        c.inbuf += data
+        self._conns.move_to_end(c)
+
+    def _pump(self, c: _Conn) -> None:
+        """Answer what ``c`` has sent, as far as its replies can go out; then watch it for
+        what it needs next."""
+        n = 0
+        while not c.closed:
+            if c.outbuf:
+                if not self._flush(c):
+                    break
+                continue
+            if c.close_after:
+                self._drop(c)
+                return
+            if c.pending is not None:
+                break
+            if n >= _TURN:
+                self._ready.add(c)    # more lines, later: the others get their turn first
+                break
+            line = self._next_line(c)
+            if line is None:
+                if c.outbuf or c.close_after:
+                    continue
+                break
+            n += 1
+            self._request(c, line)
+        if not c.closed:
+            self._watch(c)
+
+    def _next_line(self, c: _Conn) -> bytes | None:
+        i = c.inbuf.find(b"\n", 0, self.max_line + 1)
+        if i >= 0:
+            line = bytes(c.inbuf[:i])
+            del c.inbuf[: i + 1]
+            return line
+        if len(c.inbuf) > self.max_line:
+            c.inbuf = bytearray()
+            self._queue(c, {"ok": False, "error": f"bad request: line longer than "
+                                                  f"{self.max_line} bytes; closing"})
+            c.eof = c.close_after = True
+            return None
+        if c.eof:
+            if c.inbuf.strip():
+                line = bytes(c.inbuf)   # a last request without its newline
+                c.inbuf = bytearray()
+                return line
+            c.close_after = True
+        return None
+
+    def _request(self, c: _Conn, line: bytes) -> None:
+        try:
+            req = json.loads(line.decode() or "{}")
+        except (ValueError, RecursionError) as e:   # UnicodeDecodeError is a ValueError
+            self._queue(c, {"ok": False, "error": f"bad request: {str(e)[:200]}"})
+            return
+        if not isinstance(req, dict):
+            self._queue(c, {"ok": False, "error": "bad request: expected a JSON object"})
+            return
+        try:
+            reply = self.handler(req)
+        except Exception as e:  # noqa: BLE001 - a bug in the handler: serving goes on
+            reply = self._internal(e)
+        if isinstance(reply, Future):
+            c.pending = reply
+            reply.add_done_callback(lambda f, c=c: self._complete(c, f))
+            return
+        self._queue(c, reply)
+
+    def _internal(self, e: BaseException) -> dict:
+        msg = f"internal error: {type(e).__name__}: {e}"
+        if self.log:
+            self.log(f"control socket: {msg}")
+        return {"ok": False, "error": msg}
+
+    def _complete(self, c: _Conn, f: Future) -> None:
+        """Any thread: a heavy request finished; hand it to the selector thread."""
+        self._done.append((c, f))
+        if self._closing:
+            return   # the wake-up pipe may be closed, and its number reused
+        try:
+            os.write(self._wake_w, b"x")
+        except (BlockingIOError, OSError):
+            pass   # a wake-up is already pending, or we are closing
+
+    def _drain_wake(self) -> None:
+        try:
+            while os.read(self._wake_r, 4096):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+        while self._done:
+            c, f = self._done.popleft()
+            c.pending = None
+            if c.closed:
+                continue
+            try:
+                reply = f.result()
+            except Exception as e:  # noqa: BLE001 - as in _request: serving goes on
+                reply = self._internal(e)
+            self._queue(c, reply)
+            self._pump(c)
+
+    def _queue(self, c: _Conn, reply: dict) -> None:
+        c.outbuf += (json.dumps(reply, default=str) + "\n").encode()
+        if len(c.outbuf) > MAX_REPLY_BUFFER:
+            self._drop(c)      # it sends and never reads
+
+    def _flush(self, c: _Conn) -> bool:
+        """Send what is queued; True when all of it went out."""
+        try:
+            n = c.sock.send(c.outbuf)
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError:      # the client went away: nothing to tell anyone
+            self._drop(c)
+            return False
+        del c.outbuf[:n]
+        if n:
+            self._conns.move_to_end(c)
+        return not c.outbuf
+
+    def _watch(self, c: _Conn) -> None:
+        if c.outbuf:
+            want = selectors.EVENT_WRITE
+        elif c.pending is not None or c.eof or c in self._ready or b"\n" in c.inbuf:
+            want = 0
+        else:
+            want = selectors.EVENT_READ
+        if want == c.events:
+            return
+        if c.events == 0:
+            self._sel.register(c.sock, want, c)
+        elif want == 0:
+            self._sel.unregister(c.sock)
+        else:
+            self._sel.modify(c.sock, want, c)
+        c.events = want
+
+    def _drop(self, c: _Conn) -> None:
+        if c.closed:
+            return
+        c.closed = True
+        if c.events:
+            try:
+                self._sel.unregister(c.sock)
+            except (KeyError, ValueError, OSError):
+                pass
+            c.events = 0
+        self._conns.pop(c, None)
+        self._ready.discard(c)
+        try:
+            c.sock.close()
+        except OSError:
+            pass
+
+    # -- any thread ------------------------------------------------------------------------
+
+    @property
+    def connections(self) -> int:
+        return len(self._conns)
+
+    def close(self) -> None:
+        """Stop serving and remove the socket file (only if it is still ours)."""
+        if self._closing:
+            return
+        self._closing = True
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+        self._thread.join(5.0)
+        self._sock.close()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        try:
+            st = os.lstat(self.path)
+            if (st.st_dev, st.st_ino) == self._ident:
+                os.unlink(self.path)
+        except OSError:
+            pass

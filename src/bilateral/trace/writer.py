@@ -1,0 +1,551 @@
+"""The trace writer: batches of record rows to MCAP chunks.
+
+Writing goes around ``mcap.writer.Writer``: its ``add_message`` costs about 3 us a message in
+Python, which alone caps a trace at ~100 k periods/s before any serialisation.  Here the
+message records of a whole batch are one numpy structured array (one ``tobytes()`` per batch),
+and a chunk's message indexes are built the same way; the rare records (header, schemas,
+channels, chunks, metadata, summary, footer) are serialised with ``mcap.records`` so the
+container details stay the library's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import zlib
+from typing import BinaryIO
+
+import numpy as np
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+from .. import record
+from ..errors import BilateralError
+from .format import (
+    _HEADER_FIELDS,
+    _INDEX_ENTRY,
+    _JOINT_FIELDS,
+    _JOINT_SCHEMA_NAME,
+    _LEVELS,
+    _LIBRARY,
+    _LOG_SCHEMA_NAME,
+    _MAGIC,
+    _RESERVED_METADATA,
+    _ROS1_NUMPY,
+    _TIMING_SCHEMA_NAME,
+    LOG_SCHEMA,
+    TOPICS,
+    _json_default,
+    _record_bytes,
+    _record_dtype,
+    _schema_dtype,
+    _time_ns,
+    joint_sample_schema,
+    loop_timing_schema,
+)
+
+# ------------------------------------------------------------------------------------ writer
+
+
+class TraceWriteError(BilateralError):
+    """The trace file could not be written (a full disk, an I/O error): the run must stop
+    safely and say where the partial trace is."""
+
+
+class _Guarded:
+    """The trace's file, with every OSError turned into one TraceWriteError that names it."""
+
+    def __init__(self, f, name: str):
+        self._f, self._name = f, name
+
+    def _fail(self, e: OSError):
+        raise TraceWriteError(f"writing the trace {self._name} failed: "
+                              f"{e.strerror or e}") from e
+
+    def write(self, data) -> None:
+        try:
+            self._f.write(data)
+        except OSError as e:
+            self._fail(e)
+
+    def flush(self) -> None:
+        try:
+            self._f.flush()
+        except OSError as e:
+            self._fail(e)
+
+    def close(self) -> None:
+        try:
+            self._f.close()
+        except OSError as e:
+            self._fail(e)
+
+
+class TraceWriter:
+    """Writes one run to an MCAP file.
+
+    ``write`` takes numpy row batches as record.py lays them out; ``log`` adds an event;
+    ``close`` (or leaving the ``with`` block) writes the summary metadata and the MCAP summary
+    section.  Nothing here reads a clock: the same calls give the same bytes.
+    """
+
+    def __init__(
+        self,
+        path,
+        *,
+        n_joints: int,
+        config_name: str,
+        config_hash: str,
+        config_yaml: str,
+        metadata: dict[str, dict[str, str]] | None = None,
+        chunk_seconds: float = 0.25,
+        compression: str = "zstd",
+        chunk_bytes: int = 1024 * 1024,
+    ):
+        if int(n_joints) != n_joints or n_joints < 1:
+            raise ValueError(f"n_joints must be a positive integer, got {n_joints!r}")
+        if not (chunk_seconds > 0 and math.isfinite(chunk_seconds)):
+            raise ValueError(f"chunk_seconds must be > 0, got {chunk_seconds!r}")
+        if chunk_bytes < 1:
+            raise ValueError(f"chunk_bytes must be >= 1, got {chunk_bytes!r}")
+        compression = "" if compression in ("none", None) else compression
+        if compression == "zstd":
+            import zstandard
+
+            # Level 3 is what mcap's own writer uses; one compressor object avoids
+            # re-creating its context for every chunk.
+            self._compress = zstandard.ZstdCompressor(level=3).compress
+        elif compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        elif compression == "":
+            self._compress = bytes
+        else:
+            raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
+        metadata = dict(metadata or {})
+        for name, values in metadata.items():
+            if name in _RESERVED_METADATA:
+                raise ValueError(f"metadata name {name!r} is reserved by the trace writer")
+            if not all(isinstance(k, str) and isinstance(v, str) for k, v in values.items()):
+                raise TypeError(f"metadata {name!r} must map str to str")
+
+        self.n_joints = n = int(n_joints)
+        self._stride = record.stride(n)
+        self._compression = compression
+        # Truncating keeps the bound <= chunk_seconds even where the product is not exact.
+        self._limit_ns = int(chunk_seconds * 1e9)
+        self._chunk_bytes = int(chunk_bytes)
+        self.samples_written = 0
+        self._closed = False
+
+        self._build_layout(n)
+
+        if hasattr(path, "write"):
+            self._file: BinaryIO = _Guarded(path, getattr(path, "name", "<stream>"))
+            self._owns_file = False
+        else:
+            # closed by close(), since _owns_file
+            self._file = _Guarded(open(os.fspath(path), "wb"), os.fspath(path))  # noqa: SIM115
+            self._owns_file = True
+        self._pos = 0
+        self._data_crc = 0
+
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_counts: dict[int, int] = {}
+        self._t_min: int | None = None
+        self._t_max: int | None = None
+        self._last_sample_ns = 0
+        self._events = 0
+        self._reset_pending()
+
+        try:
+            self._emit(_MAGIC)
+            self._emit(_record_bytes(Header(profile="", library=_LIBRARY)))
+            joint = self._add_schema(_JOINT_SCHEMA_NAME, "ros1msg", joint_sample_schema(n))
+            timing = self._add_schema(_TIMING_SCHEMA_NAME, "ros1msg", loop_timing_schema())
+            log = self._add_schema(
+                _LOG_SCHEMA_NAME, "jsonschema", json.dumps(LOG_SCHEMA, indent=2))
+            self._ch_master = self._add_channel(TOPICS["master"], "ros1", joint)
+            self._ch_slave = self._add_channel(TOPICS["slave"], "ros1", joint)
+            self._ch_timing = self._add_channel(TOPICS["timing"], "ros1", timing)
+            self._ch_events = self._add_channel(TOPICS["events"], "json", log)
+            self._add_metadata(
+                "config", {"name": config_name, "hash": config_hash, "yaml": config_yaml})
+            for name, values in metadata.items():
+                self._add_metadata(name, dict(values))
+            self._file.flush()
+        except BaseException:
+            if self._owns_file:
+                self._file.close()
+            raise
+
+    # -- layout
+
+    def _build_layout(self, n: int) -> None:
+        self._joint_payload = _schema_dtype(joint_sample_schema(n))
+        self._timing_payload = _schema_dtype(loop_timing_schema())
+        self._joint_rec = _record_dtype(self._joint_payload)
+        self._timing_rec = _record_dtype(self._timing_payload)
+        # One period = master, slave and timing records back to back, so a batch serialises
+        # with a single tobytes() and each message is a fixed slice of it.
+        self._triple = np.dtype(
+            [("m", self._joint_rec), ("s", self._joint_rec), ("t", self._timing_rec)])
+        self._row_bytes = self._triple.itemsize
+        self._rec_offset = {"m": 0, "s": self._joint_rec.itemsize,
+                            "t": 2 * self._joint_rec.itemsize}
+        self._cols = {
+            side: {f: np.array([record.index(f, side, j, n) for j in range(n)])
+                   for f in record.JOINT}
+            for side in record.SIDES
+        }
+        self._hcols = {f: record.index(f) for f in record.HEADER}
+
+    # -- low-level output
+
+    def _emit(self, data) -> None:
+        self._file.write(data)
+        self._data_crc = zlib.crc32(data, self._data_crc)
+        self._pos += len(data)
+
+    def _add_schema(self, name: str, encoding: str, text: str) -> int:
+        s = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=text.encode())
+        self._schemas.append(s)
+        self._emit(_record_bytes(s))
+        return s.id
+
+    def _add_channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        c = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=encoding,
+                    schema_id=schema_id, metadata={})
+        self._channels.append(c)
+        self._emit(_record_bytes(c))
+        return c.id
+
+    def _add_metadata(self, name: str, values: dict[str, str]) -> None:
+        data = _record_bytes(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(data), name=name))
+        self._emit(data)
+
+    # -- chunking
+
+    def _reset_pending(self) -> None:
+        self._parts: list = []
+        self._p_size = 0
+        self._p_lo = 0
+        self._p_hi = 0
+        self._p_index: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def _pending_add(self, data, channel_times: dict[int, np.ndarray],
+                     channel_offsets: dict[int, np.ndarray], lo: int, hi: int) -> None:
+        if not self._parts:
+            self._p_lo, self._p_hi = lo, hi
+        else:
+            self._p_lo, self._p_hi = min(self._p_lo, lo), max(self._p_hi, hi)
+        base = self._p_size
+        for cid, times in channel_times.items():
+            self._p_index.setdefault(cid, []).append((times, channel_offsets[cid] + base))
+        self._parts.append(data)
+        self._p_size += len(data)
+
+    def _finish_chunk(self) -> None:
+        if not self._parts:
+            return
+        data = b"".join(self._parts)
+        comp = self._compress(data)
+        chunk = Chunk(compression=self._compression, data=comp,
+                      message_start_time=self._p_lo, message_end_time=self._p_hi,
+                      uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
+        chunk_start = self._pos
+        chunk_rec = _record_bytes(chunk)
+        self._emit(chunk_rec)
+
+        index_start = self._pos
+        offsets: dict[int, int] = {}
+        parts = []
+        length = 0
+        for cid in sorted(self._p_index):
+            pieces = self._p_index[cid]
+            times = np.concatenate([p[0] for p in pieces])
+            offs = np.concatenate([p[1] for p in pieces])
+            if len(times) > 1 and np.any(times[1:] < times[:-1]):
+                order = np.argsort(times, kind="stable")
+                times, offs = times[order], offs[order]
+            entries = np.empty(len(times), _INDEX_ENTRY)
+            entries["log_time"] = times
+            entries["offset"] = offs
+            body = entries.tobytes()
+            head = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body))
+            offsets[cid] = index_start + length
+            parts += [head, body]
+            length += len(head) + len(body)
+        self._emit(b"".join(parts))
+
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._p_lo, message_end_time=self._p_hi,
+            chunk_start_offset=chunk_start, chunk_length=len(chunk_rec),
+            message_index_offsets=offsets, message_index_length=length,
+            compression=self._compression, compressed_size=len(comp),
+            uncompressed_size=len(data)))
+        self._reset_pending()
+        # Hand the chunk to the OS now: a crash of this process then loses only what is pending.
+        self._file.flush()
+
+    def _count(self, cid: int, n: int, lo: int, hi: int) -> None:
+        self._message_counts[cid] = self._message_counts.get(cid, 0) + n
+        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
+        self._t_max = hi if self._t_max is None else max(self._t_max, hi)
+
+    # -- public
+
+    def write(self, rows: np.ndarray) -> None:
+        """Append periods; ``rows`` is ``(n, record.stride(n_joints))`` float64."""
+        if self._closed:
+            raise ValueError("trace writer is closed")
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.ndim == 1:
+            rows = rows.reshape(1, -1)
+        if rows.ndim != 2 or rows.shape[1] != self._stride:
+            raise ValueError(
+                f"rows must have shape (n, {self._stride}) for {self.n_joints} joint(s), "
+                f"got {rows.shape}")
+        n = len(rows)
+        if n == 0:
+            return
+
+        # Validate everything before touching writer state, so a rejected batch leaves a file
+        # that still closes cleanly.
+        t = rows[:, self._hcols["t"]]
+        if not np.all(np.isfinite(t)) or np.any(t < 0):
+            raise ValueError("row times t must be finite and >= 0")
+        t_ns = np.rint(t * 1e9)
+        if np.any(t_ns >= 2.0**63):
+            raise ValueError("row times t are too large for a nanosecond log_time")
+        t_ns = t_ns.astype(np.int64)
+
+        buf = np.empty(n, self._triple)
+        for f in record.HEADER:
+            name, typ, _ = _HEADER_FIELDS[f]
+            buf["t"]["data"][name] = self._exact(rows[:, self._hcols[f]], typ, f)
+        k = buf["t"]["data"]["k"]
+        seq = (k & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+        for key, side, cid in (("m", "master", self._ch_master), ("s", "slave", self._ch_slave)):
+            rec = buf[key]
+            data = rec["data"]
+            data["k"] = k
+            for f in record.JOINT:
+                name, typ, _ = _JOINT_FIELDS[f]
+                cols = rows[:, self._cols[side][f]]
+                data[name] = cols if typ == "float64" else self._exact(cols, typ, f"{side}.{f}")
+            self._fill_header(rec, cid, self._joint_rec.itemsize, seq, t_ns)
+        self._fill_header(buf["t"], self._ch_timing, self._timing_rec.itemsize, seq, t_ns)
+        blob = memoryview(buf.tobytes())
+
+        rb = self._row_bytes
+        cids = ((self._ch_master, "m"), (self._ch_slave, "s"), (self._ch_timing, "t"))
+        i = 0
+        while i < n:
+            if self._parts:
+                room = (self._chunk_bytes - self._p_size) // rb
+                if room < 1:
+                    self._finish_chunk()
+                    continue
+                lo, hi = self._p_lo, self._p_hi
+            else:
+                room = max(1, self._chunk_bytes // rb)
+                lo = hi = int(t_ns[i])
+            seg = t_ns[i:i + room]
+            span = (np.maximum(np.maximum.accumulate(seg), hi)
+                    - np.minimum(np.minimum.accumulate(seg), lo))
+            over = span > self._limit_ns
+            j = int(np.argmax(over)) if over.any() else len(seg)
+            if j == 0:
+                self._finish_chunk()
+                continue
+            times = t_ns[i:i + j].astype(np.uint64)
+            rel = np.arange(j, dtype=np.uint64) * np.uint64(rb)
+            s_lo, s_hi = int(seg[:j].min()), int(seg[:j].max())
+            self._pending_add(
+                blob[i * rb:(i + j) * rb],
+                {cid: times for cid, _ in cids},
+                {cid: rel + np.uint64(self._rec_offset[key]) for cid, key in cids},
+                s_lo, s_hi)
+            for cid, _ in cids:
+                self._count(cid, j, s_lo, s_hi)
+            i += j
+            if i < n:
+                # The next row would break a bound: end the chunk now rather than on the
+                # next call, so it reaches the disk as early as possible.
+                self._finish_chunk()
+        self.samples_written += n
+        self._last_sample_ns = int(t_ns[-1])
+
+    @staticmethod
+    def _fill_header(rec: np.ndarray, cid: int, size: int, seq: np.ndarray,
+                     t_ns: np.ndarray) -> None:
+        rec["op"] = Opcode.MESSAGE
+        rec["len"] = size - 9
+        rec["chan"] = cid
+        rec["seq"] = seq
+        rec["log_time"] = t_ns
+        rec["publish_time"] = t_ns
+
+    @staticmethod
+    def _exact(values: np.ndarray, typ: str, what: str) -> np.ndarray:
+        """``values`` cast to the ros1 integer type, refusing anything the cast would change."""
+        dt = np.dtype(_ROS1_NUMPY[typ])
+        if dt.kind == "f":
+            return values
+        with np.errstate(invalid="ignore", over="ignore"):
+            out = values.astype(dt)
+            ok = np.array_equal(out.astype(np.float64), values)
+        if not ok:
+            raise ValueError(f"{what} must hold integers representable as {typ}")
+        return out
+
+    def log(self, t: float, level: str, message: str, name: str = "bilateral") -> None:
+        """Append an event at time ``t`` s; ``level`` is debug|info|warning|error|fatal."""
+        if self._closed:
+            raise ValueError("trace writer is closed")
+        try:
+            lvl = _LEVELS[level.lower()]
+        except (KeyError, AttributeError):
+            raise ValueError(f"level must be one of {', '.join(_LEVELS)}, got {level!r}") from None
+        ns = _time_ns(t)
+        payload = json.dumps(
+            {"timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+             "level": lvl, "message": str(message), "name": str(name), "file": "", "line": 0},
+            separators=(",", ":"), ensure_ascii=False).encode()
+        seq = self._events & 0xFFFFFFFF
+        rec = struct.pack("<BQHIQQ", Opcode.MESSAGE, 22 + len(payload), self._ch_events,
+                          seq, ns, ns) + payload
+        if self._parts and (
+            max(self._p_hi, ns) - min(self._p_lo, ns) > self._limit_ns
+            or self._p_size + len(rec) > self._chunk_bytes
+        ):
+            self._finish_chunk()
+        self._pending_add(rec, {self._ch_events: np.array([ns], np.uint64)},
+                          {self._ch_events: np.zeros(1, np.uint64)}, ns, ns)
+        self._count(self._ch_events, 1, ns, ns)
+        self._events += 1
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """Write a metadata record now, e.g. a fact learned mid-run.
+
+        ``config`` and ``summary`` are the writer's own.  Writing the same name twice keeps
+        both records; the trace reader reports the last one.
+        """
+        if self._closed:
+            raise ValueError("trace writer is closed")
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"metadata name must be a non-empty string, got {name!r}")
+        if name in _RESERVED_METADATA:
+            raise ValueError(f"metadata name {name!r} is reserved by the trace writer")
+        values = dict(values)
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in values.items()):
+            raise TypeError(f"metadata {name!r} must map str to str")
+        # Metadata is a top-level record: it must not land between a chunk and that chunk's
+        # message indexes, where readers expect only indexes, so the open chunk ends first.
+        self._finish_chunk()
+        self._add_metadata(name, values)
+        self._file.flush()
+
+    def flush(self) -> None:
+        """End the chunk in progress and hand it to the OS (e.g. when the loop goes idle)."""
+        if not self._closed:
+            self._finish_chunk()
+
+    def close(self, summary: dict | None = None) -> None:
+        """Finish the file: pending chunk, ``summary`` metadata, MCAP summary section, footer.
+
+        Values of ``summary`` are stored as JSON strings.  Closing twice is a no-op.
+        """
+        if self._closed:
+            return
+        try:
+            self._finish_chunk()
+            if summary is not None:
+                self._add_metadata("summary", {
+                    str(k): json.dumps(v, sort_keys=True, default=_json_default)
+                    for k, v in summary.items()})
+            self._write_summary()
+            self._file.flush()
+        finally:
+            self._closed = True
+            if self._owns_file:
+                self._file.close()
+
+    def _write_summary(self) -> None:
+        self._emit(_record_bytes(DataEnd(data_section_crc=self._data_crc)))
+        start = self._pos
+        b = RecordBuilder()
+        offsets = []
+
+        def group(opcode: int, records) -> None:
+            g = b.count
+            for r in records:
+                r.write(b)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start + g,
+                                         group_length=b.count - g))
+
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [Statistics(
+            message_count=sum(self._message_counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._t_min or 0,
+            message_end_time=self._t_max or 0,
+            channel_message_counts=dict(sorted(self._message_counts.items())))])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offset_start = start + b.count
+        for o in offsets:
+            o.write(b)
+        data = b.end()
+        crc = zlib.crc32(data)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, start, offset_start), crc)
+        self._file.write(data)
+        self._file.write(_record_bytes(
+            Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)))
+        self._file.write(_MAGIC)
+
+    def __enter__(self) -> TraceWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc is None:
+            self.close()
+            return False
+        # Keep the file readable and say in it why it ends here; the original exception is
+        # what the caller needs to see, so a failure while closing only annotates it.
+        try:
+            if not self._closed:
+                self.log(self._last_sample_ns / 1e9, "error",
+                         f"trace ended by exception: {exc_type.__name__}: {exc}")
+            self.close()
+        except Exception as close_exc:  # noqa: BLE001
+            if hasattr(exc, "add_note"):  # Python >= 3.11
+                exc.add_note(f"bilateral.trace: closing the trace also failed: {close_exc!r}")
+        return False
+
