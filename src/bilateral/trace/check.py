@@ -29,7 +29,7 @@ from mcap.records import Chunk, Footer, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 
 from .. import record
-from .format import TOPICS, _payload_dtype
+from .format import TOPICS, payload_dtype
 from .reader import Problem, TraceScan, _assemble_rows, _join_periods
 from .writer import TraceWriter
 
@@ -307,7 +307,7 @@ def _read_indexed_chunks(f, size: int, summary, out: _IndexRead) -> None:
         want = "bilateral/LoopTiming" if kind == "timing" else "bilateral/JointSample"
         if kind and name == want:
             try:
-                dt = _payload_dtype(name, schema.data.decode())
+                dt = payload_dtype(name, schema.data.decode())
             except ValueError as e:
                 out.problems.append(Problem(0, None, f"schema of {ch.topic} is unusable: {e}"))
                 continue

@@ -5,8 +5,10 @@ A trace holds, per control period, one ``/master`` and one ``/slave`` message
 three ``ros1``-encoded so Foxglove plots them without plugins while every payload stays a
 fixed-size little-endian struct that numpy reads in bulk.  Events go to ``/events`` as
 JSON ``foxglove.Log``.  The resolved config is the ``config`` metadata record, the caller's run
-summary the ``summary`` record written at close.  The writer (``trace_writer``) and the reader
-(``trace_reader``) both take the layout from here, so they cannot disagree on it.
+summary the ``summary`` record written at close.  The writer (``writer``, ``container``) and
+the readers (``decode``, ``scan``, ``indexed``) all take the layout from here, so they cannot
+disagree on it.  Names without a leading underscore are shared by the package's modules; what
+callers outside the package use is re-exported by its ``__init__``.
 """
 
 from __future__ import annotations
@@ -20,17 +22,17 @@ from mcap.data_stream import RecordBuilder
 
 from .. import record
 
-_MAGIC = b"\x89MCAP0\r\n"
-_LIBRARY = "bilateral.trace/1"
+MAGIC = b"\x89MCAP0\r\n"
+LIBRARY = "bilateral.trace/1"
 
 TOPICS = {"master": "/master", "slave": "/slave", "timing": "/loop/timing", "events": "/events"}
-_JOINT_SCHEMA_NAME = "bilateral/JointSample"
-_TIMING_SCHEMA_NAME = "bilateral/LoopTiming"
-_LOG_SCHEMA_NAME = "foxglove.Log"
+JOINT_SCHEMA_NAME = "bilateral/JointSample"
+TIMING_SCHEMA_NAME = "bilateral/LoopTiming"
+LOG_SCHEMA_NAME = "foxglove.Log"
 
 # Message field name, ros1 type and unit comment for every record.py field.  Names are what a
 # Foxglove user sees in the plot panel, so they spell out what the short record names mean.
-_JOINT_FIELDS = {
+JOINT_FIELDS = {
     "q": ("position", "float64", "rad: true plant position (simulation only, NaN on hardware)"),
     "v": ("velocity", "float64", "rad/s: true plant velocity (simulation only)"),
     "q_meas": ("position_measured", "float64", "rad: unwrapped measured position"),
@@ -48,7 +50,7 @@ _JOINT_FIELDS = {
     "f_star": ("exogenous_force", "float64",
                "plant force units: exogenous force F*(t), the operator profile on the master"),
 }
-_HEADER_FIELDS = {
+HEADER_FIELDS = {
     "k": ("k", "uint64", "period index"),
     "t": ("t", "float64", "s: sample time (virtual in lock-step, monotonic in real time)"),
     "wake_latency_ns": ("wake_latency_ns", "int64", "ns: how late the loop woke this period"),
@@ -58,18 +60,18 @@ _HEADER_FIELDS = {
     "state": ("state", "uint8", "loop lifecycle state code"),
 }
 # A field added to record.py must get a message field here, or traces would drop it silently.
-if set(_JOINT_FIELDS) != set(record.JOINT) or set(_HEADER_FIELDS) != set(record.HEADER):
+if set(JOINT_FIELDS) != set(record.JOINT) or set(HEADER_FIELDS) != set(record.HEADER):
     raise RuntimeError("bilateral.trace field tables are out of step with bilateral.record")
 
-_ROS1_NUMPY = {
+ROS1_NUMPY = {
     "bool": "u1", "uint8": "u1", "int8": "i1", "uint16": "<u2", "int16": "<i2",
     "uint32": "<u4", "int32": "<i4", "uint64": "<u8", "int64": "<i8",
     "float32": "<f4", "float64": "<f8",
 }
 
-_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
-_LEVEL_NAMES = {v: k for k, v in _LEVELS.items()}
-_LEVEL_NAMES[0] = "unknown"
+LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+LEVEL_NAMES = {v: k for k, v in LEVELS.items()}
+LEVEL_NAMES[0] = "unknown"
 
 # foxglove.Log as Foxglove's JSON schema defines it (the core fields; Foxglove recognises the
 # schema by its name, the text documents the payload).
@@ -107,17 +109,17 @@ LOG_SCHEMA = {
     "required": ["timestamp", "level", "message", "name", "file", "line"],
 }
 
-_RESERVED_METADATA = ("config", "summary")
+RESERVED_METADATA = ("config", "summary")
 
 # Message record prefix, see the MCAP spec: opcode, record length, channel id, sequence,
 # log_time, publish_time.  Kept as a numpy dtype so a batch of messages is one array.
 _MSG_HEADER = [("op", "u1"), ("len", "<u8"), ("chan", "<u2"), ("seq", "<u4"),
                ("log_time", "<u8"), ("publish_time", "<u8")]
-_MSG_HEADER_SIZE = 31
-_INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
-_LEN_BYTES = np.arange(1, 9)  # where a record's u64 length sits after its opcode
-_REC_HEAD = np.dtype([("op", "u1"), ("len", "<u8"), ("chan", "<u2")])  # a message's first bytes
-_HEAD_BYTES = np.arange(_REC_HEAD.itemsize)
+MSG_HEADER_SIZE = 31
+INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
+LEN_BYTES = np.arange(1, 9)  # where a record's u64 length sits after its opcode
+REC_HEAD = np.dtype([("op", "u1"), ("len", "<u8"), ("chan", "<u2")])  # a message's first bytes
+HEAD_BYTES = np.arange(REC_HEAD.itemsize)
 
 
 # ----------------------------------------------------------------------------------- schemas
@@ -132,7 +134,7 @@ def joint_sample_schema(n_joints: int) -> str:
         "uint64 k",
     ]
     for f in record.JOINT:
-        name, typ, comment = _JOINT_FIELDS[f]
+        name, typ, comment = JOINT_FIELDS[f]
         lines += [f"# {comment}", f"{typ}[{n_joints}] {name}"]
     return "\n".join(lines) + "\n"
 
@@ -141,7 +143,7 @@ def loop_timing_schema() -> str:
     """ros1msg text of ``bilateral/LoopTiming``."""
     lines = ["# Timing and status of one control period."]
     for f in record.HEADER:
-        name, typ, comment = _HEADER_FIELDS[f]
+        name, typ, comment = HEADER_FIELDS[f]
         lines += [f"# {comment}", f"{typ} {name}"]
     return "\n".join(lines) + "\n"
 
@@ -149,63 +151,64 @@ def loop_timing_schema() -> str:
 _FIELD_RE = re.compile(r"(\w+)(?:\[(\d+)\])?\s+(\w+)")
 
 
-def _schema_dtype(text: str) -> np.dtype:
+def schema_dtype(text: str) -> np.dtype:
     """Payload dtype of a flat ros1msg schema with scalars and fixed arrays only.
 
     The reader derives the layout from the schema stored in the file rather than from this
     module's tables, so a trace decodes by what it says it contains.
     """
-    fields = []
+    fields: list[tuple[Any, ...]] = []
     for raw in text.splitlines():
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
         m = _FIELD_RE.fullmatch(line)
-        if m is None or m.group(1) not in _ROS1_NUMPY:
+        if m is None or m.group(1) not in ROS1_NUMPY:
             raise ValueError(f"unsupported ros1msg field in trace schema: {raw!r}")
         typ, count, name = m.groups()
         if count is None:
-            fields.append((name, _ROS1_NUMPY[typ]))
+            fields.append((name, ROS1_NUMPY[typ]))
         else:
-            fields.append((name, _ROS1_NUMPY[typ], (int(count),)))
+            fields.append((name, ROS1_NUMPY[typ], (int(count),)))
     return np.dtype(fields)
 
 
-def _payload_dtype(schema_name: str, text: str) -> np.dtype:
+def payload_dtype(schema_name: str, text: str) -> np.dtype:
     """Payload dtype of a JointSample or LoopTiming schema, checked to hold every field the
     rows need (a schema damaged in the file must not pass for a valid one)."""
-    dt = _schema_dtype(text)
-    if schema_name == _JOINT_SCHEMA_NAME:
-        need = {"k"} | {name for name, _, _ in _JOINT_FIELDS.values()}
-        shapes = {dt[name].shape for name, _, _ in _JOINT_FIELDS.values() if name in dt.names}
+    dt = schema_dtype(text)
+    if schema_name == JOINT_SCHEMA_NAME:
+        need = {"k"} | {name for name, _, _ in JOINT_FIELDS.values()}
+        shapes = {dt[name].shape for name, _, _ in JOINT_FIELDS.values()
+                  if name in (dt.names or ())}
         if len(shapes) != 1 or len(next(iter(shapes))) != 1:
             raise ValueError(f"{schema_name} schema has joint fields of different lengths")
     else:
-        need = {name for name, _, _ in _HEADER_FIELDS.values()}
+        need = {name for name, _, _ in HEADER_FIELDS.values()}
     missing = need - set(dt.names or ())
     if missing:
         raise ValueError(f"{schema_name} schema lacks {', '.join(sorted(missing))}")
     return dt
 
 
-def _record_dtype(payload: np.dtype) -> np.dtype:
+def record_dtype(payload: np.dtype) -> np.dtype:
     return np.dtype(_MSG_HEADER + [("data", payload)])
 
 
-def _record_bytes(rec) -> bytes:
+def record_bytes(rec) -> bytes:
     b = RecordBuilder()
     rec.write(b)
     return b.end()
 
 
-def _time_ns(t: float) -> int:
+def time_ns(t: float) -> int:
     t = float(t)
     if not math.isfinite(t) or t < 0:
         raise ValueError(f"trace time must be finite and >= 0, got {t!r}")
     return round(t * 1e9)
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

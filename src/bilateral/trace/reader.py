@@ -37,22 +37,22 @@ from mcap.records import (
 
 from .. import record
 from .format import (
-    _HEAD_BYTES,
-    _HEADER_FIELDS,
-    _INDEX_ENTRY,
-    _JOINT_FIELDS,
-    _JOINT_SCHEMA_NAME,
-    _LEN_BYTES,
-    _LEVEL_NAMES,
-    _LOG_SCHEMA_NAME,
-    _MAGIC,
-    _MSG_HEADER_SIZE,
-    _REC_HEAD,
-    _TIMING_SCHEMA_NAME,
+    HEAD_BYTES,
+    HEADER_FIELDS,
+    INDEX_ENTRY,
+    JOINT_FIELDS,
+    JOINT_SCHEMA_NAME,
+    LEN_BYTES,
+    LEVEL_NAMES,
+    LOG_SCHEMA_NAME,
+    MAGIC,
+    MSG_HEADER_SIZE,
+    REC_HEAD,
+    TIMING_SCHEMA_NAME,
     TOPICS,
-    _payload_dtype,
-    _record_bytes,
-    _record_dtype,
+    payload_dtype,
+    record_bytes,
+    record_dtype,
 )
 
 # ------------------------------------------------------------------------------------ reader
@@ -132,7 +132,7 @@ _SMALL_RECORD_LIMIT = 64 << 20
 _RESYNC_WINDOW = 1 << 20
 _RESYNC_OPS = np.zeros(256, bool)
 _RESYNC_OPS[1:16] = True
-_FOOTER_TAIL = 9 + 20 + len(_MAGIC)
+_FOOTER_TAIL = 9 + 20 + len(MAGIC)
 
 
 def _op_name(op: int) -> str:
@@ -149,7 +149,7 @@ def _parse_exact(op: int, body: bytes):
     except Exception:  # noqa: BLE001 - any failure to parse untrusted bytes means "not a record"
         return None
     try:
-        return rec if _record_bytes(rec)[9:] == body else None
+        return rec if record_bytes(rec)[9:] == body else None
     except Exception:  # noqa: BLE001
         return None
 
@@ -179,10 +179,10 @@ def _assemble_rows(n: int, m: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.nd
     cols = _joint_columns(n)
     rows = np.empty((len(t), record.stride(n)))
     for f in record.HEADER:
-        rows[:, record.index(f)] = t[_HEADER_FIELDS[f][0]]
+        rows[:, record.index(f)] = t[HEADER_FIELDS[f][0]]
     for side, data in (("master", m), ("slave", s)):
         for f in record.JOINT:
-            rows[:, cols[side][f]] = data[_JOINT_FIELDS[f][0]]
+            rows[:, cols[side][f]] = data[JOINT_FIELDS[f][0]]
     return rows
 
 
@@ -252,7 +252,7 @@ class TraceScan:
             # undecodable (the data section's own records, read later, take precedence).
             from_summary = self._summary_definitions(f)
             f.seek(0)
-            if f.read(8) != _MAGIC:
+            if f.read(8) != MAGIC:
                 # A damaged magic still leaves a readable trace when a Header record follows,
                 # or when the file's end holds an MCAP footer and summary; anything else is
                 # not an MCAP file at all.
@@ -279,7 +279,7 @@ class TraceScan:
                 return False
             f.seek(size - _FOOTER_TAIL)
             tail = f.read(_FOOTER_TAIL)
-            if tail[:9] != _HEAD.pack(Opcode.FOOTER, 20) or tail[-8:] != _MAGIC:
+            if tail[:9] != _HEAD.pack(Opcode.FOOTER, 20) or tail[-8:] != MAGIC:
                 return False
             summary_start = struct.unpack_from("<Q", tail, 9)[0]
             stop = size - _FOOTER_TAIL
@@ -333,7 +333,7 @@ class TraceScan:
                     cid, n = struct.unpack_from("<HI", body)
                     if n + 6 == length and n % 16 == 0:
                         if pending is not None:
-                            pending[2][cid] = np.frombuffer(body, _INDEX_ENTRY, offset=6)
+                            pending[2][cid] = np.frombuffer(body, INDEX_ENTRY, offset=6)
                         pos = end
                         continue
                 why = "MessageIndex record is malformed"
@@ -363,7 +363,7 @@ class TraceScan:
                     if length == 20:
                         f.read(length)
                         self.complete = True
-                        self.footer_ok = f.read(8) == _MAGIC
+                        self.footer_ok = f.read(8) == MAGIC
                         break
                     why = "Footer record is malformed"
                 else:
@@ -420,7 +420,7 @@ class TraceScan:
             arr = np.frombuffer(win, np.uint8)
             cand = np.flatnonzero(_RESYNC_OPS[arr[:n]])
             if len(cand):
-                lens = arr[cand[:, None] + _LEN_BYTES].view("<u8").ravel()
+                lens = arr[cand[:, None] + LEN_BYTES].view("<u8").ravel()
                 room = (size - base - 9 - cand).astype(np.uint64)
                 for c in cand[lens <= room].tolist():
                     if self._plausible(f, base + c):
@@ -464,7 +464,7 @@ class TraceScan:
             if length != 20:
                 return False
             summary_start, offset_start, _ = struct.unpack("<QQI", f.read(20))
-            return (summary_start < off and offset_start < off and f.read(8) == _MAGIC)
+            return (summary_start < off and offset_start < off and f.read(8) == MAGIC)
         return _parse_exact(op, f.read(length)) is not None
 
     def _truncated(self, pos: int, detail: str) -> None:
@@ -480,7 +480,7 @@ class TraceScan:
         if size - pos >= _FOOTER_TAIL:
             f.seek(size - _FOOTER_TAIL)
             tail = f.read(_FOOTER_TAIL)
-            if tail[:9] == _HEAD.pack(Opcode.FOOTER, 20) and tail[-8:] == _MAGIC:
+            if tail[:9] == _HEAD.pack(Opcode.FOOTER, 20) and tail[-8:] == MAGIC:
                 self.footer_ok = True
                 return
         if size - pos <= _SMALL_RECORD_LIMIT:
@@ -489,7 +489,7 @@ class TraceScan:
             rest = f.read(size - pos)
             j = rest.find(_HEAD.pack(Opcode.FOOTER, 20))
             while j >= 0:
-                if rest[j + _FOOTER_TAIL - 8:j + _FOOTER_TAIL] == _MAGIC:
+                if rest[j + _FOOTER_TAIL - 8:j + _FOOTER_TAIL] == MAGIC:
                     end = pos + j + _FOOTER_TAIL
                     self.footer_ok = True
                     self.problems.append(Problem(end, size - end, (
@@ -584,16 +584,16 @@ class TraceScan:
         schema = self.schemas.get(c.schema_id)
         name = schema.name if schema else ""
         side = {TOPICS["master"]: "master", TOPICS["slave"]: "slave"}.get(c.topic)
-        if side and name == _JOINT_SCHEMA_NAME:
-            payload = _payload_dtype(name, schema.data.decode())
+        if side and name == JOINT_SCHEMA_NAME:
+            payload = payload_dtype(name, schema.data.decode())
             n = payload["position"].shape[0]
             if self.n_joints not in (None, n):
                 raise ValueError("/master and /slave disagree on joint count")
             self.n_joints = n
-            return side, _record_dtype(payload)
-        if c.topic == TOPICS["timing"] and name == _TIMING_SCHEMA_NAME:
-            return "timing", _record_dtype(_payload_dtype(name, schema.data.decode()))
-        if c.topic == TOPICS["events"] and name == _LOG_SCHEMA_NAME:
+            return side, record_dtype(payload)
+        if c.topic == TOPICS["timing"] and name == TIMING_SCHEMA_NAME:
+            return "timing", record_dtype(payload_dtype(name, schema.data.decode()))
+        if c.topic == TOPICS["events"] and name == LOG_SCHEMA_NAME:
             return "events", None
         return "other", None
 
@@ -679,10 +679,10 @@ class TraceScan:
         starts, ends = [], []
         for cid, entries in index.items():
             offs = np.sort(entries["offset"].astype(np.int64))
-            if len(offs) and (offs[0] < 0 or offs[-1] + _MSG_HEADER_SIZE > len(buf)):
+            if len(offs) and (offs[0] < 0 or offs[-1] + MSG_HEADER_SIZE > len(buf)):
                 return None
             # One gather of every record's opcode, length and channel id.
-            heads = buf[offs[:, None] + _HEAD_BYTES].view(_REC_HEAD)[:, 0]
+            heads = buf[offs[:, None] + HEAD_BYTES].view(REC_HEAD)[:, 0]
             # An index under a wrong channel id (a damaged index record) would still cover
             # the chunk, and would hand one topic's messages to another.
             if np.any(heads["op"] != Opcode.MESSAGE) or np.any(heads["chan"] != cid):
@@ -743,13 +743,13 @@ class TraceScan:
         for off in offs.tolist():
             (length,) = struct.unpack_from("<Q", data, off + 1)
             try:
-                msg = json.loads(data[off + _MSG_HEADER_SIZE:off + 9 + length])
+                msg = json.loads(data[off + MSG_HEADER_SIZE:off + 9 + length])
                 ts = msg.get("timestamp", {})
                 ns = int(ts.get("sec", 0)) * 1_000_000_000 + int(ts.get("nsec", 0))
                 level = msg.get("level", 0)
                 event = {
                     "t": ns / 1e9,
-                    "level": _LEVEL_NAMES.get(level, "unknown") if isinstance(level, int)
+                    "level": LEVEL_NAMES.get(level, "unknown") if isinstance(level, int)
                     else "unknown",
                     "message": str(msg.get("message", "")),
                     "name": str(msg.get("name", "")),

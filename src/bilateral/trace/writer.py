@@ -3,9 +3,10 @@
 Writing goes around ``mcap.writer.Writer``: its ``add_message`` costs about 3 us a message in
 Python, which alone caps a trace at ~100 k periods/s before any serialisation.  Here the
 message records of a whole batch are one numpy structured array (one ``tobytes()`` per batch),
-and a chunk's message indexes are built the same way; the rare records (header, schemas,
-channels, chunks, metadata, summary, footer) are serialised with ``mcap.records`` so the
-container details stay the library's.
+and a chunk's message indexes are built the same way (``container``, the base class, which
+also writes the rare records: schemas, channels, chunks, metadata, summary, footer).  This
+module holds what is bilateral's: the topics and their layout, row and event encoding, the
+chunk bounds, and the run's metadata.
 """
 
 from __future__ import annotations
@@ -14,49 +15,35 @@ import json
 import math
 import os
 import struct
-import zlib
-from typing import BinaryIO
+from typing import Literal
 
 import numpy as np
-from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import (
-    Channel,
-    Chunk,
-    ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
-    Metadata,
-    MetadataIndex,
-    Schema,
-    Statistics,
-    SummaryOffset,
-)
+from mcap.records import Header
 
 from .. import record
 from ..errors import BilateralError
+from .container import McapContainer, compressor
 from .format import (
-    _HEADER_FIELDS,
-    _INDEX_ENTRY,
-    _JOINT_FIELDS,
-    _JOINT_SCHEMA_NAME,
-    _LEVELS,
-    _LIBRARY,
-    _LOG_SCHEMA_NAME,
-    _MAGIC,
-    _RESERVED_METADATA,
-    _ROS1_NUMPY,
-    _TIMING_SCHEMA_NAME,
+    HEADER_FIELDS,
+    JOINT_FIELDS,
+    JOINT_SCHEMA_NAME,
+    LEVELS,
+    LIBRARY,
     LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
+    MAGIC,
+    RESERVED_METADATA,
+    ROS1_NUMPY,
+    TIMING_SCHEMA_NAME,
     TOPICS,
-    _json_default,
-    _record_bytes,
-    _record_dtype,
-    _schema_dtype,
-    _time_ns,
     joint_sample_schema,
+    json_default,
     loop_timing_schema,
+    record_bytes,
+    record_dtype,
+    schema_dtype,
+    time_ns,
 )
 
 # ------------------------------------------------------------------------------------ writer
@@ -96,7 +83,7 @@ class _Guarded:
             self._fail(e)
 
 
-class TraceWriter:
+class TraceWriter(McapContainer):
     """Writes one run to an MCAP file.
 
     ``write`` takes numpy row batches as record.py lays them out; ``log`` adds an event;
@@ -124,66 +111,42 @@ class TraceWriter:
         if chunk_bytes < 1:
             raise ValueError(f"chunk_bytes must be >= 1, got {chunk_bytes!r}")
         compression = "" if compression in ("none", None) else compression
-        if compression == "zstd":
-            import zstandard
-
-            # Level 3 is what mcap's own writer uses; one compressor object avoids
-            # re-creating its context for every chunk.
-            self._compress = zstandard.ZstdCompressor(level=3).compress
-        elif compression == "lz4":
-            import lz4.frame
-
-            self._compress = lz4.frame.compress
-        elif compression == "":
-            self._compress = bytes
-        else:
-            raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
+        compress = compressor(compression)
         metadata = dict(metadata or {})
         for name, values in metadata.items():
-            if name in _RESERVED_METADATA:
+            if name in RESERVED_METADATA:
                 raise ValueError(f"metadata name {name!r} is reserved by the trace writer")
             if not all(isinstance(k, str) and isinstance(v, str) for k, v in values.items()):
                 raise TypeError(f"metadata {name!r} must map str to str")
 
         self.n_joints = n = int(n_joints)
         self._stride = record.stride(n)
-        self._compression = compression
-        # Truncating keeps the bound <= chunk_seconds even where the product is not exact.
-        self._limit_ns = int(chunk_seconds * 1e9)
-        self._chunk_bytes = int(chunk_bytes)
         self.samples_written = 0
         self._closed = False
 
         self._build_layout(n)
 
+        file: _Guarded
         if hasattr(path, "write"):
-            self._file: BinaryIO = _Guarded(path, getattr(path, "name", "<stream>"))
+            file = _Guarded(path, getattr(path, "name", "<stream>"))
             self._owns_file = False
         else:
             # closed by close(), since _owns_file
-            self._file = _Guarded(open(os.fspath(path), "wb"), os.fspath(path))  # noqa: SIM115
+            file = _Guarded(open(os.fspath(path), "wb"), os.fspath(path))  # noqa: SIM115
             self._owns_file = True
-        self._pos = 0
-        self._data_crc = 0
-
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._metadata_indexes: list[MetadataIndex] = []
-        self._message_counts: dict[int, int] = {}
-        self._t_min: int | None = None
-        self._t_max: int | None = None
+        # Truncating keeps the bound <= chunk_seconds even where the product is not exact.
+        super().__init__(file, compression, compress, limit_ns=int(chunk_seconds * 1e9),
+                         chunk_bytes=int(chunk_bytes))
         self._last_sample_ns = 0
         self._events = 0
-        self._reset_pending()
 
         try:
-            self._emit(_MAGIC)
-            self._emit(_record_bytes(Header(profile="", library=_LIBRARY)))
-            joint = self._add_schema(_JOINT_SCHEMA_NAME, "ros1msg", joint_sample_schema(n))
-            timing = self._add_schema(_TIMING_SCHEMA_NAME, "ros1msg", loop_timing_schema())
+            self._emit(MAGIC)
+            self._emit(record_bytes(Header(profile="", library=LIBRARY)))
+            joint = self._add_schema(JOINT_SCHEMA_NAME, "ros1msg", joint_sample_schema(n))
+            timing = self._add_schema(TIMING_SCHEMA_NAME, "ros1msg", loop_timing_schema())
             log = self._add_schema(
-                _LOG_SCHEMA_NAME, "jsonschema", json.dumps(LOG_SCHEMA, indent=2))
+                LOG_SCHEMA_NAME, "jsonschema", json.dumps(LOG_SCHEMA, indent=2))
             self._ch_master = self._add_channel(TOPICS["master"], "ros1", joint)
             self._ch_slave = self._add_channel(TOPICS["slave"], "ros1", joint)
             self._ch_timing = self._add_channel(TOPICS["timing"], "ros1", timing)
@@ -201,10 +164,10 @@ class TraceWriter:
     # -- layout
 
     def _build_layout(self, n: int) -> None:
-        self._joint_payload = _schema_dtype(joint_sample_schema(n))
-        self._timing_payload = _schema_dtype(loop_timing_schema())
-        self._joint_rec = _record_dtype(self._joint_payload)
-        self._timing_rec = _record_dtype(self._timing_payload)
+        self._joint_payload = schema_dtype(joint_sample_schema(n))
+        self._timing_payload = schema_dtype(loop_timing_schema())
+        self._joint_rec = record_dtype(self._joint_payload)
+        self._timing_rec = record_dtype(self._timing_payload)
         # One period = master, slave and timing records back to back, so a batch serialises
         # with a single tobytes() and each message is a fixed slice of it.
         self._triple = np.dtype(
@@ -218,100 +181,6 @@ class TraceWriter:
             for side in record.SIDES
         }
         self._hcols = {f: record.index(f) for f in record.HEADER}
-
-    # -- low-level output
-
-    def _emit(self, data) -> None:
-        self._file.write(data)
-        self._data_crc = zlib.crc32(data, self._data_crc)
-        self._pos += len(data)
-
-    def _add_schema(self, name: str, encoding: str, text: str) -> int:
-        s = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=text.encode())
-        self._schemas.append(s)
-        self._emit(_record_bytes(s))
-        return s.id
-
-    def _add_channel(self, topic: str, encoding: str, schema_id: int) -> int:
-        c = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=encoding,
-                    schema_id=schema_id, metadata={})
-        self._channels.append(c)
-        self._emit(_record_bytes(c))
-        return c.id
-
-    def _add_metadata(self, name: str, values: dict[str, str]) -> None:
-        data = _record_bytes(Metadata(name=name, metadata=values))
-        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(data), name=name))
-        self._emit(data)
-
-    # -- chunking
-
-    def _reset_pending(self) -> None:
-        self._parts: list = []
-        self._p_size = 0
-        self._p_lo = 0
-        self._p_hi = 0
-        self._p_index: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
-
-    def _pending_add(self, data, channel_times: dict[int, np.ndarray],
-                     channel_offsets: dict[int, np.ndarray], lo: int, hi: int) -> None:
-        if not self._parts:
-            self._p_lo, self._p_hi = lo, hi
-        else:
-            self._p_lo, self._p_hi = min(self._p_lo, lo), max(self._p_hi, hi)
-        base = self._p_size
-        for cid, times in channel_times.items():
-            self._p_index.setdefault(cid, []).append((times, channel_offsets[cid] + base))
-        self._parts.append(data)
-        self._p_size += len(data)
-
-    def _finish_chunk(self) -> None:
-        if not self._parts:
-            return
-        data = b"".join(self._parts)
-        comp = self._compress(data)
-        chunk = Chunk(compression=self._compression, data=comp,
-                      message_start_time=self._p_lo, message_end_time=self._p_hi,
-                      uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
-        chunk_start = self._pos
-        chunk_rec = _record_bytes(chunk)
-        self._emit(chunk_rec)
-
-        index_start = self._pos
-        offsets: dict[int, int] = {}
-        parts = []
-        length = 0
-        for cid in sorted(self._p_index):
-            pieces = self._p_index[cid]
-            times = np.concatenate([p[0] for p in pieces])
-            offs = np.concatenate([p[1] for p in pieces])
-            if len(times) > 1 and np.any(times[1:] < times[:-1]):
-                order = np.argsort(times, kind="stable")
-                times, offs = times[order], offs[order]
-            entries = np.empty(len(times), _INDEX_ENTRY)
-            entries["log_time"] = times
-            entries["offset"] = offs
-            body = entries.tobytes()
-            head = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body))
-            offsets[cid] = index_start + length
-            parts += [head, body]
-            length += len(head) + len(body)
-        self._emit(b"".join(parts))
-
-        self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._p_lo, message_end_time=self._p_hi,
-            chunk_start_offset=chunk_start, chunk_length=len(chunk_rec),
-            message_index_offsets=offsets, message_index_length=length,
-            compression=self._compression, compressed_size=len(comp),
-            uncompressed_size=len(data)))
-        self._reset_pending()
-        # Hand the chunk to the OS now: a crash of this process then loses only what is pending.
-        self._file.flush()
-
-    def _count(self, cid: int, n: int, lo: int, hi: int) -> None:
-        self._message_counts[cid] = self._message_counts.get(cid, 0) + n
-        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
-        self._t_max = hi if self._t_max is None else max(self._t_max, hi)
 
     # -- public
 
@@ -342,7 +211,7 @@ class TraceWriter:
 
         buf = np.empty(n, self._triple)
         for f in record.HEADER:
-            name, typ, _ = _HEADER_FIELDS[f]
+            name, typ, _ = HEADER_FIELDS[f]
             buf["t"]["data"][name] = self._exact(rows[:, self._hcols[f]], typ, f)
         k = buf["t"]["data"]["k"]
         seq = (k & np.uint64(0xFFFFFFFF)).astype(np.uint32)
@@ -351,7 +220,7 @@ class TraceWriter:
             data = rec["data"]
             data["k"] = k
             for f in record.JOINT:
-                name, typ, _ = _JOINT_FIELDS[f]
+                name, typ, _ = JOINT_FIELDS[f]
                 cols = rows[:, self._cols[side][f]]
                 data[name] = cols if typ == "float64" else self._exact(cols, typ, f"{side}.{f}")
             self._fill_header(rec, cid, self._joint_rec.itemsize, seq, t_ns)
@@ -410,7 +279,7 @@ class TraceWriter:
     @staticmethod
     def _exact(values: np.ndarray, typ: str, what: str) -> np.ndarray:
         """``values`` cast to the ros1 integer type, refusing anything the cast would change."""
-        dt = np.dtype(_ROS1_NUMPY[typ])
+        dt = np.dtype(ROS1_NUMPY[typ])
         if dt.kind == "f":
             return values
         with np.errstate(invalid="ignore", over="ignore"):
@@ -425,10 +294,10 @@ class TraceWriter:
         if self._closed:
             raise ValueError("trace writer is closed")
         try:
-            lvl = _LEVELS[level.lower()]
+            lvl = LEVELS[level.lower()]
         except (KeyError, AttributeError):
-            raise ValueError(f"level must be one of {', '.join(_LEVELS)}, got {level!r}") from None
-        ns = _time_ns(t)
+            raise ValueError(f"level must be one of {', '.join(LEVELS)}, got {level!r}") from None
+        ns = time_ns(t)
         payload = json.dumps(
             {"timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
              "level": lvl, "message": str(message), "name": str(name), "file": "", "line": 0},
@@ -456,7 +325,7 @@ class TraceWriter:
             raise ValueError("trace writer is closed")
         if not isinstance(name, str) or not name:
             raise ValueError(f"metadata name must be a non-empty string, got {name!r}")
-        if name in _RESERVED_METADATA:
+        if name in RESERVED_METADATA:
             raise ValueError(f"metadata name {name!r} is reserved by the trace writer")
         values = dict(values)
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in values.items()):
@@ -483,7 +352,7 @@ class TraceWriter:
             self._finish_chunk()
             if summary is not None:
                 self._add_metadata("summary", {
-                    str(k): json.dumps(v, sort_keys=True, default=_json_default)
+                    str(k): json.dumps(v, sort_keys=True, default=json_default)
                     for k, v in summary.items()})
             self._write_summary()
             self._file.flush()
@@ -492,48 +361,10 @@ class TraceWriter:
             if self._owns_file:
                 self._file.close()
 
-    def _write_summary(self) -> None:
-        self._emit(_record_bytes(DataEnd(data_section_crc=self._data_crc)))
-        start = self._pos
-        b = RecordBuilder()
-        offsets = []
-
-        def group(opcode: int, records) -> None:
-            g = b.count
-            for r in records:
-                r.write(b)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start + g,
-                                         group_length=b.count - g))
-
-        group(Opcode.SCHEMA, self._schemas)
-        group(Opcode.CHANNEL, self._channels)
-        group(Opcode.STATISTICS, [Statistics(
-            message_count=sum(self._message_counts.values()),
-            schema_count=len(self._schemas),
-            channel_count=len(self._channels),
-            attachment_count=0,
-            metadata_count=len(self._metadata_indexes),
-            chunk_count=len(self._chunk_indexes),
-            message_start_time=self._t_min or 0,
-            message_end_time=self._t_max or 0,
-            channel_message_counts=dict(sorted(self._message_counts.items())))])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        offset_start = start + b.count
-        for o in offsets:
-            o.write(b)
-        data = b.end()
-        crc = zlib.crc32(data)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, start, offset_start), crc)
-        self._file.write(data)
-        self._file.write(_record_bytes(
-            Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)))
-        self._file.write(_MAGIC)
-
     def __enter__(self) -> TraceWriter:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type, exc, tb) -> Literal[False]:
         if exc is None:
             self.close()
             return False

@@ -1,0 +1,224 @@
+"""The MCAP container a trace is written in: the records around the messages.
+
+``TraceWriter`` (``writer``) turns rows and events into message records; this base class
+frames them as MCAP.  It keeps the file position and the running data-section CRC, gathers
+message records into the pending chunk along with their message-index entries, ends a chunk as
+a Chunk record followed by its MessageIndex records, and at close writes the summary section
+(schemas, channels, statistics, chunk and metadata indexes, summary offsets) and the footer.
+The rare records are serialised with ``mcap.records`` so the container details stay the
+library's; a chunk's message indexes, thousands of entries, are built as numpy arrays.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+from .format import INDEX_ENTRY, MAGIC, record_bytes
+
+
+class Output(Protocol):
+    """Where the container's bytes go: a binary file, or one that guards its errors."""
+
+    def write(self, data) -> None: ...
+
+    def flush(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def compressor(compression: str) -> Callable[[bytes], bytes]:
+    """The chunk compressor for ``zstd``, ``lz4`` or ``""`` (none)."""
+    if compression == "zstd":
+        import zstandard
+
+        # Level 3 is what mcap's own writer uses; one compressor object avoids
+        # re-creating its context for every chunk.
+        return zstandard.ZstdCompressor(level=3).compress
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.compress
+    if compression == "":
+        return bytes
+    raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
+
+
+class McapContainer:
+    """An MCAP file being written: data-section records, chunks, summary section, footer.
+
+    Chunks end when the subclass says so (``_finish_chunk``); it decides the bounds from
+    ``_limit_ns`` and ``_chunk_bytes`` against the pending chunk's ``_p_lo``, ``_p_hi`` and
+    ``_p_size``.
+    """
+
+    def __init__(self, file: Output, compression: str, compress: Callable[[bytes], bytes],
+                 limit_ns: int, chunk_bytes: int) -> None:
+        self._file = file
+        self._compression = compression
+        self._compress = compress
+        self._limit_ns = limit_ns
+        self._chunk_bytes = chunk_bytes
+        self._pos = 0
+        self._data_crc = 0
+
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_counts: dict[int, int] = {}
+        self._t_min: int | None = None
+        self._t_max: int | None = None
+        self._reset_pending()
+
+    # -- low-level output
+
+    def _emit(self, data) -> None:
+        self._file.write(data)
+        self._data_crc = zlib.crc32(data, self._data_crc)
+        self._pos += len(data)
+
+    def _add_schema(self, name: str, encoding: str, text: str) -> int:
+        s = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=text.encode())
+        self._schemas.append(s)
+        self._emit(record_bytes(s))
+        return s.id
+
+    def _add_channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        c = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=encoding,
+                    schema_id=schema_id, metadata={})
+        self._channels.append(c)
+        self._emit(record_bytes(c))
+        return c.id
+
+    def _add_metadata(self, name: str, values: dict[str, str]) -> None:
+        data = record_bytes(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(data), name=name))
+        self._emit(data)
+
+    # -- chunking
+
+    def _reset_pending(self) -> None:
+        self._parts: list = []
+        self._p_size = 0
+        self._p_lo = 0
+        self._p_hi = 0
+        self._p_index: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def _pending_add(self, data, channel_times: dict[int, np.ndarray],
+                     channel_offsets: dict[int, np.ndarray], lo: int, hi: int) -> None:
+        if not self._parts:
+            self._p_lo, self._p_hi = lo, hi
+        else:
+            self._p_lo, self._p_hi = min(self._p_lo, lo), max(self._p_hi, hi)
+        base = self._p_size
+        for cid, times in channel_times.items():
+            self._p_index.setdefault(cid, []).append((times, channel_offsets[cid] + base))
+        self._parts.append(data)
+        self._p_size += len(data)
+
+    def _finish_chunk(self) -> None:
+        if not self._parts:
+            return
+        data = b"".join(self._parts)
+        comp = self._compress(data)
+        chunk = Chunk(compression=self._compression, data=comp,
+                      message_start_time=self._p_lo, message_end_time=self._p_hi,
+                      uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
+        chunk_start = self._pos
+        chunk_rec = record_bytes(chunk)
+        self._emit(chunk_rec)
+
+        index_start = self._pos
+        offsets: dict[int, int] = {}
+        parts = []
+        length = 0
+        for cid in sorted(self._p_index):
+            pieces = self._p_index[cid]
+            times = np.concatenate([p[0] for p in pieces])
+            offs = np.concatenate([p[1] for p in pieces])
+            if len(times) > 1 and np.any(times[1:] < times[:-1]):
+                order = np.argsort(times, kind="stable")
+                times, offs = times[order], offs[order]
+            entries = np.empty(len(times), INDEX_ENTRY)
+            entries["log_time"] = times
+            entries["offset"] = offs
+            body = entries.tobytes()
+            head = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body))
+            offsets[cid] = index_start + length
+            parts += [head, body]
+            length += len(head) + len(body)
+        self._emit(b"".join(parts))
+
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._p_lo, message_end_time=self._p_hi,
+            chunk_start_offset=chunk_start, chunk_length=len(chunk_rec),
+            message_index_offsets=offsets, message_index_length=length,
+            compression=self._compression, compressed_size=len(comp),
+            uncompressed_size=len(data)))
+        self._reset_pending()
+        # Hand the chunk to the OS now: a crash of this process then loses only what is pending.
+        self._file.flush()
+
+    def _count(self, cid: int, n: int, lo: int, hi: int) -> None:
+        self._message_counts[cid] = self._message_counts.get(cid, 0) + n
+        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
+        self._t_max = hi if self._t_max is None else max(self._t_max, hi)
+
+
+    def _write_summary(self) -> None:
+        self._emit(record_bytes(DataEnd(data_section_crc=self._data_crc)))
+        start = self._pos
+        b = RecordBuilder()
+        offsets = []
+
+        def group(opcode: int, records) -> None:
+            g = b.count
+            for r in records:
+                r.write(b)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start + g,
+                                         group_length=b.count - g))
+
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [Statistics(
+            message_count=sum(self._message_counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._t_min or 0,
+            message_end_time=self._t_max or 0,
+            channel_message_counts=dict(sorted(self._message_counts.items())))])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offset_start = start + b.count
+        for o in offsets:
+            o.write(b)
+        data = b.end()
+        crc = zlib.crc32(data)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, start, offset_start), crc)
+        self._file.write(data)
+        self._file.write(record_bytes(
+            Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)))
+        self._file.write(MAGIC)
+
