@@ -165,16 +165,16 @@ def test_the_gap_check_reads_every_joint_of_the_last_period():
     cfg = config.load("paper-experiment", ["joints=2", "controller.alpha=2",
                                            "limits.engage_gap=0.3"])
     sup = Supervisor(cfg, RunOptions(out=Path("unused.mcap")))
-    assert sup._gap_too_large() == ""                 # nothing drained yet: no refusal
+    assert sup.commands.gap_too_large() == ""                 # nothing drained yet: no refusal
     row = np.zeros(record.stride(2))
     sup.last_row = row
     row[record.index("q_meas", "master", 1, 2)] = 1.0
     row[record.index("q_meas", "slave", 1, 2)] = 2.2  # alpha q_m = 2: a gap of 0.2
-    assert sup._gap_too_large() == ""
+    assert sup.commands.gap_too_large() == ""
     row[record.index("q_meas", "slave", 1, 2)] = 1.6  # a gap of -0.4
-    assert sup._gap_too_large().startswith("joint 1: the slave is -0.4 rad")
+    assert sup.commands.gap_too_large().startswith("joint 1: the slave is -0.4 rad")
     row[record.index("q_meas", "slave", 1, 2)] = float("nan")
-    assert sup._gap_too_large().startswith("joint 1:")
+    assert sup.commands.gap_too_large().startswith("joint 1:")
 
 
 @pytest.mark.slow

@@ -8,7 +8,7 @@ The server exists so that an e-stop always gets through, whatever other local cl
   never sends, or sends one byte a second, holds no thread and blocks no one;
 * a listen backlog as deep as the kernel allows, and each new connection read at once (a
   client's request is usually in the socket before it is accepted), so a burst of connects
-  costs a retry at worst (see ``ctl_client``), never a refusal;
+  costs a retry at worst (see ``control_client``), never a refusal;
 * at most ``max_connections`` open; past that the least recently active idle one is dropped;
 * request lines of at most ``max_line`` bytes (the daemon's memory is mlocked): a longer one
   gets an error reply and the connection is closed;
@@ -17,44 +17,34 @@ The server exists so that an e-stop always gets through, whatever other local cl
   goes on serving everyone else;
 * a client that goes away is not an error: nothing is logged.
 
-The socket file is mode 0600 before anyone can connect (bind, chmod, then listen), and the
-server deletes only a stale socket (a socket file of this user that refuses connections),
-never a regular file, a directory or a live socket.
+The socket file is claimed by ``unix_socket.bind_unix``: mode 0600 before anyone can
+connect, and only a stale socket of this user is ever replaced.  Its refusals, SocketInUse
+and SocketPathError, are importable from here too.
 """
 
 from __future__ import annotations
 
 import collections
 import errno
+import functools
 import json
 import os
 import selectors
 import socket
-import stat
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
 
-from ..errors import BadInput, Busy
+from .unix_socket import SocketInUse, SocketPathError, bind_unix
+
+__all__ = ["JsonLineServer", "SocketInUse", "SocketPathError"]
 
 MAX_LINE = 64 * 1024        # bytes per request line; a `set` value is a few characters
 MAX_CONNECTIONS = 128       # open at once; each holds at most MAX_LINE + one read of buffer
 MAX_REPLY_BUFFER = 1 << 20  # a client that sends and never reads is dropped past this
 READ_SIZE = 64 * 1024
-# The kernel caps the backlog at net.core.somaxconn (4096 on current kernels); asking for more
-# than SOMAXCONN gets whatever that sysctl was raised to.
-BACKLOG = max(socket.SOMAXCONN, 65535)
 _TURN = 32                  # accepts, and requests per connection, before serving the others
-
-
-class SocketInUse(Busy):
-    """Another live process already listens on the path (busy, as for the other
-    single-instance refusals of `bilateral run`)."""
-
-
-class SocketPathError(BadInput):
-    """The path cannot be a control socket: it is something else, or cannot be created."""
 
 
 class _Conn:
@@ -69,89 +59,6 @@ class _Conn:
         self.close_after = False    # close once outbuf is flushed
         self.closed = False
         self.events = 0             # what the selector watches for (0: not registered)
-
-
-def _describe(mode: int) -> str:
-    if stat.S_ISDIR(mode):
-        return "a directory"
-    if stat.S_ISREG(mode):
-        return "a regular file"
-    if stat.S_ISLNK(mode):
-        return "a symbolic link"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO"
-    return "not a socket"
-
-
-def bind_unix(path: str, mode: int = 0o600, backlog: int = BACKLOG) -> tuple[socket.socket, tuple]:
-    """A listening AF_UNIX socket at ``path`` with file mode ``mode``, and the (st_dev, st_ino)
-    of its file.  Replaces only a stale socket of this user; raises SocketInUse for a live one,
-    SocketPathError for anything else at the path or a path that cannot be bound."""
-    for attempt in range(3):
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            s.bind(path)
-        except OSError as e:
-            s.close()
-            if e.errno == errno.EADDRINUSE and attempt < 2:
-                _remove_stale(path)
-                continue
-            if e.errno == errno.EADDRINUSE:
-                raise SocketInUse(f"{path} keeps being re-created by another process") from None
-            raise SocketPathError(f"{path}: cannot create the control socket: "
-                                  f"{e.strerror or e}") from None
-        try:
-            # before listen() nobody can connect, so the mode is right before it matters
-            os.chmod(path, mode)
-            st = os.lstat(path)
-            s.listen(backlog)
-        except OSError as e:
-            s.close()
-            raise SocketPathError(f"{path}: cannot set up the control socket: "
-                                  f"{e.strerror or e}") from None
-        return s, (st.st_dev, st.st_ino)
-    raise AssertionError("unreachable")
-
-
-def _remove_stale(path: str) -> None:
-    """Unlink ``path`` if, and only if, it is a socket of ours that nobody listens on."""
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        return   # gone meanwhile: bind again
-    except OSError as e:
-        raise SocketPathError(f"{path}: {e.strerror}") from None
-    if not stat.S_ISSOCK(st.st_mode):
-        raise SocketPathError(f"{path} exists and is {_describe(st.st_mode)}, not a socket: "
-                              "refusing to replace it; give another path") from None
-    if st.st_uid != os.geteuid():
-        raise SocketInUse(f"{path} is a socket of uid {st.st_uid}, not ours: refusing to "
-                          "replace it; give another path")
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    probe.setblocking(False)
-    try:
-        probe.connect(path)
-    except ConnectionRefusedError:
-        pass     # nobody listening: left behind by a process that died
-    except FileNotFoundError:
-        return
-    except BlockingIOError:
-        raise SocketInUse(f"another process is listening on {path}") from None
-    except OSError as e:
-        raise SocketInUse(f"{path}: a socket that cannot be probed ({e.strerror}): refusing "
-                          "to replace it") from None
-    else:
-        raise SocketInUse(f"another process is listening on {path}")
-    finally:
-        probe.close()
-    try:
-        again = os.lstat(path)
-        if (again.st_dev, again.st_ino) == (st.st_dev, st.st_ino):
-            os.unlink(path)
-    except FileNotFoundError:
-        pass
-    except OSError as e:
-        raise SocketPathError(f"{path}: cannot remove the stale socket: {e.strerror}") from None
 
 
 class JsonLineServer:
@@ -332,7 +239,7 @@ class JsonLineServer:
             reply = self._internal(e)
         if isinstance(reply, Future):
             c.pending = reply
-            reply.add_done_callback(lambda f, c=c: self._complete(c, f))
+            reply.add_done_callback(functools.partial(self._complete, c))
             return
         self._queue(c, reply)
 

@@ -1,0 +1,122 @@
+"""The drain of a run: the ring of sample records into the MCAP trace and the run's summary.
+
+The drain thread empties the C runner's ring in batches, turns state and fault changes into
+trace events at the sample where they happened, writes the events raised on other threads,
+and beats the heartbeat the loop watches (a wedged Python side therefore faults the loop
+rather than leaving it driving unsupervised).  The ring has a single consumer: once the loop
+has ended and this thread is joined, the supervisor takes what is left with ``rest``.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import _rt, record
+from ..trace.writer import TraceWriteError
+from . import faults
+
+if TYPE_CHECKING:
+    from .supervisor import Supervisor
+
+DRAIN_INTERVAL_S = 0.01
+
+
+@dataclass
+class Events:
+    """Events raised outside the drain thread, written by it in order."""
+
+    q: queue.Queue[tuple[str, str]] = field(default_factory=queue.Queue)
+
+    def put(self, level: str, message: str) -> None:
+        self.q.put((level, message))
+
+
+def run(sup: Supervisor) -> None:
+    """The drain thread's body: until the loop has ended and the ring is empty."""
+    rt, writer = sup.rt, sup.writer
+    assert rt is not None and writer is not None   # started once the run is armed
+    stride = record.stride(sup.cfg.joints)
+    buf = np.empty(4096 * stride)
+    prev_state, prev_fault = None, 0
+    i_fault = record.index("fault")
+    i_state = record.index("state")
+    i_t = record.index("t")
+    finishing = False
+    while True:
+        if sup.heartbeat_enabled:
+            rt.heartbeat()
+        n = rt.drain(buf)
+        if n:
+            rows = buf[: n * stride].reshape(n, stride).copy()
+            # state and fault changes become events at the sample where they happened
+            f_prev = np.concatenate([[prev_fault], rows[:-1, i_fault]])
+            s_prev = np.concatenate([[-1 if prev_state is None else prev_state],
+                                     rows[:-1, i_state]])
+            changed = (rows[:, i_fault] != f_prev) | (rows[:, i_state] != s_prev)
+            for k in np.flatnonzero(changed):
+                f, s_ = int(rows[k, i_fault]), int(rows[k, i_state])
+                if f != prev_fault and f:
+                    detail = (faults.describe_driver(sup.loop.can_stats())
+                              if f & _rt.FAULT_DRIVER and sup.drives else "")
+                    write(sup, writer.log, rows[k, i_t], "error",
+                          f"fault 0x{f:x}: {faults.describe(f)}"
+                          + (f" ({detail})" if detail else "")
+                          + "; safe state (zero command on every axis)")
+                elif f != prev_fault:
+                    # the reset's own event says why and how it re-engages; this one
+                    # marks the sample
+                    write(sup, writer.log, rows[k, i_t], "info",
+                          f"fault cleared at k = {int(rows[k, record.index('k')])}")
+                if s_ != prev_state:
+                    write(sup, writer.log, rows[k, i_t], "info",
+                          f"state: {faults.STATES.get(s_, s_)}")
+                prev_fault, prev_state = f, s_
+            write(sup, writer.write, rows)
+            sup.acc.update(rows)
+            sup.last_row = rows[-1]
+        t_now = float(sup.last_row[i_t]) if sup.last_row is not None else 0.0
+        while not sup.events.q.empty():
+            level, msg = sup.events.q.get()
+            write(sup, writer.log, t_now, level, msg)
+        if not n:
+            if finishing:
+                return  # the loop has ended and the ring is empty
+            st = rt.status()
+            # one more pass after the loop ends: its last records may still be in the ring
+            finishing = not st["running"] and st["periods"] > 0
+            time.sleep(DRAIN_INTERVAL_S)
+
+
+def rest(sup: Supervisor) -> None:
+    """What the loop left in the ring, once it has ended and the drain thread is joined."""
+    rt, writer = sup.rt, sup.writer
+    assert rt is not None and writer is not None
+    stride = record.stride(sup.cfg.joints)
+    buf = np.empty(4096 * stride)
+    while True:
+        n = rt.drain(buf)
+        if not n:
+            break
+        rows = buf[: n * stride].reshape(n, stride).copy()
+        write(sup, writer.write, rows)
+        sup.acc.update(rows)
+
+
+def write(sup: Supervisor, fn: Callable[..., object], *args: object) -> None:
+    """A trace write of the run.  A full disk or an I/O error stops the loop safely (zero
+    command) and the run goes on draining, beating the heartbeat and keeping the summary,
+    without the trace."""
+    if sup.write_error is not None:
+        return
+    try:
+        fn(*args)
+    except TraceWriteError as e:
+        sup.write_error = str(e)
+        sup.log(f"bilateral run: {e}: stopping the loop (zero command)")
+        sup.request_stop()
