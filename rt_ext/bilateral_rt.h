@@ -1,14 +1,14 @@
 /* bilateral_rt.h - plain-data structs shared by the real-time core of `bilateral`.
  *
  * Nothing here includes Python.h: the core compiles and runs without an interpreter, so
- * it can run on a thread that never takes the GIL.  Only module.c binds it to Python.
+ * it can run on a thread that never takes the GIL.  Only module*.c bind it to Python.
  *
  * Ownership of fields (in the spirit of LinuxCNC HAL): every params struct is written by the
  * non-real-time side before the loop starts and is read-only afterwards, except the live
  * gains (ctl.kp, kv, kd, pe), which the thread that runs bl_loop_period() writes from the
  * mailbox at a period boundary (rt.c, apply_command); every state struct is written only by
- * that thread.  Other threads read the loop only through rt.h's atomics and the can
- * driver's [pub] fields.
+ * that thread (bl_plant_only, which no loop runs, by the one thread that calls it).  Other
+ * threads read the loop only through rt.h's atomics and the can driver's [pub] fields.
  *
  * The pure-Python twin, src/bilateral/reference.py, mirrors every function here operation
  * for operation (same order of floating-point operations), which is why the conformance
@@ -220,7 +220,7 @@ typedef struct {
     bl_plant_params plant[2];
     bl_sensor_params sensor;
     bl_profile profile;
-    /* Reciprocals, derived by bl_loop_init: a division costs ~15 cycles of latency on the
+    /* Reciprocals, derived by bl_params_derive: a division costs ~15 cycles of latency on the
      * critical path, a multiplication 4.  The twin derives the same values the same way. */
     double inv_period, inv_alpha, counts_per_rad, inv_sensitivity;
 } bl_params;
@@ -267,6 +267,21 @@ typedef struct {
     double *v;
 } bl_delay_line;
 
+/* The simulated plant's state: its joints (with their sensor noise streams), where the
+ * exogenous force table has been read up to, and what the sim driver remembers between
+ * periods.  The loop's sim driver (loop.c) and the drive emulators' bl_plant_only (plant_only.c)
+ * both hold one and step it with the same code (sim.h), which is why a run against the
+ * emulated drives reproduces the in-process one to the bit.  Written only by the thread that
+ * senses and advances it: the loop's thread, or the emulator's (which holds the GIL). */
+typedef struct {
+    int profile_cursor;
+    double f_star_now;                           /* exogenous force at the current sample */
+    double const_value, const_from, const_until; /* F* = const_value on [from, until) */
+    int released[2]; /* the operator has let go of this side (from the sample on) */
+    bl_plant_joint joint[2][BL_MAX_JOINTS];
+    double fsub[BL_MAX_SUBSTEPS]; /* exogenous force at each sub-step midpoint of a period */
+} bl_sim;
+
 struct bl_loop;
 
 /* A bus driver, the loop's only view of the drives (python-can's BusABC in spirit):
@@ -307,10 +322,8 @@ typedef struct bl_driver {
 typedef struct bl_loop {
     bl_params p;
     bl_driver drv;
-    uint64_t k;                                  /* periods done */
-    double f_star_now;                           /* exogenous force at the current sample */
-    double const_value, const_from, const_until; /* F* = const_value on [from, until) */
-    int released[2]; /* the operator has let go of this side (from the sample on) */
+    uint64_t k; /* periods done */
+    bl_sim sim; /* the simulated plant (the sim driver's world; unused with a bus) */
     /* safety: written by the thread running the loop; fault_external, zero_command and the
      * requests by the real-time runner (rt.c) just before bl_loop_period, or between
      * lock-step batches (module.c Loop.command) */
@@ -371,16 +384,26 @@ typedef struct bl_loop {
     int engaging;                         /* an offset is nonzero and being removed */
     int state;                            /* enum bl_state */
     int inject_nan;                       /* fault injection: the next force reading is NaN */
-    int profile_cursor;
-    bl_plant_joint plant[2][BL_MAX_JOINTS];
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
     bl_delay_line line[2]; /* [BL_MASTER] carries master data to the slave, and vice versa */
     double applied[2][BL_MAX_JOINTS];
     bl_measurement meas[2][BL_MAX_JOINTS];
     double command[2][BL_MAX_JOINTS];
-    double fsub[BL_MAX_SUBSTEPS]; /* exogenous force at each sub-step midpoint of a period */
-    double *storage;              /* one allocation for the delay lines and the profile copy */
+    double *storage; /* one allocation for the delay lines and the profile copy */
 } bl_loop;
+
+/* The plant alone, without controller, channel or safety: what the drive emulators run
+ * behind their emulated drives (_rt.Plant, module_plant.c).  Sensed at each SYNC and
+ * advanced between SYNCs with the drives' outputs, exactly as the loop's sim driver does it
+ * (the same bl_sim code).  Written only by the one thread that calls bl_plant_only_* on it
+ * (the emulator's, which holds the GIL); p is read-only after bl_plant_only_init. */
+typedef struct {
+    bl_params p; /* the loop's params: the plant, sensor, profile, substeps and seed are read */
+    bl_sim sim;
+    bl_measurement meas[2][BL_MAX_JOINTS]; /* the readings of the last bl_plant_only_sense */
+    double applied[2][BL_MAX_JOINTS];      /* the outputs of the last bl_plant_only_advance */
+    double *storage;                       /* the profile copy */
+} bl_plant_only;
 
 /* ---- functions --------------------------------------------------------------------------
  * Each says whether it is real-time safe: RT-safe ones do bounded work with no allocation, no
@@ -414,11 +437,31 @@ void bl_controller_output(const bl_params *p, bl_delay_line line[2],
                           const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
 
-/* The plant alone (plant.c, loop.c), for the drive emulator.  RT-safe, all three. */
+/* One sub-step h = T/substeps of one joint (plant.c), for an emulator on the wall clock.
+ * RT-safe. */
 void bl_plant_advance_sub(const bl_params *p, int side, bl_plant_joint *j, int released, double f,
                           double u);
-void bl_plant_only_sense(struct bl_loop *L, double t);
-void bl_plant_only_advance(struct bl_loop *L, double t, const double *applied, int n_sub);
+/* The simulated plant at the start of a run (plant.c): joints at q0, v0, noise streams
+ * seeded, the force table read from its start.  RT-safe (bounded: 2 x n_joints seeds). */
+void bl_sim_reset(bl_sim *s, const bl_params *p);
+/* The reciprocals bl_params caches (inv_period, inv_alpha, counts_per_rad,
+ * inv_sensitivity), derived from the other fields (plant.c).  RT-safe. */
+void bl_params_derive(bl_params *p);
+
+/* The plant alone (plant_only.c), for the drive emulators. */
+/* Not RT-safe: copies the params and the force table (allocates).  0, or -1 when out of
+ * memory or the params are out of range. */
+int bl_plant_only_init(bl_plant_only *P, const bl_params *p, const double *profile_t,
+                       const double *profile_f);
+void bl_plant_only_reset(bl_plant_only *P); /* RT-safe: back to q0, v0, t = 0 (bl_sim_reset) */
+void bl_plant_only_free(bl_plant_only *P);  /* Not RT-safe: frees what bl_plant_only_init took. */
+/* RT-safe: sense at time t (fills P->meas), as a drive samples on SYNC. */
+void bl_plant_only_sense(bl_plant_only *P, double t);
+/* Advance from t with `applied` (2 x n_joints, master joints first) held: n_sub < 0 is one
+ * period T (what the loop's sim driver does), otherwise n_sub sub-steps of T/substeps (an
+ * emulator on the wall clock advances by the time that really passed).  RT-safe: no
+ * allocation, work proportional to n_sub (at most BL_MAX_SUBSTEPS sub-steps for a period). */
+void bl_plant_only_advance(bl_plant_only *P, double t, const double *applied, int n_sub);
 
 /* safety (loop.c).  RT-safe. */
 uint32_t bl_safety_check(bl_loop *L, const double *rec, int held);

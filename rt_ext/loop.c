@@ -9,54 +9,23 @@
 #include <string.h>
 
 #include "bilateral_rt.h"
+#include "sim.h"
 
 /* ---- the simulated-plant driver --------------------------------------------------------- */
 
 /* RT-safe.  Always inlined at the loop's direct call (see bl_loop_period). */
 static inline __attribute__((always_inline)) int sim_read(bl_driver *d, bl_loop *L, double t)
 {
-    const bl_params *p = &L->p;
-    int side, j;
     (void)d;
-    L->f_star_now = bl_profile_eval(&p->profile, &L->profile_cursor, t);
-    for (side = 0; side < 2; side++) {
-        const bl_plant_params *pp = &p->plant[side];
-        int rel = pp->has_release && t >= pp->release_t;
-        double fs = (pp->has_profile && !rel) ? L->f_star_now : 0.0;
-        L->released[side] = rel;
-        for (j = 0; j < p->n_joints; j++)
-            bl_plant_sense(p, side, &L->plant[side][j], fs, rel, &L->meas[side][j]);
-    }
+    bl_sim_sense(&L->sim, &L->p, t, L->meas);
     return 0;
 }
 
 /* Hold the applied command over the period and integrate the plant exactly.  RT-safe. */
 static inline __attribute__((always_inline)) int sim_write(bl_driver *d, bl_loop *L, double t)
 {
-    const bl_params *p = &L->p;
-    int side, j, s;
-    int constant;
     (void)d;
-    /* F* = v0 on [t, until): remembered, since it usually holds for thousands of periods */
-    if (!(L->f_star_now == L->const_value && t >= L->const_from && t < L->const_until)) {
-        L->const_value = L->f_star_now;
-        L->const_from = t;
-        L->const_until =
-            bl_profile_constant_until(&p->profile, L->profile_cursor, t, L->f_star_now);
-    }
-    constant = t + p->period <= L->const_until;
-    if (constant) {
-        L->fsub[0] = L->f_star_now;
-    } else {
-        double h = p->period / (double)p->substeps;
-        for (s = 0; s < p->substeps; s++)
-            L->fsub[s] =
-                bl_profile_eval(&p->profile, &L->profile_cursor, t + ((double)s + 0.5) * h);
-    }
-    for (side = 0; side < 2; side++)
-        for (j = 0; j < p->n_joints; j++)
-            bl_plant_advance(p, side, &L->plant[side][j], L->released[side], constant, L->fsub,
-                             L->applied[side][j]);
+    bl_sim_period(&L->sim, &L->p, t, (const double(*)[BL_MAX_JOINTS])L->applied);
     return 0;
 }
 
@@ -68,41 +37,6 @@ static void sim_safe_stop(bl_driver *d, bl_loop *L)
     for (side = 0; side < 2; side++)
         for (j = 0; j < L->p.n_joints; j++)
             L->applied[side][j] = 0.0;
-}
-
-/* ---- the plant alone, for the drive emulator ------------------------------------------- */
-
-/* Sense at time t (fills L->meas), as a drive samples on SYNC.  RT-safe. */
-void bl_plant_only_sense(bl_loop *L, double t)
-{
-    sim_read(&L->drv, L, t);
-}
-
-/* Advance the plant from t with `applied` held: n_sub < 0 means one period T (exactly what
- * the sim driver does), otherwise n_sub sub-steps of T/substeps (a drive emulator on the
- * wall clock advances by the time that really passed).  RT-safe. */
-void bl_plant_only_advance(bl_loop *L, double t, const double *applied, int n_sub)
-{
-    const bl_params *p = &L->p;
-    int side, j, s;
-    for (side = 0; side < 2; side++)
-        for (j = 0; j < p->n_joints; j++)
-            L->applied[side][j] = applied[side * p->n_joints + j];
-    if (n_sub < 0) {
-        sim_write(&L->drv, L, t);
-        return;
-    }
-    {
-        double h = p->period / (double)p->substeps;
-        for (s = 0; s < n_sub; s++) {
-            double ts = t + (double)s * h;
-            L->fsub[0] = bl_profile_eval(&p->profile, &L->profile_cursor, ts + 0.5 * h);
-            for (side = 0; side < 2; side++)
-                for (j = 0; j < p->n_joints; j++)
-                    bl_plant_advance_sub(p, side, &L->plant[side][j], L->released[side], L->fsub[0],
-                                         L->applied[side][j]);
-        }
-    }
 }
 
 /* ---- lifecycle (not real-time: allocates) ---------------------------------------------- */
@@ -118,10 +52,7 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const 
         p->substeps > BL_MAX_SUBSTEPS || p->ctl.d1 < 0 || p->ctl.d2 < 0 || p->profile.n < 0)
         return -1;
     L->p = *p;
-    L->p.inv_period = 1.0 / p->period;
-    L->p.inv_alpha = 1.0 / p->ctl.alpha;
-    L->p.counts_per_rad = p->sensor.has_encoder ? 1.0 / p->sensor.rad_per_count : 0.0;
-    L->p.inv_sensitivity = 1.0 / p->sensor.sensitivity;
+    bl_params_derive(&L->p);
     need = 2 * n * (size_t)(p->ctl.d1 + 1) + 2 * n * (size_t)(p->ctl.d2 + 1) +
            2 * (size_t)p->profile.n;
     m = (double *)calloc(need ? need : 1, sizeof(double));
@@ -159,9 +90,8 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const 
 void bl_loop_reset(bl_loop *L)
 {
     const bl_params *p = &L->p;
-    int side, j;
+    int side;
     L->k = 0;
-    L->profile_cursor = 0;
     L->fault_latched = L->fault_active = L->fault_external = L->fault_write = 0;
     L->tracking_count = 0;
     L->reset_pending = L->zero_command = L->inject_nan = 0;
@@ -171,19 +101,12 @@ void bl_loop_reset(bl_loop *L)
     memset(L->offset_periods, 0, sizeof L->offset_periods);
     L->engage_count = 0;
     L->state = BL_STATE_RUNNING;
-    L->const_value = NAN;
-    L->const_from = L->const_until = 0.0;
     memset(L->ctl, 0, sizeof L->ctl);
     memset(L->applied, 0, sizeof L->applied);
     memset(L->command, 0, sizeof L->command);
-    for (side = 0; side < 2; side++) {
+    for (side = 0; side < 2; side++)
         L->line[side].head = 0;
-        for (j = 0; j < p->n_joints; j++) {
-            L->plant[side][j].q = bl_flush(p->plant[side].q0, p->flush_tiny);
-            L->plant[side][j].v = bl_flush(p->plant[side].v0, p->flush_tiny);
-            bl_rng_seed(&L->plant[side][j].rng, p->seed, (uint64_t)(side * BL_MAX_JOINTS + j));
-        }
-    }
+    bl_sim_reset(&L->sim, p);
 }
 
 /* Not RT-safe. */

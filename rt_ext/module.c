@@ -1,5 +1,6 @@
 /* module.c - the CPython module bilateral._rt: its functions and constants; the types are in
- * module_loop.c and module_realtime.c, the spec parser in module_spec.c.  Not RT-safe.
+ * module_loop.c, module_realtime.c and module_plant.c, the spec parser in module_spec.c.
+ * Not RT-safe.
  */
 #define _GNU_SOURCE
 #include <pthread.h>
@@ -109,15 +110,18 @@ PyMODINIT_FUNC PyInit__rt(void)
                                                   "enc_reg", "tau",    "command", "applied",
                                                   "f_ext",   "f_meas", "f_star"};
     PyObject *m;
-    if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0)
+    if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0 ||
+        PyType_Ready(&PlantType) < 0)
         return NULL;
     m = PyModule_Create(&rt_module);
     if (!m)
         return NULL;
     Py_INCREF(&LoopType);
     Py_INCREF(&RealTimeType);
+    Py_INCREF(&PlantType);
     if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0 ||
         PyModule_AddObject(m, "RealTime", (PyObject *)&RealTimeType) < 0 ||
+        PyModule_AddObject(m, "Plant", (PyObject *)&PlantType) < 0 ||
         PyModule_AddIntConstant(m, "HIST_BINS", BL_HIST_BINS) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_OVERRUN", BL_FAULT_OVERRUN) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_NONFINITE", BL_FAULT_NONFINITE) < 0 ||

@@ -34,7 +34,15 @@ typedef struct {
     bl_command cmd; /* the supervisor's copy of what it last wrote */
 } RealTimeObject;
 
-extern PyTypeObject LoopType, RealTimeType;
+/* _rt.Plant: the plant alone, for the drive emulators (module_plant.c).  Touched only with
+ * the GIL held. */
+typedef struct {
+    PyObject_HEAD
+    bl_plant_only plant;
+    int ready;
+} PlantObject;
+
+extern PyTypeObject LoopType, RealTimeType, PlantType;
 
 /* The loop spec (bilateral.model.loop_spec) into params and the force table; on success the
  * caller owns *t and *f (PyMem_Free).  0, or -1 with a Python exception that names the key. */

@@ -1,6 +1,6 @@
-/* module_loop.c - _rt.Loop: the C loop as a Python type (lock-step runs, the can driver's
- * attachment, and the plant-only API the drive emulator uses).  Not RT-safe, all of it: the
- * run method releases the GIL around bl_loop_run_lockstep.
+/* module_loop.c - _rt.Loop: the C loop as a Python type (lock-step runs and the can driver's
+ * attachment; the drive emulators' plant alone is _rt.Plant, module_plant.c).  Not RT-safe,
+ * all of it: the run method releases the GIL around bl_loop_run_lockstep.
  */
 #include <math.h>
 
@@ -160,62 +160,6 @@ static PyObject *Loop_get_stride(LoopObject *self, void *c)
     return PyLong_FromLong(BL_STRIDE(self->loop.p.n_joints));
 }
 
-/* sense(t, out): the plant's drive-side readings at t, for the drive emulator.  out gets,
- * per side then joint, 6 float64: encoder register, force sensor (V), q, v, f_ext, f*. */
-static PyObject *Loop_sense(LoopObject *self, PyObject *args)
-{
-    double t;
-    Py_buffer buf;
-    int side, j, n;
-    if (bl_py_loop_ready(self))
-        return NULL;
-    if (!PyArg_ParseTuple(args, "dw*", &t, &buf))
-        return NULL;
-    n = self->loop.p.n_joints;
-    if ((size_t)buf.len < (size_t)(2 * n * 6) * sizeof(double) || self->rt_busy) {
-        PyBuffer_Release(&buf);
-        PyErr_SetString(PyExc_ValueError,
-                        "sense: out needs 12 * n_joints doubles (and an idle loop)");
-        return NULL;
-    }
-    bl_plant_only_sense(&self->loop, t);
-    for (side = 0; side < 2; side++)
-        for (j = 0; j < n; j++) {
-            const bl_measurement *m = &self->loop.meas[side][j];
-            double *o = (double *)buf.buf + (side * n + j) * 6;
-            o[0] = (double)m->enc_reg;
-            o[1] = m->force_v;
-            o[2] = m->q_true;
-            o[3] = m->v_true;
-            o[4] = m->f_ext;
-            o[5] = m->f_star;
-        }
-    PyBuffer_Release(&buf);
-    Py_RETURN_NONE;
-}
-
-/* advance(t, applied, n_sub=-1): hold `applied` (2 * n_joints float64, master joints first)
- * and integrate from t: one period (n_sub < 0) or n_sub sub-steps of T/substeps. */
-static PyObject *Loop_advance(LoopObject *self, PyObject *args)
-{
-    double t;
-    Py_buffer buf;
-    int n_sub = -1, n;
-    if (bl_py_loop_ready(self))
-        return NULL;
-    if (!PyArg_ParseTuple(args, "dy*|i", &t, &buf, &n_sub))
-        return NULL;
-    n = self->loop.p.n_joints;
-    if ((size_t)buf.len < (size_t)(2 * n) * sizeof(double) || self->rt_busy || n_sub > 100000000) {
-        PyBuffer_Release(&buf);
-        PyErr_SetString(PyExc_ValueError, "advance: applied needs 2 * n_joints doubles");
-        return NULL;
-    }
-    bl_plant_only_advance(&self->loop, t, (const double *)buf.buf, n_sub);
-    PyBuffer_Release(&buf);
-    Py_RETURN_NONE;
-}
-
 /* attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit): from now on the
  * loop reads and writes CANopen frames on fd (the bus's fileno(); the bus object is kept
  * alive).  Not while running. */
@@ -282,9 +226,6 @@ static PyMethodDef Loop_methods[] = {
     {"attach_can", (PyCFunction)Loop_attach_can, METH_VARARGS,
      "attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit)"},
     {"can_stats", (PyCFunction)Loop_can_stats, METH_NOARGS, "the can driver's counters"},
-    {"sense", (PyCFunction)Loop_sense, METH_VARARGS, "sense(t, out): drive-side readings at t"},
-    {"advance", (PyCFunction)Loop_advance, METH_VARARGS,
-     "advance(t, applied, n_sub=-1): integrate the plant from t"},
     {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
      "run(out, n): n lock-step periods, records into out."},
     {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},

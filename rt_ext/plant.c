@@ -3,6 +3,7 @@
  * Every function here is real-time safe: no allocation, no locks, no system calls, bounded
  * time (the sub-step count is bounded by BL_MAX_SUBSTEPS).  The ZOH matrices are computed
  * by the non-real-time side with scipy's matrix exponential and handed in with the params.
+ * The sim driver's per-period steps over these are in sim.h.
  */
 #include <math.h>
 
@@ -240,4 +241,35 @@ void bl_plant_advance(const bl_params *p, int side, bl_plant_joint *j, int relea
         double f = has_profile ? (force_constant ? f0 : fsub[s]) : 0.0;
         zoh_apply(&sub[mode], &j->q, &j->v, total_input(pp, mode, u, f), p->flush_tiny);
     }
+}
+
+/* ---- the simulated plant's state (bl_sim) ----------------------------------------------- */
+
+/* Joints at q0, v0, each joint's noise stream seeded, the force table read from its start.
+ * f_star_now and released are recomputed by every sense; they are cleared so that a
+ * reset state is the same whatever ran before.  RT-safe. */
+void bl_sim_reset(bl_sim *s, const bl_params *p)
+{
+    int side, j;
+    s->profile_cursor = 0;
+    s->f_star_now = 0.0;
+    s->const_value = NAN;
+    s->const_from = s->const_until = 0.0;
+    for (side = 0; side < 2; side++) {
+        s->released[side] = 0;
+        for (j = 0; j < p->n_joints; j++) {
+            s->joint[side][j].q = bl_flush(p->plant[side].q0, p->flush_tiny);
+            s->joint[side][j].v = bl_flush(p->plant[side].v0, p->flush_tiny);
+            bl_rng_seed(&s->joint[side][j].rng, p->seed, (uint64_t)(side * BL_MAX_JOINTS + j));
+        }
+    }
+}
+
+/* The twin (reference.py) derives the same values the same way.  RT-safe. */
+void bl_params_derive(bl_params *p)
+{
+    p->inv_period = 1.0 / p->period;
+    p->inv_alpha = 1.0 / p->ctl.alpha;
+    p->counts_per_rad = p->sensor.has_encoder ? 1.0 / p->sensor.rad_per_count : 0.0;
+    p->inv_sensitivity = 1.0 / p->sensor.sensitivity;
 }

@@ -327,7 +327,7 @@ def test_rpdo_acts_at_the_next_sync_not_the_current_one(rig):
     c.sync()                                 # SYNC 4
     q4 = r.emu.history[-1][2][2]
     # the plant alone, driven as it must be: zero over [t0, t3], u over [t3, t4]
-    ref = _rt.Loop(model.loop_spec(CFG))
+    ref = _rt.Plant(model.loop_spec(CFG))
     zero, cmd = array.array("d", [0.0, 0.0]), array.array("d", [u, 0.0])
     out = array.array("d", bytes(8 * 12))
     for k in range(5):

@@ -79,12 +79,24 @@ class Loop:
         """E-stop and reset between lock-step batches."""
     def status(self) -> dict[str, int]:
         """Lock-step only: periods, fault, fault_active, state, reset_pending."""
-    def sense(self, t: float, out: Buffer, /) -> None: ...
-    def advance(self, t: float, applied: Buffer, n_sub: int = -1, /) -> None: ...
     def attach_can(self, bus: Any, fd: int, master_nodes: Sequence[int],
                    slave_nodes: Sequence[int], wait_s: float, missing_limit: int, /) -> None: ...
     def can_stats(self) -> dict[str, int]:
         """The can driver's published counters and first fault cause (safe while it runs)."""
+
+class Plant:
+    """The plant alone, for the drive emulators: Plant(spec) with the dict built by
+    bilateral.model.loop_spec() (its controller keys are ignored)."""
+
+    def __init__(self, spec: dict[str, Any]) -> None: ...
+    def sense(self, t: float, out: Buffer, /) -> None:
+        """Readings at t into out: per side then joint, encoder register, force sensor (V),
+        q, v, f_ext, f* (12 * joints float64)."""
+    def advance(self, t: float, applied: Buffer, n_sub: int = -1, /) -> None:
+        """Hold applied (2 * joints float64, master joints first) from t: one period
+        (n_sub < 0, the loop's own step) or n_sub sub-steps of T/substeps."""
+    def reset(self) -> None:
+        """Back to q0, v0 and t = 0, the noise streams reseeded."""
 
 class RealTime:
     """The hard-period runner of a Loop: RealTime(loop, params)."""

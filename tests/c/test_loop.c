@@ -7,7 +7,11 @@
  *      equal and opposite, so q_m + q_s moves as one free mass-damper from rest (it stays put),
  *      while the difference decays (the configuration is inside the exact stability limit);
  *   3. the SPSC ring: what goes in comes out in order, and a full ring drops and counts;
- *   4. the seqlock mailbox: a written command reads back whole.
+ *   4. the seqlock mailbox: a written command reads back whole;
+ *   5. the plant alone (bl_plant_only, the drive emulators' plant), sensed and advanced with
+ *      the commands the coupled loop applied, reads what the loop's own plant read, bit for
+ *      bit (force table, encoder and sensor noise included): the two share one plant step,
+ *      and a run against the emulated drives depends on it.
  * Exit status 0 when every check holds; each failure prints one line.
  */
 #include <math.h>
@@ -169,12 +173,70 @@ static void test_mailbox_round_trip(void)
     CHECK(got.kp == 8.4 && got.estop == 1 && got.reset_count == 7, "mailbox lost a field");
 }
 
+static void test_plant_alone_reads_what_the_loop_read(void)
+{
+    static const double pt[3] = {0.0, 0.5, 1.0}, pf[3] = {0.0, 1.0, 0.0};
+    bl_params p;
+    bl_loop L;
+    bl_plant_only P;
+    double rec[BL_STRIDE(1)], applied[2], applied1[2];
+    uint64_t k;
+    int side, bad = 0;
+    params(&p, 8.4, 0.1, 0.0);
+    p.plant[BL_MASTER].has_profile = 1;
+    p.profile.n = 3;
+    p.sensor.has_encoder = 1;
+    p.sensor.rad_per_count = 1e-4;
+    p.sensor.register_bits = 24;
+    p.sensor.has_force = 1;
+    p.sensor.noise_std = 0.01;
+    p.seed = 7;
+    CHECK(bl_loop_init(&L, &p, pt, pf) == 0, "bl_loop_init refused a valid loop");
+    CHECK(bl_plant_only_init(&P, &p, pt, pf) == 0, "bl_plant_only_init refused a valid plant");
+    for (k = 0; k < 600 && !bad; k++) {
+        double t = (double)k * p.period;
+        bl_loop_period(&L, rec);
+        bl_plant_only_sense(&P, t);
+        for (side = 0; side < 2; side++) {
+            const bl_measurement *a = &L.meas[side][0], *b = &P.meas[side][0];
+            if (a->enc_reg != b->enc_reg || a->force_v != b->force_v || a->q_true != b->q_true ||
+                a->v_true != b->v_true || a->f_star != b->f_star) {
+                CHECK(0,
+                      "k %llu side %d: the plant alone read q %.17g force %.17g, the loop "
+                      "q %.17g force %.17g",
+                      (unsigned long long)k, side, b->q_true, b->force_v, a->q_true, a->force_v);
+                bad = 1;
+            }
+            applied[side] = L.applied[side][0];
+        }
+        bl_plant_only_advance(&P, t, applied, -1);
+    }
+    /* one sub-step of T/1 is the whole-period step where nothing changes within it */
+    bl_plant_only_reset(&P);
+    bl_plant_only_sense(&P, 0.0);
+    applied[0] = applied1[0] = 0.25;
+    applied[1] = applied1[1] = -0.25;
+    bl_plant_only_advance(&P, 0.0, applied, 1);
+    bl_plant_only_sense(&P, p.period);
+    rec[0] = P.meas[BL_MASTER][0].q_true;
+    bl_plant_only_reset(&P);
+    bl_plant_only_sense(&P, 0.0);
+    bl_plant_only_advance(&P, 0.0, applied1, -1);
+    bl_plant_only_sense(&P, p.period);
+    CHECK(rec[0] == P.meas[BL_MASTER][0].q_true && rec[0] != p.plant[BL_MASTER].q0,
+          "a sub-step took q to %.17g, the period step to %.17g", rec[0],
+          P.meas[BL_MASTER][0].q_true);
+    bl_plant_only_free(&P);
+    bl_loop_free(&L);
+}
+
 int main(void)
 {
     test_free_plant_is_the_closed_form();
     test_coupling_forces_are_equal_and_opposite();
     test_ring_keeps_order_and_counts_drops();
     test_mailbox_round_trip();
-    printf("%s\n", failures ? "test_loop: FAILED" : "test_loop: 4 checks passed");
+    test_plant_alone_reads_what_the_loop_read();
+    printf("%s\n", failures ? "test_loop: FAILED" : "test_loop: 5 checks passed");
     return failures != 0;
 }

@@ -1,7 +1,7 @@
 """The drive emulator: 2 x joints CiA 402 drive nodes on a CAN bus that run the plant on SYNC.
 
 It stands in for the rig's drives so the controller can be run over a real (or virtual) bus
-without motors.  All nodes share one ``_rt.Loop`` in plant-only mode, the very plant the
+without motors.  All nodes share one ``_rt.Plant``, the very plant the
 in-process simulator integrates, so a lock-step run over the bus reproduces ``bilateral
 simulate`` to the bit when the controller sends the same commands.
 
@@ -199,7 +199,7 @@ class DriveEmulator:
     SYNC (deterministic; the watchdog counts SYNC periods) or by the real time between SYNCs.
     ``faults``: injections (dicts as for :meth:`inject`) in force from power-on.
     ``history``: keep this many per-SYNC plant readings (``(k, t, readings)``, readings as
-    ``Loop.sense`` gives them) in :attr:`history` for tests; 0 keeps none."""
+    ``_rt.Plant.sense`` gives them) in :attr:`history` for tests; 0 keeps none."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, master_nodes: int | Sequence[int],
                  slave_nodes: int | Sequence[int], lockstep: bool = True, watchdog_ms: int = 50,
@@ -224,7 +224,7 @@ class DriveEmulator:
             raise ValueError(f"sensors.encoder.register_bits = {self.encoder_bits}: the TPDO "
                              f"carries a {P.ENCODER_WIRE_BITS}-bit encoder register (its top "
                              "byte echoes the SYNC counter)")
-        self._loop = _rt.Loop(model.loop_spec(cfg))
+        self._loop = _rt.Plant(model.loop_spec(cfg))
         self._n = n
         self._h = cfg.period / cfg.environment.substeps
         self._applied = array.array("d", bytes(8 * 2 * n))
