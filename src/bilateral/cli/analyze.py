@@ -1,0 +1,133 @@
+"""`bilateral analyze`: the stability report (eq. 21, the Kd rule, the exact limit per mode,
+the nonlinear check), stability maps and design suggestions.  Exit 3 when unstable."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import EXIT_OK, EXIT_REFUSED, ConfigError
+from .common import Progress, check_model, config_args, jsonable, writable
+
+
+def add_parser(sub) -> None:
+    a = sub.add_parser("analyze", help="stability: eq. 21, the exact limit, maps, suggestions")
+    config_args(a)
+    a.add_argument("--json", action="store_true", help="print one JSON object")
+    a.add_argument("--map", dest="maps", action="append", default=[], metavar="AXIS=LO:HI:N",
+                   help="map over a config key (or `period`); give one or two")
+    a.add_argument("--plot", metavar="PNG", help="where to draw the map (default map.png)")
+    a.add_argument("--suggest", action="store_true",
+                   help="largest period and largest Kp that keep the margin")
+    a.add_argument("--margin", type=float, default=0.8,
+                   help="design margin: keep T <= MARGIN * T_max (default 0.8)")
+    a.add_argument("--no-validate", action="store_true",
+                   help="skip the nonlinear simulations at 0.9 and 1.1 T_max")
+    a.set_defaults(func=cmd_analyze)
+
+
+def cmd_analyze(args) -> int:
+    import json
+
+    from .. import config as config_mod
+    from ..analysis import maps as stability_map
+    from ..analysis import stability
+
+    cfg = config_mod.load(args.config, args.overrides)
+    if args.plot:
+        writable(args.plot, "--plot")
+    check_model(cfg)
+    if not 0 < args.margin <= 1:
+        raise ConfigError("--margin", 1, "margin", f"must be in (0, 1], got {args.margin:g}")
+    axes = [stability_map.Axis.parse(m, i + 1) for i, m in enumerate(args.maps)]
+    if len(axes) > 2:
+        raise ConfigError("--map", 3, axes[2].key, "at most two --map axes")
+    for i, ax in enumerate(axes):
+        stability_map.check_axis(cfg, ax, i + 1)
+
+    report = stability.analyze(cfg, validate=not args.no_validate)
+    if args.suggest:
+        report["suggest"] = stability_map.suggest(cfg, args.margin)
+    if axes:
+        report["map"] = _run_maps(cfg, axes, args.plot or "map.png", quiet=args.json)
+    if args.json:
+        print(json.dumps(jsonable(report), indent=2))
+    else:
+        _print_analysis(cfg, report)
+    return EXIT_OK if report["stable"] else EXIT_REFUSED
+
+
+def _run_maps(cfg, axes, plot_path, quiet=False) -> dict:
+    from ..analysis import maps as sm
+
+    total = axes[0].n * (axes[1].n if len(axes) == 2 else 1)
+    bar = Progress(total, "map", enabled=not quiet, after_s=0.0)
+    if len(axes) == 2:
+        rho, m21 = sm.map_2d(cfg, axes[0], axes[1], bar.update)
+        bar.close()
+        sm.plot_2d(plot_path, cfg, axes[0], axes[1], rho, m21)
+        stable = np.isfinite(rho) & (rho < 1)
+        return {"axes": [a.key for a in axes], "points": total, "plot": str(plot_path),
+                "stable_fraction": float(stable.mean())}
+    values, eq21 = sm.map_1d(cfg, axes[0], bar.update)
+    bar.close()
+    sm.plot_1d(plot_path, cfg, axes[0], values, eq21)
+    return {"axes": [axes[0].key], "points": total, "plot": str(plot_path),
+            "x": axes[0].values.tolist(),
+            ("spectral_radius" if axes[0].key == "period" else "T_max"):
+                {m: [None if not np.isfinite(x) else float(x) for x in v]
+                 for m, v in values.items()},
+            "eq21_T_max": [None if not np.isfinite(x) else float(x) for x in eq21]}
+
+
+
+def _ms(t) -> str:
+    return "none found" if t is None else f"{t * 1e3:.5g} ms"
+
+
+def _print_analysis(cfg, r: dict) -> None:
+    p = print
+    p(f"{cfg.name} (config {cfg.hash()}): period {cfg.period * 1e3:g} ms")
+    e = r["eq21_T_max"]
+    p("  eq. 21, the paper's bound b > Kp T + 2Kd - 2Pe - 2Kv:")
+    p(f"      T < {_ms(e['master'])} (master), {_ms(e['slave'])} (slave): "
+      f"{'holds' if e['holds_at_period'] else 'violated'} at {cfg.period * 1e3:g} ms")
+    for a in r["eq21_assumptions"]:
+        p(f"      - {a}")
+    k = r["kd_rule"]
+    p(f"  Kd rule Kd >= (nu/2) Kp with nu = (d1 + d2) T = {k['nu'] * 1e3:g} ms: "
+      f"Kd = {k['kd']:g} {'>=' if k['ok'] else '<'} {k['kd_min']:.4g}: "
+      f"{'ok' if k['ok'] else 'VIOLATED'}")
+    p("  exact limit of the configured loop:")
+    p(f"      {'mode':<18}{'rho at T':>12}  {'T_max':>16}  re-stabilising windows above T_max")
+    for m, d in r["modes"].items():
+        t = _ms(d["T_max"]) if d["T_max"] is not None else f"> {d['scan'][1] * 1e3:.4g} ms"
+        if d["T_max_note"] == "unstable at every scanned period":
+            t = "unstable at all T"
+        w = ", ".join(f"{lo * 1e3:.4g}-{hi * 1e3:.4g} ms"
+                      for lo, hi in d["stable_windows_above_T_max"]) or "-"
+        p(f"      {m:<18}{d['spectral_radius']:>12.6f}  {t:>16}  {w}")
+    for a in r["exact_assumptions"]:
+        p(f"      - {a}")
+    p(f"  verdict: {'STABLE' if r['stable'] else 'UNSTABLE'}: {r['verdict']}")
+    if r.get("validation"):
+        p(f"  validation, full nonlinear simulation in mode {r['critical_mode']} "
+          "from a 0.1 rad master-slave offset:")
+        for v in r["validation"]:
+            if v["agrees_with_linear"] is None:
+                p(f"      {v['factor']:g} T_max: not run: {v['measure']}")
+                continue
+            agree = "agrees with" if v["agrees_with_linear"] else "DISAGREES with"
+            p(f"      {v['factor']:g} T_max = {v['period'] * 1e3:.4g} ms "
+              f"(rho {v['spectral_radius']:.6f}):"
+              f" {v['outcome']} over {v['periods']} periods; {v['measure']}; {agree} the "
+              "linear analysis")
+    if "suggest" in r:
+        s = r["suggest"]
+        p(f"  suggestions (keep T <= {s['margin']:g} T_max):")
+        p(f"      largest period: {_ms(s['period'])}")
+        kp = f"{s['kp']:.5g}" if s["kp"] is not None else s["kp_note"]
+        p(f"      largest Kp at {cfg.period * 1e3:g} ms: {kp}")
+    if "map" in r:
+        p(f"  map: {' x '.join(r['map']['axes'])}, {r['map']['points']} points -> "
+          f"{r['map']['plot']}")
+
