@@ -1,6 +1,7 @@
-"""What a run reads from, or holds on, the host it runs on: the kernel's preemption model
-(reported at start-up and in the trace), the /dev/cpu_dma_latency hold, and where the control
-socket lives by default (the user's runtime directory)."""
+"""What a run reads from, or holds on, the host it runs on: the kernel's preemption model,
+the /dev/cpu_dma_latency hold, the start-up report of what the host granted the loop (in the
+log and the trace), and where the control socket lives by default (the user's runtime
+directory)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,10 @@ import os
 import platform
 import struct
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:   # `bilateral ctl` imports this module for the socket path: keep it light
+    from ..config import Config
 
 
 def default_socket_path() -> str:
@@ -49,3 +54,32 @@ class DmaLatencyHold:
         if self.fd is not None:
             os.close(self.fd)
             self.fd = None
+
+
+def startup_report(cfg: Config, info: dict[str, Any], dma_status: str,
+                   gate_message: str) -> dict[str, Any]:
+    """What the loop got, from the runner's start-up ``info``: scheduler, memory lock, CPU,
+    DMA latency, timer slack, kernel preemption, how it waits (spin or sleep), and the
+    gate's verdict."""
+    policy = {0: "SCHED_OTHER", 1: "SCHED_FIFO", 2: "SCHED_RR"}.get(info["policy"],
+                                                                      str(info["policy"]))
+    sched = f"{policy} priority {info['priority']}"
+    if info["rt_fallback"]:
+        sched = (f"SCHED_OTHER: SCHED_FIFO {cfg.rt.priority} was REFUSED "
+                 f"({os.strerror(info['sched_errno'])}); running WITHOUT real-time scheduling")
+    return {
+        "scheduler": sched,
+        "real_time": not info["rt_fallback"] and info["policy"] == 1,
+        "memory_lock": ("locked (mlockall)" if info["mlocked"] else
+                        f"not locked ({os.strerror(info['mlock_errno'])})"
+                        if cfg.rt.lock_memory else "not requested"),
+        "cpu": (f"pinned to CPU {info['cpu']}" if info["affinity"] else
+                f"not pinned ({os.strerror(info['affinity_errno'])})" if info["cpu"] >= 0
+                else f"any of {os.cpu_count()} CPUs"),
+        "dma_latency": dma_status,
+        "timer_slack": "1 ns (loop thread)",
+        "kernel_preemption": kernel_preemption(),
+        "spin": (f"spin the last {cfg.rt.spin_us:g} us" if cfg.rt.spin_us > 0
+                 else "sleep (clock_nanosleep, absolute)"),
+        "gate": gate_message,
+    }

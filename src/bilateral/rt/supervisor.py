@@ -40,7 +40,7 @@ from ..trace import TraceWriter
 from . import drain, faults
 from .commands import LIVE_KEYS, Commands
 from .control_server import JsonLineServer, SocketInUse
-from .host import DmaLatencyHold, default_socket_path, kernel_preemption
+from .host import DmaLatencyHold, default_socket_path, kernel_preemption, startup_report
 
 if TYPE_CHECKING:
     from ..trace.staging import StagedOutput
@@ -51,7 +51,8 @@ __all__ = ["LIVE_KEYS", "RUN_CHUNK_SECONDS", "STOP_PERIODS", "DmaLatencyHold", "
            "Supervisor", "default_socket_path", "kernel_preemption", "max_stall"]
 
 # A SIGKILL loses the chunk in progress plus what the drain had not yet taken: 0.2 s of
-# samples + one drain interval keeps the 0.25 s bound of docs/traces.md (bench/bench_sigkill.py)
+# samples + one drain interval (drain.DRAIN_INTERVAL_S) keeps the 0.25 s bound of
+# docs/traces.md (bench/bench_sigkill.py)
 RUN_CHUNK_SECONDS = 0.2
 BUS_GONE = next(k for k, v in faults.CAN_CAUSES.items() if v.startswith("bus gone"))
 STOP_PERIODS = 5          # zero-command periods before the loop ends on a stop
@@ -194,28 +195,7 @@ class Supervisor:
         assert self.rt is not None and self.writer is not None   # armed
         info = self.rt.start()
         self.t0 = time.monotonic()
-        policy = {0: "SCHED_OTHER", 1: "SCHED_FIFO", 2: "SCHED_RR"}.get(info["policy"],
-                                                                          str(info["policy"]))
-        sched = f"{policy} priority {info['priority']}"
-        if info["rt_fallback"]:
-            sched = (f"SCHED_OTHER: SCHED_FIFO {self.cfg.rt.priority} was REFUSED "
-                     f"({os.strerror(info['sched_errno'])}); running WITHOUT real-time scheduling")
-        self.startup = {
-            "scheduler": sched,
-            "real_time": not info["rt_fallback"] and info["policy"] == 1,
-            "memory_lock": ("locked (mlockall)" if info["mlocked"] else
-                            f"not locked ({os.strerror(info['mlock_errno'])})"
-                            if self.cfg.rt.lock_memory else "not requested"),
-            "cpu": (f"pinned to CPU {info['cpu']}" if info["affinity"] else
-                    f"not pinned ({os.strerror(info['affinity_errno'])})" if info["cpu"] >= 0
-                    else f"any of {os.cpu_count()} CPUs"),
-            "dma_latency": self.dma.status,
-            "timer_slack": "1 ns (loop thread)",
-            "kernel_preemption": kernel_preemption(),
-            "spin": (f"spin the last {self.cfg.rt.spin_us:g} us" if self.cfg.rt.spin_us > 0
-                     else "sleep (clock_nanosleep, absolute)"),
-            "gate": self.gate.message,
-        }
+        self.startup = startup_report(self.cfg, info, self.dma.status, self.gate.message)
         # as metadata too, written now: a trace cut off by a crash still says what it ran on
         self.writer.add_metadata("startup", {k: str(v) for k, v in self.startup.items()})
         self.state = "running"
