@@ -28,7 +28,8 @@ from trace_rows import CONFIG, bits, make_rows
 from bilateral import config, record, sim
 from bilateral.inspect import summary as run_summary
 from bilateral.trace import Problem, TraceScan, TraceWriter, iter_rows, read_trace
-from bilateral.trace.check import check, recover
+from bilateral.trace.check import check
+from bilateral.trace.recover import recover
 
 K = record.index("k")
 T = record.index("t")

@@ -111,7 +111,7 @@ class Comparison:
     # (column, why) of each field not compared: absent truth, or not selected
     left_out: list[tuple[str, str]] = field(default_factory=list)
     # while comparing: per trace, which compared columns held any number in a matched period
-    seen: list | None = field(default=None, repr=False)
+    seen: list[np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def differing(self) -> list[FieldDiff]:
@@ -303,6 +303,7 @@ def compare(path_a, path_b, tolerance: float = 0.0, fields="present") -> Compari
 
 
 def _leave_out_absent_truth(cmp: Comparison) -> None:
+    assert cmp.seen is not None  # compare() fills it in before it calls this
     keep, gone = [], []
     for f, seen_a, seen_b in zip(cmp.fields, *cmp.seen, strict=True):
         if _base(f.name) in TRUTH_FIELDS and not (seen_a and seen_b):
@@ -334,6 +335,7 @@ def _update(cmp: Comparison, sa, sb, cols_a, cols_b, ik, it) -> None:
         return
     A = sa[ia][:, cols_a]
     B = sb[ib][:, cols_b]
+    assert cmp.seen is not None  # compare() fills it in before it calls this
     cmp.seen[0] |= ~np.isnan(A).all(axis=0)
     cmp.seen[1] |= ~np.isnan(B).all(axis=0)
     with np.errstate(invalid="ignore", over="ignore"):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import io
 import os
 import stat
 import time
@@ -67,7 +68,7 @@ class StagedOutput:
         self.target = Path(target)
         self.path = staging_path(self.target)
         self.kept_aside: Path | None = None
-        self.file = None
+        self.file: io.BufferedWriter | None = None
         self.final: Path | None = None
 
     def open(self) -> StagedOutput:
