@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bilateral import config, model, record, sim
-from bilateral.analysis import stability
+from bilateral.analysis import linear_loop, stability
 from bilateral.analysis.stability import LinearLoop
 
 # ---- a second construction: python-control blocks --------------------------------------------
@@ -348,7 +348,7 @@ def test_map_2d_png(tmp_path):
 
 def _states(cfg, rows, loop):
     """The analysis' state vector rebuilt from the C loop's records, column by column."""
-    L = stability._Layout(loop)
+    L = linear_loop._Layout(loop)
     c = lambda f, side: rows[:, record.index(f, side)]  # noqa: E731
 
     def ago(a, d):

@@ -103,7 +103,7 @@ def _sane(reply: dict) -> bool:
 def _work(req: dict) -> dict:
     from .. import config
     from ..errors import ConfigError
-    from . import stability
+    from .gate import gate
 
     key, value = str(req["key"]), str(req["value"])
     try:
@@ -114,7 +114,7 @@ def _work(req: dict) -> dict:
         new = config.with_overrides(cfg, [f"{key}={value}"])
     except ConfigError as e:
         return {"ok": False, "reason": "bad_input", "error": f"{LABEL}: {e.key}: {e.problem}"}
-    g = stability.gate(new)
+    g = gate(new)
     if not g.ok:
         return {"ok": False, "reason": "refused",
                 "error": f"refused by the stability gate: {g.message}"}

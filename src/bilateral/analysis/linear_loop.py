@@ -1,0 +1,249 @@
+"""The exact linear model of the configured loop: the closed loop x[k+1] = A x[k] of the
+sampled system per mode, and its spectrum.
+
+Built state by state from the same model the C loop runs (exact ZOH plants, delay lines, the
+configured velocity estimator with its filter state, the actuation timing, the operator's
+spring-damper, the wall as a spring while in contact), for every mode the rig can be in.
+Left out, and said so in every report (``ASSUMPTIONS_EXACT``): encoder quantisation, sensor
+noise, command saturation, and the wall's one-sidedness (each mode is linear; switching
+between them is not analysed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .. import model
+from ..config import Config
+
+MODES = ("held-free", "held-contact", "released-free", "released-contact")
+ASSUMPTIONS_EXACT = (
+    "linear model of the configured loop: exact ZOH plants, delay lines, velocity estimator "
+    "and filter states, actuation timing, operator spring-damper, wall as a spring in contact",
+    "left out: encoder quantisation, sensor noise, command saturation, the wall's "
+    "one-sidedness (each mode is analysed as a linear system)",
+    "delays are whole samples, so they scale with the period",
+    "in a mode with no grounding spring (operator released, slave free) the rigid-body "
+    "drift of both sides together is an equilibrium, not an instability, and is factored out",
+)
+MARGINAL = 1e-9      # spectral radius this close to 1 counts as not asymptotically stable
+
+
+@dataclass(frozen=True)
+class LinearLoop:
+    """What the exact analysis needs of a Config; periods are supplied per evaluation."""
+
+    m_m: float
+    b_m: float
+    m_s: float
+    b_s: float
+    kp: float
+    kv: float
+    kd: float
+    pe: float
+    alpha: float
+    d1: int
+    d2: int
+    velocity: str
+    cutoff: float | None
+    actuation: str
+    op_k: float
+    op_b: float
+    wall_k: float
+    wall_b: float
+    has_wall: bool
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> LinearLoop:
+        c, w = cfg.controller, cfg.environment.wall
+        return cls(
+            m_m=cfg.plant.master.mass, b_m=cfg.plant.master.damping,
+            m_s=cfg.plant.slave.mass, b_s=cfg.plant.slave.damping,
+            kp=c.kp, kv=c.kv, kd=c.kd, pe=c.pe, alpha=c.alpha,
+            d1=c.delay.forward, d2=c.delay.backward, velocity=c.velocity,
+            cutoff=c.filter_cutoff, actuation=c.actuation,
+            op_k=cfg.operator.stiffness, op_b=cfg.operator.damping,
+            wall_k=w.stiffness if w else 0.0, wall_b=w.damping if w else 0.0,
+            has_wall=w is not None,
+        )
+
+    def modes(self) -> tuple[str, ...]:
+        """The modes the rig can be in: contact only exists when a wall is configured."""
+        return tuple(m for m in MODES if self.has_wall or not m.endswith("contact"))
+
+    def max_period(self) -> float:
+        """Largest period the model is defined for (the filter needs its cutoff < Nyquist)."""
+        if self.velocity == "filtered":
+            return 0.5 / self._cutoff() * (1 - 1e-9)
+        return math.inf
+
+    def _cutoff(self) -> float:
+        # the config requires a cutoff with the filtered estimator (config.checks)
+        assert self.cutoff is not None, "velocity 'filtered' without a filter_cutoff"
+        return self.cutoff
+
+
+class _Layout:
+    """Indices of the closed-loop state vector x[k] (the state just before sample k)."""
+
+    def __init__(self, loop: LinearLoop):
+        n = 0
+
+        def take(count):
+            nonlocal n
+            idx = list(range(n, n + count))
+            n += count
+            return idx
+
+        self.qm, self.vm, self.qs, self.vs = take(4)
+        # the states a configuration has no use for are None
+        self.pm: int | None
+        self.ps: int | None
+        self.fm: int | None
+        self.fs: int | None
+        self.um: int | None
+        self.us: int | None
+        uses_prev = loop.velocity in ("difference", "filtered")
+        self.pm, self.ps = take(2) if uses_prev else (None, None)      # previous positions
+        self.fm, self.fs = take(2) if loop.velocity == "filtered" else (None, None)
+        self.line_qm = take(loop.d1)   # master samples k-1 .. k-d1 on the way to the slave
+        self.line_vm = take(loop.d1)
+        self.line_qs = take(loop.d2)
+        self.line_vs = take(loop.d2)
+        self.um, self.us = take(2) if loop.actuation == "next_sample" else (None, None)
+        self.n = n
+
+    def rigid_body(self, alpha: float) -> np.ndarray:
+        """Both sides displaced together (slave by alpha times the master): eq. 18 sees no
+        error, so in a mode with nothing grounding the sides this is an equilibrium."""
+        e = np.zeros(self.n)
+        for i in [self.qm, self.pm, *self.line_qm]:
+            if i is not None:
+                e[i] = 1.0
+        for i in [self.qs, self.ps, *self.line_qs]:
+            if i is not None:
+                e[i] = alpha
+        return e
+
+
+@lru_cache(maxsize=4096)
+def _plant(m, b, k, bg, T):
+    # modes share plants (held/released master, free/contact slave) at the same period
+    return model.zoh(*model.side_matrices(m, b, k, bg), T)
+
+
+def plant_matrices(loop: LinearLoop, T: float, mode: str):
+    """(Phi, Gamma) of master and slave over one period in a mode."""
+    held = mode.startswith("held")
+    contact = mode.endswith("contact")
+    pm = _plant(loop.m_m, loop.b_m, loop.op_k if held else 0.0, loop.op_b if held else 0.0, T)
+    ps = _plant(loop.m_s, loop.b_s, loop.wall_k if contact else 0.0,
+                loop.wall_b if contact else 0.0, T)
+    return pm, ps
+
+
+def closed_loop(loop: LinearLoop, T: float, mode: str, plants=None):
+    """x[k+1] = A x[k] for the configured loop in ``mode`` at period T.
+
+    Returns (A, e): e is the rigid-body direction, an exact eigenvector with eigenvalue 1,
+    when no spring grounds the sides, else None.  Built row by row from the same
+    per-sample equations as rt_ext/controller.c, with quantisation and saturation left out.
+    """
+    L = _Layout(loop)
+    n = L.n
+    (phi_m, gam_m), (phi_s, gam_s) = plants or plant_matrices(loop, T, mode)
+
+    def unit(i):
+        r = np.zeros(n)
+        r[i] = 1.0
+        return r
+
+    qm, vm, qs, vs = unit(L.qm), unit(L.vm), unit(L.qs), unit(L.vs)
+
+    def estimate(q, v, prev, filt):
+        if loop.velocity == "exact":
+            return v
+        vd = (q - unit(prev)) / T
+        if loop.velocity == "difference":
+            return vd
+        a = model.filter_pole(loop._cutoff(), T)
+        return a * unit(filt) + (1.0 - a) * vd
+
+    est_m = estimate(qm, vm, L.pm, L.fm)
+    est_s = estimate(qs, vs, L.ps, L.fs)
+    # what arrives over the channel: the sample sent d periods ago
+    qm_d = unit(L.line_qm[-1]) if loop.d1 else qm
+    vm_d = unit(L.line_vm[-1]) if loop.d1 else est_m
+    qs_d = unit(L.line_qs[-1]) if loop.d2 else qs
+    vs_d = unit(L.line_vs[-1]) if loop.d2 else est_s
+
+    a_ = loop.alpha
+    tau_m = (-loop.kv * (est_m - vs_d / a_) - (loop.kd + loop.pe) * est_m
+             - loop.kp * (qm - qs_d / a_))
+    tau_s = (-loop.kv * (est_s - a_ * vm_d) - (loop.kd + loop.pe) * est_s
+             - loop.kp * (qs - a_ * qm_d))
+    if loop.actuation == "next_sample":
+        app_m, app_s = unit(L.um), unit(L.us)
+    else:
+        app_m, app_s = tau_m, tau_s
+
+    A = np.zeros((n, n))
+    A[[L.qm, L.vm]] = phi_m @ np.vstack([qm, vm]) + np.outer(gam_m, app_m)
+    A[[L.qs, L.vs]] = phi_s @ np.vstack([qs, vs]) + np.outer(gam_s, app_s)
+    if L.pm is not None:
+        A[L.pm], A[L.ps] = qm, qs
+    if L.fm is not None:
+        A[L.fm], A[L.fs] = est_m, est_s
+    for line, newest in ((L.line_qm, qm), (L.line_vm, est_m), (L.line_qs, qs), (L.line_vs, est_s)):
+        if line:
+            A[line[0]] = newest
+            for i in range(1, len(line)):
+                A[line[i]] = unit(line[i - 1])
+    if L.um is not None:
+        A[L.um], A[L.us] = tau_m, tau_s
+
+    # Decided from the structure, not from A e == e numerically: a spring of 1e-200 does
+    # ground the sides, and then the eigenvalue near 1 is real (if absurdly slow).
+    held, contact = mode.startswith("held"), mode.endswith("contact")
+    if (held and loop.op_k > 0) or (contact and loop.wall_k > 0):
+        return A, None
+    return A, L.rigid_body(loop.alpha)
+
+
+def spectrum(A: np.ndarray, e: np.ndarray | None) -> np.ndarray:
+    """Eigenvalues of A, with the rigid-body eigenvalue 1 factored out when e is given.
+
+    In an orthonormal basis [e/|e|, Q], A is block upper-triangular (A e = e), so the rest
+    of the spectrum is that of the lower-right block: exact, no guessing which 1 to drop."""
+    if e is None:
+        return np.linalg.eigvals(A)
+    n = len(e)
+    basis, _ = np.linalg.qr(np.column_stack([e, np.eye(n)]))
+    B = basis[:, :n]
+    if B[:, 0] @ e < 0:
+        B[:, 0] = -B[:, 0]
+    Ab = B.T @ A @ B
+    return np.linalg.eigvals(Ab[1:, 1:])
+
+
+def spectral_radius(loop: LinearLoop, T: float, mode: str, plants=None) -> float:
+    try:
+        A, e = closed_loop(loop, T, mode, plants)
+    except model.ModelError:
+        return math.inf  # no finite discrete model at this period: certainly not stable
+    if not np.isfinite(A).all():
+        return math.inf
+    lam = spectrum(A, e)
+    return float(np.max(np.abs(lam))) if len(lam) else 0.0
+
+
+def is_stable(rho: float) -> bool:
+    """Asymptotically stable.  An eigenvalue within MARGINAL of the unit circle is not: a
+    structural integrator (Kp = 0 leaves a side's position free) sits at 1 +- 1e-16, and
+    treating its rounding as stable or unstable would make noise of the answer."""
+    return rho < 1.0 - MARGINAL
+
