@@ -1,5 +1,6 @@
 """CANopen drives: the wire protocol (``protocol``), drive set-up with ``canopen``
-(``drives``), python-can's virtual bus (``vbus``) and the hub behind it (``hub``)."""
+(``drives``), python-can's virtual bus (``vbus``), the hub process behind it (``hub``) and
+what the two say to each other (``hub_protocol``)."""
 
 from __future__ import annotations
 

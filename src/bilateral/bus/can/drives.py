@@ -155,17 +155,20 @@ class Drives:
 
     def setup(self) -> list[DriveInfo]:
         """NMT pre-operational, identity by SDO, heartbeat and watchdog, CiA 402 enable."""
-        c = self.cfg.can
+        c, net, encoder = self.cfg.can, self.network, self.cfg.sensors.encoder
+        assert net is not None, "open() first"
+        assert encoder is not None   # the config requires one for driver: can
         self._sdo(0, "NMT pre-operational",
-                  lambda: self.network.nmt.send_command(p.NMT_PRE_OPERATIONAL))
+                  lambda: net.nmt.send_command(p.NMT_PRE_OPERATIONAL))
         time.sleep(0.02)
-        enc_bits = self.cfg.sensors.encoder.register_bits
+        enc_bits = encoder.register_bits
         self.info = []
         for side, j, node in self._sides():
             sdo = self.nodes[node].sdo
-            ident = [self._hello(side, j, node)]
-            ident += [self._sdo(node, f"read identity 0x1018:{s}",
-                                lambda s=s, sdo=sdo: sdo[p.OD_IDENTITY][s].raw) for s in (2, 3, 4)]
+            vendor = self._hello(side, j, node)
+            product, revision, serial = (
+                self._sdo(node, f"read identity 0x1018:{s}",
+                          lambda s=s, sdo=sdo: sdo[p.OD_IDENTITY][s].raw) for s in (2, 3, 4))
             bits = self._sdo(node, "read encoder bits 0x2011",
                              lambda sdo=sdo: sdo[p.OD_ENCODER_BITS].raw)
             if bits > p.ENCODER_WIRE_BITS:
@@ -180,10 +183,10 @@ class Drives:
             self._sdo(node, "write watchdog 0x2010",
                       lambda sdo=sdo: setattr(sdo[p.OD_RPDO_WATCHDOG_MS], "raw",
                                               c.drive_watchdog_ms))
-            self.info.append(DriveInfo(side, j, node, *ident, bits))
+            self.info.append(DriveInfo(side, j, node, vendor, product, revision, serial, bits))
         for _, _, node in self._sides():
             self._enable(node)
-        self._sdo(0, "NMT start", lambda: self.network.nmt.send_command(p.NMT_START))
+        self._sdo(0, "NMT start", lambda: net.nmt.send_command(p.NMT_START))
         time.sleep(0.02)
         return self.info
 
@@ -214,14 +217,16 @@ class Drives:
 
     def take_over(self) -> int:
         """Stop canopen's reader, keep only the loop's frames, return the bus's fd."""
-        self.network.notifier.stop(1.0)
-        self.network.notifier = None
+        net, bus = self.network, self.bus
+        assert net is not None and net.notifier is not None and bus is not None, "open() first"
+        net.notifier.stop(1.0)
+        net.notifier = None
         ids = [p.TPDO1_BASE + n for n in self.master_nodes + self.slave_nodes]
         ids += [p.EMCY_BASE + n for n in self.master_nodes + self.slave_nodes]
-        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
-        while self.bus.recv(0.0) is not None:  # what came before the loop is not the loop's
+        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+        while bus.recv(0.0) is not None:  # what came before the loop is not the loop's
             pass
-        fd = self.bus.fileno()
+        fd = bus.fileno()
         if fd is None or fd < 0:
             raise DriveError(f"can: interface {self.cfg.can.interface!r} has no file descriptor "
                              "for the real-time loop (use socketcan or bilateral)")

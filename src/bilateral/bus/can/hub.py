@@ -3,29 +3,8 @@
 This kernel has no vcan, so the virtual bus (``bilateral.bus.can.vbus``) needs something that
 plays the role of the kernel's CAN core: one process per channel that every node connects to
 and that fans each frame out to the other nodes.  ``BilateralVirtualBus`` starts it on demand;
-running it by hand (in the foreground) is only useful for debugging.
-
-Address: the Linux *abstract* Unix socket ``"\\0bilateral-vcan-" + CHANNEL``, SOCK_SEQPACKET.
-Abstract names vanish with the process that bound them, so a crashed hub leaves nothing stale
-behind, and bind() settles the race between nodes that each started a hub: the loser gets
-EADDRINUSE and exits.
-
-Wire protocol (one SOCK_SEQPACKET message each; JSON objects are UTF-8):
-
-* Each node opens two connections.  The *control* connection starts with
-  ``{"op": "hello", "v": 1, "receive_own_messages": bool, "filters": [[can_id, can_mask,
-  extended], ...] | null}`` and gets ``{"ok": true, "id": N, "token": HEX, "hub_pid": P}``.
-* The *data* connection's first message is ``{"op": "attach", "v": 1, "token": HEX}``; the hub
-  answers on it with ``{"ok": true, "id": N}``.  From then on every message in either direction
-  is exactly one 16-byte Linux ``struct can_frame`` (``<IB3x8s``), nothing else, so C code can
-  read()/write() the socket as it would a CAN_RAW socket.
-* Later control requests, each answered by one reply ``{"ok": true, ...}`` or
-  ``{"ok": false, "error": TEXT}``: ``set`` (``receive_own_messages`` and/or ``filters``),
-  ``stats`` (this node's ``sent``/``received``/``dropped``/``invalid``), ``hub`` (all nodes), and
-  ``inject_error`` (``kind``: one of ``ERROR_FRAMES``).  Before acting on a control request the
-  hub first forwards whatever that node has already written on its data connection, so a
-  request is ordered after the node's earlier frames (stats count them; an injected error
-  follows them).
+running it by hand (in the foreground) is only useful for debugging.  The address, handshake
+and control requests the nodes use are in ``hub_protocol``.
 
 Delivery is vcan's: a frame reaches every other node whose filters accept it (its sender too
 if it asked for its own messages), and all nodes see frames in the one order the hub handled
@@ -39,7 +18,9 @@ socket's send buffer (``SNDBUF_BYTES``, a few hundred frames), like a CAN_RAW so
 buffer.
 
 This module must stay stdlib-only and quick to import: it is started from a node's
-constructor.
+constructor.  It holds both the forwarding core (``Hub``) and the process around it (bind,
+detach, priority, ``main``): ``python -m bilateral.bus.can.hub`` is the name the nodes start
+and look for, and the process part is only the few functions that start the core.
 """
 
 from __future__ import annotations
@@ -54,46 +35,21 @@ import socket
 import struct
 import sys
 import time
+from typing import Any
 
-from .protocol import CAN_FRAME
-
-PROTOCOL_VERSION = 1
-ADDRESS_PREFIX = b"\0bilateral-vcan-"
-MAX_CHANNEL_BYTES = 108 - len(ADDRESS_PREFIX)   # sun_path is 108 bytes
-FRAME_SIZE = CAN_FRAME.size                       # 16
-
-CAN_EFF_FLAG = 0x80000000
-CAN_RTR_FLAG = 0x40000000
-CAN_ERR_FLAG = 0x20000000
-CAN_SFF_MASK = 0x000007FF
-CAN_EFF_MASK = 0x1FFFFFFF
-CAN_MAX_DLEN = 8
-
-# <linux/can/error.h>
-CAN_ERR_DLC = 8
-CAN_ERR_CRTL = 0x00000004
-CAN_ERR_BUSOFF = 0x00000040
-CAN_ERR_RESTARTED = 0x00000100
-CAN_ERR_CRTL_RX_WARNING = 0x04
-CAN_ERR_CRTL_TX_WARNING = 0x08
-CAN_ERR_CRTL_RX_PASSIVE = 0x10
-CAN_ERR_CRTL_TX_PASSIVE = 0x20
-CAN_ERR_CRTL_ACTIVE = 0x40
-
-
-def _error_frame(cls: int, data1: int = 0) -> bytes:
-    return CAN_FRAME.pack(CAN_ERR_FLAG | cls, CAN_ERR_DLC, bytes([0, data1, 0, 0, 0, 0, 0, 0]))
-
-
-# What a SocketCAN driver delivers for each state change.  "bus-off" and "error-passive" are
-# the faults; the others exist so a test can bring the node back.
-ERROR_FRAMES = {
-    "bus-off": _error_frame(CAN_ERR_BUSOFF),
-    "error-passive": _error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE),
-    "error-warning": _error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING),
-    "error-active": _error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE),
-    "restarted": _error_frame(CAN_ERR_RESTARTED),
-}
+from .hub_protocol import (
+    CAN_MAX_DLEN,
+    CTL_MAX,
+    ERROR_FRAMES,
+    EXIT_IN_USE,
+    EXIT_LISTENING,
+    FRAME_SIZE,
+    PROTOCOL_VERSION,
+    Filters,
+    accepts,
+    address,
+    compile_filters,
+)
 
 # Requested hub-side send buffer per data connection; Linux doubles it, so 212992 bytes, its
 # usual default, about 280 queued frames.  Fixed rather than inherited so that how much a
@@ -102,71 +58,29 @@ SNDBUF_BYTES = 106496
 IDLE_EXIT_S = 2.0          # linger after the last node leaves, so back-to-back opens reuse us
 HANDSHAKE_TIMEOUT_S = 5.0  # a connection that never says hello/attach is dropped
 BATCH = 256                # frames taken from one node before looking at the others
-CTL_MAX = 1 << 16
 _DATA_RECV = 128           # > 16, so an oversized message (a canfd_frame, say) shows as such
 
-EXIT_LISTENING = 0
-EXIT_IN_USE = 3            # another hub holds the name: fine, connect to it
-
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
-
-
-def address(channel: str) -> bytes:
-    name = str(channel).encode()
-    if not name or b"\0" in name or len(name) > MAX_CHANNEL_BYTES:
-        raise ValueError(f"channel name must be 1..{MAX_CHANNEL_BYTES} bytes without NUL: "
-                         f"{channel!r}")
-    return ADDRESS_PREFIX + name
-
-
-def compile_filters(filters):
-    """Wire filters -> tuple of (can_id & mask, mask, want_eff) or None (= accept all).
-
-    ``want_eff`` is None when the filter has no "extended" key.  Matching mirrors python-can's
-    ``BusABC._matches_filters`` on the arbitration id as python-can's socketcan parser would
-    extract it (11 bits for standard frames, 29 for extended)."""
-    if not filters:
-        return None
-    out = []
-    for f in filters:
-        can_id, can_mask, ext = f
-        can_id, can_mask = int(can_id), int(can_mask)
-        want = None if ext is None else (CAN_EFF_FLAG if ext else 0)
-        out.append((can_id & can_mask, can_mask, want))
-    return tuple(out)
-
-
-def accepts(filters, word: int) -> bool:
-    if filters is None or word & CAN_ERR_FLAG:
-        return True
-    eff = word & CAN_EFF_FLAG
-    arb = word & (CAN_EFF_MASK if eff else CAN_SFF_MASK)
-    for can_id, mask, want in filters:
-        if want is not None and want != eff:
-            continue
-        if arb & mask == can_id:
-            return True
-    return False
 
 
 class _Client:
     __slots__ = ("id", "pid", "ctl", "data", "token", "own", "filters", "wire_filters",
                  "sent", "received", "dropped", "invalid")
 
-    def __init__(self, cid, pid, ctl, token):
+    def __init__(self, cid: int, pid: int, ctl: socket.socket, token: str):
         self.id, self.pid, self.ctl, self.token = cid, pid, ctl, token
-        self.data = None
+        self.data: socket.socket | None = None   # the data connection, once attached
         self.own = False
-        self.filters = None
-        self.wire_filters = None
+        self.filters: Filters = None
+        self.wire_filters: list | None = None     # as the node sent them, for `hub`
         self.sent = self.received = self.dropped = self.invalid = 0
 
-    def counters(self):
+    def counters(self) -> dict[str, int]:
         return {"sent": self.sent, "received": self.received, "dropped": self.dropped,
                 "invalid": self.invalid}
 
 
-def _peer_pid(sock) -> int:
+def _peer_pid(sock: socket.socket) -> int:
     try:
         creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
         return struct.unpack("3i", creds)[0]
@@ -180,11 +94,13 @@ class Hub:
         self.listener = listener
         self.idle_exit_s = idle_exit_s
         self.ep = select.epoll()
-        self.handlers = {}           # fd -> (kind, object)
-        self.pending = {}            # fd -> (socket, accepted at)
-        self.clients = {}            # id -> _Client
-        self.by_token = {}           # token -> _Client awaiting its data connection
-        self.receivers = []          # attached clients, in attach order
+        # fd -> (kind, object): the socket for "listen" and "pending", the _Client for "ctl"
+        # and "data"
+        self.handlers: dict[int, tuple[str, Any]] = {}
+        self.pending: dict[int, tuple[socket.socket, float]] = {}   # fd -> (socket, accepted at)
+        self.clients: dict[int, _Client] = {}     # id -> _Client
+        self.by_token: dict[str, _Client] = {}    # token -> _Client awaiting its data connection
+        self.receivers: list[_Client] = []        # attached clients, in attach order
         self.next_id = 1
         self.started = time.time()
         self.idle_since = time.monotonic()
@@ -192,17 +108,17 @@ class Hub:
         self._watch(listener, "listen", listener)
 
     # ---- bookkeeping ---------------------------------------------------------------------
-    def _watch(self, sock, kind, obj):
+    def _watch(self, sock: socket.socket, kind: str, obj: Any) -> None:
         self.handlers[sock.fileno()] = (kind, obj)
         self.ep.register(sock.fileno(), select.EPOLLIN)
 
-    def _unwatch(self, sock):
+    def _unwatch(self, sock: socket.socket) -> None:
         fd = sock.fileno()
         if fd >= 0 and self.handlers.pop(fd, None) is not None:
             self.ep.unregister(fd)
         sock.close()
 
-    def _remove(self, c: _Client):
+    def _remove(self, c: _Client) -> None:
         if self.clients.pop(c.id, None) is None:
             return
         self.by_token.pop(c.token, None)
@@ -215,10 +131,11 @@ class Hub:
             self.idle_since = time.monotonic()
 
     # ---- frames --------------------------------------------------------------------------
-    def broadcast(self, frame: bytes, sender=None):
+    def broadcast(self, frame: bytes, sender: _Client | None = None) -> None:
         word = int.from_bytes(frame[:4], "little")
-        dead = None
+        dead: list[_Client] | None = None
         for c in self.receivers:
+            assert c.data is not None   # receivers are the attached clients
             if c is sender and not c.own:
                 continue
             if c.filters is not None and not accepts(c.filters, word):
@@ -239,6 +156,7 @@ class Hub:
     def _pump(self, c: _Client, limit: int) -> None:
         """Forward up to ``limit`` frames that ``c`` has written, stopping when none are left."""
         data = c.data
+        assert data is not None   # pumped only once attached
         for _ in range(limit):
             try:
                 frame = data.recv(_DATA_RECV, socket.MSG_DONTWAIT)
@@ -322,11 +240,12 @@ class Hub:
                                       "hub_pid": os.getpid()}):
                 self._remove(c)
         elif op == "attach":
-            c = self.by_token.pop(req.get("token"), None)
-            if c is None or c.data is not None:
+            found = self.by_token.pop(req.get("token"), None)
+            if found is None or found.data is not None:
                 self._reply(sock, {"ok": False, "error": "unknown token"})
                 self._unwatch(sock)
                 return
+            c = found
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF_BYTES)
             c.data = sock
             self.handlers[fd] = ("data", c)

@@ -36,8 +36,8 @@ from typing import Any
 import can
 from can import BusABC, BusState, CanProtocol, Message
 
-from . import hub
-from .hub import (
+from . import hub_protocol as hub
+from .hub_protocol import (
     CAN_EFF_FLAG,
     CAN_EFF_MASK,
     CAN_ERR_BUSOFF,
@@ -302,6 +302,11 @@ class BilateralVirtualBus(BusABC):
         """From the error frames this node has received through ``recv()`` (a raw fd reader
         sees them too but does not update this)."""
         return self._state
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        # as BusABC's: the state follows the error frames; no node can set the channel's
+        raise NotImplementedError("Property is not implemented.")
 
     def _apply_filters(self, filters) -> None:
         wire = _wire_filters(filters)
