@@ -30,9 +30,12 @@ import statistics
 import struct
 import threading
 import time
+from typing import cast
 
 import can
 import numpy as np
+
+from bilateral.bus.can.vbus import BilateralVirtualBus
 
 WARMUP = 500
 WINDOW = 128
@@ -43,6 +46,11 @@ FRAME = struct.Struct("<IB3x8s")
 
 def _channel(tag):
     return f"bench{os.getpid()}-{tag}"
+
+
+def _open(channel) -> BilateralVirtualBus:
+    # through python-can's interface registry, as a user opens it; its factory says BusABC
+    return cast(BilateralVirtualBus, can.Bus(interface="bilateral", channel=channel))
 
 
 # ---- one node's half, for any transport --------------------------------------------------------
@@ -103,7 +111,7 @@ def _drive(node, n_ping, n_data):
 
 
 def _child(channel, raw, n_ping, n_data, conn):
-    bus = can.Bus(interface="bilateral", channel=channel)
+    bus = _open(channel)
     conn.send("ready")
     lat = _answer((_Raw if raw else _Api)(bus), n_ping, n_data)
     conn.send((lat, bus.stats()))
@@ -116,7 +124,7 @@ def run_bilateral(raw, n_ping, n_data, tag):
     here, there = ctx.Pipe()
     proc = ctx.Process(target=_child, args=(channel, raw, n_ping, n_data, there))
     proc.start()     # before our bus exists, so the child does not inherit its sockets
-    bus = can.Bus(interface="bilateral", channel=channel)
+    bus = _open(channel)
     here.recv()
     fps = _drive((_Raw if raw else _Api)(bus), n_ping, n_data)
     lat, child_stats = here.recv()
@@ -130,7 +138,7 @@ def run_virtual(n_ping, n_data, tag):
     channel = _channel(tag)
     a = can.Bus(interface="virtual", channel=channel)
     b = can.Bus(interface="virtual", channel=channel)
-    out = {}
+    out: dict[str, np.ndarray] = {}
     t = threading.Thread(target=lambda: out.update(lat=_answer(_Api(b), n_ping, n_data)))
     t.start()
     fps = _drive(_Api(a), n_ping, n_data)

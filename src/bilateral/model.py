@@ -112,6 +112,8 @@ def loop_spec(cfg: Config) -> dict:
     bp = op.force.breakpoints()
     if not all(math.isfinite(x) for x in (1.0 / T, 1.0 / c.alpha)):
         raise ModelError("period and alpha must have finite reciprocals")
+    if c.velocity == "filtered" and c.filter_cutoff is None:   # the config requires it
+        raise ModelError("velocity 'filtered' needs controller.filter_cutoff")
     enc = cfg.sensors.encoder
     fs = cfg.sensors.force
     return {
@@ -129,7 +131,8 @@ def loop_spec(cfg: Config) -> dict:
         "d1": c.delay.forward,
         "d2": c.delay.backward,
         "velocity": VELOCITY_CODES[c.velocity],
-        "filter_a": filter_pole(c.filter_cutoff, T) if c.velocity == "filtered" else 0.0,
+        "filter_a": (filter_pole(c.filter_cutoff, T)
+                     if c.velocity == "filtered" and c.filter_cutoff is not None else 0.0),
         "actuation": ACTUATION_CODES[c.actuation],
         "u_max": c.saturation if c.saturation is not None else 0.0,
         "has_encoder": int(enc is not None),

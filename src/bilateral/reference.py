@@ -8,6 +8,12 @@ require agreement to 1e-9 and in practice sees identical bits; the one intended 
 none: both set states below 1e-200 to zero the same way (``flush``).
 
 Not real-time: it allocates freely and runs about 50x slower than C.
+
+One file, over 500 lines, on purpose: it is the C core read in one place, in the C's order
+(the noise, force profile and plant of rt_ext/plant.c, the controller of controller.c, the
+loop of loop.c, one section each).  A change to the C is checked against its twin section
+here; spread over modules, the one sequence of operations that must match the C would be
+too.
 """
 
 from __future__ import annotations
@@ -55,7 +61,7 @@ def _mix(z: int) -> int:
 class Rng:
     def __init__(self, seed: int, stream: int):
         self.state = _mix(seed ^ _mix((stream + 1) & MASK64))
-        self.spare = None
+        self.spare: float | None = None   # the second normal of the last pair
 
     def next(self) -> int:
         self.state = (self.state + 0x9E3779B97F4A7C15) & MASK64
@@ -391,9 +397,9 @@ class Loop:
                        for j in range(n))
             if not fast:
                 self.engage_count += 1
-                i = float(self.engage_count)
+                count = float(self.engage_count)
                 for j in range(n):
-                    x = i / self.offset_periods[j]
+                    x = count / self.offset_periods[j]
                     self.offset[j] = (0.0 if x >= 1.0 else
                                       self.offset_start[j] * (1.0 - engage_profile(x)))
                 self.engaging = any(o != 0.0 for o in self.offset)

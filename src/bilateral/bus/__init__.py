@@ -14,9 +14,28 @@ name in the config's ``driver`` choices (``tests/test_contract.py`` checks they 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
+
+
+class DriveHandle(Protocol):
+    """What ``attach`` returns for a real bus: the run's drives, until ``close()``."""
+
+    @property
+    def info(self) -> Sequence[Any]:
+        """One entry per drive, as set up: node, side, joint, vendor, product, revision,
+        serial, encoder_bits."""
+
+    def release(self) -> None:
+        """After the loop: take the drives out of operation; never raises on a dead bus."""
+
+    def close(self) -> None:
+        """Let the bus go; never raises on a dead bus."""
+
+
+class Attach(Protocol):
+    def __call__(self, cfg: Any, loop: Any, lockstep: bool) -> DriveHandle | None: ...
 
 
 @dataclass(frozen=True)
@@ -31,10 +50,10 @@ class Driver:
     watchdog: Callable[[Any], float]
     # open the bus, set the drives up and hand the loop the bus; returns the drives' handle
     # (None for sim).  lockstep: the drives set the pace (simulate), not the clock.
-    attach: Callable[[Any, Any, bool], Any]
+    attach: Attach
 
 
-def _attach_can(cfg, loop, lockstep: bool):
+def _attach_can(cfg: Any, loop: Any, lockstep: bool) -> DriveHandle:
     from .can import attach
 
     return attach(cfg, loop, lockstep)

@@ -114,7 +114,7 @@ class Supervisor:
         self.staged: StagedOutput | None = None
         self.writer: TraceWriter | None = None
         self.rt: _rt.RealTime | None = None
-        self.drives: Any = None   # the driver's handle (bus.Driver.attach); None on sim
+        self.drives: bus.DriveHandle | None = None   # None on sim (bus.Driver.attach)
         self._drain_thread: threading.Thread | None = None
         self.write_error: str | None = None   # the trace could not be written: why
         self.trace_path: Path | None = None    # where the trace ended up
