@@ -22,7 +22,7 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
 from bilateral import config, record
-from bilateral.inspect import plots, summary
+from bilateral.inspect import accumulators, plots
 from bilateral.inspect import report as insp
 from bilateral.trace import TraceWriter, read_trace
 
@@ -122,7 +122,7 @@ def test_summary_matches_values_computed_from_the_samples(sim_trace):
     groups = []
     for i in entries:
         prev_exit = exits[exits < i]
-        if groups and len(prev_exit) and t[i] - t[prev_exit[-1]] <= summary.REBOUND_S:
+        if groups and len(prev_exit) and t[i] - t[prev_exit[-1]] <= accumulators.REBOUND_S:
             groups[-1].append(i)
         else:
             groups.append([i])

@@ -86,15 +86,15 @@ class Envelope:
 
     def series(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """name -> (t, y) drawn as a zig-zag through each bucket's min and max."""
-        t, lo, hi = (list(a) for a in (self.t, self.lo, self.hi))
+        ts, los, his = (list(a) for a in (self.t, self.lo, self.hi))
         if self.carry is not None and len(self.carry):
             c = self.carry
-            t.append(c[:1, 0])
-            lo.append(np.fmin.reduce(c[:, 1:], axis=0)[None])
-            hi.append(np.fmax.reduce(c[:, 1:], axis=0)[None])
-        if not t:
+            ts.append(c[:1, 0])
+            los.append(np.fmin.reduce(c[:, 1:], axis=0)[None])
+            his.append(np.fmax.reduce(c[:, 1:], axis=0)[None])
+        if not ts:
             return {k: (np.empty(0), np.empty(0)) for k in self.keys}
-        t, lo, hi = np.concatenate(t), np.concatenate(lo), np.concatenate(hi)
+        t, lo, hi = np.concatenate(ts), np.concatenate(los), np.concatenate(his)
         tt = np.repeat(t, 2)
         out = {}
         for i, k in enumerate(self.keys):

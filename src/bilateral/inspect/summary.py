@@ -23,6 +23,10 @@ half a step held on a plant of damping b moves it at up to 0.5 uV / b; an encode
 dither at the sampling rate reads as half a count per period.  The force sensor's 1 mN ADC
 step and its noise do not enter it: eq. 18 feeds no force back, so they move nothing (inspect
 uses them for the contact threshold of a trace without a wall).
+
+RunSummary and its verdict are one module of about 400 lines on purpose: the verdict reads
+the velocity windows the summary streams, and its rules (above) are one argument, best read
+in one place.  The streamed pieces it shares with the trace summary are in accumulators.py.
 """
 
 from __future__ import annotations
@@ -33,10 +37,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import _rt, record
-from ..rt import faults
+from .accumulators import Contacts, DelayedError, Faults
 
 WINDOW_S = 0.5           # velocity-RMS window
-REBOUND_S = 0.5          # contact re-entries within this of leaving count as one impact
 FINAL_FRACTION = 0.1     # the final stretch judged for settling (at least one window)
 SETTLE_FRACTION = 0.05
 POSITION_BOUND = 1.0e3   # rad; nothing on a teleoperator legitimately goes that far
@@ -47,185 +50,6 @@ SETTLE_TAUS = 3.0        # quiet time constants of the slowest linear mode neede
 COMMAND_STEP = 1e-6      # the command's resolution on the wire: int32 microvolts (plant.c)
 FORCE_STEP_N = 1e-3      # the force reading's step on the wire: int16 thousandths (plant.c)
 ABSOLUTE_FLOOR = 1e-9    # rad/s, when the config (and so the plant) is unknown
-
-
-class DelayedError:
-    """e[k] = gain * x[k - d] - y[k], streamed: RMS, max and where the max is.
-
-    The history is primed with the first sample, as the loop primes its delay lines, so the
-    error at start-up is what the controller actually saw.
-    """
-
-    def __init__(self, d: int, gain: float):
-        self.d, self.gain = int(d), float(gain)
-        self.hist: np.ndarray | None = None
-        self.sumsq, self.n = 0.0, 0
-        self.max, self.max_t, self.max_k = 0.0, None, None
-
-    def update(self, x: np.ndarray, y: np.ndarray, t: np.ndarray, k: np.ndarray,
-               mask: np.ndarray | None = None) -> None:
-        if self.hist is None:
-            self.hist = np.full(self.d, x[0])
-        xs = np.concatenate([self.hist, x])
-        e = self.gain * xs[: len(x)] - y
-        self.hist = xs[len(xs) - self.d:] if self.d else xs[:0]
-        good = np.isfinite(e) if mask is None else np.isfinite(e) & mask
-        if not good.any():
-            return
-        eg = np.where(good, e, 0.0)
-        self.sumsq += float(np.dot(eg, eg))
-        self.n += int(good.sum())
-        i = int(np.argmax(np.abs(eg)))
-        if abs(eg[i]) > self.max:
-            self.max, self.max_t, self.max_k = float(abs(eg[i])), float(t[i]), int(k[i])
-
-    def result(self) -> dict:
-        return {"rms": math.sqrt(self.sumsq / self.n) if self.n else None,
-                "max": self.max if self.n else None, "max_t": self.max_t, "max_k": self.max_k,
-                "samples": self.n}
-
-
-
-@dataclass
-class Impact:
-    t: float
-    k: int
-    speed: float
-    peak_force: float = 0.0
-    contacts: int = 1        # entries into the wall, rebounds included
-    time_in_contact: float = 0.0
-    last_exit_t: float = math.inf
-
-    def to_dict(self) -> dict:
-        return {"t": self.t, "k": self.k, "speed": self.speed, "peak_force": self.peak_force,
-                "contacts": self.contacts, "time_in_contact": self.time_in_contact}
-
-
-class Contacts:
-    """Wall impacts on the slave: entry speed and peak force, rebounds folded in.
-
-    With a wall in the config contact means q_s beyond it (the plant's own definition).  A
-    trace from hardware knows no wall position, so contact there is the environment force
-    above the force sensor's noise floor, which the config states up front (a threshold
-    learned from the run would need a second pass over the file).
-    """
-
-    def __init__(self, wall: float | None, period: float, force_floor: float):
-        self.wall, self.period, self.floor = wall, period, force_floor
-        self.impacts: list[Impact] = []
-        self.inside = False
-        self.prev_v = 0.0
-        self.peak_force = 0.0
-        self.periods_in_contact = 0
-        self.entry_speeds: list[float] = []   # every entry, rebounds included
-
-    def update(self, t, k, q, v, f) -> None:
-        if self.wall is not None:
-            inside = q > self.wall
-        else:
-            inside = (np.abs(f) > self.floor) & np.isfinite(f)
-        if not inside.any() and not self.inside:
-            self.prev_v = float(v[-1])
-            return
-        self.periods_in_contact += int(inside.sum())
-        prev = np.concatenate([[self.inside], inside[:-1]])
-        edges = np.flatnonzero(inside != prev)
-        af = np.abs(np.where(np.isfinite(f), f, 0.0))
-        # split the batch at each edge so peaks go to the impact they belong to
-        bounds = list(edges) + [len(t)]
-        start = 0
-        cur = self.impacts[-1] if self.impacts and self.inside else None
-        for b in bounds:
-            if cur is not None and b > start and inside[start]:
-                cur.peak_force = max(cur.peak_force, float(af[start:b].max()))
-                cur.time_in_contact += (b - start) * self.period
-                self.peak_force = max(self.peak_force, cur.peak_force)
-            if b == len(t):
-                break
-            if inside[b]:
-                speed = abs(float(v[b - 1] if b > 0 else self.prev_v))
-                self.entry_speeds.append(speed)
-                last = self.impacts[-1] if self.impacts else None
-                if last is not None and t[b] - last.last_exit_t <= REBOUND_S:
-                    last.contacts += 1
-                    cur = last
-                else:
-                    cur = Impact(float(t[b]), int(k[b]), speed)
-                    self.impacts.append(cur)
-            elif self.impacts:
-                self.impacts[-1].last_exit_t = float(t[b])
-                cur = None
-            start = b
-        self.inside = bool(inside[-1])
-        self.prev_v = float(v[-1])
-
-    def result(self) -> dict:
-        return {"method": "slave position beyond the wall" if self.wall is not None
-                else "environment force above the noise floor",
-                "wall": self.wall, "force_threshold": None if self.wall is not None else self.floor,
-                "impacts": [i.to_dict() for i in self.impacts],
-                "contacts": sum(i.contacts for i in self.impacts),
-                "time_in_contact": self.periods_in_contact * self.period,
-                "peak_force": self.peak_force}
-
-
-@dataclass
-class Fault:
-    t: float
-    k: int
-    word: int
-    names: str
-    periods_to_zero: int | None = None
-    cleared_t: float | None = None
-    cleared_k: int | None = None
-
-    def to_dict(self) -> dict:
-        return {"t": self.t, "k": self.k, "word": self.word, "names": self.names,
-                "periods_to_zero_command": self.periods_to_zero, "cleared_t": self.cleared_t,
-                "cleared_k": self.cleared_k}
-
-
-class Faults:
-    """Every fault onset in the rows' fault word, and when it cleared.
-
-    An onset is a period whose word gains a bit (a fault begins, or another cause joins one
-    already latched); it is cleared at the first later period whose word is 0 (the loop's
-    reset clears the whole word).  For each, how many periods later every command was zero.
-    """
-
-    def __init__(self, n_joints: int):
-        self.n = n_joints
-        self.faults: list[Fault] = []
-        self.prev = 0
-
-    def update(self, rows: np.ndarray) -> None:
-        if not len(rows):
-            return
-        n = self.n
-        k, t = rows[:, record.index("k")], rows[:, record.index("t")]
-        word = rows[:, record.index("fault")]
-        cmd = np.abs(rows[:, [record.index("command", s, j, n) for s in record.SIDES
-                              for j in range(n)]]).max(axis=1)
-        prev = np.concatenate([[self.prev], word[:-1]])
-        for i in np.flatnonzero(word != prev):
-            w, p = int(word[i]), int(prev[i])
-            if w & ~p:
-                self.faults.append(Fault(float(t[i]), int(k[i]), w, faults.describe(w)))
-            if w == 0:
-                for fl in self.faults:
-                    if fl.cleared_t is None:
-                        fl.cleared_t, fl.cleared_k = float(t[i]), int(k[i])
-        for fl in self.faults:
-            if fl.periods_to_zero is not None:
-                continue
-            start = max(0, int(np.searchsorted(k, fl.k)))
-            zero = np.flatnonzero(cmd[start:] == 0.0)
-            if len(zero):
-                fl.periods_to_zero = int(k[start + zero[0]] - fl.k)
-        self.prev = int(word[-1])
-
-    def result(self) -> list[dict]:
-        return [f.to_dict() for f in self.faults]
 
 
 @dataclass
@@ -250,7 +74,7 @@ class RunSummary:
     encoder_step: float | None = None
     measured: bool = False   # no plant truth (a real bus): judge on what the sensors saw
     damping: tuple[float, float] | None = None   # b of the master's and the slave's plant
-    # the linearised loop's slowest time constant per mode (stability.MODES; inf: unstable)
+    # the linearised loop's slowest time constant per mode (linear_loop.MODES; inf: unstable)
     decay_time: dict[str, float] | None = None
     release_t: float | None = None   # when the operator lets go (the held -> released mode)
     rows_seen: int = 0
@@ -428,7 +252,7 @@ class RunSummary:
         # over it: a linear instability near its boundary grows slowly, and may not reach the
         # settle threshold in time.  Judged on the relative velocity: both sides drifting
         # together is no instability.
-        tail = []
+        tail: list[_Window] = []
         for w in reversed(full):
             if w.f_hi - w.f_lo > 0 or w.engaging or (tail and w.f_hi != tail[-1].f_hi):
                 break
@@ -452,7 +276,7 @@ class RunSummary:
         if peak == 0.0:
             return "stable", "finite and bounded, and nothing moved", detail
         floor_note = (f", at or below {floor:.3g} rad/s, what the rig's resolution alone "
-                      f"sustains ({max(sources, key=sources.get)})"
+                      f"sustains ({max(sources, key=lambda name: sources[name])})"
                       if threshold == floor and floor > SETTLE_FRACTION * peak else "")
         if self.measured:
             # a real rig: the operator's force is not known, so motion at the end may be the
@@ -604,15 +428,15 @@ def _decay_times(cfg) -> dict[str, float] | None:
     """Slowest time constant of the linearised loop in each mode: -T / ln(spectral radius),
     the rigid-body drift factored out as in the gate; inf where the mode is not stable."""
     from .. import model
-    from ..analysis import stability
+    from ..analysis import linear_loop
 
     try:
-        loop = stability.LinearLoop.from_config(cfg)
+        loop = linear_loop.LinearLoop.from_config(cfg)
         out = {}
         for mode in loop.modes():
-            rho = stability.spectral_radius(loop, cfg.period, mode)
+            rho = linear_loop.spectral_radius(loop, cfg.period, mode)
             out[mode] = (0.0 if rho == 0.0 else -cfg.period / math.log(rho)
-                         if rho < 1.0 - stability.MARGINAL else math.inf)
+                         if rho < 1.0 - linear_loop.MARGINAL else math.inf)
         return out
     except (model.ModelError, ValueError, ArithmeticError, np.linalg.LinAlgError):
         return None   # no linear model at this period: judge on the samples alone
