@@ -1,0 +1,281 @@
+"""Building a Config from plain data (_config): the top level and the model's sections
+(controller, plant, operator, environment, sensors), each key checked against its range and
+default in schema.py, and the checks across fields where they arise (a filter cutoff below
+Nyquist, d1 + d2 within the cap, force-table times that do not decrease).  The rig's sections
+(limits, rt, can) and what ``driver: can`` needs are in rig_checks.py.
+
+Every failure is a ConfigError at the line of the value to blame, which is the one to change:
+a missing filter_cutoff blames the line asking for filtering, a d1 + d2 over the cap the
+longer delay.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .messages import _got
+from .origins import Key
+from .rig_checks import _can, _check_can, _limits, _realtime
+from .schema import (
+    ACTUATION_MODES,
+    BIG,
+    COUNTS_PER_REV_RANGE,
+    DEFAULT_ALPHA,
+    DEFAULT_JOINTS,
+    DEFAULT_SEED,
+    DELAY_RANGE,
+    DRIVERS,
+    FORCE_TYPES,
+    JOINTS_RANGE,
+    MAX_ALPHA,
+    MAX_PERIOD,
+    MAX_PERIODS,
+    MAX_POSITION,
+    MAX_TIME,
+    MAX_TOTAL_DELAY,
+    MIN_ALPHA,
+    MIN_CUTOFF,
+    MIN_PERIOD,
+    REGISTER_BITS_RANGE,
+    SEED_RANGE,
+    SMALL,
+    SUBSTEPS_RANGE,
+    VELOCITY_MODES,
+    Config,
+    Controller,
+    Delay,
+    Encoder,
+    Environment,
+    ForceProfile,
+    ForceSensor,
+    Operator,
+    Plant,
+    Plants,
+    Sensors,
+    Wall,
+)
+from .validators import _Check
+
+
+def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
+    top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
+                               "plant", "operator", "environment", "sensors", "limits", "rt",
+                               "driver", "can"),
+                    ("period", "duration", "controller", "plant", "operator"))
+    name = c.name(("name",), top.get("name", default_name))
+    period = c.number(("period",), top["period"], gt=0, lo=MIN_PERIOD, hi=MAX_PERIOD, unit=" s")
+    duration = c.number(("duration",), top["duration"], gt=0)
+    periods = duration / period
+    if round(periods) < 1:
+        c.fail(("duration",), f"must be at least one period ({period:g} s), got {duration:g}")
+    if periods > MAX_PERIODS:
+        c.fail(("duration",), f"{duration:g} s is {periods:.3g} periods of {period:g} s; at most "
+               f"{MAX_PERIODS:.0e}")
+    cfg = Config(
+        name=name,
+        period=period,
+        duration=duration,
+        joints=c.integer(("joints",), top.get("joints", DEFAULT_JOINTS), *JOINTS_RANGE),
+        seed=c.integer(("seed",), top.get("seed", DEFAULT_SEED), *SEED_RANGE),
+        controller=_controller(c, ("controller",), top["controller"], period),
+        plant=_plants(c, ("plant",), top["plant"]),
+        operator=_operator(c, ("operator",), top["operator"]),
+        environment=_environment(c, ("environment",), top.get("environment", {})),
+        sensors=_sensors(c, ("sensors",), top.get("sensors", {})),
+        limits=_limits(c, ("limits",), top.get("limits", {}), period),
+        rt=_realtime(c, ("rt",), top.get("rt", {}), period),
+        driver=c.choice(("driver",), top.get("driver", Config.driver), DRIVERS),
+        can=_can(c, ("can",), top.get("can", {})),
+        source=source,
+    )
+    if cfg.driver == "can":
+        _check_can(c, cfg)
+    return cfg
+
+
+def _controller(c: _Check, path: Key, v: Any, period: float) -> Controller:
+    m = c.mapping(path, v, ("kp", "kv", "kd", "pe", "alpha", "delay", "velocity", "filter_cutoff",
+                            "actuation", "saturation"),
+                  ("kp", "kv", "kd", "pe", "delay", "velocity", "actuation"))
+    gains = {k: c.number(path + (k,), m[k], ge=0, hi=BIG) for k in ("kp", "kv", "kd", "pe")}
+    alpha = c.number(path + ("alpha",), m.get("alpha", DEFAULT_ALPHA), gt=0, lo=MIN_ALPHA,
+                     hi=MAX_ALPHA)
+
+    d = c.mapping(path + ("delay",), m["delay"], ("forward", "backward"), ("forward", "backward"))
+    delay = Delay(*(c.integer(path + ("delay", k), d[k], *DELAY_RANGE,
+                              "a whole number of samples", _DELAY_CAP)
+                    for k in ("forward", "backward")))
+    if delay.forward + delay.backward > MAX_TOTAL_DELAY:
+        # blame the longer one: that is the one a --set made too long
+        key = "forward" if delay.forward >= delay.backward else "backward"
+        c.fail(path + ("delay", key),
+               f"forward + backward = {delay.forward} + {delay.backward} samples; {_DELAY_CAP}")
+
+    velocity = c.choice(path + ("velocity",), m["velocity"], VELOCITY_MODES)
+    cutoff = m.get("filter_cutoff")
+    if velocity == "filtered":
+        if cutoff is None:
+            # Blame the line that asked for filtering: it may be a --set.
+            c.fail(path + ("filter_cutoff",), "required when velocity is 'filtered'",
+                   at=c.origins.of_value(path + ("velocity",)))
+        nyquist = 1 / (2 * period)
+        cutoff = c.number(path + ("filter_cutoff",), cutoff, gt=0, lt=nyquist,
+                          lt_what=f"the Nyquist rate 1/(2*period) = {nyquist:g} Hz",
+                          lo=MIN_CUTOFF, unit=" Hz")
+    elif cutoff is not None:
+        c.fail(path + ("filter_cutoff",),
+               f"only allowed when velocity is 'filtered' (velocity is {velocity!r}); remove it or"
+               " set it to null")
+
+    actuation = c.choice(path + ("actuation",), m["actuation"], ACTUATION_MODES)
+    saturation = m.get("saturation")
+    if saturation is not None:
+        saturation = c.number(path + ("saturation",), saturation, gt=0, hi=BIG)
+    return Controller(**gains, alpha=alpha, delay=delay, velocity=velocity, filter_cutoff=cutoff,
+                      actuation=actuation, saturation=saturation)
+
+
+_DELAY_CAP = (f"the cap on forward + backward is {MAX_TOTAL_DELAY} samples, where the stability "
+              "gate's exact analysis takes seconds (its cost grows with the cube of the delay)")
+
+_TRANSFER_FORM = ("gain", "time_constant")
+_PHYSICAL_FORM = ("mass", "damping")
+
+
+def _plants(c: _Check, path: Key, v: Any) -> Plants:
+    m = c.mapping(path, v, ("master", "slave"), ("master", "slave"))
+    return Plants(_plant(c, path + ("master",), m["master"]),
+                  _plant(c, path + ("slave",), m["slave"]))
+
+
+def _plant(c: _Check, path: Key, v: Any) -> Plant:
+    m = c.mapping(path, v, (*_TRANSFER_FORM, *_PHYSICAL_FORM, "q0", "v0"))
+    transfer = [k for k in m if k in _TRANSFER_FORM]
+    physical = [k for k in m if k in _PHYSICAL_FORM]
+    either = "give either gain and time_constant, or mass and damping"
+    if transfer and physical:
+        keys = list(m)
+        second = max(transfer[0], physical[0], key=keys.index)
+        c.fail(path + (second,), f"{either}, not both", at=c.origins.of_key(path + (second,)))
+    form = _TRANSFER_FORM if transfer else _PHYSICAL_FORM if physical else None
+    if form is None:
+        c.fail(path, f"missing plant parameters: {either}", at=c.origins.of_key(path))
+    for k in form:
+        if k not in m:
+            c.fail(path + (k,), f"missing required key ({' and '.join(form)} go together)",
+                   at=c.origins.of_key(path))
+    q0 = c.number(path + ("q0",), m.get("q0", Plant.q0), lo=-MAX_POSITION, hi=MAX_POSITION,
+                  unit=" rad")
+    v0 = c.number(path + ("v0",), m.get("v0", Plant.v0), lo=-MAX_POSITION, hi=MAX_POSITION,
+                  unit=" rad/s")
+    if form is _TRANSFER_FORM:
+        gain = c.number(path + ("gain",), m["gain"], gt=0, lo=SMALL, hi=BIG)
+        tau = c.number(path + ("time_constant",), m["time_constant"], gt=0, lo=SMALL, hi=BIG,
+                       unit=" s")
+        mass = tau / gain   # damping 1/gain is in range with the gain
+        c.within(path + ("time_constant",), mass, SMALL, BIG,
+                 what="time_constant/gain (the mass) must be")
+        return Plant(mass=mass, damping=1 / gain, q0=q0, v0=v0, gain=gain, time_constant=tau)
+    return Plant(mass=c.number(path + ("mass",), m["mass"], gt=0, lo=SMALL, hi=BIG),
+                 damping=c.number(path + ("damping",), m["damping"], ge=0, hi=BIG), q0=q0, v0=v0)
+
+
+def _operator(c: _Check, path: Key, v: Any) -> Operator:
+    m = c.mapping(path, v, ("stiffness", "damping", "force", "release"), ("stiffness", "damping"))
+    release = m.get("release")
+    return Operator(stiffness=c.number(path + ("stiffness",), m["stiffness"], ge=0, hi=BIG),
+                    damping=c.number(path + ("damping",), m["damping"], ge=0, hi=BIG),
+                    force=_force(c, path + ("force",), m.get("force", {"type": "none"})),
+                    release=None if release is None else c.number(
+                        path + ("release",), release, ge=0, hi=MAX_TIME, unit=" s"))
+
+
+_FORCE_KEYS = {
+    "none": ("type",),
+    "step": ("type", "start", "end", "amplitude"),
+    "ramp": ("type", "start", "end", "amplitude"),
+    "table": ("type", "points"),
+}
+_FORCE_REQUIRED = {
+    "none": ("type",),
+    "step": ("type", "start", "amplitude"),
+    "ramp": ("type", "start", "end", "amplitude"),
+    "table": ("type", "points"),
+}
+
+
+def _force(c: _Check, path: Key, v: Any) -> ForceProfile:
+    m = c.mapping(path, v, ("type", "start", "end", "amplitude", "points"), ("type",))
+    kind = c.choice(path + ("type",), m["type"], FORCE_TYPES)
+    c.mapping(path, m, _FORCE_KEYS[kind], _FORCE_REQUIRED[kind], f" for type {kind!r}")
+
+    def time(p, x):
+        return c.number(p, x, ge=0, hi=MAX_TIME, unit=" s")
+
+    def force(p, x):
+        return c.number(p, x, lo=-BIG, hi=BIG)
+
+    if kind in ("step", "ramp"):
+        start = time(path + ("start",), m["start"])
+        amplitude = force(path + ("amplitude",), m["amplitude"])
+        end = m.get("end")
+        if end is not None:
+            end = c.number(path + ("end",), end, hi=MAX_TIME, unit=" s")
+            if not end > start:
+                c.fail(path + ("end",), f"must be after start ({start:g}), got {end:g}")
+        return ForceProfile(kind, start=start, end=end, amplitude=amplitude)
+    if kind == "table":
+        pts = m["points"]
+        if not isinstance(pts, (list, tuple)) or not pts:
+            c.fail(path + ("points",),
+                   f"expected a non-empty list of [time, force] pairs, got {_got(pts)}")
+        points: list[tuple[float, float]] = []
+        for i, p in enumerate(pts):
+            pp = path + ("points", i)
+            if not isinstance(p, (list, tuple)) or len(p) != 2:
+                c.fail(pp, f"expected a [time, force] pair, got {_got(p)}")
+            t = time(pp + (0,), p[0])
+            if points and t < points[-1][0]:
+                c.fail(pp + (0,), f"times must not decrease: {t:g} after {points[-1][0]:g}")
+            points.append((t, force(pp + (1,), p[1])))
+        return ForceProfile("table", points=tuple(points))
+    return ForceProfile("none")
+
+
+def _environment(c: _Check, path: Key, v: Any) -> Environment:
+    m = c.mapping(path, v, ("wall", "substeps"))
+    wall = m.get("wall")
+    if wall is not None:
+        wp = path + ("wall",)
+        w = c.mapping(wp, wall, ("position", "stiffness", "damping"),
+                      ("position", "stiffness", "damping"))
+        wall = Wall(position=c.number(wp + ("position",), w["position"], lo=-MAX_POSITION,
+                                      hi=MAX_POSITION, unit=" rad"),
+                    stiffness=c.number(wp + ("stiffness",), w["stiffness"], ge=0, hi=BIG),
+                    damping=c.number(wp + ("damping",), w["damping"], ge=0, hi=BIG))
+    substeps = c.integer(path + ("substeps",), m.get("substeps", Environment.substeps),
+                         *SUBSTEPS_RANGE)
+    return Environment(wall=wall, substeps=substeps)
+
+
+def _sensors(c: _Check, path: Key, v: Any) -> Sensors:
+    m = c.mapping(path, v, ("encoder", "force"))
+    encoder = m.get("encoder")
+    if encoder is not None:
+        ep = path + ("encoder",)
+        e = c.mapping(ep, encoder, ("counts_per_rev", "register_bits"),
+                      ("counts_per_rev", "register_bits"))
+        encoder = Encoder(counts_per_rev=c.integer(ep + ("counts_per_rev",), e["counts_per_rev"],
+                                                   *COUNTS_PER_REV_RANGE),
+                          register_bits=c.integer(ep + ("register_bits",), e["register_bits"],
+                                                  *REGISTER_BITS_RANGE))
+    force = m.get("force")
+    if force is not None:
+        fp = path + ("force",)
+        f = c.mapping(fp, force, ("sensitivity", "arm", "noise_std"), ("sensitivity", "arm"))
+        force = ForceSensor(
+            sensitivity=c.number(fp + ("sensitivity",), f["sensitivity"], gt=0, lo=SMALL, hi=BIG),
+            arm=c.number(fp + ("arm",), f["arm"], gt=0, lo=SMALL, hi=BIG),
+            noise_std=c.number(fp + ("noise_std",), f.get("noise_std", ForceSensor.noise_std),
+                               ge=0, hi=BIG))
+    return Sensors(encoder=encoder, force=force)

@@ -1,0 +1,329 @@
+"""The schema: the configuration's frozen dataclasses, and the one declaration of each default
+and range.
+
+A default is the dataclass field's own where the field can carry one; the few a file may leave
+out whose field cannot (a field without a default follows them) are the DEFAULT_* below.  A
+range is a constant here, and where it is a limit of the C core it is the C core's constant,
+from ``_rt``, so the two sides cannot disagree (tests/test_contract.py).  checks.py and
+rig_checks.py take both from here.  The model behind the fields is in DESIGN.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any
+
+import yaml
+
+from .. import _rt
+
+VELOCITY_MODES = ("exact", "difference", "filtered")
+ACTUATION_MODES = ("immediate", "next_sample")
+FORCE_TYPES = ("none", "step", "ramp", "table")
+
+# ---------------------------------------------------------------------------------------------
+# Ranges.  A configuration comes from a file, a --set, or `ctl set` on a live rig, so every
+# limit here is what keeps a hostile or mistyped value from hanging, exhausting or crashing
+# anything downstream: model.py, the analysis and the C loop only ever see values inside these
+# ranges.  (The bounds on the document itself are in yaml_source.py.)
+
+# Numbers.  Generous for real rigs in any consistent unit system (SI, or the paper's volts),
+# and narrow enough that every product the ZOH, the closed-loop matrices and the C loop form
+# stays many decades away from float overflow and underflow (k/m <= 2e24 keeps the exact ZOH
+# finite at every period the T_max scan visits), and every count fits its integer.
+MIN_PERIOD, MAX_PERIOD = 1e-5, 1.0   # s: 100 kHz to 1 Hz
+MAX_PERIODS = 10**9                  # duration / period
+BIG = 1e12        # gains, masses, damping, stiffness, forces, sensor coefficients, thresholds
+SMALL = 1e-12     # smallest mass, gain, time constant, sensitivity, arm (reciprocals taken)
+MAX_POSITION = 1e9   # rad (and rad/s for v0): an encoder's home count q0 * counts/rad stays < 2**62
+MAX_TIME = 1e9       # s: force-profile times and release
+MIN_ALPHA, MAX_ALPHA = 1e-6, 1e6     # position scaling
+MIN_CUTOFF = 1e-3                    # Hz, velocity filter
+MAX_TRACKING_TIME = 1e4              # s: with period >= 1e-5 s that is <= 1e9 periods (the C limit)
+MIN_ENGAGE_VELOCITY, MAX_ENGAGE_VELOCITY = 1e-3, 1e6   # rad/s
+MAX_RT_SECONDS = 60.0    # engage_time, max_stall, heartbeat_timeout: longer is no safety setting
+MAX_WAIT_SECONDS = 3600.0            # can.lockstep_timeout, can.sdo_timeout
+# Delays.  The exact analysis (the gate of analyze, simulate, run and ctl set) is a dense
+# eigenvalue problem of size about 2 (d1 + d2) + 12, solved 800-1 500 times for the presets and
+# up to about 7 400 times for a lightly damped plant at a long period (more aliasing points to
+# scan), so its time grows with the cube of d1 + d2.  Measured on this 2-core VM (one BLAS
+# thread, CPU time per eigenvalue problem): 1.1 ms at d1 + d2 = 32, 6 ms at 48, 11 ms at 64;
+# a whole analysis of paper-simulation 1.6 s at 33 and 9.6 s at 65, of the light-damping worst
+# case 15 s at 32 and 87 s at 64; memory under 160 MB throughout.  32 samples (32 ms at 1 kHz)
+# keeps the gate to seconds for real configurations and bounded for any.
+MAX_TOTAL_DELAY = 32
+MAX_NAME = 64
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]*")
+MAX_TEXT = 256           # can.interface, can.channel
+
+# Integer settings, (lowest, highest).
+JOINTS_RANGE = (1, _rt.MAX_JOINTS)
+SEED_RANGE = (0, 2**64 - 1)
+DELAY_RANGE = (0, MAX_TOTAL_DELAY)       # forward, backward; MAX_TOTAL_DELAY caps the sum too
+SUBSTEPS_RANGE = (1, _rt.MAX_SUBSTEPS)
+COUNTS_PER_REV_RANGE = (1, 2**31 - 1)    # the C core keeps counts in 32-bit registers
+REGISTER_BITS_RANGE = (_rt.MIN_REGISTER_BITS, _rt.MAX_REGISTER_BITS)
+PRIORITY_RANGE = (1, 99)                 # SCHED_FIFO
+CPU_RANGE = (0, 4095)
+OVERRUN_LIMIT_RANGE = (1, 1_000_000)
+PERIOD_LIMIT_PERIODS_RANGE = (1, 1_000_000)
+RING_CAPACITY_RANGE = (16, 1 << 24)      # and a power of two
+NODE_RANGE = (1, 127)                    # CANopen node ids, for every joint of a side
+TPDO_MISSING_LIMIT_RANGE = (1, 10000)
+DRIVE_WATCHDOG_MS_RANGE = (1, 65535)
+HEARTBEAT_MS_RANGE = (0, 65535)
+MAX_TPDO_WAIT_US = 1e6
+
+# The defaults of settings a file may leave out whose field cannot carry one: a field without
+# a default follows each, and the field order is the order to_dict() and to_yaml() write.
+DEFAULT_JOINTS = 1
+DEFAULT_SEED = 0
+DEFAULT_ALPHA = 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# The configuration
+
+
+@dataclass(frozen=True)
+class Plant:
+    """One side's motor, m q'' + b q' = tau + f_ext (DESIGN.md)."""
+
+    mass: float
+    damping: float
+    q0: float = 0.0
+    v0: float = 0.0
+    # The identified M(s) = gain/(time_constant s + 1), when the file gave it that way: kept so
+    # reports and to_dict() speak the user's terms.
+    gain: float | None = None
+    time_constant: float | None = None
+
+    def to_dict(self) -> dict:
+        if self.gain is not None:
+            form = {"gain": self.gain, "time_constant": self.time_constant}
+        else:
+            form = {"mass": self.mass, "damping": self.damping}
+        return {**form, "q0": self.q0, "v0": self.v0}
+
+
+@dataclass(frozen=True)
+class Plants:
+    master: Plant
+    slave: Plant
+
+
+@dataclass(frozen=True)
+class Delay:
+    forward: int    # d1, samples master -> slave
+    backward: int   # d2, samples slave -> master
+
+
+@dataclass(frozen=True)
+class Controller:
+    kp: float
+    kv: float
+    kd: float
+    pe: float
+    alpha: float
+    delay: Delay
+    velocity: str
+    filter_cutoff: float | None
+    actuation: str
+    saturation: float | None
+
+
+@dataclass(frozen=True)
+class ForceProfile:
+    """The operator's intended force F*(t)."""
+
+    type: str
+    start: float | None = None
+    end: float | None = None
+    amplitude: float | None = None
+    points: tuple[tuple[float, float], ...] = ()
+
+    def breakpoints(self) -> tuple[tuple[float, float], ...]:
+        """The profile as a piecewise-linear table, held constant outside its first and last
+        points; a repeated time is a jump."""
+        if self.type in ("step", "ramp"):
+            start, amplitude = self._given(self.start), self._given(self.amplitude)
+            if self.type == "step":
+                on = ((start, 0.0), (start, amplitude))
+                return on if self.end is None else on + ((self.end, amplitude), (self.end, 0.0))
+            return ((start, 0.0), (self._given(self.end), amplitude))
+        if self.type == "table":
+            return self.points
+        return ((0.0, 0.0),)
+
+    def _given(self, x: float | None) -> float:
+        if x is None:
+            # load() never builds such a profile; a hand-made one must not become a table of None
+            raise ValueError(f"a {self.type} profile needs a start and an amplitude, and a ramp"
+                             f" an end: {self!r}")
+        return x
+
+    def to_dict(self) -> dict:
+        if self.type in ("step", "ramp"):
+            return {"type": self.type, "start": self.start, "end": self.end,
+                    "amplitude": self.amplitude}
+        if self.type == "table":
+            return {"type": "table", "points": [list(p) for p in self.points]}
+        return {"type": self.type}
+
+
+@dataclass(frozen=True)
+class Operator:
+    stiffness: float
+    damping: float
+    force: ForceProfile = field(default_factory=lambda: ForceProfile("none"))
+    # The hand lets go at this time (s): spring, damper and force leave the master.  An
+    # operator can let go at any moment, which is why the analysis checks released modes.
+    release: float | None = None
+
+
+@dataclass(frozen=True)
+class Wall:
+    position: float
+    stiffness: float
+    damping: float
+
+
+@dataclass(frozen=True)
+class Environment:
+    wall: Wall | None
+    substeps: int = 10
+
+
+@dataclass(frozen=True)
+class Encoder:
+    counts_per_rev: int
+    register_bits: int
+
+
+@dataclass(frozen=True)
+class ForceSensor:
+    sensitivity: float   # V/N
+    arm: float           # m
+    noise_std: float = 0.0   # V
+
+
+@dataclass(frozen=True)
+class Sensors:
+    encoder: Encoder | None = None
+    force: ForceSensor | None = None
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Fault thresholds checked every period inside the loop (null: not checked)."""
+
+    position: float | None = None        # |q_meas| rad
+    velocity: float | None = None        # |v_est| rad/s
+    command: float | None = None         # |tau| before saturation
+    tracking_error: float | None = None  # |alpha q_m[k-d1] - q_s[k]| rad ...
+    tracking_time: float = 0.1           # ... for longer than this, s
+    # while the coupling engages (start, and after a reset) the far side is blended in, never
+    # jumped to: the blend is planned at 0.6 x this (rad/s) and holds while the measured
+    # master-slave relative speed is over it
+    engage_velocity: float = 0.5
+    # a reset is refused while any joint's gap |q_s - alpha q_m| is over this (rad): while it
+    # engages the slave follows the master's motion shifted by the gap, so the gap bounds how
+    # far the slave can be from where the master puts it; the operator brings the handle back
+    engage_gap: float = 1.0
+
+
+OVERRUN_POLICIES = ("skip", "catch_up")
+
+
+@dataclass(frozen=True)
+class RealTime:
+    """How `bilateral run` schedules the loop."""
+
+    priority: int = 80              # SCHED_FIFO priority
+    cpu: int | None = None          # pin the loop thread to this CPU
+    spin_us: float = 0.0            # sleep until this long before the deadline, then spin
+    overrun_policy: str = "skip"    # skip the missed periods and re-phase, or catch up
+    overrun_limit: int = 10         # consecutive overruns that fault the loop
+    # consecutive measured periods over T_max that fault it: the stability guarantee needs
+    # the period sustained, and this VM's host pauses stretch a few periods in a row
+    period_limit_periods: int = 20
+    ring_capacity: int = 65536      # sample records between the loop and the trace writer
+    heartbeat_timeout: float = 0.5  # s of supervisor silence that faults the loop
+    lock_memory: bool = True        # mlockall
+    dma_latency: bool = True        # hold /dev/cpu_dma_latency at 0 while running
+    # s over which the coupling ramps in at start and after a reset (longer when
+    # limits.engage_velocity needs it)
+    engage_time: float = 0.5
+    # a wake this late (s) faults the loop: the drives held the last command through it.
+    # None: the drive watchdog (can.drive_watchdog_ms) on a bus; none on the sim driver,
+    # whose plant stalls with the loop (supervisor.max_stall)
+    max_stall: float | None = None
+
+
+DRIVERS = ("sim", "can")
+
+
+@dataclass(frozen=True)
+class Can:
+    """The `can` driver: CANopen drives on a bus python-can opens (docs/can.md, wire protocol)."""
+
+    interface: str = "bilateral"     # python-can interface: bilateral (virtual) | socketcan | ...
+    channel: str = "vcan0"
+    master_node: int = 1             # node ids; joint j of a side is base + j
+    slave_node: int = 2
+    tpdo_wait_us: float = 800.0      # real time: longest wait for the TPDOs after SYNC
+    lockstep_timeout: float = 2.0    # lock-step: wait this long for a TPDO, then count it missing
+    tpdo_missing_limit: int = 3      # consecutive periods a drive may miss before the loop faults
+    drive_watchdog_ms: int = 50      # written to the drives (0x2010): no command -> zero, fault
+    heartbeat_ms: int = 100          # written to the drives (0x1017)
+    sdo_timeout: float = 1.0         # s, per SDO transfer during set-up
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str
+    period: float
+    duration: float
+    joints: int
+    seed: int
+    controller: Controller
+    plant: Plants
+    operator: Operator
+    environment: Environment
+    sensors: Sensors
+    limits: Limits = field(default_factory=Limits)
+    rt: RealTime = field(default_factory=RealTime)
+    driver: str = "sim"
+    can: Can = field(default_factory=Can)
+    # Where it came from, not what it is: two equal configurations from different files compare
+    # equal and hash the same.
+    source: str = field(default="<dict>", compare=False)
+
+    @property
+    def n_periods(self) -> int:
+        return round(self.duration / self.period)
+
+    def to_dict(self) -> dict:
+        """The configuration as YAML would spell it (without ``source``, which is not part of
+        it); ``load_dict(cfg.to_dict()) == cfg``."""
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "source"}
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
+
+    def hash(self) -> str:
+        canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
+                               allow_nan=False)
+        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+def _plain(obj: Any) -> Any:
+    if hasattr(obj, "to_dict"):
+        return obj.to_dict()
+    if is_dataclass(obj):
+        return {f.name: _plain(getattr(obj, f.name)) for f in fields(obj)}
+    return obj
+
