@@ -219,7 +219,8 @@ def _force(c: _Check, path: Key, v: Any) -> ForceProfile:
         start = time(path + ("start",), m["start"])
         amplitude = force(path + ("amplitude",), m["amplitude"])
         end = m.get("end")
-        if end is not None:
+        # a step may hold for ever (end null); a ramp needs its end, or it has no slope
+        if end is not None or kind == "ramp":
             end = c.number(path + ("end",), end, hi=MAX_TIME, unit=" s")
             if not end > start:
                 c.fail(path + ("end",), f"must be after start ({start:g}), got {end:g}")
