@@ -11,6 +11,7 @@ import pytest
 import yaml
 from cli_runner import PY, run_cli
 
+from bilateral import config
 from bilateral.trace import read_trace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,8 +39,10 @@ def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
     import time
 
     sock = str(tmp_path / "c.sock")
+    # ended by `ctl stop`, not by its duration: each client call costs a Python start-up,
+    # which a loaded machine can stretch past a short run
     run = subprocess.Popen([*PY, "run", "paper-experiment",
-                            "--duration", "4", "--socket", sock, "--out", "c.mcap", "-q"],
+                            "--duration", "60", "--socket", sock, "--out", "c.mcap", "-q"],
                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     try:
@@ -55,6 +58,7 @@ def test_run_summary_lists_the_faults_that_were_cleared(tmp_path):
         assert refused.returncode == 1 and "reset refused" in refused.stderr
         assert call("ctl", "estop", "--release").returncode == 0
         assert call("ctl", "reset").returncode == 0
+        assert call("ctl", "stop").returncode == 0
         out, err = run.communicate(timeout=60)
     finally:
         if run.poll() is None:
@@ -138,7 +142,15 @@ def test_reset_is_refused_while_the_master_is_far_from_the_slave(tmp_path):
             assert time.monotonic() < end and run.poll() is None
             time.sleep(0.05)
         assert call("ctl", "estop").returncode == 0
-        time.sleep(5.0)
+        # wait on the run's own clock, not the wall's: the reset must come while the master
+        # is pushed on alone (3-7 s), however long the client calls take here
+        T = config.load("paper-experiment").period
+        while True:
+            st = json.loads(call("ctl", "status", "--json").stdout)
+            if st["status"]["periods"] * T >= 5.5:
+                break
+            assert run.poll() is None
+            time.sleep(0.1)
         assert call("ctl", "estop", "--release").returncode == 0
         far = call("ctl", "reset")
         assert call("ctl", "stop").returncode == 0

@@ -420,6 +420,9 @@ def test_force_profiles(tmp_path, kind):
      "after"),
     ("  force: {type: step, start: -1, amplitude: 1}", "operator.force.start", "force:", ">= 0"),
     ("  force: {type: ramp, start: 0, amplitude: 1}", "operator.force.end", "force:", "missing"),
+    # a null end passed the checks and crashed `simulate` in the model with a TypeError
+    ("  force: {type: ramp, start: 1, end: null, amplitude: 2}", "operator.force.end", "force:",
+     "expected a number, got null"),
     ("  force: {type: table, points: []}", "operator.force.points", "force:", "non-empty"),
     ("  force:\n    type: table\n    points:\n      - [0, 0]\n      - [2, 1]\n      - [1, 1]",
      "operator.force.points[2][0]", "[1, 1]", "must not decrease"),

@@ -12,6 +12,7 @@ EXIT_FAILED = 1        # the command ran and something failed: a fault, a drive,
 EXIT_BAD_INPUT = 2     # config, CLI, file or value: one line names what and where
 EXIT_REFUSED = 3       # the stability gate (or `analyze`) says unstable; nothing moved
 EXIT_BUSY = 4          # another bilateral process holds the bus, the socket or the file
+EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C): the shell's 128 + 2
 
 
 class BilateralError(Exception):

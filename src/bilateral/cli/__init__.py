@@ -28,7 +28,7 @@ import os
 import sys
 
 from .. import __version__
-from ..errors import EXIT_BAD_INPUT, EXIT_FAILED, BilateralError, ConfigError
+from ..errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, BilateralError, ConfigError
 from . import analyze, ctl, hil, inspect_cmd, layout, run, simulate
 from .common import DEFAULT_PRESET, say
 
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
         return getattr(e, "exit_code", EXIT_FAILED)
     except KeyboardInterrupt:
         print("bilateral: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_FAILED

@@ -31,7 +31,7 @@ def cmd_ctl(args) -> int:
 
     from ..analysis import gate_worker
     from ..rt import control_client as ctl_client
-    from ..rt.supervisor import default_socket_path
+    from ..rt.host import default_socket_path
 
     path = args.socket or default_socket_path()
     if len(os.fsencode(path)) > 107:   # sun_path holds 108 bytes with its terminating NUL

@@ -148,12 +148,13 @@ def _inspect(args, path, other, staged, insp, plots):
         lines = insp.format_report(report)
     if checking:
         from ..trace import check as trace_check
+        from ..trace import recover as trace_recover
 
         failed = None
         try:
             if args.recover:
                 try:
-                    rep = trace_check.recover(path, staged["recover"])
+                    rep = trace_recover.recover(path, staged["recover"])
                 except (ValueError, RuntimeError) as e:
                     # nothing survived, or the new file did not check clean: no output,
                     # and the damage report of the source still says what is there

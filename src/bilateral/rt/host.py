@@ -47,6 +47,8 @@ class DmaLatencyHold:
             os.write(self.fd, struct.pack("i", 0))
             self.status = "held at 0 us"
         except OSError as e:
+            if self.fd is not None:     # opened, but the write failed: do not leak the fd
+                os.close(self.fd)
             self.fd = None
             self.status = f"not held ({e.strerror})"
 

@@ -341,12 +341,3 @@ def check(path) -> CheckReport:
     """Read ``path`` through its index and sequentially, and report every sign of damage."""
     return check_with_scan(path)[0]
 
-
-def __getattr__(name: str) -> Any:
-    # ``recover`` lives in its own module; the cli still reaches it as ``check.recover``.
-    # Imported on first use because ``recover`` imports this module.
-    if name == "recover":
-        from .recover import recover
-
-        return recover
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -240,7 +240,10 @@ class Hub:
                                       "hub_pid": os.getpid()}):
                 self._remove(c)
         elif op == "attach":
-            found = self.by_token.pop(req.get("token"), None)
+            # a token that is not a string (a JSON list is unhashable) is unknown, never a
+            # TypeError out of serve() that would end the hub for every node
+            token = req.get("token")
+            found = self.by_token.pop(token, None) if isinstance(token, str) else None
             if found is None or found.data is not None:
                 self._reply(sock, {"ok": False, "error": "unknown token"})
                 self._unwatch(sock)
