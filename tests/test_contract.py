@@ -113,3 +113,19 @@ def test_the_stub_names_every_export_and_nothing_else():
         attrs = {n.target.id for n in node.body if isinstance(n, ast.AnnAssign)}
         public = {m for m in dir(getattr(_rt, cls)) if not m.startswith("_")}
         assert methods | attrs == public, cls
+
+
+def test_every_configurable_driver_has_a_bus_driver_and_back():
+    """The config's `driver` choices and the bus registry are two lists of one set: a name in
+    one alone is a config that validates and then cannot run, or a driver no config reaches."""
+    from bilateral import bus
+
+    assert set(config.DRIVERS) == set(bus.DRIVERS)
+    for name, drv in bus.DRIVERS.items():
+        assert drv.name == name
+        # the experiment preset has the sensors a drive reports; a bus needs next_sample
+        cfg = config.load("paper-experiment", [f"driver={name}"] + (
+            ["controller.actuation=next_sample"] if drv.real_bus else []))
+        # what a run locks and how long its drives hold a command, without opening anything
+        assert (drv.channel(cfg) is None) == (not drv.real_bus)
+        assert drv.watchdog(cfg) >= 0.0
