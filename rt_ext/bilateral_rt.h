@@ -13,6 +13,10 @@
  * The pure-Python twin, src/bilateral/reference.py, mirrors every function here operation
  * for operation (same order of floating-point operations), which is why the conformance
  * suite can demand agreement to 1e-9 and in practice sees bit-identical rows.
+ *
+ * One header, over 400 lines on purpose: it is the contract between C and Python (every
+ * constant `_rt` exports, the record layout, the params and state structs, the driver
+ * interface), and tests/test_contract.py checks it as one.
  */
 #ifndef BILATERAL_RT_H
 #define BILATERAL_RT_H

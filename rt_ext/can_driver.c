@@ -3,7 +3,7 @@
  * python-can opens the bus (SocketCAN, or the project's virtual bus) and sets its receive
  * filters; this driver then reads and writes Linux `struct can_frame`s on that bus's file
  * descriptor with no Python per frame.  The frame layout is the one of
- * src/bilateral/can/protocol.py (checked by tests/test_can.py and tests/test_abuse_can.py).
+ * src/bilateral/bus/can/protocol.py (checked by tests/test_can.py and tests/test_abuse_can.py).
  *
  * Per period (read, then the controller, then write):
  *   read:  drain what arrived since last period (all of it stale now: EMCY and error frames
@@ -21,6 +21,8 @@
  * while stopping, and the walk's states while recovering.  It still faults on a missing or
  * stale TPDO, an EMCY, a drive in fault, bus-off and the rest.
  * All of it is RT-safe: non-blocking I/O, the only wait a poll() bounded by wait_ns.
+ * One file over 400 lines: read, write, recover and attach share the driver's private state
+ * and frame helpers, which nothing else may see.
  */
 #define _GNU_SOURCE
 #include <errno.h>

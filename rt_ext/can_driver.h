@@ -26,7 +26,7 @@ enum bl_can_fault {
 };
 
 /* The TPDO's encoder word: the register in bits 0-23, the SYNC counter it answers in 24-31
- * (src/bilateral/can/protocol.py, ENCODER_WIRE_BITS). */
+ * (src/bilateral/bus/can/protocol.py, ENCODER_WIRE_BITS). */
 #define BL_CAN_ENCODER_BITS 24
 #define BL_CAN_ENCODER_MASK 0x00FFFFFFu
 

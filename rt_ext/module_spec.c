@@ -1,7 +1,7 @@
 /* module_spec.c - the loop spec dict into bl_params: one table of {key, offset, type, lo, hi}
  * instead of a chain of getters, so every key's type and range is stated once, next to the
  * others.  The ranges are what the C core can run (the config's schema is narrower where the
- * analysis needs it: config.py states those).  Not RT-safe.
+ * analysis needs it: config/schema.py states those).  Not RT-safe.
  */
 #include <float.h>
 #include <math.h>

@@ -107,7 +107,7 @@ def test_the_stub_names_every_export_and_nothing_else():
     named |= {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
     exported = {k for k in vars(_rt) if not k.startswith("__")}
     assert named == exported
-    for cls in ("Loop", "RealTime"):
+    for cls in ("Loop", "RealTime", "Plant"):
         node = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls)
         methods = {n.name for n in node.body if isinstance(n, ast.FunctionDef)} - {"__init__"}
         attrs = {n.target.id for n in node.body if isinstance(n, ast.AnnAssign)}

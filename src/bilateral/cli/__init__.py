@@ -80,7 +80,7 @@ def main(argv=None) -> int:
         return EXIT_FAILED
     except OSError as e:
         # a full disk, a vanished directory, a read-only file system: one line, and the
-        # staging rules (staging.py) have already kept or removed the partial output
+        # staging rules (trace/staging.py) have already kept or removed the partial output
         where = f": {e.filename}" if e.filename else ""
         say(args.command, f"{e.strerror or e}{where}")
         return EXIT_FAILED
