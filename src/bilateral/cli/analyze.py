@@ -3,8 +3,6 @@ the nonlinear check), stability maps and design suggestions.  Exit 3 when unstab
 
 from __future__ import annotations
 
-import numpy as np
-
 from ..errors import EXIT_OK, EXIT_REFUSED, ConfigError
 from .common import Progress, check_model, config_args, jsonable, writable
 
@@ -29,10 +27,11 @@ def cmd_analyze(args) -> int:
     import json
 
     from .. import config as config_mod
+
+    cfg = config_mod.load(args.config, args.overrides)
     from ..analysis import maps as stability_map
     from ..analysis import stability
 
-    cfg = config_mod.load(args.config, args.overrides)
     if args.plot:
         writable(args.plot, "--plot")
     check_model(cfg)
@@ -57,6 +56,8 @@ def cmd_analyze(args) -> int:
 
 
 def _run_maps(cfg, axes, plot_path, quiet=False) -> dict:
+    import numpy as np
+
     from ..analysis import maps as sm
 
     total = axes[0].n * (axes[1].n if len(axes) == 2 else 1)

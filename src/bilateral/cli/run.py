@@ -28,9 +28,11 @@ def add_parser(sub) -> None:
 
 def cmd_run(args) -> int:
     from .. import config as config_mod
+
+    # the config first: a bad one is refused before the daemon's imports (numpy, scipy)
+    cfg = config_mod.load(args.config, args.overrides)
     from ..rt.supervisor import RunOptions, Supervisor
 
-    cfg = config_mod.load(args.config, args.overrides)
     if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
         raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
     out = writable(args.out or f"{cfg.name}.mcap", "--out")

@@ -28,6 +28,9 @@ def add_parser(sub) -> None:
 
 def cmd_simulate(args) -> int:
     from .. import config as config_mod
+
+    # the config first: a bad one is refused before numpy and scipy are even imported
+    cfg = config_mod.load(args.config, args.overrides)
     from .. import record, sim
     from ..inspect import plots, summary
     from ..rt.locks import Claims, run_locks
@@ -35,7 +38,6 @@ def cmd_simulate(args) -> int:
     from ..trace.staging import StagedOutput
     from ..trace.writer import TraceWriteError
 
-    cfg = config_mod.load(args.config, args.overrides)
     out = writable(args.out or f"{cfg.name}.mcap", "--out")
     if args.plot:
         writable(args.plot, "--plot")
