@@ -143,6 +143,32 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "STATE_ENGAGING", BL_STATE_ENGAGING) < 0 ||
         PyModule_AddObject(m, "HEADER_FIELDS", names_tuple(header, BL_F_COUNT)) < 0 ||
         PyModule_AddObject(m, "JOINT_FIELDS", names_tuple(joint, BL_J_COUNT)) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_ETHERTYPE", BL_ECAT_ETHERTYPE) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_CYCLIC_INDEX", BL_ECAT_CYCLIC_INDEX) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_LOGICAL_BASE", BL_ECAT_LOGICAL_BASE) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_RX_CONTROLWORD", BL_ECAT_RX_CONTROLWORD) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_RX_COMMAND", BL_ECAT_RX_COMMAND) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_RX_BYTES", BL_ECAT_RX_BYTES) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_TX_STATUSWORD", BL_ECAT_TX_STATUSWORD) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_TX_POSITION", BL_ECAT_TX_POSITION) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_TX_FORCE", BL_ECAT_TX_FORCE) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_TX_ERROR", BL_ECAT_TX_ERROR) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_TX_BYTES", BL_ECAT_TX_BYTES) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_CONTROLWORD", BL_ECAT_OD_CONTROLWORD) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_STATUSWORD", BL_ECAT_OD_STATUSWORD) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_POSITION", BL_ECAT_OD_POSITION) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_ERROR_CODE", BL_ECAT_OD_ERROR_CODE) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_COMMAND", BL_ECAT_OD_COMMAND) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_FORCE", BL_ECAT_OD_FORCE) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_RXPDO_MAP", BL_ECAT_OD_RXPDO_MAP) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_TXPDO_MAP", BL_ECAT_OD_TXPDO_MAP) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_RXPDO_ASSIGN", BL_ECAT_OD_RXPDO_ASSIGN) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_OD_TXPDO_ASSIGN", BL_ECAT_OD_TXPDO_ASSIGN) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_SM2_START", BL_ECAT_SM2_START) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_SM3_START", BL_ECAT_SM3_START) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_MBX_OUT_START", BL_ECAT_MBX_OUT_START) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_MBX_IN_START", BL_ECAT_MBX_IN_START) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_MBX_SIZE", BL_ECAT_MBX_SIZE) < 0 ||
         PyModule_AddIntConstant(m, "MAX_JOINTS", BL_MAX_JOINTS) < 0 ||
         PyModule_AddIntConstant(m, "MAX_DELAY", BL_MAX_DELAY) < 0 ||
         PyModule_AddIntConstant(m, "MIN_REGISTER_BITS", BL_MIN_REGISTER_BITS) < 0 ||

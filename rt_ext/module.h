@@ -12,6 +12,7 @@
 
 #include "bilateral_rt.h"
 #include "can_driver.h"
+#include "ecat_pdo.h"
 #include "rt.h"
 
 /* _rt.Loop: the loop, lock-step or handed to a RealTime runner. */

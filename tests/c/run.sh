@@ -6,8 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
-src="rt_ext/controller.c rt_ext/plant.c rt_ext/plant_only.c rt_ext/loop.c rt_ext/ring.c rt_ext/rt.c
-     rt_ext/can_driver.c"
+# every C file of the core except the CPython binding (module*.c)
+src=$(find rt_ext -maxdepth 1 -name '*.c' ! -name 'module*.c' | sort | tr '\n' ' ')
 # the same arithmetic flags as setup.py: the C test checks the numbers the extension computes
 flags="-std=c11 -Wall -Wextra -Werror -Wno-missing-field-initializers -ffp-contract=off -fno-fast-math -Irt_ext"
 # shellcheck disable=SC2086
