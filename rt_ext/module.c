@@ -201,6 +201,13 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "CAN_TX_ERROR", BL_CAN_TX_ERROR) < 0 ||
         PyModule_AddIntConstant(m, "CAN_BUS_GONE", BL_CAN_BUS_GONE) < 0 ||
         PyModule_AddIntConstant(m, "CAN_TPDO_STALE", BL_CAN_TPDO_STALE) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_WKC_SHORT", BL_ECAT_WKC_SHORT) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_FRAME_LOST", BL_ECAT_FRAME_LOST) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_LINK_DOWN", BL_ECAT_LINK_DOWN) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_NOT_OP", BL_ECAT_NOT_OP) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_DRIVE_FAULT", BL_ECAT_DRIVE_FAULT) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_NOT_ENABLED", BL_ECAT_NOT_ENABLED) < 0 ||
+        PyModule_AddIntConstant(m, "ECAT_SEND_ERROR", BL_ECAT_SEND_ERROR) < 0 ||
         PyModule_AddIntConstant(m, "MAX_SUBSTEPS", BL_MAX_SUBSTEPS) < 0) {
         Py_DECREF(m);
         return NULL;

@@ -12,6 +12,7 @@
 
 #include "bilateral_rt.h"
 #include "can_driver.h"
+#include "ecat_driver.h"
 #include "ecat_pdo.h"
 #include "rt.h"
 
@@ -20,9 +21,10 @@ typedef struct {
     PyObject_HEAD
     bl_loop loop;
     int ready;
-    int rt_busy;       /* a RealTime runner owns the loop: lock-step runs are refused */
-    bl_can_driver can; /* the `can` driver's state, once attached */
-    PyObject *bus;     /* the python-can bus whose fd the driver uses (kept alive) */
+    int rt_busy;         /* a RealTime runner owns the loop: lock-step runs are refused */
+    bl_can_driver can;   /* the `can` driver's state, once attached */
+    bl_ecat_driver ecat; /* the `ethercat` driver's state (ecat.is_open once attached) */
+    PyObject *bus;       /* the python-can bus whose fd the driver uses (kept alive) */
 } LoopObject;
 
 /* _rt.RealTime: the hard-period runner of a Loop. */

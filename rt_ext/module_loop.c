@@ -1,7 +1,8 @@
-/* module_loop.c - _rt.Loop: the C loop as a Python type (lock-step runs and the can driver's
- * attachment; the drive emulators' plant alone is _rt.Plant, module_plant.c).  Not RT-safe,
- * all of it: the run method releases the GIL around bl_loop_run_lockstep.
+/* module_loop.c - _rt.Loop: the C loop as a Python type (lock-step runs and the can and
+ * ethercat drivers' attachment; the drive emulators' plant alone is _rt.Plant, module_plant.c).
+ * Not RT-safe, all of it: run and ecat_exchange release the GIL around the C they call.
  */
+#include <errno.h>
 #include <math.h>
 
 #include "module.h"
@@ -40,6 +41,7 @@ static int Loop_init(LoopObject *self, PyObject *args, PyObject *kw)
 static void Loop_dealloc(LoopObject *self)
 {
     Py_XDECREF(self->bus);
+    bl_ecat_close(&self->ecat);
     if (self->ready)
         bl_loop_free(&self->loop);
     Py_TYPE(self)->tp_free((PyObject *)self);
@@ -222,10 +224,171 @@ static PyObject *Loop_can_stats(LoopObject *self, PyObject *unused)
 #undef PUB
 }
 
+/* attach_ecat(ifname, n_slaves, stations, wait_s, wkc_missing_limit, dc=False,
+ * ref_station=0): open the loop's own AF_PACKET socket on ifname; from now on each period is
+ * one EtherCAT frame to the n_slaves (2 per joint, master side first) at these configured
+ * station addresses (bus order).  Not while running. */
+static PyObject *Loop_attach_ecat(LoopObject *self, PyObject *args, PyObject *kw)
+{
+    static char *kwlist[] = {"ifname", "n_slaves",    "stations", "wait_s", "wkc_missing_limit",
+                             "dc",     "ref_station", NULL};
+    const char *ifname;
+    PyObject *st;
+    int n, limit, dc = 0, ref = 0, p, e, bits;
+    double wait_s;
+    if (bl_py_loop_ready(self))
+        return NULL;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "siOdi|pi", kwlist, &ifname, &n, &st, &wait_s,
+                                     &limit, &dc, &ref))
+        return NULL;
+    if (self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "the loop is running");
+        return NULL;
+    }
+    if (n != 2 * self->loop.p.n_joints || PySequence_Size(st) != n || !(wait_s >= 0) ||
+        wait_s > 3600.0 || limit < 1 || ref < 0 || ref > 0xFFFF) {
+        PyErr_Clear();
+        PyErr_SetString(PyExc_ValueError, "attach_ecat: n_slaves = 2 x joints, one station "
+                                          "address per slave, 0 <= wait <= 3600 s, limit >= 1");
+        return NULL;
+    }
+    bl_ecat_close(&self->ecat);
+    memset(&self->ecat, 0, sizeof self->ecat);
+    self->ecat.fd = -1;
+    self->ecat.n_joints = self->loop.p.n_joints;
+    self->ecat.n_slaves = n;
+    self->ecat.wait_ns = (int64_t)(wait_s * 1e9);
+    self->ecat.wkc_missing_limit = limit;
+    self->ecat.dc = dc;
+    self->ecat.ref_station = (uint16_t)ref;
+    bits = self->loop.p.sensor.register_bits;
+    self->ecat.reg_mask = bits >= 32 ? 0xFFFFFFFFu : (1u << bits) - 1u;
+    for (p = 0; p < n; p++) {
+        PyObject *a = PySequence_GetItem(st, p);
+        long v = a ? PyLong_AsLong(a) : -1;
+        Py_XDECREF(a);
+        if (v < 1 || v > 0xFFFF) {
+            PyErr_Clear();
+            PyErr_SetString(PyExc_ValueError, "attach_ecat: station addresses are 1..65535");
+            return NULL;
+        }
+        self->ecat.station[p] = (uint16_t)v;
+    }
+    e = bl_ecat_open(&self->ecat, ifname);
+    if (e) {
+        errno = e;
+        PyErr_SetFromErrnoWithFilename(PyExc_OSError, ifname);
+        return NULL;
+    }
+    bl_ecat_attach(&self->loop, &self->ecat);
+    Py_RETURN_NONE;
+}
+
+/* ecat_exchange(controlwords, wait_s): the set-up's cycle before the loop runs: one frame
+ * with these controlwords (bus order) and zero command.  Returns None if it did not come
+ * back, else {wkc, expected_wkc, statusword, error_code, position, force_mv} (lists in bus
+ * order; the inputs are the last full frame's).  The GIL is released while it waits. */
+static PyObject *Loop_ecat_exchange(LoopObject *self, PyObject *args)
+{
+    bl_ecat_driver *c = &self->ecat;
+    PyObject *cws, *out, *lists[4];
+    uint16_t cw[BL_ECAT_MAX_SLAVES];
+    double wait_s;
+    int p, wkc;
+    if (!PyArg_ParseTuple(args, "Od", &cws, &wait_s))
+        return NULL;
+    if (!c->is_open || self->rt_busy) {
+        PyErr_SetString(PyExc_RuntimeError, "ecat_exchange: attach_ecat first, and not while "
+                                            "the loop runs");
+        return NULL;
+    }
+    if (PySequence_Size(cws) != c->n_slaves || !(wait_s >= 0) || wait_s > 3600.0) {
+        PyErr_Clear();
+        PyErr_SetString(PyExc_ValueError, "ecat_exchange: one controlword per slave, 0 <= wait "
+                                          "<= 3600 s");
+        return NULL;
+    }
+    for (p = 0; p < c->n_slaves; p++) {
+        PyObject *a = PySequence_GetItem(cws, p);
+        long v = a ? PyLong_AsLong(a) : -1;
+        Py_XDECREF(a);
+        if (v < 0 || v > 0xFFFF) {
+            PyErr_Clear();
+            PyErr_SetString(PyExc_ValueError, "ecat_exchange: controlwords are 0..0xFFFF");
+            return NULL;
+        }
+        cw[p] = (uint16_t)v;
+    }
+    self->rt_busy = 1;
+    Py_BEGIN_ALLOW_THREADS
+    wkc = bl_ecat_exchange(c, cw, (int64_t)(wait_s * 1e9));
+    Py_END_ALLOW_THREADS
+    self->rt_busy = 0;
+    if (wkc == -2) {
+        PyErr_SetString(PyExc_OSError, "ecat_exchange: the frame could not be sent");
+        return NULL;
+    }
+    if (wkc < 0)
+        Py_RETURN_NONE;
+    for (p = 0; p < 4; p++)
+        lists[p] = PyList_New(c->n_slaves);
+    for (p = 0; p < c->n_slaves && lists[0] && lists[1] && lists[2] && lists[3]; p++) {
+        int s = p / c->n_joints, j = p % c->n_joints;
+        PyList_SET_ITEM(lists[0], p, PyLong_FromLong(c->statusword[s][j]));
+        PyList_SET_ITEM(lists[1], p, PyLong_FromLong(c->error_code[s][j]));
+        PyList_SET_ITEM(lists[2], p, PyLong_FromUnsignedLong(c->reg[s][j]));
+        PyList_SET_ITEM(lists[3], p, PyLong_FromLong(c->force_raw[s][j]));
+    }
+    if (!lists[0] || !lists[1] || !lists[2] || !lists[3]) {
+        for (p = 0; p < 4; p++)
+            Py_XDECREF(lists[p]);
+        return NULL;
+    }
+    out = Py_BuildValue("{s:i,s:i,s:N,s:N,s:N,s:N}", "wkc", wkc, "expected_wkc",
+                        (int)c->expected_wkc, "statusword", lists[0], "error_code", lists[1],
+                        "position", lists[2], "force_mv", lists[3]);
+    return out;
+}
+
+static PyObject *Loop_ecat_stats(LoopObject *self, PyObject *unused)
+{
+    /* the driver's [pub] atomics: safe while the loop runs on another thread */
+    bl_ecat_driver *c = &self->ecat;
+    uint64_t f = atomic_load_explicit(&c->fault_pub, memory_order_relaxed);
+    PyObject *al = PyList_New(c->n_slaves), *out;
+    int p;
+#define PUB(x) (unsigned long long)atomic_load_explicit(&c->x, memory_order_relaxed)
+    (void)unused;
+    if (!al)
+        return NULL;
+    for (p = 0; p < c->n_slaves; p++)
+        PyList_SET_ITEM(
+            al, p, PyLong_FromUnsignedLong(atomic_load_explicit(&c->al[p], memory_order_relaxed)));
+    out = Py_BuildValue(
+        "{s:s,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:i,s:K,s:L,s:L,s:i,s:i,s:K,s:N}",
+        "bus", "ethercat", "periods", PUB(periods), "frames_tx", PUB(frames_tx), "frames_rx",
+        PUB(frames_rx), "lost", PUB(lost), "late", PUB(late), "foreign", PUB(foreign), "malformed",
+        PUB(malformed), "wkc_short", PUB(wkc_short), "tx_errors", PUB(tx_errors), "recoveries",
+        PUB(recoveries), "fault_resets_sent", PUB(fault_resets_sent), "last_wkc", PUB(last_wkc),
+        "expected_wkc", (int)c->expected_wkc, "dc_time", PUB(dc_time), "rtt_ns_last",
+        (long long)atomic_load_explicit(&c->rtt_ns_last, memory_order_relaxed), "rtt_ns_max",
+        (long long)atomic_load_explicit(&c->rtt_ns_max, memory_order_relaxed), "fault_kind",
+        (int)(f & 0xFF), "fault_slave", (int)(f >> 8 & 0xFF), "fault_code",
+        (unsigned long long)(f >> 16 & 0xFFFFFFFFu), "al", al);
+#undef PUB
+    return out;
+}
+
 static PyMethodDef Loop_methods[] = {
     {"attach_can", (PyCFunction)Loop_attach_can, METH_VARARGS,
      "attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit)"},
     {"can_stats", (PyCFunction)Loop_can_stats, METH_NOARGS, "the can driver's counters"},
+    {"attach_ecat", (PyCFunction)(void (*)(void))Loop_attach_ecat, METH_VARARGS | METH_KEYWORDS,
+     "attach_ecat(ifname, n_slaves, stations, wait_s, wkc_missing_limit, dc=False, "
+     "ref_station=0)"},
+    {"ecat_exchange", (PyCFunction)Loop_ecat_exchange, METH_VARARGS,
+     "ecat_exchange(controlwords, wait_s): one set-up frame before the loop runs"},
+    {"ecat_stats", (PyCFunction)Loop_ecat_stats, METH_NOARGS, "the ethercat driver's counters"},
     {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
      "run(out, n): n lock-step periods, records into out."},
     {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},
