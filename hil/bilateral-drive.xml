@@ -1,0 +1,1 @@
+../src/bilateral/bus/ethercat/bilateral-drive.xml
