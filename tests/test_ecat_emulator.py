@@ -13,10 +13,18 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import struct
+import subprocess
+import time
+import uuid
 import xml.etree.ElementTree as ET
 
-from bilateral import _rt
+import pytest
+from cli_runner import PY
+
+from bilateral import _rt, config
 from bilateral.hil import ecat_coe as C
 from bilateral.hil.ecat_sii import ESI_PATH, crc8, load_esi, read_sii, sii_image
 
@@ -298,3 +306,153 @@ def test_coe_emergency_frame():
     length, _, _, kind = struct.unpack_from("<HHBB", raw)
     assert (length, kind) == (10, 0x33)
     assert struct.unpack_from("<HHB", raw, 6) == (0x1000, 0x2310, 0x03)
+
+
+# ---- pysoem against the emulator, on a veth pair -------------------------------------------
+
+RIG = "paper-experiment"
+N_SLAVES = 2 * config.load(RIG).joints
+
+
+def _veth_or_skip() -> tuple[str, str]:
+    """A veth pair of our own (master end, drives' end), up; pytest.skip saying why when it
+    cannot be created here."""
+    if not hasattr(_rt, "EcatSlaves"):
+        reason = "_rt has no EcatSlaves (the ESC emulation is not built in)"
+        print(f"skipped: {reason}")
+        pytest.skip(reason)
+    name = f"bt{uuid.uuid4().hex[:8]}"
+    r = subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        reason = f"cannot create a veth pair (needs CAP_NET_ADMIN): {r.stderr.strip()}"
+        print(f"skipped: {reason}")
+        pytest.skip(reason)
+    for dev in (name, name + "s"):
+        subprocess.run(["ip", "link", "set", dev, "up"], check=True)
+    return name, name + "s"
+
+
+class Emulator:
+    """`bilateral hil RIG --bus ethercat` in its own process on the drives' end."""
+
+    def __init__(self, tmp_path, iface: str, *extra: str):
+        self.control = str(tmp_path / f"ecat-{uuid.uuid4().hex[:6]}.sock")
+        self.p = subprocess.Popen(PY + ["hil", RIG, "--bus", "ethercat", "--interface", iface,
+                                        "--control", self.control, *extra],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 20
+        while not os.path.exists(self.control):
+            if self.p.poll() is not None or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"emulator did not start: {self.p.stderr.read()}")
+            time.sleep(0.05)
+
+    def close(self) -> str:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+            try:
+                self.p.wait(5)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        return self.p.stderr.read() if self.p.stderr else ""
+
+
+@pytest.fixture
+def ecat(tmp_path, request):
+    """(pysoem master opened on our veth pair, start(*options) -> the emulator)."""
+    pysoem = pytest.importorskip("pysoem")
+    master_if, drives_if = _veth_or_skip()
+    m = pysoem.Master()
+    emus: list[Emulator] = []
+
+    def start(*options: str):
+        emus.append(Emulator(tmp_path, drives_if, *options))
+        m.open(master_if)
+        return m
+
+    try:
+        yield start
+    finally:
+        try:
+            m.close()
+        finally:
+            for e in emus:
+                print(e.close())
+            subprocess.run(["ip", "link", "del", master_if], capture_output=True)
+
+
+def _init(m) -> None:
+    assert m.config_init() == N_SLAVES
+    for s in m.slaves:
+        assert (s.man, s.id, s.rev) == (ESI.vendor_id, ESI.product_code, ESI.revision), s.name
+        assert s.name == "bilateral drive"
+
+
+def _to_op(m) -> int:
+    """config_map, SAFE-OP, OP (with process data flowing, as a master must); the expected
+    working counter."""
+    import pysoem
+
+    m.config_map()
+    assert m.state_check(pysoem.SAFEOP_STATE, 2_000_000) == pysoem.SAFEOP_STATE
+    expected = m.expected_wkc
+    m.state = pysoem.OP_STATE
+    m.write_state()
+    deadline = time.monotonic() + 5
+    while m.state_check(pysoem.OP_STATE, 10_000) != pysoem.OP_STATE:
+        assert time.monotonic() < deadline, [hex(s.al_status) for s in m.slaves]
+        m.send_processdata()
+        m.receive_processdata(10_000)
+    return expected
+
+
+@pytest.mark.bus
+def test_pysoem_finds_maps_and_cycles(ecat):
+    m = ecat()
+    _init(m)
+    for i, s in enumerate(m.slaves):
+        assert s.sdo_read(0x1018, 1) == struct.pack("<I", ESI.vendor_id)
+        assert s.sdo_read(0x1018, 2) == struct.pack("<I", ESI.product_code)
+        assert s.sdo_read(0x1018, 3) == struct.pack("<I", ESI.revision)
+        assert s.sdo_read(0x1018, 4) == struct.pack("<I", i + 1)
+    expected = _to_op(m)
+    assert expected == 3 * N_SLAVES        # LRW: 2 per slave written, 1 per slave read
+    for s in m.slaves:
+        assert len(s.output) == _rt.ECAT_RX_BYTES and len(s.input) == _rt.ECAT_TX_BYTES
+    wrong = []
+    for k in range(2000):
+        m.send_processdata()
+        wkc = m.receive_processdata(100_000)
+        if wkc != expected:
+            wrong.append((k, wkc))
+    assert wrong == [], f"{len(wrong)} of 2000 cycles with a wrong working counter: {wrong[:5]}"
+
+
+@pytest.mark.bus
+def test_pysoem_without_complete_access(ecat):
+    import pysoem
+
+    m = ecat("--no-complete-access")
+    _init(m)
+    s = m.slaves[0]
+    with pytest.raises(pysoem.SdoError) as e:
+        s.sdo_read(0x1C12, 0, ca=True)
+    assert e.value.abort_code == 0x06010000
+    assert s.sdo_read(0x1C12, 0) == b"\x01"
+    assert s.sdo_read(0x1C12, 1) == struct.pack("<H", _rt.ECAT_OD_RXPDO_MAP)
+    # SOEM falls back from complete access to single entries when reading the mapping
+    _to_op(m)
+    for sl in m.slaves:
+        assert len(sl.output) == _rt.ECAT_RX_BYTES and len(sl.input) == _rt.ECAT_TX_BYTES
+
+
+@pytest.mark.bus
+def test_pysoem_watchdog_off_until_written(ecat):
+    m = ecat("--watchdog-off")
+    _init(m)
+    for s in m.slaves:
+        assert s.get_watchdog("processdata") == 0
+        s.set_watchdog("processdata", 100)
+        assert s.get_watchdog("processdata") == pytest.approx(100, abs=0.2)

@@ -10,7 +10,8 @@ from ..errors import EXIT_BAD_INPUT, ConfigError
 
 def add_parser(sub) -> None:
     # listed for `bilateral --help` only: `main` hands `hil ...` over before parsing
-    sub.add_parser("hil", help="the drive emulator: CiA 402 drives on a CAN bus (hil --help)")
+    sub.add_parser("hil", help="the drive emulator: CiA 402 drives on a CAN bus or, with "
+                              "--bus ethercat, EtherCAT (hil --help)")
 
 
 def main(argv: list[str]) -> int:

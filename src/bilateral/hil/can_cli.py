@@ -1,4 +1,5 @@
-"""`bilateral hil`: the command line of the CAN drive emulator (``can_emulator``).
+"""`bilateral hil`: the command line of the CAN drive emulator (``can_emulator``); with
+``--bus ethercat`` it hands over to the EtherCAT one's (``ecat_emulator``).
 
 Bus, node ids, watchdog and heartbeat default to the config's can section, so `bilateral hil
 RIG` matches `bilateral run RIG`.  Runs in the foreground until SIGINT/SIGTERM, with the
@@ -21,6 +22,8 @@ from .control import ControlServer
 
 __all__ = ["build_parser", "main"]
 
+BUSES = ("can", "ethercat")
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -31,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "`bilateral hil RIG` matches `bilateral run RIG`.")
     p.add_argument("rig", nargs="?", default="paper-experiment",
                    help="preset name or config file (default: paper-experiment)")
+    p.add_argument("--bus", choices=BUSES, default="can",
+                   help="the drives' bus (default: can); `bilateral hil --bus ethercat --help` "
+                        "for the EtherCAT emulator's options")
     p.add_argument("--interface", help="python-can interface (default: can.interface, "
                                        "bilateral: the project's virtual bus; socketcan for vcan)")
     p.add_argument("--channel", help="bus channel (default: can.channel, vcan0)")
@@ -61,6 +67,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .. import config as config_mod
     from .can_emulator import DriveEmulator  # imports this module: only once it is loaded
 
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--bus")     # only to hand over; the parser below checks it
+    known, _ = pre.parse_known_args(argv)
+    if known.bus == "ethercat":
+        from .ecat_emulator import main as ecat_main
+
+        return ecat_main(argv)
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:

@@ -1,0 +1,325 @@
+"""The EtherCAT drive emulator: 2 x joints emulated EtherCAT drives on a network interface
+(``bilateral hil RIG --bus ethercat --interface IF``), one slave per joint per side (positions
+0..joints-1 the master-side joints, then the slave side), behind the very plant ``bilateral
+simulate`` integrates.
+
+The per-frame path is C: ``_rt.EcatSlaves`` owns the interface, answers every datagram from
+its emulated ESCs (registers, SII EEPROM, SyncManagers, FMMUs, AL state machine, SM watchdog,
+DC), runs the CiA 402 drive model and the plant, all in its own thread.  What stays in Python
+is what is not per frame:
+
+- the SII images, generated from the shipped ESI file (``ecat_sii``);
+- the mailbox thread: each slave's CoE server (``ecat_coe``) takes what the master wrote into
+  SM0, answers into SM1, and sends an EMCY when its drive's error code changes (a fault, or the
+  reset of one);
+- the control socket (``control``), for fault injection in the CAN emulator's JSON-lines
+  protocol (:meth:`EcatEmulator.inject`).
+
+Threading: the C thread and the mailbox thread run side by side; :meth:`EcatEmulator.inject`
+may be called from any thread (the control server's): the calls into ``_rt.EcatSlaves`` it
+makes are its own thread-safe entry points, and the mailbox state it touches is under the
+emulator's lock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from .. import __version__
+from ..config import Config
+from ..errors import BilateralError, ConfigError
+from .control import ControlServer, int_arg, num_arg
+from .ecat_coe import CoeServer, emergency
+from .ecat_sii import ESI_PATH, Esi, load_esi, sii_image
+
+__all__ = ["ESI_PATH", "FAULT_COMMANDS", "QUERY_COMMANDS", "EcatEmulator", "build_parser",
+           "main"]
+
+FAULT_COMMANDS = ("drop", "delay", "corrupt_wkc", "link_flap", "al_error", "watchdog",
+                  "overcurrent", "silent", "recover", "reset")
+QUERY_COMMANDS = ("counters", "state", "stop")
+MAILBOX_POLL_S = 0.0005          # how often the mailbox thread looks (an SDO takes ~2 polls)
+AL_UNSPECIFIED_ERROR, AL_SM_WATCHDOG = 0x0001, 0x001B
+AL_INIT = 0x01
+EMCY_OVER_CURRENT = 0x2310
+AL_STATES = {1: "INIT", 2: "PRE-OP", 3: "BOOT", 4: "SAFE-OP", 8: "OP"}
+
+
+class EcatEmulator:
+    """The drives of rig ``cfg`` on interface ``interface`` (opened by :meth:`start`).
+
+    ``lockstep``: advance the plant exactly one period per cyclic frame (else by the real time
+    between them); ``complete_access``: serve SDO complete access (else abort it, as a drive
+    without it does); ``watchdog_off``: the SM watchdog is off at power-up (0x0420 = 0) until
+    the master writes it."""
+
+    def __init__(self, cfg: Config, interface: str, *, lockstep: bool = False,
+                 complete_access: bool = True, watchdog_off: bool = False,
+                 esi: Esi | None = None):
+        from .. import _rt, model
+
+        self.cfg, self.interface, self.lockstep = cfg, interface, lockstep
+        self.esi = esi or load_esi()
+        self.n = 2 * cfg.joints
+        images = [sii_image(self.esi, serial=i + 1) for i in range(self.n)]
+        self.seg = _rt.EcatSlaves(model.loop_spec(cfg), images,
+                                  {"complete_access": complete_access,
+                                   "watchdog_off": watchdog_off, "lockstep": lockstep})
+        enc = cfg.sensors.encoder
+        self.coe = [CoeServer(self.esi, i, self.seg, mailbox_size=_rt.ECAT_MBX_SIZE,
+                              complete_access=complete_access,
+                              encoder_bits=enc.register_bits if enc is not None else 32,
+                              cycle_ns=round(cfg.period * 1e9), serial=i + 1,
+                              versions=("emulated", __version__))
+                    for i in range(self.n)]
+        self.outbox: list[collections.deque[bytes]] = [collections.deque()
+                                                       for _ in range(self.n)]
+        self.error_code = [0] * self.n
+        self.counts = {"mailboxes_in": 0, "mailboxes_out": 0, "emcy_sent": 0,
+                       "mailboxes_dropped": 0}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._started = False
+
+    # ---- life cycle --------------------------------------------------------------------
+
+    def start(self) -> EcatEmulator:
+        """Open the interface, start the C frame thread and the mailbox thread."""
+        self.seg.open(self.interface)
+        self.seg.start()
+        self._started = True
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, name="ecat-mailbox", daemon=True)
+        self._thread.start()
+        return self
+
+    def wait(self) -> None:
+        """Until :meth:`stop` (from a signal handler or the control socket)."""
+        while not self._stop.wait(0.2):
+            pass
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread() and timeout:
+            t.join(timeout)
+
+    def close(self) -> None:
+        self.stop()
+        if self._started:
+            self._started = False
+            self.seg.stop()
+
+    def __enter__(self) -> EcatEmulator:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- the mailbox thread ------------------------------------------------------------
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                for i in range(self.n):
+                    self._serve_one(i)
+            time.sleep(MAILBOX_POLL_S)
+
+    def _serve_one(self, i: int) -> None:
+        state = self.seg.al_status(i)[0] & 0x0F
+        box = self.outbox[i]
+        if state == AL_INIT:
+            # no mailbox in INIT: what was queued is gone, a transfer under way ends
+            self.counts["mailboxes_dropped"] += len(box)
+            box.clear()
+            self.coe[i].transfer = None
+        raw = self.seg.mailbox_take(i)
+        if raw is not None:
+            self.counts["mailboxes_in"] += 1
+            reply = self.coe[i].handle(bytes(raw))
+            if reply is not None:
+                box.append(reply)
+        code = int(self.seg.drive(i)["error_code"])
+        if code != self.error_code[i]:
+            self.error_code[i] = code
+            if state != AL_INIT:
+                reg = int(self.seg.drive(i).get("error_register", 1 if code else 0))
+                box.append(emergency(self.coe[i].next_counter(), code, reg))
+                self.counts["emcy_sent"] += 1
+        if box and self.seg.mailbox_put(i, box[0]):
+            box.popleft()
+            self.counts["mailboxes_out"] += 1
+
+    # ---- fault injection ---------------------------------------------------------------
+
+    def _slave(self, req: dict) -> int:
+        return int_arg(req, "slave", 0, 0, self.n - 1)
+
+    def inject(self, req: dict) -> dict:
+        """Apply one injection or query, the control socket's JSON object; ``{"ok": ...}``.
+
+        ``drop`` (``n`` frames not returned), ``delay`` (``us`` late, the next ``n`` frames),
+        ``corrupt_wkc`` (``n`` frames), ``link_flap`` (the link down for ``n`` frames),
+        ``al_error`` (``slave`` to SAFE-OP + error with AL status ``code``), ``watchdog``
+        (``slave``'s SM watchdog expires: SAFE-OP + 0x001B, output zeroed), ``overcurrent``
+        (``slave``'s drive faults, 0x2310, EMCY), ``silent`` (no frame returns until
+        ``recover``), ``recover`` (every injection ends), ``reset`` (a fresh plant).  Queries:
+        ``counters``, ``state``, ``stop``."""
+        cmd = req.get("cmd") if isinstance(req, dict) else None
+        try:
+            if cmd == "counters":
+                return {"ok": True, "counters": self.totals()}
+            if cmd == "state":
+                return {"ok": True, "slaves": [self.slave_state(i) for i in range(self.n)]}
+            if cmd == "stop":
+                self.stop(timeout=0)
+                return {"ok": True}
+            if cmd not in FAULT_COMMANDS:
+                return {"ok": False, "error": f"unknown cmd {cmd!r} (one of "
+                                              f"{', '.join(FAULT_COMMANDS + QUERY_COMMANDS)})"}
+            self._fault(str(cmd), req)
+            return {"ok": True}
+        except (KeyError, ValueError, TypeError) as e:
+            return {"ok": False, "error": str(e).strip("'\"")}
+
+    def _fault(self, cmd: str, req: dict) -> None:
+        seg = self.seg
+        if cmd == "drop":
+            seg.inject("drop", int_arg(req, "n", 1, 0))
+        elif cmd == "delay":
+            seg.inject("delay_us", int_arg(req, "n", 1, 0), us=num_arg(req, "us", 0.0, 0.0))
+        elif cmd == "corrupt_wkc":
+            seg.inject("corrupt_wkc", int_arg(req, "n", 1, 0))
+        elif cmd == "link_flap":
+            seg.inject("link_down", int_arg(req, "n", 10, 1))
+        elif cmd == "silent":
+            seg.inject("silent")
+        elif cmd == "al_error":
+            seg.set_al_error(self._slave(req), int_arg(req, "code", AL_UNSPECIFIED_ERROR, 1,
+                                                       0xFFFF))
+        elif cmd == "watchdog":
+            seg.set_al_error(self._slave(req), AL_SM_WATCHDOG)
+        elif cmd == "overcurrent":
+            seg.drive_set(self._slave(req), "fault", EMCY_OVER_CURRENT)
+        elif cmd == "recover":
+            seg.inject("recover")
+        else:  # reset
+            seg.reset_plant()
+
+    # ---- what it did -------------------------------------------------------------------
+
+    def slave_state(self, i: int) -> dict:
+        status, code = self.seg.al_status(i)
+        d: dict[str, Any] = dict(self.seg.drive(i))
+        d.update(position=i, name=f"{('master', 'slave')[i // self.cfg.joints]}"
+                                  f"[{i % self.cfg.joints}]",
+                 al_state=AL_STATES.get(status & 0x0F, hex(status)),
+                 al_error=bool(status & 0x10), al_code=code, sdo=dict(self.coe[i].sdo_count))
+        return d
+
+    def totals(self) -> dict:
+        with self._lock:
+            out = dict(self.counts)
+        out.update(self.seg.stats())
+        return out
+
+
+# ---- the command line ------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bilateral hil --bus ethercat",
+        description="Emulate the rig's drives as EtherCAT slaves (one per joint per side) on a "
+                    "network interface, the far end of a veth pair (hil/setup-veth.sh) or a "
+                    "NIC: the master (bilateral run, or any EtherCAT master) runs on the "
+                    "other end.  The frames are answered in C; the plant advances per cyclic "
+                    "frame.")
+    p.add_argument("rig", nargs="?", default="paper-experiment",
+                   help="preset name or config file (default: paper-experiment)")
+    p.add_argument("--bus", choices=("can", "ethercat"), default="ethercat",
+                   help=argparse.SUPPRESS)
+    p.add_argument("--interface", default="ecat0s",
+                   help="network interface the drives sit on (default: ecat0s, the emulator's "
+                        "end of hil/setup-veth.sh's pair)")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=False,
+                       help="advance the plant exactly one period per cyclic frame (then a "
+                            "run reproduces `bilateral simulate` bit for bit)")
+    clock.add_argument("--wallclock", dest="lockstep", action="store_false",
+                       help="advance the plant by the real time between cyclic frames "
+                            "(default)")
+    p.add_argument("--no-complete-access", dest="complete_access", action="store_false",
+                   help="refuse SDO complete access (abort 0x06010000), as some drives do")
+    p.add_argument("--watchdog-off", action="store_true",
+                   help="the SM watchdog is off at power-up (0x0420 = 0) until the master "
+                        "writes it, as on some drives")
+    p.add_argument("--control", metavar="PATH",
+                   help="Unix socket taking fault-injection JSON lines")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value (repeatable)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`bilateral hil --bus ethercat`: run until SIGINT/SIGTERM (or the control socket's stop);
+    0 on a clean stop, 1 when it cannot run, 2 on bad input."""
+    from .. import config as config_mod
+
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+    try:
+        cfg = config_mod.load(args.rig, args.sets)
+    except ConfigError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except BilateralError as e:
+        print(f"bilateral hil: {e}", file=sys.stderr)
+        return 2
+    server = None
+    try:
+        emu = EcatEmulator(cfg, args.interface, lockstep=args.lockstep,
+                           complete_access=args.complete_access, watchdog_off=args.watchdog_off)
+    except (BilateralError, ValueError) as e:
+        print(f"bilateral hil: {e}", file=sys.stderr)
+        return 2
+    try:
+        emu.start()
+    except OSError as e:
+        print(f"bilateral hil: cannot open {args.interface}: {e}", file=sys.stderr)
+        return 1
+    try:
+        if args.control:
+            server = ControlServer(emu, args.control)
+        names = ", ".join(f"{i} {emu.slave_state(i)['name']}" for i in range(emu.n))
+        print(f"bilateral hil: EtherCAT drives {names} on {args.interface}; "
+              f"{'lock-step' if args.lockstep else 'wall clock'}, T = {cfg.period * 1e3:g} ms"
+              + ("" if args.complete_access else "; no complete access")
+              + ("; SM watchdog off at power-up" if args.watchdog_off else "")
+              + (f"; control {args.control}" if args.control else ""),
+              file=sys.stderr, flush=True)
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: emu.stop(timeout=0))
+        emu.wait()
+        n = emu.totals()
+        print("bilateral hil: stopped; " + ", ".join(f"{k} {v}" for k, v in n.items()),
+              file=sys.stderr)
+        return 0
+    finally:
+        if server is not None:
+            server.close()
+        emu.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
