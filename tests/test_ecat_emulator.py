@@ -147,7 +147,8 @@ class FakeSeg:
     def __init__(self):
         self.state = 0x02
         self.d = {"statusword": 0x0250, "controlword": 0, "error_code": 0, "command_uv": 0,
-                  "error_register": 0, "position": 123456, "force_mv": -42, "watchdog_ms": 50}
+                  "error_register": 0, "position": 123456, "force_mv": -42, "watchdog_ms": 50,
+                  "fault": 0}
 
     def drive(self, slave):
         return dict(self.d)
@@ -306,6 +307,94 @@ def test_coe_emergency_frame():
     length, _, _, kind = struct.unpack_from("<HHBB", raw)
     assert (length, kind) == (10, 0x33)
     assert struct.unpack_from("<HHB", raw, 6) == (0x1000, 0x2310, 0x03)
+
+
+# ---- the emulator's mailbox thread and control commands, on a stand-in segment -----------
+
+class FakeSegment(FakeSeg):
+    """FakeSeg with mailboxes and the injection entry points, recording the calls."""
+
+    def __init__(self, n):
+        super().__init__()
+        self.sm0 = [None] * n
+        self.sm1 = [None] * n
+        self.calls = []
+
+    def mailbox_take(self, slave):
+        raw, self.sm0[slave] = self.sm0[slave], None
+        return raw
+
+    def mailbox_put(self, slave, data):
+        if self.sm1[slave] is not None:
+            return False
+        self.sm1[slave] = data
+        return True
+
+    def drive(self, slave):
+        return dict(self.d, error_code=self.d["error_code"] if slave == 0 else 0)
+
+    def inject(self, name, n=1, **kw):
+        self.calls.append(("inject", name, n, kw))
+
+    def set_al_error(self, slave, code):
+        self.calls.append(("al_error", slave, code))
+
+    def reset_plant(self):
+        self.calls.append(("reset",))
+
+    def stats(self):
+        return {"frames": 0}
+
+
+def test_emulator_mailboxes_and_emcy():
+    from bilateral.hil.ecat_emulator import EcatEmulator
+
+    cfg = config.load(RIG)
+    seg = FakeSegment(2 * cfg.joints)
+    emu = EcatEmulator(cfg, "none", seg=seg)
+    seg.sm0[1] = _sdo_request(0x40, 0x1018, 4)
+    emu._serve_one(1)
+    assert _answer(seg.sm1[1])[3][:4] == struct.pack("<I", 2)            # serial = position + 1
+    seg.d["error_code"], seg.d["error_register"] = 0x2310, 0x03          # slave 0 faults
+    emu._serve_one(0)
+    raw = seg.sm1[0]
+    assert raw[5] & 0x0F == 3 and struct.unpack_from("<HHB", raw, 6) == (0x1000, 0x2310, 3)
+    seg.sm0[0] = _sdo_request(0x40, 0x6041, 0)
+    emu._serve_one(0)                        # SM1 still full: the answer waits its turn
+    assert seg.sm1[0] is raw
+    seg.sm1[0] = None
+    emu._serve_one(0)
+    assert _answer(seg.sm1[0])[1] == 0x6041
+    seg.state = 0x01                         # INIT: no mailbox, nothing queued survives
+    seg.d["error_code"] = 0
+    seg.sm1[0] = None
+    emu._serve_one(0)
+    assert seg.sm1[0] is None and emu.totals()["emcy_sent"] == 1
+
+
+def test_emulator_control_commands():
+    from bilateral.hil.ecat_emulator import FAULT_COMMANDS, EcatEmulator
+
+    cfg = config.load(RIG)
+    seg = FakeSegment(2 * cfg.joints)
+    emu = EcatEmulator(cfg, "none", seg=seg)
+    for req in ({"cmd": "drop", "n": 3}, {"cmd": "delay", "us": 300, "n": 2},
+                {"cmd": "corrupt_wkc"}, {"cmd": "link_flap", "n": 5},
+                {"cmd": "al_error", "slave": 1, "code": 0x0011}, {"cmd": "watchdog", "slave": 0},
+                {"cmd": "overcurrent", "slave": 1}, {"cmd": "silent"}, {"cmd": "recover"},
+                {"cmd": "reset"}):
+        assert emu.inject(req) == {"ok": True}, req
+    assert seg.calls[:6] == [("inject", "drop", 3, {}), ("inject", "delay_us", 2, {"us": 300.0}),
+                             ("inject", "corrupt_wkc", 1, {}), ("inject", "link_down", 5, {}),
+                             ("al_error", 1, 0x0011), ("al_error", 0, 0x001B)]
+    assert seg.calls[-1] == ("reset",)
+    assert set(FAULT_COMMANDS) == {"drop", "delay", "corrupt_wkc", "link_flap", "al_error",
+                                   "watchdog", "overcurrent", "silent", "recover", "reset"}
+    bad = emu.inject({"cmd": "al_error", "slave": 2 * cfg.joints})
+    assert not bad["ok"] and "slave" in bad["error"]
+    assert not emu.inject({"cmd": "nonsense"})["ok"]
+    assert emu.inject({"cmd": "state"})["slaves"][1]["name"] == "slave[0]"
+
 
 
 # ---- pysoem against the emulator, on a veth pair -------------------------------------------

@@ -23,6 +23,10 @@ command).  Values that live in the drive model are read and written through the 
 emulation's ``drive(slave)`` / ``drive_set(slave, key, value)``.
 
 Not thread-safe: one thread (the emulator's mailbox thread) serves a server.
+
+About 430 lines, one file on purpose: the SDO transfer and the object dictionary it serves are
+read together (each abort code is raised where the entry says why), and split they would
+share every private helper.
 """
 
 from __future__ import annotations

@@ -58,20 +58,21 @@ class EcatEmulator:
     ``lockstep``: advance the plant exactly one period per cyclic frame (else by the real time
     between them); ``complete_access``: serve SDO complete access (else abort it, as a drive
     without it does); ``watchdog_off``: the SM watchdog is off at power-up (0x0420 = 0) until
-    the master writes it."""
+    the master writes it.  ``seg``: the ESC emulation to use instead of the one built from
+    ``cfg`` (a test's stand-in)."""
 
     def __init__(self, cfg: Config, interface: str, *, lockstep: bool = False,
                  complete_access: bool = True, watchdog_off: bool = False,
-                 esi: Esi | None = None):
+                 esi: Esi | None = None, seg: Any = None):
         from .. import _rt, model
 
         self.cfg, self.interface, self.lockstep = cfg, interface, lockstep
         self.esi = esi or load_esi()
         self.n = 2 * cfg.joints
         images = [sii_image(self.esi, serial=i + 1) for i in range(self.n)]
-        self.seg = _rt.EcatSlaves(model.loop_spec(cfg), images,
-                                  {"complete_access": complete_access,
-                                   "watchdog_off": watchdog_off, "lockstep": lockstep})
+        self.seg = seg if seg is not None else _rt.EcatSlaves(
+            model.loop_spec(cfg), images, {"complete_access": complete_access,
+                                           "watchdog_off": watchdog_off, "lockstep": lockstep})
         enc = cfg.sensors.encoder
         self.coe = [CoeServer(self.esi, i, self.seg, mailbox_size=_rt.ECAT_MBX_SIZE,
                               complete_access=complete_access,
