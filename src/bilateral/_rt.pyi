@@ -61,6 +61,13 @@ ECAT_SM3_START: int
 ECAT_MBX_OUT_START: int
 ECAT_MBX_IN_START: int
 ECAT_MBX_SIZE: int
+ECAT_WKC_SHORT: int
+ECAT_FRAME_LOST: int
+ECAT_LINK_DOWN: int
+ECAT_NOT_OP: int
+ECAT_DRIVE_FAULT: int
+ECAT_NOT_ENABLED: int
+ECAT_SEND_ERROR: int
 MAX_JOINTS: int
 MAX_REGISTER_BITS: int
 MAX_SUBSTEPS: int
@@ -110,6 +117,15 @@ class Loop:
                    slave_nodes: Sequence[int], wait_s: float, missing_limit: int, /) -> None: ...
     def can_stats(self) -> dict[str, int]:
         """The can driver's published counters and first fault cause (safe while it runs)."""
+    def attach_ecat(self, ifname: str, n_slaves: int, stations: Sequence[int], wait_s: float,
+                    wkc_missing_limit: int, dc: bool = False, ref_station: int = 0) -> None:
+        """The ethercat driver on its own AF_PACKET socket on ifname (OSError if it cannot)."""
+    def ecat_exchange(self, controlwords: Sequence[int], wait_s: float,
+                      /) -> dict[str, Any] | None:
+        """One set-up frame before the loop runs: wkc, expected_wkc and the inputs (lists in
+        bus order), or None if it did not come back."""
+    def ecat_stats(self) -> dict[str, Any]:
+        """The ethercat driver's published counters, AL states and first fault cause."""
 
 class Plant:
     """The plant alone, for the drive emulators: Plant(spec) with the dict built by

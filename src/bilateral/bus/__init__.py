@@ -1,11 +1,12 @@
 """The bus drivers: how the loop reaches its drives.
 
 A driver is one entry in ``DRIVERS``.  ``sim`` is the in-process plant and needs no bus;
-``can`` is CANopen on SocketCAN or the virtual bus (``bus/can/``).  Each entry says what the
-run must lock before it opens anything, how long the drives hold a command through a stall,
-and how to attach the drives to a ``_rt.Loop``.  The set-up runs in Python with a
-well-kept library (``canopen`` for CAN); the loop's cycles then run in C on the bus's file
-descriptor, with no Python per frame.
+``can`` is CANopen on SocketCAN or the virtual bus (``bus/can/``); ``ethercat`` is CoE CiA 402
+drives on a NIC (``bus/ethercat/``).  Each entry says what the run must lock before it opens
+anything, how long the drives hold a command through a stall, and how to attach the drives to
+a ``_rt.Loop``.  The set-up runs in Python with a well-kept library (``canopen`` for CAN,
+``pysoem`` for EtherCAT); the loop's cycles then run in C on a file descriptor (the bus's, or
+the loop's own raw socket), with no Python per frame.
 
 Adding a driver (see docs/architecture.md): a package beside ``can/`` with an ``attach``
 that returns a handle with ``info``, ``release()`` and ``close()``, an entry here, and its
@@ -59,6 +60,12 @@ def _attach_can(cfg: Any, loop: Any, lockstep: bool) -> DriveHandle:
     return attach(cfg, loop, lockstep)
 
 
+def _attach_ethercat(cfg: Any, loop: Any, lockstep: bool) -> DriveHandle:
+    from .ethercat import attach
+
+    return attach(cfg, loop, lockstep)
+
+
 DRIVERS: dict[str, Driver] = {
     "sim": Driver("sim", real_bus=False, channel=lambda cfg: None,
                   watchdog=lambda cfg: 0.0, attach=lambda cfg, loop, lockstep: None),
@@ -66,6 +73,13 @@ DRIVERS: dict[str, Driver] = {
                   channel=lambda cfg: (cfg.can.interface, cfg.can.channel),
                   watchdog=lambda cfg: cfg.can.drive_watchdog_ms * 1e-3,
                   attach=_attach_can),
+    # the drives hold the last command until the first of their two watchdogs trips: the
+    # ESC's SM watchdog (outputs to zero, SAFE-OP) or the drive's own command watchdog
+    "ethercat": Driver("ethercat", real_bus=True,
+                       channel=lambda cfg: ("ethercat", cfg.ethercat.interface),
+                       watchdog=lambda cfg: min(cfg.ethercat.sm_watchdog_ms,
+                                                cfg.ethercat.drive_watchdog_ms) * 1e-3,
+                       attach=_attach_ethercat),
 }
 
 

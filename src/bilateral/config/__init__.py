@@ -19,8 +19,8 @@ The package, in the order a configuration goes through it:
 - ``overrides``    ``--set key.path=value`` applied to the data, recorded in the origins
 - ``schema``       the dataclasses, and the one declaration of each default and range
 - ``checks``       a Config built from the data section by section, with the cross-field checks
-- ``rig_checks``   the sections about running on a rig: limits, rt, can (and what driver can
-                   needs)
+- ``rig_checks``   the sections about running on a rig: limits, rt, can, ethercat (and what
+                   driver can and driver ethercat need)
 - ``validators``   the check of one value (number, integer, choice, mapping, text, name)
 - ``messages``     how a message names a key path and quotes a user's value
 
@@ -48,6 +48,7 @@ from .schema import (
     JOINTS_RANGE,
     MAX_ALPHA,
     MAX_ENGAGE_VELOCITY,
+    MAX_FRAME_WAIT_US,
     MAX_NAME,
     MAX_PERIOD,
     MAX_PERIODS,
@@ -71,16 +72,19 @@ from .schema import (
     REGISTER_BITS_RANGE,
     RING_CAPACITY_RANGE,
     SEED_RANGE,
+    SM_WATCHDOG_MS_RANGE,
     SMALL,
     SUBSTEPS_RANGE,
     TPDO_MISSING_LIMIT_RANGE,
     VELOCITY_MODES,
+    WKC_MISSING_LIMIT_RANGE,
     Can,
     Config,
     Controller,
     Delay,
     Encoder,
     Environment,
+    Ethercat,
     ForceProfile,
     ForceSensor,
     Limits,
@@ -102,7 +106,8 @@ from .yaml_source import (
 
 __all__ = [
     "ConfigError", "Plant", "Plants", "Delay", "Controller", "ForceProfile", "Operator", "Wall",
-    "Environment", "Encoder", "ForceSensor", "Sensors", "Limits", "RealTime", "Can", "Config",
+    "Environment", "Encoder", "ForceSensor", "Sensors", "Limits", "RealTime", "Can", "Ethercat",
+    "Config",
     "preset_names", "load", "load_text", "load_dict", "with_overrides",
     # the modes and choices
     "VELOCITY_MODES", "ACTUATION_MODES", "FORCE_TYPES", "OVERRUN_POLICIES", "DRIVERS",
@@ -116,5 +121,6 @@ __all__ = [
     "COUNTS_PER_REV_RANGE", "REGISTER_BITS_RANGE", "PRIORITY_RANGE", "CPU_RANGE",
     "OVERRUN_LIMIT_RANGE", "PERIOD_LIMIT_PERIODS_RANGE", "RING_CAPACITY_RANGE", "NODE_RANGE",
     "TPDO_MISSING_LIMIT_RANGE", "DRIVE_WATCHDOG_MS_RANGE", "HEARTBEAT_MS_RANGE",
-    "MAX_TPDO_WAIT_US", "DEFAULT_JOINTS", "DEFAULT_SEED", "DEFAULT_ALPHA",
+    "MAX_TPDO_WAIT_US", "WKC_MISSING_LIMIT_RANGE", "SM_WATCHDOG_MS_RANGE", "MAX_FRAME_WAIT_US",
+    "DEFAULT_JOINTS", "DEFAULT_SEED", "DEFAULT_ALPHA",
 ]

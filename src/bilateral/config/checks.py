@@ -2,7 +2,8 @@
 (controller, plant, operator, environment, sensors), each key checked against its range and
 default in schema.py, and the checks across fields where they arise (a filter cutoff below
 Nyquist, d1 + d2 within the cap, force-table times that do not decrease).  The rig's sections
-(limits, rt, can) and what ``driver: can`` needs are in rig_checks.py.
+(limits, rt, can, ethercat) and what ``driver: can`` and ``driver: ethercat`` need are in
+rig_checks.py.
 
 Every failure is a ConfigError at the line of the value to blame, which is the one to change:
 a missing filter_cutoff blames the line asking for filtering, a d1 + d2 over the cap the
@@ -15,7 +16,7 @@ from typing import Any
 
 from .messages import _got
 from .origins import Key
-from .rig_checks import _can, _check_can, _limits, _realtime
+from .rig_checks import _can, _check_can, _check_ethercat, _ethercat, _limits, _realtime
 from .schema import (
     ACTUATION_MODES,
     BIG,
@@ -60,7 +61,7 @@ from .validators import _Check
 def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
                                "plant", "operator", "environment", "sensors", "limits", "rt",
-                               "driver", "can"),
+                               "driver", "can", "ethercat"),
                     ("period", "duration", "controller", "plant", "operator"))
     name = c.name(("name",), top.get("name", default_name))
     period = c.number(("period",), top["period"], gt=0, lo=MIN_PERIOD, hi=MAX_PERIOD, unit=" s")
@@ -86,10 +87,13 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         rt=_realtime(c, ("rt",), top.get("rt", {}), period),
         driver=c.choice(("driver",), top.get("driver", Config.driver), DRIVERS),
         can=_can(c, ("can",), top.get("can", {})),
+        ethercat=_ethercat(c, ("ethercat",), top.get("ethercat", {})),
         source=source,
     )
     if cfg.driver == "can":
         _check_can(c, cfg)
+    elif cfg.driver == "ethercat":
+        _check_ethercat(c, cfg)
     return cfg
 
 

@@ -1,6 +1,7 @@
 """The sections about running on a rig rather than about the model: ``limits`` (the loop's
 fault thresholds), ``rt`` (how `bilateral run` schedules the loop), ``can`` (the CAN driver's
-bus and drives), and what ``driver: can`` needs of the rest of the configuration."""
+bus and drives), ``ethercat`` (the EtherCAT driver's NIC and drives), and what ``driver: can``
+and ``driver: ethercat`` need of the rest of the configuration."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from .schema import (
     DRIVE_WATCHDOG_MS_RANGE,
     HEARTBEAT_MS_RANGE,
     MAX_ENGAGE_VELOCITY,
+    MAX_FRAME_WAIT_US,
     MAX_POSITION,
     MAX_RT_SECONDS,
     MAX_TPDO_WAIT_US,
@@ -26,9 +28,12 @@ from .schema import (
     PERIOD_LIMIT_PERIODS_RANGE,
     PRIORITY_RANGE,
     RING_CAPACITY_RANGE,
+    SM_WATCHDOG_MS_RANGE,
     TPDO_MISSING_LIMIT_RANGE,
+    WKC_MISSING_LIMIT_RANGE,
     Can,
     Config,
+    Ethercat,
     Limits,
     RealTime,
 )
@@ -94,6 +99,64 @@ def _check_can(c: _Check, cfg: Config) -> None:
     if a & b or max(a | b) > NODE_RANGE[1]:
         c.fail(("can", "slave_node"), f"node ids overlap or pass {NODE_RANGE[1]} with {n} "
                f"joint(s) per side: master {sorted(a)}, slave {sorted(b)}")
+
+
+def _ethercat(c: _Check, path: Key, v: Any) -> Ethercat:
+    m = c.mapping(path, v, ("interface", "esi", "frame_wait_us", "lockstep_timeout",
+                            "wkc_missing_limit", "dc", "sm_watchdog_ms", "drive_watchdog_ms",
+                            "sdo_timeout", "state_timeout"))
+    d = Ethercat()
+
+    def get(key):
+        return m.get(key, getattr(d, key))
+
+    def seconds(key):
+        return c.number(path + (key,), get(key), gt=0, hi=MAX_WAIT_SECONDS, unit=" s")
+
+    dc = get("dc")
+    if not isinstance(dc, bool):
+        c.fail(path + ("dc",), f"expected true or false, got {_got(dc)}")
+    esi = get("esi")
+    return Ethercat(
+        interface=c.text(path + ("interface",), get("interface")),
+        esi=None if esi is None else c.text(path + ("esi",), esi),
+        frame_wait_us=c.number(path + ("frame_wait_us",), get("frame_wait_us"), gt=0,
+                               hi=MAX_FRAME_WAIT_US, unit=" us"),
+        lockstep_timeout=seconds("lockstep_timeout"),
+        wkc_missing_limit=c.integer(path + ("wkc_missing_limit",), get("wkc_missing_limit"),
+                                    *WKC_MISSING_LIMIT_RANGE),
+        dc=dc,
+        sm_watchdog_ms=c.integer(path + ("sm_watchdog_ms",), get("sm_watchdog_ms"),
+                                 *SM_WATCHDOG_MS_RANGE),
+        drive_watchdog_ms=c.integer(path + ("drive_watchdog_ms",), get("drive_watchdog_ms"),
+                                    *DRIVE_WATCHDOG_MS_RANGE),
+        sdo_timeout=seconds("sdo_timeout"),
+        state_timeout=seconds("state_timeout"),
+    )
+
+
+def _check_ethercat(c: _Check, cfg: Config) -> None:
+    """What the EtherCAT path cannot do, said before anything opens the NIC."""
+    ctl, e = cfg.controller, cfg.ethercat
+    if ctl.actuation != "next_sample":
+        c.fail(("controller", "actuation"), "driver ethercat: drives in synchronous mode apply "
+               "a command at the next cycle, so set controller.actuation: next_sample")
+    if ctl.velocity == "exact":
+        c.fail(("controller", "velocity"), "driver ethercat: drives report positions, not true "
+               "velocities; use difference or filtered")
+    if cfg.sensors.encoder is None or cfg.sensors.force is None:
+        c.fail(("sensors",), "driver ethercat: drives report encoder counts and a force "
+               "reading; configure sensors.encoder and sensors.force")
+    if e.frame_wait_us * 1e-6 >= cfg.period:
+        c.fail(("ethercat", "frame_wait_us"), f"must be below the period "
+               f"({cfg.period * 1e6:g} us): the loop waits this long for the frame in every "
+               "period, and must still compute and sleep")
+    if cfg.rt.max_stall is None:
+        for key in ("sm_watchdog_ms", "drive_watchdog_ms"):
+            if getattr(e, key) * 1e-3 < 2 * cfg.period:
+                c.fail(("ethercat", key), f"must be at least two periods "
+                       f"({2e3 * cfg.period:g} ms): the drives would trip between two frames, "
+                       "and the shorter watchdog is the loop's stall bound (rt.max_stall)")
 
 
 def _optional_positive(c: _Check, path: Key, v: Any, hi: float = BIG) -> float | None:

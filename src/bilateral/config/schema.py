@@ -76,6 +76,10 @@ TPDO_MISSING_LIMIT_RANGE = (1, 10000)
 DRIVE_WATCHDOG_MS_RANGE = (1, 65535)
 HEARTBEAT_MS_RANGE = (0, 65535)
 MAX_TPDO_WAIT_US = 1e6
+WKC_MISSING_LIMIT_RANGE = (1, 10000)
+# The ESC's SM watchdog counts in units of its divider (0x0400; 2498 -> 100 us) in a u16 (0x0420)
+SM_WATCHDOG_MS_RANGE = (1, 6553)
+MAX_FRAME_WAIT_US = 1e6
 
 # The defaults of settings a file may leave out whose field cannot carry one: a field without
 # a default follows each, and the field order is the order to_dict() and to_yaml() write.
@@ -263,7 +267,7 @@ class RealTime:
     max_stall: float | None = None
 
 
-DRIVERS = ("sim", "can")
+DRIVERS = ("sim", "can", "ethercat")
 
 
 @dataclass(frozen=True)
@@ -283,6 +287,23 @@ class Can:
 
 
 @dataclass(frozen=True)
+class Ethercat:
+    """The `ethercat` driver: CoE CiA 402 drives on one NIC (docs/ethercat.md)."""
+
+    interface: str = "ecat0"          # the NIC wired to the drives (the veth end without them)
+    esi: str | None = None            # ESI file the drives' identity is checked against;
+    # None: the packaged one (bilateral/bus/ethercat/bilateral-drive.xml)
+    frame_wait_us: float = 500.0      # real time: longest wait for the cyclic frame's return
+    lockstep_timeout: float = 2.0     # lock-step: wait this long for it, then count it lost
+    wkc_missing_limit: int = 3        # consecutive periods short (or lost) before the loop faults
+    dc: bool = True                   # distributed clocks: SYNC0 at the period, FRMW 0x0910
+    sm_watchdog_ms: int = 100         # written to each ESC (0x0420): no frame -> SAFE-OP, zero
+    drive_watchdog_ms: int = 50       # written to the drives (0x2010): no command -> zero, fault
+    sdo_timeout: float = 1.0          # s, per SDO transfer during set-up
+    state_timeout: float = 2.0        # s, per AL state transition during set-up
+
+
+@dataclass(frozen=True)
 class Config:
     name: str
     period: float
@@ -298,6 +319,7 @@ class Config:
     rt: RealTime = field(default_factory=RealTime)
     driver: str = "sim"
     can: Can = field(default_factory=Can)
+    ethercat: Ethercat = field(default_factory=Ethercat)
     # Where it came from, not what it is: two equal configurations from different files compare
     # equal and hash the same.
     source: str = field(default="<dict>", compare=False)
@@ -309,7 +331,12 @@ class Config:
     def to_dict(self) -> dict:
         """The configuration as YAML would spell it (without ``source``, which is not part of
         it); ``load_dict(cfg.to_dict()) == cfg``."""
-        return {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "source"}
+        # the ethercat section at its defaults is left out: a config (and the trace that embeds
+        # it, and its hash) reads as it did before the section existed, and load_dict fills
+        # the defaults back in
+        default_ecat = self.ethercat == Ethercat()
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)
+                if f.name != "source" and not (f.name == "ethercat" and default_ecat)}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)

@@ -39,10 +39,58 @@ CAN_CAUSES = {
 }
 
 
+ECAT_CAUSES = {
+    _rt.ECAT_WKC_SHORT: "working counter short", _rt.ECAT_FRAME_LOST: "frame not returned",
+    _rt.ECAT_LINK_DOWN: "link down", _rt.ECAT_NOT_OP: "slave left OP",
+    _rt.ECAT_DRIVE_FAULT: "drive in fault (statusword)",
+    _rt.ECAT_NOT_ENABLED: "drive left operation enabled (statusword)",
+    _rt.ECAT_SEND_ERROR: "frame could not be sent",
+}
+
+
+def describe_ecat(stats: dict) -> str:
+    """Which slave and why, from Loop.ecat_stats(), for a driver fault: 'slave 2 (slave joint
+    0): slave left OP: SAFE-OP + error, AL status code 0x001b (Sync manager watchdog)'."""
+    kind = stats.get("fault_kind", 0)
+    if not kind:
+        return ""
+    code, pos = stats["fault_code"], stats["fault_slave"]
+    what = ECAT_CAUSES.get(kind, f"cause {kind}")
+    where = "bus: "
+    if pos:
+        n = max(1, len(stats.get("al", ())) // 2)
+        side, j = ("master", pos - 1) if pos - 1 < n else ("slave", pos - 1 - n)
+        where = f"slave {pos - 1} ({side} joint {j}): "
+    from ..bus.ethercat import protocol
+
+    detail = ""
+    if kind in (_rt.ECAT_WKC_SHORT,):
+        detail = f": {code & 0xFFFF} of {code >> 16}"
+    elif kind == _rt.ECAT_FRAME_LOST:
+        detail = f" for {code} periods"
+    elif kind == _rt.ECAT_NOT_OP:
+        al = code >> 16
+        detail = (f": {protocol.al_state_name(code & 0xFFFF)}, AL status code 0x{al:04x} "
+                  f"({protocol.al_code_name(al)})")
+    elif kind == _rt.ECAT_DRIVE_FAULT:
+        err = code & 0xFFFF
+        detail = (f" 0x{code >> 16:04x}, error code 0x{err:04x} "
+                  f"({protocol.EMCY_NAMES.get(err, 'unknown code')})")
+    elif kind == _rt.ECAT_NOT_ENABLED:
+        detail = f" 0x{code:04x} ({protocol.state_402(code)})"
+    elif kind in (_rt.ECAT_LINK_DOWN, _rt.ECAT_SEND_ERROR) and code:
+        import os
+
+        detail = f" ({os.strerror(code)})"
+    return where + what + detail
+
+
 def describe_driver(stats: dict | None) -> str:
-    """Which drive and why, from Loop.can_stats(), for a driver fault."""
+    """Which drive and why, from Loop.can_stats() or Loop.ecat_stats(), for a driver fault."""
     if not stats or not stats.get("fault_kind"):
         return ""
+    if stats.get("bus") == "ethercat":
+        return describe_ecat(stats)
     kind = stats["fault_kind"]
     what = CAN_CAUSES.get(kind, f"cause {kind}")
     node = f"drive {stats['fault_node']}: " if stats["fault_node"] else "bus: "
