@@ -1,0 +1,385 @@
+"""The `ethercat` driver: the config it needs, the process data against the CAN wire, the
+set-up's identity check, and the C cyclic path on a veth pair.
+
+The cyclic path is tested against ``FakeSegment``, a few lines of raw-socket slave written here
+from the datagram format (ETG.1000.4), not the project's emulator: it answers the LRW through
+a fixed process image, the AL status FPRD and the DC FRMW, and can be told to short the
+working counter, drop frames, leave OP, fault a drive or send foreign frames.  The lock-step
+equivalence with ``sim`` runs against the project's emulator (``_rt.EcatSlaves``) and skips,
+saying why, where that is not built.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import subprocess
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from bilateral import _rt, bus, config, model, record
+from bilateral.bus.ethercat import master as ecat_master
+from bilateral.bus.ethercat import protocol as ep
+from bilateral.errors import EXIT_BAD_INPUT, ConfigError
+from bilateral.rt import faults
+
+RIG = os.path.join(os.path.dirname(__file__), "..", "hil", "rig-ecat.yaml")
+
+
+def rig(*sets):
+    return config.load(RIG, list(sets))
+
+
+# ---- config ------------------------------------------------------------------------------------
+
+
+def test_driver_ethercat_requires_next_sample_actuation():
+    with pytest.raises(ConfigError, match="next_sample"):
+        rig("controller.actuation=immediate")
+
+
+def test_frame_wait_must_leave_time_in_the_period():
+    with pytest.raises(ConfigError, match="frame_wait_us"):
+        rig("ethercat.frame_wait_us=1000")
+
+
+def test_ethercat_section_at_its_defaults_is_not_written():
+    cfg = config.load("paper-experiment")
+    assert "ethercat" not in cfg.to_dict()
+    changed = config.with_overrides(cfg, ["ethercat.frame_wait_us=400"])
+    assert changed.to_dict()["ethercat"]["frame_wait_us"] == 400
+    assert config.load_dict(changed.to_dict()) == changed
+
+
+def test_bus_entry_locks_the_interface_and_holds_for_the_shorter_watchdog():
+    cfg = rig("ethercat.sm_watchdog_ms=30")
+    drv = bus.DRIVERS["ethercat"]
+    assert drv.real_bus and drv.channel(cfg) == ("ethercat", "ecat0")
+    assert drv.watchdog(cfg) == pytest.approx(0.030)
+
+
+# ---- the process data ---------------------------------------------------------------------------
+
+
+def test_process_data_is_ecat_pdo_h_and_scales_as_the_can_wire():
+    from bilateral.bus.can import protocol as cp
+
+    assert ep.RXPDO.size == _rt.ECAT_RX_BYTES and ep.TXPDO.size == _rt.ECAT_TX_BYTES
+    for u in (0.0, 1.234567891, -4.9999996, 3000.0, -1e9):
+        uv = ep.quantize_command(u)
+        # the RxPDO's command field and the CAN RPDO's: the same integer, the same bytes
+        rx = ep.pack_rxpdo(0x0F, uv)
+        can = cp.RPDO1.pack(0x0F, cp.quantize_command(u), 1)
+        assert rx[_rt.ECAT_RX_COMMAND:_rt.ECAT_RX_COMMAND + 4] == can[2:6]
+    assert ep.expected_wkc(4) == 12
+    assert "0x6064:00" in ep.markdown_table()
+
+
+def test_esi_identity_of_the_shipped_file():
+    vendor, product, revision, _ = ecat_master.esi_identity(ecat_master.esi_path())
+    assert (vendor, product, revision) == (0x42494C41, 0x402, 0x00010000)
+
+
+# ---- the set-up: a wrong identity is refused before anything is driven -------------------------
+
+
+class _FakeSlave:
+    def __init__(self, man, id_, rev):
+        self.man, self.id, self.rev, self.name = man, id_, rev, "drive"
+        self.writes = []
+
+    def _fprd(self, reg, n):
+        return (0x1001).to_bytes(n, "little")
+
+    def _fpwr(self, reg, data):
+        self.writes.append(("reg", reg, data))
+
+    def sdo_write(self, *a, **kw):
+        self.writes.append(("sdo", a))
+
+
+class _FakeSoem:
+    def __init__(self, slaves):
+        self.slaves = slaves
+
+    def config_init(self):
+        return len(self.slaves)
+
+
+def test_wrong_identity_is_refused_with_exit_2_naming_position_and_both_values():
+    cfg = rig()
+    good = ecat_master.esi_identity(ecat_master.esi_path())[:3]
+    slaves = [_FakeSlave(*good), _FakeSlave(good[0], good[1] + 1, good[2])]
+    m = ecat_master.Master(cfg)
+    m.master = _FakeSoem(slaves)
+    with pytest.raises(ecat_master.IdentityError) as e:
+        m.scan()
+    assert e.value.exit_code == EXIT_BAD_INPUT
+    msg = str(e.value)
+    assert "slave 1 (slave joint 0)" in msg and f"product 0x{good[1] + 1:08x}" in msg
+    assert f"product 0x{good[1]:08x}" in msg and "\n" not in msg
+    assert all(not s.writes for s in slaves)   # nothing configured, nothing driven
+
+
+def test_describe_names_the_slave_and_the_al_code_in_words():
+    stats = {"bus": "ethercat", "fault_kind": _rt.ECAT_NOT_OP, "fault_slave": 2,
+             "fault_code": 0x14 | 0x1B << 16, "al": [0, 0]}
+    text = faults.describe_driver(stats)
+    assert text.startswith("slave 1 (slave joint 0): slave left OP: SAFE-OP + error")
+    assert "0x001b" in text and "atchdog" in text
+
+
+def test_attach_on_a_missing_interface_is_an_oserror():
+    loop = _rt.Loop(model.loop_spec(rig()))
+    with pytest.raises(OSError):
+        loop.attach_ecat("nonexistent-if0", 2, [0x1001, 0x1002], 0.01, 3)
+
+
+# ---- the cyclic path on a veth pair ------------------------------------------------------------
+
+
+def _veth_unavailable() -> str | None:
+    if os.geteuid() != 0:
+        return "not root: creating a veth pair needs CAP_NET_ADMIN"
+    name = f"ecq{uuid.uuid4().hex[:6]}"
+    r = subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
+                       capture_output=True, text=True)
+    if r.returncode:
+        return f"cannot create a veth pair: {r.stderr.strip()}"
+    subprocess.run(["ip", "link", "del", name], capture_output=True)
+    return None
+
+
+VETH_WHY = _veth_unavailable()
+needs_veth = pytest.mark.skipif(VETH_WHY is not None, reason=f"veth tests skipped: {VETH_WHY}")
+if VETH_WHY is not None:
+    print(f"test_ethercat: veth tests skipped: {VETH_WHY}")
+
+
+@pytest.fixture
+def veth():
+    name = f"ec{uuid.uuid4().hex[:6]}"
+    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
+                   check=True)
+    for n in (name, name + "s"):
+        subprocess.run(["ip", "link", "set", n, "up"], check=True)
+    yield name, name + "s"
+    subprocess.run(["ip", "link", "del", name], capture_output=True)
+
+
+class FakeSegment(threading.Thread):
+    """n slaves behind ifname: the process image at LOGICAL_BASE, AL status, DC time."""
+
+    def __init__(self, ifname, n):
+        super().__init__(daemon=True)
+        self.n = n
+        self.sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ep.ETHERTYPE))
+        self.sock.bind((ifname, 0))
+        self.sock.settimeout(0.05)
+        self.stop = False
+        self.frames = 0
+        self.wkc_minus = 0          # subtract from the LRW's working counter
+        self.drop = 0               # frames to swallow
+        self.al = [ep.AL_OP] * n    # AL status per slave
+        self.al_code = [0] * n
+        self.statusword = [0x0027] * n
+        self.error_code = [0] * n
+        self.outputs = [(0, 0)] * n
+        self.foreign_each = False   # send a foreign frame before each answer
+
+    def tx(self, pos, frame_no):
+        return ep.TXPDO.pack(self.statusword[pos], (1000 + 7 * frame_no + pos) & 0x3FFFF,
+                             100 * pos - 50, self.error_code[pos])
+
+    def run(self):
+        while not self.stop:
+            try:
+                raw, addr = self.sock.recvfrom(2048)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            f = bytearray(raw)
+            if addr[2] == socket.PACKET_OUTGOING or f[6:10] != bytes([0x02, 0x42, 0x4C, 0x43]):
+                continue   # our own answer leaving, or not the loop's
+            self.frames += 1
+            if self.drop:
+                self.drop -= 1
+                continue
+            self.answer(f)
+            if self.foreign_each:
+                self.sock.send(bytes(6 * [0xFF]) + bytes(6) + b"\x88\xa4" + bytes(46))
+            self.sock.send(bytes(f))
+
+    def answer(self, f):
+        off, end = 16, 16 + (struct.unpack_from("<H", f, 14)[0] & 0x7FF)
+        while off < end:
+            cmd, _idx, addr, ln = struct.unpack_from("<BBIH", f, off)
+            n = ln & 0x7FF
+            data = off + 10
+            wkc = struct.unpack_from("<H", f, data + n)[0]
+            if cmd == 0x0C and addr == ep.LOGICAL_BASE:
+                rx, tx = ep.image_offsets(self.n)
+                for p in range(self.n):
+                    self.outputs[p] = ep.RXPDO.unpack_from(f, data + rx[p])
+                    f[data + tx[p]:data + tx[p] + ep.TX_BYTES] = self.tx(p, self.frames)
+                wkc += 3 * self.n - self.wkc_minus
+            elif cmd == 0x04 and addr >> 16 == ep.REG_AL_STATUS:
+                p = (addr & 0xFFFF) - ep.STATION_BASE
+                struct.pack_into("<HHH", f, data, self.al[p], 0, self.al_code[p])
+                wkc += 1
+            elif cmd == 0x0E:
+                struct.pack_into("<Q", f, data, time.monotonic_ns())
+                wkc += self.n
+            struct.pack_into("<H", f, data + n, wkc)
+            off = data + n + 2
+        f[6] |= 0x02   # as an ESC does (already set in the loop's address)
+
+
+def _loop_on(ifname, cfg, wait=0.5, limit=3):
+    loop = _rt.Loop(model.loop_spec(cfg))
+    n = 2 * cfg.joints
+    loop.attach_ecat(ifname, n, [ep.STATION_BASE + p for p in range(n)], wait, limit, dc=True,
+                     ref_station=ep.STATION_BASE)
+    return loop
+
+
+def _run(loop, n):
+    out = np.zeros((n, loop.stride))
+    loop.run(out, n)
+    return out
+
+
+@needs_veth
+def test_cycle_carries_commands_and_measurements_with_a_full_wkc(veth):
+    ours, theirs = veth
+    seg = FakeSegment(theirs, 2)
+    seg.start()
+    try:
+        cfg = rig()
+        loop = _loop_on(ours, cfg)
+        first = loop.ecat_exchange([ep.CW_ENABLE_OPERATION] * 2, 0.5)
+        assert first is not None and first["wkc"] == first["expected_wkc"] == 6
+        rows = _run(loop, 50)
+        stats = loop.ecat_stats()
+    finally:
+        seg.stop = True
+        seg.join()
+    assert stats["fault_kind"] == 0 and stats["wkc_short"] == 0 and stats["lost"] == 0
+    assert stats["periods"] == 50 and stats["last_wkc"] == 6 and stats["dc_time"] > 0
+    assert stats["al"] == [ep.AL_OP, ep.AL_OP]
+    assert (rows[:, record.index("fault")] == 0).all()
+    k = rows[-1, record.index("k")]
+    # the measurement of period k is the answer to frame k (the set-up's was frame 1)
+    for pos, side in enumerate(record.SIDES):
+        assert rows[-1, record.index("enc_reg", side)] == 1000 + 7 * (k + 2) + pos
+        # the force in mV as the can driver takes it: volts, recorded as the controller does
+        assert rows[-1, record.index("f_meas", side)] == (
+            (100 * pos - 50) / _rt.WIRE_FORCE_STEPS_PER_N * cfg.sensors.force.sensitivity)
+    # the command computed in the period before the last frame, in uV, enable operation
+    for pos, side in enumerate(record.SIDES):
+        cw, uv = seg.outputs[pos]
+        assert cw == ep.CW_ENABLE_OPERATION
+        assert uv == ep.quantize_command(rows[-2, record.index("command", side)])
+
+
+def _fault_after(seg_setup, limit=3, periods=30):
+    """Run clean for 10 periods, apply seg_setup(seg), run on; (periods to the fault, rows,
+    stats)."""
+    name = f"ec{uuid.uuid4().hex[:6]}"
+    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
+                   check=True)
+    try:
+        for n in (name, name + "s"):
+            subprocess.run(["ip", "link", "set", n, "up"], check=True)
+        seg = FakeSegment(name + "s", 2)
+        seg.start()
+        try:
+            loop = _loop_on(name, rig(), wait=0.05, limit=limit)
+            loop.ecat_exchange([ep.CW_ENABLE_OPERATION] * 2, 0.5)
+            clean = _run(loop, 10)
+            assert (clean[:, record.index("fault")] == 0).all()
+            seg_setup(seg, name)
+            rows = _run(loop, periods)
+            stats = loop.ecat_stats()
+        finally:
+            seg.stop = True
+            seg.join()
+    finally:
+        subprocess.run(["ip", "link", "del", name], capture_output=True)
+    faulted = np.nonzero(rows[:, record.index("fault")])[0]
+    first = int(faulted[0]) + 1 if faulted.size else None
+    if first is not None:
+        # zero command from the fault's period on, on every axis
+        for side in record.SIDES:
+            assert (rows[first - 1:, record.index("command", side)] == 0).all()
+    return first, rows, stats
+
+
+def _set(attr, value):
+    def go(seg, _ifname):
+        setattr(seg, attr, value)
+    return go
+
+
+@needs_veth
+@pytest.mark.parametrize("setup,kind,bound", [
+    (_set("wkc_minus", 2), _rt.ECAT_WKC_SHORT, 3),       # wkc_missing_limit periods
+    (_set("drop", 1000), _rt.ECAT_FRAME_LOST, 3),
+    (lambda seg, _i: (seg.al.__setitem__(1, 0x14), seg.al_code.__setitem__(1, 0x1B)),
+     _rt.ECAT_NOT_OP, 2),                                 # read in turn: n_slaves periods
+    (lambda seg, _i: (seg.statusword.__setitem__(0, 0x0008),
+                      seg.error_code.__setitem__(0, 0x2310)), _rt.ECAT_DRIVE_FAULT, 1),
+    (lambda seg, _i: seg.statusword.__setitem__(1, 0x0040), _rt.ECAT_NOT_ENABLED, 1),
+    (lambda seg, ifname: subprocess.run(["ip", "link", "set", ifname + "s", "down"], check=True),
+     _rt.ECAT_LINK_DOWN, 1),
+])
+def test_each_fault_zeroes_every_axis_within_its_bound(setup, kind, bound):
+    first, rows, stats = _fault_after(setup)
+    assert first is not None and first <= bound, (first, stats)
+    assert stats["fault_kind"] == kind, stats
+    assert faults.describe_driver(stats)
+
+
+@needs_veth
+def test_foreign_frames_are_counted_and_ignored():
+    first, rows, stats = _fault_after(_set("foreign_each", True), periods=20)
+    assert first is None and stats["foreign"] >= 20 and stats["fault_kind"] == 0
+
+
+# ---- against the project's emulator ------------------------------------------------------------
+
+
+@needs_veth
+@pytest.mark.slow
+def test_lockstep_over_the_emulator_matches_the_in_process_sim(veth):
+    if not hasattr(_rt, "EcatSlaves"):
+        pytest.skip("the EtherCAT emulator (_rt.EcatSlaves) is not built in this tree yet")
+    from bilateral import sim
+
+    ours, theirs = veth
+    cfg = rig("duration=2", f"ethercat.interface={ours}")
+    seg = _rt.EcatSlaves(model.loop_spec(cfg), _emulator_eeproms(cfg), {"lockstep": True})
+    seg.open(theirs)
+    seg.start()
+    try:
+        over_bus = sim.run(cfg, "c")
+    finally:
+        seg.stop()
+    in_process = sim.run(config.with_overrides(cfg, ["driver=sim"]), "c")
+    for f in ("q_meas", "v_est", "tau", "command", "applied", "enc_reg", "f_meas", "fault"):
+        for side in ((None,) if f == "fault" else record.SIDES):
+            a, b = over_bus[:, record.index(f, side)], in_process[:, record.index(f, side)]
+            np.testing.assert_array_equal(a, b, err_msg=f"{f} {side}")
+
+
+def _emulator_eeproms(cfg):
+    from bilateral.hil.ecat_sii import load_esi, sii_image
+
+    esi = load_esi()
+    return [sii_image(esi, serial=i + 1) for i in range(2 * cfg.joints)]
