@@ -340,7 +340,7 @@ def _set(attr, value):
      _rt.ECAT_LINK_DOWN, 1),
 ])
 def test_each_fault_zeroes_every_axis_within_its_bound(setup, kind, bound):
-    first, rows, stats = _fault_after(setup)
+    first, _rows, stats = _fault_after(setup)
     assert first is not None and first <= bound, (first, stats)
     assert stats["fault_kind"] == kind, stats
     assert faults.describe_driver(stats)
@@ -348,7 +348,7 @@ def test_each_fault_zeroes_every_axis_within_its_bound(setup, kind, bound):
 
 @needs_veth
 def test_foreign_frames_are_counted_and_ignored():
-    first, rows, stats = _fault_after(_set("foreign_each", True), periods=20)
+    first, _rows, stats = _fault_after(_set("foreign_each", True), periods=20)
     assert first is None and stats["foreign"] >= 20 and stats["fault_kind"] == 0
 
 
