@@ -15,6 +15,7 @@ import os
 import socket
 import struct
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -78,6 +79,17 @@ def test_process_data_is_ecat_pdo_h_and_scales_as_the_can_wire():
         assert rx[_rt.ECAT_RX_COMMAND:_rt.ECAT_RX_COMMAND + 4] == can[2:6]
     assert ep.expected_wkc(4) == 12
     assert "0x6064:00" in ep.markdown_table()
+
+
+def test_the_docs_process_data_table_is_what_the_protocol_module_prints():
+    r = subprocess.run([sys.executable, "-m", "bilateral.bus.ethercat.protocol"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    table = r.stdout.strip("\n")
+    with open(os.path.join(os.path.dirname(__file__), "..", "docs", "ethercat.md")) as f:
+        doc = f.read()
+    assert doc.count(table) == 1, "docs/ethercat.md's table differs from `python -m " \
+                                  "bilateral.bus.ethercat.protocol`; paste its output"
 
 
 def test_esi_identity_of_the_shipped_file():
