@@ -9,7 +9,7 @@ and one a tenth as long, then runs each of these in a fresh process, ``--runs`` 
   plot       the same with `--plot` (the streamed min/max envelope and the figure)
   read       trace.iter_rows over the file and nothing else (the decoding baseline)
   import     `import bilateral.inspect.report` and exit (the memory every process starts with)
-  check      (with --check, once) trace_check.check: the indexed read by mcap's own library
+  check      (with --check, once) trace.check.check: the indexed read by mcap's own library
              plus the sequential one
 
 and prints the median wall time and peak RSS of each, the inspect/read time ratio, and the
@@ -42,7 +42,7 @@ if what in ("inspect", "plot"):
         rc = main(["inspect", path, "--json", *extra])
     assert rc == 0, rc
 elif what == "check":
-    from bilateral import trace_check
+    from bilateral.trace import check as trace_check
     assert not trace_check.check(path).damaged
 elif what == "read":
     from bilateral.trace import iter_rows

@@ -7,7 +7,7 @@
  * non-real-time side before the loop starts and is read-only afterwards, except the live
  * gains (ctl.kp, kv, kd, pe), which the thread that runs bl_loop_period() writes from the
  * mailbox at a period boundary (rt.c, apply_command); every state struct is written only by
- * that thread (bl_plant_only, which no loop runs, by the one thread that calls it).  Other
+ * that thread (bl_plant_only, which no loop runs, by its owner, one call at a time).  Other
  * threads read the loop only through rt.h's atomics and the can driver's [pub] fields.
  *
  * The pure-Python twin, src/bilateral/reference.py, mirrors every function here operation
@@ -275,8 +275,10 @@ typedef struct {
  * exogenous force table has been read up to, and what the sim driver remembers between
  * periods.  The loop's sim driver (loop.c) and the drive emulators' bl_plant_only (plant_only.c)
  * both hold one and step it with the same code (sim.h), which is why a run against the
- * emulated drives reproduces the in-process one to the bit.  Written only by the thread that
- * senses and advances it: the loop's thread, or the emulator's (which holds the GIL). */
+ * emulated drives reproduces the in-process one to the bit (lock-step: advancing by whole
+ * periods; the wall-clock sub-steps of bl_plant_only_advance are its own code).  Written
+ * only by whoever senses and advances it, one call at a time: the loop's thread, or the owner
+ * of a bl_plant_only (see there). */
 typedef struct {
     int profile_cursor;
     double f_star_now;                           /* exogenous force at the current sample */
@@ -330,7 +332,7 @@ typedef struct bl_loop {
     bl_sim sim; /* the simulated plant (the sim driver's world; unused with a bus) */
     /* safety: written by the thread running the loop; fault_external, zero_command and the
      * requests by the real-time runner (rt.c) just before bl_loop_period, or between
-     * lock-step batches (module.c Loop.command) */
+     * lock-step batches (module_loop.c Loop.command) */
     uint32_t fault_latched, fault_active;
     uint32_t fault_external; /* the runner's causes (heartbeat, e-stop, overrun, period,
                               * stall), for this period; lock-step keeps them until changed */
@@ -352,7 +354,7 @@ typedef struct bl_loop {
      *    loop stays in fault.
      * So reset_pending == 0 after a request means it has been decided: fault_latched says
      * how.  Written by the loop's thread; set by the runner (rt.c) or between lock-step
-     * batches (module.c Loop.command). */
+     * batches (module_loop.c Loop.command). */
     int reset_pending;
     int zero_command; /* stopping: hold zero command without a fault */
     /* Gentle engagement, as dVRK aligns the arms before teleoperation.  Per joint an offset
@@ -398,9 +400,10 @@ typedef struct bl_loop {
 
 /* The plant alone, without controller, channel or safety: what the drive emulators run
  * behind their emulated drives (_rt.Plant, module_plant.c).  Sensed at each SYNC and
- * advanced between SYNCs with the drives' outputs, exactly as the loop's sim driver does it
- * (the same bl_sim code).  Written only by the one thread that calls bl_plant_only_* on it
- * (the emulator's, which holds the GIL); p is read-only after bl_plant_only_init. */
+ * advanced between SYNCs with the drives' outputs, as the loop's sim driver does it (the same
+ * bl_sim code in lock-step).  Not thread-safe: its owner serialises every bl_plant_only_* call
+ * (the CAN emulator calls it from any of its threads under its own lock and the GIL; a C
+ * emulator from its one frame thread).  p is read-only after bl_plant_only_init. */
 typedef struct {
     bl_params p; /* the loop's params: the plant, sensor, profile, substeps and seed are read */
     bl_sim sim;

@@ -1,5 +1,5 @@
 /* can_driver.h - state of the `can` driver (see can_driver.c).
- * [init] written before the loop runs (module.c, bl_can_attach); everything else is written
+ * [init] written before the loop runs (module_loop.c, bl_can_attach); everything else is written
  * only by the loop's thread.  [pub] fields are atomics the loop's thread publishes for other
  * threads (Loop.can_stats, called by the supervisor's drain and main threads while the loop
  * runs); the rest is read by the loop's thread alone. */

@@ -4,8 +4,8 @@
  *   tau_s[k] = -Kv (v_s[k] - a v_m[k-d1]) - (Kd + Pe) v_s[k] - Kp (q_s[k] - a q_m[k-d1])
  *
  * (a = position scaling alpha; the slave tracks a q_m, the master q_s / a.)  The torque is
- * the force *added* to each plant; see DESIGN.md for why that is the stabilising reading of
- * the paper's signs.
+ * the force *added* to each plant; docs/model-and-config.md ("Sign convention") says why that is
+ * the stabilising reading of the paper's signs.
  *
  * Every function here is real-time safe: no allocation, no locks, no I/O, fixed work.
  */

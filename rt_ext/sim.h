@@ -3,8 +3,8 @@
  *
  * Inline, always: the loop's period calls these directly (loop.c, the sim driver) so the
  * compiler sees the whole plant there, and the drive emulator's plant (plant_only.c) runs the
- * very same code, which is what keeps a run over the bus bit-identical with the in-process
- * one.  RT-safe, both.
+ * very same code when it advances by whole periods (lock-step), which is what keeps a run over
+ * the bus bit-identical with the in-process one.  RT-safe, both.
  */
 #ifndef BILATERAL_SIM_H
 #define BILATERAL_SIM_H

@@ -10,7 +10,8 @@ from __future__ import annotations
 EXIT_OK = 0
 EXIT_FAILED = 1        # the command ran and something failed: a fault, a drive, a check
 EXIT_BAD_INPUT = 2     # config, CLI, file or value: one line names what and where
-EXIT_REFUSED = 3       # the stability gate (or `analyze`) says unstable; nothing moved
+EXIT_REFUSED = 3       # refused before anything moved: the stability gate (or `analyze`) says
+                       # unstable, or a real bus without SCHED_FIFO
 EXIT_BUSY = 4          # another bilateral process holds the bus, the socket or the file
 EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C): the shell's 128 + 2
 
@@ -28,7 +29,8 @@ class BadInput(BilateralError):
 
 
 class Refused(BilateralError):
-    """The stability gate refused the configuration before anything moved (exit code 3)."""
+    """Refused before anything moved (exit code 3): the stability gate, or a run on a real bus
+    that could not get SCHED_FIFO."""
 
     exit_code = EXIT_REFUSED
 

@@ -1,10 +1,10 @@
 """From a Config to the numbers the loop runs on.
 
-This is the one place where the continuous model of DESIGN.md becomes discrete: the exact
-zero-order-hold matrices (scipy's matrix exponential), the velocity filter's pole, and the
-operator's force profile as a breakpoint table.  The C core and the Python twin both take the
-dict that :func:`loop_spec` returns, so they cannot disagree about the model, only about the
-arithmetic, which is what the conformance suite checks.
+This is the one place where the continuous model (docs/model-and-config.md) becomes
+discrete: the exact zero-order-hold matrices (scipy's matrix exponential), the velocity
+filter's pole, and the operator's force profile as a breakpoint table.  The C core and the
+Python twin both take the dict that :func:`loop_spec` returns, so they cannot disagree about
+the model, only about the arithmetic, which is what the conformance suite checks.
 """
 
 from __future__ import annotations

@@ -21,6 +21,7 @@ from canopen.sdo import SdoAbortedError
 
 from .. import __version__
 from ..bus.can import protocol as P
+from ..bus.can.drives import eds_path
 from .cia402 import DRIVE_COUNTERS, MODE_VOLTAGE, Drive402
 
 if TYPE_CHECKING:
@@ -28,7 +29,7 @@ if TYPE_CHECKING:
 
 __all__ = ["EDS_PATH", "NODE_COUNTERS", "CanDrive", "SdoOnlyNode"]
 
-EDS_PATH = Path(__file__).parent.parent / "bus" / "can" / "bilateral-drive.eds"
+EDS_PATH = Path(eds_path())  # the packaged EDS the controller reads too
 
 # CiA 301 values protocol.py does not need (the controller never acts on them)
 EMCY_PDO_LENGTH = 0x8210          # PDO not processed due to length error

@@ -214,7 +214,8 @@ class DriveEmulator:
     @property
     def sync_index(self) -> int:
         """Index k the next SYNC will get."""
-        return self.plant.k
+        with self._lock:
+            return self.plant.k
 
     def drive(self, node: Any) -> CanDrive:
         """The drive node ``node``; ValueError names the nodes there are."""
@@ -234,9 +235,10 @@ class DriveEmulator:
             if cmd == "counters":
                 return {"ok": True, "counters": self.counters(), "totals": self.totals()}
             if cmd == "state":
+                with self._lock:    # k and t of the same cycle
+                    k, t = self.plant.k, self.plant.t_now()
                 return {"ok": True, "nodes": {d.node_id: self.node_state(d.node_id)
-                                              for d in self.drives},
-                        "k": self.plant.k, "t": self.plant.t_now()}
+                                              for d in self.drives}, "k": k, "t": t}
             if cmd == "stop":
                 self.stop(timeout=0)
                 return {"ok": True}

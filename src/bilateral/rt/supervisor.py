@@ -34,7 +34,7 @@ import numpy as np
 from .. import _rt, bus, model
 from ..analysis.gate import gate_or_refuse
 from ..config import Config
-from ..errors import Refused
+from ..errors import EXIT_FAILED, EXIT_OK, Refused
 from ..inspect import summary
 from ..trace import TraceWriter
 from . import drain, faults
@@ -294,7 +294,7 @@ class Supervisor:
                 if self.claims is not None:
                     self.claims.release()
         st = self.status()
-        return 0 if st["fault"] == 0 and not self.write_error else 1
+        return EXIT_OK if st["fault"] == 0 and not self.write_error else EXIT_FAILED
 
     def _bus_gone(self) -> bool:
         """The CAN driver has faulted with the bus gone (the socket closed: the virtual bus's

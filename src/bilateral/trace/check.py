@@ -124,8 +124,8 @@ class CheckReport:
                      f"t {self.t_first:.6g}-{self.t_last:.6g} s)")
         out.append(line)
         if self.k_gaps:
-            shown = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in self.k_gaps[:8])
-            more = f" and {len(self.k_gaps) - 8} more" if len(self.k_gaps) > 8 else ""
+            shown, n_more = k_ranges(self.k_gaps)
+            more = f" and {n_more} more" if n_more else ""
             out.append(f"  missing k: {shown}{more} ({self.periods_missing} periods)")
         if self.duplicate_periods:
             out.append(f"  duplicate periods: {self.duplicate_periods}")
@@ -335,6 +335,12 @@ def check_with_scan(path) -> tuple[CheckReport, TraceScan]:
         or rep.data_crc_ok is False or not rep.footer_ok or not rep.summary_ok
         or rep.agree is not True or rep.truncated_at is not None or rep.duplicate_periods)
     return rep, sc
+
+
+def k_ranges(gaps, limit: int = 8) -> tuple[str, int]:
+    """The first ``limit`` gaps of k as "a-b, c" text, and how many more there are."""
+    shown = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in gaps[:limit])
+    return shown, max(0, len(gaps) - limit)
 
 
 def check(path) -> CheckReport:

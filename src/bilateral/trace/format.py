@@ -23,6 +23,8 @@ from mcap.data_stream import RecordBuilder
 from .. import record
 
 MAGIC = b"\x89MCAP0\r\n"
+# the file's last bytes: the footer record (opcode, length, 20-byte body), then the magic
+FOOTER_TAIL = 9 + 20 + len(MAGIC)
 LIBRARY = "bilateral.trace/1"
 
 TOPICS = {"master": "/master", "slave": "/slave", "timing": "/loop/timing", "events": "/events"}

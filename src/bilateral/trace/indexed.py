@@ -23,10 +23,8 @@ from mcap.records import Chunk, Footer, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 
 from .decode import Problem, assemble_rows, join_periods
-from .format import TOPICS, payload_dtype
+from .format import FOOTER_TAIL, MAGIC, TOPICS, payload_dtype
 
-_MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_TAIL = 9 + 20 + len(_MAGIC)
 _CRC_BLOCK = 4 << 20
 
 
@@ -77,11 +75,11 @@ def crc_of(f, start: int, stop: int) -> int:
 
 
 def _read_footer(f, size: int) -> Footer | None:
-    if size < 8 + _FOOTER_TAIL:
+    if size < 8 + FOOTER_TAIL:
         return None
-    f.seek(size - _FOOTER_TAIL)
-    tail = f.read(_FOOTER_TAIL)
-    if tail[-8:] != _MAGIC or tail[:9] != struct.pack("<BQ", Opcode.FOOTER, 20):
+    f.seek(size - FOOTER_TAIL)
+    tail = f.read(FOOTER_TAIL)
+    if tail[-8:] != MAGIC or tail[:9] != struct.pack("<BQ", Opcode.FOOTER, 20):
         return None
     return Footer.read(ReadDataStream(io.BytesIO(tail[9:29])))
 
@@ -97,28 +95,28 @@ def indexed_read(path: str, size: int) -> IndexRead:
             reader = None
         footer = _read_footer(f, size)
         if footer is None:
-            out.problems.append(Problem(max(size - _FOOTER_TAIL, 0), None,
+            out.problems.append(Problem(max(size - FOOTER_TAIL, 0), None,
                                         "no Footer and closing magic at the end of the file"))
             return out
         if reader is None:
             # mcap's reader insists on the magic where the stream stands; the closing magic
             # lets it read the index of a file whose opening magic or Header is damaged.
-            f.seek(size - len(_MAGIC))
+            f.seek(size - len(MAGIC))
             reader = SeekingReader(f, validate_crcs=True)
         out.footer_ok = True
         out.summary_start = footer.summary_start
         if footer.summary_start == 0:
-            out.problems.append(Problem(size - _FOOTER_TAIL, None,
+            out.problems.append(Problem(size - FOOTER_TAIL, None,
                                         "the Footer points at no summary section"))
             return out
-        if not 8 < footer.summary_start <= size - _FOOTER_TAIL:
-            out.problems.append(Problem(size - _FOOTER_TAIL, None,
+        if not 8 < footer.summary_start <= size - FOOTER_TAIL:
+            out.problems.append(Problem(size - FOOTER_TAIL, None,
                                         f"the Footer's summary start {footer.summary_start} "
                                         "lies outside the file"))
             return out
         if footer.summary_crc:
             # The summary CRC covers the summary section and the Footer up to the CRC field.
-            crc = crc_of(f, footer.summary_start, size - len(_MAGIC) - 4)
+            crc = crc_of(f, footer.summary_start, size - len(MAGIC) - 4)
             out.summary_crc_ok = crc == footer.summary_crc
             if not out.summary_crc_ok:
                 out.problems.append(Problem(

@@ -12,7 +12,7 @@ import os
 import numpy as np
 
 from .. import record
-from .check import CheckReport, check, check_with_scan
+from .check import CheckReport, check, check_with_scan, k_ranges
 from .scan import TraceScan
 from .writer import TraceWriter
 
@@ -25,8 +25,8 @@ _K = record.index("k")
 def _loss_text(rep: CheckReport) -> str:
     lost = []
     if rep.k_gaps:
-        ranges = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in rep.k_gaps[:8])
-        more = f" and {len(rep.k_gaps) - 8} more ranges" if len(rep.k_gaps) > 8 else ""
+        ranges, n_more = k_ranges(rep.k_gaps)
+        more = f" and {n_more} more ranges" if n_more else ""
         lost.append(f"{rep.periods_missing} periods (k {ranges}{more})")
     if rep.periods_expected is not None:
         outside = rep.periods_expected - rep.periods - rep.periods_missing

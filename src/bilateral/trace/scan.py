@@ -23,7 +23,7 @@ from mcap.opcode import Opcode
 from mcap.records import Schema
 
 from .decode import RECORD_HEAD, ChunkDecoder, ChunkInfo, Problem, op_name, parse_exact
-from .format import INDEX_ENTRY, LEN_BYTES, MAGIC
+from .format import FOOTER_TAIL, INDEX_ENTRY, LEN_BYTES, MAGIC
 
 _CHUNK_FIXED = struct.Struct("<QQQII")  # start, end, uncompressed size, CRC, compression length
 _COMPRESSIONS = {b"zstd": "zstd", b"lz4": "lz4", b"": ""}
@@ -33,7 +33,6 @@ _SMALL_RECORD_LIMIT = 64 << 20
 _RESYNC_WINDOW = 1 << 20
 _RESYNC_OPS = np.zeros(256, bool)
 _RESYNC_OPS[1:16] = True
-_FOOTER_TAIL = 9 + 20 + len(MAGIC)
 
 
 def _size_of(f) -> int | None:
@@ -119,14 +118,14 @@ class TraceScan(ChunkDecoder):
         """Define the schemas and channels the summary section holds; False if it has none."""
         size = self.size
         try:
-            if size is None or size < 8 + _FOOTER_TAIL or not f.seekable():
+            if size is None or size < 8 + FOOTER_TAIL or not f.seekable():
                 return False
-            f.seek(size - _FOOTER_TAIL)
-            tail = f.read(_FOOTER_TAIL)
+            f.seek(size - FOOTER_TAIL)
+            tail = f.read(FOOTER_TAIL)
             if tail[:9] != RECORD_HEAD.pack(Opcode.FOOTER, 20) or tail[-8:] != MAGIC:
                 return False
             summary_start = struct.unpack_from("<Q", tail, 9)[0]
-            stop = size - _FOOTER_TAIL
+            stop = size - FOOTER_TAIL
             if not 8 < summary_start < stop or stop - summary_start > _SMALL_RECORD_LIMIT:
                 return False
             f.seek(summary_start)
@@ -321,9 +320,9 @@ class TraceScan(ChunkDecoder):
         size = self.size
         if size is None:
             return
-        if size - pos >= _FOOTER_TAIL:
-            f.seek(size - _FOOTER_TAIL)
-            tail = f.read(_FOOTER_TAIL)
+        if size - pos >= FOOTER_TAIL:
+            f.seek(size - FOOTER_TAIL)
+            tail = f.read(FOOTER_TAIL)
             if tail[:9] == RECORD_HEAD.pack(Opcode.FOOTER, 20) and tail[-8:] == MAGIC:
                 self.footer_ok = True
                 return
@@ -333,8 +332,8 @@ class TraceScan(ChunkDecoder):
             rest = f.read(size - pos)
             j = rest.find(RECORD_HEAD.pack(Opcode.FOOTER, 20))
             while j >= 0:
-                if rest[j + _FOOTER_TAIL - 8:j + _FOOTER_TAIL] == MAGIC:
-                    end = pos + j + _FOOTER_TAIL
+                if rest[j + FOOTER_TAIL - 8:j + FOOTER_TAIL] == MAGIC:
+                    end = pos + j + FOOTER_TAIL
                     self.footer_ok = True
                     self.problems.append(Problem(end, size - end, (
                         f"{size - end} bytes follow the closing magic at byte {end}")))

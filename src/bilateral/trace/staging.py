@@ -25,7 +25,7 @@ import stat
 import time
 from pathlib import Path
 
-from ..rt.locks import Busy
+from ..errors import Busy
 
 SUFFIX = ".partial"
 

@@ -17,10 +17,11 @@ removed.  A slow or dead node therefore never delays anyone else.  The queue is 
 socket's send buffer (``SNDBUF_BYTES``, a few hundred frames), like a CAN_RAW socket's receive
 buffer.
 
-This module must stay stdlib-only and quick to import: it is started from a node's
-constructor.  It holds both the forwarding core (``Hub``) and the process around it (bind,
-detach, priority, ``main``): ``python -m bilateral.bus.can.hub`` is the name the nodes start
-and look for, and the process part is only the few functions that start the core.
+This module must stay quick to import (the stdlib, ``hub_protocol`` and the wire layout of
+``protocol``, which loads ``_rt``): it is started from a node's constructor.  It holds both
+the forwarding core (``Hub``) and the process around it (bind, detach, priority, ``main``):
+``python -m bilateral.bus.can.hub`` is the name the nodes start and look for, and the process
+part is only the few functions that start the core.
 """
 
 from __future__ import annotations

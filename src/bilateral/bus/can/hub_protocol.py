@@ -1,6 +1,6 @@
 """The protocol between the nodes of a virtual CAN channel (``vbus``) and its hub (``hub``):
 the address, the handshake, the frames, the error frames and the filters.  Both ends import it;
-like the hub, it must stay stdlib-only and quick to import.
+like the hub, it must stay quick to import.
 
 Address: the Linux *abstract* Unix socket ``"\\0bilateral-vcan-" + CHANNEL``, SOCK_SEQPACKET.
 Abstract names vanish with the process that bound them, so a crashed hub leaves nothing stale

@@ -12,7 +12,7 @@ C code can read()/write() it exactly as it would a CAN_RAW socket.  The filters 
 ``can_filters``/``set_filters()`` are applied by the hub, so raw fd readers see only matching
 frames too.
 
-Per channel one hub process (``bilateral.bus.can.hub``, which documents the wire protocol) fans
+Per channel one hub process (``bilateral.bus.can.hub``; ``hub_protocol`` documents the wire) fans
 the frames out; the first node that finds none starts it, and it exits a couple of seconds
 after its last node has left.  Extras over python-can's API: ``stats()`` (this node's frames
 sent/received/dropped), ``hub_stats()`` (every node on the channel) and ``inject_error(kind)``
