@@ -96,6 +96,9 @@ static PyMethodDef mod_methods[] = {
     {"probe_rt", mod_probe_rt, METH_VARARGS, "probe_rt(priority) -> 0 or errno"},
     {"filter_run", mod_filter_run, METH_VARARGS, "filter_run(a, x, y, y0)"},
     {"gauss", mod_gauss, METH_VARARGS, "gauss(seed, stream, out)"},
+    {"cia402_next", bl_py_cia402_next, METH_VARARGS, "cia402_next(state, controlword) -> state"},
+    {"cia402_statusword", bl_py_cia402_statusword, METH_VARARGS,
+     "cia402_statusword(state) -> statusword"},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef rt_module = {PyModuleDef_HEAD_INIT, "_rt",
@@ -111,7 +114,7 @@ PyMODINIT_FUNC PyInit__rt(void)
                                                   "f_ext",   "f_meas", "f_star"};
     PyObject *m;
     if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0 ||
-        PyType_Ready(&PlantType) < 0)
+        PyType_Ready(&PlantType) < 0 || PyType_Ready(&EcatSlavesType) < 0)
         return NULL;
     m = PyModule_Create(&rt_module);
     if (!m)
@@ -119,9 +122,12 @@ PyMODINIT_FUNC PyInit__rt(void)
     Py_INCREF(&LoopType);
     Py_INCREF(&RealTimeType);
     Py_INCREF(&PlantType);
+    Py_INCREF(&EcatSlavesType);
     if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0 ||
         PyModule_AddObject(m, "RealTime", (PyObject *)&RealTimeType) < 0 ||
         PyModule_AddObject(m, "Plant", (PyObject *)&PlantType) < 0 ||
+        PyModule_AddObject(m, "EcatSlaves", (PyObject *)&EcatSlavesType) < 0 ||
+        PyModule_AddObject(m, "CIA402_STATES", bl_py_cia402_states()) < 0 ||
         PyModule_AddIntConstant(m, "HIST_BINS", BL_HIST_BINS) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_OVERRUN", BL_FAULT_OVERRUN) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_NONFINITE", BL_FAULT_NONFINITE) < 0 ||

@@ -45,7 +45,19 @@ typedef struct {
     int ready;
 } PlantObject;
 
+/* _rt.EcatSlaves: an emulated EtherCAT segment (module_ecat.c over ecat_emu.h). */
+struct bl_ecat_emu_s;
+typedef struct {
+    PyObject_HEAD
+    struct bl_ecat_emu_s *emu; /* NULL until initialised */
+} EcatSlavesObject;
+
 extern PyTypeObject LoopType, RealTimeType, PlantType;
+extern PyTypeObject EcatSlavesType;
+/* _rt.cia402_next, cia402_statusword and CIA402_STATES (module_ecat.c) */
+PyObject *bl_py_cia402_next(PyObject *m, PyObject *args);
+PyObject *bl_py_cia402_statusword(PyObject *m, PyObject *args);
+PyObject *bl_py_cia402_states(void);
 
 /* The loop spec (bilateral.model.loop_spec) into params and the force table; on success the
  * caller owns *t and *f (PyMem_Free).  0, or -1 with a Python exception that names the key. */

@@ -153,3 +153,83 @@ class RealTime:
     def join(self, timeout: float = -1, /) -> bool: ...
     def status(self) -> dict[str, Any]: ...
     def histogram(self, out: Buffer, /) -> None: ...
+
+# The CiA 402 state machine every emulated drive shares (rt_ext/cia402.c): states are indices
+# into CIA402_STATES, whose names are hil/cia402.py's.
+CIA402_STATES: tuple[str, ...]
+
+def cia402_next(state: int, controlword: int, /) -> int:
+    """The state after controlword (a fault reset is an edge: the caller handles it)."""
+
+def cia402_statusword(state: int, /) -> int:
+    """The statusword's state bits of a state."""
+
+class EcatSlaves:
+    """An emulated EtherCAT segment (rt_ext/ecat_esc*.c, ecat_emu*.c): one ESC + CiA 402 drive
+    per drive of spec (bilateral.model.loop_spec), positions 0..joints-1 the master side's
+    joints, then the slave side's, in front of the one C plant.
+
+    eeprom[i]: slave i's SII image (even length, >= 128 bytes; its config-area CRC is checked,
+    its words 0x18-0x1B give the mailbox SyncManagers).  options: complete_access (bool,
+    default True; reported in stats(), the CoE server enforces it), watchdog_off (the SM
+    watchdog 0x0420 = 0 at power-up), lockstep (default True: the plant advances one period
+    per cyclic frame, else by the wall clock), watchdog_ms (the drives' command watchdog at
+    power-on, default 50), eeprom_read_bytes (4 or 8, default 8), priority (SCHED_FIFO of the
+    thread, 0 none; falls back to normal, stats()["priority_ok"]).
+
+    A cyclic frame (a logical datagram reaching SM2/SM3 of a slave in SAFE-OP/OP) with a slave
+    in OP is a plant cycle: the RxPDOs received since the last one are taken over, the plant
+    is sensed and the TxPDOs written, then the frame's datagrams run.  Entering INIT gives a
+    fresh plant (the drives' CiA 402 state stays).  While the thread runs, control calls are
+    queued for it (applied within a wake-up) and readings are published snapshots."""
+
+    n_slaves: int
+    def __init__(self, spec: dict[str, Any], eeprom: Sequence[bytes],
+                 options: dict[str, int | bool] = ...) -> None: ...
+    def process(self, frame: bytes, /) -> bytes | None:
+        """One Ethernet frame through every ESC (GIL released): the frame as it leaves the
+        last slave, or None (not EtherCAT, malformed, or an injected drop/silence/link
+        down; counted).  The thread's own code; refused while the thread runs."""
+    def open(self, ifname: str, /) -> None:
+        """An AF_PACKET socket for EtherType 0x88A4 on ifname (OSError saying why)."""
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def close(self) -> None:
+        """stop(), and close the socket."""
+    def mailbox_take(self, slave: int, /) -> bytes | None:
+        """The master's message in SM0 (the whole buffer, header included), once."""
+    def mailbox_put(self, slave: int, data: bytes, /) -> bool:
+        """Fill SM1 and mark it full; False while the master has not read the last one."""
+    def mailbox_fd(self) -> int:
+        """An eventfd, readable when a mailbox message or an emergency waits (read 8 bytes
+        to clear it)."""
+    def emcy_take(self, slave: int, /) -> tuple[int, int] | None:
+        """The drive's next emergency: (error code, error register); code 0 after a fault
+        reset."""
+    def al_status(self, slave: int, /) -> tuple[int, int]:
+        """(AL status 0x0130, AL status code 0x0134)."""
+    def set_al_error(self, slave: int, code: int, /) -> None:
+        """A local error: OP -> SAFE-OP (else the state stays), error flag, that code."""
+    def drive(self, slave: int, /) -> dict[str, Any]:
+        """statusword, controlword, error_code, error_register, command_uv, cia402_state
+        (index), cia402_name, output (V), watchdog_trips, fault_resets, fault_resets_refused,
+        cycles, wkc, sm_watchdog_expiries."""
+    def drive_set(self, slave: int, key: str, value: int, /) -> None:
+        """controlword (as an SDO write of 0x6040), error_code (a drive fault with that
+        0x603F), overcurrent (1 a fault, 2 one whose cause persists, 0 the cause gone),
+        watchdog_ms (the drive's command watchdog, 0 off)."""
+    def inject(self, name: str, n: int = 1, **kw: int) -> None:
+        """Frame faults: drop (the next n frames unanswered), delay_us (the next n answered
+        us= microseconds late), corrupt_wkc (n frames with every working counter one short),
+        silent / link_down (n != 0 on, 0 off), clear."""
+    def reset_plant(self) -> None:
+        """A fresh plant, the drives at power-on."""
+    def reg_write(self, slave: int, addr: int, data: bytes, /) -> None:
+        """Write up to 8 bytes as the master would (its side effects included)."""
+    def reg_read(self, slave: int, addr: int, n: int, /) -> bytes:
+        """The ESC's memory (registers and process RAM); refused while the thread runs."""
+    def stats(self) -> dict[str, Any]:
+        """frames, malformed, foreign, dropped, silenced, link_down_frames, delayed,
+        corrupted, cyclic, sent, send_errors, recv_errors, commands, sessions,
+        work_ns_total, work_ns_max, plant_cycles, complete_access, lockstep, watchdog_off,
+        priority_ok, wkc (per slave, its working-counter contributions)."""
