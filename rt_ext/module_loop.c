@@ -379,6 +379,15 @@ static PyObject *Loop_ecat_stats(LoopObject *self, PyObject *unused)
     return out;
 }
 
+/* driver_stats(): the attached bus driver's counters (ecat_stats or can_stats), for a caller
+ * that only needs to say which drive faulted and why (rt/faults.py describe_driver). */
+static PyObject *Loop_driver_stats(LoopObject *self, PyObject *unused)
+{
+    if (self->loop.drv.read == bl_ecat_read)
+        return Loop_ecat_stats(self, unused);
+    return Loop_can_stats(self, unused);
+}
+
 static PyMethodDef Loop_methods[] = {
     {"attach_can", (PyCFunction)Loop_attach_can, METH_VARARGS,
      "attach_can(bus, fd, master_nodes, slave_nodes, wait_s, missing_limit)"},
@@ -389,6 +398,8 @@ static PyMethodDef Loop_methods[] = {
     {"ecat_exchange", (PyCFunction)Loop_ecat_exchange, METH_VARARGS,
      "ecat_exchange(controlwords, wait_s): one set-up frame before the loop runs"},
     {"ecat_stats", (PyCFunction)Loop_ecat_stats, METH_NOARGS, "the ethercat driver's counters"},
+    {"driver_stats", (PyCFunction)Loop_driver_stats, METH_NOARGS,
+     "the attached bus driver's counters (ecat_stats or can_stats)"},
     {"run", (PyCFunction)(void (*)(void))Loop_run, METH_VARARGS | METH_KEYWORDS,
      "run(out, n): n lock-step periods, records into out."},
     {"reset", (PyCFunction)Loop_reset, METH_NOARGS, "Back to the initial state."},

@@ -367,22 +367,61 @@ def test_foreign_frames_are_counted_and_ignored():
 # ---- against the project's emulator ------------------------------------------------------------
 
 
+def _emulator(cfg, ifname, **kw):
+    """The project's emulated drives on ifname (hil/ecat_emulator.py), or a skip saying why."""
+    if not hasattr(_rt, "EcatSlaves"):
+        pytest.skip("the EtherCAT emulator (_rt.EcatSlaves) is not built in this tree yet")
+    try:
+        from bilateral.hil.ecat_emulator import EcatEmulator
+    except ImportError as e:
+        pytest.skip(f"the EtherCAT emulator does not import: {e}")
+
+    return EcatEmulator(cfg, ifname, lockstep=True, **kw).start()
+
+
+def _coe_unanswered(ifname) -> str | None:
+    """Why pysoem itself cannot upload 0x1018 from the emulator on the other end of ifname, or
+    None when it can: the tests of the set-up past the identity check need the CoE mailbox."""
+    import pysoem
+
+    m = pysoem.Master()
+    m.open(ifname)
+    try:
+        if m.config_init() <= 0:
+            return "pysoem finds no slave on the emulator"
+        try:
+            m.slaves[0].sdo_read(0x1018, 1)
+        except (pysoem.WkcError, pysoem.SdoError, pysoem.MailboxError) as e:
+            return f"the emulator does not answer pysoem's SDO upload of 0x1018 ({e!r})"
+        return None
+    finally:
+        m.close()
+
+
+def _setup_or_skip(cfg, ours, theirs, **kw):
+    emu = _emulator(cfg, theirs, **kw)
+    why = _coe_unanswered(ours)
+    if why is not None:
+        emu.stop()
+        emu.close()
+        print(f"test_ethercat: skipped: {why}")
+        pytest.skip(why)
+    return emu
+
+
 @needs_veth
 @pytest.mark.slow
 def test_lockstep_over_the_emulator_matches_the_in_process_sim(veth):
-    if not hasattr(_rt, "EcatSlaves"):
-        pytest.skip("the EtherCAT emulator (_rt.EcatSlaves) is not built in this tree yet")
     from bilateral import sim
 
     ours, theirs = veth
     cfg = rig("duration=2", f"ethercat.interface={ours}")
-    seg = _rt.EcatSlaves(model.loop_spec(cfg), _emulator_eeproms(cfg), {"lockstep": True})
-    seg.open(theirs)
-    seg.start()
+    emu = _setup_or_skip(cfg, ours, theirs)
     try:
         over_bus = sim.run(cfg, "c")
     finally:
-        seg.stop()
+        emu.stop()
+        emu.close()
     in_process = sim.run(config.with_overrides(cfg, ["driver=sim"]), "c")
     for f in ("q_meas", "v_est", "tau", "command", "applied", "enc_reg", "f_meas", "fault"):
         for side in ((None,) if f == "fault" else record.SIDES):
@@ -390,8 +429,47 @@ def test_lockstep_over_the_emulator_matches_the_in_process_sim(veth):
             np.testing.assert_array_equal(a, b, err_msg=f"{f} {side}")
 
 
-def _emulator_eeproms(cfg):
-    from bilateral.hil.ecat_sii import load_esi, sii_image
+@needs_veth
+@pytest.mark.slow
+@pytest.mark.parametrize("switch", [{"complete_access": False}, {"watchdog_off": True}])
+def test_set_up_works_without_complete_access_and_with_the_watchdog_off(veth, switch):
+    from bilateral import sim
 
-    esi = load_esi()
-    return [sii_image(esi, serial=i + 1) for i in range(2 * cfg.joints)]
+    ours, theirs = veth
+    cfg = rig("duration=0.2", f"ethercat.interface={ours}")
+    emu = _setup_or_skip(cfg, ours, theirs, **switch)
+    try:
+        rows = sim.run(cfg, "c")
+    finally:
+        emu.stop()
+        emu.close()
+    assert (rows[:, record.index("fault")] == 0).all()
+
+
+@needs_veth
+def test_a_slave_with_the_wrong_identity_is_refused_with_exit_2_and_nothing_driven(veth, tmp_path):
+    from cli_runner import PY
+
+    ours, theirs = veth
+    esi = tmp_path / "other-drive.xml"
+    with open(ecat_master.esi_path()) as f:
+        text = f.read()
+    esi.write_text(text.replace('ProductCode="#x00000402"', 'ProductCode="#x00000403"'))
+    cfg_path = tmp_path / "rig.yaml"
+    with open(RIG) as f:
+        cfg_path.write_text(f.read().replace("interface: ecat0",
+                                             f"interface: {ours}\n  esi: {esi}"))
+    cfg = config.load(str(cfg_path))
+    emu = _emulator(cfg, theirs)
+    try:
+        r = subprocess.run([*PY, "simulate", str(cfg_path), "--out", str(tmp_path / "t.mcap"),
+                            "-q"], capture_output=True, text=True, timeout=120)
+        totals = emu.totals()
+    finally:
+        emu.stop()
+        emu.close()
+    assert r.returncode == EXIT_BAD_INPUT, r.stderr
+    line = r.stderr.strip()
+    assert "\n" not in line and "slave 0 (master joint 0)" in line
+    assert "product 0x00000402" in line and "product 0x00000403" in line
+    assert totals["cyclic"] == 0 and totals["plant_cycles"] == 0   # nothing driven

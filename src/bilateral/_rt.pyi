@@ -126,6 +126,8 @@ class Loop:
         bus order), or None if it did not come back."""
     def ecat_stats(self) -> dict[str, Any]:
         """The ethercat driver's published counters, AL states and first fault cause."""
+    def driver_stats(self) -> dict[str, Any]:
+        """ecat_stats() with the ethercat driver attached, else can_stats()."""
 
 class Plant:
     """The plant alone, for the drive emulators: Plant(spec) with the dict built by
