@@ -125,6 +125,7 @@ def test_sii_image_as_soem_reads_it():
     strings = cats[10]
     assert strings[1:1 + strings[1] + 1][1:].decode() == "bilateral drive"   # string 1: name
     assert cats[30][5] == 0x2D            # CoE details: SDO, PDO assign/config, complete access
+    assert read_sii(sii_image(ESI, complete_access=False))["categories"][30][5] == 0x0D
     assert list(cats[40][:3]) == [1, 2, 3]                              # outputs, inputs, mbx
     sms = [struct.unpack_from("<HHBBBB", cats[41], 8 * i) for i in range(4)]
     assert [(s[0], s[1], s[2], s[5]) for s in sms] == [
@@ -177,8 +178,9 @@ def _answer(raw: bytes | None) -> tuple[int, int, int, bytes]:
     length, _, _, kind = struct.unpack_from("<HHBB", raw)
     assert kind & 0x0F == 0x03 and 1 <= kind >> 4 <= 7
     body = raw[6:6 + length]
-    assert struct.unpack_from("<H", body)[0] >> 12 == 3                 # SDO response
     cmd, index, sub = struct.unpack_from("<BHB", body, 2)
+    # an answer is an SDO response (3), an abort an abort transfer request (2)
+    assert struct.unpack_from("<H", body)[0] >> 12 == (2 if cmd == 0x80 else 3)
     return cmd, index, sub, body[6:]
 
 
@@ -318,7 +320,14 @@ class FakeSegment(FakeSeg):
         super().__init__()
         self.sm0 = [None] * n
         self.sm1 = [None] * n
+        self.emcy = [[] for _ in range(n)]
         self.calls = []
+
+    def mailbox_fd(self):
+        return -1
+
+    def emcy_take(self, slave):
+        return self.emcy[slave].pop(0) if self.emcy[slave] else None
 
     def mailbox_take(self, slave):
         raw, self.sm0[slave] = self.sm0[slave], None
@@ -330,8 +339,8 @@ class FakeSegment(FakeSeg):
         self.sm1[slave] = data
         return True
 
-    def drive(self, slave):
-        return dict(self.d, error_code=self.d["error_code"] if slave == 0 else 0)
+    def drive_set(self, slave, key, value):
+        self.calls.append(("drive_set", slave, key, value))
 
     def inject(self, name, n=1, **kw):
         self.calls.append(("inject", name, n, kw))
@@ -355,7 +364,7 @@ def test_emulator_mailboxes_and_emcy():
     seg.sm0[1] = _sdo_request(0x40, 0x1018, 4)
     emu._serve_one(1)
     assert _answer(seg.sm1[1])[3][:4] == struct.pack("<I", 2)            # serial = position + 1
-    seg.d["error_code"], seg.d["error_register"] = 0x2310, 0x03          # slave 0 faults
+    seg.emcy[0].append((0x2310, 0x03))                                  # slave 0 faults
     emu._serve_one(0)
     raw = seg.sm1[0]
     assert raw[5] & 0x0F == 3 and struct.unpack_from("<HHB", raw, 6) == (0x1000, 0x2310, 3)
@@ -366,7 +375,7 @@ def test_emulator_mailboxes_and_emcy():
     emu._serve_one(0)
     assert _answer(seg.sm1[0])[1] == 0x6041
     seg.state = 0x01                         # INIT: no mailbox, nothing queued survives
-    seg.d["error_code"] = 0
+    seg.emcy[0].append((0x0000, 0x00))
     seg.sm1[0] = None
     emu._serve_one(0)
     assert seg.sm1[0] is None and emu.totals()["emcy_sent"] == 1
@@ -379,15 +388,22 @@ def test_emulator_control_commands():
     seg = FakeSegment(2 * cfg.joints)
     emu = EcatEmulator(cfg, "none", seg=seg)
     for req in ({"cmd": "drop", "n": 3}, {"cmd": "delay", "us": 300, "n": 2},
-                {"cmd": "corrupt_wkc"}, {"cmd": "link_flap", "n": 5},
+                {"cmd": "corrupt_wkc"}, {"cmd": "link_flap", "ms": 20},
                 {"cmd": "al_error", "slave": 1, "code": 0x0011}, {"cmd": "watchdog", "slave": 0},
-                {"cmd": "overcurrent", "slave": 1}, {"cmd": "silent"}, {"cmd": "recover"},
-                {"cmd": "reset"}):
+                {"cmd": "overcurrent", "slave": 1, "persist": True}, {"cmd": "silent"},
+                {"cmd": "recover"}, {"cmd": "reset"}):
         assert emu.inject(req) == {"ok": True}, req
-    assert seg.calls[:6] == [("inject", "drop", 3, {}), ("inject", "delay_us", 2, {"us": 300.0}),
-                             ("inject", "corrupt_wkc", 1, {}), ("inject", "link_down", 5, {}),
-                             ("al_error", 1, 0x0011), ("al_error", 0, 0x001B)]
-    assert seg.calls[-1] == ("reset",)
+    up = ("inject", "link_down", 0, {})      # the link comes back up from a timer
+    deadline = time.monotonic() + 10
+    while up not in seg.calls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert up in seg.calls
+    calls = [c for c in seg.calls if c != up]
+    assert calls[:7] == [("inject", "drop", 3, {}), ("inject", "delay_us", 2, {"us": 300}),
+                         ("inject", "corrupt_wkc", 1, {}), ("inject", "link_down", 1, {}),
+                         ("al_error", 1, 0x0011), ("al_error", 0, 0x001B),
+                         ("drive_set", 1, "overcurrent", 2)]
+    assert ("inject", "clear", 1, {}) in calls and calls[-1] == ("reset",)
     assert set(FAULT_COMMANDS) == {"drop", "delay", "corrupt_wkc", "link_flap", "al_error",
                                    "watchdog", "overcurrent", "silent", "recover", "reset"}
     bad = emu.inject({"cmd": "al_error", "slave": 2 * cfg.joints})
@@ -531,7 +547,7 @@ def test_pysoem_without_complete_access(ecat):
     assert e.value.abort_code == 0x06010000
     assert s.sdo_read(0x1C12, 0) == b"\x01"
     assert s.sdo_read(0x1C12, 1) == struct.pack("<H", _rt.ECAT_OD_RXPDO_MAP)
-    # SOEM falls back from complete access to single entries when reading the mapping
+    # the SII does not offer complete access: SOEM reads the mapping entry by entry
     _to_op(m)
     for sl in m.slaves:
         assert len(sl.output) == _rt.ECAT_RX_BYTES and len(sl.input) == _rt.ECAT_TX_BYTES

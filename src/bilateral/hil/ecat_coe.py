@@ -10,7 +10,8 @@ Served here:
   data does not fit one mailbox (toggle bit checked), and complete access (all subindices of
   an object in one transfer, subindex 0 padded to 16 bits) unless the drive is emulated
   without it (``complete_access=False``: refused with 0x06010000, unsupported access);
-- aborts with the CiA 301 / ETG.1000.6 codes (:data:`ABORT`);
+- aborts with the CiA 301 / ETG.1000.6 codes (:data:`ABORT`), sent as an abort transfer
+  request (CoE service 2);
 - EMCY (:func:`emergency`), sent by the emulator when the drive faults or the fault is reset;
 - anything else (another mailbox type, an SDO information request) gets a mailbox error.
 
@@ -19,8 +20,9 @@ The object dictionary (:meth:`CoeServer.objects`): identity from the ESI, the PD
 rt_ext/ecat_pdo.h defines (another is refused with an abort: the ESC's process data layout is
 fixed), the SM types, the sync parameters, the CiA 402 objects and the manufacturer objects
 shared with the CAN drive (0x2010 command watchdog, 0x2011 encoder bits, 0x2013 force, 0x2014
-command).  Values that live in the drive model are read and written through the ESC
-emulation's ``drive(slave)`` / ``drive_set(slave, key, value)``.
+command, which only the process data sets).  Values that live in the drive model are read and
+written through the ESC emulation's ``drive(slave)`` / ``drive_set(slave, key, value)``; one it
+does not publish is refused with a general error (0x08000000).
 
 Not thread-safe: one thread (the emulator's mailbox thread) serves a server.
 
@@ -158,7 +160,12 @@ class CoeServer:
     # ---- the object dictionary ---------------------------------------------------------
 
     def _drive(self, key: str) -> Callable[[], Any]:
-        return lambda: int(self.seg.drive(self.slave)[key])
+        def get() -> int:
+            value = self.seg.drive(self.slave).get(key)
+            if value is None:           # the drive model does not publish it
+                raise SdoAbort(ABORT["general"])
+            return int(value)
+        return get
 
     def _drive_put(self, key: str) -> Callable[[Any], None]:
         return lambda v: self.seg.drive_set(self.slave, key, int(v))
@@ -193,7 +200,7 @@ class CoeServer:
             0x2010: {0: drive("u16", "watchdog_ms", writable=True)},
             0x2011: {0: const("u8", encoder_bits)},
             0x2013: {0: drive("i16", "force_mv")},
-            0x2014: {0: drive("i32", "command_uv", writable=True)},
+            0x2014: {0: drive("i32", "command_uv")},     # set by the process data only
         }
         for index, values in self.mapping.items():
             od[index] = self._list_object(values, self.expected[index], "u32",
@@ -291,11 +298,13 @@ class CoeServer:
                 index, sub = (t.index, t.sub) if t is not None else (0, 0)
             else:
                 index, sub = struct.unpack_from("<HB", sdo.ljust(4, b"\0"), 1)
-            return self._coe(struct.pack("<BHBI", 0x80, index, sub, e.code))
+            # an abort is an "abort transfer request" (CoE service 2) from either side, not a
+            # response: SOEM tells it from an answer by exactly that
+            return self._coe(struct.pack("<BHBI", 0x80, index, sub, e.code), COE_SDO_REQUEST)
 
-    def _coe(self, sdo: bytes) -> bytes:
+    def _coe(self, sdo: bytes, service: int = COE_SDO_RESPONSE) -> bytes:
         return mailbox(MBX_COE, self.next_counter(),
-                       struct.pack("<H", COE_SDO_RESPONSE << 12) + sdo.ljust(8, b"\0"))
+                       struct.pack("<H", service << 12) + sdo.ljust(8, b"\0"))
 
     def _mbx_error(self, detail: int) -> bytes:
         return mailbox(MBX_ERR, self.next_counter(), struct.pack("<HH", 0x0001, detail))

@@ -10,8 +10,8 @@ is what is not per frame:
 
 - the SII images, generated from the shipped ESI file (``ecat_sii``);
 - the mailbox thread: each slave's CoE server (``ecat_coe``) takes what the master wrote into
-  SM0, answers into SM1, and sends an EMCY when its drive's error code changes (a fault, or the
-  reset of one);
+  SM0 and answers into SM1, and the EMCYs the drive model raises (a fault, or the reset of one)
+  go out the same way; it sleeps on the segment's eventfd;
 - the control socket (``control``), for fault injection in the CAN emulator's JSON-lines
   protocol (:meth:`EcatEmulator.inject`).
 
@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
+import select
 import signal
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -45,10 +46,10 @@ __all__ = ["ESI_PATH", "FAULT_COMMANDS", "QUERY_COMMANDS", "EcatEmulator", "buil
 FAULT_COMMANDS = ("drop", "delay", "corrupt_wkc", "link_flap", "al_error", "watchdog",
                   "overcurrent", "silent", "recover", "reset")
 QUERY_COMMANDS = ("counters", "state", "stop")
-MAILBOX_POLL_S = 0.0005          # how often the mailbox thread looks (an SDO takes ~2 polls)
+MAILBOX_POLL_S = 0.0005          # retry of an answer waiting for SM1 to be read
+IDLE_S = 0.05                    # how soon the mailbox thread notices stop() when idle
 AL_UNSPECIFIED_ERROR, AL_SM_WATCHDOG = 0x0001, 0x001B
 AL_INIT = 0x01
-EMCY_OVER_CURRENT = 0x2310
 AL_STATES = {1: "INIT", 2: "PRE-OP", 3: "BOOT", 4: "SAFE-OP", 8: "OP"}
 
 
@@ -57,9 +58,9 @@ class EcatEmulator:
 
     ``lockstep``: advance the plant exactly one period per cyclic frame (else by the real time
     between them); ``complete_access``: serve SDO complete access (else abort it, as a drive
-    without it does); ``watchdog_off``: the SM watchdog is off at power-up (0x0420 = 0) until
-    the master writes it.  ``seg``: the ESC emulation to use instead of the one built from
-    ``cfg`` (a test's stand-in)."""
+    without it does, and leave it out of the SII's CoE details); ``watchdog_off``: the SM
+    watchdog is off at power-up (0x0420 = 0) until the master writes it.  ``seg``: the ESC
+    emulation to use instead of the one built from ``cfg`` (a test's stand-in)."""
 
     def __init__(self, cfg: Config, interface: str, *, lockstep: bool = False,
                  complete_access: bool = True, watchdog_off: bool = False,
@@ -69,7 +70,8 @@ class EcatEmulator:
         self.cfg, self.interface, self.lockstep = cfg, interface, lockstep
         self.esi = esi or load_esi()
         self.n = 2 * cfg.joints
-        images = [sii_image(self.esi, serial=i + 1) for i in range(self.n)]
+        images = [sii_image(self.esi, serial=i + 1, complete_access=complete_access)
+                  for i in range(self.n)]
         self.seg = seg if seg is not None else _rt.EcatSlaves(
             model.loop_spec(cfg), images, {"complete_access": complete_access,
                                            "watchdog_off": watchdog_off, "lockstep": lockstep})
@@ -82,7 +84,6 @@ class EcatEmulator:
                     for i in range(self.n)]
         self.outbox: list[collections.deque[bytes]] = [collections.deque()
                                                        for _ in range(self.n)]
-        self.error_code = [0] * self.n
         self.counts = {"mailboxes_in": 0, "mailboxes_out": 0, "emcy_sent": 0,
                        "mailboxes_dropped": 0}
         self._lock = threading.Lock()
@@ -128,11 +129,20 @@ class EcatEmulator:
     # ---- the mailbox thread ------------------------------------------------------------
 
     def _serve(self) -> None:
+        fd = self.seg.mailbox_fd()
         while not self._stop.is_set():
+            # the eventfd says a message or an EMCY came; an answer waiting for SM1 to be read
+            # (which the C does not signal) is retried after a short wait
+            backlog = any(self.outbox)
+            ready, _, _ = select.select([fd], [], [], MAILBOX_POLL_S if backlog else IDLE_S)
+            if ready:
+                try:
+                    os.read(fd, 8)
+                except BlockingIOError:
+                    pass        # another wake-up consumed it: the work is done below anyway
             with self._lock:
                 for i in range(self.n):
                     self._serve_one(i)
-            time.sleep(MAILBOX_POLL_S)
 
     def _serve_one(self, i: int) -> None:
         state = self.seg.al_status(i)[0] & 0x0F
@@ -148,13 +158,12 @@ class EcatEmulator:
             reply = self.coe[i].handle(bytes(raw))
             if reply is not None:
                 box.append(reply)
-        code = int(self.seg.drive(i)["error_code"])
-        if code != self.error_code[i]:
-            self.error_code[i] = code
-            if state != AL_INIT:
-                reg = int(self.seg.drive(i).get("error_register", 1 if code else 0))
-                box.append(emergency(self.coe[i].next_counter(), code, reg))
-                self.counts["emcy_sent"] += 1
+        while (emcy := self.seg.emcy_take(i)) is not None:
+            if state == AL_INIT:
+                self.counts["mailboxes_dropped"] += 1
+                continue
+            box.append(emergency(self.coe[i].next_counter(), *emcy))
+            self.counts["emcy_sent"] += 1
         if box and self.seg.mailbox_put(i, box[0]):
             box.popleft()
             self.counts["mailboxes_out"] += 1
@@ -168,11 +177,12 @@ class EcatEmulator:
         """Apply one injection or query, the control socket's JSON object; ``{"ok": ...}``.
 
         ``drop`` (``n`` frames not returned), ``delay`` (``us`` late, the next ``n`` frames),
-        ``corrupt_wkc`` (``n`` frames), ``link_flap`` (the link down for ``n`` frames),
-        ``al_error`` (``slave`` to SAFE-OP + error with AL status ``code``), ``watchdog``
+        ``corrupt_wkc`` (``n`` frames), ``link_flap`` (the link down for ``ms``),
+        ``al_error`` (``slave`` to its error state with AL status ``code``), ``watchdog``
         (``slave``'s SM watchdog expires: SAFE-OP + 0x001B, output zeroed), ``overcurrent``
-        (``slave``'s drive faults, 0x2310, EMCY), ``silent`` (no frame returns until
-        ``recover``), ``recover`` (every injection ends), ``reset`` (a fresh plant).  Queries:
+        (``slave``'s drive faults, 0x2310, EMCY; with ``persist`` a fault reset is refused
+        until ``recover``), ``silent`` (no frame returns until ``recover``), ``recover``
+        (every injection ends), ``reset`` (a fresh plant).  Queries:
         ``counters``, ``state``, ``stop``."""
         cmd = req.get("cmd") if isinstance(req, dict) else None
         try:
@@ -196,22 +206,32 @@ class EcatEmulator:
         if cmd == "drop":
             seg.inject("drop", int_arg(req, "n", 1, 0))
         elif cmd == "delay":
-            seg.inject("delay_us", int_arg(req, "n", 1, 0), us=num_arg(req, "us", 0.0, 0.0))
+            seg.inject("delay_us", int_arg(req, "n", 1, 0),
+                       us=round(num_arg(req, "us", 0.0, 0.0)))
         elif cmd == "corrupt_wkc":
             seg.inject("corrupt_wkc", int_arg(req, "n", 1, 0))
         elif cmd == "link_flap":
-            seg.inject("link_down", int_arg(req, "n", 10, 1))
+            ms = num_arg(req, "ms", 100.0, 0.0)
+            seg.inject("link_down", 1)
+            up = threading.Timer(ms / 1000, seg.inject, ("link_down", 0))
+            up.daemon = True
+            up.start()
         elif cmd == "silent":
-            seg.inject("silent")
+            seg.inject("silent", 1)
         elif cmd == "al_error":
             seg.set_al_error(self._slave(req), int_arg(req, "code", AL_UNSPECIFIED_ERROR, 1,
                                                        0xFFFF))
         elif cmd == "watchdog":
             seg.set_al_error(self._slave(req), AL_SM_WATCHDOG)
         elif cmd == "overcurrent":
-            seg.drive_set(self._slave(req), "fault", EMCY_OVER_CURRENT)
+            persist = req.get("persist", False)
+            if not isinstance(persist, bool):
+                raise ValueError(f"persist must be true or false, got {persist!r}")
+            seg.drive_set(self._slave(req), "overcurrent", 2 if persist else 1)
         elif cmd == "recover":
-            seg.inject("recover")
+            seg.inject("clear")
+            for i in range(self.n):
+                seg.drive_set(i, "overcurrent", 0)      # a persisting cause is gone
         else:  # reset
             seg.reset_plant()
 

@@ -207,10 +207,11 @@ def _pdo_category(pdos: tuple[EsiPdo, ...], string: dict[str, int]) -> bytes:
     return out
 
 
-def sii_image(esi: Esi, serial: int = 0, alias: int = 0) -> bytes:
+def sii_image(esi: Esi, serial: int = 0, alias: int = 0, complete_access: bool = True) -> bytes:
     """The SII EEPROM image of one slave of type ``esi``, ``esi.eeprom_bytes`` long (padded
     with 0xFF, as an erased EEPROM reads), with serial number ``serial`` and configured station
-    alias ``alias``."""
+    alias ``alias``.  ``complete_access=False``: a firmware without SDO complete access, whose
+    CoE details say so (a master then does not try it)."""
     config = bytearray(esi.config_data[:14].ljust(14, b"\0"))
     struct.pack_into("<H", config, 8, alias)
     words = bytearray(W_CATEGORIES * 2)
@@ -239,7 +240,7 @@ def sii_image(esi: Esi, serial: int = 0, alias: int = 0) -> bytes:
 
     general = bytearray(32)
     general[0], general[3] = string[esi.group], string[esi.type_name]   # group, name
-    general[5] = esi.coe_details if esi.coe else 0
+    general[5] = (esi.coe_details & ~(0 if complete_access else COE_COMPLETE)) if esi.coe else 0
     general[16:18] = struct.pack("<H", 0x0011)      # ports 0 and 1: MII (the 'YY' physics)
     fmmu = bytes(FMMU_USAGE[f] for f in esi.fmmus)
     syncm = b"".join(struct.pack("<HHBBBB", s.start, s.size, s.control, 0, s.enable,
