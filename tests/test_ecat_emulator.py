@@ -27,6 +27,7 @@ from cli_runner import PY
 from bilateral import _rt, config
 from bilateral.hil import ecat_coe as C
 from bilateral.hil.ecat_sii import ESI_PATH, crc8, load_esi, read_sii, sii_image
+from bilateral.rt.control_client import request
 
 ESI = load_esi()
 
@@ -466,7 +467,8 @@ class Emulator:
 
 @pytest.fixture
 def ecat(tmp_path, request):
-    """(pysoem master opened on our veth pair, start(*options) -> the emulator)."""
+    """start(*options) -> (a pysoem master opened on our veth pair, the emulator on its far
+    end, started with those options)."""
     pysoem = pytest.importorskip("pysoem")
     master_if, drives_if = _veth_or_skip()
     m = pysoem.Master()
@@ -475,7 +477,7 @@ def ecat(tmp_path, request):
     def start(*options: str):
         emus.append(Emulator(tmp_path, drives_if, *options))
         m.open(master_if)
-        return m
+        return m, emus[-1]
 
     try:
         yield start
@@ -515,13 +517,23 @@ def _to_op(m) -> int:
 
 @pytest.mark.bus
 def test_pysoem_finds_maps_and_cycles(ecat):
-    m = ecat()
+    import pysoem
+
+    m, emu = ecat()
     _init(m)
     for i, s in enumerate(m.slaves):
         assert s.sdo_read(0x1018, 1) == struct.pack("<I", ESI.vendor_id)
         assert s.sdo_read(0x1018, 2) == struct.pack("<I", ESI.product_code)
         assert s.sdo_read(0x1018, 3) == struct.pack("<I", ESI.revision)
         assert s.sdo_read(0x1018, 4) == struct.pack("<I", i + 1)
+        # what a master writes in PRE-OP: the assignment entry by entry, the mapping at once
+        s.sdo_write(0x1C12, 0, b"\x00")
+        s.sdo_write(0x1C12, 1, struct.pack("<H", _rt.ECAT_OD_RXPDO_MAP))
+        s.sdo_write(0x1C12, 0, b"\x01")
+        s.sdo_write(0x1600, 0, s.sdo_read(0x1600, 0, ca=True), ca=True)
+        with pytest.raises(pysoem.SdoError) as e:       # not the mapping ecat_pdo.h defines
+            s.sdo_write(0x1A00, 1, struct.pack("<I", 0x60410020))
+        assert e.value.abort_code == 0x06040041
     expected = _to_op(m)
     assert expected == 3 * N_SLAVES        # LRW: 2 per slave written, 1 per slave read
     for s in m.slaves:
@@ -533,13 +545,24 @@ def test_pysoem_finds_maps_and_cycles(ecat):
         if wkc != expected:
             wrong.append((k, wkc))
     assert wrong == [], f"{len(wrong)} of 2000 cycles with a wrong working counter: {wrong[:5]}"
+    # a drive fault reaches the master as an EMCY over the mailbox
+    emcys = []
+    m.slaves[0].add_emergency_callback(emcys.append)
+    assert request(emu.control, {"cmd": "overcurrent", "slave": 0}, timeout=5) == {"ok": True}
+    deadline = time.monotonic() + 5
+    while not emcys and time.monotonic() < deadline:
+        m.send_processdata()
+        m.receive_processdata(10_000)
+        m.slaves[0].sdo_read(0x603F, 0)           # the mailbox is read with each SDO
+    assert [e.error_code for e in emcys] == [0x2310]
+    assert m.slaves[0].sdo_read(0x603F, 0) == struct.pack("<H", 0x2310)
 
 
 @pytest.mark.bus
 def test_pysoem_without_complete_access(ecat):
     import pysoem
 
-    m = ecat("--no-complete-access")
+    m, _ = ecat("--no-complete-access")
     _init(m)
     s = m.slaves[0]
     with pytest.raises(pysoem.SdoError) as e:
@@ -555,7 +578,7 @@ def test_pysoem_without_complete_access(ecat):
 
 @pytest.mark.bus
 def test_pysoem_watchdog_off_until_written(ecat):
-    m = ecat("--watchdog-off")
+    m, _ = ecat("--watchdog-off")
     _init(m)
     for s in m.slaves:
         assert s.get_watchdog("processdata") == 0
