@@ -240,7 +240,7 @@ class EcatEmulator:
     def slave_state(self, i: int) -> dict:
         status, code = self.seg.al_status(i)
         d: dict[str, Any] = dict(self.seg.drive(i))
-        d.update(position=i, name=f"{('master', 'slave')[i // self.cfg.joints]}"
+        d.update(slave=i, name=f"{('master', 'slave')[i // self.cfg.joints]}"
                                   f"[{i % self.cfg.joints}]",
                  al_state=AL_STATES.get(status & 0x0F, hex(status)),
                  al_error=bool(status & 0x10), al_code=code, sdo=dict(self.coe[i].sdo_count))
