@@ -1,8 +1,8 @@
 /* ecat_esc.h - one emulated EtherCAT slave controller (ESC): its register and memory space and
  * what a datagram does to it, written from the register map of ETG.1000.4 / the Beckhoff ESC
- * datasheet section II (no ESC code copied).  ecat_esc.c holds the memory, the SyncManagers,
- * the AL state machine, the SII EEPROM interface, the SM watchdog and the DC registers;
- * ecat_esc_frame.c walks a frame's datagrams through a chain of ESCs (addressing, FMMUs,
+ * datasheet section II (no ESC code copied).  ecat_esc.c holds the memory and the
+ * SyncManagers; ecat_esc_app.c the AL state machine, the SII EEPROM interface, the SM
+ * watchdog and the DC registers; ecat_esc_frame.c walks a frame's datagrams through a chain of ESCs (addressing, FMMUs,
  * working counter).
  *
  * The ESC knows nothing of the drive behind it: what its application must see (a committed
@@ -194,6 +194,19 @@ static inline void bl_put64(uint8_t *p, uint64_t v)
     bl_put32(p, (uint32_t)v);
     bl_put32(p + 4, (uint32_t)(v >> 32));
 }
+
+/* ---- shared by ecat_esc.c and ecat_esc_app.c (RT-safe) ------------------------------------ */
+static inline uint8_t *bl_esc_smreg(bl_esc *e, int n)
+{
+    return e->mem + BL_ESC_REG_SM + 8 * n;
+}
+int bl_esc_sii_load(bl_esc *e);    /* the config area into the registers; 1 if its CRC held */
+void bl_esc_al_publish(bl_esc *e); /* AL state, error and code into 0x0130 / 0x0134 */
+uint64_t bl_esc_dc_system(const bl_esc *e); /* the system time as the frame passes */
+void bl_esc_dc_latch(bl_esc *e);            /* a write to 0x0900: the receive times */
+void bl_esc_dc_time_control(bl_esc *e);     /* a write to 0x0910 */
+int bl_esc_eeprom_ecat_owned(const bl_esc *e);
+void bl_esc_eeprom_command(bl_esc *e); /* a command written to 0x0502/0x0503 */
 
 /* ---- a frame through a chain of ESCs (ecat_esc_frame.c) ---------------------------------- */
 
