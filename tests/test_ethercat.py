@@ -385,6 +385,7 @@ def _coe_unanswered(ifname) -> str | None:
     import pysoem
 
     m = pysoem.Master()
+    m.always_release_gil = True   # the emulator's mailbox thread runs in this process
     m.open(ifname)
     try:
         if m.config_init() <= 0:
@@ -418,15 +419,20 @@ def test_lockstep_over_the_emulator_matches_the_in_process_sim(veth):
     cfg = rig("duration=2", f"ethercat.interface={ours}")
     emu = _setup_or_skip(cfg, ours, theirs)
     try:
-        over_bus = sim.run(cfg, "c")
+        # twice against the same running emulator: the master's release takes the drives to
+        # INIT, and INIT gives the next run a fresh plant
+        runs = [sim.run(cfg, "c") for _ in range(2)]
     finally:
         emu.stop()
         emu.close()
     in_process = sim.run(config.with_overrides(cfg, ["driver=sim"]), "c")
-    for f in ("q_meas", "v_est", "tau", "command", "applied", "enc_reg", "f_meas", "fault"):
-        for side in ((None,) if f == "fault" else record.SIDES):
-            a, b = over_bus[:, record.index(f, side)], in_process[:, record.index(f, side)]
-            np.testing.assert_array_equal(a, b, err_msg=f"{f} {side}")
+    for over_bus in runs:
+        assert over_bus.shape == in_process.shape
+        for f in ("q_meas", "v_est", "tau", "command", "applied", "enc_reg", "f_meas", "fault"):
+            for side in ((None,) if f == "fault" else record.SIDES):
+                a, b = over_bus[:, record.index(f, side)], in_process[:, record.index(f, side)]
+                np.testing.assert_array_equal(a, b, err_msg=f"{f} {side}")
+    assert (runs[0][:, record.index("fault")] == 0).all()
 
 
 @needs_veth

@@ -133,6 +133,9 @@ class Master:
         import pysoem
 
         m = pysoem.Master()
+        # waits on the wire without the GIL: the supervisor's threads (and an emulator in the
+        # same process, as the tests run it) go on while an SDO or a state check waits
+        m.always_release_gil = True
         try:
             m.open(self.where)
         except (ConnectionError, OSError) as e:
@@ -180,7 +183,13 @@ class Master:
         import pysoem
 
         try:
-            return fn()
+            try:
+                return fn()
+            except pysoem.PacketError:
+                # SOEM's "unexpected frame returned": the mailbox held something else than the
+                # answer (an EMCY the drive posted on a state change, or a stale reply); the
+                # request is repeated once, a second failure is the drive's
+                return fn()
         except pysoem.SdoError as e:
             raise DriveError(f"ethercat: {self._who(pos)}: {what}: SDO abort "
                              f"0x{e.abort_code:08x} ({e.desc})") from None
