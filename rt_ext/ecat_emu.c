@@ -219,6 +219,7 @@ static void after(bl_ecat_emu *E, int64_t now_ns)
         bl_emu_session(E, 0);
     for (i = 0; i < E->n_slaves; i++)
         publish(E, i);
+    atomic_store_explicit(&E->pub_k, E->k, memory_order_relaxed);
 }
 
 static void apply(bl_ecat_emu *E, const bl_emu_cmd *c, int64_t now_ns)

@@ -141,6 +141,7 @@ typedef struct bl_ecat_emu_s {
     _Atomic uint64_t frames, malformed, foreign, dropped, silenced, link_down_frames, delayed,
         corrupted, cyclic, sent, send_errors, recv_errors, commands, sessions, work_ns_total;
     _Atomic int64_t pub_work_ns_max;
+    _Atomic uint64_t pub_k; /* the plant cycles of this session (k) */
     /* the thread: [sup] starts and joins it */
     pthread_t thread;
     int thread_started;

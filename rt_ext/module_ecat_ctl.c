@@ -297,15 +297,16 @@ PyObject *bl_py_ecat_stats(EcatSlavesObject *self, PyObject *unused)
     if (bl_py_ecat_ready(self))
         return NULL;
     E = self->emu;
-    d = Py_BuildValue(
-        "{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:L,s:K,s:i,"
-        "s:i,s:i,s:i}",
-        STAT(frames), STAT(malformed), STAT(foreign), STAT(dropped), STAT(silenced),
-        STAT(link_down_frames), STAT(delayed), STAT(corrupted), STAT(cyclic), STAT(sent),
-        STAT(send_errors), STAT(recv_errors), STAT(commands), STAT(sessions), STAT(work_ns_total),
-        "work_ns_max", (long long)atomic_load(&E->pub_work_ns_max), "plant_cycles",
-        (unsigned long long)E->k, "complete_access", E->complete_access, "lockstep", E->lockstep,
-        "watchdog_off", E->watchdog_off, "priority_ok", atomic_load(&E->priority_ok));
+    d = Py_BuildValue("{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:L,s:K,s:i,"
+                      "s:i,s:i,s:i}",
+                      STAT(frames), STAT(malformed), STAT(foreign), STAT(dropped), STAT(silenced),
+                      STAT(link_down_frames), STAT(delayed), STAT(corrupted), STAT(cyclic),
+                      STAT(sent), STAT(send_errors), STAT(recv_errors), STAT(commands),
+                      STAT(sessions), STAT(work_ns_total), "work_ns_max",
+                      (long long)atomic_load(&E->pub_work_ns_max), "plant_cycles",
+                      (unsigned long long)atomic_load(&E->pub_k), "complete_access",
+                      E->complete_access, "lockstep", E->lockstep, "watchdog_off", E->watchdog_off,
+                      "priority_ok", atomic_load(&E->priority_ok));
     if (!d)
         return NULL;
     wkc = PyList_New(E->n_slaves);
