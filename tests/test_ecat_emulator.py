@@ -9,6 +9,9 @@
   finds 2N slaves with the ESI's identity, SDO upload of 0x1018, config_map, OP, and the
   working counter right on every one of 2000 cycles; then --no-complete-access and
   --watchdog-off.  Those skip, saying why, where a veth pair cannot be created.
+
+About 590 lines, one file on purpose: the hand-built mailboxes of the CoE tests and the pysoem
+runs check the same objects and aborts, and share their helpers and the stand-in segment.
 """
 
 from __future__ import annotations

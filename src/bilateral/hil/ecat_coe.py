@@ -26,7 +26,7 @@ does not publish is refused with a general error (0x08000000).
 
 Not thread-safe: one thread (the emulator's mailbox thread) serves a server.
 
-About 430 lines, one file on purpose: the SDO transfer and the object dictionary it serves are
+About 450 lines, one file on purpose: the SDO transfer and the object dictionary it serves are
 read together (each abort code is raised where the entry says why), and split they would
 share every private helper.
 """
