@@ -410,13 +410,11 @@ def _setup_or_skip(cfg, ours, theirs, **kw):
     return emu
 
 
-@needs_veth
-@pytest.mark.slow
-def test_lockstep_over_the_emulator_matches_the_in_process_sim(veth):
+def _lockstep_equal_to_sim(veth, duration):
     from bilateral import sim
 
     ours, theirs = veth
-    cfg = rig("duration=2", f"ethercat.interface={ours}")
+    cfg = rig(f"duration={duration}", f"ethercat.interface={ours}")
     emu = _setup_or_skip(cfg, ours, theirs)
     try:
         # twice against the same running emulator: the master's release takes the drives to
@@ -433,6 +431,26 @@ def test_lockstep_over_the_emulator_matches_the_in_process_sim(veth):
                 a, b = over_bus[:, record.index(f, side)], in_process[:, record.index(f, side)]
                 np.testing.assert_array_equal(a, b, err_msg=f"{f} {side}")
     assert (runs[0][:, record.index("fault")] == 0).all()
+
+
+@needs_veth
+@pytest.mark.slow
+def test_lockstep_over_the_emulator_matches_the_in_process_sim_at_rest(veth):
+    """The rig's operator pushes from t = 2 s: until then the commands are zero, so this checks
+    the set-up, the frame, the sampling and the wire rounding, not the actuation timing."""
+    _lockstep_equal_to_sim(veth, 2)
+
+
+@needs_veth
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason=(
+    "over the emulator the runs part once the commands are nonzero: the first difference is "
+    "master f_meas at k 2090, after the operator's push at 2 s.  Likely cause, not yet "
+    "confirmed: the emulator applies the command frame k brings from frame k+1 on (its cycle "
+    "takes the previous frame's RxPDO before this frame's LRW), one period after the loop's "
+    "next_sample (frame k carries the command of period k-1, which sim applies in period k)"))
+def test_lockstep_over_the_emulator_matches_the_in_process_sim_while_it_moves(veth):
+    _lockstep_equal_to_sim(veth, 3)
 
 
 @needs_veth
