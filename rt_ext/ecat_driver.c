@@ -25,6 +25,8 @@
  *          walk while recover() runs.
  *   recover: the CiA 402 fault reset from each drive's statusword, as the can driver's.
  * All of it is RT-safe: non-blocking I/O, the only wait a ppoll() bounded by wait_ns.
+ * One file over 400 lines: read, write, recover, the set-up's exchange and attach share the
+ * frame's layout and its private helpers, which nothing else may see (as can_driver.c).
  */
 #define _GNU_SOURCE
 #include <arpa/inet.h>

@@ -7,6 +7,7 @@ a fixed process image, the AL status FPRD and the DC FRMW, and can be told to sh
 working counter, drop frames, leave OP, fault a drive or send foreign frames.  The lock-step
 equivalence with ``sim`` runs against the project's emulator (``_rt.EcatSlaves``) and skips,
 saying why, where that is not built.
+Over 400 lines: the stand-in segment and the fault tests that drive it belong together.
 """
 
 from __future__ import annotations

@@ -23,6 +23,9 @@ pysoem (SOEM) does the set-up on its own socket, in this order:
 pysoem stays open beside the loop for acyclic diagnostics (AL status codes in words).  After
 the loop, :meth:`Master.release` makes sure each drive left operation enabled (the loop sends
 shutdown in-band while it stops) and takes the slaves back to PRE-OP, then INIT.
+
+One module over 400 lines: the set-up is one sequence whose steps share the pysoem handle,
+the slaves' positions and the way each failure names its slave.
 """
 
 from __future__ import annotations
