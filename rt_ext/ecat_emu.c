@@ -142,6 +142,9 @@ static void publish(bl_ecat_emu *E, int i)
     p->command_uv = d->command_uv;
     p->state = d->state;
     p->output = d->output;
+    p->position = d->enc;
+    p->force_mv = d->force_mv;
+    p->watchdog_ms = d->wd_ms;
     p->watchdog_trips = d->watchdog_trips;
     p->fault_resets = d->fault_resets;
     p->fault_resets_refused = d->fault_resets_refused;

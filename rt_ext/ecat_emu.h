@@ -90,6 +90,9 @@ typedef struct {
     int32_t command_uv;
     int32_t state;
     double output;
+    uint32_t position;   /* the encoder counter register of the last TxPDO (0x6064) */
+    int16_t force_mv;    /* the force reading of the last TxPDO (0x2013) */
+    int32_t watchdog_ms; /* the drive's command watchdog (0x2010) */
     uint64_t watchdog_trips, fault_resets, fault_resets_refused, cycles, wkc, sm_watchdog_expiries;
 } bl_emu_slave_pub;
 

@@ -121,15 +121,16 @@ PyObject *bl_py_ecat_drive(EcatSlavesObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "i", &slave) || bl_py_ecat_slave(self, slave))
         return NULL;
     bl_ecat_emu_read_pub(self->emu, slave, &p);
-    return Py_BuildValue("{s:i,s:i,s:i,s:i,s:i,s:i,s:s,s:d,s:K,s:K,s:K,s:K,s:K,s:K}", "statusword",
-                         p.statusword, "controlword", p.controlword, "error_code", p.error_code,
-                         "error_register", p.error_register, "command_uv", p.command_uv,
-                         "cia402_state", p.state, "cia402_name", bl_cia402_name(p.state), "output",
-                         p.output, "watchdog_trips", (unsigned long long)p.watchdog_trips,
-                         "fault_resets", (unsigned long long)p.fault_resets, "fault_resets_refused",
-                         (unsigned long long)p.fault_resets_refused, "cycles",
-                         (unsigned long long)p.cycles, "wkc", (unsigned long long)p.wkc,
-                         "sm_watchdog_expiries", (unsigned long long)p.sm_watchdog_expiries);
+    return Py_BuildValue(
+        "{s:i,s:i,s:i,s:i,s:i,s:i,s:s,s:d,s:i,s:i,s:i,s:K,s:K,s:K,s:K,s:K,s:K}", "statusword",
+        p.statusword, "controlword", p.controlword, "error_code", p.error_code, "error_register",
+        p.error_register, "command_uv", p.command_uv, "cia402_state", p.state, "cia402_name",
+        bl_cia402_name(p.state), "output", p.output, "position", (int)(int32_t)p.position,
+        "force_mv", (int)p.force_mv, "watchdog_ms", (int)p.watchdog_ms, "watchdog_trips",
+        (unsigned long long)p.watchdog_trips, "fault_resets", (unsigned long long)p.fault_resets,
+        "fault_resets_refused", (unsigned long long)p.fault_resets_refused, "cycles",
+        (unsigned long long)p.cycles, "wkc", (unsigned long long)p.wkc, "sm_watchdog_expiries",
+        (unsigned long long)p.sm_watchdog_expiries);
 }
 
 PyObject *bl_py_ecat_drive_set(EcatSlavesObject *self, PyObject *args)

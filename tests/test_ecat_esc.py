@@ -320,6 +320,11 @@ def test_cia402_walk_over_the_process_data_and_the_command():
     ins, _ = lrw(seg, [(0x0F, 250_000)] * n)
     sws.append(ins[0][0])
     assert sws == [0x0040, 0x0021, 0x0023, 0x0027, 0x0027]
+    # what the CoE server answers for 0x6064, 0x2013 and 0x2010 is what the TxPDO carried
+    for i in range(n):
+        d = seg.drive(i)
+        assert (d["position"] & 0xFFFFFFFF, d["force_mv"]) == (ins[i][1], ins[i][2])
+        assert d["watchdog_ms"] == 50                   # the default option
     d = seg.drive(0)
     assert (d["cia402_name"], d["command_uv"], d["output"]) == ("operation enabled", 250_000,
                                                                 0.25)
