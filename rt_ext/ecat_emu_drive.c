@@ -244,17 +244,10 @@ void bl_emu_cycle(bl_ecat_emu *E, int64_t now_ns)
     if (any_op) {
         uint64_t k = E->k;
         double t;
-        if (k) {
-            if (E->lockstep)
-                bl_plant_only_advance(&E->plant, (double)(k - 1) * E->plant.p.period, E->applied,
-                                      -1);
-            else
-                advance_wall(E, now_ns);
-        } else {
-            E->wall_ref = (double)now_ns;
-        }
-        E->k = k + 1;
-        t = E->lockstep ? (double)k * E->plant.p.period : (double)E->sub * E->h_ns * 1e-9;
+        /* The last frame's outputs first: it came at t[k-1], and a synchronous drive applies
+         * them at the SYNC0 that follows it, so they act over [t[k-1], t[k]).  That frame
+         * carried the command the master computed in the period before it, which is the
+         * loop's next_sample actuation and exactly what the `sim` driver integrates. */
         for (i = 0; i < E->n_slaves; i++) {
             bl_emu_drive *d = &E->drive[i];
             if (d->armed && !d->pending &&
@@ -270,6 +263,17 @@ void bl_emu_cycle(bl_ecat_emu *E, int64_t now_ns)
             E->applied[i] = d->output;
             d->cycles++;
         }
+        if (k) {
+            if (E->lockstep)
+                bl_plant_only_advance(&E->plant, (double)(k - 1) * E->plant.p.period, E->applied,
+                                      -1);
+            else
+                advance_wall(E, now_ns);
+        } else {
+            E->wall_ref = (double)now_ns;
+        }
+        E->k = k + 1;
+        t = E->lockstep ? (double)k * E->plant.p.period : (double)E->sub * E->h_ns * 1e-9;
         bl_plant_only_sense(&E->plant, t);
         for (i = 0; i < E->n_slaves; i++) {
             const bl_measurement *m = &E->plant.meas[i / n][i % n];

@@ -335,8 +335,9 @@ def test_cia402_walk_over_the_process_data_and_the_command():
 
 
 def test_lockstep_samples_are_the_plants():
-    """Cycle k is sensed at k T with the commands applied from the cycle after they came,
-    exactly as _rt.Plant integrates them."""
+    """Cycle k is sensed at k T, and the command frame k carried acts over [t_k, t_k+1) (the
+    SYNC0 after the frame), exactly as _rt.Plant integrates it: frame k carries the command
+    the master computed in period k - 1, which is the loop's next_sample actuation."""
     cfg = config.load("paper-experiment")
     seg = segment()
     to_op(seg)
@@ -353,10 +354,10 @@ def test_lockstep_samples_are_the_plants():
         for i in range(n):
             assert ins[i][1] == int(out[6 * i]) & 0xFFFFFFFF, (k, i)
             assert ins[i][2] == round(out[6 * i + 1] * 1000), (k, i)
-        # cycle k + 1 takes over what frame k carried, so the drive is in operation enabled
-        # from cycle 3 on and holds frame k - 1's command over [t_k, t_k+1)
+        # frame k's outputs act from t_k: its controlword enables operation from frame 2 on,
+        # and its command is held over [t_k, t_k+1)
         for i in range(n):
-            applied[i] = 10_000 * (k - 1) / 1e6 if k >= 3 else 0.0
+            applied[i] = 10_000 * k / 1e6 if k >= 2 else 0.0
 
 
 # ---- mailbox SyncManagers --------------------------------------------------------------------

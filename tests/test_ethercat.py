@@ -444,12 +444,6 @@ def test_lockstep_over_the_emulator_matches_the_in_process_sim_at_rest(veth):
 
 @needs_veth
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "over the emulator the runs part once the commands are nonzero: the first difference is "
-    "master f_meas at k 2090, after the operator's push at 2 s.  Likely cause, not yet "
-    "confirmed: the emulator applies the command frame k brings from frame k+1 on (its cycle "
-    "takes the previous frame's RxPDO before this frame's LRW), one period after the loop's "
-    "next_sample (frame k carries the command of period k-1, which sim applies in period k)"))
 def test_lockstep_over_the_emulator_matches_the_in_process_sim_while_it_moves(veth):
     _lockstep_equal_to_sim(veth, 3)
 
