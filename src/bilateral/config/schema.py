@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from .. import _rt
+from .. import bus as _bus
 
 VELOCITY_MODES = ("exact", "difference", "filtered")
 ACTUATION_MODES = ("immediate", "next_sample")
@@ -267,7 +268,7 @@ class RealTime:
     max_stall: float | None = None
 
 
-DRIVERS = ("sim", "can", "ethercat")
+DRIVERS = tuple(_bus.DRIVERS)    # the bus registry names them; a config chooses one
 
 
 @dataclass(frozen=True)

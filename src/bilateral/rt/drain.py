@@ -62,7 +62,7 @@ def run(sup: Supervisor) -> None:
             for k in np.flatnonzero(changed):
                 f, s_ = int(rows[k, i_fault]), int(rows[k, i_state])
                 if f != prev_fault and f:
-                    detail = (faults.describe_driver(sup.loop.can_stats())
+                    detail = (faults.describe_driver(sup.loop.driver_stats())
                               if f & _rt.FAULT_DRIVER and sup.drives else "")
                     write(sup, writer.log, rows[k, i_t], "error",
                           f"fault 0x{f:x}: {faults.describe(f)}"

@@ -303,7 +303,9 @@ class Supervisor:
         assert self.rt is not None   # running
         if self.drives is None or not self.rt.status()["fault"] & _rt.FAULT_DRIVER:
             return False
-        return self.loop.can_stats()["fault_kind"] == BUS_GONE
+        stats = self.loop.driver_stats()
+        # an EtherCAT link that went down can come back: that is a fault to reset, not an end
+        return stats.get("bus") != "ethercat" and stats["fault_kind"] == BUS_GONE
 
     def _watch(self, drain: threading.Thread) -> None:
         assert self.rt is not None   # running
@@ -387,14 +389,16 @@ class Supervisor:
             "latency_histogram_us": {str(int(i)): int(hist[i]) for i in nz},
         })
         if st["fault"] & _rt.FAULT_DRIVER and self.drives is not None:
-            result["loop"]["fault_names"] += f" ({faults.describe_driver(self.loop.can_stats())})"
+            result["loop"]["fault_names"] += (
+                f" ({faults.describe_driver(self.loop.driver_stats())})")
         if st["fault"]:
             result["verdict_loop"] = f"ended in fault: {st['fault_names']}"
         self.result = result
         try:
             if self.drives is not None:
-                result["can"] = self.loop.can_stats()
-                result["can"]["fault"] = faults.describe_driver(result["can"])
+                # the driver's counters under its name ("can", "ethercat")
+                bus_stats = result[self.cfg.driver] = self.loop.driver_stats()
+                bus_stats["fault"] = faults.describe_driver(bus_stats)
                 try:
                     self.drives.release()
                 finally:
