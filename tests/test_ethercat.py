@@ -109,6 +109,9 @@ class _FakeSlave:
     def _fprd(self, reg, n):
         return (0x1001).to_bytes(n, "little")
 
+    def add_emergency_callback(self, callback):   # pysoem's CdefSlave has it
+        self.emergency_callback = callback
+
     def _fpwr(self, reg, data):
         self.writes.append(("reg", reg, data))
 

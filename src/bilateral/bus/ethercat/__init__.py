@@ -14,16 +14,24 @@ def attach(cfg, loop, lockstep: bool):
 
     Lock-step waits for each frame up to ethercat.lockstep_timeout (the emulator sets the
     pace); real time waits at most ethercat.frame_wait_us."""
-    from .master import Master
+    from .master import DriveError, Master
 
     m = Master(cfg).open()
     try:
-        m.scan()
-        m.configure()
-        m.map_image()
-        m.safe_op()
-        m.enable()
-        m.hand_over(loop, lockstep)
+        try:
+            m.scan()
+            m.configure()
+            m.map_image()
+            m.safe_op()
+            m.enable()
+            m.hand_over(loop, lockstep)
+        except Exception as e:
+            # whatever pysoem raises that the steps did not name (an EMCY during an SDO, a
+            # config_map error list) is still one line, never a traceback
+            if type(e).__module__.split(".")[0] != "pysoem":
+                raise
+            detail = " ".join(str(e).split())
+            raise DriveError(f"ethercat: set-up: {type(e).__name__}: {detail[:300]}") from None
     except BaseException:
         m.release()
         m.close()

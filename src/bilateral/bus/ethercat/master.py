@@ -57,11 +57,12 @@ class IdentityError(BadInput):
 
 
 def _link_errors() -> tuple[type[BaseException], ...]:
-    """What pysoem raises when a slave does not answer or the link is gone."""
+    """What pysoem raises when a slave does not answer, posts an emergency instead of the
+    answer, or the link is gone."""
     import pysoem
 
     return (pysoem.WkcError, pysoem.SdoError, pysoem.MailboxError, pysoem.PacketError,
-            pysoem.NetworkInterfaceNotOpenError, OSError, RuntimeError)
+            pysoem.Emergency, pysoem.NetworkInterfaceNotOpenError, OSError, RuntimeError)
 
 
 def esi_path() -> str:
@@ -162,6 +163,10 @@ class Master:
                                 f"{self.cfg.joints} joint(s) need {self.n} (one per joint per "
                                 "side)")
         self.slaves = list(self.master.slaves)
+        for pos, s in enumerate(self.slaves):
+            # a drive's EMCY (a fault, or its reset) during an SDO is news, not the SDO's
+            # answer: taken by a callback, pysoem does not turn it into the SDO's exception
+            s.add_emergency_callback(lambda e, pos=pos: self._on_emergency(pos, e))
         esi = self.cfg.ethercat.esi or esi_path()
         vendor, product, revision, _ = esi_identity(esi)
         for pos, s in enumerate(self.slaves):
@@ -182,6 +187,11 @@ class Master:
             raise DriveError(f"ethercat: {self._who(pos)}: register 0x{reg:04x}: no answer "
                              f"({type(e).__name__})") from None
 
+    def _on_emergency(self, pos: int, e: Any) -> None:
+        code = getattr(e, "error_code", None)
+        if code:    # 0x0000 is the drive saying its error was reset
+            self.log(f"bilateral: ethercat: {self._who(pos)}: EMCY 0x{code:04x} during set-up")
+
     def _sdo(self, pos: int, what: str, fn: Callable[[], Any]) -> Any:
         import pysoem
 
@@ -196,6 +206,15 @@ class Master:
         except pysoem.SdoError as e:
             raise DriveError(f"ethercat: {self._who(pos)}: {what}: SDO abort "
                              f"0x{e.abort_code:08x} ({e.desc})") from None
+        except AssertionError:
+            # pysoem's own precondition on the request (e.g. after the link failed under it)
+            raise DriveError(f"ethercat: {self._who(pos)}: {what}: pysoem refused the "
+                             "request (the master's state no longer allows it)") from None
+        except pysoem.Emergency as e:
+            # the drive answered with an EMCY (it faulted, e.g. its command watchdog): the
+            # request is not answered, and the EMCY names why
+            raise DriveError(f"ethercat: {self._who(pos)}: {what}: the drive sent an emergency "
+                             f"instead ({' '.join(str(e).split())})") from None
         except (pysoem.MailboxError, pysoem.PacketError, pysoem.WkcError) as e:
             raise DriveError(f"ethercat: {self._who(pos)}: {what}: {type(e).__name__} "
                              f"{e}") from None
