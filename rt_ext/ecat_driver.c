@@ -376,9 +376,21 @@ int bl_ecat_read(bl_driver *d, bl_loop *L, double t)
         else if (err != EAGAIN && err != EWOULDBLOCK && err != ENOBUFS)
             fault(c, BL_ECAT_SEND_ERROR, 0, (uint32_t)err);
     }
+    if (c->starting) {
+        int all_op = 1;
+        for (p = 0; p < c->n_slaves; p++) {
+            uint32_t al = atomic_load_explicit(&c->al[p], memory_order_relaxed);
+            all_op &= (al & BL_ECAT_AL_STATE_MASK) == BL_ECAT_AL_OP && !(al & BL_ECAT_AL_ERROR);
+        }
+        if (all_op ||
+            (int64_t)atomic_load_explicit(&c->periods, memory_order_relaxed) >= c->op_grace)
+            c->starting = 0; /* from now on a slave out of OP, or a short WKC, faults */
+    }
     if (back > 0) {
         int wkc = take_inputs(c);
-        c->fresh = wkc == c->expected_wkc;
+        /* a slave still in SAFE-OP takes no outputs (its WKC share is 1, not 3): while the
+         * slaves are being taken to OP that is expected, and the frame counts as fresh */
+        c->fresh = wkc == c->expected_wkc || c->starting;
         c->last_lost = 0;
         if (!c->fresh)
             BL_BUMP(c->wkc_short);
@@ -404,6 +416,9 @@ int bl_ecat_read(bl_driver *d, bl_loop *L, double t)
      * period that happened to read another slave */
     for (p = 0; p < c->n_slaves; p++) {
         uint32_t al = atomic_load_explicit(&c->al[p], memory_order_relaxed);
+        if (c->starting && (al & BL_ECAT_AL_STATE_MASK) == BL_ECAT_AL_SAFEOP &&
+            !(al & BL_ECAT_AL_ERROR))
+            continue; /* on its way to OP, within op_grace */
         if (al != 0 && ((al & BL_ECAT_AL_STATE_MASK) != BL_ECAT_AL_OP || (al & BL_ECAT_AL_ERROR)))
             fault(c, BL_ECAT_NOT_OP, p + 1, al);
     }

@@ -41,20 +41,27 @@ enum bl_ecat_fault {
 /* ESC registers the cyclic frame reads */
 #define BL_ECAT_REG_AL_STATUS 0x0130 /* u16 AL status, u16 reserved, u16 AL status code */
 #define BL_ECAT_REG_DC_SYSTIME 0x0910
+#define BL_ECAT_AL_SAFEOP 0x04
 #define BL_ECAT_AL_OP 0x08
 #define BL_ECAT_AL_STATE_MASK 0x0F
 #define BL_ECAT_AL_ERROR 0x10
 
 typedef struct {
-    int fd;                               /* [init] AF_PACKET socket, valid while is_open */
-    int is_open;                          /* [init] bl_ecat_open succeeded, no close since */
-    int ifindex;                          /* [init] */
-    char ifname[32];                      /* [init] */
-    int n_joints, n_slaves;               /* [init] n_slaves = 2 n_joints */
-    int64_t wait_ns;                      /* [init] longest wait for the frame's return */
-    int wkc_missing_limit;                /* [init] */
-    int dc;                               /* [init] the frame carries FRMW 0x0910 */
-    uint16_t ref_station;                 /* [init] station address of the DC reference clock */
+    int fd;                 /* [init] AF_PACKET socket, valid while is_open */
+    int is_open;            /* [init] bl_ecat_open succeeded, no close since */
+    int ifindex;            /* [init] */
+    char ifname[32];        /* [init] */
+    int n_joints, n_slaves; /* [init] n_slaves = 2 n_joints */
+    int64_t wait_ns;        /* [init] longest wait for the frame's return */
+    int wkc_missing_limit;  /* [init] */
+    /* [init] periods the slaves may take to reach OP once the loop runs (0: they are in OP at
+     * attach).  In real time the set-up requests OP only after the loop has started, so the
+     * drives see process data from their first period in OP on and no watchdog can trip on
+     * the gap between the set-up and the loop's first period. */
+    int op_grace;
+    int starting;         /* [rt] not yet every slave read back in OP (only with op_grace) */
+    int dc;               /* [init] the frame carries FRMW 0x0910 */
+    uint16_t ref_station; /* [init] station address of the DC reference clock */
     uint16_t station[BL_ECAT_MAX_SLAVES]; /* [init] configured station addresses, bus order */
     uint32_t reg_mask;                    /* [init] the encoder register's width as a mask */
     /* the frame: layout fixed at attach, outputs written by write() for the next read() */

@@ -225,21 +225,22 @@ static PyObject *Loop_can_stats(LoopObject *self, PyObject *unused)
 }
 
 /* attach_ecat(ifname, n_slaves, stations, wait_s, wkc_missing_limit, dc=False,
- * ref_station=0): open the loop's own AF_PACKET socket on ifname; from now on each period is
- * one EtherCAT frame to the n_slaves (2 per joint, master side first) at these configured
- * station addresses (bus order).  Not while running. */
+ * ref_station=0, op_grace=0): open the loop's own AF_PACKET socket on ifname; from now on each
+ * period is one EtherCAT frame to the n_slaves (2 per joint, master side first) at these
+ * configured station addresses (bus order).  op_grace > 0: the slaves are in SAFE-OP and are
+ * taken to OP while the loop runs, within that many periods.  Not while running. */
 static PyObject *Loop_attach_ecat(LoopObject *self, PyObject *args, PyObject *kw)
 {
     static char *kwlist[] = {"ifname", "n_slaves",    "stations", "wait_s", "wkc_missing_limit",
-                             "dc",     "ref_station", NULL};
+                             "dc",     "ref_station", "op_grace", NULL};
     const char *ifname;
     PyObject *st;
-    int n, limit, dc = 0, ref = 0, p, e, bits;
+    int n, limit, dc = 0, ref = 0, op_grace = 0, p, e, bits;
     double wait_s;
     if (bl_py_loop_ready(self))
         return NULL;
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "siOdi|pi", kwlist, &ifname, &n, &st, &wait_s,
-                                     &limit, &dc, &ref))
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "siOdi|pii", kwlist, &ifname, &n, &st, &wait_s,
+                                     &limit, &dc, &ref, &op_grace))
         return NULL;
     if (self->rt_busy) {
         PyErr_SetString(PyExc_RuntimeError, "the loop is running");
@@ -261,6 +262,8 @@ static PyObject *Loop_attach_ecat(LoopObject *self, PyObject *args, PyObject *kw
     self->ecat.wkc_missing_limit = limit;
     self->ecat.dc = dc;
     self->ecat.ref_station = (uint16_t)ref;
+    self->ecat.op_grace = op_grace < 0 ? 0 : op_grace;
+    self->ecat.starting = op_grace > 0;
     bits = self->loop.p.sensor.register_bits;
     self->ecat.reg_mask = bits >= 32 ? 0xFFFFFFFFu : (1u << bits) - 1u;
     for (p = 0; p < n; p++) {

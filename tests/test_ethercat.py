@@ -495,3 +495,39 @@ def test_a_slave_with_the_wrong_identity_is_refused_with_exit_2_and_nothing_driv
     assert "\n" not in line and "slave 0 (master joint 0)" in line
     assert "product 0x00000402" in line and "product 0x00000403" in line
     assert totals["cyclic"] == 0 and totals["plant_cycles"] == 0   # nothing driven
+
+
+@needs_veth
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_bilateral_run_in_real_time_over_the_wall_clock_emulator(veth, tmp_path):
+    """The issue's own steps: the drives (`bilateral hil --bus ethercat`, wall clock) on one
+    end of the pair, `bilateral run` on the other, at the default watchdogs.  The set-up left
+    the slaves in OP before the loop's first period, and the gap (thread start, memory lock)
+    tripped the SM watchdog at k 0; now OP comes with the loop's frames flowing."""
+    from cli_runner import PY
+
+    from bilateral.trace import read_trace
+
+    ours, theirs = veth
+    emu = subprocess.Popen([*PY, "hil", RIG, "--bus", "ethercat", "--interface", theirs],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # the emulator says so once its socket is open: a scan before that finds nobody
+        ready = threading.Thread(target=lambda: emu.stderr.readline(), daemon=True)
+        ready.start()
+        ready.join(60)
+        assert emu.poll() is None, emu.communicate()
+        r = subprocess.run([*PY, "run", RIG, "--duration", "3", "--out", "run.mcap", "-q",
+                            "--set", f"ethercat.interface={ours}"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    finally:
+        emu.terminate()
+        emu.communicate(timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
+    t = read_trace(tmp_path / "run.mcap")
+    assert (t.rows[:, record.index("fault")] == 0).all()
+    assert len(t.rows) >= 2900
+    # the operator pushes the master from 2 s: the drives moved, so the commands got through
+    q = t.rows[:, record.index("q_meas", "master", 0, 1)]
+    assert abs(q[-1] - q[0]) > 0.1

@@ -118,8 +118,10 @@ class Loop:
     def can_stats(self) -> dict[str, int]:
         """The can driver's published counters and first fault cause (safe while it runs)."""
     def attach_ecat(self, ifname: str, n_slaves: int, stations: Sequence[int], wait_s: float,
-                    wkc_missing_limit: int, dc: bool = False, ref_station: int = 0) -> None:
-        """The ethercat driver on its own AF_PACKET socket on ifname (OSError if it cannot)."""
+                    wkc_missing_limit: int, dc: bool = False, ref_station: int = 0,
+                    op_grace: int = 0) -> None:
+        """The ethercat driver on its own AF_PACKET socket on ifname (OSError if it cannot);
+        op_grace > 0: the slaves reach OP while the loop runs, within that many periods."""
     def ecat_exchange(self, controlwords: Sequence[int], wait_s: float,
                       /) -> dict[str, Any] | None:
         """One set-up frame before the loop runs: wkc, expected_wkc and the inputs (lists in

@@ -195,6 +195,9 @@ class Supervisor:
         assert self.rt is not None and self.writer is not None   # armed
         info = self.rt.start()
         self.t0 = time.monotonic()
+        after_start = getattr(self.drives, "after_start", None)
+        if after_start is not None:
+            after_start()   # EtherCAT: OP, now that the loop's frames flow
         self.startup = startup_report(self.cfg, info, self.dma.status, self.gate.message)
         # as metadata too, written now: a trace cut off by a crash still says what it ran on
         self.writer.add_metadata("startup", {k: str(v) for k, v in self.startup.items()})

@@ -30,6 +30,7 @@ the slaves' positions and the way each failure names its slave.
 
 from __future__ import annotations
 
+import math
 import struct
 import sys
 import time
@@ -54,6 +55,7 @@ class NoDriveError(DriveError):
 
 class IdentityError(BadInput):
     """A slave is not the drive the ESI describes (exit 2): nothing was driven."""
+
 
 
 def _link_errors() -> tuple[type[BaseException], ...]:
@@ -401,22 +403,39 @@ class Master:
     # -- the hand-over -------------------------------------------------------------------------
 
     def hand_over(self, loop: Any, lockstep: bool) -> None:
-        """The loop's socket, then OP: confirmed with the loop's frame going (real time) or with
-        none (lock-step: the emulated plant starts with the loop's first frame)."""
+        """The loop's socket, then OP.  Lock-step: OP now, with no frame going (the emulated
+        plant starts with the loop's first frame).  Real time: the slaves stay in SAFE-OP and
+        ``after_start`` takes them to OP once the loop's frames flow, so the watchdogs never see
+        the gap between this set-up and the loop's first period (thread start, memory lock)."""
         e = self.cfg.ethercat
         wait = e.lockstep_timeout if lockstep else e.frame_wait_us * 1e-6
+        # the loop tolerates SAFE-OP as long as the set-up waits for any state (state_timeout)
+        grace = 0 if lockstep else max(1, math.ceil(e.state_timeout / self.cfg.period))
         try:
             loop.attach_ecat(self.where, self.n, self.stations, wait, e.wkc_missing_limit,
-                             dc=e.dc, ref_station=self.stations[0])
+                             dc=e.dc, ref_station=self.stations[0], op_grace=grace)
         except OSError as err:
             raise DriveError(f"ethercat: the loop cannot open {self.where}: {err}") from None
-        enabled = [p.CW_ENABLE_OPERATION] * self.n
+        self._op_pending = not lockstep
+        if lockstep:
+            self._request(p.AL_OP)
+            self._confirm_state(p.AL_OP, None)
 
-        def cycle() -> None:
-            loop.ecat_exchange(enabled, max(wait, 0.001))
-
-        self._request(p.AL_OP)
-        self._confirm_state(p.AL_OP, None if lockstep else cycle)
+    def after_start(self) -> None:
+        """Real time, with the loop running: request OP and confirm it by SOEM's own acyclic
+        reads (its datagram indices are not the loop's).  A slave that does not get there
+        within ethercat.state_timeout faults the loop (not in OP), which puts zero on every
+        axis; the failure is also said here, in one line."""
+        if not getattr(self, "_op_pending", False):
+            return
+        self._op_pending = False
+        errors: tuple[type[BaseException], ...] = (DriveError, *_link_errors())
+        try:
+            self._request(p.AL_OP)
+            self._confirm_state(p.AL_OP, None)
+        except errors as err:
+            self.log(f"bilateral: ethercat: {self.where}: OP not reached with the loop "
+                     f"running ({' '.join(str(err).split())})")
 
     # -- after the loop --------------------------------------------------------------------------
 
