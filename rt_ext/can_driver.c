@@ -35,24 +35,13 @@
 #include <unistd.h>
 
 #include "can_driver.h"
+#include "cia402.h"
 #include "rt.h"
 
 #define COB_SYNC 0x080u
 #define COB_EMCY 0x080u
 #define COB_TPDO1 0x180u
 #define COB_RPDO1 0x200u
-#define CW_DISABLE_VOLTAGE 0x0000u
-#define CW_SHUTDOWN 0x0006u
-#define CW_SWITCH_ON 0x0007u
-#define CW_ENABLE_OPERATION 0x000Fu
-#define CW_FAULT_RESET 0x0080u
-#define SW_STATE_MASK 0x006Fu
-#define SW_OPERATION_ENABLED 0x0027u
-#define SW_SWITCHED_ON 0x0023u
-#define SW_READY_TO_SWITCH_ON 0x0021u
-#define SW_SOD_MASK 0x004Fu /* switch on disabled is told by the 0x4F bits only */
-#define SW_SWITCH_ON_DISABLED 0x0040u
-#define SW_FAULT 0x0008u
 
 /* Record a cause for this period (the first cause is kept).  RT-safe. */
 static void fault(bl_can_driver *c, int kind, int node, uint32_t code)
@@ -219,12 +208,12 @@ static int recovering(const bl_can_driver *c, const bl_loop *L)
  * because the driver itself told it to leave?  RT-safe. */
 static int commanded_state(const bl_can_driver *c, const bl_loop *L, uint16_t sw)
 {
-    uint16_t st = sw & SW_STATE_MASK;
-    int walk = st == SW_READY_TO_SWITCH_ON || st == SW_SWITCHED_ON;
+    uint16_t st = sw & BL_402_SW_STATE_MASK;
+    int walk = st == BL_402_SW_READY_TO_SWITCH_ON || st == BL_402_SW_SWITCHED_ON;
     if (L->zero_command || (c->recovering && !recovering(c, L))) /* shutdown was sent */
         return walk;
     if (recovering(c, L))
-        return walk || (sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED;
+        return walk || (sw & BL_402_SW_SOD_MASK) == BL_402_SW_SWITCH_ON_DISABLED;
     return 0;
 }
 
@@ -273,9 +262,10 @@ int bl_can_read(bl_driver *d, bl_loop *L, double t)
             }
             if (c->have_seen[s][j] || c->fresh[s][j]) {
                 c->have_seen[s][j] = 1;
-                if (sw & SW_FAULT)
+                if (sw & BL_402_SW_FAULT)
                     fault(c, BL_CAN_DRIVE_FAULT, c->node[s][j], sw);
-                else if ((sw & SW_STATE_MASK) != SW_OPERATION_ENABLED && !commanded_state(c, L, sw))
+                else if ((sw & BL_402_SW_STATE_MASK) != BL_402_SW_OPERATION_ENABLED &&
+                         !commanded_state(c, L, sw))
                     fault(c, BL_CAN_NOT_ENABLED, c->node[s][j], sw);
             }
             /* the last values a drive sent stand in until it answers again */
@@ -309,9 +299,9 @@ int bl_can_write(bl_driver *d, bl_loop *L, double t)
     for (s = 0; s < 2; s++) {
         for (j = 0; j < c->n_joints; j++) {
             uint8_t data[8] = {0};
-            uint16_t cw = (L->zero_command || abandoned) ? CW_SHUTDOWN
+            uint16_t cw = (L->zero_command || abandoned) ? BL_402_CMD_SHUTDOWN
                           : walk                         ? c->cw_recover[s][j]
-                                                         : CW_ENABLE_OPERATION;
+                                                         : BL_402_CMD_ENABLE_OPERATION;
             /* zero while stopping or walking, whatever the loop holds (it holds zero too) */
             double uv =
                 (L->zero_command || walk || abandoned)
@@ -341,7 +331,7 @@ void bl_can_safe_stop(bl_driver *d, bl_loop *L)
     for (s = 0; s < 2; s++)
         for (j = 0; j < L->p.n_joints; j++) {
             uint8_t data[8] = {0};
-            uint16_t cw = CW_SHUTDOWN;
+            uint16_t cw = BL_402_CMD_SHUTDOWN;
             memcpy(data, &cw, 2);
             data[6] = counter;
             send_frame(c, COB_RPDO1 + (uint32_t)c->node[s][j], data, 8);
@@ -369,35 +359,21 @@ int bl_can_recover(bl_driver *d, bl_loop *L)
         /* a new request: start from what the drives were last sent */
         for (s = 0; s < 2; s++)
             for (j = 0; j < c->n_joints; j++)
-                c->cw_recover[s][j] = CW_ENABLE_OPERATION;
+                c->cw_recover[s][j] = BL_402_CMD_ENABLE_OPERATION;
     }
     c->recovering = 1;
     c->recover_k = L->k;
     for (s = 0; s < 2; s++) {
         for (j = 0; j < c->n_joints; j++) {
-            uint16_t sw = c->statusword[s][j], st = sw & SW_STATE_MASK;
+            uint16_t sw = c->statusword[s][j];
             uint16_t *cw = &c->cw_recover[s][j];
             if (!c->fresh[s][j]) {
                 ready = 0;
-            } else if (sw & SW_FAULT) {
-                *cw = (*cw & CW_FAULT_RESET) ? CW_DISABLE_VOLTAGE : CW_FAULT_RESET;
-                if (*cw == CW_FAULT_RESET)
-                    BL_BUMP(c->fault_resets_sent);
-                ready = 0;
-            } else if (st == SW_OPERATION_ENABLED) {
-                *cw = CW_ENABLE_OPERATION;
-            } else if ((sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED) {
-                *cw = CW_SHUTDOWN;
-                ready = 0;
-            } else if (st == SW_READY_TO_SWITCH_ON) {
-                *cw = CW_SWITCH_ON;
-                ready = 0;
-            } else if (st == SW_SWITCHED_ON) {
-                *cw = CW_ENABLE_OPERATION;
-                ready = 0;
             } else {
-                *cw = CW_DISABLE_VOLTAGE;
-                ready = 0;
+                int r = bl_cia402_walk(sw, cw);
+                if (r == BL_402_WALK_RESET_SENT)
+                    BL_BUMP(c->fault_resets_sent);
+                ready &= r == BL_402_WALK_ENABLED;
             }
         }
     }

@@ -35,3 +35,25 @@ const char *bl_cia402_name(int state)
         "operation enabled",      "quick stop active",  "fault reaction active", "fault"};
     return (state >= 0 && state < BL_402_COUNT) ? names[state] : "?";
 }
+
+int bl_cia402_walk(uint16_t sw, uint16_t *cw)
+{
+    uint16_t st = sw & BL_402_SW_STATE_MASK;
+    if (sw & BL_402_SW_FAULT) {
+        *cw = (*cw & BL_402_CW_FAULT_RESET) ? BL_402_CMD_DISABLE_VOLTAGE : BL_402_CW_FAULT_RESET;
+        return *cw == BL_402_CW_FAULT_RESET ? BL_402_WALK_RESET_SENT : BL_402_WALK_STEP;
+    }
+    if (st == BL_402_SW_OPERATION_ENABLED) {
+        *cw = BL_402_CMD_ENABLE_OPERATION;
+        return BL_402_WALK_ENABLED;
+    }
+    if ((sw & BL_402_SW_SOD_MASK) == BL_402_SW_SWITCH_ON_DISABLED)
+        *cw = BL_402_CMD_SHUTDOWN;
+    else if (st == BL_402_SW_READY_TO_SWITCH_ON)
+        *cw = BL_402_CMD_SWITCH_ON;
+    else if (st == BL_402_SW_SWITCHED_ON)
+        *cw = BL_402_CMD_ENABLE_OPERATION;
+    else
+        *cw = BL_402_CMD_DISABLE_VOLTAGE;
+    return BL_402_WALK_STEP;
+}

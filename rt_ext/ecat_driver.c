@@ -43,20 +43,8 @@
 
 #include "can_driver.h" /* BL_BUMP */
 #include "ecat_driver.h"
+#include "cia402.h"
 #include "rt.h"
-
-#define CW_DISABLE_VOLTAGE 0x0000u
-#define CW_SHUTDOWN 0x0006u
-#define CW_SWITCH_ON 0x0007u
-#define CW_ENABLE_OPERATION 0x000Fu
-#define CW_FAULT_RESET 0x0080u
-#define SW_STATE_MASK 0x006Fu
-#define SW_OPERATION_ENABLED 0x0027u
-#define SW_SWITCHED_ON 0x0023u
-#define SW_READY_TO_SWITCH_ON 0x0021u
-#define SW_SOD_MASK 0x004Fu
-#define SW_SWITCH_ON_DISABLED 0x0040u
-#define SW_FAULT 0x0008u
 
 #define ETH_HDR 14
 #define ECAT_HDR 2
@@ -149,7 +137,7 @@ static void build_frame(bl_ecat_driver *c)
         int p;
         for (p = 0; p < c->n_slaves; p++)
             put16(f + c->off_lrw + DG_HDR + p * BL_ECAT_RX_BYTES + BL_ECAT_RX_CONTROLWORD,
-                  CW_ENABLE_OPERATION);
+                  BL_402_CMD_ENABLE_OPERATION);
     }
 }
 
@@ -353,12 +341,12 @@ static int recovering(const bl_ecat_driver *c, const bl_loop *L)
  * to leave?  The can driver's rule.  RT-safe. */
 static int commanded_state(const bl_ecat_driver *c, const bl_loop *L, uint16_t sw)
 {
-    uint16_t st = sw & SW_STATE_MASK;
-    int walk = st == SW_READY_TO_SWITCH_ON || st == SW_SWITCHED_ON;
+    uint16_t st = sw & BL_402_SW_STATE_MASK;
+    int walk = st == BL_402_SW_READY_TO_SWITCH_ON || st == BL_402_SW_SWITCHED_ON;
     if (L->zero_command || (c->recovering && !recovering(c, L)))
         return walk;
     if (recovering(c, L))
-        return walk || (sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED;
+        return walk || (sw & BL_402_SW_SOD_MASK) == BL_402_SW_SWITCH_ON_DISABLED;
     return 0;
 }
 
@@ -430,10 +418,11 @@ int bl_ecat_read(bl_driver *d, bl_loop *L, double t)
             uint16_t sw = c->statusword[s][j];
             int pos = s * c->n_joints + j + 1;
             if (c->have[s][j]) {
-                if (sw & SW_FAULT)
+                if (sw & BL_402_SW_FAULT)
                     fault(c, BL_ECAT_DRIVE_FAULT, pos,
                           (uint32_t)c->error_code[s][j] | (uint32_t)sw << 16);
-                else if ((sw & SW_STATE_MASK) != SW_OPERATION_ENABLED && !commanded_state(c, L, sw))
+                else if ((sw & BL_402_SW_STATE_MASK) != BL_402_SW_OPERATION_ENABLED &&
+                         !commanded_state(c, L, sw))
                     fault(c, BL_ECAT_NOT_ENABLED, pos, sw);
             }
             /* the last values a drive sent stand in until a full frame comes again */
@@ -475,9 +464,9 @@ int bl_ecat_write(bl_driver *d, bl_loop *L, double t)
     for (s = 0; s < 2; s++)
         for (j = 0; j < c->n_joints; j++) {
             int zero = L->zero_command || walk || abandoned;
-            uint16_t cw = (L->zero_command || abandoned) ? CW_SHUTDOWN
+            uint16_t cw = (L->zero_command || abandoned) ? BL_402_CMD_SHUTDOWN
                           : walk                         ? c->cw_recover[s][j]
-                                                         : CW_ENABLE_OPERATION;
+                                                         : BL_402_CMD_ENABLE_OPERATION;
             put_output(c, s * c->n_joints + j, cw, zero ? 0.0 : L->command[s][j]);
         }
     return 0; /* nothing is sent here: the frame goes out at the next read() */
@@ -490,7 +479,7 @@ void bl_ecat_safe_stop(bl_driver *d, bl_loop *L)
     int p, err = 0;
     (void)L;
     for (p = 0; p < c->n_slaves; p++)
-        put_output(c, p, CW_SHUTDOWN, 0.0);
+        put_output(c, p, BL_402_CMD_SHUTDOWN, 0.0);
     (void)cycle(c, 0, &err);
 }
 
@@ -506,35 +495,21 @@ int bl_ecat_recover(bl_driver *d, bl_loop *L)
     if (!(c->recovering && L->k == c->recover_k + 1)) {
         for (s = 0; s < 2; s++)
             for (j = 0; j < c->n_joints; j++)
-                c->cw_recover[s][j] = CW_ENABLE_OPERATION;
+                c->cw_recover[s][j] = BL_402_CMD_ENABLE_OPERATION;
     }
     c->recovering = 1;
     c->recover_k = L->k;
     for (s = 0; s < 2; s++) {
         for (j = 0; j < c->n_joints; j++) {
-            uint16_t sw = c->statusword[s][j], st = sw & SW_STATE_MASK;
+            uint16_t sw = c->statusword[s][j];
             uint16_t *cw = &c->cw_recover[s][j];
             if (!c->fresh) {
                 ready = 0;
-            } else if (sw & SW_FAULT) {
-                *cw = (*cw & CW_FAULT_RESET) ? CW_DISABLE_VOLTAGE : CW_FAULT_RESET;
-                if (*cw == CW_FAULT_RESET)
-                    BL_BUMP(c->fault_resets_sent);
-                ready = 0;
-            } else if (st == SW_OPERATION_ENABLED) {
-                *cw = CW_ENABLE_OPERATION;
-            } else if ((sw & SW_SOD_MASK) == SW_SWITCH_ON_DISABLED) {
-                *cw = CW_SHUTDOWN;
-                ready = 0;
-            } else if (st == SW_READY_TO_SWITCH_ON) {
-                *cw = CW_SWITCH_ON;
-                ready = 0;
-            } else if (st == SW_SWITCHED_ON) {
-                *cw = CW_ENABLE_OPERATION;
-                ready = 0;
             } else {
-                *cw = CW_DISABLE_VOLTAGE;
-                ready = 0;
+                int r = bl_cia402_walk(sw, cw);
+                if (r == BL_402_WALK_RESET_SENT)
+                    BL_BUMP(c->fault_resets_sent);
+                ready &= r == BL_402_WALK_ENABLED;
             }
         }
     }
