@@ -531,3 +531,19 @@ def test_bilateral_run_in_real_time_over_the_wall_clock_emulator(veth, tmp_path)
     # the operator pushes the master from 2 s: the drives moved, so the commands got through
     q = t.rows[:, record.index("q_meas", "master", 0, 1)]
     assert abs(q[-1] - q[0]) > 0.1
+
+
+def test_the_esi_file_is_read_bounded_and_without_blocking(tmp_path):
+    """ethercat.esi is a path the user gives: ET.parse on a FIFO waited forever for a writer,
+    and on /dev/zero read until memory ran out.  Each is one line, at once."""
+    fifo = tmp_path / "esi.fifo"
+    os.mkfifo(fifo)
+    big = tmp_path / "big.xml"
+    with open(big, "wb") as f:
+        f.truncate(ecat_master.ESI_MAX_BYTES + 1)
+    for path, words in ((fifo, "a FIFO"), ("/dev/zero", "a character device"),
+                        (big, "larger than")):
+        with pytest.raises(Exception) as info:
+            ecat_master.esi_identity(str(path))
+        assert info.type.__name__ == "BadInput" and words in str(info.value)
+        assert "\n" not in str(info.value)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import stat
+from collections.abc import Callable
 from typing import Any, NoReturn
 
 import yaml
@@ -38,17 +39,30 @@ MAX_KEY_CHARS = 200
 
 
 def _read_file(spec: str) -> str:
-    """The file's text, refusing without blocking anything that is not a regular file of at
-    most MAX_BYTES: /dev/zero would fill memory, and a FIFO would block forever."""
+    """The config file's text: read_bounded at MAX_BYTES, as UTF-8, errors as ConfigError."""
     def fail(problem: str, line: int = 1) -> NoReturn:
         raise ConfigError(spec, line, "<file>", problem)
 
+    raw = read_bounded(spec, MAX_BYTES, "a YAML file", fail)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        fail(f"not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})",
+             raw.count(b"\n", 0, e.start) + 1)
+
+
+def read_bounded(spec: str, max_bytes: int, wanted: str,
+                 fail: Callable[[str], NoReturn]) -> bytes:
+    """The bytes of the regular file ``spec``, refusing without blocking anything else or
+    anything over ``max_bytes``: /dev/zero would fill memory, and a FIFO would block forever.
+    ``fail(problem)`` raises the caller's one-line error; ``wanted`` names what to give."""
     def refuse(mode: int) -> NoReturn:
         kind = ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode)
                 else "a character device" if stat.S_ISCHR(mode) else "a block device"
                 if stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
-        fail(f"{kind}, not a regular file; give a YAML file")
+        fail(f"{kind}, not a regular file; give {wanted}")
 
+    limit = f"{max_bytes // 1024} KiB"
     try:
         # stat first, so a device is never even opened; fstat again after the open, in case
         # the path changed in between.  O_NONBLOCK: opening a FIFO must not wait for a writer.
@@ -64,11 +78,11 @@ def _read_file(spec: str) -> str:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             refuse(st.st_mode)
-        if st.st_size > MAX_BYTES:
-            fail(f"{st.st_size} bytes, larger than {MAX_BYTES // 1024} KiB")
+        if st.st_size > max_bytes:
+            fail(f"{st.st_size} bytes, larger than {limit}")
         chunks, total = [], 0
-        while total <= MAX_BYTES:   # read at most MAX_BYTES + 1: the file may be growing
-            chunk = os.read(fd, MAX_BYTES + 1 - total)
+        while total <= max_bytes:   # read at most max_bytes + 1: the file may be growing
+            chunk = os.read(fd, max_bytes + 1 - total)
             if not chunk:
                 break
             chunks.append(chunk)
@@ -78,13 +92,9 @@ def _read_file(spec: str) -> str:
     finally:
         os.close(fd)
     raw = b"".join(chunks)
-    if len(raw) > MAX_BYTES:
-        fail(f"larger than {MAX_BYTES // 1024} KiB")
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        fail(f"not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})",
-             raw.count(b"\n", 0, e.start) + 1)
+    if len(raw) > max_bytes:
+        fail(f"larger than {limit}")
+    return raw
 
 
 class _TooBig(Exception):

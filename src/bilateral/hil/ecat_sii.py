@@ -28,6 +28,7 @@ import struct
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 __all__ = ["ESI_PATH", "Esi", "EsiEntry", "EsiPdo", "EsiSm", "crc8", "load_esi", "read_sii",
            "sii_image"]
@@ -151,7 +152,13 @@ def _pdo(el: ET.Element) -> EsiPdo:
 def load_esi(path: Path | str = ESI_PATH) -> Esi:
     """The (first) device of the ESI file at ``path``; ValueError if it lacks what the SII
     needs."""
-    root = ET.parse(path).getroot()
+    from ..bus.ethercat.master import ESI_MAX_BYTES
+    from ..config.yaml_source import read_bounded
+
+    def fail(problem: str) -> NoReturn:
+        raise ValueError(f"{path}: {problem}")
+
+    root = ET.fromstring(read_bounded(str(path), ESI_MAX_BYTES, "an ESI (XML) file", fail))
     dev = root.find("Descriptions/Devices/Device")
     if dev is None:
         raise ValueError(f"{path}: no Descriptions/Devices/Device")

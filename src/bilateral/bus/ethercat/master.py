@@ -38,9 +38,10 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any
+from typing import Any, NoReturn
 
 from ...config import Config
+from ...config.yaml_source import read_bounded
 from ...errors import BadInput, BilateralError
 from . import protocol as p
 
@@ -76,11 +77,18 @@ def _esi_int(text: str | None) -> int:
     return int(t[2:], 16) if t.lower().startswith("#x") else int(t)
 
 
+# a real drive's ESI runs to a few MB (every module, every PDO variant); this bounds memory
+ESI_MAX_BYTES = 16 << 20
+
+
 def esi_identity(path: str) -> tuple[int, int, int, str]:
     """(vendor id, product code, revision, device type name) of an ETG.2000 ESI file's first
     device."""
+    def fail(problem: str) -> NoReturn:
+        raise BadInput(f"ethercat: ESI file {path}: {problem}")
+
     try:
-        root = ET.parse(path).getroot()
+        root = ET.fromstring(read_bounded(path, ESI_MAX_BYTES, "an ESI (XML) file", fail))
         vendor = _esi_int(root.findtext("Vendor/Id"))
         dev = root.find("Descriptions/Devices/Device/Type")
         if dev is None:
