@@ -115,12 +115,12 @@ def test_the_stub_names_every_export_and_nothing_else():
         assert methods | attrs == public, cls
 
 
-def test_every_configurable_driver_has_a_bus_driver_and_back():
-    """The config's `driver` choices and the bus registry are two lists of one set: a name in
-    one alone is a config that validates and then cannot run, or a driver no config reaches."""
+def test_every_bus_driver_takes_a_config_that_validates():
+    """The config's `driver` choices are the bus registry's names (config/schema.py takes
+    them from there); each must also be a config that validates, with what a run of it locks
+    and how long its drives hold a command known before anything opens."""
     from bilateral import bus
 
-    assert set(config.DRIVERS) == set(bus.DRIVERS)
     for name, drv in bus.DRIVERS.items():
         assert drv.name == name
         # the experiment preset has the sensors a drive reports; a bus needs next_sample
