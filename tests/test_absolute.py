@@ -98,8 +98,7 @@ def test_the_presets_verdicts_and_limits():
 def test_a_narrow_failure_between_grid_points_is_found():
     """The verdict on evaluate()'s refined grid equals the verdict on a grid twenty times as
     fine, on both sides of the rig's next-sample limit.  (Its failure there is wide, five
-    decades up from w -> 0; a dip narrower than the grid is left to the refinement, which
-    this does not isolate.)"""
+    decades up from w -> 0; the next test isolates a dip narrower than the grid.)"""
     loop, T = loop_of("hil/rig-ecat.yaml")
     for T in (0.00200, 0.00207, 0.00208, 0.0021):
         coarse = tp.evaluate(loop, T)
@@ -107,6 +106,33 @@ def test_a_narrow_failure_between_grid_points_is_found():
                             np.linspace(1, math.pi / T, 40_000)])
         fine = float(np.min(tp._margins(loop, T, tp.impedance(loop, T, w))))
         assert coarse.holds == (fine >= 0.0), (T, coarse, fine)
+
+
+def test_a_dip_narrower_than_the_grid_is_found_by_the_refinement(monkeypatch):
+    """A synthetic two-port whose master port is passive except in a band a tenth of the
+    coarse grid's spacing, between two grid points: the coarse grid sees only a local
+    minimum, and the refinement around it must find the failure.  Without the refinement
+    (REFINE = 1 evaluates the grid point alone) it is missed - so this can fail."""
+    loop, T = loop_of("paper-experiment")
+    grid = 200
+    w = tp._grid(T, grid)
+    i = int(np.searchsorted(w, 0.3 * math.pi / T))
+    w0 = 0.5 * (w[i] + w[i + 1])                     # halfway between two grid points
+    delta = 0.02 * (w[i + 1] - w[i])                 # negative only within ~0.7 delta of w0
+
+    def synthetic(lp, T_, ww):
+        ww = np.asarray(ww, dtype=float)
+        Z = np.zeros((len(ww), 2, 2), dtype=complex)
+        Z[:, 0, 0] = 1.0 - 1.5 / (1.0 + ((ww - w0) / delta) ** 2)
+        Z[:, 1, 1] = 1.0
+        return Z
+
+    monkeypatch.setattr(tp, "immittance", synthetic)
+    assert (tp._margins(loop, T, synthetic(loop, T, w)) >= 0).all()   # the grid alone: fine
+    ev = tp.evaluate(loop, T, grid=grid)
+    assert not ev.holds and abs(ev.frequency - w0) < delta, (ev, w0)
+    monkeypatch.setattr(tp, "REFINE", 1)
+    assert tp.evaluate(loop, T, grid=grid).holds
 
 
 # ---- the claim against the exact loop ---------------------------------------------------------

@@ -318,21 +318,25 @@ def test_simulation_decays_below_t_max_and_grows_above(arch, sets, mode):
         assert (growth > 1) == should_grow, (factor, rho, growth)
 
 
-# ---- what the two-port does not cover ------------------------------------------------------
+# ---- the two-port: at the sensors ---------------------------------------------------------
 
 @pytest.mark.parametrize("arch", sorted(ARCHS))
-def test_two_port_says_not_covered_and_transparency_is(arch):
+def test_the_two_port_moves_to_the_sensors_and_transparency_is_covered(arch):
+    """The command two-port has no place for a force sensor (ValueError); the report decides
+    the criterion with the ports at the sensors instead, and says so
+    (tests/test_sensor_ports.py holds that two-port against a second construction)."""
     cfg = _load(arch)
     loop = LinearLoop.from_config(cfg)
     with pytest.raises(ValueError, match="force sensors"):
         linear_loop.controller_ports(loop, cfg.period)
-    rep = two_port.report(cfg)
-    assert rep["covered"] is False and "force sensors" in rep["reason"]
+    rep = two_port.report(cfg, search=False)
+    assert rep["covered"] is True and rep["ports"] == "sensors"
+    assert any("held over the period" in a for a in rep["assumptions"])
     # transparency is: the operator's force enters by the master's sensor too
     tr = transparency.report(cfg)
     assert tr.get("covered") is not False and tr["wall"] is not None
-    # eq. 18 still is
-    assert two_port.report(config.load("paper-experiment"), search=False)["covered"] is True
+    # eq. 18 keeps its ports at the commands
+    assert two_port.report(config.load("paper-experiment"), search=False)["ports"] == "commands"
 
 
 # ---- the presets ---------------------------------------------------------------------------

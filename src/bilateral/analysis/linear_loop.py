@@ -137,8 +137,10 @@ class _Layout:
         self.line_fs = take(loop.d2) if loop.reads_forces() else []
         self.um, self.us = take(2) if loop.actuation == "next_sample" else (None, None)
         self.n = n
-        # closed_loop(operator_input=True): the column of the operator's force, after the state
+        # inputs after the state: the operator's force (closed_loop(operator_input=True),
+        # sensor_ports) and the environment's (sensor_ports)
         self.operator_input: int | None = None
+        self.environment_input: int | None = None
 
     def rigid_body(self, alpha: float) -> np.ndarray:
         """Both sides displaced together (slave by alpha times the master): eq. 18 sees no
@@ -183,6 +185,8 @@ def termination_forces(loop: LinearLoop, mode: str, n: int, L: _Layout):
         f_m[L.operator_input] = 1.0       # the operator's own force, an input (closed_loop)
     if mode.endswith("contact"):
         f_s[L.qs], f_s[L.vs] = -loop.wall_k, -loop.wall_b
+    if L.environment_input is not None:
+        f_s[L.environment_input] = 1.0    # the environment's force, an input (sensor_ports)
     return f_m, f_s
 
 
@@ -261,6 +265,26 @@ def _controller_rows(loop: LinearLoop, T: float, L: _Layout, mode: str | None = 
     return rows, app_m, app_s
 
 
+def _assemble(loop: LinearLoop, T: float, mode: str, L: _Layout, plants=None) -> np.ndarray:
+    """A (L.n x L.n) of x[k+1] = A x[k]: the plants of ``mode`` driven by the controller's
+    rows; a force input of the layout (its column, its row zero) drives its robot's plant as
+    a force held over the period, and the force sensor on that robot reads it."""
+    n = L.n
+    (phi_m, gam_m), (phi_s, gam_s) = plants or plant_matrices(loop, T, mode)
+    rows, app_m, app_s = _controller_rows(loop, T, L, mode)
+    eye = np.eye(n)
+    A = np.zeros((n, n))
+    A[[L.qm, L.vm]] = phi_m @ eye[[L.qm, L.vm]] + np.outer(gam_m, app_m)
+    A[[L.qs, L.vs]] = phi_s @ eye[[L.qs, L.vs]] + np.outer(gam_s, app_s)
+    for i, row in rows.items():
+        A[i] = row
+    if L.operator_input is not None:
+        A[[L.qm, L.vm], L.operator_input] += gam_m
+    if L.environment_input is not None:
+        A[[L.qs, L.vs], L.environment_input] += gam_s
+    return A
+
+
 def closed_loop(loop: LinearLoop, T: float, mode: str, plants=None,
                 operator_input: bool = False):
     """x[k+1] = A x[k] for the configured loop in ``mode`` at period T.
@@ -278,18 +302,8 @@ def closed_loop(loop: LinearLoop, T: float, mode: str, plants=None,
     if operator_input:
         L.operator_input = L.n
         L.n += 1
-    n = L.n
-    (phi_m, gam_m), (phi_s, gam_s) = plants or plant_matrices(loop, T, mode)
-    rows, app_m, app_s = _controller_rows(loop, T, L, mode)
-    eye = np.eye(n)
-
-    A = np.zeros((n, n))
-    A[[L.qm, L.vm]] = phi_m @ eye[[L.qm, L.vm]] + np.outer(gam_m, app_m)
-    A[[L.qs, L.vs]] = phi_s @ eye[[L.qs, L.vs]] + np.outer(gam_s, app_s)
-    for i, row in rows.items():
-        A[i] = row
+    A = _assemble(loop, T, mode, L, plants)
     if operator_input:
-        A[[L.qm, L.vm], n - 1] += gam_m
         return A, None
 
     # Decided from the structure, not from A e == e numerically: a spring of 1e-200 does
@@ -326,6 +340,24 @@ def controller_ports(loop: LinearLoop, T: float):
     B[L.qm, 0] = B[L.qs, 1] = T
     C = np.vstack([app_m, app_s])
     return A, B, C
+
+
+def sensor_ports(loop: LinearLoop, T: float):
+    """The whole loop, robots included, as a system from the forces the operator and the
+    environment exert on the robots, held over period k (master, slave), to the robots'
+    interval-average velocities: (A, B, C, D), x[k+1] = A x[k] + B f[k], vbar[k] = C x[k] +
+    D f[k].  Each force sensor reads its port's force, so this exists for every architecture
+    (and for ``velocity: exact``: the robots' velocities are states here)."""
+    L = _Layout(loop)
+    n = L.n
+    L.operator_input, L.environment_input = n, n + 1
+    L.n += 2
+    A_in = _assemble(loop, T, "released-free", L)
+    A, B = A_in[:n, :n], A_in[:n, n:]
+    q = [L.qm, L.qs]
+    C = (A[q] - np.eye(n)[q]) / T
+    D = B[q] / T
+    return A, B, C, D
 
 
 # complex entries of (zI - A) one batch of frequencies may hold: 4 M is 64 MB, so a loop at the

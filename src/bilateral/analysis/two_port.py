@@ -35,6 +35,19 @@ as well would be less conservative, but its port variables would be the continuo
 velocity of the terminations, which no discrete two-port describes exactly; the property test
 (tests/test_absolute.py) checks the claim the other way round, against the exact loop.
 
+The force architectures (force-position, four-channel) read the force sensors, a signal
+inside that termination, so for them the ports move to the sensors: the two-port is the whole
+loop with the robots in it (``linear_loop.sensor_ports``), and its port variables are the
+force each termination exerts on its robot, held over the period, which its sensor reads,
+and the interval-average velocity.  Their product is again the energy per period, and the
+criterion (on the admittance Y) then covers every passive termination whose force is held
+over the period: a rendered (virtual) environment or hand at the loop's rate, any passive
+discrete f[k] = -Z_d(z) vbar[k].  It does not cover a continuous contact: the sensor samples
+a force that varies within the period, which no discrete two-port of these variables
+describes.  For those ``report`` searches continuous terminations as well, and says what it
+found; a stiff continuous hand on a sampled force sensor is the classic way such a loop goes
+unstable, and the rig's four-channel preset has one.
+
 Sign convention: power into the two-port at each port, f v >= 0 when the termination pushes
 on it.  Impedance form Z (f = Z v, f the force the termination exerts on the two-port), hybrid
 form [f1, v2] = H [v1, f2] (port 1 the master, port 2 the slave).
@@ -48,13 +61,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..config import Config
+from ..model import ModelError
 from .linear_loop import (
-    FORCE_SENSING_NOT_A_PORT,
+    MARGINAL,
     LinearLoop,
+    closed_loop,
     controller_ports,
     is_stable,
     resolvent,
+    sensor_ports,
     spectral_radius,
+    spectrum,
 )
 
 ASSUMPTIONS_ABSOLUTE = (
@@ -66,9 +83,42 @@ ASSUMPTIONS_ABSOLUTE = (
     "left out as in the exact analysis: quantisation, noise, saturation",
     "velocity 'exact' is not covered: the sampled velocity is not a function of the samples",
 )
+ASSUMPTIONS_SENSOR_PORTS = (
+    "two-port: the whole loop with both robots in it (the architecture's controller, the "
+    "delay lines, the velocity estimator and filter, the actuation timing, each robot's mass "
+    "and damping); terminations: the operator and the environment beyond the force sensors",
+    "port variables: the force each termination exerts on its robot, held over a period (what "
+    "its sensor reads), and the interval-average velocity, whose product is the energy that "
+    "crosses the port in a period",
+    "covered: every passive termination whose force is held over the period (a rendered "
+    "environment or hand); not covered by the criterion: a continuous contact, searched "
+    "instead for a destabilising spring, damper and mass",
+    "left out as in the exact analysis: quantisation, noise, saturation",
+)
 GRID = 4000          # frequencies on (0, pi/T], log-spaced, before refinement
 REFINE = 60          # points of each refinement around a local minimum
+PLATEAU = 1e-6       # the worst margin this close to the lowest frequency's: its w -> 0 limit
 SCAN_GRID = 500      # frequencies per period of absolute_limit's scan (its bisection: GRID)
+
+
+def at_sensors(loop: LinearLoop) -> bool:
+    """Whether the ports sit at the force sensors (the architectures that read them) rather
+    than at the robots' commands (eq. 18)."""
+    return loop.reads_forces()
+
+
+def admittance(loop: LinearLoop, T: float, w: np.ndarray) -> np.ndarray:
+    """Y(e^{jwT}), shape (len(w), 2, 2), of the ports at the sensors: each robot's
+    interval-average velocity over the held forces the terminations exert on the robots
+    (master, slave), power into the two-port positive."""
+    A, B, C, D = sensor_ports(loop, T)
+    z = np.exp(1j * np.asarray(w, dtype=float) * T)
+    return C[None, :, :] @ resolvent(A, B, z) + D[None, :, :]
+
+
+def immittance(loop: LinearLoop, T: float, w: np.ndarray) -> np.ndarray:
+    """The form the criterion is decided on: Z at the commands, Y at the sensors."""
+    return admittance(loop, T, w) if at_sensors(loop) else impedance(loop, T, w)
 
 
 def impedance(loop: LinearLoop, T: float, w: np.ndarray) -> np.ndarray:
@@ -118,15 +168,30 @@ def _scales(loop: LinearLoop, T: float) -> tuple[float, float]:
     return loop.b_m + g, loop.b_s + g
 
 
-def _margins(loop: LinearLoop, T: float, Z: np.ndarray) -> np.ndarray:
-    """The three conditions on Z, each divided by a fixed physical scale (so that they stay
-    finite as w -> 0, where |z12 z21| grows as 1/w^2 and the third one is a difference of
-    such terms), minus the rounding that difference carries; the criterion holds at a
-    frequency where all three are >= 0.  Shape (len, 3)."""
+def coupling(P: np.ndarray) -> np.ndarray:
+    """Re(p12 p21) + |p12 p21|, without the cancellation of its two terms where Re(p12 p21)
+    < 0 (at low frequency |z12 z21| grows as 1/w^2 while the sum stays small): there it is
+    (Im p)^2 / (|p| - Re p)."""
+    p = P[:, 0, 1] * P[:, 1, 0]
+    a = np.abs(p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        folded = np.where(a - p.real > 0, p.imag ** 2 / (a - p.real), 0.0)
+    return np.where(p.real >= 0, p.real + a, folded)
+
+
+def _margins(loop: LinearLoop, T: float, P: np.ndarray) -> np.ndarray:
+    """The three conditions on P (Z at the commands, Y at the sensors), each made
+    dimensionless by a fixed physical scale (so that they stay finite as w -> 0, where
+    |z12 z21| grows as 1/w^2), the third with its coupling term free of cancellation and a
+    rounding allowance of its product term; the criterion holds at a frequency where all
+    three are >= 0.  Shape (len, 3)."""
     s1, s2 = _scales(loop, T)
-    c = llewellyn(Z)
-    rounding = 1e3 * np.finfo(float).eps * np.abs(Z[:, 0, 1] * Z[:, 1, 0])
-    m = np.stack([c[:, 0] / s1, c[:, 1] / s2, (c[:, 2] + rounding) / (s1 * s2)], axis=1)
+    if at_sensors(loop):                 # an admittance: its scale is the inverse
+        s1, s2 = 1.0 / s1, 1.0 / s2
+    r11, r22 = P[:, 0, 0].real, P[:, 1, 1].real
+    product = 2 * r11 * r22
+    third = product - coupling(P) + 1e3 * np.finfo(float).eps * np.abs(product)
+    m = np.stack([r11 / s1, r22 / s2, third / (s1 * s2)], axis=1)
     return np.where(np.isfinite(m), m, -np.inf)
 
 
@@ -134,7 +199,7 @@ def _margins(loop: LinearLoop, T: float, Z: np.ndarray) -> np.ndarray:
 class Absolute:
     holds: bool
     margin: float            # the worst of the three conditions on its scale, >= 0: holds
-    frequency: float         # rad/s of the worst point
+    frequency: float         # rad/s of the worst point; 0.0: the limit w -> 0
     which: str               # which of the three is worst there
     period: float
 
@@ -148,6 +213,8 @@ class Absolute:
 CONDITIONS = ("the master port's passivity (Re h11 >= 0)",
               "the slave port's passivity (Re h22 >= 0)",
               "the coupling (2 Re h11 Re h22 - Re(h12 h21) - |h12 h21| >= 0)")
+CONDITION_OWN = ("the two-port's own stability (the loop with no operator and no environment "
+                 "has a growing mode)")
 
 
 def _grid(T: float, n: int = GRID) -> np.ndarray:
@@ -163,21 +230,47 @@ def evaluate(loop: LinearLoop, T: float, grid: int = GRID) -> Absolute:
     minima of the margin so that a narrow failure between grid points is found.  Decided on
     the impedance form (the same verdict as on H, better conditioned at low frequency);
     the margin reported is the worst of the three conditions, each on its physical scale."""
+    if at_sensors(loop):
+        own = _own_instability(loop, T)
+        if own is not None:
+            return own
     w = _grid(T, grid)
-    m = np.min(_margins(loop, T, impedance(loop, T, w)), axis=1)
+    m = np.min(_margins(loop, T, immittance(loop, T, w)), axis=1)
     interior = np.flatnonzero((m[1:-1] <= m[:-2]) & (m[1:-1] <= m[2:])) + 1
     candidates = sorted(set(interior.tolist()) | {int(np.argmin(m)), len(w) - 1},
                         key=lambda i: m[i])[:8]
     best_w, best_m = float(w[int(np.argmin(m))]), float(np.min(m))
     for i in candidates:
         wf = np.linspace(w[max(i - 1, 0)], w[min(i + 1, len(w) - 1)], REFINE)
-        mf = np.min(_margins(loop, T, impedance(loop, T, wf)), axis=1)
+        mf = np.min(_margins(loop, T, immittance(loop, T, wf)), axis=1)
         j = int(np.argmin(mf))
         if mf[j] < best_m:
             best_w, best_m = float(wf[j]), float(mf[j])
-    mb = _margins(loop, T, impedance(loop, T, np.array([best_w])))[0]
+    mb = _margins(loop, T, immittance(loop, T, np.array([best_w])))[0]
+    if best_w <= 1e3 * w[0] and abs(m[0] - best_m) <= PLATEAU * max(1.0, abs(best_m)):
+        best_w = 0.0     # the margin's infimum is its limit as w -> 0: no frequency of its own
     return Absolute(holds=best_m >= 0.0, margin=best_m, frequency=best_w,
                     which=CONDITIONS[int(np.argmin(mb))], period=T)
+
+
+def _own_instability(loop: LinearLoop, T: float) -> Absolute | None:
+    """Llewellyn's criterion presumes a stable two-port.  At the commands it is, by
+    construction (the controller's poles are its integrators, its filter and its delay
+    lines); at the sensors the two-port is the whole loop with nothing attached, which can
+    itself be unstable - then no termination at all is a passive one that destabilises it.
+    The dominant mode as a failure, or None."""
+    try:
+        A, e = closed_loop(loop, T, "released-free")
+    except ModelError:
+        return Absolute(False, -math.inf, math.pi / T, CONDITION_OWN, T)
+    lam = spectrum(A, e)
+    if len(lam) == 0:
+        return None
+    i = int(np.argmax(np.abs(lam)))
+    rho = float(abs(lam[i]))
+    if rho <= 1.0 + MARGINAL:
+        return None
+    return Absolute(False, 1.0 - rho, abs(float(np.angle(lam[i]))) / T, CONDITION_OWN, T)
 
 
 def absolute_limit(loop: LinearLoop, period: float, hi_factor: float = 20.0,
@@ -237,9 +330,12 @@ class Termination:
             bits = [f"stiffness {k:.3g} V/rad" if k else "",
                     f"damping {b:.3g} V s/rad" if b else "",
                     f"added mass {m:.3g} V s^2/rad" if m else ""]
-            return ", ".join(x for x in bits if x) or "nothing"
-        return (f"an operator of {part(self.op_m, self.op_k, self.op_b)} and an environment "
-                f"of {part(self.env_m, self.env_k, self.env_b)}")
+            return ", ".join(x for x in bits if x)
+        op = part(self.op_m, self.op_k, self.op_b)
+        env = part(self.env_m, self.env_k, self.env_b)
+        sides = ([f"an operator of {op}"] if op else []) + (
+            [f"an environment of {env}"] if env else [])
+        return " and ".join(sides) or "no operator and no environment"
 
 
 def rho_with(loop: LinearLoop, T: float, term: Termination) -> float:
@@ -285,32 +381,51 @@ def counterexample(loop: LinearLoop, T: float, seed: int = 0,
                            popsize=popsize, tol=0, polish=False, callback=stop)
     if not found:
         return None
-    return max(found, key=lambda tr: tr[1])
+    return _simplified(loop, T, *max(found, key=lambda tr: tr[1]))
+
+
+def _simplified(loop: LinearLoop, T: float, t: Termination, r: float) -> tuple[Termination, float]:
+    """The termination with every part it does not need removed (the search leaves traces of
+    1e-10 of this and that): each part, smallest first, set to zero while the loop stays
+    unstable without it."""
+    fields = sorted(t.__dict__, key=lambda f: getattr(t, f))
+    for f in fields:
+        if getattr(t, f) == 0.0:
+            continue
+        trial = replace(t, **{f: 0.0})
+        rt = rho_with(loop, T, trial)
+        if math.isfinite(rt) and not is_stable(rt) and rt > 1.0 + 1e-6:
+            t, r = trial, rt
+    return t, r
+
+
+def _ce_dict(ce: tuple[Termination, float] | None) -> dict | None:
+    if ce is None:
+        return None
+    t, r = ce
+    return {"termination": t.__dict__, "spectral_radius": r, "text": t.describe()}
 
 
 def report(cfg: Config, search: bool = True) -> dict:
     """What ``analyze`` says about absolute stability at the config's period."""
     loop = LinearLoop.from_config(cfg)
     T = cfg.period
-    if loop.velocity == "exact":
-        return {"covered": False, "reason": ASSUMPTIONS_ABSOLUTE[3],
-                "assumptions": list(ASSUMPTIONS_ABSOLUTE)}
-    if loop.reads_forces():
-        return {"covered": False, "reason": FORCE_SENSING_NOT_A_PORT.format(loop.architecture),
-                "assumptions": list(ASSUMPTIONS_ABSOLUTE)}
+    sensors = at_sensors(loop)
+    assumptions = list(ASSUMPTIONS_SENSOR_PORTS if sensors else ASSUMPTIONS_ABSOLUTE)
+    if loop.velocity == "exact" and not sensors:
+        return {"covered": False, "reason": ASSUMPTIONS_ABSOLUTE[3], "assumptions": assumptions}
     ev = evaluate(loop, T)
-    out = {"covered": True, **ev.to_dict(), "T_max_absolute": absolute_limit(loop, T),
-           "assumptions": list(ASSUMPTIONS_ABSOLUTE), "counterexample": None}
+    out = {"covered": True, "ports": "sensors" if sensors else "commands", **ev.to_dict(),
+           "T_max_absolute": absolute_limit(loop, T), "assumptions": assumptions,
+           "counterexample": None}
     if out["T_max_absolute"] is not None and math.isinf(out["T_max_absolute"]):
         out["T_max_absolute"] = None
         # the end of absolute_limit's scan: the filter's own limit may come first
         out["T_max_absolute_beyond"] = min(20.0 * T, loop.max_period())
-    if not ev.holds and search:
-        ce = counterexample(loop, T)
-        if ce is not None:
-            t, r = ce
-            out["counterexample"] = {"termination": t.__dict__, "spectral_radius": r,
-                                     "text": t.describe()}
+    if search and (not ev.holds or sensors):
+        # at the sensors a continuous contact is outside what the criterion covers, so the
+        # search runs whatever it says: it is the only word on a physical hand and wall
+        out["counterexample"] = _ce_dict(counterexample(loop, T))
     return out
 
 
@@ -318,16 +433,26 @@ def verdict_line(cfg: Config) -> str:
     """One line for a run's start-up report: the criterion at the config's period only (no
     limit, no search: tens of ms)."""
     loop = LinearLoop.from_config(cfg)
-    if loop.velocity == "exact":
+    if loop.velocity == "exact" and not at_sensors(loop):
         return "not evaluated (velocity 'exact')"
     try:
         ev = evaluate(loop, cfg.period)
     except ValueError as e:
         return f"not evaluated ({e})"
-    at = f"margin {ev.margin:+.3g} at {ev.frequency / (2 * math.pi):.4g} Hz"
+    at = f"margin {ev.margin:+.3g} at {_where(ev)}"
+    if at_sensors(loop):
+        if ev.holds:
+            return (f"YES for terminations whose force is held over the period, {at}; a "
+                    "continuous hand or wall is not covered (`bilateral analyze` searches one)")
+        return (f"NO, {at}: stable only with the operator and environment the config "
+                "describes")
     if ev.holds:
         marginal = "; marginal: Kp = 0 leaves the positions free" if loop.kp == 0 else ""
         return (f"YES, {at}: no growing mode with any passive operator and environment"
                 + marginal)
     return (f"NO, {at}: stable only with the operator and environment the config describes "
             "(`bilateral analyze` finds one that is not)")
+
+
+def _where(ev: Absolute) -> str:
+    return "w -> 0" if ev.frequency == 0.0 else f"{ev.frequency / (2 * math.pi):.4g} Hz"

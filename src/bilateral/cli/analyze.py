@@ -114,32 +114,46 @@ def _ms(t) -> str:
     return "none found" if t is None else f"{t * 1e3:.5g} ms"
 
 
+MARGINAL_MARGIN = 1e-9   # a criterion margin this small is equality (the ideal four-channel's)
+
+
 def _print_absolute(cfg, a: dict) -> None:
     p = print
-    p("  absolute stability, no growing mode with any passive operator and environment "
-      "(Llewellyn's criterion on the two-port):")
+    sensors = a.get("ports") == "sensors"
+    which = ("every passive operator and environment whose force is held over the period, "
+             "ports at the force sensors" if sensors else
+             "any passive operator and environment")
+    p(f"  absolute stability, no growing mode with {which} (Llewellyn's criterion on the "
+      "two-port):")
     if not a["covered"]:
         p(f"      not evaluated: {a['reason']}")
         return
     at = f"{cfg.period * 1e3:g} ms"
-    where = f"{a['frequency_hz']:.4g} Hz, {a['condition']}"
+    hz = "w -> 0" if a["frequency"] == 0.0 else f"{a['frequency_hz']:.4g} Hz"
+    where = f"{hz}, {a['condition']}"
     t_abs = a["T_max_absolute"]
-    limit = ("T_max_absolute = " + _ms(t_abs) if t_abs is not None else
-             f"T_max_absolute > {a['T_max_absolute_beyond'] * 1e3:.4g} ms"
+    name = "T_max_absolute (held forces)" if sensors else "T_max_absolute"
+    limit = (f"{name} = " + _ms(t_abs) if t_abs is not None else
+             f"{name} > {a['T_max_absolute_beyond'] * 1e3:.4g} ms"
              if "T_max_absolute_beyond" in a else "fails at every period scanned")
     if a["holds"]:
         marginal = (" (marginal: Kp = 0 leaves the positions free)"
-                    if cfg.controller.kp == 0 else "")
+                    if cfg.controller.kp == 0 else
+                    " (marginal: met with equality, to rounding)"
+                    if abs(a["margin"]) < MARGINAL_MARGIN else "")
         p(f"      YES at {at}: worst margin {a['margin']:+.3g} at {where}; {limit}{marginal}")
     else:
         p(f"      NO at {at}: margin {a['margin']:+.3g} at {where}; {limit}")
-        ce = a.get("counterexample")
-        if ce:
-            p(f"      {ce['text']} makes it unstable at {at} (spectral radius "
-              f"{ce['spectral_radius']:.6f}, exact loop)")
-        else:
-            p("      no destabilising mass-spring-damper found by the search (the criterion "
-              "is sufficient, not necessary, for mass-spring-damper terminations)")
+    ce = a.get("counterexample")
+    if ce:
+        p(f"      {'a continuous contact: ' if sensors else ''}{ce['text']} makes it unstable "
+          f"at {at} (spectral radius {ce['spectral_radius']:.6f}, exact loop)")
+    elif sensors:
+        p("      a continuous contact (which the criterion does not cover): no destabilising "
+          "mass-spring-damper found by the search, which is not a proof")
+    elif not a["holds"]:
+        p("      no destabilising mass-spring-damper found by the search (the criterion "
+          "is sufficient, not necessary, for mass-spring-damper terminations)")
     for x in a["assumptions"]:
         p(f"      - {x}")
 
