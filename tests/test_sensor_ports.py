@@ -9,6 +9,7 @@ as behaviour: a continuous hand on a sampled force sensor."""
 from __future__ import annotations
 
 import math
+
 import control
 import numpy as np
 import pytest
