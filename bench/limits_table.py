@@ -4,7 +4,8 @@
 
 Variants: no delay / one sample each way, immediate / next-sample actuation.  For each, the
 exact T_max of every mode, T_max_absolute (analysis/two_port.py: every passive operator and
-environment), and the nonlinear simulation (quantisation, saturation, one-sided
+environment; for the architectures that read the force sensors, every one whose force is held
+over the period), and the nonlinear simulation (quantisation, saturation, one-sided
 wall) in the critical mode at 0.9 and 1.1 T_max.
 """
 
@@ -25,10 +26,11 @@ def absolute(r) -> str:
     a = r["absolute"]
     if not a["covered"]:
         return "not covered"
+    held = " (held forces)" if a.get("ports") == "sensors" else ""
     if a["T_max_absolute"] is None:
-        return "fails at every period" if "T_max_absolute_beyond" not in a else (
-            f"> {a['T_max_absolute_beyond'] * 1e3:.3g}")
-    return ms(a["T_max_absolute"])
+        return ("fails at every period" if "T_max_absolute_beyond" not in a else (
+            f"> {a['T_max_absolute_beyond'] * 1e3:.3g}")) + held
+    return ms(a["T_max_absolute"]) + held
 
 
 def main():
