@@ -55,6 +55,10 @@ enum bl_header_field {
     BL_F_OVERRUNS,
     BL_F_FAULT,
     BL_F_STATE,
+    BL_F_AGE_FORWARD,  /* samples: age of the master's sample the slave used (the delay
+                        * applied); the constant delay without a channel model */
+    BL_F_AGE_BACKWARD, /* the same for the slave's sample the master used */
+    BL_F_LOST,         /* bits: 1 this period's master packet lost, 2 the slave's */
     BL_F_COUNT
 };
 enum bl_joint_field {
@@ -87,8 +91,10 @@ enum bl_fault {
     BL_FAULT_ESTOP = 1u << 7,     /* e-stop engaged */
     BL_FAULT_PERIOD = 1u << 8,    /* measured period over the exact T_max, persistently */
     BL_FAULT_DRIVER = 1u << 9,    /* the driver reported an error in this period */
-    BL_FAULT_STALL = 1u << 10     /* a wake later than max_stall: the drives held the last
+    BL_FAULT_STALL = 1u << 10,    /* a wake later than max_stall: the drives held the last
                                    * command through it */
+    BL_FAULT_CHANNEL = 1u << 11   /* the channel silent for longer than channel.timeout: the
+                                   * far side's newest sample is older than max_age */
 };
 
 /* Lifecycle states as the loop reports them (the supervisor adds CONFIGURED/ARMED). */
@@ -111,6 +117,19 @@ enum bl_architecture {
     BL_ARCH_FORCE_POSITION = 1,    /* the slave tracks the master; the master feels c2 a f_s */
     BL_ARCH_FOUR_CHANNEL = 2       /* eq. 18 plus Lawrence's force channels c2, c3, c5, c6 */
 };
+
+/* channel.* (channel.c; model.py CHANNEL_DELAY_CODES / CHANNEL_LOSS_CODES name them) */
+enum bl_channel_delay {
+    BL_CHAN_DELAY_CONSTANT = 0, /* every packet d_min samples */
+    BL_CHAN_DELAY_UNIFORM = 1,  /* uniform integer in [d_min, d_max] */
+    BL_CHAN_DELAY_TRACE = 2     /* replayed from a recorded per-packet table, cyclically */
+};
+enum bl_channel_loss {
+    BL_CHAN_LOSS_NONE = 0,
+    BL_CHAN_LOSS_BERNOULLI = 1, /* each packet lost with loss_rate */
+    BL_CHAN_LOSS_GILBERT = 2    /* Gilbert-Elliott: a good and a bad state, each with its rate */
+};
+#define BL_MAX_CHANNEL_TRACE 1000000 /* entries of a replayed delay table */
 
 /* ---- parameters ------------------------------------------------------------------------- */
 
@@ -211,6 +230,22 @@ static inline double bl_flush(double x, int on)
     return (on && x < BL_TINY && x > -BL_TINY) ? 0.0 : x;
 }
 
+/* One direction of the channel (channel.c).  Packet k carries the sender's sample k and
+ * arrives after its delay unless lost; the receiver uses the newest packet that has
+ * arrived and holds it (a late packet never replaces a newer one), so the delay applied is
+ * the age of that packet.  Storage (trace) is owned by the loop. */
+typedef struct {
+    int delay_type;   /* enum bl_channel_delay */
+    int d_min, d_max; /* samples; d_max is also the longest delay a trace holds */
+    int loss_type;    /* enum bl_channel_loss */
+    double loss_rate; /* Bernoulli */
+    /* Gilbert-Elliott: per packet, good->bad and bad->good, then the state's loss rate */
+    double p_gb, p_bg, loss_good, loss_bad;
+    int max_age; /* samples: a newest sample older than this faults (channel.timeout) */
+    int trace_len;
+    const int32_t *trace;
+} bl_channel_params;
+
 /* Fault thresholds; a value <= 0 disables that check. */
 typedef struct {
     double position, velocity, command, tracking;
@@ -232,6 +267,8 @@ typedef struct {
     int flush_tiny; /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
     bl_controller_params ctl;
+    int has_channel;              /* 0: the constant delays d1, d2 as they are */
+    bl_channel_params channel[2]; /* [BL_MASTER] carries the master's samples to the slave */
     bl_plant_params plant[2];
     bl_sensor_params sensor;
     bl_profile profile;
@@ -283,6 +320,19 @@ typedef struct {
     double *v;
     double *f;
 } bl_delay_line;
+
+/* One direction of the channel as the receiver sees it (channel.c).  Written by the loop's
+ * thread only. */
+typedef struct {
+    bl_rng delay_rng, loss_rng; /* separate streams: a loss model does not move the delays */
+    int bad;                    /* Gilbert-Elliott: in the bad state */
+    uint64_t held;              /* index of the newest packet received (0: the primed one) */
+    int age;                    /* k - held this period, capped at max_age + 1 */
+    int lost;                   /* this period's packet is lost */
+    int window;                 /* d_max + 1 */
+    uint64_t *arrival;          /* [window] the sample packet s arrives at, at slot s % window;
+                                 * UINT64_MAX: lost.  Allocated by bl_loop_init */
+} bl_channel_state;
 
 /* The simulated plant's state: its joints (with their sensor noise streams), where the
  * exogenous force table has been read up to, and what the sim driver remembers between
@@ -404,7 +454,11 @@ typedef struct bl_loop {
     int state;                            /* enum bl_state */
     int inject_nan;                       /* fault injection: the next force reading is NaN */
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
-    bl_delay_line line[2]; /* [BL_MASTER] carries master data to the slave, and vice versa */
+    bl_delay_line line[2];    /* [BL_MASTER] carries master data to the slave, and vice versa */
+    bl_channel_state chan[2]; /* with p.has_channel: what of each line has arrived */
+    int age[2];         /* this period's age of each side's sample at the other (d1, d2 without a
+                 * channel model); written by the loop's thread */
+    void *chan_storage; /* one allocation for the arrival rings and the delay tables */
     double applied[2][BL_MAX_JOINTS];
     bl_measurement meas[2][BL_MAX_JOINTS];
     double command[2][BL_MAX_JOINTS];
@@ -453,9 +507,13 @@ void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
 void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                            bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
                            double q[2][BL_MAX_JOINTS], double v[2][BL_MAX_JOINTS], double *rec);
-void bl_controller_output(const bl_params *p, bl_delay_line line[2],
+void bl_controller_output(const bl_params *p, bl_delay_line line[2], const int age[2],
                           const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
+
+/* channel.c: the network, one direction.  RT-safe, both (reset is bounded by the window). */
+void bl_channel_reset(const bl_channel_params *c, bl_channel_state *s, uint64_t seed, int dir);
+void bl_channel_step(const bl_channel_params *c, bl_channel_state *s, uint64_t k);
 
 /* One sub-step h = T/substeps of one joint (plant.c), for an emulator on the wall clock.
  * RT-safe. */

@@ -143,9 +143,11 @@ void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS
 }
 
 /* The output half: eq. 18 against the delayed far side, shifted by the engagement offset
- * (see bl_loop.offset), then saturation.  Writes the commands and the record's tau and
- * command columns.  RT-safe. */
-void bl_controller_output(const bl_params *p, bl_delay_line line[2],
+ * (see bl_loop.offset), then saturation.  age[side] is how many periods old that side's
+ * sample is when the other side uses it (d1, d2 with constant delays; the channel's ages
+ * otherwise, each < the line's len).  Writes the commands and the record's tau and command
+ * columns.  RT-safe. */
+void bl_controller_output(const bl_params *p, bl_delay_line line[2], const int age[2],
                           const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec)
 {
@@ -154,9 +156,9 @@ void bl_controller_output(const bl_params *p, bl_delay_line line[2],
     int j;
 
     for (j = 0; j < n; j++) {
-        /* slot of the sample sent d periods ago: head - d, wrapped (d < len) */
-        int sm = line[BL_MASTER].head - g->d1;
-        int ss = line[BL_SLAVE].head - g->d2;
+        /* slot of the sample sent age periods ago: head - age, wrapped (age < len) */
+        int sm = line[BL_MASTER].head - age[BL_MASTER];
+        int ss = line[BL_SLAVE].head - age[BL_SLAVE];
         if (sm < 0)
             sm += line[BL_MASTER].len;
         if (ss < 0)

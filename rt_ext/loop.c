@@ -51,28 +51,68 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const 
     if (p->n_joints < 1 || p->n_joints > BL_MAX_JOINTS || p->substeps < 1 ||
         p->substeps > BL_MAX_SUBSTEPS || p->ctl.d1 < 0 || p->ctl.d2 < 0 || p->profile.n < 0)
         return -1;
+    int len[2] = {p->ctl.d1 + 1, p->ctl.d2 + 1}, side;
+    if (p->has_channel) {
+        for (side = 0; side < 2; side++) {
+            const bl_channel_params *c = &p->channel[side];
+            if (c->d_min < 0 || c->d_max < c->d_min || c->d_max > BL_MAX_DELAY ||
+                c->max_age < c->d_max || c->max_age > BL_MAX_DELAY ||
+                (c->delay_type == BL_CHAN_DELAY_TRACE &&
+                 (c->trace_len < 1 || c->trace_len > BL_MAX_CHANNEL_TRACE || !c->trace)))
+                return -1;
+            /* the line holds every age up to max_age */
+            len[side] = c->max_age + 1;
+        }
+    }
     L->p = *p;
     bl_params_derive(&L->p);
-    need = 3 * n * (size_t)(p->ctl.d1 + 1) + 3 * n * (size_t)(p->ctl.d2 + 1) +
-           2 * (size_t)p->profile.n;
+    if (p->has_channel) {
+        size_t words = 0;
+        uint64_t *u;
+        for (side = 0; side < 2; side++)
+            words += (size_t)p->channel[side].d_max + 1 +
+                     (p->channel[side].delay_type == BL_CHAN_DELAY_TRACE
+                          ? ((size_t)p->channel[side].trace_len + 1) / 2
+                          : 0);
+        u = (uint64_t *)calloc(words, sizeof(uint64_t));
+        if (!u)
+            return -1;
+        L->chan_storage = u;
+        for (side = 0; side < 2; side++) {
+            bl_channel_params *c = &L->p.channel[side];
+            L->chan[side].arrival = u;
+            u += c->d_max + 1;
+            if (c->delay_type == BL_CHAN_DELAY_TRACE) {
+                for (int i = 0; i < c->trace_len; i++)
+                    if (p->channel[side].trace[i] < c->d_min ||
+                        p->channel[side].trace[i] > c->d_max) {
+                        free(L->chan_storage);
+                        L->chan_storage = NULL;
+                        return -1;
+                    }
+                memcpy(u, p->channel[side].trace, (size_t)c->trace_len * sizeof(int32_t));
+                c->trace = (const int32_t *)u;
+                u += ((size_t)c->trace_len + 1) / 2;
+            }
+        }
+    }
+    need = 3 * n * (size_t)len[0] + 3 * n * (size_t)len[1] + 2 * (size_t)p->profile.n;
     m = (double *)calloc(need ? need : 1, sizeof(double));
-    if (!m)
+    if (!m) {
+        free(L->chan_storage);
+        L->chan_storage = NULL;
         return -1;
+    }
     L->storage = m;
-    L->line[BL_MASTER].len = p->ctl.d1 + 1;
-    L->line[BL_MASTER].q = m;
-    m += n * (size_t)(p->ctl.d1 + 1);
-    L->line[BL_MASTER].v = m;
-    m += n * (size_t)(p->ctl.d1 + 1);
-    L->line[BL_MASTER].f = m;
-    m += n * (size_t)(p->ctl.d1 + 1);
-    L->line[BL_SLAVE].len = p->ctl.d2 + 1;
-    L->line[BL_SLAVE].q = m;
-    m += n * (size_t)(p->ctl.d2 + 1);
-    L->line[BL_SLAVE].v = m;
-    m += n * (size_t)(p->ctl.d2 + 1);
-    L->line[BL_SLAVE].f = m;
-    m += n * (size_t)(p->ctl.d2 + 1);
+    for (side = 0; side < 2; side++) {
+        L->line[side].len = len[side];
+        L->line[side].q = m;
+        m += n * (size_t)len[side];
+        L->line[side].v = m;
+        m += n * (size_t)len[side];
+        L->line[side].f = m;
+        m += n * (size_t)len[side];
+    }
     if (p->profile.n > 0) {
         memcpy(m, profile_t, (size_t)p->profile.n * sizeof(double));
         memcpy(m + p->profile.n, profile_f, (size_t)p->profile.n * sizeof(double));
@@ -108,8 +148,12 @@ void bl_loop_reset(bl_loop *L)
     memset(L->ctl, 0, sizeof L->ctl);
     memset(L->applied, 0, sizeof L->applied);
     memset(L->command, 0, sizeof L->command);
-    for (side = 0; side < 2; side++)
+    for (side = 0; side < 2; side++) {
         L->line[side].head = 0;
+        if (p->has_channel)
+            bl_channel_reset(&p->channel[side], &L->chan[side], p->seed, side);
+        L->age[side] = side == BL_MASTER ? p->ctl.d1 : p->ctl.d2;
+    }
     bl_sim_reset(&L->sim, p);
 }
 
@@ -118,6 +162,8 @@ void bl_loop_free(bl_loop *L)
 {
     free(L->storage);
     L->storage = NULL;
+    free(L->chan_storage);
+    L->chan_storage = NULL;
 }
 
 /* ---- safety ----------------------------------------------------------------------------- */
@@ -163,9 +209,9 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
     if (held) {
         L->tracking_count = 0;
     } else if (lim->tracking > 0.0) {
-        /* against what the slave was sent: alpha q_m[k - d1] */
+        /* against what the slave has of the master: alpha q_m[k - age] */
         const bl_delay_line *l = &L->line[BL_MASTER];
-        int slot = l->head - p->ctl.d1;
+        int slot = l->head - L->age[BL_MASTER];
         if (slot < 0)
             slot += l->len;
         for (j = 0; j < n; j++) {
@@ -192,8 +238,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     const bl_params *p = &L->p;
     const int n = p->n_joints;
     double t = (double)L->k * p->period;
-    uint32_t active, drv = L->fault_write;
-    int side, j, hold, held = L->fault_latched || L->zero_command;
+    uint32_t active, drv = L->fault_write, chan = 0;
+    int side, j, hold, lost = 0, held = L->fault_latched || L->zero_command;
     double q[2][BL_MAX_JOINTS], v[2][BL_MAX_JOINTS]; /* this period's measurements */
     /* the offset follows the sides while nothing is commanded, and at the start */
     int capture = p->engage_periods > 0.0 && (held || L->k == 0);
@@ -217,6 +263,26 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     }
     bl_controller_measure(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas, q, v,
                           rec);
+    if (p->has_channel) {
+        /* what each side has of the other's samples this period; an age past max_age is
+         * the link gone silent: read the oldest sample the line holds, and fault */
+        for (side = 0; side < 2; side++) {
+            bl_channel_step(&p->channel[side], &L->chan[side], L->k);
+            L->age[side] = L->chan[side].age;
+            if (L->age[side] > p->channel[side].max_age) {
+                L->age[side] = p->channel[side].max_age;
+                chan = BL_FAULT_CHANNEL;
+            }
+        }
+        lost = L->chan[BL_MASTER].lost | L->chan[BL_SLAVE].lost << 1;
+        rec[BL_F_AGE_FORWARD] = (double)L->age[BL_MASTER];
+        rec[BL_F_AGE_BACKWARD] = (double)L->age[BL_SLAVE];
+    } else {
+        /* before sample d the primed line stands in: sample 0, k periods old */
+        rec[BL_F_AGE_FORWARD] = (double)(L->k < (uint64_t)p->ctl.d1 ? L->k : (uint64_t)p->ctl.d1);
+        rec[BL_F_AGE_BACKWARD] = (double)(L->k < (uint64_t)p->ctl.d2 ? L->k : (uint64_t)p->ctl.d2);
+    }
+    rec[BL_F_LOST] = (double)lost;
     if (capture) {
         for (j = 0; j < n; j++)
             L->offset[j] = q[BL_SLAVE][j] - p->ctl.alpha * q[BL_MASTER][j];
@@ -239,10 +305,10 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
             L->engaging = left;
         }
     }
-    bl_controller_output(p, L->line, (const double(*)[BL_MAX_JOINTS])q,
+    bl_controller_output(p, L->line, L->age, (const double(*)[BL_MAX_JOINTS])q,
                          (const double(*)[BL_MAX_JOINTS])v, L->offset, L->command, rec);
 
-    active = L->fault_external | drv | bl_safety_check(L, rec, held);
+    active = L->fault_external | drv | chan | bl_safety_check(L, rec, held);
     if (L->reset_pending > 0) {
         if (!L->fault_latched || (active & ~(uint32_t)BL_FAULT_DRIVER)) {
             /* nothing to reset, or a cause the drives cannot remove is still there: refused */

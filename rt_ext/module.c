@@ -108,7 +108,8 @@ PyMODINIT_FUNC PyInit__rt(void)
 {
     /* Field names in the order of the enums in bilateral_rt.h; record.py must agree. */
     static const char *const header[BL_F_COUNT] = {
-        "k", "t", "wake_latency_ns", "compute_ns", "overruns", "fault", "state"};
+        "k",     "t",     "wake_latency_ns", "compute_ns",     "overruns",
+        "fault", "state", "delay_forward",   "delay_backward", "lost"};
     static const char *const joint[BL_J_COUNT] = {"q",       "v",      "q_meas",  "v_est",
                                                   "enc_reg", "tau",    "command", "applied",
                                                   "f_ext",   "f_meas", "f_star"};
@@ -140,6 +141,7 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "FAULT_PERIOD", BL_FAULT_PERIOD) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_DRIVER", BL_FAULT_DRIVER) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_STALL", BL_FAULT_STALL) < 0 ||
+        PyModule_AddIntConstant(m, "FAULT_CHANNEL", BL_FAULT_CHANNEL) < 0 ||
         PyModule_AddIntConstant(m, "STATE_CONFIGURED", BL_STATE_CONFIGURED) < 0 ||
         PyModule_AddIntConstant(m, "STATE_ARMED", BL_STATE_ARMED) < 0 ||
         PyModule_AddIntConstant(m, "STATE_RUNNING", BL_STATE_RUNNING) < 0 ||
@@ -195,6 +197,13 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "ARCH_POSITION_POSITION", BL_ARCH_POSITION_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FORCE_POSITION", BL_ARCH_FORCE_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FOUR_CHANNEL", BL_ARCH_FOUR_CHANNEL) < 0 ||
+        PyModule_AddIntConstant(m, "CHAN_DELAY_CONSTANT", BL_CHAN_DELAY_CONSTANT) < 0 ||
+        PyModule_AddIntConstant(m, "CHAN_DELAY_UNIFORM", BL_CHAN_DELAY_UNIFORM) < 0 ||
+        PyModule_AddIntConstant(m, "CHAN_DELAY_TRACE", BL_CHAN_DELAY_TRACE) < 0 ||
+        PyModule_AddIntConstant(m, "CHAN_LOSS_NONE", BL_CHAN_LOSS_NONE) < 0 ||
+        PyModule_AddIntConstant(m, "CHAN_LOSS_BERNOULLI", BL_CHAN_LOSS_BERNOULLI) < 0 ||
+        PyModule_AddIntConstant(m, "CHAN_LOSS_GILBERT", BL_CHAN_LOSS_GILBERT) < 0 ||
+        PyModule_AddIntConstant(m, "MAX_CHANNEL_TRACE", BL_MAX_CHANNEL_TRACE) < 0 ||
         PyModule_AddIntConstant(m, "VEL_EXACT", BL_VEL_EXACT) < 0 ||
         PyModule_AddIntConstant(m, "VEL_DIFFERENCE", BL_VEL_DIFFERENCE) < 0 ||
         PyModule_AddIntConstant(m, "VEL_FILTERED", BL_VEL_FILTERED) < 0 ||

@@ -159,7 +159,71 @@ static const spec_field fields[] = {
     SPEC_I("reset_periods", reset_periods, 1, BL_MAX_COUNT_PERIODS),
     SPEC_D("engage_periods", engage_periods, -ANY, ANY),
     SPEC_D("engage_step_max", engage_step_max, -ANY, ANY),
+    SPEC_I("has_channel", has_channel, 0, 1),
+#define SPEC_CHANNEL(dir, i)                                                                       \
+    SPEC_I("chan_" dir "_delay_type", channel[i].delay_type, BL_CHAN_DELAY_CONSTANT,               \
+           BL_CHAN_DELAY_TRACE),                                                                   \
+        SPEC_I("chan_" dir "_d_min", channel[i].d_min, 0, BL_MAX_DELAY),                           \
+        SPEC_I("chan_" dir "_d_max", channel[i].d_max, 0, BL_MAX_DELAY),                           \
+        SPEC_I("chan_" dir "_loss_type", channel[i].loss_type, BL_CHAN_LOSS_NONE,                  \
+               BL_CHAN_LOSS_GILBERT),                                                              \
+        SPEC_D("chan_" dir "_loss_rate", channel[i].loss_rate, 0, 1),                              \
+        SPEC_D("chan_" dir "_p_gb", channel[i].p_gb, 0, 1),                                        \
+        SPEC_D("chan_" dir "_p_bg", channel[i].p_bg, 0, 1),                                        \
+        SPEC_D("chan_" dir "_loss_good", channel[i].loss_good, 0, 1),                              \
+        SPEC_D("chan_" dir "_loss_bad", channel[i].loss_bad, 0, 1),                                \
+        SPEC_I("chan_" dir "_max_age", channel[i].max_age, 0, BL_MAX_DELAY)
+    SPEC_CHANNEL("fwd", 0),
+    SPEC_CHANNEL("bwd", 1),
 };
+
+/* The replayed delay tables, chan_fwd_trace and chan_bwd_trace: sequences of ints in
+ * [0, BL_MAX_DELAY], at most BL_MAX_CHANNEL_TRACE each (empty unless the delay is 'trace').
+ * Their lengths in n[2]; -1 with an exception set. */
+static int trace_lengths(PyObject *spec, Py_ssize_t n[2])
+{
+    static const char *keys[2] = {"chan_fwd_trace", "chan_bwd_trace"};
+    int i;
+    for (i = 0; i < 2; i++) {
+        PyObject *x = PyDict_GetItemString(spec, keys[i]);
+        if (!x) {
+            PyErr_Format(PyExc_KeyError, "loop spec: missing '%s'", keys[i]);
+            return -1;
+        }
+        n[i] = PySequence_Size(x);
+        if (n[i] < 0)
+            return -1;
+        if (n[i] > BL_MAX_CHANNEL_TRACE) {
+            PyErr_Format(PyExc_ValueError, "loop spec: '%s' has %zd entries, over %d", keys[i],
+                         n[i], BL_MAX_CHANNEL_TRACE);
+            return -1;
+        }
+    }
+    return 0;
+}
+
+static int read_trace(PyObject *spec, const char *key, int32_t *out, Py_ssize_t n)
+{
+    PyObject *x = PyDict_GetItemString(spec, key);
+    Py_ssize_t i;
+    for (i = 0; i < n; i++) {
+        PyObject *e = PySequence_GetItem(x, i);
+        long long v;
+        if (!e)
+            return -1;
+        v = PyLong_AsLongLong(e);
+        Py_DECREF(e);
+        if (v == -1 && PyErr_Occurred())
+            return -1;
+        if (v < 0 || v > BL_MAX_DELAY) {
+            PyErr_Format(PyExc_ValueError, "loop spec: '%s'[%zd] = %lld is out of range 0..%d", key,
+                         i, v, BL_MAX_DELAY);
+            return -1;
+        }
+        out[i] = (int32_t)v;
+    }
+    return 0;
+}
 
 static int read_field(PyObject *spec, const spec_field *f, bl_params *p)
 {
@@ -234,8 +298,30 @@ int bl_spec_parse(PyObject *spec, bl_params *p, double **t, double **f)
         PyErr_SetString(PyExc_ValueError, "loop spec: profile_t and profile_f differ in length");
         return -1;
     }
-    *t = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
-    *f = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
+    {
+        /* the delay tables ride at the end of the profile's time buffer, which the caller
+         * frees once bl_loop_init has copied both */
+        Py_ssize_t nt[2];
+        int32_t *tail;
+        if (trace_lengths(spec, nt))
+            return -1;
+        *t = PyMem_Calloc((size_t)np_ + 1 + ((size_t)(nt[0] + nt[1]) + 1) / 2, sizeof(double));
+        *f = PyMem_Calloc((size_t)np_ + 1, sizeof(double));
+        if (*t) {
+            tail = (int32_t *)(*t + np_ + 1);
+            p->channel[0].trace = tail;
+            p->channel[0].trace_len = (int)nt[0];
+            p->channel[1].trace = tail + nt[0];
+            p->channel[1].trace_len = (int)nt[1];
+            if (read_trace(spec, "chan_fwd_trace", tail, nt[0]) ||
+                read_trace(spec, "chan_bwd_trace", tail + nt[0], nt[1])) {
+                PyMem_Free(*t);
+                PyMem_Free(*f);
+                *t = *f = NULL;
+                return -1;
+            }
+        }
+    }
     if (!*t || !*f || get_doubles(spec, "profile_t", *t, np_) ||
         get_doubles(spec, "profile_f", *f, np_)) {
         PyMem_Free(*t);

@@ -25,6 +25,9 @@ def make_rows(n_joints: int, n_rows: int, seed: int = 0, *, k0: int = 0, dt: flo
     rows[:, record.index("overruns")] = rng.integers(0, 2**52, n_rows)
     rows[:, record.index("fault")] = rng.integers(0, 2**32, n_rows)
     rows[:, record.index("state")] = rng.integers(0, 256, n_rows)
+    rows[:, record.index("delay_forward")] = rng.integers(0, 2**32, n_rows)
+    rows[:, record.index("delay_backward")] = rng.integers(0, 2**32, n_rows)
+    rows[:, record.index("lost")] = rng.integers(0, 4, n_rows)
     for side in record.SIDES:
         for j in range(n_joints):
             rows[:, record.index("enc_reg", side, j, n_joints)] = rng.integers(0, 2**32, n_rows)

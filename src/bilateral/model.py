@@ -16,6 +16,7 @@ from scipy.linalg import expm
 
 from . import _rt
 from .config import Config
+from .config.schema import channel_max_age
 from .errors import BadInput
 
 
@@ -181,4 +182,44 @@ def loop_spec(cfg: Config) -> dict:
         ],
         "profile_t": [float(t) for t, _ in bp],
         "profile_f": [float(f) for _, f in bp],
+        **channel_spec(cfg),
     }
+
+
+CHANNEL_DELAY_CODES = {"constant": _rt.CHAN_DELAY_CONSTANT, "uniform": _rt.CHAN_DELAY_UNIFORM,
+                       "trace": _rt.CHAN_DELAY_TRACE}
+CHANNEL_LOSS_CODES = {"none": _rt.CHAN_LOSS_NONE, "bernoulli": _rt.CHAN_LOSS_BERNOULLI,
+                      "gilbert-elliott": _rt.CHAN_LOSS_GILBERT}
+
+
+def channel_spec(cfg: Config) -> dict:
+    """The loop spec's channel keys (rt_ext/channel.c): has_channel 0 without a channel
+    section, the constant delays then being d1, d2 as before."""
+    ch = cfg.channel
+    out: dict = {"has_channel": int(ch is not None)}
+    delays = (cfg.controller.delay.forward, cfg.controller.delay.backward)
+    for key, i in (("fwd", 0), ("bwd", 1)):
+        if ch is None:
+            d = delays[i]
+            out.update({f"chan_{key}_delay_type": _rt.CHAN_DELAY_CONSTANT, f"chan_{key}_d_min": d,
+                        f"chan_{key}_d_max": d, f"chan_{key}_loss_type": _rt.CHAN_LOSS_NONE,
+                        f"chan_{key}_loss_rate": 0.0, f"chan_{key}_p_gb": 0.0,
+                        f"chan_{key}_p_bg": 0.0, f"chan_{key}_loss_good": 0.0,
+                        f"chan_{key}_loss_bad": 0.0, f"chan_{key}_max_age": d,
+                        f"chan_{key}_trace": []})
+            continue
+        one = ch.forward if i == 0 else ch.backward
+        dl, ls = one.delay, one.loss
+        lo, hi = (delays[i], delays[i]) if dl.type == "constant" else (dl.min, dl.max)
+        out.update({
+            f"chan_{key}_delay_type": CHANNEL_DELAY_CODES[dl.type],
+            f"chan_{key}_d_min": lo, f"chan_{key}_d_max": hi,
+            f"chan_{key}_loss_type": CHANNEL_LOSS_CODES[ls.type],
+            f"chan_{key}_loss_rate": ls.rate, f"chan_{key}_p_gb": ls.p_good_bad,
+            f"chan_{key}_p_bg": ls.p_bad_good, f"chan_{key}_loss_good": ls.loss_good,
+            f"chan_{key}_loss_bad": ls.loss_bad,
+            f"chan_{key}_max_age": channel_max_age(ch.timeout, cfg.period),
+            f"chan_{key}_trace": list(dl.samples),
+        })
+    return out
+

@@ -19,6 +19,9 @@ HEADER = (
     "overruns",       # cumulative overrun count
     "fault",          # fault word (0 = none)
     "state",          # loop lifecycle state code
+    "delay_forward",  # samples: age of the master's sample the slave used (the delay applied)
+    "delay_backward", # samples: age of the slave's sample the master used
+    "lost",           # bits: 1 this period's master packet was lost, 2 the slave's
 )
 
 JOINT = (

@@ -33,6 +33,9 @@ FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY = (_rt.FAULT_NONFINITE, _rt.FAUL
                                                    _rt.FAULT_VELOCITY)
 FAULT_COMMAND, FAULT_TRACKING = _rt.FAULT_COMMAND, _rt.FAULT_TRACKING
 FAULT_ESTOP, FAULT_DRIVER = _rt.FAULT_ESTOP, _rt.FAULT_DRIVER
+FAULT_CHANNEL = _rt.FAULT_CHANNEL
+CHAN_DELAY_UNIFORM, CHAN_DELAY_TRACE = _rt.CHAN_DELAY_UNIFORM, _rt.CHAN_DELAY_TRACE
+CHAN_LOSS_BERNOULLI, CHAN_LOSS_GILBERT = _rt.CHAN_LOSS_BERNOULLI, _rt.CHAN_LOSS_GILBERT
 TINY = _rt.TINY
 
 
@@ -268,33 +271,91 @@ class JointController:
 
 
 class DelayLine:
-    """The channel: what one side sent d samples ago (primed with the first sample):
-    position, velocity estimate and measured force (f_meas)."""
+    """What one side sent, the newest ``length`` samples (primed with the first sample):
+    position, velocity estimate and measured force (f_meas); read ``age`` samples back."""
 
-    def __init__(self, d: int, n: int):
-        self.d = d
-        self.q = [[0.0] * n for _ in range(d + 1)]
-        self.v = [[0.0] * n for _ in range(d + 1)]
-        self.f = [[0.0] * n for _ in range(d + 1)]
+    def __init__(self, length: int, n: int):
+        self.len = length
+        self.q = [[0.0] * n for _ in range(length)]
+        self.v = [[0.0] * n for _ in range(length)]
+        self.f = [[0.0] * n for _ in range(length)]
         self.head = 0
 
     def push(self, first: bool, q: list[float], v: list[float], f: list[float]):
         if first:
-            for s in range(self.d + 1):
+            for s in range(self.len):
                 self.q[s], self.v[s], self.f[s] = list(q), list(v), list(f)
             return
-        self.head = (self.head + 1) % (self.d + 1)
+        self.head = (self.head + 1) % self.len
         self.q[self.head], self.v[self.head], self.f[self.head] = list(q), list(v), list(f)
 
-    def delayed(self, j: int) -> tuple[float, float]:
-        slot = (self.head - self.d) % (self.d + 1)
+    def delayed(self, j: int, age: int) -> tuple[float, float]:
+        slot = (self.head - age) % self.len
         return self.q[slot][j], self.v[slot][j]
 
-    def delayed_force(self, j: int) -> float:
-        return self.f[(self.head - self.d) % (self.d + 1)][j]
+    def delayed_force(self, j: int, age: int) -> float:
+        return self.f[(self.head - age) % self.len][j]
 
     def newest_force(self, j: int) -> float:
         return self.f[self.head][j]
+
+
+class Channel:
+    """One direction of the network (rt_ext/channel.c, which this repeats to the bit): packet
+    k gets a delay and may be lost; the receiver holds the newest packet that has arrived,
+    and ``age`` is how old it is."""
+
+    def __init__(self, spec: dict, key: str, seed: int, direction: int):
+        g = {f: spec[f"chan_{key}_{f}"] for f in ("delay_type", "d_min", "d_max", "loss_type",
+                                                   "loss_rate", "p_gb", "p_bg", "loss_good",
+                                                   "loss_bad", "max_age", "trace")}
+        self.g = g
+        self.delay_rng = Rng(seed, 64 + 2 * direction)
+        self.loss_rng = Rng(seed, 65 + 2 * direction)
+        self.bad = False
+        self.held = 0
+        self.age = 0
+        self.lost = False
+        self.window = g["d_max"] + 1
+        self.arrival: list[int | None] = [None] * self.window   # None: lost (UINT64_MAX)
+
+    def _uniform01(self) -> float:
+        return float(self.loss_rng.next() >> 11) * 2.0**-53
+
+    def _delay(self, k: int) -> int:
+        g = self.g
+        if g["delay_type"] == CHAN_DELAY_UNIFORM:
+            span = g["d_max"] - g["d_min"] + 1
+            return g["d_min"] + (((self.delay_rng.next() >> 32) * span) >> 32)
+        if g["delay_type"] == CHAN_DELAY_TRACE:
+            return g["trace"][k % len(g["trace"])]
+        return g["d_min"]
+
+    def _loss(self) -> bool:
+        g = self.g
+        if g["loss_type"] == CHAN_LOSS_BERNOULLI:
+            return self._uniform01() < g["loss_rate"]
+        if g["loss_type"] == CHAN_LOSS_GILBERT:
+            if self.bad:
+                self.bad = not (self._uniform01() < g["p_bg"])
+            else:
+                self.bad = self._uniform01() < g["p_gb"]
+            return self._uniform01() < (g["loss_bad"] if self.bad else g["loss_good"])
+        return False
+
+    def step(self, k: int) -> None:
+        d = self._delay(k)
+        self.lost = self._loss()
+        self.arrival[k % self.window] = None if self.lost else k + d
+        for i in range(k, max(k + 1 - self.window, 0) - 1, -1):
+            if i <= self.held:
+                break
+            a = self.arrival[i % self.window]
+            if a is not None and a <= k:
+                self.held = i
+                break
+        age = k - self.held
+        self.age = self.g["max_age"] + 1 if age > self.g["max_age"] else age
 
 
 def saturate(u: float, u_max: float) -> float:
@@ -353,7 +414,16 @@ class Loop:
         self.k = 0
         self.sides = [Side(s["plant"][i], s, i) for i in range(2)]
         self.ctl = [[JointController() for _ in range(n)] for _ in range(2)]
-        self.lines = [DelayLine(s["d1"], n), DelayLine(s["d2"], n)]
+        seed = (s["seed_hi"] << 32) | (s["seed_lo"] & 0xFFFFFFFF)
+        if s["has_channel"]:
+            self.channels: list[Channel] | None = [Channel(s, "fwd", seed, 0),
+                                                   Channel(s, "bwd", seed, 1)]
+            self.lines = [DelayLine(s["chan_fwd_max_age"] + 1, n),
+                          DelayLine(s["chan_bwd_max_age"] + 1, n)]
+        else:
+            self.channels = None
+            self.lines = [DelayLine(s["d1"] + 1, n), DelayLine(s["d2"] + 1, n)]
+        self.age = [s["d1"], s["d2"]]
         self.profile = Profile(s["profile_t"], s["profile_f"])
         self.fault_latched = self.fault_active = 0
         self.fault_external = 0  # the runner's causes (Loop.command's e-stop in lock-step)
@@ -417,6 +487,22 @@ class Loop:
                 c.started = True
             # the measured force goes over the channel with the position (controller.c)
             self.lines[i].push(first, q[i], v[i], f_meas[i])
+        chan, lost = 0, 0
+        if self.channels is not None:
+            # what each side has of the other's samples (rt_ext/loop.c)
+            for i, ch in enumerate(self.channels):
+                ch.step(self.k)
+                self.age[i] = ch.age
+                if ch.age > ch.g["max_age"]:
+                    self.age[i] = ch.g["max_age"]
+                    chan = FAULT_CHANNEL
+            lost = int(self.channels[0].lost) | int(self.channels[1].lost) << 1
+            ages = self.age
+        else:   # before sample d the primed line stands in: sample 0, k periods old
+            ages = [min(self.k, a) for a in self.age]
+        rec[record.HEADER.index("delay_forward")] = float(ages[0])
+        rec[record.HEADER.index("delay_backward")] = float(ages[1])
+        rec[record.HEADER.index("lost")] = float(lost)
         if capture:
             self.offset = [q[1][j] - s["alpha"] * q[0][j] for j in range(n)]
         elif self.engaging:
@@ -436,17 +522,18 @@ class Loop:
         command = [[0.0] * n for _ in range(2)]
         tau = [[0.0] * n for _ in range(2)]
         for j in range(n):
-            qm_d, vm_d = self.lines[0].delayed(j)
-            qs_d, vs_d = self.lines[1].delayed(j)
+            qm_d, vm_d = self.lines[0].delayed(j, self.age[0])
+            qs_d, vs_d = self.lines[1].delayed(j, self.age[1])
             tau[0][j], tau[1][j] = control_law(
                 s, q[0][j], v[0][j], q[1][j], v[1][j], qm_d, vm_d, qs_d, vs_d, self.offset[j],
                 self.lines[0].newest_force(j), self.lines[1].newest_force(j),
-                self.lines[0].delayed_force(j), self.lines[1].delayed_force(j))
+                self.lines[0].delayed_force(j, self.age[0]),
+                self.lines[1].delayed_force(j, self.age[1]))
             for i in range(2):
                 command[i][j] = saturate(tau[i][j], s["u_max"])
 
         # safety: a latched fault puts zero on every axis in this very period
-        active = self.fault_external | self.safety(q, v, tau, f_meas, held)
+        active = self.fault_external | chan | self.safety(q, v, tau, f_meas, held)
         if self.reset_pending > 0:  # rt_ext/loop.c: the reset window (no driver to recover)
             if not self.fault_latched or active & ~FAULT_DRIVER:
                 self.reset_pending = 0
@@ -539,7 +626,7 @@ class Loop:
         elif s["limit_tracking"] > 0.0:
             tracking = False
             for j in range(n):
-                qm_d, _ = self.lines[0].delayed(j)  # what the slave was sent
+                qm_d, _ = self.lines[0].delayed(j, self.age[0])  # what the slave has
                 e = s["alpha"] * qm_d + self.offset[j] - q[1][j]
                 if over(e, s["limit_tracking"]) or e != e:
                     tracking = True

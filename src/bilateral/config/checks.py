@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from .channel_checks import _channel
 from .messages import _got
 from .origins import Key
 from .rig_checks import _can, _check_can, _check_ethercat, _ethercat, _limits, _realtime
@@ -71,7 +72,7 @@ from .validators import _Check
 def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
                                "plant", "operator", "environment", "sensors", "limits", "rt",
-                               "driver", "can", "ethercat"),
+                               "driver", "can", "ethercat", "channel"),
                     ("period", "duration", "controller", "plant", "operator"))
     name = c.name(("name",), top.get("name", default_name))
     period = c.number(("period",), top["period"], gt=0, lo=MIN_PERIOD, hi=MAX_PERIOD, unit=" s")
@@ -82,13 +83,14 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     if periods > MAX_PERIODS:
         c.fail(("duration",), f"{duration:g} s is {periods:.3g} periods of {period:g} s; at most "
                f"{MAX_PERIODS:.0e}")
+    controller = _controller(c, ("controller",), top["controller"], period)
     cfg = Config(
         name=name,
         period=period,
         duration=duration,
         joints=c.integer(("joints",), top.get("joints", DEFAULT_JOINTS), *JOINTS_RANGE),
         seed=c.integer(("seed",), top.get("seed", DEFAULT_SEED), *SEED_RANGE),
-        controller=_controller(c, ("controller",), top["controller"], period),
+        controller=controller,
         plant=_plants(c, ("plant",), top["plant"]),
         operator=_operator(c, ("operator",), top["operator"]),
         environment=_environment(c, ("environment",), top.get("environment", {})),
@@ -98,6 +100,9 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         driver=c.choice(("driver",), top.get("driver", Config.driver), DRIVERS),
         can=_can(c, ("can",), top.get("can", {})),
         ethercat=_ethercat(c, ("ethercat",), top.get("ethercat", {})),
+        channel=(None if top.get("channel") is None else
+                 _channel(c, ("channel",), top["channel"], period,
+                          (controller.delay.forward, controller.delay.backward), source)),
         source=source,
     )
     _check_multisine(c, cfg)

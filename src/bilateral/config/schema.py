@@ -474,6 +474,83 @@ class Ethercat:
     state_timeout: float = 2.0        # s, per AL state transition during set-up
 
 
+# channel: the network between the sides (docs/network.md).  Ages are held in the delay lines,
+# so the longest a channel may wait (timeout / period) is capped like a delay: memory is
+# 3 x 8 bytes x joints per sample of it, each way.
+CHANNEL_DELAYS = ("constant", "uniform", "trace")
+CHANNEL_LOSSES = ("none", "bernoulli", "gilbert-elliott")
+CHANNEL_TRACE_UNITS = ("s", "ms", "samples")
+MAX_CHANNEL_AGE = 100_000             # samples: timeout / period
+MAX_CHANNEL_TRACE = 100_000           # entries of a replayed delay table (the C core takes 1e6)
+MAX_CHANNEL_TRACE_BYTES = 4_000_000   # of its CSV file
+DEFAULT_CHANNEL_TIMEOUT = 0.1         # s
+
+
+def channel_max_age(timeout: float, period: float) -> int:
+    """The oldest sample, in periods, a receiver may still use: whole periods within the
+    timeout (what rt_ext/channel.c gets as max_age)."""
+    return math.floor(timeout / period + 1e-9)
+
+
+@dataclass(frozen=True)
+class ChannelDelay:
+    """How long each packet takes, in whole samples: constant (controller.delay's), uniform in
+    [min, max], or replayed cyclically from ``samples`` (from a CSV of measured delays)."""
+
+    type: str = "constant"
+    min: int = 0
+    max: int = 0
+    samples: tuple[int, ...] = ()
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {"type": self.type}
+        if self.type == "uniform":
+            d.update(min=self.min, max=self.max)
+        elif self.type == "trace":
+            d["samples"] = list(self.samples)
+        return d
+
+
+@dataclass(frozen=True)
+class ChannelLoss:
+    """Which packets never arrive: none, Bernoulli with ``rate``, or Gilbert-Elliott bursts
+    (per packet the state moves good -> bad with p_good_bad, bad -> good with p_bad_good,
+    then the packet is lost with the state's loss_good or loss_bad)."""
+
+    type: str = "none"
+    rate: float = 0.0
+    p_good_bad: float = 0.0
+    p_bad_good: float = 1.0
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {"type": self.type}
+        if self.type == "bernoulli":
+            d["rate"] = self.rate
+        elif self.type == "gilbert-elliott":
+            d.update(p_good_bad=self.p_good_bad, p_bad_good=self.p_bad_good,
+                     loss_good=self.loss_good, loss_bad=self.loss_bad)
+        return d
+
+
+@dataclass(frozen=True)
+class ChannelDirection:
+    delay: ChannelDelay = field(default_factory=ChannelDelay)
+    loss: ChannelLoss = field(default_factory=ChannelLoss)
+
+
+@dataclass(frozen=True)
+class Channel:
+    """The network model between master and slave (rt_ext/channel.c): per direction a delay
+    and a loss model; the receiver holds the newest sample, and faults when that is older
+    than ``timeout``."""
+
+    timeout: float = DEFAULT_CHANNEL_TIMEOUT
+    forward: ChannelDirection = field(default_factory=ChannelDirection)    # master -> slave
+    backward: ChannelDirection = field(default_factory=ChannelDirection)   # slave -> master
+
+
 @dataclass(frozen=True)
 class Config:
     name: str
@@ -491,6 +568,7 @@ class Config:
     driver: str = "sim"
     can: Can = field(default_factory=Can)
     ethercat: Ethercat = field(default_factory=Ethercat)
+    channel: Channel | None = None    # None: the constant delays of controller.delay
     # Where it came from, not what it is: two equal configurations from different files compare
     # equal and hash the same.
     source: str = field(default="<dict>", compare=False)
@@ -506,8 +584,10 @@ class Config:
         # it, and its hash) reads as it did before the section existed, and load_dict fills
         # the defaults back in
         default_ecat = self.ethercat == Ethercat()
+        # and no channel section without a channel model, for the same reason
         return {f.name: _plain(getattr(self, f.name)) for f in fields(self)
-                if f.name != "source" and not (f.name == "ethercat" and default_ecat)}
+                if f.name != "source" and not (f.name == "ethercat" and default_ecat)
+                and not (f.name == "channel" and self.channel is None)}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)

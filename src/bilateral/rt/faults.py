@@ -16,6 +16,8 @@ FAULTS = {
     _rt.FAULT_PERIOD: "measured period over the exact T_max",
     _rt.FAULT_DRIVER: "driver error",
     _rt.FAULT_STALL: "stall (a wake later than rt.max_stall: the drives held the last command)",
+    _rt.FAULT_CHANNEL: "channel (no newer sample from the far side for longer than "
+                       "channel.timeout)",
 }
 
 STATES = {

@@ -60,6 +60,12 @@ HEADER_FIELDS = {
     "overruns": ("overruns", "uint64", "count: cumulative overruns"),
     "fault": ("fault", "uint32", "fault word, bit set; 0 means none"),
     "state": ("state", "uint8", "loop lifecycle state code"),
+    "delay_forward": ("delay_forward", "uint32",
+                      "samples: age of the master's sample the slave used, the delay applied"),
+    "delay_backward": ("delay_backward", "uint32",
+                       "samples: age of the slave's sample the master used, the delay applied"),
+    "lost": ("lost", "uint8",
+             "bits: 1 this period's master packet was lost, 2 the slave's"),
 }
 # A field added to record.py must get a message field here, or traces would drop it silently.
 if set(JOINT_FIELDS) != set(record.JOINT) or set(HEADER_FIELDS) != set(record.HEADER):

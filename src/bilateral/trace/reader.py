@@ -56,6 +56,11 @@ def read_trace(path) -> Trace:
         raise ValueError(f"{sc.path}: no bilateral/JointSample channel in this file")
     stride = record.stride(sc.n_joints)
     rows = np.concatenate(blocks) if blocks else np.empty((0, stride))
+    # Periods a foreign writer split across chunks are rebuilt at the end (join_periods),
+    # after the chunks that held theirs whole: put every period back in k order.
+    k = rows[:, record.index("k")]
+    if len(k) > 1 and np.any(k[1:] < k[:-1]):
+        rows = rows[np.argsort(k, kind="stable")]
     return Trace(
         n_joints=sc.n_joints,
         rows=rows,

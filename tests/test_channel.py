@@ -1,0 +1,200 @@
+"""The channel model (rt_ext/channel.c, reference.Channel, config ``channel:``): the C core
+and the twin to the bit; the ages the trace records against a brute-force reading of the
+semantics (the newest packet that has arrived, held; a late one never replaces a newer one);
+eq. 18 reading the far side's sample that old; the loss models' statistics; the timeout's
+fault and its zero command; a constant-delay channel equal to no channel; bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from cli_runner import run_cli
+
+from bilateral import _rt, config, record, sim
+
+
+def cfg_with(channel: dict | None, preset: str = "paper-experiment", **top):
+    d = config.load(preset).to_dict()
+    d["duration"] = top.pop("duration", 2.0)
+    if channel is not None:
+        d["channel"] = channel
+    d.update(top)
+    return config.load_dict(d)
+
+
+def col(rows, field, side=None, joint=0, n=1):
+    return rows[:, record.index(field, side, joint, n)]
+
+
+UNIFORM_BERNOULLI = {"timeout": 0.05,
+                     "forward": {"delay": {"type": "uniform", "min": 0, "max": 4},
+                                 "loss": {"type": "bernoulli", "rate": 0.2}},
+                     "backward": {"delay": {"type": "uniform", "min": 1, "max": 3},
+                                  "loss": {"type": "gilbert-elliott", "p_good_bad": 0.05,
+                                           "p_bad_good": 0.3, "loss_good": 0.01,
+                                           "loss_bad": 0.8}}}
+TRACE = {"timeout": 0.1,
+         "forward": {"delay": {"type": "trace", "samples": [3, 0, 0, 7, 1, 1, 2, 9, 0, 4]},
+                     "loss": {"type": "bernoulli", "rate": 0.1}},
+         "backward": {"delay": {"type": "trace", "samples": [2, 5, 1]}}}
+
+
+@pytest.mark.parametrize("channel", [UNIFORM_BERNOULLI, TRACE], ids=["uniform", "trace"])
+@pytest.mark.parametrize("preset", ["paper-experiment", "paper-experiment-four-channel"])
+def test_the_c_core_and_the_twin_agree_to_the_bit(channel, preset):
+    cfg = cfg_with(channel, preset, duration=1.0)
+    c, py = sim.run(cfg, "c"), sim.run(cfg, "python")
+    np.testing.assert_array_equal(c, py)
+    # and the network did something
+    assert col(c, "lost").any() and len(np.unique(col(c, "delay_forward"))) > 2
+
+
+def brute_force_ages(delays, lost, n):
+    """age(j) = j - max{k <= j : k + d[k] <= j, k not lost}, the primed sample 0 standing in
+    for a packet not yet arrived - straight from the definition, O(n * window)."""
+    ages = np.empty(n, dtype=int)
+    newest = 0
+    for j in range(n):
+        for k in range(j, newest, -1):
+            if not lost[k] and k + delays[k] <= j:
+                newest = k
+                break
+        ages[j] = j - newest
+    return ages
+
+
+def test_the_ages_are_the_newest_arrived_packet_held():
+    cfg = cfg_with(TRACE, duration=1.0)
+    rows = sim.run(cfg, "c")
+    n = len(rows)
+    fwd = TRACE["forward"]["delay"]["samples"]
+    d = [fwd[k % len(fwd)] for k in range(n)]
+    lost = (col(rows, "lost").astype(int) & 1).astype(bool)
+    assert 0.05 < lost.mean() < 0.15               # the rate, roughly: it did lose packets
+    np.testing.assert_array_equal(col(rows, "delay_forward"), brute_force_ages(d, lost, n))
+    bwd = TRACE["backward"]["delay"]["samples"]
+    d = [bwd[k % len(bwd)] for k in range(n)]
+    np.testing.assert_array_equal(col(rows, "delay_backward"),
+                                  brute_force_ages(d, np.zeros(n, bool), n))
+    # reordering happened (a packet of delay 7 overtaken by later ones of delay 0), and the
+    # late one was never used: ages only grow by one per period or drop
+    a = col(rows, "delay_forward")
+    assert (np.diff(a) <= 1).all() and (np.diff(a) < 0).any()
+
+
+def test_eq18_reads_the_far_side_sample_that_old():
+    """With Kv = Kd = Pe = 0 the slave's command is -Kp (q_s[k] - alpha q_m[k - age]) from
+    the recorded measurements, and the master's -Kp (q_m[k] - q_s[k - age] / alpha)."""
+    cfg = cfg_with(UNIFORM_BERNOULLI, duration=1.0)
+    d = cfg.to_dict()
+    d["controller"].update(kv=0.0, kd=0.0, pe=0.0)
+    d["rt"]["engage_time"] = 0.0
+    cfg = config.load_dict(d)
+    rows = sim.run(cfg, "c")
+    k = np.arange(len(rows))
+    qm, qs = col(rows, "q_meas", "master"), col(rows, "q_meas", "slave")
+    af, ab = col(rows, "delay_forward").astype(int), col(rows, "delay_backward").astype(int)
+    kp, al = cfg.controller.kp, cfg.controller.alpha
+    ok = col(rows, "fault") == 0
+    np.testing.assert_allclose(col(rows, "tau", "slave")[ok],
+                               (-kp * (qs - al * qm[k - af]))[ok], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(col(rows, "tau", "master")[ok],
+                               (-kp * (qm - qs[k - ab] / al))[ok], rtol=1e-12, atol=1e-15)
+
+
+def test_loss_statistics_are_the_models():
+    """Bernoulli: the lost fraction within 4 sigma of the rate.  Gilbert-Elliott with a lossless
+    good state and a lossy bad one (loss_bad = 1): the bursts' mean length is 1 / p_bad_good
+    and their share of packets p_gb / (p_gb + p_bg)."""
+    ch = {"timeout": 0.5,
+          "forward": {"loss": {"type": "bernoulli", "rate": 0.07}},
+          "backward": {"loss": {"type": "gilbert-elliott", "p_good_bad": 0.02,
+                                "p_bad_good": 0.25, "loss_good": 0.0, "loss_bad": 1.0}}}
+    cfg = cfg_with(ch, duration=150.0)
+    rows = sim.run(cfg, "c")
+    lost = col(rows, "lost").astype(int)
+    n = len(rows)
+    f = (lost & 1).mean()
+    assert abs(f - 0.07) < 4 * math.sqrt(0.07 * 0.93 / n)
+    b = ((lost >> 1) & 1).astype(np.int8)
+    edges = np.diff(np.concatenate([[0], b, [0]]))
+    lengths = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+    assert len(lengths) > 500
+    # geometric lengths, mean 1/p and variance (1 - p)/p^2: 4 sigma of the mean
+    assert abs(lengths.mean() - 4.0) < 4 * math.sqrt(0.75 / 0.25**2 / len(lengths))
+    assert abs(b.mean() - 0.02 / 0.27) < 0.01, b.mean()
+
+
+def test_a_silent_channel_faults_to_zero_command_and_a_reset_recovers():
+    """Bursts of loss longer than the timeout: FAULT_CHANNEL latches, both commands are zero
+    from that period on; the age the loop reads stays within the line."""
+    ch = {"timeout": 0.03,
+          "forward": {"loss": {"type": "gilbert-elliott", "p_good_bad": 0.002,
+                               "p_bad_good": 0.02, "loss_good": 0.0, "loss_bad": 1.0}}}
+    cfg = cfg_with(ch, duration=5.0)
+    rows = sim.run(cfg, "c")
+    fault = col(rows, "fault").astype(int)
+    hit = np.flatnonzero(fault & _rt.FAULT_CHANNEL)
+    assert len(hit), "no burst outlasted the timeout"
+    first = hit[0]
+    max_age = math.floor(0.03 / cfg.period + 1e-9)
+    assert col(rows, "delay_forward")[first] == max_age
+    assert (col(rows, "delay_forward") <= max_age).all()
+    for side in ("master", "slave"):
+        assert (col(rows, "command", side)[first:] == 0.0).all()
+    np.testing.assert_array_equal(rows, sim.run(cfg, "python"))
+
+
+def test_a_constant_channel_is_no_channel():
+    base = cfg_with(None, duration=1.0)
+    d = base.to_dict()
+    d["controller"]["delay"] = {"forward": 2, "backward": 3}
+    plain = config.load_dict(d)
+    d["channel"] = {"timeout": 0.02}
+    np.testing.assert_array_equal(sim.run(plain, "c"), sim.run(config.load_dict(d), "c"))
+
+
+@pytest.mark.parametrize("channel,needle", [
+    ({"timeout": 0.006, "forward": {"delay": {"type": "uniform", "min": 0, "max": 3}}},
+     "channel.timeout"),
+    ({"forward": {"delay": {"type": "uniform", "min": 4, "max": 2}}}, "channel.forward.delay.max"),
+    ({"forward": {"delay": {"type": "trace"}}}, "channel.forward.delay"),
+    ({"forward": {"delay": {"type": "trace", "samples": [1], "unit": "ms"}}},
+     "channel.forward.delay.unit"),
+    ({"backward": {"loss": {"type": "bernoulli", "rate": 1.5}}}, "channel.backward.loss.rate"),
+    ({"backward": {"loss": {"type": "none", "rate": 0.1}}}, "channel.backward.loss.rate"),
+    ({"forward": {"delay": {"type": "constant", "min": 1}}}, "channel.forward.delay.min"),
+])
+def test_bad_channel_sections_are_one_line_exit_2(tmp_path, channel, needle):
+    import yaml
+    d = config.load("paper-experiment").to_dict()
+    d["channel"] = channel
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(d))
+    r = run_cli("analyze", str(p), "--no-validate")
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_delay_trace_file_in_seconds_becomes_samples(tmp_path):
+    """ping-style delays in ms: each packet is usable at the first sample at or after its
+    arrival, ceil(x / T); a header line and comments are skipped; the config then holds the
+    samples, so its dict reloads without the file."""
+    f = tmp_path / "ping.csv"
+    f.write_text("delay_ms,seq\n# measured\n0.4,1\n3.0,2\n6.2,3\n\n12.0,4\n")
+    import yaml
+    d = config.load("paper-experiment").to_dict()    # T = 3 ms
+    d["channel"] = {"timeout": 0.05,
+                    "backward": {"delay": {"type": "trace", "file": "ping.csv", "unit": "ms"}}}
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(d))
+    cfg = config.load(str(p))
+    assert cfg.channel.backward.delay.samples == (1, 1, 3, 4)
+    again = config.load_dict(cfg.to_dict())
+    assert again == cfg
+    f.write_text("0.4\nabc\n")
+    r = run_cli("analyze", str(p), "--no-validate")
+    assert r.returncode == 2 and "ping.csv:2" in r.stderr
