@@ -198,3 +198,98 @@ def test_a_delay_trace_file_in_seconds_becomes_samples(tmp_path):
     f.write_text("0.4\nabc\n")
     r = run_cli("analyze", str(p), "--no-validate")
     assert r.returncode == 2 and "ping.csv:2" in r.stderr
+
+
+# ---- what inspect says ------------------------------------------------------------------
+
+
+def test_inspect_reports_the_network_as_the_rows_show_it(tmp_path):
+    """Delay percentiles, losses and the longest run of losses per direction, against the
+    same numbers computed here from the run's rows; the report validates against its schema."""
+    import json
+    from importlib import resources
+
+    import jsonschema
+    import yaml
+    cfg = cfg_with(UNIFORM_BERNOULLI, duration=3.0)
+    p = tmp_path / "net.yaml"
+    d = cfg.to_dict()
+    d["name"] = "net"
+    p.write_text(yaml.safe_dump(d))
+    run_cli("simulate", str(p), cwd=tmp_path, check_rc=0)
+    r = json.loads(run_cli("inspect", str(tmp_path / "net.mcap"), "--json",
+                           check_rc=0).stdout)
+    schema = json.loads(resources.files("bilateral").joinpath(
+        "schemas/inspect.schema.json").read_text())
+    jsonschema.validate(r, schema, cls=jsonschema.Draft202012Validator)
+    rows = sim.run(config.load(str(p)), "c")
+    for name, field, bit in (("forward", "delay_forward", 0), ("backward", "delay_backward", 1)):
+        got = r["network"][name]
+        a = col(rows, field)
+        lost = (col(rows, "lost").astype(int) >> bit) & 1
+        runs = [len(x) for x in "".join(map(str, lost)).split("0") if x]
+        assert got["periods"] == len(rows)
+        assert (got["min"], got["max"]) == (a.min(), a.max())
+        assert got["p50"] == np.percentile(a, 50, method="inverted_cdf")
+        assert got["p99"] == np.percentile(a, 99, method="inverted_cdf")
+        assert got["mean"] == pytest.approx(a.mean(), rel=1e-12)
+        assert got["lost"] == lost.sum() and got["longest_loss_run"] == max(runs)
+    text = run_cli("inspect", str(tmp_path / "net.mcap"), check_rc=0).stdout
+    assert "network   forward: delay p50" in text and "longest run" in text
+
+
+def test_a_trace_from_before_the_channel_model_still_reads(tmp_path):
+    """A LoopTiming schema without delay_forward, delay_backward and lost (every trace
+    written before them): the rows read, those columns NaN, and inspect reports no network."""
+    import json
+
+    import yaml
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from bilateral.trace import read_trace
+    from bilateral.trace.format import OPTIONAL_HEADER, loop_timing_schema, schema_dtype
+    cfg = cfg_with(None, duration=1.0)
+    p = tmp_path / "old.yaml"
+    d = cfg.to_dict()
+    d["name"] = "old"
+    p.write_text(yaml.safe_dump(d))
+    run_cli("simulate", str(p), cwd=tmp_path, check_rc=0)
+    new_text = loop_timing_schema()
+    old_lines, pending = [], ""
+    for ln in new_text.splitlines():      # drop each optional field with its comment line
+        if ln.startswith("#"):
+            pending = ln
+            continue
+        if ln.split()[-1] in OPTIONAL_HEADER:
+            continue
+        old_lines += [pending, ln] if ln else []
+    old_text = "\n".join(old_lines) + "\n"
+    new_dt, old_dt = schema_dtype(new_text), schema_dtype(old_text)
+    src, out = tmp_path / "old.mcap", tmp_path / "older.mcap"
+    with open(src, "rb") as f, open(out, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        ids: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            data, text = message.data, schema.data
+            if channel.topic == "/loop/timing":
+                rec = np.frombuffer(data, new_dt)
+                data = np.array([tuple(rec[0][n] for n in old_dt.names)], old_dt).tobytes()
+                text = old_text.encode()
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, text)
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            w.add_message(ids[channel.id], message.log_time, data, message.publish_time,
+                          message.sequence)
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        w.finish()
+    a, b = read_trace(src).rows, read_trace(out).rows
+    gone = [record.index(f) for f in OPTIONAL_HEADER]
+    assert np.isnan(b[:, gone]).all()
+    rest = np.setdiff1d(np.arange(a.shape[1]), gone)
+    np.testing.assert_array_equal(a[:, rest], b[:, rest])
+    r = json.loads(run_cli("inspect", str(out), "--json", check_rc=0).stdout)
+    assert r["network"]["forward"] == {"periods": 0}

@@ -241,6 +241,61 @@ class Histogram:
         return {str(int(i)): int(self.counts[i]) for i in nz}
 
 
+class Network:
+    """What the channel did, per direction: the delays applied (the record's delay_forward and
+    delay_backward, in samples) as a histogram, and the packets lost with the longest run of
+    consecutive losses, streamed across batches."""
+
+    MAX_BIN = 100_000      # config.MAX_CHANNEL_AGE: the longest delay a loop can apply
+
+    def __init__(self, bit: int):
+        self.bit = bit
+        self.counts = np.zeros(0, np.int64)
+        self.n = 0
+        self.lost = 0
+        self.run = 0           # consecutive losses at the end of the last batch
+        self.longest = 0
+
+    def update(self, delay: np.ndarray, lost_bits: np.ndarray) -> None:
+        ok = np.isfinite(delay) & (delay >= 0)
+        d = np.minimum(delay[ok], self.MAX_BIN).astype(np.int64)
+        if len(d):
+            b = np.bincount(d)
+            if len(b) > len(self.counts):
+                self.counts = np.concatenate([self.counts, np.zeros(len(b) - len(self.counts),
+                                                                    np.int64)])
+            self.counts[: len(b)] += b
+            self.n += len(d)
+        lb = np.where(np.isfinite(lost_bits), lost_bits, 0).astype(np.int64)
+        lost = ((lb >> self.bit) & 1).astype(bool)
+        self.lost += int(lost.sum())
+        if len(lost):
+            # runs of losses, the first one continuing the last batch's
+            edges = np.diff(np.concatenate([[0], lost.astype(np.int8), [0]]))
+            starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+            lengths = ends - starts
+            if len(lengths) and starts[0] == 0:
+                lengths[0] += self.run
+            self.longest = max(self.longest, int(lengths.max()) if len(lengths) else 0,
+                               self.run)
+            self.run = int(lengths[-1]) if len(lengths) and ends[-1] == len(lost) else 0
+
+    def result(self, period: float) -> dict:
+        if not self.n:
+            return {"periods": 0}
+        c = np.cumsum(self.counts)
+
+        def pct(p):
+            return int(np.searchsorted(c, math.ceil(self.n * p / 100.0)))
+
+        nz = np.flatnonzero(self.counts)
+        mean = float((np.arange(len(self.counts)) * self.counts).sum() / self.n)
+        return {"periods": self.n, "min": int(nz[0]), "p50": pct(50), "p95": pct(95),
+                "p99": pct(99), "max": int(nz[-1]), "mean": mean, "mean_s": mean * period,
+                "lost": self.lost, "lost_fraction": self.lost / self.n,
+                "longest_loss_run": self.longest}
+
+
 class Energy:
     """Work done on the plants, per source, streamed.
 

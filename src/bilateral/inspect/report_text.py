@@ -98,6 +98,11 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
       f"{en['controller_peak']:+.4g} at {en['controller_peak_t']:.3f} s, "
       f"{en['controller_final_tenth']:+.3g} over the final tenth); operator "
       f"{en['operator']:+.4g}, environment {en['environment']:+.4g} (input units x rad)")
+    for name, nw in r.get("network", {}).items():
+        if nw.get("periods") and (nw["max"] > 0 or nw["lost"] > 0):
+            p(f"  network   {name}: delay p50 {nw['p50']}, p95 {nw['p95']}, p99 {nw['p99']}, "
+              f"max {nw['max']} samples (mean {nw['mean_s'] * 1e3:.3g} ms); lost {nw['lost']} "
+              f"({100 * nw['lost_fraction']:.2f} %), longest run {nw['longest_loss_run']}")
     v = r["verdict"]
     p(f"  verdict   {v['verdict'].upper()}: {v['reason']}")
     if v.get("loop"):

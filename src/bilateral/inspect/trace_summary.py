@@ -23,7 +23,7 @@ from .. import record
 from ..errors import ConfigError
 from ..rt import faults
 from . import summary
-from .accumulators import Contacts, DelayedError, Energy, Faults, Histogram
+from .accumulators import Contacts, DelayedError, Energy, Faults, Histogram, Network
 from .transparency import ImpedanceEstimate
 
 if TYPE_CHECKING:
@@ -99,6 +99,7 @@ class TraceSummary:
                                           max(CONTACT_FORCE_FLOOR * noise, adc, 1e-9))
                          for _ in range(n)]
         self.energy = Energy()
+        self.network = (Network(0), Network(1))     # forward, backward
         self.impedance = ImpedanceEstimate(cfg, n, self.truth, self.verdict.decay_time)
         self.latency = Histogram()
         self.compute = Histogram()
@@ -126,6 +127,8 @@ class TraceSummary:
         t = rows[:, c("t")]
         self._timing(rows, k, t)
         self.impedance.update(rows)
+        for net, f in zip(self.network, ("delay_forward", "delay_backward"), strict=True):
+            net.update(rows[:, c(f)], rows[:, c("lost")])
         q, v, f = self.sig["q"], self.sig["v"], self.sig["f"]
         for j in range(self.n):
             qm, qs = rows[:, c(q, "master", j)], rows[:, c(q, "slave", j)]
@@ -250,6 +253,8 @@ class TraceSummary:
             },
             "contacts": [cc.result() for cc in self.contacts],
             "energy": self.energy.result(float(first[c("t")]), float(last[c("t")])),
+            "network": {"forward": self.network[0].result(self.period),
+                        "backward": self.network[1].result(self.period)},
             "verdict": {"verdict": v["verdict"], "reason": v["reason"],
                         "detail": v["verdict_detail"]},
             "integrity": {"problems": [_problem_dict(p) for p in problems]},

@@ -144,7 +144,9 @@ def assemble_rows(n: int, m: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.nda
     cols = _joint_columns(n)
     rows = np.empty((len(t), record.stride(n)))
     for f in record.HEADER:
-        rows[:, record.index(f)] = t[HEADER_FIELDS[f][0]]
+        name = HEADER_FIELDS[f][0]
+        # an older trace's timing lacks the optional fields (format.OPTIONAL_HEADER)
+        rows[:, record.index(f)] = t[name] if name in (t.dtype.names or ()) else np.nan
     for side, data in (("master", m), ("slave", s)):
         for f in record.JOINT:
             rows[:, cols[side][f]] = data[JOINT_FIELDS[f][0]]

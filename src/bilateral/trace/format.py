@@ -67,6 +67,8 @@ HEADER_FIELDS = {
     "lost": ("lost", "uint8",
              "bits: 1 this period's master packet was lost, 2 the slave's"),
 }
+# Header fields a trace written before they existed lacks: read as NaN, not as damage.
+OPTIONAL_HEADER = ("delay_forward", "delay_backward", "lost")
 # A field added to record.py must get a message field here, or traces would drop it silently.
 if set(JOINT_FIELDS) != set(record.JOINT) or set(HEADER_FIELDS) != set(record.HEADER):
     raise RuntimeError("bilateral.trace field tables are out of step with bilateral.record")
@@ -192,7 +194,7 @@ def payload_dtype(schema_name: str, text: str) -> np.dtype:
         if len(shapes) != 1 or len(next(iter(shapes))) != 1:
             raise ValueError(f"{schema_name} schema has joint fields of different lengths")
     else:
-        need = {name for name, _, _ in HEADER_FIELDS.values()}
+        need = {name for f, (name, _, _) in HEADER_FIELDS.items() if f not in OPTIONAL_HEADER}
     missing = need - set(dt.names or ())
     if missing:
         raise ValueError(f"{schema_name} schema lacks {', '.join(sorted(missing))}")
