@@ -73,6 +73,9 @@ enum bl_joint_field {
     BL_J_F_EXT,
     BL_J_F_MEAS,
     BL_J_F_STAR,
+    BL_J_ENERGY,  /* the passivity observer: the far side's input energy as received minus
+                   * this side's output energy; 0 with controller.passivity none */
+    BL_J_DAMPING, /* the passivity controller's damping this period (0: none) */
     BL_J_COUNT
 };
 #define BL_STRIDE(n) (BL_F_COUNT + 2 * (n)*BL_J_COUNT)
@@ -118,6 +121,12 @@ enum bl_architecture {
     BL_ARCH_FOUR_CHANNEL = 2       /* eq. 18 plus Lawrence's force channels c2, c3, c5, c6 */
 };
 
+/* controller.passivity (controller.c; model.py PASSIVITY_CODES names them) */
+enum bl_passivity {
+    BL_PASSIVITY_NONE = 0,
+    BL_PASSIVITY_OBSERVER = 1, /* the observers, recorded; nothing acts */
+    BL_PASSIVITY_TDPA = 2      /* the observers and the passivity controller */
+};
 /* channel.* (channel.c; model.py CHANNEL_DELAY_CODES / CHANNEL_LOSS_CODES name them) */
 enum bl_channel_delay {
     BL_CHAN_DELAY_CONSTANT = 0, /* every packet d_min samples */
@@ -191,6 +200,10 @@ typedef struct {
      * fed back to the master, c3 the master's force fed forward to the slave, c5 and c6 the
      * local force feedback of slave and master; unused by position-position */
     double c2, c3, c5, c6;
+    /* controller.passivity (controller.c, "the passivity layer"): 0 none, 1 the observers
+     * only, 2 TDPA (observers and the passivity controller's damping, at most max_damping) */
+    int passivity;
+    double max_damping;
 } bl_controller_params;
 
 /* The engagement blend: o = o_start (1 - s(x)), x = c / (periods of the blend), c the blend
@@ -309,6 +322,12 @@ typedef struct {
     double q_prev; /* previous measured position, for the backward difference */
     double v_filt;
     double u_prev; /* last command, for next-sample actuation */
+    /* the passivity layer's observer (controller.c): the work the controller did on this
+     * robot, split by sign, from the applied command and the measured positions */
+    int observing; /* pq holds the previous sample's position */
+    double pq;     /* measured position at the previous sample */
+    double e_in;   /* energy this robot has put into the network, cumulative (>= 0) */
+    double e_out;  /* energy the network has put into this robot, cumulative (>= 0) */
 } bl_ctl_joint;
 
 /* Delay line of (position, velocity, measured force) samples sent across the channel; the
@@ -319,6 +338,7 @@ typedef struct {
     double *q; /* [len * n_joints] */
     double *v;
     double *f;
+    double *e; /* the sender's input energy (bl_ctl_joint.e_in), for the far observer */
 } bl_delay_line;
 
 /* One direction of the channel as the receiver sees it (channel.c).  Written by the loop's
@@ -507,8 +527,9 @@ void bl_filter_run(double a, const double *x, double *y, size_t n, double y0);
 void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
                            bl_delay_line line[2], const bl_measurement meas[2][BL_MAX_JOINTS],
                            double q[2][BL_MAX_JOINTS], double v[2][BL_MAX_JOINTS], double *rec);
-void bl_controller_output(const bl_params *p, bl_delay_line line[2], const int age[2],
-                          const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
+void bl_controller_output(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
+                          bl_delay_line line[2], const int age[2], const double q[2][BL_MAX_JOINTS],
+                          const double v[2][BL_MAX_JOINTS], const double applied[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
 
 /* channel.c: the network, one direction.  RT-safe, both (reset is bounded by the window). */

@@ -13,6 +13,7 @@
  * the stabilising reading of the paper's signs.
  *
  * Every function here is real-time safe: no allocation, no locks, no I/O, fixed work.
+ * The passivity layer (controller.passivity) sits between the law and the saturation.
  */
 #include <math.h>
 
@@ -90,6 +91,7 @@ static void line_push(bl_delay_line *l, int n, int j, int first, double q, doubl
             l->q[s * n + j] = q;
             l->v[s * n + j] = v;
             l->f[s * n + j] = f;
+            l->e[s * n + j] = 0.0; /* nothing has flowed yet (the passivity layer's) */
         }
         return;
     }
@@ -142,13 +144,78 @@ void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS
     }
 }
 
+/* The passivity layer (controller.passivity; Ryu and Hannaford's passivity observer and
+ * controller in Artigas's two-port form for a delayed channel).
+ *
+ * Observer.  Over period k-1 the controller did work e = u[k-1] (q[k] - q[k-1]) on each
+ * robot: exact for the command held over the period (the applied one: after saturation,
+ * the safe state and next-sample actuation), here on the measured positions.  e < 0 is
+ * energy the robot put into the network (e_in), e > 0 energy the network put into the robot
+ * (e_out).  Each side sends its e_in with its samples; the other side compares it, as it
+ * arrives (delayed, or held over losses: e_in only grows, so an old value is conservative),
+ * with its own e_out:
+ *     W_s = a^2 E_in,m(received) - E_out,s,     W_m = E_in,s(received) / a^2 - E_out,m
+ * (a^2 because eq. 18 with position scaling a is energy-neutral in the weights (a^2, 1):
+ * its coupling spring and Kv damper store and dissipate a^2 P_m + P_s).  Both W >= 0 makes
+ * the controller and the channel together passive, whatever the delays: their sum bounds
+ * the energy the network has produced by the delays' energy still in flight.
+ *
+ * Controller (passivity tdpa).  Where this period's predicted output tau v T would take W
+ * below zero, a damping beta = (tau v T - W) / (v^2 T), at most max_damping, is subtracted:
+ * tau - beta v.  The prediction uses the velocity estimate; with next-sample actuation the
+ * command acts a period later, so the layer is a period late there.  RT-safe. */
+static void passivity(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS], bl_delay_line line[2],
+                      const int age[2], const double q[2][BL_MAX_JOINTS],
+                      const double applied[2][BL_MAX_JOINTS], int j, double W[2])
+{
+    const int n = p->n_joints;
+    const double a2 = p->ctl.alpha * p->ctl.alpha;
+    int side;
+    for (side = 0; side < 2; side++) {
+        bl_ctl_joint *c = &ctl[side][j];
+        if (c->observing) {
+            double e = applied[side][j] * (q[side][j] - c->pq);
+            if (e > 0.0)
+                c->e_out += e;
+            else
+                c->e_in -= e;
+        }
+        c->observing = 1;
+        c->pq = q[side][j];
+        line[side].e[line[side].head * n + j] = c->e_in;
+    }
+    for (side = 0; side < 2; side++) {
+        const bl_delay_line *far = &line[1 - side];
+        int slot = far->head - age[1 - side];
+        if (slot < 0)
+            slot += far->len;
+        double scale = side == BL_SLAVE ? a2 : 1.0 / a2;
+        W[side] = scale * far->e[slot * n + j] - ctl[side][j].e_out;
+    }
+}
+
+/* The passivity controller's damping for a command tau at velocity v with observed energy
+ * W (see passivity()): 0 when the predicted output fits.  RT-safe. */
+static double passivity_damping(const bl_params *p, double tau, double v, double W)
+{
+    double out = tau * v * p->period;
+    double vv = v * v * p->period;
+    double beta;
+    if (out <= W || !(vv > 0.0))
+        return 0.0;
+    beta = (out - (W > 0.0 ? W : 0.0)) / vv;
+    return beta < p->ctl.max_damping ? beta : p->ctl.max_damping;
+}
+
 /* The output half: eq. 18 against the delayed far side, shifted by the engagement offset
- * (see bl_loop.offset), then saturation.  age[side] is how many periods old that side's
- * sample is when the other side uses it (d1, d2 with constant delays; the channel's ages
- * otherwise, each < the line's len).  Writes the commands and the record's tau and command
- * columns.  RT-safe. */
-void bl_controller_output(const bl_params *p, bl_delay_line line[2], const int age[2],
-                          const double q[2][BL_MAX_JOINTS], const double v[2][BL_MAX_JOINTS],
+ * (see bl_loop.offset), the passivity layer, then saturation.  age[side] is how many periods
+ * old that side's sample is when the other side uses it (d1, d2 with constant delays; the
+ * channel's ages otherwise, each < the line's len).  applied: what each drive applied over
+ * the period just ended (the observer's).  Writes the commands and the record's tau,
+ * command, energy and damping columns.  RT-safe. */
+void bl_controller_output(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS],
+                          bl_delay_line line[2], const int age[2], const double q[2][BL_MAX_JOINTS],
+                          const double v[2][BL_MAX_JOINTS], const double applied[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec)
 {
     const bl_controller_params *g = &p->ctl;
@@ -187,6 +254,22 @@ void bl_controller_output(const bl_params *p, bl_delay_line line[2], const int a
                 tau_m = tau_m + g->c2 * g->alpha * fs_d + g->c6 * fm;
                 tau_s = tau_s + g->c3 * fm_d * p->inv_alpha + g->c5 * fs;
             }
+        }
+        {
+            double W[2] = {0.0, 0.0}, beta[2] = {0.0, 0.0};
+            if (g->passivity) {
+                passivity(p, ctl, line, age, q, applied, j, W);
+                if (g->passivity == BL_PASSIVITY_TDPA) {
+                    beta[BL_MASTER] = passivity_damping(p, tau_m, vm, W[BL_MASTER]);
+                    beta[BL_SLAVE] = passivity_damping(p, tau_s, vs, W[BL_SLAVE]);
+                    tau_m -= beta[BL_MASTER] * vm;
+                    tau_s -= beta[BL_SLAVE] * vs;
+                }
+            }
+            rec[BL_JCOL(BL_MASTER, j, n, BL_J_ENERGY)] = W[BL_MASTER];
+            rec[BL_JCOL(BL_SLAVE, j, n, BL_J_ENERGY)] = W[BL_SLAVE];
+            rec[BL_JCOL(BL_MASTER, j, n, BL_J_DAMPING)] = beta[BL_MASTER];
+            rec[BL_JCOL(BL_SLAVE, j, n, BL_J_DAMPING)] = beta[BL_SLAVE];
         }
         command[BL_MASTER][j] = saturate(tau_m, g->u_max);
         command[BL_SLAVE][j] = saturate(tau_s, g->u_max);

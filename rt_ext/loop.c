@@ -96,7 +96,7 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const 
             }
         }
     }
-    need = 3 * n * (size_t)len[0] + 3 * n * (size_t)len[1] + 2 * (size_t)p->profile.n;
+    need = 4 * n * (size_t)len[0] + 4 * n * (size_t)len[1] + 2 * (size_t)p->profile.n;
     m = (double *)calloc(need ? need : 1, sizeof(double));
     if (!m) {
         free(L->chan_storage);
@@ -111,6 +111,8 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const 
         L->line[side].v = m;
         m += n * (size_t)len[side];
         L->line[side].f = m;
+        m += n * (size_t)len[side];
+        L->line[side].e = m;
         m += n * (size_t)len[side];
     }
     if (p->profile.n > 0) {
@@ -305,8 +307,9 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
             L->engaging = left;
         }
     }
-    bl_controller_output(p, L->line, L->age, (const double(*)[BL_MAX_JOINTS])q,
-                         (const double(*)[BL_MAX_JOINTS])v, L->offset, L->command, rec);
+    bl_controller_output(p, L->ctl, L->line, L->age, (const double(*)[BL_MAX_JOINTS])q,
+                         (const double(*)[BL_MAX_JOINTS])v,
+                         (const double(*)[BL_MAX_JOINTS])L->applied, L->offset, L->command, rec);
 
     active = L->fault_external | drv | chan | bl_safety_check(L, rec, held);
     if (L->reset_pending > 0) {

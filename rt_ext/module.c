@@ -110,9 +110,9 @@ PyMODINIT_FUNC PyInit__rt(void)
     static const char *const header[BL_F_COUNT] = {
         "k",     "t",     "wake_latency_ns", "compute_ns",     "overruns",
         "fault", "state", "delay_forward",   "delay_backward", "lost"};
-    static const char *const joint[BL_J_COUNT] = {"q",       "v",      "q_meas",  "v_est",
-                                                  "enc_reg", "tau",    "command", "applied",
-                                                  "f_ext",   "f_meas", "f_star"};
+    static const char *const joint[BL_J_COUNT] = {
+        "q",       "v",     "q_meas", "v_est",  "enc_reg", "tau",    "command",
+        "applied", "f_ext", "f_meas", "f_star", "energy",  "damping"};
     PyObject *m;
     if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0 ||
         PyType_Ready(&PlantType) < 0 || PyType_Ready(&EcatSlavesType) < 0)
@@ -197,6 +197,9 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "ARCH_POSITION_POSITION", BL_ARCH_POSITION_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FORCE_POSITION", BL_ARCH_FORCE_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FOUR_CHANNEL", BL_ARCH_FOUR_CHANNEL) < 0 ||
+        PyModule_AddIntConstant(m, "PASSIVITY_NONE", BL_PASSIVITY_NONE) < 0 ||
+        PyModule_AddIntConstant(m, "PASSIVITY_OBSERVER", BL_PASSIVITY_OBSERVER) < 0 ||
+        PyModule_AddIntConstant(m, "PASSIVITY_TDPA", BL_PASSIVITY_TDPA) < 0 ||
         PyModule_AddIntConstant(m, "CHAN_DELAY_CONSTANT", BL_CHAN_DELAY_CONSTANT) < 0 ||
         PyModule_AddIntConstant(m, "CHAN_DELAY_UNIFORM", BL_CHAN_DELAY_UNIFORM) < 0 ||
         PyModule_AddIntConstant(m, "CHAN_DELAY_TRACE", BL_CHAN_DELAY_TRACE) < 0 ||

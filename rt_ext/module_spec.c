@@ -144,6 +144,8 @@ static const spec_field fields[] = {
     SPEC_D("c3", ctl.c3, -ANY, ANY),
     SPEC_D("c5", ctl.c5, -ANY, ANY),
     SPEC_D("c6", ctl.c6, -ANY, ANY),
+    SPEC_I("passivity", ctl.passivity, BL_PASSIVITY_NONE, BL_PASSIVITY_TDPA),
+    SPEC_D("max_damping", ctl.max_damping, 0, ANY),
     SPEC_I("has_encoder", sensor.has_encoder, 0, 1),
     SPEC_D("rad_per_count", sensor.rad_per_count, -ANY, ANY),
     SPEC_I("register_bits", sensor.register_bits, BL_MIN_REGISTER_BITS, BL_MAX_REGISTER_BITS),

@@ -128,7 +128,8 @@ FOX_NAMES = {"q": "position", "v": "velocity", "q_meas": "position_measured",
              "v_est": "velocity_estimate", "enc_reg": "encoder_count",
              "tau": "controller_output", "command": "command", "applied": "applied",
              "f_ext": "external_force", "f_meas": "measured_force",
-             "f_star": "exogenous_force"}
+             "f_star": "exogenous_force", "energy": "passivity_energy",
+             "damping": "passivity_damping"}
 
 
 @pytest.fixture

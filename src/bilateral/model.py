@@ -148,6 +148,9 @@ def loop_spec(cfg: Config) -> dict:
         "c3": c.force.feedforward,
         "c5": c.force.local_slave,
         "c6": c.force.local_master,
+        # controller.passivity (controller.c, the passivity layer)
+        "passivity": PASSIVITY_CODES[c.passivity],
+        "max_damping": max_damping(cfg),
         "has_encoder": int(enc is not None),
         "rad_per_count": 2.0 * math.pi / enc.counts_per_rev if enc else 0.0,
         "register_bits": enc.register_bits if enc else 32,
@@ -186,6 +189,18 @@ def loop_spec(cfg: Config) -> dict:
     }
 
 
+def max_damping(cfg: Config) -> float:
+    """The passivity controller's bound: controller.max_damping, or half the largest damping a
+    sampled damper can put on the lighter robot without ringing it by itself (about 2 m / T
+    with a ZOH: the analysis gate checks the bound in use with the exact model)."""
+    c = cfg.controller
+    if c.max_damping is not None:
+        return c.max_damping
+    return min(cfg.plant.master.mass, cfg.plant.slave.mass) / cfg.period
+
+
+PASSIVITY_CODES = {"none": _rt.PASSIVITY_NONE, "observer": _rt.PASSIVITY_OBSERVER,
+                   "tdpa": _rt.PASSIVITY_TDPA}
 CHANNEL_DELAY_CODES = {"constant": _rt.CHAN_DELAY_CONSTANT, "uniform": _rt.CHAN_DELAY_UNIFORM,
                        "trace": _rt.CHAN_DELAY_TRACE}
 CHANNEL_LOSS_CODES = {"none": _rt.CHAN_LOSS_NONE, "bernoulli": _rt.CHAN_LOSS_BERNOULLI,

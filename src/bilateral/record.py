@@ -36,6 +36,8 @@ JOINT = (
     "f_ext",          # true external force at the sample (operator / wall)
     "f_meas",         # force sensor reading converted back to plant units
     "f_star",         # exogenous force F*(t) (operator profile on the master)
+    "energy",         # passivity observer: far side's input energy received - own output
+    "damping",        # passivity controller's damping this period (0: none)
 )
 
 SIDES = ("master", "slave")

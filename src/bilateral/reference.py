@@ -34,6 +34,7 @@ FAULT_NONFINITE, FAULT_POSITION, FAULT_VELOCITY = (_rt.FAULT_NONFINITE, _rt.FAUL
 FAULT_COMMAND, FAULT_TRACKING = _rt.FAULT_COMMAND, _rt.FAULT_TRACKING
 FAULT_ESTOP, FAULT_DRIVER = _rt.FAULT_ESTOP, _rt.FAULT_DRIVER
 FAULT_CHANNEL = _rt.FAULT_CHANNEL
+PASSIVITY_TDPA = _rt.PASSIVITY_TDPA
 CHAN_DELAY_UNIFORM, CHAN_DELAY_TRACE = _rt.CHAN_DELAY_UNIFORM, _rt.CHAN_DELAY_TRACE
 CHAN_LOSS_BERNOULLI, CHAN_LOSS_GILBERT = _rt.CHAN_LOSS_BERNOULLI, _rt.CHAN_LOSS_GILBERT
 TINY = _rt.TINY
@@ -240,6 +241,11 @@ class JointController:
         self.q_prev = 0.0
         self.v_filt = 0.0
         self.u_prev = 0.0
+        # the passivity layer's observer (controller.c, passivity())
+        self.observing = False
+        self.pq = 0.0
+        self.e_in = 0.0
+        self.e_out = 0.0
 
     def position(self, s: dict, m: dict, side: int = 0) -> float:
         if not s["has_encoder"]:
@@ -279,12 +285,15 @@ class DelayLine:
         self.q = [[0.0] * n for _ in range(length)]
         self.v = [[0.0] * n for _ in range(length)]
         self.f = [[0.0] * n for _ in range(length)]
+        self.e = [[0.0] * n for _ in range(length)]   # the sender's input energy
         self.head = 0
+        self.n = n
 
     def push(self, first: bool, q: list[float], v: list[float], f: list[float]):
         if first:
             for s in range(self.len):
                 self.q[s], self.v[s], self.f[s] = list(q), list(v), list(f)
+                self.e[s] = [0.0] * self.n
             return
         self.head = (self.head + 1) % self.len
         self.q[self.head], self.v[self.head], self.f[self.head] = list(q), list(v), list(f)
@@ -298,6 +307,19 @@ class DelayLine:
 
     def newest_force(self, j: int) -> float:
         return self.f[self.head][j]
+
+    def delayed_energy(self, j: int, age: int) -> float:
+        return self.e[(self.head - age) % self.len][j]
+
+
+def passivity_damping(s: dict, tau: float, v: float, W: float) -> float:
+    """The passivity controller's damping (controller.c passivity_damping)."""
+    out = tau * v * s["period"]
+    vv = v * v * s["period"]
+    if out <= W or not vv > 0.0:
+        return 0.0
+    beta = (out - (W if W > 0.0 else 0.0)) / vv
+    return beta if beta < s["max_damping"] else s["max_damping"]
 
 
 class Channel:
@@ -424,6 +446,7 @@ class Loop:
             self.channels = None
             self.lines = [DelayLine(s["d1"] + 1, n), DelayLine(s["d2"] + 1, n)]
         self.age = [s["d1"], s["d2"]]
+        self.applied = [[0.0] * n for _ in range(2)]   # what the drives applied last period
         self.profile = Profile(s["profile_t"], s["profile_f"])
         self.fault_latched = self.fault_active = 0
         self.fault_external = 0  # the runner's causes (Loop.command's e-stop in lock-step)
@@ -521,6 +544,8 @@ class Loop:
                 self.engaging = any(o != 0.0 for o in self.offset)
         command = [[0.0] * n for _ in range(2)]
         tau = [[0.0] * n for _ in range(2)]
+        energy = [[0.0] * n for _ in range(2)]
+        damping = [[0.0] * n for _ in range(2)]
         for j in range(n):
             qm_d, vm_d = self.lines[0].delayed(j, self.age[0])
             qs_d, vs_d = self.lines[1].delayed(j, self.age[1])
@@ -529,6 +554,16 @@ class Loop:
                 self.lines[0].newest_force(j), self.lines[1].newest_force(j),
                 self.lines[0].delayed_force(j, self.age[0]),
                 self.lines[1].delayed_force(j, self.age[1]))
+            W, beta = [0.0, 0.0], [0.0, 0.0]
+            if s["passivity"]:
+                self._observe(j, q, W)
+                if s["passivity"] == PASSIVITY_TDPA:
+                    for i in range(2):
+                        beta[i] = passivity_damping(s, tau[i][j], v[i][j], W[i])
+                    for i in range(2):
+                        tau[i][j] -= beta[i] * v[i][j]
+            energy[0][j], energy[1][j] = W
+            damping[0][j], damping[1][j] = beta
             for i in range(2):
                 command[i][j] = saturate(tau[i][j], s["u_max"])
 
@@ -589,6 +624,9 @@ class Loop:
                 rec[base + col["f_ext"]] = m["f_ext"]
                 rec[base + col["f_meas"]] = f_meas[i][j]
                 rec[base + col["f_star"]] = m["f_star"]
+                rec[base + col["energy"]] = energy[i][j]
+                rec[base + col["damping"]] = damping[i][j]
+        self.applied = applied
 
         # the simulated plant integrates over the period
         substeps = s["substeps"]
@@ -602,6 +640,27 @@ class Loop:
             for j in range(n):
                 side.advance(j, constant, fsub, applied[i][j], substeps)
         self.k += 1
+
+    def _observe(self, j: int, q, W: list[float]) -> None:
+        """The passivity observers of joint j (controller.c passivity())."""
+        s = self.spec
+        a2 = s["alpha"] * s["alpha"]
+        for i in range(2):
+            c = self.ctl[i][j]
+            if c.observing:
+                e = self.applied[i][j] * (q[i][j] - c.pq)
+                if e > 0.0:
+                    c.e_out += e
+                else:
+                    c.e_in -= e
+            c.observing = True
+            c.pq = q[i][j]
+            line = self.lines[i]
+            line.e[line.head][j] = c.e_in
+        for i in range(2):
+            scale = a2 if i == 1 else 1.0 / a2
+            W[i] = scale * self.lines[1 - i].delayed_energy(j, self.age[1 - i]) \
+                - self.ctl[i][j].e_out
 
     def safety(self, q, v, tau, f_meas, held: bool) -> int:
         """Fault causes in this period (rt_ext/loop.c bl_safety_check)."""

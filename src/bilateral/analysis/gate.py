@@ -9,12 +9,13 @@ open a bus or a trace, and the daemon's ``ctl set`` gates a new value through ga
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+from .. import model
 from ..config import Config
 from ..errors import Refused
 from .limits import Limit, limits
-from .linear_loop import is_stable
+from .linear_loop import MARGINAL, LinearLoop, is_stable, spectral_radius
 
 
 @dataclass
@@ -46,7 +47,41 @@ def gate(cfg: Config, lims: dict[str, Limit] | None = None) -> GateResult:
         rel = "below" if ok else "at or above"
         text = (f"period {T * 1e3:g} ms is {rel} the exact stability limit T_max = "
                 f"{worst.T_max * 1e3:.4g} ms of mode {worst.mode} (margin {100 * margin:+.1f}%)")
-    return GateResult(ok, worst.mode, worst.T_max, margin, text)
+    note, damper_ok = passivity_note(cfg, ok)
+    return GateResult(ok and damper_ok, worst.mode, worst.T_max, margin,
+                      text + (f"; {note}" if note else ""))
+
+
+def damper_stable(cfg: Config, beta: float) -> bool:
+    """Whether a damper beta on each robot alone (no coupling, no delay, the config's
+    velocity estimate) keeps the sampled loop stable: what the passivity controller at its
+    bound does to a robot."""
+    loop = LinearLoop.from_config(cfg)
+    alone = replace(loop, kp=0.0, kv=0.0, kd=beta, pe=0.0, d1=0, d2=0, op_k=0.0, op_b=0.0,
+                    has_wall=False, wall_k=0.0, wall_b=0.0, architecture="position-position")
+    return spectral_radius(alone, cfg.period, "released-free") <= 1.0 + MARGINAL
+
+
+def passivity_note(cfg: Config, loop_ok: bool) -> tuple[str, bool]:
+    """What controller.passivity adds to the verdict, and whether its bound is usable."""
+    mode = cfg.controller.passivity
+    if mode == "none":
+        return "", True
+    if mode == "observer":
+        return ("passivity observers on (recorded; nothing acts, the verdict above is the "
+                "loop's)"), True
+    beta = model.max_damping(cfg)
+    if not damper_stable(cfg, beta):
+        return (f"refused: controller.max_damping {beta:.4g} V s/rad is more than a sampled "
+                "damper can put on the lighter robot at this period (it would ring the robot "
+                "by itself); lower it"), False
+    if loop_ok:
+        return (f"TDPA on (damping up to {beta:.4g} V s/rad, only when the observed energy "
+                "would go negative); the verdict above is of the loop without it"), True
+    return (f"held only by TDPA: the loop itself is unstable; the passivity controller keeps "
+            f"the observed network energy from going negative (to within a period's "
+            f"prediction), with damping up to {beta:.4g} V s/rad; that is no stability margin, "
+            "the sides may drift apart, and a fault or a saturated command defeats it"), True
 
 
 

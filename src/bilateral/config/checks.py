@@ -35,6 +35,7 @@ from .schema import (
     FORCE_TYPES,
     JOINTS_RANGE,
     MAX_ALPHA,
+    MAX_DAMPING_RANGE,
     MAX_MULTISINE_COMPONENTS,
     MAX_PERIOD,
     MAX_PERIODS,
@@ -47,6 +48,7 @@ from .schema import (
     MIN_PERIOD,
     MULTISINE_PERIOD_TOLERANCE,
     MULTISINE_PHASES,
+    PASSIVITY_MODES,
     REGISTER_BITS_RANGE,
     SEED_RANGE,
     SMALL,
@@ -115,7 +117,8 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
 
 def _controller(c: _Check, path: Key, v: Any, period: float) -> Controller:
     m = c.mapping(path, v, ("kp", "kv", "kd", "pe", "alpha", "delay", "velocity", "filter_cutoff",
-                            "actuation", "saturation", "architecture", "force"),
+                            "actuation", "saturation", "architecture", "force", "passivity",
+                            "max_damping"),
                   ("kp", "kv", "kd", "pe", "delay", "velocity", "actuation"))
     gains = {k: c.number(path + (k,), m[k], ge=0, hi=BIG) for k in ("kp", "kv", "kd", "pe")}
     alpha = c.number(path + ("alpha",), m.get("alpha", DEFAULT_ALPHA), gt=0, lo=MIN_ALPHA,
@@ -154,9 +157,15 @@ def _controller(c: _Check, path: Key, v: Any, period: float) -> Controller:
     architecture = c.choice(path + ("architecture",),
                             m.get("architecture", DEFAULT_ARCHITECTURE), ARCHITECTURES)
     force = _force_gains(c, path + ("force",), m.get("force"), architecture)
+    passivity = c.choice(path + ("passivity",), m.get("passivity", "none"), PASSIVITY_MODES)
+    if "max_damping" in m and passivity != "tdpa":
+        c.fail(path + ("max_damping",), "only used with passivity 'tdpa'")
+    max_damping = (None if m.get("max_damping") is None else
+                   c.number(path + ("max_damping",), m["max_damping"], gt=0,
+                            lo=MAX_DAMPING_RANGE[0], hi=MAX_DAMPING_RANGE[1]))
     return Controller(**gains, alpha=alpha, delay=delay, velocity=velocity, filter_cutoff=cutoff,
                       actuation=actuation, saturation=saturation, architecture=architecture,
-                      force=force)
+                      force=force, passivity=passivity, max_damping=max_damping)
 
 
 def _force_gains(c: _Check, path: Key, v: Any, architecture: str) -> ForceGains:

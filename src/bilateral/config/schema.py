@@ -159,6 +159,10 @@ class ForceGains:
     local_slave: float = 0.0    # c5: the slave's own measured force
 
 
+PASSIVITY_MODES = ("none", "observer", "tdpa")
+MAX_DAMPING_RANGE = (0.0, 1e6)   # plant input units x s/rad
+
+
 @dataclass(frozen=True)
 class Controller:
     kp: float
@@ -173,12 +177,21 @@ class Controller:
     saturation: float | None
     architecture: str = DEFAULT_ARCHITECTURE
     force: ForceGains = field(default_factory=ForceGains)
+    passivity: str = "none"                          # none | observer | tdpa
+    # the passivity controller's bound; None: model.default_max_damping (half the largest
+    # damping a sampled damper can apply to the lighter robot, ~2 m / T)
+    max_damping: float | None = None
 
     def to_dict(self) -> dict:
         # position-position with the default gains is left out: a config (the trace that
-        # embeds it, its hash) reads as it did before architectures existed
+        # embeds it, its hash) reads as it did before architectures existed; so is the
+        # passivity layer when off
         out = {f.name: _plain(getattr(self, f.name)) for f in fields(self)
-               if f.name not in ("architecture", "force")}
+               if f.name not in ("architecture", "force", "passivity", "max_damping")}
+        if self.passivity != "none":
+            out["passivity"] = self.passivity
+        if self.max_damping is not None:
+            out["max_damping"] = self.max_damping
         if self.architecture != DEFAULT_ARCHITECTURE:
             out["architecture"] = self.architecture
         if self.force != ForceGains():

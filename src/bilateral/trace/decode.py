@@ -149,7 +149,8 @@ def assemble_rows(n: int, m: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.nda
         rows[:, record.index(f)] = t[name] if name in (t.dtype.names or ()) else np.nan
     for side, data in (("master", m), ("slave", s)):
         for f in record.JOINT:
-            rows[:, cols[side][f]] = data[JOINT_FIELDS[f][0]]
+            name = JOINT_FIELDS[f][0]
+            rows[:, cols[side][f]] = data[name] if name in (data.dtype.names or ()) else np.nan
     return rows
 
 

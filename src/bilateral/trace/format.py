@@ -51,6 +51,11 @@ JOINT_FIELDS = {
                "plant force units: force sensor reading converted to plant units"),
     "f_star": ("exogenous_force", "float64",
                "plant force units: exogenous force F*(t), the operator profile on the master"),
+    "energy": ("passivity_energy", "float64",
+               "plant input units x rad: the passivity observer, the far side's input energy "
+               "as received minus this side's output energy (0 without controller.passivity)"),
+    "damping": ("passivity_damping", "float64",
+                "plant input units x s/rad: the passivity controller's damping this period"),
 }
 HEADER_FIELDS = {
     "k": ("k", "uint64", "period index"),
@@ -69,6 +74,7 @@ HEADER_FIELDS = {
 }
 # Header fields a trace written before they existed lacks: read as NaN, not as damage.
 OPTIONAL_HEADER = ("delay_forward", "delay_backward", "lost")
+OPTIONAL_JOINT = ("energy", "damping")
 # A field added to record.py must get a message field here, or traces would drop it silently.
 if set(JOINT_FIELDS) != set(record.JOINT) or set(HEADER_FIELDS) != set(record.HEADER):
     raise RuntimeError("bilateral.trace field tables are out of step with bilateral.record")
@@ -188,7 +194,8 @@ def payload_dtype(schema_name: str, text: str) -> np.dtype:
     rows need (a schema damaged in the file must not pass for a valid one)."""
     dt = schema_dtype(text)
     if schema_name == JOINT_SCHEMA_NAME:
-        need = {"k"} | {name for name, _, _ in JOINT_FIELDS.values()}
+        need = {"k"} | {name for f, (name, _, _) in JOINT_FIELDS.items()
+                        if f not in OPTIONAL_JOINT}
         shapes = {dt[name].shape for name, _, _ in JOINT_FIELDS.values()
                   if name in (dt.names or ())}
         if len(shapes) != 1 or len(next(iter(shapes))) != 1:
