@@ -138,13 +138,32 @@ def test_a_silent_channel_faults_to_zero_command_and_a_reset_recovers():
     fault = col(rows, "fault").astype(int)
     hit = np.flatnonzero(fault & _rt.FAULT_CHANNEL)
     assert len(hit), "no burst outlasted the timeout"
-    first = hit[0]
+    first = int(hit[0])
     max_age = math.floor(0.03 / cfg.period + 1e-9)
     assert col(rows, "delay_forward")[first] == max_age
     assert (col(rows, "delay_forward") <= max_age).all()
+    # zero command while latched: up to the end of the run, as no reset was asked
     for side in ("master", "slave"):
         assert (col(rows, "command", side)[first:] == 0.0).all()
     np.testing.assert_array_equal(rows, sim.run(cfg, "python"))
+    # a reset once the packets flow again clears it, and the coupling comes back
+    loop = sim.make_loop(cfg)
+    stride = record.stride(cfg.joints)
+    a = np.empty((first + 1, stride))
+    loop.run(a, first + 1)
+    back = first + 1
+    while True:                     # until the age is within the timeout again
+        b = np.empty((1, stride))
+        loop.run(b, 1)
+        back += 1
+        if col(b, "delay_forward")[0] < max_age:
+            break
+    loop.command(reset=True)
+    c = np.empty((2000, stride))
+    loop.run(c, 2000)
+    cleared = np.flatnonzero(col(c, "fault") == 0)
+    assert len(cleared), "the reset did not clear the channel fault"
+    assert (col(c, "command", "slave")[cleared] != 0.0).any()
 
 
 def test_a_constant_channel_is_no_channel():
