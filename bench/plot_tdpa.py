@@ -16,10 +16,10 @@ import sys
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from bilateral import config, record, sim  # noqa: E402
+from bilateral import config, record, sim
 
 SETS = ["controller.delay.forward=8", "controller.delay.backward=8", "controller.kp=30",
         "operator.force.points=[[0.0,0.0]]", "operator.release=0.0", "plant.slave.q0=0.1",
