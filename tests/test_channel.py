@@ -35,6 +35,11 @@ UNIFORM_BERNOULLI = {"timeout": 0.05,
                                   "loss": {"type": "gilbert-elliott", "p_good_bad": 0.05,
                                            "p_bad_good": 0.3, "loss_good": 0.01,
                                            "loss_bad": 0.8}}}
+STABLE_NET = {"timeout": 0.05,
+              "forward": {"delay": {"type": "uniform", "min": 0, "max": 2},
+                          "loss": {"type": "bernoulli", "rate": 0.2}},
+              "backward": {"loss": {"type": "gilbert-elliott", "p_good_bad": 0.05,
+                                    "p_bad_good": 0.3, "loss_good": 0.01, "loss_bad": 0.8}}}
 TRACE = {"timeout": 0.1,
          "forward": {"delay": {"type": "trace", "samples": [3, 0, 0, 7, 1, 1, 2, 9, 0, 4]},
                      "loss": {"type": "bernoulli", "rate": 0.1}},
@@ -230,7 +235,7 @@ def test_inspect_reports_the_network_as_the_rows_show_it(tmp_path):
 
     import jsonschema
     import yaml
-    cfg = cfg_with(UNIFORM_BERNOULLI, duration=3.0)
+    cfg = cfg_with(STABLE_NET, duration=3.0)
     p = tmp_path / "net.yaml"
     d = cfg.to_dict()
     d["name"] = "net"
@@ -312,3 +317,24 @@ def test_a_trace_from_before_the_channel_model_still_reads(tmp_path):
     np.testing.assert_array_equal(a[:, rest], b[:, rest])
     r = json.loads(run_cli("inspect", str(out), "--json", check_rc=0).stdout)
     assert r["network"]["forward"] == {"periods": 0}
+
+
+def test_the_gate_checks_every_constant_pair_the_channel_can_hold():
+    """Uniform delays [0, 4] forward and [1, 3] backward on the rig: the pair (4, 3) is
+    unstable at 3 ms (its exact loop, built here with those constant delays, grows), so the
+    gate refuses and names it; [0, 2] x [0, 0] passes, and says what it did not check."""
+    from dataclasses import replace
+
+    from bilateral.analysis import gate
+    from bilateral.analysis.linear_loop import LinearLoop, is_stable, spectral_radius
+
+    cfg = cfg_with(UNIFORM_BERNOULLI)
+    g = gate.gate(cfg)
+    assert not g.ok and "delays 4 + 3" in g.message
+    lp = replace(LinearLoop.from_config(cfg), d1=4, d2=3)
+    assert not is_stable(max(spectral_radius(lp, cfg.period, m) for m in lp.modes()))
+    ok = gate.gate(cfg_with(STABLE_NET))
+    assert ok.ok and "0..2 forward, 0..0 backward" in ok.message
+    assert "losses and switching: `bilateral analyze`" in ok.message
+    r = run_cli("analyze", "paper-experiment", "--no-validate")     # no channel: no word
+    assert "channel can hold" not in r.stdout

@@ -48,8 +48,63 @@ def gate(cfg: Config, lims: dict[str, Limit] | None = None) -> GateResult:
         text = (f"period {T * 1e3:g} ms is {rel} the exact stability limit T_max = "
                 f"{worst.T_max * 1e3:.4g} ms of mode {worst.mode} (margin {100 * margin:+.1f}%)")
     note, damper_ok = passivity_note(cfg, ok)
-    return GateResult(ok and damper_ok, worst.mode, worst.T_max, margin,
-                      text + (f"; {note}" if note else ""))
+    text += f"; {note}" if note else ""
+    channel_text, channel_ok = channel_note(cfg)
+    text += f"; {channel_text}" if channel_text else ""
+    return GateResult(ok and damper_ok and channel_ok, worst.mode, worst.T_max, margin, text)
+
+
+MAX_GATE_PAIRS = 1024   # constant delay pairs the gate checks (each: every mode's eigenvalues)
+
+
+def channel_ages(cfg: Config) -> tuple[tuple[int, int], tuple[int, int], bool]:
+    """The delays a channel can hold for as long as it likes, (lo, hi) forward and backward:
+    [d_min, d_max] of its packets' delays; and whether it loses packets.  A loss is a
+    transient - the previous packet stays in use, a period older each period, until a newer
+    one arrives or the timeout faults - and switching through such ages is
+    analysis/variable_delay.py's question, not a constant pair's."""
+    ch = cfg.channel
+    assert ch is not None
+    out, lossy = [], False
+    for one, d in ((ch.forward, cfg.controller.delay.forward),
+                   (ch.backward, cfg.controller.delay.backward)):
+        out.append((d, d) if one.delay.type == "constant" else (one.delay.min, one.delay.max))
+        lossy = lossy or one.loss.type != "none"
+    return out[0], out[1], lossy
+
+
+def channel_note(cfg: Config) -> tuple[str, bool]:
+    """The necessary condition of a variable channel: the loop stable at the period for every
+    constant pair of delays the channel can hold (each could last).  Whether switching among
+    them is stable too is `bilateral analyze`'s (analysis/variable_delay.py)."""
+    if cfg.channel is None:
+        return "", True
+    fwd, bwd, lossy = channel_ages(cfg)
+    later = "losses and switching: `bilateral analyze`" if lossy else (
+        "switching among them: `bilateral analyze`")
+    if fwd[0] == fwd[1] and bwd[0] == bwd[1]:
+        return ("" if not lossy else
+                f"the channel loses packets: {later}"), True
+    pairs = [(a, b) for a in range(fwd[0], fwd[1] + 1) for b in range(bwd[0], bwd[1] + 1)]
+    if len(pairs) > MAX_GATE_PAIRS:
+        return (f"refused: the channel can hold {len(pairs)} delay pairs ({fwd[0]}..{fwd[1]} "
+                f"forward, {bwd[0]}..{bwd[1]} backward), more than the {MAX_GATE_PAIRS} the "
+                "gate checks; narrow the delay ranges"), False
+    loop = LinearLoop.from_config(cfg)
+    worst = (0.0, None, None)
+    for a, b in pairs:
+        lp = replace(loop, d1=a, d2=b)
+        for m in lp.modes():
+            r = spectral_radius(lp, cfg.period, m)
+            if r > worst[0]:
+                worst = (r, (a, b), m)
+    rho, pair, mode = worst
+    span = (f"every constant delay pair the channel can hold ({fwd[0]}..{fwd[1]} forward, "
+            f"{bwd[0]}..{bwd[1]} backward samples)")
+    if not is_stable(rho):
+        return (f"refused: not stable for {span}: delays {pair[0]} + {pair[1]} give spectral "
+                f"radius {rho:.6f} in mode {mode}"), False
+    return f"stable for {span} (worst {rho:.6f} at {pair[0]} + {pair[1]}, {mode}); {later}", True
 
 
 def damper_stable(cfg: Config, beta: float) -> bool:
