@@ -91,7 +91,7 @@ def channel_note(cfg: Config) -> tuple[str, bool]:
                 f"forward, {bwd[0]}..{bwd[1]} backward), more than the {MAX_GATE_PAIRS} the "
                 "gate checks; narrow the delay ranges"), False
     loop = LinearLoop.from_config(cfg)
-    worst = (0.0, None, None)
+    worst: tuple[float, tuple[int, int], str] = (-1.0, pairs[0], "")
     for a, b in pairs:
         lp = replace(loop, d1=a, d2=b)
         for m in lp.modes():
