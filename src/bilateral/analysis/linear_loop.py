@@ -12,7 +12,7 @@ between them is not analysed).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -190,13 +190,16 @@ def termination_forces(loop: LinearLoop, mode: str, n: int, L: _Layout):
     return f_m, f_s
 
 
-def _controller_rows(loop: LinearLoop, T: float, L: _Layout, mode: str | None = None):
+def _controller_rows(loop: LinearLoop, T: float, L: _Layout, mode: str | None = None,
+                     ages: tuple[int, int] | None = None):
     """The controller's part of the state update, in rows over the state x[k]: what every
     state but the plants' becomes at k+1, and the command each plant is driven with over
     period k.  The per-sample equations of rt_ext/controller.c, quantisation and saturation
     left out.  An architecture that reads the force sensors needs the mode (what the sensors
-    read is the termination's force, :func:`termination_forces`).  Returns (rows: {state
-    index: row}, drive_m, drive_s)."""
+    read is the termination's force, :func:`termination_forces`).  ``ages``: the controller
+    reads the far sides' samples of these ages (forward, backward) from lines that may be
+    longer (:func:`closed_loop_ages`); None, the configured delays, the lines' own lengths.
+    Returns (rows: {state index: row}, drive_m, drive_s)."""
     n = L.n
     if loop.reads_forces() and mode is None:
         raise ValueError(f"architecture {loop.architecture!r} reads the force sensors: its "
@@ -220,11 +223,12 @@ def _controller_rows(loop: LinearLoop, T: float, L: _Layout, mode: str | None = 
 
     est_m = estimate(qm, vm, L.pm, L.fm)
     est_s = estimate(qs, vs, L.ps, L.fs)
-    # what arrives over the channel: the sample sent d periods ago
-    qm_d = unit(L.line_qm[-1]) if loop.d1 else qm
-    vm_d = unit(L.line_vm[-1]) if loop.d1 else est_m
-    qs_d = unit(L.line_qs[-1]) if loop.d2 else qs
-    vs_d = unit(L.line_vs[-1]) if loop.d2 else est_s
+    # what arrives over the channel: the sample sent d periods ago (age a: line[a - 1])
+    a1, a2 = (loop.d1, loop.d2) if ages is None else ages
+    qm_d = unit(L.line_qm[a1 - 1]) if a1 else qm
+    vm_d = unit(L.line_vm[a1 - 1]) if a1 else est_m
+    qs_d = unit(L.line_qs[a2 - 1]) if a2 else qs
+    vs_d = unit(L.line_vs[a2 - 1]) if a2 else est_s
 
     a_ = loop.alpha
     tau_m = (-loop.kv * (est_m - vs_d / a_) - (loop.kd + loop.pe) * est_m
@@ -235,11 +239,11 @@ def _controller_rows(loop: LinearLoop, T: float, L: _Layout, mode: str | None = 
     if loop.reads_forces():
         assert mode is not None
         f_m, f_s = termination_forces(loop, mode, n, L)
-        fs_d = unit(L.line_fs[-1]) if loop.d2 else f_s
+        fs_d = unit(L.line_fs[a2 - 1]) if a2 else f_s
         if loop.architecture == "force-position":
             tau_m = loop.c2 * a_ * fs_d - (loop.kd + loop.pe) * est_m
         else:   # four-channel
-            fm_d = unit(L.line_fm[-1]) if loop.d1 else f_m
+            fm_d = unit(L.line_fm[a1 - 1]) if a1 else f_m
             tau_m = tau_m + loop.c2 * a_ * fs_d + loop.c6 * f_m
             tau_s = tau_s + loop.c3 * fm_d / a_ + loop.c5 * f_s
     if loop.actuation == "next_sample":
@@ -265,13 +269,14 @@ def _controller_rows(loop: LinearLoop, T: float, L: _Layout, mode: str | None = 
     return rows, app_m, app_s
 
 
-def _assemble(loop: LinearLoop, T: float, mode: str, L: _Layout, plants=None) -> np.ndarray:
+def _assemble(loop: LinearLoop, T: float, mode: str, L: _Layout, plants=None,
+              ages: tuple[int, int] | None = None) -> np.ndarray:
     """A (L.n x L.n) of x[k+1] = A x[k]: the plants of ``mode`` driven by the controller's
     rows; a force input of the layout (its column, its row zero) drives its robot's plant as
     a force held over the period, and the force sensor on that robot reads it."""
     n = L.n
     (phi_m, gam_m), (phi_s, gam_s) = plants or plant_matrices(loop, T, mode)
-    rows, app_m, app_s = _controller_rows(loop, T, L, mode)
+    rows, app_m, app_s = _controller_rows(loop, T, L, mode, ages)
     eye = np.eye(n)
     A = np.zeros((n, n))
     A[[L.qm, L.vm]] = phi_m @ eye[[L.qm, L.vm]] + np.outer(gam_m, app_m)
@@ -312,6 +317,33 @@ def closed_loop(loop: LinearLoop, T: float, mode: str, plants=None,
     if (held and loop.op_k > 0) or (contact and loop.wall_k > 0):
         return A, None
     return A, L.rigid_body(loop.alpha)
+
+
+def _grounded(loop: LinearLoop, mode: str) -> bool:
+    held, contact = mode.startswith("held"), mode.endswith("contact")
+    return (held and loop.op_k > 0) or (contact and loop.wall_k > 0)
+
+
+def closed_loop_ages(loop: LinearLoop, T: float, mode: str, lengths: tuple[int, int],
+                     ages: tuple[int, int], plants=None):
+    """x[k+1] = A x[k] with delay lines of FIXED lengths (L1 forward, L2 backward) and the
+    controller reading the far sides' samples of ages (a1, a2), a1 <= L1, a2 <= L2: one mode
+    of the loop over a channel whose delay varies (analysis/variable_delay.py).
+
+    Every age pair of the same lengths acts on the same state, so these matrices can be
+    switched between.  The lines shift every sample whatever is read; entries older than
+    the age read only feed the shift, so with ages = lengths this is :func:`closed_loop` of
+    delays (L1, L2), and with smaller ages the spectrum is that of delays (a1, a2) plus zero
+    eigenvalues.  Returns (A, e) as :func:`closed_loop` does; e (the rigid-body direction,
+    when no spring grounds the sides) is the same for every age pair of the same lengths."""
+    L1, L2 = (int(x) for x in lengths)
+    a1, a2 = (int(x) for x in ages)
+    if not (0 <= a1 <= L1 and 0 <= a2 <= L2):
+        raise ValueError(f"ages {ages} outside the lines' lengths {lengths}")
+    long = replace(loop, d1=L1, d2=L2)
+    L = _Layout(long)
+    A = _assemble(long, T, mode, L, plants, ages=(a1, a2))
+    return A, (None if _grounded(loop, mode) else L.rigid_body(loop.alpha))
 
 
 def controller_ports(loop: LinearLoop, T: float):
