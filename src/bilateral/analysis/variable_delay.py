@@ -50,8 +50,8 @@ SOLVER = "CLARABEL"
 MAX_STATES = 80          # the LMI's state dimension (after the rigid-body reduction)
 MAX_MODES = 121          # age pairs, e.g. [0, 10] x [0, 10]
 MAX_WORK = 400_000       # modes x states^2: about 10 s of Clarabel on this machine
-VERIFY_REL = 1e-9        # the certificate must hold with this margin relative to |P|
-CYCLE_EVALS = 20_000     # periodic patterns tried where the LMI finds nothing
+BALANCE_CLIP = 64.0      # the diagonal scaling's range (balance)
+CYCLE_EVALS = 5_000      # periodic patterns tried where the LMI finds nothing
 
 CERTIFIED = "certified"
 NOT_FOUND = "no common quadratic Lyapunov function found (not a proof of instability)"
@@ -136,30 +136,42 @@ def reduce(mats: list[np.ndarray], e: np.ndarray | None) -> list[np.ndarray]:
 def balance(mats: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
     """One diagonal similarity for all the matrices (LAPACK's balancing of sum |A_i|, powers
     of 2, so exact in floating point): positions, velocities over T and forces come to
-    comparable norms, and the LMI's conditioning with them.  Returns (D^-1 A_i D, diag D)."""
+    comparable norms, and the LMI's conditioning with them.  Clipped to [1/64, 64]: a
+    direction almost nothing reads would otherwise be scaled by 2^37, and a certificate found
+    there could not be checked in the loop's own coordinates.  Returns (D^-1 A_i D, diag D)."""
     S = sum(np.abs(A) for A in mats)
     _, (scale, _) = scipy.linalg.matrix_balance(S, permute=False, separate=True)
+    scale = np.clip(scale, 1.0 / BALANCE_CLIP, BALANCE_CLIP)
     return [A * (1.0 / scale)[:, None] * scale[None, :] for A in mats], scale
 
 
 def verify(P: np.ndarray, mats: list[np.ndarray]) -> dict:
     """The certificate checked with numpy: P > 0 and A_i' P A_i - P < 0 for every i, each
-    with a margin relative to |P|; and the decay rate it proves, sqrt(1 - min_i mu_i /
-    lambda_max(P)) per sample (mu_i: the smallest eigenvalue of P - A_i' P A_i)."""
+    beyond a bound on the rounding of the check itself (componentwise: n eps (|A|'|P||A| +
+    |P|) for the product, n eps |D| for the eigenvalues); and the decay rate it proves,
+    sqrt(1 - min_i mu_i / lambda_max(P)) per sample (mu_i: the smallest eigenvalue of P -
+    A_i' P A_i)."""
     P = 0.5 * (P + P.T)
+    n = P.shape[0]
+    eps = n * np.finfo(float).eps
     lam = np.linalg.eigvalsh(P)
     worst = -math.inf
+    slack = math.inf
     mus = []
     for A in mats:
         D = A.T @ P @ A - P
-        top = float(np.linalg.eigvalsh(0.5 * (D + D.T))[-1])
+        D = 0.5 * (D + D.T)
+        top = float(np.linalg.eigvalsh(D)[-1])
+        err = eps * (np.linalg.norm(np.abs(A).T @ np.abs(P) @ np.abs(A) + np.abs(P), 2)
+                     + np.linalg.norm(D, 2))
         worst = max(worst, top)
+        slack = min(slack, -top - err)
         mus.append(-top)
-    tol = VERIFY_REL * max(1.0, float(lam[-1]))
-    ok = bool(lam[0] > tol and worst < -tol)
+    ok = bool(lam[0] > eps * lam[-1] and slack > 0)
     rate = math.sqrt(max(0.0, 1.0 - min(mus) / float(lam[-1]))) if ok else None
     return {"ok": ok, "P_min_eig": float(lam[0]), "P_max_eig": float(lam[-1]),
-            "worst_decrease_eig": worst, "decay_rate_bound": rate}
+            "worst_decrease_eig": worst, "slack_over_rounding": slack,
+            "decay_rate_bound": rate}
 
 
 def precondition(mats: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
@@ -256,6 +268,46 @@ def find_growing_cycle(mats_by_pair: dict, max_len: int = 8, budget: int = CYCLE
     return best
 
 
+def _sizes(loop: LinearLoop, T: float, mode: str, pairs, max_age) -> tuple[int, str | None]:
+    """(states of the LMI, a refusal message or None), before anything big is built."""
+    A, e = closed_loop_ages(loop, T, mode, max_age, pairs[0])
+    n = A.shape[0] - (e is not None)
+    work = len(pairs) * n * n
+    if n > MAX_STATES or len(pairs) > MAX_MODES or work > MAX_WORK:
+        return n, (f"{len(pairs)} age pairs of {n} states (limits: {MAX_MODES} pairs, "
+                   f"{MAX_STATES} states, {MAX_WORK} pairs x states^2, about 10 s of "
+                   "solver): narrow the ranges or lower the timeout")
+    return n, None
+
+
+def certificate(loop: LinearLoop, T: float, mode: str, forward: tuple[int, int],
+                backward: tuple[int, int], max_age: tuple[int, int]) -> dict:
+    """The LMI of one mode, with the certificate in the loop's own coordinates: P_full with
+    V(x) = x' P_full x (P_full e = 0 when the rigid body is factored out), the age pairs,
+    their matrices and e, for anyone to check; plus the solver's answer and the check in
+    the coordinates it was solved in.  No size limit and no stability pre-check here."""
+    pairs = age_pairs(forward, backward, max_age)
+    mats, e = mode_matrices(loop, T, mode, pairs, max_age)
+    n = mats[0].shape[0]
+    if e is None:
+        Q = np.eye(n)
+    else:
+        basis, _ = np.linalg.qr(np.column_stack([e, np.eye(n)]))
+        Q = basis[:, 1:n]
+    red = reduce(mats, e)
+    bal, scale = balance(red)
+    pre, W = precondition(bal)
+    sol = solve_lmi(pre)
+    out = {"pairs": pairs, "mats": mats, "e": e, "solution": sol, "P_full": None,
+           "check": None}
+    if sol["P"] is not None:
+        out["check"] = verify(sol["P"], pre)
+        # z (reduced) = D y_bal, y_bal = W y_pre: V = y_pre' P y_pre, y_pre = (D W)^-1 Q' x
+        M = np.linalg.solve(scale[:, None] * W, Q.T)
+        out["P_full"] = M.T @ (0.5 * (sol["P"] + sol["P"].T)) @ M
+    return out
+
+
 def switched_mode(loop: LinearLoop, T: float, mode: str, forward: tuple[int, int],
                   backward: tuple[int, int], max_age: tuple[int, int],
                   search_cycles: bool = True) -> dict:
@@ -263,11 +315,17 @@ def switched_mode(loop: LinearLoop, T: float, mode: str, forward: tuple[int, int
     arbitrary switching of the ages within [d_min, A_max] per direction."""
     pairs = age_pairs(forward, backward, max_age)
     t0 = time.perf_counter()
+    n, refusal = _sizes(loop, T, mode, pairs, max_age)
+    out: dict = {"mode": mode, "age_pairs": len(pairs), "states": n,
+                 "rigid_body_factored_out": None, "solver": SOLVER,
+                 "worst_age_pair": None, "worst_spectral_radius": None}
+    if refusal:
+        out.update(status=REFUSED, certified=False, note=refusal)
+        out["seconds"] = time.perf_counter() - t0
+        return out
     mats, e = mode_matrices(loop, T, mode, pairs, max_age)
     red = reduce(mats, e)
-    n = red[0].shape[0]
-    out: dict = {"mode": mode, "age_pairs": len(pairs), "states": n,
-                 "rigid_body_factored_out": e is not None, "solver": SOLVER}
+    out["rigid_body_factored_out"] = e is not None
     radii = {p: float(np.max(np.abs(spectrum(A, e)))) for p, A in zip(pairs, mats, strict=True)}
     worst = max(radii, key=radii.__getitem__)
     out["worst_age_pair"] = list(worst)
@@ -280,14 +338,6 @@ def switched_mode(loop: LinearLoop, T: float, mode: str, forward: tuple[int, int
                             "channel" if within else
                             ": a constant age beyond d_max, which only losses produce and not "
                             "for ever, so not a proof")))
-        out["seconds"] = time.perf_counter() - t0
-        return out
-    work = len(pairs) * n * n
-    if n > MAX_STATES or len(pairs) > MAX_MODES or work > MAX_WORK:
-        out.update(status=REFUSED, certified=False,
-                   note=(f"{len(pairs)} age pairs of {n} states (limits: {MAX_MODES} pairs, "
-                         f"{MAX_STATES} states, {MAX_WORK} pairs x states^2): narrow the "
-                         "ranges or lower the timeout"))
         out["seconds"] = time.perf_counter() - t0
         return out
     bal, _ = balance(red)
@@ -334,16 +384,13 @@ def delays_for_ages(ages: list[int]) -> list[int]:
     s = [j - a for j, a in enumerate(ages)]
     if any(b < a for a, b in itertools.pairwise(s)):
         raise ValueError("not realisable: an age grew by more than one sample")
-    first_use: dict[int, int] = {}
+    d: list[int] = []
     for j, k in enumerate(s):
-        first_use.setdefault(k, j)
-    d = []
-    for k in range(s[0], s[-1] + 1):
-        if k in first_use:
-            d.append(first_use[k] - k)
-        else:   # skipped: arrives with the next packet that is used
-            j = min(j for j, kk in enumerate(s) if kk > k)
-            d.append(j - k)
+        if j and k == s[j - 1]:
+            continue                      # held: nothing new arrives at j
+        start = s[j - 1] + 1 if j else k
+        d.extend(j - kk for kk in range(start, k))   # skipped: arrive with packet k
+        d.append(j - k)                   # packet k arrives when it is first used
     return d
 
 
@@ -364,6 +411,32 @@ def ages_from_delays(delays: list[int], lost: list[bool] | None = None,
             if newest is None or k > newest:
                 newest = k
         out.append(None if newest is None else j - newest)
+    return out
+
+
+# A configuration stable for every constant delay pair in [0, 1] x [0, 1], in every mode, that
+# diverges when both ages repeat 0, 1, 1 (docs/network.md, "Analysis for variable delay").
+COUNTEREXAMPLE = {
+    "preset": "paper-experiment",
+    "overrides": ["period=0.022", "controller.kp=40", "controller.kv=0.07",
+                  "controller.kd=2.5", "controller.velocity=difference",
+                  "controller.filter_cutoff=null"],
+    "forward": (0, 1), "backward": (0, 1), "max_age": (1, 1),
+    "mode": "released-free",
+    # (forward age, backward age) at receiver samples j = 0, 1, 2, repeated
+    "ages": [(0, 0), (1, 1), (1, 1)],
+}
+
+
+def delay_trace(pattern: list[tuple[int, int]], repeats: int) -> dict:
+    """The periodic age pattern as per-packet delays per direction, replayable as a delay
+    trace (no losses): {"forward": [...], "backward": [...], "first_packet": {...}}; the
+    channel applies exactly the pattern's ages from the first packet's arrival on."""
+    out: dict = {"first_packet": {}}
+    for i, name in enumerate(("forward", "backward")):
+        ages = [p[i] for p in pattern] * repeats
+        out[name] = delays_for_ages(ages)
+        out["first_packet"][name] = -ages[0]
     return out
 
 
