@@ -85,17 +85,17 @@ def constant_pairs(loop: LinearLoop, T: float, forward: tuple[int, int],
     for d1 in range(forward[0], forward[1] + 1):
         for d2 in range(backward[0], backward[1] + 1):
             lp = replace(loop, d1=d1, d2=d2)
-            modes = {}
-            for m in lp.modes():
-                lim = find_limit(lp, m, T)
-                modes[m] = {"spectral_radius": lim.spectral_radius,
-                            "T_max": None if math.isinf(lim.T_max) else lim.T_max}
-            crit = min(modes, key=lambda m: (math.inf if modes[m]["T_max"] is None
-                                             else modes[m]["T_max"]))
-            tm = modes[crit]["T_max"]
-            rows.append({"forward": d1, "backward": d2, "modes": modes,
-                         "T_max": tm, "critical_mode": crit if tm is not None else None,
-                         "stable": all(is_stable(v["spectral_radius"]) for v in modes.values())})
+            lims = {m: find_limit(lp, m, T) for m in lp.modes()}
+            crit = min(lims, key=lambda m: lims[m].T_max)
+            tm = lims[crit].T_max
+            rows.append({"forward": d1, "backward": d2,
+                         "modes": {m: {"spectral_radius": lim.spectral_radius,
+                                       "T_max": None if math.isinf(lim.T_max) else lim.T_max}
+                                   for m, lim in lims.items()},
+                         "T_max": None if math.isinf(tm) else tm,
+                         "critical_mode": None if math.isinf(tm) else crit,
+                         "stable": all(is_stable(lim.spectral_radius)
+                                       for lim in lims.values())})
     return rows
 
 
