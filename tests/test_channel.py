@@ -338,3 +338,23 @@ def test_the_gate_checks_every_constant_pair_the_channel_can_hold():
     assert "losses and switching: `bilateral analyze`" in ok.message
     r = run_cli("analyze", "paper-experiment", "--no-validate")     # no channel: no word
     assert "channel can hold" not in r.stdout
+
+
+def test_analyze_reports_the_channel_both_conditions():
+    """`bilateral analyze` with a channel: every constant pair and the switched-system check
+    (tests/test_variable_delay.py checks the analysis itself)."""
+    sets = ["channel.timeout=0.003", "channel.forward.delay.type=uniform",
+            "channel.forward.delay.max=1", "channel.backward.delay.type=uniform",
+            "channel.backward.delay.max=1"]
+    args = [x for s in sets for x in ("--set", s)]
+    r = run_cli("analyze", "paper-experiment", "--no-validate", "--no-absolute", *args,
+                "--json", check_rc=0)
+    import json
+    net = json.loads(r.stdout)["network"]
+    assert [(p["forward"], p["backward"]) for p in net["constant_pairs"]] == [
+        (0, 0), (0, 1), (1, 0), (1, 1)]
+    assert net["necessary_holds"] and net["certified"]
+    text = run_cli("analyze", "paper-experiment", "--no-validate", "--no-absolute", *args,
+                   check_rc=0).stdout
+    assert "variable delay: forward 0..1, backward 0..1" in text
+    assert "STABLE under this channel" in text

@@ -294,3 +294,75 @@ def test_too_large_is_refused():
     assert out["status"] == variable_delay.REFUSED and "narrow" in out["note"]
     with pytest.raises(ValueError):
         variable_delay.report(loop, T, (0, 3), (0, 3), (2, 3))
+
+
+# ---- the same in the full simulation (the channel model, quantisation, saturation) --------
+
+
+def _full_sim(cfg, channel):
+    from bilateral import config as config_mod
+    from bilateral import record, sim
+
+    d = cfg.to_dict()
+    if channel is not None:
+        d["channel"] = channel
+    rows = sim.run(config_mod.load_dict(d))
+    e = rows[:, record.index("q", "slave")] - cfg.controller.alpha * rows[:, record.index(
+        "q", "master")]
+    sat = np.mean(np.abs(rows[:, record.index("command", "slave")]) >= 0.999 * 5.0)
+    return rows, e, sat
+
+
+def test_the_counterexample_diverges_in_the_full_simulation_too():
+    """Its delay trace replayed by the loop's own channel model: the ages the record shows
+    are the pattern's, and the loop grows into saturation; the same loop with either
+    constant pair of the range decays."""
+    from bilateral import config as config_mod
+    from bilateral import record
+    from bilateral.analysis import stability
+
+    c = variable_delay.COUNTEREXAMPLE
+    base = config_mod.load(c["preset"], [*c["overrides"], "duration=20",
+                                         "limits.position=null", "limits.velocity=null",
+                                         "limits.command=null", "limits.tracking_error=null"])
+    cfg, _ = stability.mode_config(base, c["mode"])
+    tr = variable_delay.delay_trace(c["ages"], 300)
+    switching = {"timeout": 0.05,
+                 "forward": {"delay": {"type": "trace", "samples": tr["forward"]}},
+                 "backward": {"delay": {"type": "trace", "samples": tr["backward"]}}}
+    rows, e, sat = _full_sim(cfg, switching)
+    ages = list(zip(rows[:30, record.index("delay_forward")].astype(int).tolist(),
+                    rows[:30, record.index("delay_backward")].astype(int).tolist(),
+                    strict=True))
+    assert ages == list(c["ages"]) * 10
+    assert sat > 0.2
+    first, last = np.std(e[:50]), np.std(e[-50:])
+    assert last > 0.5 * first
+    for d in (0, 1):
+        const = {"timeout": 0.05, "forward": {"delay": {"type": "trace", "samples": [d]}},
+                 "backward": {"delay": {"type": "trace", "samples": [d]}}}
+        _, e, sat = _full_sim(cfg, const)
+        assert sat < 0.01 and np.std(e[-50:]) < 0.2 * np.std(e[:50]), d
+
+
+@pytest.mark.slow
+def test_a_certified_channel_stays_bounded_in_a_long_random_delay_simulation():
+    """The rig at 3 ms with uniform delays in [0, 1] each way (certified in every mode):
+    120 s of the full simulation with its three pushes, random delays drawn by the channel
+    model: no fault, and after the pushes the motion dies out."""
+    from bilateral import config as config_mod
+    from bilateral import record
+
+    cfg = config_mod.load("paper-experiment", ["duration=120"])
+    rep = variable_delay.report(cfg, cfg.period, (0, 1), (0, 1), (1, 1))
+    assert rep["certified"]
+    ch = {"timeout": 0.01,
+          "forward": {"delay": {"type": "uniform", "min": 0, "max": 1}},
+          "backward": {"delay": {"type": "uniform", "min": 0, "max": 1}}}
+    rows, _, _ = _full_sim(cfg, ch)
+    assert (rows[:, record.index("fault")] == 0).all()
+    a = rows[:, record.index("delay_forward")]
+    assert 0.3 < a.mean() < 0.7                 # the delays did switch, about evenly
+    v = np.abs(rows[:, record.index("v", "slave")])
+    t = rows[:, record.index("t")]
+    assert v[t > 110].max() < 0.01 * v.max()

@@ -176,6 +176,26 @@ def nonlinear_check(cfg: Config, mode: str, T: float, rho: float) -> dict:
             "first_rms": first, "last_rms": last, "growth": growth}
 
 
+def network(cfg: Config) -> dict | None:
+    """The channel's variable delay (analysis/variable_delay.py): every constant pair of the
+    delays it can hold, and arbitrary switching of the ages up to the timeout where it loses
+    packets (up to its longest delay where it does not); None without a channel model or
+    with constant delays and no losses."""
+    from ..config.schema import channel_max_age
+    from . import variable_delay
+    from .gate import channel_ages
+
+    if cfg.channel is None:
+        return None
+    fwd, bwd, _ = channel_ages(cfg)
+    top = channel_max_age(cfg.channel.timeout, cfg.period)
+    ages = tuple(top if one.loss.type != "none" else hi
+                 for one, (_, hi) in ((cfg.channel.forward, fwd), (cfg.channel.backward, bwd)))
+    if fwd[0] == fwd[1] == ages[0] and bwd[0] == bwd[1] == ages[1]:
+        return None     # the constant delays the exact analysis above has
+    return variable_delay.report(cfg, cfg.period, fwd, bwd, (ages[0], ages[1]))
+
+
 def analyze(cfg: Config, validate: bool = True, absolute: bool = True) -> dict:
     """The full report as one JSON-ready dict; ``absolute``: with Llewellyn's criterion on the
     two-port (``two_port.report``), its limit and, where it fails, a counterexample."""
@@ -201,6 +221,7 @@ def analyze(cfg: Config, validate: bool = True, absolute: bool = True) -> dict:
         "verdict": g.message,
         "exact_assumptions": list(ASSUMPTIONS_EXACT),
         "absolute": two_port.report(cfg) if absolute else None,
+        "network": network(cfg),
         "validation": None,
     }
     if validate and math.isfinite(g.T_max) and g.T_max > 0:

@@ -207,6 +207,10 @@ def _print_analysis(cfg, r: dict) -> None:
         p(f"      - {a}")
     if r.get("absolute"):
         _print_absolute(cfg, r["absolute"])
+    if r.get("network"):
+        from ..analysis import variable_delay
+        for line in variable_delay.format_lines(r["network"]):
+            p(f"  {line}")
     p(f"  verdict: {'STABLE' if r['stable'] else 'UNSTABLE'}: {r['verdict']}")
     if r.get("validation"):
         p(f"  validation, full nonlinear simulation in mode {r['critical_mode']} "
