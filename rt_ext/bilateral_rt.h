@@ -280,7 +280,11 @@ typedef struct {
     int flush_tiny; /* apply bl_flush to the states (on except in the benchmark) */
     uint64_t seed;
     bl_controller_params ctl;
-    int has_channel;              /* 0: the constant delays d1, d2 as they are */
+    int has_channel; /* 0: the constant delays d1, d2 as they are */
+    /* channel.jitter (sim.h): with the simulated plant in lock-step, period k lasts
+     * substeps + j[k] sub-steps, j[k] uniform in [-jitter_sub, jitter_sub] (< substeps); the
+     * controller still takes it for T.  0: every period is T */
+    int jitter_sub;
     bl_channel_params channel[2]; /* [BL_MASTER] carries the master's samples to the slave */
     bl_plant_params plant[2];
     bl_sensor_params sensor;
@@ -369,6 +373,8 @@ typedef struct {
     int released[2]; /* the operator has let go of this side (from the sample on) */
     bl_plant_joint joint[2][BL_MAX_JOINTS];
     double fsub[BL_MAX_SUBSTEPS]; /* exogenous force at each sub-step midpoint of a period */
+    bl_rng jitter_rng;            /* channel.jitter's stream */
+    double dt;                    /* how long the last period bl_sim_period ran lasted */
 } bl_sim;
 
 struct bl_loop;
@@ -412,6 +418,7 @@ typedef struct bl_loop {
     bl_params p;
     bl_driver drv;
     uint64_t k; /* periods done */
+    double t;   /* the sample time of period k: k T, or the sum of the jittered periods */
     bl_sim sim; /* the simulated plant (the sim driver's world; unused with a bus) */
     /* safety: written by the thread running the loop; fault_external, zero_command and the
      * requests by the real-time runner (rt.c) just before bl_loop_period, or between

@@ -49,7 +49,10 @@ int bl_loop_init(bl_loop *L, const bl_params *p, const double *profile_t, const 
     double *m;
     memset(L, 0, sizeof *L);
     if (p->n_joints < 1 || p->n_joints > BL_MAX_JOINTS || p->substeps < 1 ||
-        p->substeps > BL_MAX_SUBSTEPS || p->ctl.d1 < 0 || p->ctl.d2 < 0 || p->profile.n < 0)
+        p->substeps > BL_MAX_SUBSTEPS || p->ctl.d1 < 0 || p->ctl.d2 < 0 || p->profile.n < 0 ||
+        p->jitter_sub < 0 ||
+        (p->jitter_sub > 0 &&
+         (p->jitter_sub >= p->substeps || p->substeps + p->jitter_sub > BL_MAX_SUBSTEPS)))
         return -1;
     int len[2] = {p->ctl.d1 + 1, p->ctl.d2 + 1}, side;
     if (p->has_channel) {
@@ -138,6 +141,7 @@ void bl_loop_reset(bl_loop *L)
     const bl_params *p = &L->p;
     int side;
     L->k = 0;
+    L->t = 0.0;
     L->fault_latched = L->fault_active = L->fault_external = L->fault_write = 0;
     L->tracking_count = 0;
     L->reset_pending = L->zero_command = L->inject_nan = 0;
@@ -239,7 +243,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
 {
     const bl_params *p = &L->p;
     const int n = p->n_joints;
-    double t = (double)L->k * p->period;
+    /* k T exactly unless the periods jitter (a running sum would round differently) */
+    double t = p->jitter_sub > 0 ? L->t : (double)L->k * p->period;
     uint32_t active, drv = L->fault_write, chan = 0;
     int side, j, hold, lost = 0, held = L->fault_latched || L->zero_command;
     double q[2][BL_MAX_JOINTS], v[2][BL_MAX_JOINTS]; /* this period's measurements */
@@ -386,6 +391,7 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
         sim_write(&L->drv, L, t);
     else if (L->drv.write(&L->drv, L, t))
         L->fault_write = BL_FAULT_DRIVER;
+    L->t = t + (L->drv.write == sim_write ? L->sim.dt : p->period);
     L->k++;
 }
 

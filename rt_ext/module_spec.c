@@ -162,6 +162,7 @@ static const spec_field fields[] = {
     SPEC_D("engage_periods", engage_periods, -ANY, ANY),
     SPEC_D("engage_step_max", engage_step_max, -ANY, ANY),
     SPEC_I("has_channel", has_channel, 0, 1),
+    SPEC_I("jitter_sub", jitter_sub, 0, BL_MAX_SUBSTEPS),
 #define SPEC_CHANNEL(dir, i)                                                                       \
     SPEC_I("chan_" dir "_delay_type", channel[i].delay_type, BL_CHAN_DELAY_CONSTANT,               \
            BL_CHAN_DELAY_TRACE),                                                                   \

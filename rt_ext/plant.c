@@ -263,6 +263,9 @@ void bl_sim_reset(bl_sim *s, const bl_params *p)
             bl_rng_seed(&s->joint[side][j].rng, p->seed, (uint64_t)(side * BL_MAX_JOINTS + j));
         }
     }
+    /* stream 96: apart from the sensors' (side x joint) and the channel's (64..67) */
+    bl_rng_seed(&s->jitter_rng, p->seed, 96u);
+    s->dt = p->period;
 }
 
 /* The twin (reference.py) derives the same values the same way.  RT-safe. */

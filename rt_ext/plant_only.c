@@ -21,6 +21,8 @@ int bl_plant_only_init(bl_plant_only *P, const bl_params *p, const double *profi
         p->substeps > BL_MAX_SUBSTEPS || p->profile.n < 0)
         return -1;
     P->p = *p;
+    P->p.jitter_sub = 0; /* a drive's plant runs on its own clock (the config keeps jitter to
+                          * driver sim) */
     bl_params_derive(&P->p);
     P->p.profile.t = P->p.profile.f = NULL;
     if (p->profile.n > 0) {

@@ -358,3 +358,56 @@ def test_analyze_reports_the_channel_both_conditions():
                    check_rc=0).stdout
     assert "variable delay: forward 0..1, backward 0..1" in text
     assert "STABLE under this channel" in text
+
+
+# ---- sampling jitter ---------------------------------------------------------------------
+
+
+def test_jittered_periods_are_whole_substeps_uniform_and_the_twins():
+    cfg = cfg_with({"jitter": 0.0006}, duration=30.0)        # T 3 ms, 10 sub-steps of 0.3 ms
+    c = sim.run(cfg, "c")
+    short = cfg_with({"jitter": 0.0006}, duration=2.0)
+    np.testing.assert_array_equal(sim.run(short, "c"), sim.run(short, "python"))
+    dt = np.diff(col(c, "t"))
+    steps = np.rint(dt / 0.0003).astype(int)
+    np.testing.assert_allclose(dt, steps * 0.0003, rtol=0, atol=1e-12)
+    values, counts = np.unique(steps, return_counts=True)
+    assert values.tolist() == [8, 9, 10, 11, 12]
+    # uniform: each count within 5 sigma of n/5
+    n = len(dt)
+    assert (np.abs(counts - n / 5) < 5 * math.sqrt(n * 0.2 * 0.8)).all(), counts
+
+
+def test_the_plant_integrates_over_the_jittered_time():
+    """No controller (all gains 0), the slave launched at 2 rad/s and left alone: its
+    position at every recorded sample time is the motor's analytic free response
+    q0 + v0 tau (1 - exp(-t / tau)) at that time, not at k T."""
+    d = cfg_with({"jitter": 0.0009}, duration=3.0).to_dict()
+    d["controller"].update(kp=0.0, kv=0.0, kd=0.0, pe=0.0)
+    d["plant"]["slave"] = {"gain": 19.34, "time_constant": 1.217, "v0": 2.0}
+    d["operator"]["force"] = {"type": "none"}
+    d["environment"] = {"substeps": 10}
+    d["rt"]["engage_time"] = 0.0
+    cfg = config.load_dict(d)
+    rows = sim.run(cfg)
+    t = col(rows, "t")
+    assert np.std(np.diff(t)) > 1e-4                     # it did jitter
+    tau = 1.217
+    want = 2.0 * tau * (1.0 - np.exp(-t / tau))
+    np.testing.assert_allclose(col(rows, "q", "slave"), want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("sets,needle", [
+    ({"jitter": 0.0001}, "raise environment.substeps"),
+    ({"jitter": 0.003}, "must be below the period"),
+    ({"jitter": 0.0029}, "at most 9"),
+])
+def test_bad_jitter_is_one_line_exit_2(tmp_path, sets, needle):
+    import yaml
+    d = config.load("paper-experiment").to_dict()
+    d["channel"] = sets
+    p = tmp_path / "j.yaml"
+    p.write_text(yaml.safe_dump(d))
+    r = run_cli("analyze", str(p), "--no-validate")
+    assert r.returncode == 2 and needle in r.stderr and "channel.jitter" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

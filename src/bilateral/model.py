@@ -16,7 +16,7 @@ from scipy.linalg import expm
 
 from . import _rt
 from .config import Config
-from .config.schema import channel_max_age
+from .config.schema import channel_max_age, jitter_substeps
 from .errors import BadInput
 
 
@@ -211,7 +211,9 @@ def channel_spec(cfg: Config) -> dict:
     """The loop spec's channel keys (rt_ext/channel.c): has_channel 0 without a channel
     section, the constant delays then being d1, d2 as before."""
     ch = cfg.channel
-    out: dict = {"has_channel": int(ch is not None)}
+    out: dict = {"has_channel": int(ch is not None),
+                 "jitter_sub": (0 if ch is None else
+                                jitter_substeps(ch.jitter, cfg.period, cfg.environment.substeps))}
     delays = (cfg.controller.delay.forward, cfg.controller.delay.backward)
     for key, i in (("fwd", 0), ("bwd", 1)):
         if ch is None:

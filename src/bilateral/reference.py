@@ -178,6 +178,19 @@ class Side:
             m["force_v"] = f_ext
         return m
 
+    def advance_subs(self, j: int, fsub: list[float], u: float, n: int):
+        """Hold u for n sub-steps, the force table at each one's midpoint (rt_ext/sim.h,
+        bl_sim_jittered; plant.c bl_plant_advance_sub)."""
+        u = wire_command(u)
+        has_profile = bool(self.p["has_profile"]) and not self.released
+        sub = self.sub_rel if self.released else self.sub
+        q, v = self.q[j], self.v[j]
+        for s in range(n):
+            mode = int(self.in_contact(q))
+            f = fsub[s] if has_profile else 0.0
+            q, v = _apply(sub[mode], q, v, self._input(mode, u, f), self.sp["flush_tiny"])
+        self.q[j], self.v[j] = q, v
+
     def _input(self, mode: int, u: float, f: float) -> float:
         # in contact the wall adds K_e q_w; its -K_e q part sits in the contact matrices
         return u + f + self.p["wall_k"] * self.p["wall_q"] if mode else u + f
@@ -446,6 +459,8 @@ class Loop:
             self.channels = None
             self.lines = [DelayLine(s["d1"] + 1, n), DelayLine(s["d2"] + 1, n)]
         self.age = [s["d1"], s["d2"]]
+        self.t = 0.0
+        self.jitter_rng = Rng(seed, 96)     # stream 96 (plant.c bl_sim_reset)
         self.applied = [[0.0] * n for _ in range(2)]   # what the drives applied last period
         self.profile = Profile(s["profile_t"], s["profile_f"])
         self.fault_latched = self.fault_active = 0
@@ -477,7 +492,8 @@ class Loop:
         """read -> update -> write for one sample, filling one record row."""
         s, n = self.spec, self.n
         T = s["period"]
-        t = float(self.k) * T
+        # k T exactly unless the periods jitter (rt_ext/loop.c)
+        t = self.t if s["jitter_sub"] > 0 else float(self.k) * T
         H = len(record.HEADER)
         J = len(record.JOINT)
         col = {f: i for i, f in enumerate(record.JOINT)}
@@ -630,6 +646,17 @@ class Loop:
 
         # the simulated plant integrates over the period
         substeps = s["substeps"]
+        if s["jitter_sub"] > 0:     # rt_ext/sim.h bl_sim_jittered
+            h = T / float(substeps)
+            span = 2 * s["jitter_sub"] + 1
+            nsub = substeps - s["jitter_sub"] + (((self.jitter_rng.next() >> 32) * span) >> 32)
+            fsub = [self.profile(t + (float(k) + 0.5) * h) for k in range(nsub)]
+            for i, side in enumerate(self.sides):
+                for j in range(n):
+                    side.advance_subs(j, fsub, applied[i][j], nsub)
+            self.t = t + float(nsub) * h
+            self.k += 1
+            return
         constant = self.profile.constant_on(t, t + T, f_now)
         if constant:
             fsub = [f_now]

@@ -30,11 +30,14 @@ from .schema import (
     MAX_CHANNEL_AGE,
     MAX_CHANNEL_TRACE,
     MAX_CHANNEL_TRACE_BYTES,
+    SUBSTEPS_RANGE,
     Channel,
     ChannelDelay,
     ChannelDirection,
     ChannelLoss,
+    Config,
     channel_max_age,
+    jitter_substeps,
 )
 from .validators import _Check
 
@@ -43,7 +46,9 @@ _UNIT_S = {"s": 1.0, "ms": 1e-3}
 
 def _channel(c: _Check, path: Key, v: Any, period: float, delays: tuple[int, int],
              source: str) -> Channel:
-    m = c.mapping(path, v, ("timeout", "forward", "backward"))
+    m = c.mapping(path, v, ("timeout", "forward", "backward", "jitter"))
+    jitter = c.number(path + ("jitter",), m.get("jitter", 0.0), ge=0, lt=period,
+                      lt_what=f"the period ({period:g} s)", unit=" s")
     timeout = c.number(path + ("timeout",), m.get("timeout", DEFAULT_CHANNEL_TIMEOUT), gt=0,
                        hi=MAX_CHANNEL_AGE * period, unit=" s")
     max_age = channel_max_age(timeout, period)
@@ -57,7 +62,30 @@ def _channel(c: _Check, path: Key, v: Any, period: float, delays: tuple[int, int
                    f"channel.timeout {timeout:g} s is {max_age} samples, shorter than the "
                    f"{name} delay of up to {longest} samples: every packet would time out")
         dirs.append(one)
-    return Channel(timeout=timeout, forward=dirs[0], backward=dirs[1])
+    return Channel(timeout=timeout, forward=dirs[0], backward=dirs[1], jitter=jitter)
+
+
+def _check_jitter(c: _Check, cfg: Config) -> None:
+    """channel.jitter against the plant's sub-step and the driver, once both are known."""
+    ch = cfg.channel
+    if ch is None or ch.jitter == 0.0:
+        return
+    path = ("channel", "jitter")
+    if cfg.driver != "sim":
+        c.fail(path, f"needs driver: sim (the simulated plant in lock-step); with driver "
+               f"{cfg.driver!r} the drives keep their own clock")
+    n = cfg.environment.substeps
+    h = cfg.period / n
+    j = jitter_substeps(ch.jitter, cfg.period, n)
+    if j == 0:
+        c.fail(path, f"{ch.jitter:g} s is below half the plant's sub-step period / "
+               f"environment.substeps = {h:g} s; raise environment.substeps")
+    if j >= n:
+        c.fail(path, f"{ch.jitter:g} s is {j} sub-steps of {h:g} s; at most {n - 1} (a "
+               "period must last at least one)")
+    if n + j > SUBSTEPS_RANGE[1]:
+        c.fail(path, f"environment.substeps {n} + the jitter's {j} sub-steps is over "
+               f"{SUBSTEPS_RANGE[1]}")
 
 
 def _direction(c: _Check, path: Key, v: Any, period: float, source: str) -> ChannelDirection:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .channel_checks import _channel
+from .channel_checks import _channel, _check_jitter
 from .messages import _got
 from .origins import Key
 from .rig_checks import _can, _check_can, _check_ethercat, _ethercat, _limits, _realtime
@@ -108,6 +108,7 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         source=source,
     )
     _check_multisine(c, cfg)
+    _check_jitter(c, cfg)
     if cfg.driver == "can":
         _check_can(c, cfg)
     elif cfg.driver == "ethercat":

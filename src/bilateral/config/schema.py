@@ -499,6 +499,11 @@ MAX_CHANNEL_TRACE_BYTES = 4_000_000   # of its CSV file
 DEFAULT_CHANNEL_TIMEOUT = 0.1         # s
 
 
+def jitter_substeps(jitter: float, period: float, substeps: int) -> int:
+    """channel.jitter in the plant's sub-steps h = period / substeps (rt_ext/sim.h)."""
+    return round(jitter / (period / substeps))
+
+
 def channel_max_age(timeout: float, period: float) -> int:
     """The oldest sample, in periods, a receiver may still use: whole periods within the
     timeout (what rt_ext/channel.c gets as max_age)."""
@@ -562,6 +567,9 @@ class Channel:
     timeout: float = DEFAULT_CHANNEL_TIMEOUT
     forward: ChannelDirection = field(default_factory=ChannelDirection)    # master -> slave
     backward: ChannelDirection = field(default_factory=ChannelDirection)   # slave -> master
+    # s: each period lasts T + a uniform jitter in [-jitter, jitter], in whole plant sub-steps
+    # (simulated plant, lock-step); the controller still takes it for T
+    jitter: float = 0.0
 
 
 @dataclass(frozen=True)
