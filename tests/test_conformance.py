@@ -121,14 +121,38 @@ def configs(draw):
         "counts_per_rev": st.integers(16, 20000), "register_bits": st.integers(8, 32)})))
     fs = draw(st.one_of(st.none(), st.fixed_dictionaries({
         "sensitivity": _finite(0.1, 10), "arm": _finite(0.01, 1), "noise_std": _finite(0, 0.5)})))
+    substeps = draw(st.integers(1, 30))
+    ctl["passivity"] = draw(st.sampled_from(["none", "observer", "tdpa"]))
+    channel = None
+    if draw(st.booleans()):
+        d_lo = draw(st.integers(0, 3))
+
+        def direction():
+            kind = draw(st.sampled_from(["constant", "uniform", "trace"]))
+            delay = ({"type": "constant"} if kind == "constant" else
+                     {"type": "uniform", "min": d_lo, "max": d_lo + draw(st.integers(0, 4))}
+                     if kind == "uniform" else
+                     {"type": "trace", "samples": draw(st.lists(st.integers(0, 7),
+                                                                min_size=1, max_size=9))})
+            loss = draw(st.sampled_from([
+                {"type": "none"}, {"type": "bernoulli", "rate": draw(_finite(0, 0.5))},
+                {"type": "gilbert-elliott", "p_good_bad": draw(_finite(0, 0.3)),
+                 "p_bad_good": draw(_finite(0.05, 1)), "loss_good": draw(_finite(0, 0.1)),
+                 "loss_bad": draw(_finite(0.3, 1))}]))
+            return {"delay": delay, "loss": loss}
+
+        jitter = draw(st.integers(0, max(0, substeps - 1))) * period / substeps
+        channel = {"timeout": 12 * period, "forward": direction(), "backward": direction(),
+                   "jitter": jitter}
     return config.load_dict({
+        **({"channel": channel} if channel else {}),
         "name": "random", "period": period, "duration": 300 * period,
         "joints": draw(st.integers(1, 3)), "seed": draw(st.integers(0, 2**64 - 1)),
         "controller": ctl, "plant": {"master": plant(), "slave": plant()},
         "operator": {"stiffness": draw(_finite(0, 50)), "damping": draw(_finite(0, 5)),
                      "force": force,
                      "release": draw(st.one_of(st.none(), _finite(0, 300 * period)))},
-        "environment": {"wall": wall, "substeps": draw(st.integers(1, 30))},
+        "environment": {"wall": wall, "substeps": substeps},
         "sensors": {"encoder": enc, "force": fs},
         # low enough that some runs fault: the safe state must match too
         "limits": {"position": draw(st.one_of(st.none(), _finite(0.05, 5))),
