@@ -414,6 +414,23 @@ typedef struct bl_driver {
     int (*recover)(struct bl_driver *d, struct bl_loop *L);
 } bl_driver;
 
+/* ---- link (link.c) ---- */
+/* With bl_loop.link (NULL: both sides in this process) the loop runs one side; link.h has the
+ * rest.  bl_link_period replaces the channel step: after bl_controller_measure it sends this
+ * side's sample, takes the peer's, sets the ages and puts the far sample in use into the far
+ * line and the record; it returns BL_FAULT_CHANNEL when that sample is too old.  RT-safe.
+ * The peer's own fault causes (sent in its datagrams) are ORed into this side's: all of them
+ * in real time; in lock-step only those this process cannot compute itself, because it runs
+ * the peer's safety checks on the peer's sample (BL_LINK_PEER_LOCKSTEP). */
+struct bl_link;
+#define BL_LINK_PEER_LOCKSTEP                                                                      \
+    (BL_FAULT_OVERRUN | BL_FAULT_HEARTBEAT | BL_FAULT_ESTOP | BL_FAULT_PERIOD | BL_FAULT_DRIVER |  \
+     BL_FAULT_STALL)
+uint32_t bl_link_period(struct bl_loop *L, double q[2][BL_MAX_JOINTS], double v[2][BL_MAX_JOINTS],
+                        double *rec);
+void bl_link_free(struct bl_link *lk);  /* Not RT-safe */
+void bl_link_reset(struct bl_link *lk); /* Not RT-safe */
+
 typedef struct bl_loop {
     bl_params p;
     bl_driver drv;
@@ -489,7 +506,8 @@ typedef struct bl_loop {
     double applied[2][BL_MAX_JOINTS];
     bl_measurement meas[2][BL_MAX_JOINTS];
     double command[2][BL_MAX_JOINTS];
-    double *storage; /* one allocation for the delay lines and the profile copy */
+    double *storage;      /* one allocation for the delay lines and the profile copy */
+    struct bl_link *link; /* NULL: both sides here; else this process runs link->side only */
 } bl_loop;
 
 /* The plant alone, without controller, channel or safety: what the drive emulators run

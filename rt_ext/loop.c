@@ -9,6 +9,7 @@
 #include <string.h>
 
 #include "bilateral_rt.h"
+#include "link.h"
 #include "sim.h"
 
 /* ---- the simulated-plant driver --------------------------------------------------------- */
@@ -160,6 +161,8 @@ void bl_loop_reset(bl_loop *L)
             bl_channel_reset(&p->channel[side], &L->chan[side], p->seed, side);
         L->age[side] = side == BL_MASTER ? p->ctl.d1 : p->ctl.d2;
     }
+    if (L->link)
+        bl_link_reset(L->link);
     bl_sim_reset(&L->sim, p);
 }
 
@@ -170,6 +173,8 @@ void bl_loop_free(bl_loop *L)
     L->storage = NULL;
     free(L->chan_storage);
     L->chan_storage = NULL;
+    bl_link_free(L->link);
+    L->link = NULL;
 }
 
 /* ---- safety ----------------------------------------------------------------------------- */
@@ -191,14 +196,15 @@ void bl_loop_request_reset(bl_loop *L)
  * columns).  Tracking keeps its counter here, and only while the loop commands: `held` (zero
  * command since the last period) means no tracking is being attempted, so an error then is
  * no fault of the coupling and must not build one up.  RT-safe. */
-uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
+static inline __attribute__((always_inline)) uint32_t
+safety_sides(bl_loop *L, const double *rec, int held, int lo, int hi, int check_tracking)
 {
     const bl_params *p = &L->p;
     const bl_limits *lim = &p->limits;
     const int n = p->n_joints;
     uint32_t a = 0;
     int side, j, tracking = 0;
-    for (side = 0; side < 2; side++) {
+    for (side = lo; side < hi; side++) {
         for (j = 0; j < n; j++) {
             const double *r = rec + BL_JCOL(side, j, n, 0);
             double q = r[BL_J_Q_MEAS], v = r[BL_J_V_EST], tau = r[BL_J_TAU];
@@ -212,7 +218,9 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
                 a |= BL_FAULT_COMMAND;
         }
     }
-    if (held) {
+    if (!check_tracking) {
+        /* the slave's check: its own process makes it */
+    } else if (held) {
         L->tracking_count = 0;
     } else if (lim->tracking > 0.0) {
         /* against what the slave has of the master: alpha q_m[k - age] */
@@ -234,6 +242,22 @@ uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
     return a;
 }
 
+uint32_t bl_safety_check(bl_loop *L, const double *rec, int held)
+{
+    return safety_sides(L, rec, held, 0, 2, 1);
+}
+
+/* With a link: lock-step checks both sides (it has every input the peer has, and so the
+ * in-process fault word); real time only its own (the peer's causes come in its datagrams).
+ * RT-safe. */
+static uint32_t link_safety(bl_loop *L, const double *rec, int held)
+{
+    const bl_link *lk = L->link;
+    if (lk->lockstep)
+        return safety_sides(L, rec, held, 0, 2, 1);
+    return safety_sides(L, rec, held, lk->side, lk->side + 1, lk->side == BL_SLAVE);
+}
+
 /* ---- the period ------------------------------------------------------------------------- */
 
 /* read -> update -> safety -> write, and the sample record.  rec must hold BL_STRIDE(n)
@@ -248,8 +272,10 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     uint32_t active, drv = L->fault_write, chan = 0;
     int side, j, hold, lost = 0, held = L->fault_latched || L->zero_command;
     double q[2][BL_MAX_JOINTS], v[2][BL_MAX_JOINTS]; /* this period's measurements */
-    /* the offset follows the sides while nothing is commanded, and at the start */
-    int capture = p->engage_periods > 0.0 && (held || L->k == 0);
+    bl_link *lk = L->link;
+    /* the offset follows the sides while nothing is commanded, and at the start (with a
+     * link: until the far side's first sample has come) */
+    int capture = p->engage_periods > 0.0 && (held || L->k == 0 || (lk && !lk->have));
 
     rec[BL_F_K] = (double)L->k;
     rec[BL_F_T] = t;
@@ -270,7 +296,12 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     }
     bl_controller_measure(p, L->ctl, L->line, (const bl_measurement(*)[BL_MAX_JOINTS])L->meas, q, v,
                           rec);
-    if (p->has_channel) {
+    if (lk) {
+        /* one side here, the other's samples from the peer (link.c) */
+        chan = bl_link_period(L, q, v, rec);
+        if (!lk->have)
+            held = 1; /* nothing of the far side yet: zero command, as if held */
+    } else if (p->has_channel) {
         /* what each side has of the other's samples this period; an age past max_age is
          * the link gone silent: read the oldest sample the line holds, and fault */
         for (side = 0; side < 2; side++) {
@@ -289,7 +320,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
         rec[BL_F_AGE_FORWARD] = (double)(L->k < (uint64_t)p->ctl.d1 ? L->k : (uint64_t)p->ctl.d1);
         rec[BL_F_AGE_BACKWARD] = (double)(L->k < (uint64_t)p->ctl.d2 ? L->k : (uint64_t)p->ctl.d2);
     }
-    rec[BL_F_LOST] = (double)lost;
+    if (!lk)
+        rec[BL_F_LOST] = (double)lost;
     if (capture) {
         for (j = 0; j < n; j++)
             L->offset[j] = q[BL_SLAVE][j] - p->ctl.alpha * q[BL_MASTER][j];
@@ -316,7 +348,13 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
                          (const double(*)[BL_MAX_JOINTS])v,
                          (const double(*)[BL_MAX_JOINTS])L->applied, L->offset, L->command, rec);
 
-    active = L->fault_external | drv | chan | bl_safety_check(L, rec, held);
+    active = L->fault_external | drv | chan |
+             (lk ? link_safety(L, rec, held) : bl_safety_check(L, rec, held));
+    if (lk) {
+        /* ours go to the peer with the next datagram; the peer's join ours */
+        lk->own_causes = active;
+        active |= lk->peer_causes & (lk->lockstep ? (uint32_t)BL_LINK_PEER_LOCKSTEP : ~0u);
+    }
     if (L->reset_pending > 0) {
         if (!L->fault_latched || (active & ~(uint32_t)BL_FAULT_DRIVER)) {
             /* nothing to reset, or a cause the drives cannot remove is still there: refused */
@@ -335,7 +373,7 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     }
     L->fault_latched |= active;
     L->fault_active = active;
-    hold = L->fault_latched || L->zero_command;
+    hold = L->fault_latched || L->zero_command || (lk && !lk->have);
     if (capture && !hold) {
         /* the coupling takes over from here: blend the offset out over engage_periods, or
          * longer where its peak rate would exceed BL_ENGAGE_RATE engage_step_max */
@@ -354,10 +392,11 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
     } else if (hold) {
         L->engaging = 0;
     }
-    L->state = L->fault_latched  ? BL_STATE_FAULT
-               : L->zero_command ? BL_STATE_STOPPING
-               : L->engaging     ? BL_STATE_ENGAGING
-                                 : BL_STATE_RUNNING;
+    L->state = L->fault_latched    ? BL_STATE_FAULT
+               : L->zero_command   ? BL_STATE_STOPPING
+               : (lk && !lk->have) ? BL_STATE_ARMED /* waiting for the far side */
+               : L->engaging       ? BL_STATE_ENGAGING
+                                   : BL_STATE_RUNNING;
     rec[BL_F_FAULT] = (double)L->fault_latched;
     rec[BL_F_STATE] = (double)L->state;
 
@@ -379,6 +418,18 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
             L->applied[side][j] = bl_wire_command(
                 p->ctl.actuation == BL_ACT_NEXT_SAMPLE ? c->u_prev : L->command[side][j]);
             c->u_prev = L->command[side][j];
+            if (lk && side != lk->side) {
+                /* not our drive: nothing is applied to it here, and what we know of it is
+                 * the sample we hold (link.c put it in q_meas, v_est, f_meas) */
+                L->applied[side][j] = 0.0;
+                r[BL_J_Q] = r[BL_J_Q_MEAS];
+                r[BL_J_V] = r[BL_J_V_EST];
+                r[BL_J_ENC_REG] = 0.0;
+                r[BL_J_APPLIED] = 0.0;
+                r[BL_J_F_EXT] = r[BL_J_F_MEAS];
+                r[BL_J_F_STAR] = 0.0;
+                continue;
+            }
             r[BL_J_Q] = m->q_true;
             r[BL_J_V] = m->v_true;
             r[BL_J_ENC_REG] = (double)m->enc_reg;

@@ -186,6 +186,7 @@ def loop_spec(cfg: Config) -> dict:
         "profile_t": [float(t) for t, _ in bp],
         "profile_f": [float(f) for _, f in bp],
         **channel_spec(cfg),
+        **link_spec(cfg),
     }
 
 
@@ -240,3 +241,17 @@ def channel_spec(cfg: Config) -> dict:
         })
     return out
 
+
+
+def link_spec(cfg: Config) -> dict:
+    """The loop spec's link keys (rt_ext/link.c), none without a link section.  The Loop
+    itself does not read them: sim.attach_link hands them to Loop._attach_link with the
+    socket it binds."""
+    lk = cfg.link
+    if lk is None:
+        return {}
+    host, port = lk.address(lk.remote)
+    return {"link_side": 0 if lk.role == "master" else 1, "link_local": lk.local,
+            "link_remote_host": host, "link_remote_port": port,
+            "link_lockstep_timeout": lk.lockstep_timeout,
+            "link_connect_timeout": lk.connect_timeout, "link_emulate": int(lk.emulate)}

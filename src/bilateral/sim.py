@@ -13,6 +13,7 @@ import numpy as np
 
 from . import bus, model, record, reference
 from .config import Config
+from .errors import BilateralError, Busy
 
 BATCH = 4096
 
@@ -29,6 +30,45 @@ def make_loop(cfg: Config, impl: str = "c"):
     raise ValueError(f"impl must be 'c' or 'python', not {impl!r}")
 
 
+class LinkError(BilateralError):
+    """The link could not be set up: the local address cannot be bound, or the peer did not
+    answer within link.connect_timeout."""
+
+
+def attach_link(cfg: Config, loop, lockstep: bool, handshake: bool = True):
+    """Bind link.local, hand the socket to the C loop (which keeps its own copy) and, unless
+    told not to, wait for the peer (link.connect_timeout).  None without a link."""
+    import errno
+    import socket
+
+    if cfg.link is None:
+        return None
+    spec = model.link_spec(cfg)
+    host, port = cfg.link.address(cfg.link.local)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise Busy(f"link.local {cfg.link.local} is in use (another bilateral run?)"
+                           ) from None
+            raise LinkError(f"link.local {cfg.link.local}: cannot bind: "
+                            f"{e.strerror or e}") from None
+        loop._attach_link(s.fileno(), spec["link_side"], lockstep,
+                          spec["link_lockstep_timeout"], bool(spec["link_emulate"]),
+                          spec["link_remote_host"], spec["link_remote_port"])
+    if handshake:
+        link_handshake(cfg, loop)
+    return loop
+
+
+def link_handshake(cfg: Config, loop) -> None:
+    assert cfg.link is not None
+    if not loop._link_handshake(cfg.link.connect_timeout):
+        raise LinkError(f"link: no answer from the peer at {cfg.link.remote} within "
+                        f"{cfg.link.connect_timeout:g} s (link.connect_timeout)")
+
+
 def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
             batch: int = BATCH) -> Iterator[np.ndarray]:
     """Yield the run's record rows, ``batch`` periods at a time.
@@ -40,7 +80,10 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
     drv = bus.driver(cfg)
     if drv.real_bus and impl != "c":
         raise ValueError(f"the {drv.name} driver runs in the C loop only")
+    if cfg.link is not None and impl != "c":
+        raise ValueError("a link runs in the C loop only")
     drives = drv.attach(cfg, loop, lockstep=True)
+    attach_link(cfg, loop, lockstep=True)
     try:
         done = 0
         while done < total:

@@ -572,6 +572,37 @@ class Channel:
     jitter: float = 0.0
 
 
+# link: one side per process, the other over UDP (rt_ext/link.c, docs/network-link.md)
+LINK_ROLES = ("master", "slave")
+LINK_DEFAULT_PORTS = {"master": 47810, "slave": 47811}
+DEFAULT_LINK_HOST = "127.0.0.1"
+DEFAULT_LINK_LOCKSTEP_TIMEOUT = 5.0    # s
+DEFAULT_LINK_CONNECT_TIMEOUT = 10.0    # s
+MAX_LINK_TIMEOUT = 600.0               # s, either
+MAX_LINK_AGE = 10_000                  # samples: channel.timeout / period with a link (its ring)
+
+
+@dataclass(frozen=True)
+class Link:
+    """This process runs ``role``'s side only; the other side is the peer process at
+    ``remote`` (HOST:PORT, IPv4), reached from ``local``.  ``lockstep_timeout``: how long a
+    lock-step period waits for the peer's sample; ``connect_timeout``: how long the start
+    waits for the peer; ``emulate``: in real time, the channel model's delay and loss on top
+    of the network's (lock-step always runs the model: it is the network there)."""
+
+    role: str = "master"
+    local: str = f"{DEFAULT_LINK_HOST}:{LINK_DEFAULT_PORTS['master']}"
+    remote: str = f"{DEFAULT_LINK_HOST}:{LINK_DEFAULT_PORTS['slave']}"
+    lockstep_timeout: float = DEFAULT_LINK_LOCKSTEP_TIMEOUT
+    connect_timeout: float = DEFAULT_LINK_CONNECT_TIMEOUT
+    emulate: bool = False
+
+    @staticmethod
+    def address(text: str) -> tuple[str, int]:
+        host, port = text.rsplit(":", 1)
+        return host, int(port)
+
+
 @dataclass(frozen=True)
 class Config:
     name: str
@@ -590,6 +621,7 @@ class Config:
     can: Can = field(default_factory=Can)
     ethercat: Ethercat = field(default_factory=Ethercat)
     channel: Channel | None = None    # None: the constant delays of controller.delay
+    link: Link | None = None          # None: both sides in this process
     # Where it came from, not what it is: two equal configurations from different files compare
     # equal and hash the same.
     source: str = field(default="<dict>", compare=False)
@@ -608,7 +640,8 @@ class Config:
         # and no channel section without a channel model, for the same reason
         return {f.name: _plain(getattr(self, f.name)) for f in fields(self)
                 if f.name != "source" and not (f.name == "ethercat" and default_ecat)
-                and not (f.name == "channel" and self.channel is None)}
+                and not (f.name == "channel" and self.channel is None)
+                and not (f.name == "link" and self.link is None)}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
