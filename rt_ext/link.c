@@ -15,7 +15,9 @@
  *     - real time: the period the datagram was taken in (the network's own delay), plus the
  *       model's delay, or never if it loses it, when link.emulate is on.
  *     The first far sample primes the far line, as the in-process loop primes it with
- *     sample 0.
+ *     sample 0.  In real time it also sets the offset between the two processes' counters
+ *     (they do not start in the same instant): the peer's period is reckoned as ours plus
+ *     that offset, so the first sample's own latency (under a period on a LAN) counts as 0.
  * The far side's age is k - held; past max_age (channel.timeout) it is FAULT_CHANNEL.
  *
  * RT-safe: bl_link_period does no allocation and no logging; in real time its system calls
@@ -78,7 +80,7 @@ static uint32_t get32(const unsigned char *b)
 
 bl_link *bl_link_open(int fd, int side, int n_joints, int lockstep, double wait_s, int emulate,
                       const struct sockaddr_in *remote, const bl_channel_params *model,
-                      uint64_t seed)
+                      uint64_t seed, uint64_t first_wait)
 {
     bl_link *lk;
     size_t w, words, trace_words;
@@ -111,6 +113,7 @@ bl_link *bl_link_open(int fd, int side, int n_joints, int lockstep, double wait_
     lk->n = n_joints;
     lk->lockstep = lockstep;
     lk->emulate = emulate;
+    lk->first_wait = first_wait;
     lk->wait_ns = (int64_t)(wait_s * 1e9);
     lk->remote = *remote;
     lk->max_age = model->max_age;
@@ -155,7 +158,8 @@ void bl_link_reset(bl_link *lk)
     memset(lk->rx_tag, 0, w * sizeof(uint64_t));
     memset(lk->arr_tag, 0, w * sizeof(uint64_t));
     lk->have = lk->dead = lk->have_rx = lk->emu_lost = 0;
-    lk->k = lk->held = lk->newest_rx = 0;
+    lk->k0 = lk->k = lk->held = lk->newest_rx = 0;
+    lk->offset = 0;
     lk->peer_causes = lk->own_causes = 0;
     for (c = 0; c < BL_LC_COUNT; c++)
         atomic_store_explicit(&lk->count[c], 0, memory_order_relaxed);
@@ -241,11 +245,13 @@ static void take(bl_link *lk, ssize_t len, const struct sockaddr_in *src, sockle
         return;
     }
     memcpy(&seq, b + 8, 8);
-    if (seq > lk->k + (uint64_t)lk->ahead) {
+    if (!lk->lockstep && !lk->have) {
+        /* real time, before the first period that has a sample: nothing to compare with
+         * yet (that period sets the offset from the newest) */
+    } else if (seq > lk->k + (uint64_t)lk->ahead) {
         CNT(lk, BL_LC_BAD_SEQ);
         return;
-    }
-    if (seq + (uint64_t)lk->max_age < lk->k || (lk->have && seq <= lk->held)) {
+    } else if (seq + (uint64_t)lk->max_age < lk->k || (lk->have && seq <= lk->held)) {
         CNT(lk, BL_LC_STALE);
         return;
     }
@@ -261,7 +267,7 @@ static void take(bl_link *lk, ssize_t len, const struct sockaddr_in *src, sockle
     lk->rx_tag[slot] = seq + 1;
     if (!lk->lockstep) {
         /* real time: usable from this period (the network's delay), later with the model */
-        uint64_t at = lk->k;
+        uint64_t at = lk->k0; /* our period: arrivals are ours */
         if (lk->emulate) {
             const bl_channel_state *s = &lk->model_st;
             bl_channel_step(&lk->model, &lk->model_st, seq);
@@ -375,7 +381,8 @@ uint32_t bl_link_period(bl_loop *L, double q[2][BL_MAX_JOINTS], double v[2][BL_M
     uint64_t age_far, cur = 0;
     int j, side, lost = 0, cur_ok = 0;
 
-    lk->k = k;
+    lk->k0 = k;
+    lk->k = (uint64_t)((int64_t)k + lk->offset);
     lk->emu_lost = 0;
     for (j = 0; j < n; j++)
         f_own[j] = rec[BL_JCOL(me, j, n, BL_J_F_MEAS)];
@@ -408,6 +415,12 @@ uint32_t bl_link_period(bl_loop *L, double q[2][BL_MAX_JOINTS], double v[2][BL_M
         }
     }
 
+    if (!lk->lockstep && !lk->have && lk->have_rx) {
+        /* real time: the first period with a sample sets how far the peer's counter is
+         * from ours, by the newest */
+        lk->offset = (int64_t)(lk->newest_rx - k);
+        lk->k = lk->newest_rx;
+    }
     /* the newest usable sequence; lock-step never looks past k */
     if (lk->have_rx) {
         uint64_t top = lk->lockstep && lk->newest_rx > k ? k : lk->newest_rx, s;
@@ -434,7 +447,7 @@ uint32_t bl_link_period(bl_loop *L, double q[2][BL_MAX_JOINTS], double v[2][BL_M
         }
     }
     if (lk->have) {
-        age_far = lk->held >= k ? 0 : k - lk->held;
+        age_far = lk->held >= lk->k ? 0 : lk->k - lk->held;
         if (lk->lockstep && lk->rx_tag[k % w] == k + 1) {
             /* the far line as the in-process one: every sample in its own slot */
             cur = k;
@@ -442,7 +455,10 @@ uint32_t bl_link_period(bl_loop *L, double q[2][BL_MAX_JOINTS], double v[2][BL_M
             to_line(lk, fl, k, fl->head);
         }
     } else {
-        age_far = k + 1; /* nothing yet: held at zero, and silent past max_age */
+        /* nothing yet: held at zero (ARMED), silent once max_age periods have passed
+         * (real time: after the first_wait periods that the start allows) */
+        uint64_t allow = lk->lockstep ? 0 : lk->first_wait;
+        age_far = k > allow ? k - allow : 0;
     }
     if (age_far > (uint64_t)lk->max_age) {
         fault = BL_FAULT_CHANNEL;

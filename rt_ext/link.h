@@ -70,13 +70,17 @@ typedef struct bl_link {
     bl_channel_params model;   /* the far direction's channel model (real-time emulation) */
     bl_channel_state model_st; /* its draws, one per datagram in order of arrival */
     /* state: written by the loop's thread (and by the handshake before the loop runs) */
-    int have;           /* a far sample has been received and primed the far line */
-    int dead;           /* lock-step: a wait timed out; no more waits (the peer is gone) */
-    int peer_seen;      /* handshake: the peer has heard us */
-    int got_hello;      /* handshake: we have heard the peer */
-    uint64_t k;         /* our period, for the sequence checks */
-    uint64_t held;      /* the newest far sequence in use (valid with have) */
-    uint64_t newest_rx; /* the newest far sequence received (valid with have_rx) */
+    int have;            /* a far sample has been received and primed the far line */
+    int dead;            /* lock-step: a wait timed out; no more waits (the peer is gone) */
+    int peer_seen;       /* handshake: the peer has heard us */
+    int got_hello;       /* handshake: we have heard the peer */
+    uint64_t k0;         /* our period */
+    uint64_t k;          /* the peer's period as we reckon it: ours + offset */
+    int64_t offset;      /* real time: the peer's counter minus ours, set by the first sample
+                         * (the two processes do not start in the same instant) */
+    uint64_t first_wait; /* real time: periods the first sample may take (connect_timeout) */
+    uint64_t held;       /* the newest far sequence in use (valid with have) */
+    uint64_t newest_rx;  /* the newest far sequence received (valid with have_rx) */
     int have_rx;
     int emu_lost;         /* this period, a datagram was dropped by the emulated model */
     uint32_t peer_causes; /* the peer's own fault causes, from its newest datagram */
@@ -93,7 +97,7 @@ typedef struct bl_link {
  * its trace included), seed for its streams.  NULL with errno set on failure. */
 bl_link *bl_link_open(int fd, int side, int n_joints, int lockstep, double wait_s, int emulate,
                       const struct sockaddr_in *remote, const bl_channel_params *model,
-                      uint64_t seed);
+                      uint64_t seed, uint64_t first_wait);
 void bl_link_free(bl_link *lk);  /* Not RT-safe: closes the fd, frees. */
 void bl_link_reset(bl_link *lk); /* Not RT-safe (touches the ring): empty, k = 0 */
 /* The handshake before the loop runs (blocking, up to timeout_s): 0 once both sides have

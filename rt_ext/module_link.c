@@ -12,7 +12,8 @@
 #include "link.h"
 #include "module.h"
 
-/* _attach_link(fd, side, lockstep, lockstep_timeout, emulate, remote_host, remote_port):
+/* _attach_link(fd, side, lockstep, lockstep_timeout, emulate, remote_host, remote_port,
+ * first_wait):
  * from now on the loop runs `side` only, its peer at remote_host:remote_port (an IPv4
  * literal) over the UDP socket fd (bound by the caller; the link keeps its own dup).  The
  * loop's spec must have a channel model (its far direction is the link's model and
@@ -20,13 +21,15 @@
 static PyObject *Loop_attach_link(LoopObject *self, PyObject *args)
 {
     int fd, side, lockstep, emulate, port;
+    unsigned long long first_wait;
     double wait_s;
     const char *host;
     struct sockaddr_in remote;
     bl_link *lk;
     if (bl_py_loop_ready(self))
         return NULL;
-    if (!PyArg_ParseTuple(args, "iipdpsi", &fd, &side, &lockstep, &wait_s, &emulate, &host, &port))
+    if (!PyArg_ParseTuple(args, "iipdpsiK", &fd, &side, &lockstep, &wait_s, &emulate, &host, &port,
+                          &first_wait))
         return NULL;
     if (self->rt_busy) {
         PyErr_SetString(PyExc_RuntimeError, "the loop is running");
@@ -52,7 +55,7 @@ static PyObject *Loop_attach_link(LoopObject *self, PyObject *args)
         return NULL;
     }
     lk = bl_link_open(fd, side, self->loop.p.n_joints, lockstep, wait_s, emulate, &remote,
-                      &self->loop.p.channel[1 - side], self->loop.p.seed);
+                      &self->loop.p.channel[1 - side], self->loop.p.seed, first_wait);
     if (!lk) {
         PyErr_SetFromErrno(errno == EINVAL ? PyExc_ValueError : PyExc_OSError);
         return NULL;
@@ -66,19 +69,23 @@ static PyObject *Loop_attach_link(LoopObject *self, PyObject *args)
 static PyObject *Loop_link_handshake(LoopObject *self, PyObject *args)
 {
     double timeout;
-    int rc;
+    int rc, busy;
     if (!PyArg_ParseTuple(args, "d", &timeout))
         return NULL;
-    if (!self->loop.link || self->rt_busy || !(timeout >= 0) || timeout > 3600.0) {
-        PyErr_SetString(PyExc_RuntimeError, "_link_handshake: attach a link first, not while "
-                                            "running, 0 <= timeout <= 3600 s");
+    if (!self->loop.link || self->loop.k != 0 || !(timeout >= 0) || timeout > 3600.0) {
+        PyErr_SetString(PyExc_RuntimeError, "_link_handshake: attach a link first, before the "
+                                            "loop runs, 0 <= timeout <= 3600 s");
         return NULL;
     }
+    /* before the loop's first period: a RealTime runner may already own the loop (rt_busy)
+     * but has not started it (the caller's order: arm, handshake, start); the handshake
+     * touches the link only */
+    busy = self->rt_busy;
     self->rt_busy = 1;
     Py_BEGIN_ALLOW_THREADS
     rc = bl_link_handshake(self->loop.link, timeout);
     Py_END_ALLOW_THREADS
-    self->rt_busy = 0;
+    self->rt_busy = busy;
     return PyBool_FromLong(rc == 0);
 }
 
@@ -110,7 +117,8 @@ static PyObject *Loop_link_stats(LoopObject *self, PyObject *unused)
 
 static PyMethodDef link_methods[] = {
     {"_attach_link", (PyCFunction)Loop_attach_link, METH_VARARGS,
-     "_attach_link(fd, side, lockstep, lockstep_timeout, emulate, remote_host, remote_port)"},
+     "_attach_link(fd, side, lockstep, lockstep_timeout, emulate, remote_host, remote_port, "
+     "first_wait)"},
     {"_link_handshake", (PyCFunction)Loop_link_handshake, METH_VARARGS,
      "_link_handshake(timeout_s) -> bool"},
     {"_link_stats", (PyCFunction)Loop_link_stats, METH_NOARGS, "the link's counters, or None"},

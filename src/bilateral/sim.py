@@ -7,6 +7,7 @@ batch: ``Loop.run`` releases the GIL and runs the whole batch in C.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import numpy as np
@@ -56,7 +57,9 @@ def attach_link(cfg: Config, loop, lockstep: bool, handshake: bool = True):
                             f"{e.strerror or e}") from None
         loop._attach_link(s.fileno(), spec["link_side"], lockstep,
                           spec["link_lockstep_timeout"], bool(spec["link_emulate"]),
-                          spec["link_remote_host"], spec["link_remote_port"])
+                          spec["link_remote_host"], spec["link_remote_port"],
+                          # real time: the first sample may take the start's own skew
+                          math.ceil(cfg.link.connect_timeout / cfg.period))
     if handshake:
         link_handshake(cfg, loop)
     return loop

@@ -56,6 +56,12 @@ def cmd_run(args) -> int:
     print(f"  verdict   {r['verdict'].upper()}: {r['reason']}")
     print(f"  loop      final state {loop['final_state']}"
           + (f", FAULT: {loop['fault_names']}" if loop["fault"] else ""))
+    lk = r.get("link")
+    if lk:
+        bad = {k: v for k, v in lk.items() if k not in ("tx", "rx", "hello") and v}
+        print(f"  link      {cfg.link.role} {cfg.link.local} -> {cfg.link.remote}: sent "
+              f"{lk['tx']}, received {lk['rx']}"
+              + (", dropped " + ", ".join(f"{k} {v}" for k, v in bad.items()) if bad else ""))
     for f in r.get("faults", []):
         # every fault of the run, the cleared ones too: a reset does not hide what happened
         end = (f"cleared at t = {f['cleared_t']:.3f} s" if f["cleared_k"] is not None

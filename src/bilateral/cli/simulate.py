@@ -64,6 +64,10 @@ def cmd_simulate(args) -> int:
     progress = Progress(n_total, "simulate", enabled=not args.quiet)
     meta = {"run": {"mode": "lock-step", "driver": cfg.driver, "impl": args.impl,
                     "scheduler": "none (virtual clock)", "bilateral": __version__}}
+    if cfg.link is not None:
+        # one side of a two-process run: the far side's columns are what came over the link
+        meta["run"]["link"] = (f"{cfg.link.role} {cfg.link.local} -> {cfg.link.remote}, "
+                               "lock-step")
     writer = None
     ok = False
     try:

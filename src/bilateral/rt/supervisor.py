@@ -167,6 +167,11 @@ class Supervisor:
         self.loop = _rt.Loop(model.loop_spec(cfg))
         self.drives = None
         self.drives = bus.driver(cfg).attach(cfg, self.loop, False)
+        if cfg.link is not None:
+            # the socket now, the peer just before the start (so the two start together)
+            from .. import sim
+
+            sim.attach_link(cfg, self.loop, lockstep=False, handshake=False)
         if self.drives is not None:
             for d in self.drives.info:
                 self.events.put("info", f"drive {d.node} ({d.side} joint {d.joint}): vendor "
@@ -196,6 +201,10 @@ class Supervisor:
 
     def start(self) -> None:
         assert self.rt is not None and self.writer is not None   # armed
+        if self.cfg.link is not None:
+            from .. import sim
+
+            sim.link_handshake(self.cfg, self.loop)
         info = self.rt.start()
         self.t0 = time.monotonic()
         after_start = getattr(self.drives, "after_start", None)
@@ -400,6 +409,8 @@ class Supervisor:
                 f" ({faults.describe_driver(self.loop.driver_stats())})")
         if st["fault"]:
             result["verdict_loop"] = f"ended in fault: {st['fault_names']}"
+        if self.cfg.link is not None:
+            result["link"] = self.loop._link_stats()
         self.result = result
         try:
             if self.drives is not None:
