@@ -17,6 +17,7 @@ from .config import Config
 from .errors import BilateralError, Busy
 
 BATCH = 4096
+LINK_RCVBUF = 4 << 20   # bytes of the link socket's receive buffer (where the kernel allows)
 
 
 def make_loop(cfg: Config, impl: str = "c"):
@@ -47,6 +48,14 @@ def attach_link(cfg: Config, loop, lockstep: bool, handshake: bool = True):
     spec = model.link_spec(cfg)
     host, port = cfg.link.address(cfg.link.local)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        # room for a burst: lock-step cannot get back a datagram the kernel drops
+        for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+            try:
+                if opt is not None:
+                    s.setsockopt(socket.SOL_SOCKET, opt, LINK_RCVBUF)
+                    break
+            except OSError:
+                continue
         try:
             s.bind((host, port))
         except OSError as e:
@@ -73,10 +82,11 @@ def link_handshake(cfg: Config, loop) -> None:
 
 
 def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
-            batch: int = BATCH) -> Iterator[np.ndarray]:
+            batch: int = BATCH, link_stats: dict | None = None) -> Iterator[np.ndarray]:
     """Yield the run's record rows, ``batch`` periods at a time.
 
-    Each yielded array is fresh (the caller may keep it)."""
+    Each yielded array is fresh (the caller may keep it).  With a link, ``link_stats`` (if
+    given) receives the link's counters at the end."""
     loop = make_loop(cfg, impl)
     total = cfg.n_periods if n_periods is None else n_periods
     stride = record.stride(cfg.joints)
@@ -96,6 +106,8 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
             done += n
             yield out
     finally:
+        if link_stats is not None and cfg.link is not None:
+            link_stats.update(loop._link_stats() or {})
         if drives is not None:
             drives.release()
             drives.close()

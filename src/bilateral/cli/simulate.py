@@ -84,7 +84,8 @@ def cmd_simulate(args) -> int:
                 writer.log(0.0, "warning", drive_note)
         done = 0
         last_fault = 0
-        for rows in sim.batches(cfg, args.impl, n_total):
+        link_stats: dict = {}
+        for rows in sim.batches(cfg, args.impl, n_total, link_stats=link_stats):
             last_fault = int(rows[-1, record.index("fault")]) if len(rows) else last_fault
             acc.update(rows)
             if writer:
@@ -129,6 +130,9 @@ def cmd_simulate(args) -> int:
         plots.paper_figure(envelope.series(), args.plot, title=cfg.name,
                            wall=wall.position if wall else None)
     _print_summary(cfg, result, final, args.plot, gate, drive_note)
+    if link_stats and cfg.link is not None:
+        print(f"  link      {cfg.link.role} {cfg.link.local} -> {cfg.link.remote}: "
+              + ", ".join(f"{k} {v}" for k, v in link_stats.items()))
     if last_fault:
         from ..rt import faults
 
