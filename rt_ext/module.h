@@ -67,5 +67,9 @@ int bl_spec_parse(PyObject *spec, bl_params *p, double **t, double **f);
 int bl_py_get_int(PyObject *d, const char *key, long long *out);
 /* 0 when the Loop is initialised, else -1 with RuntimeError (module_loop.c). */
 int bl_py_loop_ready(LoopObject *self);
+/* module_link.c: Loop's link methods (not real-time: set-up and counters) */
+PyObject *Loop_attach_link(LoopObject *self, PyObject *args);
+PyObject *Loop_link_handshake(LoopObject *self, PyObject *args);
+PyObject *Loop_link_stats(LoopObject *self, PyObject *unused);
 
 #endif

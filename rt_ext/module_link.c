@@ -18,7 +18,7 @@
  * literal) over the UDP socket fd (bound by the caller; the link keeps its own dup).  The
  * loop's spec must have a channel model (its far direction is the link's model and
  * timeout).  Not while running. */
-static PyObject *Loop_attach_link(LoopObject *self, PyObject *args)
+PyObject *Loop_attach_link(LoopObject *self, PyObject *args)
 {
     int fd, side, lockstep, emulate, port;
     unsigned long long first_wait;
@@ -66,7 +66,7 @@ static PyObject *Loop_attach_link(LoopObject *self, PyObject *args)
 }
 
 /* _link_handshake(timeout_s) -> bool: both sides have heard each other (GIL released). */
-static PyObject *Loop_link_handshake(LoopObject *self, PyObject *args)
+PyObject *Loop_link_handshake(LoopObject *self, PyObject *args)
 {
     double timeout;
     int rc, busy;
@@ -90,7 +90,7 @@ static PyObject *Loop_link_handshake(LoopObject *self, PyObject *args)
 }
 
 /* _link_stats() -> dict of the counters (safe while the loop runs: relaxed atomics). */
-static PyObject *Loop_link_stats(LoopObject *self, PyObject *unused)
+PyObject *Loop_link_stats(LoopObject *self, PyObject *unused)
 {
     static const char *const names[BL_LC_COUNT] = {
         "tx",       "tx_errors", "rx",       "hello",         "foreign",
@@ -113,32 +113,4 @@ static PyObject *Loop_link_stats(LoopObject *self, PyObject *unused)
         Py_DECREF(x);
     }
     return d;
-}
-
-static PyMethodDef link_methods[] = {
-    {"_attach_link", (PyCFunction)Loop_attach_link, METH_VARARGS,
-     "_attach_link(fd, side, lockstep, lockstep_timeout, emulate, remote_host, remote_port, "
-     "first_wait)"},
-    {"_link_handshake", (PyCFunction)Loop_link_handshake, METH_VARARGS,
-     "_link_handshake(timeout_s) -> bool"},
-    {"_link_stats", (PyCFunction)Loop_link_stats, METH_NOARGS, "the link's counters, or None"},
-    {NULL, NULL, 0, NULL}};
-
-#define LOOP_METHODS_MAX 64
-static PyMethodDef loop_methods_with_link[LOOP_METHODS_MAX];
-
-/* Runs at load, before PyInit__rt calls PyType_Ready(&LoopType). */
-__attribute__((constructor)) static void bl_link_register(void)
-{
-    const PyMethodDef *m = LoopType.tp_methods;
-    size_t n = 0, i, extra = sizeof link_methods / sizeof link_methods[0];
-    while (m && m[n].ml_name)
-        n++;
-    if (n + extra > LOOP_METHODS_MAX)
-        return;
-    for (i = 0; i < n; i++)
-        loop_methods_with_link[i] = m[i];
-    for (i = 0; i < extra; i++) /* the sentinel too */
-        loop_methods_with_link[n + i] = link_methods[i];
-    LoopType.tp_methods = loop_methods_with_link;
 }

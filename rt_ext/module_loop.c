@@ -447,6 +447,13 @@ static PyMethodDef Loop_methods[] = {
     {"command", (PyCFunction)(void (*)(void))Loop_command, METH_VARARGS | METH_KEYWORDS,
      "command(estop=None, reset=False): e-stop and reset between lock-step batches"},
     {"status", (PyCFunction)Loop_status, METH_NOARGS, "fault, fault_active, state, reset_pending"},
+    /* the link (module_link.c): private, sim.attach_link and the supervisor drive them */
+    {"_attach_link", (PyCFunction)Loop_attach_link, METH_VARARGS,
+     "_attach_link(fd, side, lockstep, lockstep_timeout, emulate, remote_host, remote_port, "
+     "first_wait)"},
+    {"_link_handshake", (PyCFunction)Loop_link_handshake, METH_VARARGS,
+     "_link_handshake(timeout_s) -> bool"},
+    {"_link_stats", (PyCFunction)Loop_link_stats, METH_NOARGS, "the link's counters, or None"},
     {NULL, NULL, 0, NULL}};
 
 static PyGetSetDef Loop_getset[] = {

@@ -120,7 +120,7 @@ def test_the_stub_names_every_export_and_nothing_else():
         node = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls)
         methods = {n.name for n in node.body if isinstance(n, ast.FunctionDef)} - {"__init__"}
         attrs = {n.target.id for n in node.body if isinstance(n, ast.AnnAssign)}
-        public = {m for m in dir(getattr(_rt, cls)) if not m.startswith("_")}
+        public = {m for m in dir(getattr(_rt, cls)) if not m.startswith("__")}
         assert methods | attrs == public, cls
 
 

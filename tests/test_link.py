@@ -74,7 +74,9 @@ def write_pair(tmp_path, d: dict, m_local: int, m_remote: int, s_local: int,
     return tuple(paths)
 
 
-def run_pair(tmp_path, args=("simulate", "-q"), timeout=240):
+# the channel's delays reach pairs the gate calls unstable at 3 ms (4 + 3 on the rig): the
+# lock-step comparisons run them anyway, being about bit identity, not stability
+def run_pair(tmp_path, args=("simulate", "-q", "--allow-unstable"), timeout=240):
     procs = {role: subprocess.Popen([*PY, *args, str(tmp_path / f"{role}.yaml"), "--out",
                                      str(tmp_path / f"{role}.mcap")], cwd=tmp_path,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -103,7 +105,8 @@ def assert_owned_equal(rows, ref, side):
 
 
 def in_process(tmp_path):
-    run_cli("simulate", "-q", tmp_path / "base.yaml", "--out", tmp_path / "base.mcap",
+    run_cli("simulate", "-q", "--allow-unstable", tmp_path / "base.yaml", "--out",
+            tmp_path / "base.mcap",
             cwd=tmp_path, check_rc=0)
     return read_trace(tmp_path / "base.mcap").rows
 
@@ -210,7 +213,7 @@ def test_hostile_datagrams_are_dropped_counted_and_change_nothing(tmp_path):
     foreign = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         procs = {role: subprocess.Popen(
-            [*PY, "simulate", "-q", str(tmp_path / f"{role}.yaml"), "--out",
+            [*PY, "simulate", "-q", "--allow-unstable", str(tmp_path / f"{role}.yaml"), "--out",
              str(tmp_path / f"{role}.mcap")], cwd=tmp_path, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True) for role in ("master", "slave")}
         sent = 0
@@ -232,14 +235,19 @@ def test_hostile_datagrams_are_dropped_counted_and_change_nothing(tmp_path):
     line = next(x for x in out["slave"][0].splitlines() if x.strip().startswith("link "))
     counts = {k: int(v) for k, v in re.findall(r"(\w+) (\d+)", line.split(": ", 1)[1])}
     inj = relay.injected
+
+    def counted(got, sent):
+        # the relay may inject one of a kind after the receiver's last drain: never counted
+        return sent - 1 <= got <= sent
+
     assert inj["bad_size"] and inj["bad_crc"] and inj["bad_role"] and inj["bad_seq"]
-    assert counts["bad_size"] == inj["bad_size"]
-    assert counts["bad_role"] == inj["bad_role"]
-    assert counts["bad_seq"] == inj["bad_seq"]
+    assert counted(counts["bad_size"], inj["bad_size"])
+    assert counted(counts["bad_role"], inj["bad_role"])
+    assert counted(counts["bad_seq"], inj["bad_seq"])
     # random bytes of the right size: a bad magic, or (1 in 2^32) a bad CRC
-    assert counts["bad_crc"] + counts["bad_magic"] == inj["bad_crc"] + inj["bad_magic"] \
-        + inj.get("flood", 0)
-    assert counts["stale"] + counts["duplicate"] == inj["replay"]
+    assert counted(counts["bad_crc"] + counts["bad_magic"],
+                   inj["bad_crc"] + inj["bad_magic"] + inj.get("flood", 0))
+    assert counted(counts["stale"] + counts["duplicate"], inj["replay"])
     assert 0 < counts["foreign"] <= sent   # those sent before it bound went nowhere
     assert counts["rx"] == len(ref)
     assert counts["wait_timeouts"] == 0
@@ -250,6 +258,7 @@ def test_hostile_datagrams_are_dropped_counted_and_change_nothing(tmp_path):
 def test_a_dying_peer_faults_the_survivor_with_zero_command(tmp_path):
     a, b = _free_ports(2)
     d = base(30.0)
+    d["period"] = 0.001       # the channel's every constant pair stable there (the gate's)
     d["rt"] = dict(d.get("rt", {}), lock_memory=False, dma_latency=False)
     write_pair(tmp_path, d, a, b, b, a)
     procs = {role: subprocess.Popen(
@@ -283,10 +292,12 @@ def test_a_dying_peer_faults_the_survivor_with_zero_command(tmp_path):
     max_age = int(np.floor(CHANNEL["timeout"] / d["period"] + 1e-9))
     assert fault[first] == _rt.FAULT_CHANNEL, fault[first]
     assert first > 500   # it ran coupled first
-    # the survivor's newest far sample aged one period a period for max_age periods, and the
-    # first period past that faulted: the silence it took is channel.timeout to the period
-    assert list(age[first - max_age:first]) == list(range(1, max_age + 1))
-    assert age[first - max_age - 1] <= 1
+    # the survivor's newest far sample aged one period a period up to max_age, and the first
+    # period past that faulted: the silence it took is channel.timeout to the period (where
+    # the climb started depends on how late the last datagram came, so that is not checked)
+    tail = age[:first]
+    assert tail[-1] == max_age
+    assert np.all(np.diff(tail[-(max_age // 2):]) == 1)
     cmd = rows[first:, record.index("command", "master", 0, 1)]
     applied = rows[first + 1:, record.index("applied", "master", 0, 1)]
     assert np.all(cmd == 0.0) and np.all(applied == 0.0)
@@ -316,6 +327,21 @@ def test_bad_link_sections_are_one_line_and_exit_2(tmp_path, link, expect):
     assert expect in one_line(r.stderr), r.stderr
 
 
+@pytest.mark.parametrize("extra, expect", [
+    ({"controller": {"passivity": "tdpa"}}, "does not carry the passivity"),
+    ({"channel": {"jitter": 0.0006}}, "jitter apart"),
+])
+def test_what_a_link_does_not_carry_is_refused(tmp_path, extra, expect):
+    d = base(1.0)
+    d["link"] = {"role": "master"}
+    for k, v in extra.items():
+        d[k] = {**d[k], **v}
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump(d))
+    r = run_cli("simulate", p, "--no-trace", "-q", cwd=tmp_path, timeout=60, check_rc=2)
+    assert expect in one_line(r.stderr), r.stderr
+
+
 def test_a_link_needs_a_channel_section(tmp_path):
     d = config.load("paper-experiment").to_dict()
     d["link"] = {"role": "master"}
@@ -327,7 +353,8 @@ def test_a_link_needs_a_channel_section(tmp_path):
 
 def test_a_lockstep_peer_that_never_comes_is_one_line_exit_1(tmp_path):
     a, b = _free_ports(2)
-    write_pair(tmp_path, base(1.0), a, b, b, a, connect_timeout=0.5)
+    # at 1 ms the channel's every constant pair is stable: the gate lets it through
+    write_pair(tmp_path, {**base(1.0), "period": 0.001}, a, b, b, a, connect_timeout=0.5)
     r = run_cli("simulate", tmp_path / "master.yaml", "--no-trace", "-q", cwd=tmp_path,
                 timeout=120, check_rc=1)
     assert "no answer from the peer" in one_line(r.stderr)

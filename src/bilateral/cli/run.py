@@ -57,7 +57,7 @@ def cmd_run(args) -> int:
     print(f"  loop      final state {loop['final_state']}"
           + (f", FAULT: {loop['fault_names']}" if loop["fault"] else ""))
     lk = r.get("link")
-    if lk:
+    if lk and cfg.link is not None:
         bad = {k: v for k, v in lk.items() if k not in ("tx", "rx", "hello") and v}
         print(f"  link      {cfg.link.role} {cfg.link.local} -> {cfg.link.remote}: sent "
               f"{lk['tx']}, received {lk['rx']}"

@@ -77,6 +77,13 @@ def _link(c: _Check, path: Key, v: Any, cfg: Config) -> Config:
     if cfg.channel is None:
         c.fail(path, "a link needs a channel section: channel.timeout is the silence that "
                "faults each side, and lock-step runs its model as the network")
+    if cfg.controller.passivity != "none":
+        c.fail(path, f"controller.passivity {cfg.controller.passivity!r} with a link: the "
+               "link's datagram does not carry the passivity observer's energy yet, so the "
+               "far side's would be guessed")
+    if cfg.channel.jitter:
+        c.fail(path, "channel.jitter with a link: the two processes' plants would jitter "
+               "apart")
     age = channel_max_age(cfg.channel.timeout, cfg.period)
     if age > MAX_LINK_AGE:
         c.fail(path, f"channel.timeout {cfg.channel.timeout:g} s is {age} samples; with a link "
