@@ -1,5 +1,5 @@
 """The ``link`` section: this process runs one side, the peer process the other, over UDP
-(rt_ext/link.c, docs/network-link.md).
+(rt_ext/link.c, docs/network.md, "Two processes").
 
     link:
       role: master                  # or slave: the side this process runs

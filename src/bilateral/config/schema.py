@@ -572,7 +572,7 @@ class Channel:
     jitter: float = 0.0
 
 
-# link: one side per process, the other over UDP (rt_ext/link.c, docs/network-link.md)
+# link: one side per process, the other over UDP (rt_ext/link.c, docs/network.md, "Two processes")
 LINK_ROLES = ("master", "slave")
 LINK_DEFAULT_PORTS = {"master": 47810, "slave": 47811}
 DEFAULT_LINK_HOST = "127.0.0.1"
