@@ -11,7 +11,8 @@
  *   5. the plant alone (bl_plant_only, the drive emulators' plant), sensed and advanced with
  *      the commands the coupled loop applied, reads what the loop's own plant read, bit for
  *      bit (force table, encoder and sensor noise included): the two share one plant step,
- *      and a run against the emulated drives depends on it.
+ *      and a run against the emulated drives depends on it;
+ *   6. the channel model's ages against a brute-force reading of its delay table.
  * Exit status 0 when every check holds; each failure prints one line.
  */
 #include <math.h>
@@ -230,6 +231,57 @@ static void test_plant_alone_reads_what_the_loop_read(void)
     bl_loop_free(&L);
 }
 
+/* 6. The channel model with a replayed delay table and no loss, in the coupled loop with the
+ * passivity layer (TDPA) and jittered periods on: the age the record shows at every period is
+ * the newest packet that has arrived, worked out here from the table by brute force; under
+ * the sanitizers this also walks the arrival ring, the delay table and the energy line. */
+static void test_channel_ages_are_the_newest_arrived_packet(void)
+{
+    static const int32_t delays[] = {3, 0, 0, 7, 1, 1, 2, 9, 0, 4};
+    const int nd = (int)(sizeof delays / sizeof delays[0]);
+    bl_params p;
+    bl_loop L;
+    double rec[BL_STRIDE(1)];
+    uint64_t k, newest = 0;
+    int side;
+    params(&p, 8.4, 0.1, 0.0);
+    p.substeps = 4;
+    p.jitter_sub = 1;
+    p.ctl.passivity = BL_PASSIVITY_TDPA;
+    p.ctl.max_damping = 10.0;
+    p.has_channel = 1;
+    for (side = 0; side < 2; side++) {
+        bl_channel_params *c = &p.channel[side];
+        c->delay_type = BL_CHAN_DELAY_TRACE;
+        c->d_min = 0;
+        c->d_max = 9;
+        c->max_age = 12;
+        c->trace = delays;
+        c->trace_len = nd;
+        c->loss_type = side == BL_SLAVE ? BL_CHAN_LOSS_BERNOULLI : BL_CHAN_LOSS_NONE;
+        c->loss_rate = 0.3;
+    }
+    CHECK(bl_loop_init(&L, &p, NULL, NULL) == 0, "bl_loop_init refused a valid channel");
+    for (k = 0; k < 3000; k++) {
+        uint64_t s, want;
+        bl_loop_period(&L, rec);
+        /* the newest s <= k with s + d[s] <= k (no loss forward), the primed 0 before any */
+        for (s = k + 1; s-- > newest;)
+            if (s + (uint64_t)delays[s % (uint64_t)nd] <= k) {
+                newest = s;
+                break;
+            }
+        want = k - newest;
+        if (rec[BL_F_AGE_FORWARD] != (double)want) {
+            CHECK(0, "k %llu: forward age %g, the table says %llu", (unsigned long long)k,
+                  rec[BL_F_AGE_FORWARD], (unsigned long long)want);
+            break;
+        }
+    }
+    CHECK(rec[BL_F_AGE_BACKWARD] <= 13.0, "backward age %g past the line", rec[BL_F_AGE_BACKWARD]);
+    bl_loop_free(&L);
+}
+
 int main(void)
 {
     test_free_plant_is_the_closed_form();
@@ -237,6 +289,7 @@ int main(void)
     test_ring_keeps_order_and_counts_drops();
     test_mailbox_round_trip();
     test_plant_alone_reads_what_the_loop_read();
-    printf("%s\n", failures ? "test_loop: FAILED" : "test_loop: 5 checks passed");
+    test_channel_ages_are_the_newest_arrived_packet();
+    printf("%s\n", failures ? "test_loop: FAILED" : "test_loop: 6 checks passed");
     return failures != 0;
 }
