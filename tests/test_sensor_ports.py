@@ -209,3 +209,63 @@ def test_a_continuous_stiff_hand_destabilises_the_four_channel_rig_the_criterion
     text = run_cli("analyze", "paper-experiment-four-channel", "--no-validate").stdout
     assert "ports at the force sensors" in text and "YES at 3 ms" in text
     assert "a continuous contact: " in text and "makes it unstable" in text
+
+
+def test_past_its_own_limit_the_sensor_two_port_fails_on_its_own_stability():
+    """The ideal four-channel meets the coupling condition with equality at every period;
+    past 8.71 ms the loop with nothing attached grows, and only the own-stability check says
+    so (without it the criterion would pass there)."""
+    loop, _ = loop_of("paper-experiment-four-channel")
+    ev = tp.evaluate(loop, 0.009)
+    assert not ev.holds and ev.which == tp.CONDITION_OWN and ev.margin < 0
+    assert tp.evaluate(loop, 0.008).holds
+
+
+def test_at_the_sensors_the_search_runs_whatever_the_criterion_says(monkeypatch):
+    called = []
+
+    def fake(loop, T, **kw):
+        called.append(T)
+        return None
+
+    monkeypatch.setattr(tp, "counterexample", fake)
+    rep = tp.report(config.load("paper-experiment-four-channel"))
+    assert rep["holds"] and called == [0.003]
+    called.clear()
+    rep = tp.report(config.load("paper-experiment"))     # at the commands: only on failure
+    assert rep["holds"] and called == []
+
+
+def test_equality_everywhere_is_the_rank_one_case_only():
+    """The ideal four-channel (rank-one Y) is marginal at every frequency; a detuned one that
+    passes is not, though its margin on the physical scale is tiny too (Re y ~ 1e-5)."""
+    loop, T = loop_of("paper-experiment-four-channel")
+    assert tp.equality_everywhere(loop, T)
+    sets = ["controller.force.feedback=0.687", "controller.force.feedforward=0.379",
+            "controller.alpha=0.807", "controller.kp=0.124", "period=0.0044786"]
+    loop, T = loop_of("paper-experiment-four-channel", *sets)
+    ev = tp.evaluate(loop, T)
+    assert ev.holds and abs(ev.margin) < 1e-9
+    assert not tp.equality_everywhere(loop, T)
+    eta = tp.rollett(tp.admittance(loop, T, np.array([ev.frequency or math.pi / T])))
+    assert eta[0] > 2
+
+
+def test_a_causal_rendered_spring_is_not_covered():
+    """A rendered spring f[k] = -K q[k] (Z_d = K T / (z - 1): strictly proper, Re Z_d = -K T / 2
+    on the circle) on the slave of the ideal four-channel, which the criterion passes: stiffer
+    than about 2 b / T it makes the loop grow; the implicit spring of the same stiffness (the
+    bilinear image, positive real) does not."""
+    loop, T = loop_of("paper-experiment-four-channel")
+    assert tp.evaluate(loop, T).holds
+    A, B, C, D = sensor_ports(loop, T)
+    Y = control.ss(A, B, C, D, T)
+
+    def rho(env):
+        Zt = control.append(control.ss(control.tf([0.0], [1.0], T)), control.ss(env))
+        return max(abs(p) for p in control.poles(control.feedback(Y, Zt, sign=-1)))
+
+    K = 100.0
+    assert K > 2 * loop.b_s / T
+    assert rho(control.tf([K * T], [1.0, -1.0], T)) > 1.0 + 1e-4
+    assert rho(held_termination(0.0, K, 0.0, T)) <= 1.0 + 1e-6

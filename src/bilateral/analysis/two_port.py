@@ -40,13 +40,18 @@ inside that termination, so for them the ports move to the sensors: the two-port
 loop with the robots in it (``linear_loop.sensor_ports``), and its port variables are the
 force each termination exerts on its robot, held over the period, which its sensor reads,
 and the interval-average velocity.  Their product is again the energy per period, and the
-criterion (on the admittance Y) then covers every passive termination whose force is held
-over the period: a rendered (virtual) environment or hand at the loop's rate, any passive
-discrete f[k] = -Z_d(z) vbar[k].  It does not cover a continuous contact: the sensor samples
-a force that varies within the period, which no discrete two-port of these variables
-describes.  For those ``report`` searches continuous terminations as well, and says what it
+criterion (on the admittance Y) then covers every termination whose force is held over the
+period and passive in these variables: f[k] = -Z_d(z) vbar[k] with Z_d positive real, which
+needs a direct feedthrough (f[k] from the same period's vbar[k]: an implicit or predictive
+termination).  No causal sampled renderer but zero is one (a strictly proper positive-real
+Z_d vanishes: its real part's mean on the circle is Z_d(inf) = 0): a rendered spring
+f[k] = -K q[k] has Re Z_d = -K T / 2 and, stiffer than about 2 b / T, destabilises the loop
+the criterion passes.  Nor does it cover a continuous contact: the sensor samples a force
+that varies within the period, which no discrete two-port of these variables describes.  So
+at the sensors ``report`` always searches continuous terminations too, and says what it
 found; a stiff continuous hand on a sampled force sensor is the classic way such a loop goes
-unstable, and the rig's four-channel preset has one.
+unstable, and the rig's four-channel preset has one.  Where the criterion fails, some
+positive-real held-force termination does destabilise the loop (tests/test_sensor_ports.py).
 
 Sign convention: power into the two-port at each port, f v >= 0 when the termination pushes
 on it.  Impedance form Z (f = Z v, f the force the termination exerts on the two-port), hybrid
@@ -90,9 +95,10 @@ ASSUMPTIONS_SENSOR_PORTS = (
     "port variables: the force each termination exerts on its robot, held over a period (what "
     "its sensor reads), and the interval-average velocity, whose product is the energy that "
     "crosses the port in a period",
-    "covered: every passive termination whose force is held over the period (a rendered "
-    "environment or hand); not covered by the criterion: a continuous contact, searched "
-    "instead for a destabilising spring, damper and mass",
+    "covered: every held-force termination passive in these variables (positive real, with "
+    "a direct feedthrough: implicit or predictive); not covered: a causal rendered "
+    "environment (a rendered spring stiffer than ~2 b/T destabilises it) and a continuous "
+    "contact, searched instead for a destabilising spring, damper and mass",
     "left out as in the exact analysis: quantisation, noise, saturation",
 )
 GRID = 4000          # frequencies on (0, pi/T], log-spaced, before refinement
@@ -213,6 +219,10 @@ class Absolute:
 CONDITIONS = ("the master port's passivity (Re h11 >= 0)",
               "the slave port's passivity (Re h22 >= 0)",
               "the coupling (2 Re h11 Re h22 - Re(h12 h21) - |h12 h21| >= 0)")
+# at the sensors the criterion is decided on the admittance Y
+CONDITIONS_Y = ("the master port's passivity (Re y11 >= 0)",
+                "the slave port's passivity (Re y22 >= 0)",
+                "the coupling (2 Re y11 Re y22 - Re(y12 y21) - |y12 y21| >= 0)")
 CONDITION_OWN = ("the two-port's own stability (the loop with no operator and no environment "
                  "has a growing mode)")
 
@@ -249,8 +259,9 @@ def evaluate(loop: LinearLoop, T: float, grid: int = GRID) -> Absolute:
     mb = _margins(loop, T, immittance(loop, T, np.array([best_w])))[0]
     if best_w <= 1e3 * w[0] and abs(m[0] - best_m) <= PLATEAU * max(1.0, abs(best_m)):
         best_w = 0.0     # the margin's infimum is its limit as w -> 0: no frequency of its own
+    names = CONDITIONS_Y if at_sensors(loop) else CONDITIONS
     return Absolute(holds=best_m >= 0.0, margin=best_m, frequency=best_w,
-                    which=CONDITIONS[int(np.argmin(mb))], period=T)
+                    which=names[int(np.argmin(mb))], period=T)
 
 
 def _own_instability(loop: LinearLoop, T: float) -> Absolute | None:
@@ -399,6 +410,23 @@ def _simplified(loop: LinearLoop, T: float, t: Termination, r: float) -> tuple[T
     return t, r
 
 
+EQUALITY = 1e-9     # the coupling condition within this of its terms' size: met with equality
+
+
+def equality_everywhere(loop: LinearLoop, T: float, grid: int = SCAN_GRID) -> bool:
+    """Whether the coupling condition holds with equality (to rounding) at nearly every
+    frequency (90 % of a grid), as for the ideal four-channel, whose Y has rank one; then the
+    margin and its frequency mean nothing, and the verdict is marginal."""
+    P = immittance(loop, T, _grid(T, grid))
+    r11, r22 = P[:, 0, 0].real, P[:, 1, 1].real
+    p = P[:, 0, 1] * P[:, 1, 0]
+    size = 2 * np.abs(r11 * r22) + np.abs(p.real) + np.abs(p)
+    third = 2 * r11 * r22 - coupling(P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.abs(third) / size
+    return bool(np.mean(rel <= EQUALITY) >= 0.9)
+
+
 def _ce_dict(ce: tuple[Termination, float] | None) -> dict | None:
     if ce is None:
         return None
@@ -416,6 +444,7 @@ def report(cfg: Config, search: bool = True) -> dict:
         return {"covered": False, "reason": ASSUMPTIONS_ABSOLUTE[3], "assumptions": assumptions}
     ev = evaluate(loop, T)
     out = {"covered": True, "ports": "sensors" if sensors else "commands", **ev.to_dict(),
+           "equality_everywhere": ev.holds and equality_everywhere(loop, T),
            "T_max_absolute": absolute_limit(loop, T), "assumptions": assumptions,
            "counterexample": None}
     if out["T_max_absolute"] is not None and math.isinf(out["T_max_absolute"]):
@@ -442,8 +471,9 @@ def verdict_line(cfg: Config) -> str:
     at = f"margin {ev.margin:+.3g} at {_where(ev)}"
     if at_sensors(loop):
         if ev.holds:
-            return (f"YES for terminations whose force is held over the period, {at}; a "
-                    "continuous hand or wall is not covered (`bilateral analyze` searches one)")
+            return (f"YES for held-force terminations passive in the period's variables, {at}; "
+                    "a continuous hand or wall, or a causal rendered one, is not covered "
+                    "(`bilateral analyze` searches a continuous one)")
         return (f"NO, {at}: stable only with the operator and environment the config "
                 "describes")
     if ev.holds:

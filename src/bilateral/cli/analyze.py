@@ -114,15 +114,12 @@ def _ms(t) -> str:
     return "none found" if t is None else f"{t * 1e3:.5g} ms"
 
 
-MARGINAL_MARGIN = 1e-9   # a criterion margin this small is equality (the ideal four-channel's)
-
-
 def _print_absolute(cfg, a: dict) -> None:
     p = print
     sensors = a.get("ports") == "sensors"
-    which = ("every passive operator and environment whose force is held over the period, "
-             "ports at the force sensors" if sensors else
-             "any passive operator and environment")
+    which = ("every held-force operator and environment passive in the period's variables "
+             "(not a causal rendered one, not a continuous contact), ports at the force "
+             "sensors" if sensors else "any passive operator and environment")
     p(f"  absolute stability, no growing mode with {which} (Llewellyn's criterion on the "
       "two-port):")
     if not a["covered"]:
@@ -136,11 +133,12 @@ def _print_absolute(cfg, a: dict) -> None:
     limit = (f"{name} = " + _ms(t_abs) if t_abs is not None else
              f"{name} > {a['T_max_absolute_beyond'] * 1e3:.4g} ms"
              if "T_max_absolute_beyond" in a else "fails at every period scanned")
-    if a["holds"]:
+    if a["holds"] and a.get("equality_everywhere"):
+        p(f"      YES, marginal, at {at}: the coupling condition is met with equality at every "
+          f"frequency (Y has rank one, as for the ideal four-channel); {limit}")
+    elif a["holds"]:
         marginal = (" (marginal: Kp = 0 leaves the positions free)"
-                    if cfg.controller.kp == 0 else
-                    " (marginal: met with equality, to rounding)"
-                    if abs(a["margin"]) < MARGINAL_MARGIN else "")
+                    if cfg.controller.kp == 0 else "")
         p(f"      YES at {at}: worst margin {a['margin']:+.3g} at {where}; {limit}{marginal}")
     else:
         p(f"      NO at {at}: margin {a['margin']:+.3g} at {where}; {limit}")
