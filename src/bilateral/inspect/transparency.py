@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from .. import _rt, record
+from ..analysis.transparency import BAND_DB, BAND_DEG
 
 MIN_COHERENCE = 0.9        # a line below it is not reported as estimated
 MIN_SEGMENTS = 2           # coherence from one segment is 1 by construction
@@ -48,7 +49,8 @@ SETTLE_TAUS = 5.0          # slowest held time constants skipped after the multi
 MAX_SETTLE_PERIODS = 8     # ... but never more multisine periods than this
 BROAD_SEGMENT_S = 2.0      # s, segment of a profile that is not a multisine
 BROAD_DYNAMIC_DB = 30.0    # dB below the reference's peak line still counted as excited
-BAND_DB = 3.0              # |Z_t/Z_e| within this of 0 dB: the transparent band
+# the transparent band is the analysis's (analysis/transparency.py): |Z_t/Z_e| within BAND_DB
+# of 0 dB and its phase within BAND_DEG of 0
 
 
 @dataclass
@@ -295,13 +297,15 @@ class ImpedanceEstimate:
 
 
 def _within_band(lines: list[dict]) -> list[float] | None:
-    """From the lowest estimated line up, the lines whose |Z_t/Z_e| is within BAND_DB of 0 dB
-    without a gap: [lowest, highest] in Hz, or None when the lowest already is not."""
+    """From the lowest estimated line up, the lines whose Z_t/Z_e is within BAND_DB of 0 dB
+    and BAND_DEG of 0 degrees without a gap: [lowest, highest] in Hz, or None when the lowest
+    already is not."""
     band: list[float] = []
     for ln in lines:
         if not ln["ok"]:
             continue
-        if ln["ratio_db"] is None or abs(ln["ratio_db"]) > BAND_DB:
+        if (ln["ratio_db"] is None or abs(ln["ratio_db"]) > BAND_DB
+                or ln["ratio_phase_deg"] is None or abs(ln["ratio_phase_deg"]) > BAND_DEG):
             break
         band.append(ln["f_hz"])
     return [band[0], band[-1]] if band else None
