@@ -160,9 +160,9 @@ void bl_controller_measure(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS
  * the controller and the channel together passive, whatever the delays: their sum bounds
  * the energy the network has produced by the delays' energy still in flight.
  *
- * Controller (passivity tdpa).  Where this period's predicted output tau v T would take W
- * below zero, a damping beta = (tau v T - W) / (v^2 T), at most max_damping, is subtracted:
- * tau - beta v.  The prediction uses the velocity estimate; with next-sample actuation the
+ * Controller (passivity tdpa).  Where this period's predicted output tau v T exceeds what
+ * W still allows, max(W, 0), a damping beta = (tau v T - max(W, 0)) / (v^2 T) > 0, at most
+ * max_damping, is subtracted: tau - beta v.  The prediction uses the velocity estimate; with next-sample actuation the
  * command acts a period later, so the layer is a period late there.  RT-safe. */
 static void passivity(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS], bl_delay_line line[2],
                       const int age[2], const double q[2][BL_MAX_JOINTS],
@@ -200,10 +200,13 @@ static double passivity_damping(const bl_params *p, double tau, double v, double
 {
     double out = tau * v * p->period;
     double vv = v * v * p->period;
+    double room = W > 0.0 ? W : 0.0; /* what the network may still put out */
     double beta;
-    if (out <= W || !(vv > 0.0))
+    /* nothing to do where the output fits, or where the robot gives energy back (out <= 0):
+     * so beta > 0, never a negative damping that would zero a command absorbing energy */
+    if (out <= room || !(vv > 0.0))
         return 0.0;
-    beta = (out - (W > 0.0 ? W : 0.0)) / vv;
+    beta = (out - room) / vv;
     return beta < p->ctl.max_damping ? beta : p->ctl.max_damping;
 }
 

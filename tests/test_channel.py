@@ -411,3 +411,63 @@ def test_bad_jitter_is_one_line_exit_2(tmp_path, sets, needle):
     r = run_cli("analyze", str(p), "--no-validate")
     assert r.returncode == 2 and needle in r.stderr and "channel.jitter" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_single_channel_delay_other_than_controller_delay_is_gated():
+    """A channel holding 4 + 4 samples while controller.delay says 0 + 0 (an independent
+    review got it past the gate): refused as 4 + 4 is, through controller.delay too."""
+    from bilateral.analysis import gate
+
+    for delay in ({"type": "trace", "samples": [4]}, {"type": "uniform", "min": 4, "max": 4}):
+        g = gate.gate(cfg_with({"timeout": 0.05, "forward": {"delay": delay},
+                                "backward": {"delay": delay}}))
+        assert not g.ok and "delays 4 + 4" in g.message, g.message
+    d = cfg_with(None).to_dict()
+    d["controller"]["delay"] = {"forward": 4, "backward": 4}
+    assert not gate.gate(config.load_dict(d)).ok
+
+
+@pytest.mark.parametrize("content,needle", [
+    (b"\xef\xbb\xbf0.4\n3.0\n", None),                    # a BOM: both delays kept
+    (b"delay\nx\n1.0\n", "expected a delay"),              # only the first line is a header
+    (b"1.0\n1_000\n", "expected a delay"),
+    (b"1e308\n", "samples"),
+    (b"1.0\n\xd9\xa1\n", "expected a delay"),               # an Arabic-Indic digit
+])
+def test_delay_files_are_read_strictly(tmp_path, content, needle):
+    import yaml
+    (tmp_path / "d.csv").write_bytes(content)
+    d = config.load("paper-experiment").to_dict()
+    d["channel"] = {"timeout": 0.05,
+                    "forward": {"delay": {"type": "trace", "file": "d.csv", "unit": "ms"}}}
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(d))
+    if needle is None:
+        assert config.load(str(p)).channel.forward.delay.samples == (1, 1)
+        return
+    r = run_cli("analyze", str(p), "--no-validate")
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_fifo_or_a_device_as_the_delay_file_is_refused_at_once(tmp_path):
+    import os
+
+    import yaml
+    os.mkfifo(tmp_path / "fifo")
+    for name in (str(tmp_path / "fifo"), "/dev/zero", str(tmp_path)):
+        d = config.load("paper-experiment").to_dict()
+        d["channel"] = {"forward": {"delay": {"type": "trace", "file": name}}}
+        p = tmp_path / "c.yaml"
+        p.write_text(yaml.safe_dump(d))
+        r = run_cli("analyze", str(p), "--no-validate", timeout=30)
+        assert r.returncode == 2 and "not a regular file" in r.stderr, r.stderr
+
+
+def test_channel_delays_are_capped_as_controller_delay_is():
+    """forward + backward longest delays over 32 samples: one line, as controller.delay."""
+    r = run_cli("analyze", "paper-experiment", "--no-validate", "--set", "channel.timeout=1",
+                "--set", "channel.forward.delay.type=uniform",
+                "--set", "channel.forward.delay.max=300")
+    assert r.returncode == 2 and "the cap is 32" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

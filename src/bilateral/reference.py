@@ -329,9 +329,10 @@ def passivity_damping(s: dict, tau: float, v: float, W: float) -> float:
     """The passivity controller's damping (controller.c passivity_damping)."""
     out = tau * v * s["period"]
     vv = v * v * s["period"]
-    if out <= W or not vv > 0.0:
+    room = W if W > 0.0 else 0.0
+    if out <= room or not vv > 0.0:
         return 0.0
-    beta = (out - (W if W > 0.0 else 0.0)) / vv
+    beta = (out - room) / vv
     return beta if beta < s["max_damping"] else s["max_damping"]
 
 

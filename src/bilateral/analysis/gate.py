@@ -82,7 +82,9 @@ def channel_note(cfg: Config) -> tuple[str, bool]:
     fwd, bwd, lossy = channel_ages(cfg)
     later = "losses and switching: `bilateral analyze`" if lossy else (
         "switching among them: `bilateral analyze`")
-    if fwd[0] == fwd[1] and bwd[0] == bwd[1]:
+    d = cfg.controller.delay
+    if fwd == (d.forward, d.forward) and bwd == (d.backward, d.backward):
+        # the constant delays the verdict above is of
         return ("" if not lossy else
                 f"the channel loses packets: {later}"), True
     pairs = [(a, b) for a in range(fwd[0], fwd[1] + 1) for b in range(bwd[0], bwd[1] + 1)]
@@ -108,11 +110,14 @@ def channel_note(cfg: Config) -> tuple[str, bool]:
 
 
 def damper_stable(cfg: Config, beta: float) -> bool:
-    """Whether a damper beta on each robot alone (no coupling, no delay, the config's
-    velocity estimate) keeps the sampled loop stable: what the passivity controller at its
-    bound does to a robot."""
+    """Whether a damper beta on each robot alone, on top of its own Kd + Pe + Kv (no coupling,
+    no delay, the config's velocity estimate and actuation), keeps the sampled loop stable:
+    what the passivity controller at its bound does to a robot."""
     loop = LinearLoop.from_config(cfg)
-    alone = replace(loop, kp=0.0, kv=0.0, kd=beta, pe=0.0, d1=0, d2=0, op_k=0.0, op_b=0.0,
+    # beta adds to what already damps the robot on its own velocity: Kd + Pe, and Kv's
+    # local part
+    own = loop.kd + loop.pe + loop.kv + beta
+    alone = replace(loop, kp=0.0, kv=0.0, kd=own, pe=0.0, d1=0, d2=0, op_k=0.0, op_b=0.0,
                     has_wall=False, wall_k=0.0, wall_b=0.0, architecture="position-position")
     return spectral_radius(alone, cfg.period, "released-free") <= 1.0 + MARGINAL
 

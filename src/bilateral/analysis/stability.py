@@ -191,7 +191,9 @@ def network(cfg: Config) -> dict | None:
     top = channel_max_age(cfg.channel.timeout, cfg.period)
     ages = tuple(top if one.loss.type != "none" else hi
                  for one, (_, hi) in ((cfg.channel.forward, fwd), (cfg.channel.backward, bwd)))
-    if fwd[0] == fwd[1] == ages[0] and bwd[0] == bwd[1] == ages[1]:
+    d = cfg.controller.delay
+    if (fwd == (d.forward, d.forward) == (ages[0], ages[0])
+            and bwd == (d.backward, d.backward) == (ages[1], ages[1])):
         return None     # the constant delays the exact analysis above has
     return variable_delay.report(cfg, cfg.period, fwd, bwd, (ages[0], ages[1]))
 

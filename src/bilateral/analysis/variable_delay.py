@@ -41,7 +41,7 @@ import scipy.linalg
 
 from ..config import Config
 from .limits import find_limit
-from .linear_loop import LinearLoop, closed_loop_ages, is_stable, spectrum
+from .linear_loop import LinearLoop, closed_loop_ages, is_stable, spectral_radius, spectrum
 
 SOLVER = "CLARABEL"
 # Why Clarabel: an interior-point conic solver (SCS, the other one cvxpy brings, is a
@@ -58,6 +58,7 @@ NOT_FOUND = "no common quadratic Lyapunov function found (not a proof of instabi
 MODE_UNSTABLE = "no common quadratic Lyapunov function can exist: an age pair alone is unstable"
 SOLVER_FAILED = "solver failure"
 REFUSED = "refused: problem too large"
+MAX_LIMIT_PAIRS = 64   # constant pairs given a T_max each; beyond, the spectral radius at T only
 
 
 def _loop(cfg_or_loop: Config | LinearLoop) -> LinearLoop:
@@ -82,9 +83,20 @@ def constant_pairs(loop: LinearLoop, T: float, forward: tuple[int, int],
     """For every constant pair (d1, d2) in the ranges, every mode: the spectral radius at T
     and the exact T_max (limits.find_limit, as ``analyze`` has it for the configured pair)."""
     rows = []
+    n_pairs = (forward[1] - forward[0] + 1) * (backward[1] - backward[0] + 1)
+    with_limits = n_pairs <= MAX_LIMIT_PAIRS
     for d1 in range(forward[0], forward[1] + 1):
         for d2 in range(backward[0], backward[1] + 1):
             lp = replace(loop, d1=d1, d2=d2)
+            if not with_limits:
+                # too many pairs for a T_max each (seconds apiece): stability at T only
+                rhos = {m: spectral_radius(lp, T, m) for m in lp.modes()}
+                rows.append({"forward": d1, "backward": d2,
+                             "modes": {m: {"spectral_radius": r, "T_max": None}
+                                       for m, r in rhos.items()},
+                             "T_max": None, "critical_mode": None,
+                             "stable": all(is_stable(r) for r in rhos.values())})
+                continue
             lims = {m: find_limit(lp, m, T) for m in lp.modes()}
             crit = min(lims, key=lambda m: lims[m].T_max)
             tm = lims[crit].T_max

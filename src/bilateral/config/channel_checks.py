@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import stat
 from typing import Any
 
 from .messages import _got
@@ -30,6 +32,7 @@ from .schema import (
     MAX_CHANNEL_AGE,
     MAX_CHANNEL_TRACE,
     MAX_CHANNEL_TRACE_BYTES,
+    MAX_TOTAL_DELAY,
     SUBSTEPS_RANGE,
     Channel,
     ChannelDelay,
@@ -42,6 +45,8 @@ from .schema import (
 from .validators import _Check
 
 _UNIT_S = {"s": 1.0, "ms": 1e-3}
+# a plain decimal number: no '1_000', no 'inf', no other script's digits
+_NUMBER = re.compile(r"[+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?", re.ASCII)
 
 
 def _channel(c: _Check, path: Key, v: Any, period: float, delays: tuple[int, int],
@@ -52,16 +57,23 @@ def _channel(c: _Check, path: Key, v: Any, period: float, delays: tuple[int, int
     timeout = c.number(path + ("timeout",), m.get("timeout", DEFAULT_CHANNEL_TIMEOUT), gt=0,
                        hi=MAX_CHANNEL_AGE * period, unit=" s")
     max_age = channel_max_age(timeout, period)
-    dirs = []
+    dirs, longest = [], []
     for name, d in zip(("forward", "backward"), delays, strict=True):
         p = path + (name,)
         one = _direction(c, p, m.get(name, {}), period, source)
-        longest = d if one.delay.type == "constant" else one.delay.max
-        if longest > max_age:
+        longest.append(d if one.delay.type == "constant" else one.delay.max)
+        if longest[-1] > max_age:
             c.fail(path + ("timeout",) if "timeout" in m else p,
                    f"channel.timeout {timeout:g} s is {max_age} samples, shorter than the "
-                   f"{name} delay of up to {longest} samples: every packet would time out")
+                   f"{name} delay of up to {longest[-1]} samples: every packet would time out")
         dirs.append(one)
+    if sum(longest) > MAX_TOTAL_DELAY:
+        # the gate checks every pair the channel can hold with the exact analysis
+        key = "forward" if longest[0] >= longest[1] else "backward"
+        c.fail(path + (key, "delay"),
+               f"the longest delays forward + backward are {longest[0]} + {longest[1]} "
+               f"samples; the cap is {MAX_TOTAL_DELAY}, as for controller.delay (the gate's "
+               "exact analysis of every pair they can hold takes seconds beyond it)")
     return Channel(timeout=timeout, forward=dirs[0], backward=dirs[1], jitter=jitter)
 
 
@@ -139,39 +151,52 @@ def _read_trace(c: _Check, path: Key, v: Any, unit: str, period: float,
     base = os.path.dirname(source) if os.path.isfile(source) else os.getcwd()
     file = name if os.path.isabs(name) else os.path.join(base, name)
     try:
-        with open(file, "rb") as f:
+        # non-blocking, and a regular file only: a FIFO or a device would hang or never end
+        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as e:
+        c.fail(path, f"cannot read {file}: {e.strerror or e}")
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            c.fail(path, f"{file} is not a regular file")
+        with os.fdopen(fd, "rb") as f:
+            fd = -1
             raw = f.read(MAX_CHANNEL_TRACE_BYTES + 1)
     except OSError as e:
         c.fail(path, f"cannot read {file}: {e.strerror or e}")
+    finally:
+        if fd >= 0:
+            os.close(fd)
     if len(raw) > MAX_CHANNEL_TRACE_BYTES:
         c.fail(path, f"{file} is over {MAX_CHANNEL_TRACE_BYTES} bytes")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")      # a byte-order mark is not part of the first line
     except UnicodeDecodeError:
         c.fail(path, f"{file} is not UTF-8 text")
     out: list[int] = []
+    seen = False                            # a non-comment line met: only the first may be a header
     for lineno, line in enumerate(text.splitlines(), 1):
         cell = line.split("#", 1)[0].split(",", 1)[0].strip()
         if not cell:
             continue
-        try:
-            x = float(cell)
-        except ValueError:
-            if not out:       # a header line
+        first, seen = not seen, True
+        if not _NUMBER.fullmatch(cell):
+            if first:         # a header line
                 continue
             c.fail(path, f"{file}:{lineno}: expected a delay, got {cell[:40]!r}")
+        x = float(cell)
         if not math.isfinite(x) or x < 0:
             c.fail(path, f"{file}:{lineno}: a delay must be finite and >= 0, got {cell[:40]!r}")
+        y = x if unit == "samples" else x * _UNIT_S[unit] / period
+        if not y <= MAX_CHANNEL_AGE:
+            c.fail(path, f"{file}:{lineno}: {cell[:40]} {unit} is over {MAX_CHANNEL_AGE} "
+                   "samples")
         if unit == "samples":
             if x != int(x):
                 c.fail(path, f"{file}:{lineno}: unit 'samples' takes whole samples, got {x:g}")
             d = int(x)
         else:
             # first usable at the first sample at or after its arrival
-            d = math.ceil(x * _UNIT_S[unit] / period - 1e-9)
-        if d > MAX_CHANNEL_AGE:
-            c.fail(path, f"{file}:{lineno}: {cell[:40]} {unit} is {d} samples; at most "
-                   f"{MAX_CHANNEL_AGE}")
+            d = math.ceil(y - 1e-9)
         out.append(d)
         if len(out) > MAX_CHANNEL_TRACE:
             c.fail(path, f"{file} has over {MAX_CHANNEL_TRACE} delays")

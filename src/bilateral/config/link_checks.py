@@ -48,7 +48,7 @@ def _address(c: _Check, path: Key, v: Any) -> str:
     except ValueError:
         c.fail(path, f"{host!r} is not an IPv4 address (the link is IPv4; names are not "
                "resolved)")
-    if not port.isdigit() or not 1 <= int(port) <= 65535:
+    if not (port.isascii() and port.isdigit()) or not 1 <= int(port) <= 65535:
         c.fail(path, f"the port must be 1..65535, got {port!r}")
     if addr.is_multicast or addr.is_unspecified or str(addr) == "255.255.255.255":
         c.fail(path, f"{addr} is not one host's address")
