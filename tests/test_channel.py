@@ -378,6 +378,13 @@ def test_jittered_periods_are_whole_substeps_uniform_and_the_twins():
     assert (np.abs(counts - n / 5) < 5 * math.sqrt(n * 0.2 * 0.8)).all(), counts
 
 
+def test_the_gate_says_jitter_is_not_analysed():
+    from bilateral.analysis import gate
+
+    g = gate.gate(cfg_with({"jitter": 0.0006}))
+    assert g.ok and "jitter (+-0.6 ms) is not analysed" in g.message
+
+
 def test_the_plant_integrates_over_the_jittered_time():
     """No controller (all gains 0), the slave launched at 2 rad/s and left alone: its
     position at every recorded sample time is the motor's analytic free response

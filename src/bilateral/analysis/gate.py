@@ -79,6 +79,13 @@ def channel_note(cfg: Config) -> tuple[str, bool]:
     them is stable too is `bilateral analyze`'s (analysis/variable_delay.py)."""
     if cfg.channel is None:
         return "", True
+    jitter = (f"; the channel's jitter (+-{cfg.channel.jitter * 1e3:g} ms) is not analysed: "
+              "every period is taken as T" if cfg.channel.jitter else "")
+    text, ok = _channel_pairs_note(cfg)
+    return ((text + jitter).lstrip("; "), ok)
+
+
+def _channel_pairs_note(cfg: Config) -> tuple[str, bool]:
     fwd, bwd, lossy = channel_ages(cfg)
     later = "losses and switching: `bilateral analyze`" if lossy else (
         "switching among them: `bilateral analyze`")
