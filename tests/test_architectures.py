@@ -331,7 +331,7 @@ def test_the_two_port_moves_to_the_sensors_and_transparency_is_covered(arch):
         linear_loop.controller_ports(loop, cfg.period)
     rep = two_port.report(cfg, search=False)
     assert rep["covered"] is True and rep["ports"] == "sensors"
-    assert any("held over the period" in a for a in rep["assumptions"])
+    assert any("held-force termination" in a for a in rep["assumptions"])
     # transparency is: the operator's force enters by the master's sensor too
     tr = transparency.report(cfg)
     assert tr.get("covered") is not False and tr["wall"] is not None

@@ -207,7 +207,7 @@ def test_a_continuous_stiff_hand_destabilises_the_four_channel_rig_the_criterion
     from cli_runner import run_cli
 
     text = run_cli("analyze", "paper-experiment-four-channel", "--no-validate").stdout
-    assert "ports at the force sensors" in text and "YES at 3 ms" in text
+    assert "ports at the force sensors" in text and "YES, marginal, at 3 ms" in text
     assert "a continuous contact: " in text and "makes it unstable" in text
 
 
