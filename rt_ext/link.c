@@ -246,8 +246,14 @@ static void take(bl_link *lk, ssize_t len, const struct sockaddr_in *src, sockle
     }
     memcpy(&seq, b + 8, 8);
     if (!lk->lockstep && !lk->have) {
-        /* real time, before the first period that has a sample: nothing to compare with
-         * yet (that period sets the offset from the newest) */
+        /* real time, before the first period that has a sample: that period sets the counter
+         * offset from the newest, so a forged far-future sequence must not get in.  The peer
+         * counts from its own start, which the handshake puts within first_wait periods of
+         * ours */
+        if (seq > lk->first_wait + (uint64_t)lk->ahead) {
+            CNT(lk, BL_LC_BAD_SEQ);
+            return;
+        }
     } else if (seq > lk->k + (uint64_t)lk->ahead) {
         CNT(lk, BL_LC_BAD_SEQ);
         return;
