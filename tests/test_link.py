@@ -362,3 +362,45 @@ def test_a_lockstep_peer_that_never_comes_is_one_line_exit_1(tmp_path):
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_a_forged_far_future_first_sample_cannot_set_the_counter_offset(tmp_path):
+    """Real time, before any sample: the first sequence number sets the offset between the
+    two processes' counters, so one beyond connect_timeout's periods is dropped as a bad
+    sequence; a plausible one is taken.  (The master's loop is stepped by Loop.run with the
+    link in real-time mode; the peer is a bare socket at the slave's address.)"""
+    from bilateral import model, sim
+
+    a, b = _free_ports(2)
+    d = {**base(1.0), "period": 0.001}
+    d["link"] = {"role": "master", "local": f"127.0.0.1:{a}", "remote": f"127.0.0.1:{b}",
+                 "connect_timeout": 1.0}
+    cfg = config.load_dict(d)
+    loop = _rt.Loop(model.loop_spec(cfg))
+    sim.attach_link(cfg, loop, lockstep=False, handshake=False)
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", b))
+
+    def sample(seq: int) -> bytes:
+        g = bytearray(SIZE)
+        g[0:4] = struct.pack("<I", 0x4B4E4C42)              # "BLNK"
+        g[4:6] = struct.pack("<H", 1)
+        g[6] = 1                                            # from the slave's side
+        g[8:16] = struct.pack("<Q", seq)
+        g[20:22] = struct.pack("<H", 1)                     # one joint
+        return _crc_fix(g)
+
+    out = np.empty((4, loop.stride))
+    try:
+        peer.sendto(sample(2**62), ("127.0.0.1", a))
+        time.sleep(0.05)
+        loop.run(out, 2)
+        stats = loop._link_stats()
+        assert stats["bad_seq"] == 1 and stats["rx"] == 0, stats
+        peer.sendto(sample(3), ("127.0.0.1", a))
+        time.sleep(0.05)
+        loop.run(out, 2)
+        stats = loop._link_stats()
+        assert stats["bad_seq"] == 1 and stats["rx"] == 1, stats
+    finally:
+        peer.close()
