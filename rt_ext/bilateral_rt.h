@@ -139,6 +139,10 @@ enum bl_channel_loss {
     BL_CHAN_LOSS_GILBERT = 2    /* Gilbert-Elliott: a good and a bad state, each with its rate */
 };
 #define BL_MAX_CHANNEL_TRACE 1000000 /* entries of a replayed delay table */
+/* random streams (bl_rng_seed), apart from the force-sensor noise's side x joint ones:
+ * the channel's delays and losses at BL_STREAM_CHANNEL + 2 dir (+ 1), the jitter's */
+#define BL_STREAM_CHANNEL 64
+#define BL_STREAM_JITTER 96
 
 /* ---- parameters ------------------------------------------------------------------------- */
 

@@ -55,12 +55,12 @@ static int draw_loss(const bl_channel_params *c, bl_channel_state *s)
     }
 }
 
-/* Streams 64 + 2 dir and 65 + 2 dir: apart from the force-noise streams (side x joint).
+/* Streams BL_STREAM_CHANNEL + 2 dir and + 1: apart from the force-noise streams.
  * RT-safe: bounded by the window. */
 void bl_channel_reset(const bl_channel_params *c, bl_channel_state *s, uint64_t seed, int dir)
 {
-    bl_rng_seed(&s->delay_rng, seed, (uint64_t)(64 + 2 * dir));
-    bl_rng_seed(&s->loss_rng, seed, (uint64_t)(65 + 2 * dir));
+    bl_rng_seed(&s->delay_rng, seed, (uint64_t)(BL_STREAM_CHANNEL + 2 * dir));
+    bl_rng_seed(&s->loss_rng, seed, (uint64_t)(BL_STREAM_CHANNEL + 2 * dir + 1));
     s->bad = 0;
     s->held = 0;
     s->age = 0;

@@ -207,6 +207,8 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "CHAN_LOSS_BERNOULLI", BL_CHAN_LOSS_BERNOULLI) < 0 ||
         PyModule_AddIntConstant(m, "CHAN_LOSS_GILBERT", BL_CHAN_LOSS_GILBERT) < 0 ||
         PyModule_AddIntConstant(m, "MAX_CHANNEL_TRACE", BL_MAX_CHANNEL_TRACE) < 0 ||
+        PyModule_AddIntConstant(m, "STREAM_CHANNEL", BL_STREAM_CHANNEL) < 0 ||
+        PyModule_AddIntConstant(m, "STREAM_JITTER", BL_STREAM_JITTER) < 0 ||
         PyModule_AddIntConstant(m, "VEL_EXACT", BL_VEL_EXACT) < 0 ||
         PyModule_AddIntConstant(m, "VEL_DIFFERENCE", BL_VEL_DIFFERENCE) < 0 ||
         PyModule_AddIntConstant(m, "VEL_FILTERED", BL_VEL_FILTERED) < 0 ||

@@ -263,8 +263,7 @@ void bl_sim_reset(bl_sim *s, const bl_params *p)
             bl_rng_seed(&s->joint[side][j].rng, p->seed, (uint64_t)(side * BL_MAX_JOINTS + j));
         }
     }
-    /* stream 96: apart from the sensors' (side x joint) and the channel's (64..67) */
-    bl_rng_seed(&s->jitter_rng, p->seed, 96u);
+    bl_rng_seed(&s->jitter_rng, p->seed, (uint64_t)BL_STREAM_JITTER);
     s->dt = p->period;
 }
 

@@ -263,6 +263,21 @@ def test_analyze_transparency_reports_and_plots(tmp_path):
     assert wall["low_frequency_ratio_db"] == pytest.approx(20 * math.log10(series), abs=0.5)
 
 
+def estimate_against_analysis(lines, name):
+    """inspect's Z_t lines against the analysis's against the wall, both for the held force
+    and interval-average velocity once divided by sinc^2(wT/2) (the pairing of instantaneous
+    samples the trace has): (f, relative magnitude error, phase error in degrees)."""
+    from bilateral.analysis import transparency as tr
+
+    f = np.array([ln["f_hz"] for ln in lines])
+    est = np.array([ln["z_mag"] * np.exp(1j * np.radians(ln["z_phase_deg"])) for ln in lines])
+    loop, T = loop_of(name)
+    w = 2 * np.pi * f
+    want = tr.transmitted(loop, T, w, contact=True) * np.sinc(w * T / (2 * np.pi)) ** 2
+    return (f, np.abs(np.abs(est) / np.abs(want) - 1),
+            np.abs(np.degrees(np.angle(est / want))))
+
+
 @pytest.mark.slow
 def test_the_trace_estimate_of_z_t_is_the_analysis(tmp_path):
     """A multisine pushing the rig's master into the wall, simulated with everything the
@@ -278,7 +293,6 @@ def test_the_trace_estimate_of_z_t_is_the_analysis(tmp_path):
 
     from cli_runner import run_cli
 
-    from bilateral.analysis import transparency as tr
 
     force = ("operator.force={type: multisine, start: 1, end: 31, f_lo: 0.3, f_hi: 40, "
              "spacing: 0.3333333333, rms: 0.3, offset: 3.0}")
@@ -287,14 +301,7 @@ def test_the_trace_estimate_of_z_t_is_the_analysis(tmp_path):
     r = run_cli("inspect", tmp_path / "ms.mcap", "--json")
     joint = json.loads(r.stdout)["transparency"]["impedance"]["joints"][0]
     assert joint["contact_fraction"] == 1.0 and joint["lines_ok"] == 120
-    lines = joint["lines"]
-    f = np.array([ln["f_hz"] for ln in lines])
-    est = np.array([ln["z_mag"] * np.exp(1j * np.radians(ln["z_phase_deg"])) for ln in lines])
-    loop, T = loop_of("paper-experiment")
-    w = 2 * np.pi * f
-    want = tr.transmitted(loop, T, w, contact=True) * np.sinc(w * T / (2 * np.pi)) ** 2
-    mag = np.abs(np.abs(est) / np.abs(want) - 1)
-    phase = np.abs(np.degrees(np.angle(est / want)))
+    f, mag, phase = estimate_against_analysis(joint["lines"], "paper-experiment")
     assert mag.max() < 0.05, (f[mag.argmax()], mag.max())
     assert phase.max() < 2.0, (f[phase.argmax()], phase.max())
 
@@ -337,13 +344,7 @@ def test_the_four_channel_transparency_is_the_traces_too(tmp_path):
     assert joint["contact_fraction"] == 1.0
     lines = [ln for ln in joint["lines"] if ln["spread"] < 0.05]
     assert len(lines) >= 100
-    f = np.array([ln["f_hz"] for ln in lines])
-    est = np.array([ln["z_mag"] * np.exp(1j * np.radians(ln["z_phase_deg"])) for ln in lines])
-    loop, T = loop_of(name)
-    w = 2 * np.pi * f
-    want = tr.transmitted(loop, T, w, contact=True) * np.sinc(w * T / (2 * np.pi)) ** 2
-    mag = np.abs(np.abs(est) / np.abs(want) - 1)
-    phase = np.abs(np.degrees(np.angle(est / want)))
+    f, mag, phase = estimate_against_analysis(lines, name)
     assert mag.max() < 0.03, (f[mag.argmax()], mag.max())
     assert phase.max() < 3.0, (f[phase.argmax()], phase.max())
     report = tr.report(config.load(name))

@@ -28,6 +28,24 @@ def col(rows, field, side=None, joint=0, n=1):
     return rows[:, record.index(field, side, joint, n)]
 
 
+def channel_yaml(tmp_path, channel: dict, name: str = "c.yaml"):
+    """The rig preset with this channel section, written as a config file."""
+    import yaml
+    d = config.load("paper-experiment").to_dict()
+    d["channel"] = channel
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def analyze_refuses(path, *needles, timeout: float = 300):
+    """`bilateral analyze PATH`: exit 2, one line naming every needle, no traceback."""
+    r = run_cli("analyze", str(path), "--no-validate", timeout=timeout)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert all(n in err[0] for n in needles), r.stderr
+
+
 UNIFORM_BERNOULLI = {"timeout": 0.05,
                      "forward": {"delay": {"type": "uniform", "min": 0, "max": 4},
                                  "loss": {"type": "bernoulli", "rate": 0.2}},
@@ -192,15 +210,7 @@ def test_a_constant_channel_is_no_channel():
     ({"forward": {"delay": {"type": "constant", "min": 1}}}, "channel.forward.delay.min"),
 ])
 def test_bad_channel_sections_are_one_line_exit_2(tmp_path, channel, needle):
-    import yaml
-    d = config.load("paper-experiment").to_dict()
-    d["channel"] = channel
-    p = tmp_path / "c.yaml"
-    p.write_text(yaml.safe_dump(d))
-    r = run_cli("analyze", str(p), "--no-validate")
-    assert r.returncode == 2
-    err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and needle in err[0] and "Traceback" not in r.stderr, r.stderr
+    analyze_refuses(channel_yaml(tmp_path, channel), needle)
 
 
 def test_a_delay_trace_file_in_seconds_becomes_samples(tmp_path):
@@ -410,14 +420,7 @@ def test_the_plant_integrates_over_the_jittered_time():
     ({"jitter": 0.0029}, "at most 9"),
 ])
 def test_bad_jitter_is_one_line_exit_2(tmp_path, sets, needle):
-    import yaml
-    d = config.load("paper-experiment").to_dict()
-    d["channel"] = sets
-    p = tmp_path / "j.yaml"
-    p.write_text(yaml.safe_dump(d))
-    r = run_cli("analyze", str(p), "--no-validate")
-    assert r.returncode == 2 and needle in r.stderr and "channel.jitter" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+    analyze_refuses(channel_yaml(tmp_path, sets), needle, "channel.jitter")
 
 
 def test_a_single_channel_delay_other_than_controller_delay_is_gated():
@@ -442,33 +445,22 @@ def test_a_single_channel_delay_other_than_controller_delay_is_gated():
     (b"1.0\n\xd9\xa1\n", "expected a delay"),               # an Arabic-Indic digit
 ])
 def test_delay_files_are_read_strictly(tmp_path, content, needle):
-    import yaml
     (tmp_path / "d.csv").write_bytes(content)
-    d = config.load("paper-experiment").to_dict()
-    d["channel"] = {"timeout": 0.05,
-                    "forward": {"delay": {"type": "trace", "file": "d.csv", "unit": "ms"}}}
-    p = tmp_path / "c.yaml"
-    p.write_text(yaml.safe_dump(d))
+    p = channel_yaml(tmp_path, {"timeout": 0.05, "forward": {"delay": {
+        "type": "trace", "file": "d.csv", "unit": "ms"}}})
     if needle is None:
         assert config.load(str(p)).channel.forward.delay.samples == (1, 1)
         return
-    r = run_cli("analyze", str(p), "--no-validate")
-    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+    analyze_refuses(p, needle)
 
 
 def test_a_fifo_or_a_device_as_the_delay_file_is_refused_at_once(tmp_path):
     import os
 
-    import yaml
     os.mkfifo(tmp_path / "fifo")
     for name in (str(tmp_path / "fifo"), "/dev/zero", str(tmp_path)):
-        d = config.load("paper-experiment").to_dict()
-        d["channel"] = {"forward": {"delay": {"type": "trace", "file": name}}}
-        p = tmp_path / "c.yaml"
-        p.write_text(yaml.safe_dump(d))
-        r = run_cli("analyze", str(p), "--no-validate", timeout=30)
-        assert r.returncode == 2 and "not a regular file" in r.stderr, r.stderr
+        p = channel_yaml(tmp_path, {"forward": {"delay": {"type": "trace", "file": name}}})
+        analyze_refuses(p, "not a regular file", timeout=30)
 
 
 def test_channel_delays_are_capped_as_controller_delay_is():

@@ -16,7 +16,7 @@ from scipy.linalg import expm
 
 from . import _rt
 from .config import Config
-from .config.schema import channel_max_age, jitter_substeps
+from .config.schema import ChannelDirection, channel_max_age, jitter_substeps
 from .errors import BadInput
 
 
@@ -217,16 +217,8 @@ def channel_spec(cfg: Config) -> dict:
                                 jitter_substeps(ch.jitter, cfg.period, cfg.environment.substeps))}
     delays = (cfg.controller.delay.forward, cfg.controller.delay.backward)
     for key, i in (("fwd", 0), ("bwd", 1)):
-        if ch is None:
-            d = delays[i]
-            out.update({f"chan_{key}_delay_type": _rt.CHAN_DELAY_CONSTANT, f"chan_{key}_d_min": d,
-                        f"chan_{key}_d_max": d, f"chan_{key}_loss_type": _rt.CHAN_LOSS_NONE,
-                        f"chan_{key}_loss_rate": 0.0, f"chan_{key}_p_gb": 0.0,
-                        f"chan_{key}_p_bg": 0.0, f"chan_{key}_loss_good": 0.0,
-                        f"chan_{key}_loss_bad": 0.0, f"chan_{key}_max_age": d,
-                        f"chan_{key}_trace": []})
-            continue
-        one = ch.forward if i == 0 else ch.backward
+        # without a channel section: a constant delay that loses nothing, aged d at most
+        one = (ch.forward if i == 0 else ch.backward) if ch is not None else ChannelDirection()
         dl, ls = one.delay, one.loss
         lo, hi = (delays[i], delays[i]) if dl.type == "constant" else (dl.min, dl.max)
         out.update({
@@ -236,7 +228,8 @@ def channel_spec(cfg: Config) -> dict:
             f"chan_{key}_loss_rate": ls.rate, f"chan_{key}_p_gb": ls.p_good_bad,
             f"chan_{key}_p_bg": ls.p_bad_good, f"chan_{key}_loss_good": ls.loss_good,
             f"chan_{key}_loss_bad": ls.loss_bad,
-            f"chan_{key}_max_age": channel_max_age(ch.timeout, cfg.period),
+            f"chan_{key}_max_age": (channel_max_age(ch.timeout, cfg.period) if ch is not None
+                                    else hi),
             f"chan_{key}_trace": list(dl.samples),
         })
     return out

@@ -346,8 +346,8 @@ class Channel:
                                                    "loss_rate", "p_gb", "p_bg", "loss_good",
                                                    "loss_bad", "max_age", "trace")}
         self.g = g
-        self.delay_rng = Rng(seed, 64 + 2 * direction)
-        self.loss_rng = Rng(seed, 65 + 2 * direction)
+        self.delay_rng = Rng(seed, _rt.STREAM_CHANNEL + 2 * direction)
+        self.loss_rng = Rng(seed, _rt.STREAM_CHANNEL + 2 * direction + 1)
         self.bad = False
         self.held = 0
         self.age = 0
@@ -461,7 +461,7 @@ class Loop:
             self.lines = [DelayLine(s["d1"] + 1, n), DelayLine(s["d2"] + 1, n)]
         self.age = [s["d1"], s["d2"]]
         self.t = 0.0
-        self.jitter_rng = Rng(seed, 96)     # stream 96 (plant.c bl_sim_reset)
+        self.jitter_rng = Rng(seed, _rt.STREAM_JITTER)     # plant.c bl_sim_reset
         self.applied = [[0.0] * n for _ in range(2)]   # what the drives applied last period
         self.profile = Profile(s["profile_t"], s["profile_f"])
         self.fault_latched = self.fault_active = 0

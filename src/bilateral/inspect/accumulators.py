@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import record
+from ..config.schema import MAX_CHANNEL_AGE
 from ..rt import faults
 
 REBOUND_S = 0.5               # contact re-entries within this of leaving count as one impact
@@ -246,7 +247,7 @@ class Network:
     delay_backward, in samples) as a histogram, and the packets lost with the longest run of
     consecutive losses, streamed across batches."""
 
-    MAX_BIN = 100_000      # config.MAX_CHANNEL_AGE: the longest delay a loop can apply
+    MAX_BIN = MAX_CHANNEL_AGE      # the longest delay a loop can apply
 
     def __init__(self, bit: int):
         self.bit = bit
