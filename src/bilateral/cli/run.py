@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..live import options as live_options
 from .common import check_model, config_args, say, writable
 
 
@@ -23,6 +24,7 @@ def add_parser(sub) -> None:
     r.add_argument("--allow-soft-rt", action="store_true",
                    help="drive a real bus even without real-time scheduling")
     r.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    live_options.add_arguments(r)
     r.set_defaults(func=cmd_run)
 
 
@@ -36,12 +38,13 @@ def cmd_run(args) -> int:
     if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
         raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
     out = writable(args.out or f"{cfg.name}.mcap", "--out")
+    live = live_options.from_args(args)
     check_model(cfg)
     if "{time}" in str(out):  # a daemon restarted by systemd keeps every run's trace
         out = Path(str(out).replace("{time}", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
     opts = RunOptions(out=out, duration=args.duration, allow_unstable=args.allow_unstable,
                       allow_soft_rt=args.allow_soft_rt, socket_path=args.socket,
-                      status=not args.quiet)
+                      status=not args.quiet, live=live)
     sup = Supervisor(cfg, opts)
     code = sup.run()
     r = sup.result

@@ -88,6 +88,7 @@ from .schema import (
     ForceProfile,
     ForceSensor,
     Limits,
+    Live,
     Operator,
     Plant,
     Plants,
@@ -107,6 +108,7 @@ from .yaml_source import (
 __all__ = [
     "ConfigError", "Plant", "Plants", "Delay", "Controller", "ForceProfile", "Operator", "Wall",
     "Environment", "Encoder", "ForceSensor", "Sensors", "Limits", "RealTime", "Can", "Ethercat",
+    "Live",
     "Config",
     "preset_names", "load", "load_text", "load_dict", "with_overrides",
     # the modes and choices

@@ -19,7 +19,15 @@ from .channel_checks import _channel, _check_jitter
 from .link_checks import _link
 from .messages import _got
 from .origins import Key
-from .rig_checks import _can, _check_can, _check_ethercat, _ethercat, _limits, _realtime
+from .rig_checks import (
+    _can,
+    _check_can,
+    _check_ethercat,
+    _ethercat,
+    _limits,
+    _live,
+    _realtime,
+)
 from .schema import (
     ACTUATION_MODES,
     ARCHITECTURES,
@@ -75,7 +83,7 @@ from .validators import _Check
 def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
                                "plant", "operator", "environment", "sensors", "limits", "rt",
-                               "driver", "can", "ethercat", "channel", "link"),
+                               "driver", "can", "ethercat", "live", "channel", "link"),
                     ("period", "duration", "controller", "plant", "operator"))
     name = c.name(("name",), top.get("name", default_name))
     period = c.number(("period",), top["period"], gt=0, lo=MIN_PERIOD, hi=MAX_PERIOD, unit=" s")
@@ -103,6 +111,7 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
         driver=c.choice(("driver",), top.get("driver", Config.driver), DRIVERS),
         can=_can(c, ("can",), top.get("can", {})),
         ethercat=_ethercat(c, ("ethercat",), top.get("ethercat", {})),
+        live=_live(c, ("live",), top.get("live", {})),
         channel=(None if top.get("channel") is None else
                  _channel(c, ("channel",), top["channel"], period,
                           (controller.delay.forward, controller.delay.backward), source)),

@@ -14,6 +14,8 @@ from .schema import (
     CPU_RANGE,
     DRIVE_WATCHDOG_MS_RANGE,
     HEARTBEAT_MS_RANGE,
+    LIVE_BACKLOG_RANGE,
+    LIVE_RATE_RANGE,
     MAX_ENGAGE_VELOCITY,
     MAX_FRAME_WAIT_US,
     MAX_POSITION,
@@ -35,6 +37,7 @@ from .schema import (
     Config,
     Ethercat,
     Limits,
+    Live,
     RealTime,
 )
 from .validators import _Check
@@ -239,3 +242,13 @@ def _max_stall(c: _Check, path: Key, v: Any, period: float) -> float:
     return x
 
 
+
+
+def _live(c: _Check, path: Key, v: Any) -> Live:
+    m = c.mapping(path, v, ("rate", "backlog"))
+    d = Live()
+    lo, hi = LIVE_RATE_RANGE
+    return Live(
+        rate=c.number(path + ("rate",), m.get("rate", d.rate), lo=lo, hi=hi, unit=" Hz"),
+        backlog=c.integer(path + ("backlog",), m.get("backlog", d.backlog), *LIVE_BACKLOG_RANGE),
+    )

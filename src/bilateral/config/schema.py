@@ -95,6 +95,8 @@ CPU_RANGE = (0, 4095)
 OVERRUN_LIMIT_RANGE = (1, 1_000_000)
 PERIOD_LIMIT_PERIODS_RANGE = (1, 1_000_000)
 RING_CAPACITY_RANGE = (16, 1 << 24)      # and a power of two
+LIVE_RATE_RANGE = (1.0, 10_000.0)        # Hz: live.rate
+LIVE_BACKLOG_RANGE = (16, 65_536)        # messages: live.backlog
 NODE_RANGE = (1, 127)                    # CANopen node ids, for every joint of a side
 TPDO_MISSING_LIMIT_RANGE = (1, 10000)
 DRIVE_WATCHDOG_MS_RANGE = (1, 65535)
@@ -487,6 +489,17 @@ class Ethercat:
     state_timeout: float = 2.0        # s, per AL state transition during set-up
 
 
+@dataclass(frozen=True)
+class Live:
+    """The Foxglove WebSocket stream of `bilateral run --live` and `bilateral hil --live`
+    (docs/live.md).  Not part of the model: it changes what a client sees, never the loop."""
+
+    rate: float = 200.0   # Hz: at most this many messages a topic a second (min/max decimated)
+    # messages queued for each client; a client that does not read loses the oldest, so it
+    # costs the server this much memory and never a wait
+    backlog: int = 1024
+
+
 # channel: the network between the sides (docs/network.md).  Ages are held in the delay lines,
 # so the longest a channel may wait (timeout / period) is capped like a delay: memory is
 # 3 x 8 bytes x joints per sample of it, each way.
@@ -620,6 +633,7 @@ class Config:
     driver: str = "sim"
     can: Can = field(default_factory=Can)
     ethercat: Ethercat = field(default_factory=Ethercat)
+    live: Live = field(default_factory=Live)
     channel: Channel | None = None    # None: the constant delays of controller.delay
     link: Link | None = None          # None: both sides in this process
     # Where it came from, not what it is: two equal configurations from different files compare
@@ -633,13 +647,15 @@ class Config:
     def to_dict(self) -> dict:
         """The configuration as YAML would spell it (without ``source``, which is not part of
         it); ``load_dict(cfg.to_dict()) == cfg``."""
-        # the ethercat section at its defaults is left out: a config (and the trace that embeds
-        # it, and its hash) reads as it did before the section existed, and load_dict fills
-        # the defaults back in
+        # the ethercat and live sections at their defaults are left out: a config (and the
+        # trace that embeds it, and its hash) reads as it did before the section existed, and
+        # load_dict fills the defaults back in
         default_ecat = self.ethercat == Ethercat()
+        default_live = self.live == Live()
         # and no channel section without a channel model, for the same reason
         return {f.name: _plain(getattr(self, f.name)) for f in fields(self)
                 if f.name != "source" and not (f.name == "ethercat" and default_ecat)
+                and not (f.name == "live" and default_live)
                 and not (f.name == "channel" and self.channel is None)
                 and not (f.name == "link" and self.link is None)}
 

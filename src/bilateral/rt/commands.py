@@ -1,7 +1,8 @@
 """What `bilateral ctl` can ask a run: status, estop, reset, set and stop.
 
 ``Commands.handle`` is the control socket's handler (``control_server.JsonLineServer``), run
-on the socket's selector thread.  E-stop, status and stop are answered there at once; reset
+on the socket's selector thread, and the live view's (``live.control``), run on the Foxglove
+SDK's threads.  E-stop, status and stop are answered there at once; reset
 (which waits for the loop) and set (which runs the stability gate in the gate worker) each go
 to a thread of their own, one of each kind at a time, and the server sends their reply when
 it is ready.  An e-stop that comes while the drives are still being set up is latched and
@@ -30,7 +31,10 @@ LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
 class Commands:
     def __init__(self, sup: Supervisor):
         self.sup = sup
-        self._busy: set[str] = set()   # the kinds in the background; the selector thread's
+        # the kinds in the background: asked for by the control socket's selector thread and
+        # the live view's (live.control), so under _busy_lock
+        self._busy: set[str] = set()
+        self._busy_lock = threading.Lock()
 
     def handle(self, req: dict) -> dict | Future:
         """One control-socket request, on the socket's selector thread: e-stop, status and stop
@@ -81,10 +85,12 @@ class Commands:
         """Run ``fn`` on a thread of its own and return the Future of its reply; a second
         request of the same kind while one runs is refused as busy."""
         busy = self._busy
-        if kind in busy:
-            return {"ok": False, "reason": "busy",
-                    "error": f"busy: another {kind} is in progress; try again when it is done"}
-        busy.add(kind)
+        with self._busy_lock:
+            if kind in busy:
+                return {"ok": False, "reason": "busy",
+                        "error": f"busy: another {kind} is in progress; try again when it is "
+                                 "done"}
+            busy.add(kind)
         fut: Future = Future()
 
         def work() -> None:
@@ -93,7 +99,8 @@ class Commands:
             except Exception as e:  # noqa: BLE001 - a bug: one line to the client, the run goes on
                 reply = {"ok": False, "reason": "failed",
                          "error": f"{kind}: internal error: {type(e).__name__}: {e}"}
-            busy.discard(kind)
+            with self._busy_lock:
+                busy.discard(kind)
             fut.set_result(reply)
 
         threading.Thread(target=work, name=f"bilateral-ctl-{kind}", daemon=True).start()

@@ -2,9 +2,11 @@
 
 The drain thread empties the C runner's ring in batches, turns state and fault changes into
 trace events at the sample where they happened, writes the events raised on other threads,
-and beats the heartbeat the loop watches (a wedged Python side therefore faults the loop
-rather than leaving it driving unsupervised).  The ring has a single consumer: once the loop
-has ended and this thread is joined, the supervisor takes what is left with ``rest``.
+beats the heartbeat the loop watches (a wedged Python side therefore faults the loop
+rather than leaving it driving unsupervised), and feeds the live view (``live``), whose
+clients can only lose their own messages, never hold this thread.  The ring has a single
+consumer: once the loop has ended and this thread is joined, the supervisor takes what is left
+with ``rest``.
 """
 
 from __future__ import annotations
@@ -64,26 +66,27 @@ def run(sup: Supervisor) -> None:
                 if f != prev_fault and f:
                     detail = (faults.describe_driver(sup.loop.driver_stats())
                               if f & _rt.FAULT_DRIVER and sup.drives else "")
-                    write(sup, writer.log, rows[k, i_t], "error",
+                    event(sup, rows[k, i_t], "error",
                           f"fault 0x{f:x}: {faults.describe(f)}"
                           + (f" ({detail})" if detail else "")
                           + "; safe state (zero command on every axis)")
                 elif f != prev_fault:
                     # the reset's own event says why and how it re-engages; this one
                     # marks the sample
-                    write(sup, writer.log, rows[k, i_t], "info",
+                    event(sup, rows[k, i_t], "info",
                           f"fault cleared at k = {int(rows[k, record.index('k')])}")
                 if s_ != prev_state:
-                    write(sup, writer.log, rows[k, i_t], "info",
+                    event(sup, rows[k, i_t], "info",
                           f"state: {faults.STATES.get(s_, s_)}")
                 prev_fault, prev_state = f, s_
             write(sup, writer.write, rows)
             sup.acc.update(rows)
             sup.last_row = rows[-1]
+            to_live(sup, "rows", rows)
         t_now = float(sup.last_row[i_t]) if sup.last_row is not None else 0.0
         while not sup.events.q.empty():
             level, msg = sup.events.q.get()
-            write(sup, writer.log, t_now, level, msg)
+            event(sup, t_now, level, msg)
         if not n:
             if finishing:
                 return  # the loop has ended and the ring is empty
@@ -106,6 +109,35 @@ def rest(sup: Supervisor) -> None:
         rows = buf[: n * stride].reshape(n, stride).copy()
         write(sup, writer.write, rows)
         sup.acc.update(rows)
+        to_live(sup, "rows", rows)
+
+
+def event(sup: Supervisor, t: float, level: str, message: str) -> None:
+    """An event at sample time ``t``: into the trace and to the live view."""
+    assert sup.writer is not None
+    write(sup, sup.writer.log, t, level, message)
+    to_live(sup, "event", t, level, message)
+
+
+def to_live(sup: Supervisor, what: str, *args: object) -> None:
+    """Hand rows or an event to the live view.  A failure of the view ends the view, said
+    once, and nothing else: the trace and the loop do not depend on it."""
+    live = sup.live
+    if live is None:
+        return
+    try:
+        if what == "rows":
+            live.rows(*args)  # type: ignore[arg-type]
+        else:
+            live.event(*args)  # type: ignore[arg-type]
+    except Exception as e:  # noqa: BLE001 - see the docstring
+        sup.live = None
+        sup.log(f"bilateral run: the live view failed ({type(e).__name__}: {e}); it is "
+                "closed, the run goes on")
+        try:
+            live.close()
+        except Exception:  # noqa: BLE001 - already said
+            pass
 
 
 def write(sup: Supervisor, fn: Callable[..., object], *args: object) -> None:

@@ -44,6 +44,8 @@ from .control_server import JsonLineServer, SocketInUse
 from .host import DmaLatencyHold, default_socket_path, kernel_preemption, startup_report
 
 if TYPE_CHECKING:
+    from ..live import LiveOptions
+    from ..live.server import LiveStream
     from ..trace.staging import StagedOutput
     from .locks import Claims
 
@@ -76,6 +78,7 @@ class RunOptions:
     allow_soft_rt: bool = False
     socket_path: str | None = None
     status: bool = True
+    live: LiveOptions | None = None    # the Foxglove live view (--live), fed by the drain
     stop_timeout: float = 2.0
     # test hook: called with the Supervisor once running
     on_running: Callable[[Supervisor], object] | None = None
@@ -120,6 +123,9 @@ class Supervisor:
         self._drain_thread: threading.Thread | None = None
         self.write_error: str | None = None   # the trace could not be written: why
         self.trace_path: Path | None = None    # where the trace ended up
+        # the live view: opened before the bus is touched; fed by the drain thread only
+        self.live: LiveStream | None = None
+        self.live_published = 0    # sample messages the view published a topic (at its close)
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -275,6 +281,32 @@ class Supervisor:
             raise SocketPathError(f"--socket: {e}") from None
         self.socket_path = path
 
+    def _open_live(self) -> None:
+        """The live view's port, claimed like the control socket: before anything touches the
+        bus or the trace, so a port in use costs nothing."""
+        o = self.opts.live
+        if o is None:
+            return
+        from ..live.control import LiveControl
+        from ..live.server import LiveStream
+
+        control = LiveControl(self, o.token) if o.control else None
+        self.live = live = LiveStream(self.cfg, o.host, o.port, name=f"bilateral run "
+                                      f"{self.cfg.name}", control=control)
+        what = ("view and control (gains through the stability gate, e-stop service"
+                + (", token required" if o.token else "") + ")") if control else "view only"
+        self.log(f"bilateral run: live {live.url} ({what}); in Foxglove: Open connection -> "
+                 "Foxglove WebSocket")
+
+    def _close_live(self) -> None:
+        live, self.live = self.live, None
+        if live is not None:
+            self.live_published = live.published
+            try:
+                live.close()
+            except Exception as e:  # noqa: BLE001 - the view's end never costs the run
+                self.log(f"bilateral run: closing the live view: {type(e).__name__}: {e}")
+
     def _close_socket(self) -> None:
         s, self._sock = self._sock, None
         if s is not None:
@@ -288,6 +320,7 @@ class Supervisor:
         handlers: dict[signal.Signals, Any] = {}   # the handlers to put back
         try:
             self._open_socket()
+            self._open_live()
             self.arm()
             if threading.current_thread() is threading.main_thread():
                 for sig in (signal.SIGINT, signal.SIGTERM):
@@ -307,6 +340,7 @@ class Supervisor:
             try:
                 self._finish()
             finally:
+                self._close_live()
                 if self.claims is not None:
                     self.claims.release()
         st = self.status()

@@ -24,17 +24,14 @@ from mcap.records import Header
 from .. import record
 from ..errors import BilateralError
 from .container import McapContainer, compressor
+from .encoding import RowEncoder, log_payload
 from .format import (
-    HEADER_FIELDS,
-    JOINT_FIELDS,
     JOINT_SCHEMA_NAME,
-    LEVELS,
     LIBRARY,
     LOG_SCHEMA,
     LOG_SCHEMA_NAME,
     MAGIC,
     RESERVED_METADATA,
-    ROS1_NUMPY,
     TIMING_SCHEMA_NAME,
     TOPICS,
     joint_sample_schema,
@@ -42,7 +39,6 @@ from .format import (
     loop_timing_schema,
     record_bytes,
     record_dtype,
-    schema_dtype,
     time_ns,
 )
 
@@ -164,10 +160,9 @@ class TraceWriter(McapContainer):
     # -- layout
 
     def _build_layout(self, n: int) -> None:
-        self._joint_payload = schema_dtype(joint_sample_schema(n))
-        self._timing_payload = schema_dtype(loop_timing_schema())
-        self._joint_rec = record_dtype(self._joint_payload)
-        self._timing_rec = record_dtype(self._timing_payload)
+        self._encoder = RowEncoder(n)
+        self._joint_rec = record_dtype(self._encoder.joint_payload)
+        self._timing_rec = record_dtype(self._encoder.timing_payload)
         # One period = master, slave and timing records back to back, so a batch serialises
         # with a single tobytes() and each message is a fixed slice of it.
         self._triple = np.dtype(
@@ -175,12 +170,7 @@ class TraceWriter(McapContainer):
         self._row_bytes = self._triple.itemsize
         self._rec_offset = {"m": 0, "s": self._joint_rec.itemsize,
                             "t": 2 * self._joint_rec.itemsize}
-        self._cols = {
-            side: {f: np.array([record.index(f, side, j, n) for j in range(n)])
-                   for f in record.JOINT}
-            for side in record.SIDES
-        }
-        self._hcols = {f: record.index(f) for f in record.HEADER}
+        self._t_col = record.index("t")
 
     # -- public
 
@@ -201,7 +191,7 @@ class TraceWriter(McapContainer):
 
         # Validate everything before touching writer state, so a rejected batch leaves a file
         # that still closes cleanly.
-        t = rows[:, self._hcols["t"]]
+        t = rows[:, self._t_col]
         if not np.all(np.isfinite(t)) or np.any(t < 0):
             raise ValueError("row times t must be finite and >= 0")
         t_ns = np.rint(t * 1e9)
@@ -210,20 +200,11 @@ class TraceWriter(McapContainer):
         t_ns = t_ns.astype(np.int64)
 
         buf = np.empty(n, self._triple)
-        for f in record.HEADER:
-            name, typ, _ = HEADER_FIELDS[f]
-            buf["t"]["data"][name] = self._exact(rows[:, self._hcols[f]], typ, f)
+        self._encoder.fill(rows, buf["m"]["data"], buf["s"]["data"], buf["t"]["data"])
         k = buf["t"]["data"]["k"]
         seq = (k & np.uint64(0xFFFFFFFF)).astype(np.uint32)
-        for key, side, cid in (("m", "master", self._ch_master), ("s", "slave", self._ch_slave)):
-            rec = buf[key]
-            data = rec["data"]
-            data["k"] = k
-            for f in record.JOINT:
-                name, typ, _ = JOINT_FIELDS[f]
-                cols = rows[:, self._cols[side][f]]
-                data[name] = cols if typ == "float64" else self._exact(cols, typ, f"{side}.{f}")
-            self._fill_header(rec, cid, self._joint_rec.itemsize, seq, t_ns)
+        for key, cid in (("m", self._ch_master), ("s", self._ch_slave)):
+            self._fill_header(buf[key], cid, self._joint_rec.itemsize, seq, t_ns)
         self._fill_header(buf["t"], self._ch_timing, self._timing_rec.itemsize, seq, t_ns)
         blob = memoryview(buf.tobytes())
 
@@ -276,32 +257,12 @@ class TraceWriter(McapContainer):
         rec["log_time"] = t_ns
         rec["publish_time"] = t_ns
 
-    @staticmethod
-    def _exact(values: np.ndarray, typ: str, what: str) -> np.ndarray:
-        """``values`` cast to the ros1 integer type, refusing anything the cast would change."""
-        dt = np.dtype(ROS1_NUMPY[typ])
-        if dt.kind == "f":
-            return values
-        with np.errstate(invalid="ignore", over="ignore"):
-            out = values.astype(dt)
-            ok = np.array_equal(out.astype(np.float64), values)
-        if not ok:
-            raise ValueError(f"{what} must hold integers representable as {typ}")
-        return out
-
     def log(self, t: float, level: str, message: str, name: str = "bilateral") -> None:
         """Append an event at time ``t`` s; ``level`` is debug|info|warning|error|fatal."""
         if self._closed:
             raise ValueError("trace writer is closed")
-        try:
-            lvl = LEVELS[level.lower()]
-        except (KeyError, AttributeError):
-            raise ValueError(f"level must be one of {', '.join(LEVELS)}, got {level!r}") from None
         ns = time_ns(t)
-        payload = json.dumps(
-            {"timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
-             "level": lvl, "message": str(message), "name": str(name), "file": "", "line": 0},
-            separators=(",", ":"), ensure_ascii=False).encode()
+        payload = log_payload(ns, level, message, name)
         seq = self._events & 0xFFFFFFFF
         rec = struct.pack("<BQHIQQ", Opcode.MESSAGE, 22 + len(payload), self._ch_events,
                           seq, ns, ns) + payload

@@ -1,0 +1,89 @@
+"""The command-line options of the live view, shared by `bilateral run` and `bilateral hil`,
+and their checks: all said before anything opens a port or touches a bus."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import stat
+
+from ..errors import ConfigError
+from . import LiveOptions
+from .address import DEFAULT_HOST, DEFAULT_PORT, is_loopback, parse
+from .control import MIN_TOKEN_CHARS
+
+MAX_TOKEN_FILE = 4096
+
+
+def add_arguments(p: argparse.ArgumentParser, control: bool = True) -> None:
+    p.add_argument("--live", nargs="?", const=str(DEFAULT_PORT), metavar="[HOST:]PORT",
+                   help="serve a Foxglove WebSocket live view (Foxglove: Open connection -> "
+                        f"Foxglove WebSocket); default host {DEFAULT_HOST}, port {DEFAULT_PORT}; "
+                        "decimated to live.rate (docs/live.md)")
+    if control:
+        p.add_argument("--live-control", action="store_true",
+                       help="let live clients change the live gains (through the stability "
+                            "gate) and call the e-stop service; loopback only unless "
+                            "--live-control-token is given")
+        p.add_argument("--live-control-token", metavar="TOKEN|@FILE",
+                       help=f"the token (at least {MIN_TOKEN_CHARS} characters, or @FILE holding "
+                            "it) a live client sets as the parameter auth.token before it may "
+                            "change gains; needed off loopback")
+
+
+def from_args(args: argparse.Namespace) -> LiveOptions | None:
+    """The live options asked for, checked (ConfigError, exit 2), or None without --live."""
+    control = getattr(args, "live_control", False)
+    token_arg = getattr(args, "live_control_token", None)
+    if args.live is None:
+        if control or token_arg is not None:
+            opt = "--live-control" if control else "--live-control-token"
+            raise ConfigError(opt, 1, opt.lstrip("-"), "needs --live [HOST:]PORT")
+        return None
+    host, port = parse(args.live)
+    token = None if token_arg is None else _token(token_arg)
+    if token is not None and not control:
+        raise ConfigError("--live-control-token", 1, "live-control-token",
+                          "is for --live-control; without it the live view changes nothing")
+    if control and token is None and not is_loopback(host):
+        raise ConfigError(
+            "--live-control", 1, "live-control",
+            f"{host} is reachable from other machines, and the Foxglove protocol has no "
+            "authentication while a gain change moves motors: use a loopback address "
+            "(127.0.0.1, the default) or give --live-control-token")
+    return LiveOptions(host=host, port=port, control=control, token=token)
+
+
+def _token(text: str) -> str:
+    where = "--live-control-token"
+    if text.startswith("@"):
+        path = text[1:]
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
+        except OSError as e:
+            raise ConfigError(where, 1, "live-control-token",
+                              f"cannot read {path}: {e.strerror}") from None
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise ConfigError(where, 1, "live-control-token", f"{path} is not a regular file")
+            if st.st_mode & 0o077:
+                raise ConfigError(where, 1, "live-control-token",
+                                  f"{path} is readable by others (mode {st.st_mode & 0o777:o}); "
+                                  "chmod 600 it")
+            data = os.read(fd, MAX_TOKEN_FILE + 1)
+        finally:
+            os.close(fd)
+        if len(data) > MAX_TOKEN_FILE:
+            raise ConfigError(where, 1, "live-control-token", f"{path} is over {MAX_TOKEN_FILE} "
+                              "bytes: not a token")
+        try:
+            text = data.decode().strip()
+        except UnicodeDecodeError:
+            raise ConfigError(where, 1, "live-control-token",
+                              f"{path} is not UTF-8 text") from None
+    if len(text) < MIN_TOKEN_CHARS or not text.isprintable() or len(text) > 1024:
+        raise ConfigError(where, 1, "live-control-token",
+                          f"must be {MIN_TOKEN_CHARS} to 1024 printable characters "
+                          f"(got {len(text)}); e.g. `openssl rand -hex 16`")
+    return text
