@@ -141,7 +141,7 @@ def test_the_live_stream_is_the_trace_at_the_same_k_within_the_decimation(tmp_pa
             c.pump(lambda: len(c.messages) >= 600, 20)
             seen.update(client=c, subs=subs)
 
-    sup, code, t, cfg, _ = live_run(tmp_path, hook, sets=[f"live.rate={rate:g}"])
+    _sup, code, t, cfg, _ = live_run(tmp_path, hook, sets=[f"live.rate={rate:g}"])
     assert code == 0
     c, subs = seen["client"], seen["subs"]
     assert c.subprotocol == "foxglove.sdk.v1"
@@ -270,7 +270,7 @@ def test_gains_go_through_the_gate_and_the_estop_service_stops_the_rig(tmp_path)
             flood_stop.set()
             sup.request_stop()
 
-    sup, code, t, cfg, logs = live_run(
+    sup, code, t, cfg, _logs = live_run(
         tmp_path, hook, duration=0,
         live=LiveOptions(LOOPBACK, 0, control=True))
     assert seen["initial"]["parameters"] == [
@@ -339,10 +339,11 @@ def test_with_a_token_only_the_connection_that_gave_it_changes_gains(tmp_path):
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_a_stuck_client_loses_its_own_messages_and_nothing_else(tmp_path):
-    """Two 10 s runs at 1 kHz with 3 joints, every sample live: one with no client, one with a client that
-    subscribes and never reads.  Both keep every period, drop nothing from the ring and never
-    lose the heartbeat (a drain held by the client would); the stuck client got far fewer
-    messages than were published."""
+    """Two 10 s runs at 1 kHz with 3 joints, every sample live: one with no client, one with a
+    client that subscribes and never reads.  Both keep every period, drop nothing from the ring
+    and never lose the heartbeat (a drain held by the client would); the stuck client got
+    fewer messages than were published.  The overruns of both are printed (bench/bench_live.py
+    measures them against their noise): timing never decides a test here."""
     # three joints: 7 MB of messages in the 10 s, more than the server's socket buffer (4 MB
     # here) can hold for a client that reads nothing
     sets = ["period=0.001", "joints=3", "live.rate=1000", "live.backlog=64"]
@@ -361,7 +362,7 @@ def test_a_stuck_client_loses_its_own_messages_and_nothing_else(tmp_path):
     c.pump(timeout=2.0)
     got = len(c.messages)
     c.close()
-    for sup, code, t, _cfg, _ in (base, stuck):
+    for _sup, code, t, _cfg, _ in (base, stuck):
         assert code == 0
         assert t.summary["loop"]["ring_drops"] == 0
         assert not t.summary["loop"]["fault"]
