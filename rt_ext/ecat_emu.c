@@ -92,6 +92,10 @@ void bl_ecat_emu_destroy(bl_ecat_emu *E)
     if (E->mbx_fd >= 0)
         close(E->mbx_fd);
     bl_plant_only_free(&E->plant);
+    if (E->samples) {
+        bl_ring_free(E->samples);
+        free(E->samples);
+    }
     free(E);
 }
 

@@ -28,6 +28,7 @@
 
 #include "bilateral_rt.h"
 #include "ecat_esc.h"
+#include "rt.h"
 
 #define BL_EMU_MAX_SLAVES (2 * BL_MAX_JOINTS)
 #define BL_EMU_CMDQ 64  /* control commands queued for the thread */
@@ -153,6 +154,11 @@ typedef struct bl_ecat_emu_s {
     _Atomic int stop;
     _Atomic int priority_ok;
     bl_emu_handoff ho[BL_EMU_MAX_SLAVES];
+    /* the per-cycle plant samples of `bilateral hil --live` (record layout, bilateral_rt.h):
+     * head and records written by [rt], the tail by Python holding the GIL (samples()); set
+     * up by [sup] before the thread starts (its own 64-byte aligned allocation: bl_ring's
+     * counters sit on cache lines of their own); NULL: off.  A full ring drops (counted). */
+    bl_ring *samples;
 } bl_ecat_emu;
 
 /* count one on a [pub] counter: one writer, so a relaxed load and store.  RT-safe. */

@@ -236,6 +236,37 @@ void bl_emu_drive_txpdo(bl_ecat_emu *E, int i)
 
 /* ---- the cycle -------------------------------------------------------------------------- */
 
+/* The cycle's plant sample for `bilateral hil --live`, as a record row of the drive's view:
+ * the plant's truth, the encoder register, the force sensor in plant units, the output the
+ * drive applies; the controller's fields (q_meas, v_est, tau, energy, damping) are NaN, the
+ * loop's header fields 0.  RT-safe: a stack record, and a full ring drops it. */
+static void push_sample(bl_ecat_emu *E, uint64_t k, double t)
+{
+    double rec[BL_STRIDE(BL_MAX_JOINTS)];
+    const bl_sensor_params *sp = &E->plant.p.sensor;
+    int n = E->n_joints, side, j, f;
+    for (f = 0; f < BL_STRIDE(n); f++)
+        rec[f] = 0.0;
+    rec[BL_F_K] = (double)k;
+    rec[BL_F_T] = t;
+    for (side = 0; side < 2; side++)
+        for (j = 0; j < n; j++) {
+            const bl_measurement *m = &E->plant.meas[side][j];
+            double *r = rec + BL_JCOL(side, j, n, 0);
+            double u = E->applied[side * n + j];
+            r[BL_J_Q] = m->q_true;
+            r[BL_J_V] = m->v_true;
+            r[BL_J_Q_MEAS] = r[BL_J_V_EST] = r[BL_J_TAU] = NAN;
+            r[BL_J_ENERGY] = r[BL_J_DAMPING] = NAN;
+            r[BL_J_ENC_REG] = (double)m->enc_reg;
+            r[BL_J_COMMAND] = r[BL_J_APPLIED] = u;
+            r[BL_J_F_EXT] = m->f_ext;
+            r[BL_J_F_MEAS] = sp->has_force ? m->force_v * sp->sensitivity : m->force_v;
+            r[BL_J_F_STAR] = m->f_star;
+        }
+    bl_ring_push(E->samples, rec);
+}
+
 void bl_emu_cycle(bl_ecat_emu *E, int64_t now_ns)
 {
     int i, any_op = 0, n = E->n_joints;
@@ -275,6 +306,8 @@ void bl_emu_cycle(bl_ecat_emu *E, int64_t now_ns)
         E->k = k + 1;
         t = E->lockstep ? (double)k * E->plant.p.period : (double)E->sub * E->h_ns * 1e-9;
         bl_plant_only_sense(&E->plant, t);
+        if (E->samples)
+            push_sample(E, k, t);
         for (i = 0; i < E->n_slaves; i++) {
             const bl_measurement *m = &E->plant.meas[i / n][i % n];
             double mv = nearbyint(m->force_v * BL_WIRE_FORCE_STEPS_PER_N);

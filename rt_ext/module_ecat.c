@@ -52,13 +52,13 @@ static int Ecat_init(EcatSlavesObject *self, PyObject *args, PyObject *kw)
 {
     static char *kwlist[] = {"spec", "eeprom", "options", NULL};
     static const char *const known[] = {
-        "complete_access",   "watchdog_off", "lockstep", "watchdog_ms",
-        "eeprom_read_bytes", "priority",     NULL};
+        "complete_access",   "watchdog_off", "lockstep",    "watchdog_ms",
+        "eeprom_read_bytes", "priority",     "sample_ring", NULL};
     PyObject *spec, *eeprom, *opts = NULL, *key;
     Py_ssize_t pos = 0, i, n;
     bl_params p;
     double *tbuf, *fbuf;
-    long long ca, wdoff, ls, wdms, rb, prio;
+    long long ca, wdoff, ls, wdms, rb, prio, ring;
     const uint8_t *img[BL_EMU_MAX_SLAVES];
     size_t len[BL_EMU_MAX_SLAVES];
     const char *why = "";
@@ -85,11 +85,14 @@ static int Ecat_init(EcatSlavesObject *self, PyObject *args, PyObject *kw)
     }
     if (opt_int(opts, "complete_access", 1, &ca) || opt_int(opts, "watchdog_off", 0, &wdoff) ||
         opt_int(opts, "lockstep", 1, &ls) || opt_int(opts, "watchdog_ms", 50, &wdms) ||
-        opt_int(opts, "eeprom_read_bytes", 8, &rb) || opt_int(opts, "priority", 0, &prio))
+        opt_int(opts, "eeprom_read_bytes", 8, &rb) || opt_int(opts, "priority", 0, &prio) ||
+        opt_int(opts, "sample_ring", 0, &ring))
         return -1;
-    if ((rb != 4 && rb != 8) || wdms < 0 || wdms > 0xFFFF || prio < 0 || prio > 99) {
+    if ((rb != 4 && rb != 8) || wdms < 0 || wdms > 0xFFFF || prio < 0 || prio > 99 || ring < 0 ||
+        ring > (1 << 20) || (ring & (ring - 1)) || ring == 1) {
         PyErr_SetString(PyExc_ValueError, "options: eeprom_read_bytes is 4 or 8, watchdog_ms "
-                                          "0..65535, priority 0..99");
+                                          "0..65535, priority 0..99, sample_ring 0 or a power "
+                                          "of two 2..2**20");
         return -1;
     }
     if (bl_spec_parse(spec, &p, &tbuf, &fbuf))
@@ -131,7 +134,32 @@ static int Ecat_init(EcatSlavesObject *self, PyObject *args, PyObject *kw)
         return -1;
     }
     self->emu->priority = (int)prio;
+    if (ring) {
+        bl_ring *r = (bl_ring *)aligned_alloc(64, (sizeof(bl_ring) + 63) / 64 * 64);
+        if (!r || bl_ring_init(r, BL_STRIDE(self->emu->n_joints), (uint64_t)ring)) {
+            free(r);
+            return PyErr_NoMemory(), -1;
+        }
+        self->emu->samples = r;
+    }
     return 0;
+}
+
+/* samples(out): move up to len(out)/stride plant samples (options sample_ring) into the
+ * float64 buffer out; returns the count (0 without a sample ring).  Never waits. */
+static PyObject *Ecat_samples(EcatSlavesObject *self, PyObject *args)
+{
+    Py_buffer buf;
+    uint64_t n = 0, max;
+    bl_ring *r = self->emu->samples;
+    if (!PyArg_ParseTuple(args, "w*", &buf))
+        return NULL;
+    if (r) {
+        max = (uint64_t)buf.len / (r->stride * sizeof(double));
+        n = bl_ring_pop(r, (double *)buf.buf, max);
+    }
+    PyBuffer_Release(&buf);
+    return PyLong_FromUnsignedLongLong(n);
 }
 
 static void Ecat_dealloc(EcatSlavesObject *self)
@@ -316,6 +344,8 @@ static PyMethodDef Ecat_methods[] = {
      "reg_write(slave, addr, data): as the master's write (<= 8 bytes)"},
     {"reg_read", (PyCFunction)bl_py_ecat_reg_read, METH_VARARGS,
      "reg_read(slave, addr, n) -> bytes: the ESC's memory (thread stopped)"},
+    {"samples", (PyCFunction)Ecat_samples, METH_VARARGS,
+     "samples(out) -> plant samples copied (options sample_ring; RT-safe, never waits)"},
     {"stats", (PyCFunction)bl_py_ecat_stats, METH_NOARGS,
      "stats() -> dict: the segment's counters"},
     {NULL, NULL, 0, NULL}};

@@ -206,7 +206,8 @@ class EcatSlaves:
     watchdog 0x0420 = 0 at power-up), lockstep (default True: the plant advances one period
     per cyclic frame, else by the wall clock), watchdog_ms (the drives' command watchdog at
     power-on, default 50), eeprom_read_bytes (4 or 8, default 8), priority (SCHED_FIFO of the
-    thread, 0 none; falls back to normal, stats()["priority_ok"]).
+    thread, 0 none; falls back to normal, stats()["priority_ok"]), sample_ring (0, or a power
+    of two: keep that many per-cycle plant samples for samples(), `bilateral hil --live`).
 
     A cyclic frame (a logical datagram reaching SM2/SM3 of a slave in SAFE-OP/OP) with a slave
     in OP is a plant cycle: the RxPDOs received since the last one are taken over, the plant
@@ -227,6 +228,10 @@ class EcatSlaves:
     def stop(self) -> None: ...
     def close(self) -> None:
         """stop(), and close the socket."""
+    def samples(self, out: Any, /) -> int:
+        """Move up to len(out) / record.stride(joints) plant samples into the float64 buffer
+        out, oldest first (record rows of the drive's view: the controller's fields NaN);
+        the count.  0 without options sample_ring.  Never waits."""
     def mailbox_take(self, slave: int, /) -> bytes | None:
         """The master's message in SM0 (the whole buffer, header included), once."""
     def mailbox_put(self, slave: int, data: bytes, /) -> bool:

@@ -18,6 +18,7 @@ import can
 
 from ..bus.can import protocol as P
 from ..errors import BilateralError, ConfigError
+from ..live import options as live_options
 from .control import ControlServer
 
 __all__ = ["build_parser", "main"]
@@ -58,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Unix socket taking fault-injection JSON lines")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (repeatable)")
+    live_options.add_arguments(p, control=False)
     return p
 
 
@@ -80,6 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(e.code or 0)
     try:
         cfg = config_mod.load(args.rig, args.sets)
+        live = live_options.from_args(args)
     except ConfigError as e:
         print(str(e), file=sys.stderr)
         return 2
@@ -120,10 +123,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (can.CanError, OSError, ImportError, ValueError) as e:
         print(f"bilateral hil: cannot open {interface}:{channel}: {e}", file=sys.stderr)
         return 1
-    server = None
+    server = feed = None
     try:
         emu = DriveEmulator(cfg, bus, m, s, lockstep=args.lockstep,
                             watchdog_ms=watchdog_ms, heartbeat_ms=heartbeat_ms)
+        if live is not None:
+            from .live_feed import LiveFeed, can_source
+
+            feed = LiveFeed(cfg, live, can_source(cfg, emu.plant),
+                            name=f"bilateral hil {cfg.name}").start()
         try:
             bus.set_filters(emu.can_filters())
         except (can.CanError, NotImplementedError):
@@ -138,7 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bilateral hil: drives {ids} on {interface}:{channel}; "
               f"{'lock-step' if args.lockstep else 'wall clock'}, T = {cfg.period * 1e3:g} ms; "
               f"watchdog {watchdog_ms} ms, heartbeat {heartbeat_ms} ms"
-              + (f"; control {args.control}" if args.control else "") + note,
+              + (f"; control {args.control}" if args.control else "")
+              + (f"; live {feed.url}" if feed is not None else "") + note,
               file=sys.stderr, flush=True)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -159,6 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if server is not None:
             server.close()
+        if feed is not None:
+            feed.close()
         bus.shutdown()
 
 

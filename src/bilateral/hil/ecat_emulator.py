@@ -36,6 +36,7 @@ from typing import Any
 from .. import __version__
 from ..config import Config
 from ..errors import BilateralError, ConfigError
+from ..live import options as live_options
 from .control import ControlServer, int_arg, num_arg
 from .ecat_coe import CoeServer, emergency
 from .ecat_sii import ESI_PATH, Esi, load_esi, sii_image
@@ -51,6 +52,7 @@ IDLE_S = 0.05                    # how soon the mailbox thread notices stop() wh
 AL_UNSPECIFIED_ERROR, AL_SM_WATCHDOG = 0x0001, 0x001B
 AL_INIT = 0x01
 DEFAULT_PRIORITY = 80
+SAMPLE_RING = 8192     # `--live`: plant cycles the frame thread holds for the feed (8 s at 1 kHz)
 AL_STATES = {1: "INIT", 2: "PRE-OP", 3: "BOOT", 4: "SAFE-OP", 8: "OP"}
 
 
@@ -82,7 +84,8 @@ class EcatEmulator:
 
     def __init__(self, cfg: Config, interface: str, *, lockstep: bool = False,
                  complete_access: bool = True, watchdog_off: bool = False,
-                 priority: int = 0, esi: Esi | None = None, seg: Any = None):
+                 priority: int = 0, esi: Esi | None = None, seg: Any = None,
+                 sample_ring: int = 0):
         from .. import _rt, model
 
         self.cfg, self.interface, self.lockstep = cfg, interface, lockstep
@@ -93,7 +96,7 @@ class EcatEmulator:
         self.seg = seg if seg is not None else _rt.EcatSlaves(
             model.loop_spec(cfg), images, {"complete_access": complete_access,
                                            "watchdog_off": watchdog_off, "lockstep": lockstep,
-                                           "priority": priority})
+                                           "priority": priority, "sample_ring": sample_ring})
         enc = cfg.sensors.encoder
         self.coe = [CoeServer(self.esi, i, self.seg, mailbox_size=_rt.ECAT_MBX_SIZE,
                               complete_access=complete_access,
@@ -348,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Unix socket taking fault-injection JSON lines")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (repeatable)")
+    live_options.add_arguments(p, control=False)
     return p
 
 
@@ -365,25 +369,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         cfg = config_mod.load(args.rig, args.sets)
+        live = live_options.from_args(args)
     except ConfigError as e:
         print(str(e), file=sys.stderr)
         return 2
     except BilateralError as e:
         print(f"bilateral hil: {e}", file=sys.stderr)
         return 2
-    server = None
+    server = feed = None
     try:
         emu = EcatEmulator(cfg, args.interface, lockstep=args.lockstep,
                            complete_access=args.complete_access, watchdog_off=args.watchdog_off,
-                           priority=args.priority)
+                           priority=args.priority,
+                           sample_ring=SAMPLE_RING if live is not None else 0)
+        if live is not None:
+            from .live_feed import LiveFeed, ecat_source
+
+            feed = LiveFeed(cfg, live, ecat_source(cfg, emu.seg),
+                            name=f"bilateral hil {cfg.name}")
     except (BilateralError, ValueError) as e:
         print(f"bilateral hil: {e}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)
     try:
         emu.start()
     except OSError as e:
         print(f"bilateral hil: cannot open {args.interface}: {e}", file=sys.stderr)
+        if feed is not None:
+            feed.close()
         return 1
+    if feed is not None:
+        feed.start()
     try:
         if args.control:
             server = ControlServer(emu, args.control)
@@ -394,7 +409,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               + ("; SM watchdog off at power-up" if args.watchdog_off else "")
               + ("; SCHED_FIFO " + str(args.priority) if emu.totals()["priority_ok"]
                  else "; normal scheduling")
-              + (f"; control {args.control}" if args.control else ""),
+              + (f"; control {args.control}" if args.control else "")
+              + (f"; live {feed.url}" if feed is not None else ""),
               file=sys.stderr, flush=True)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -407,6 +423,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if server is not None:
             server.close()
+        if feed is not None:
+            feed.close()
         emu.close()
 
 

@@ -48,6 +48,9 @@ class DrivenPlant:
         self.history: deque[tuple[int, float, tuple[float, ...]]] = \
             deque(maxlen=max(0, int(history)))
         self._keep_history = bool(history)
+        # `hil --live` (live_feed.can_source): each cycle's (k, t, readings, outputs); a
+        # bounded deque its feed thread empties
+        self.live: deque | None = None
         self.reset_clock()
 
     def reset_clock(self) -> None:
@@ -83,6 +86,8 @@ class DrivenPlant:
         self._plant.sense(t, out)
         if self._keep_history:
             self.history.append((k, t, tuple(out)))
+        if self.live is not None:
+            self.live.append((k, t, tuple(out), tuple(self.applied)))
         return out
 
     def output_changed(self, index: int, u: float, now: float) -> None:
