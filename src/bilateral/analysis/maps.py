@@ -201,83 +201,192 @@ def map_1d(cfg: Config, ax: Axis, progress=None):
     return values, eq21, absolute
 
 
-def plot_2d(path, cfg, ax, ay, rho, m21, mabs=None, m10=None):
-    import matplotlib
+# Units of the keys a map may sweep (docs/model-and-config.md): forces, and so gains, are in
+# the plant's units (V on the rig; trace.format.JOINT_FIELDS)
+AXIS_UNITS = {
+    "period": "s", "duration": "s",
+    "controller.kp": "V/rad", "controller.kv": "V s/rad", "controller.kd": "V s/rad",
+    "controller.pe": "V s/rad", "controller.alpha": "dimensionless",
+    "controller.delay.forward": "samples", "controller.delay.backward": "samples",
+    "controller.filter_cutoff": "Hz", "controller.saturation": "V",
+    "controller.max_damping": "V s/rad",
+    "controller.force.feedback": "dimensionless", "controller.force.feedforward": "dimensionless",
+    "controller.force.local_master": "dimensionless",
+    "controller.force.local_slave": "dimensionless",
+    "plant.master.mass": "V s^2/rad", "plant.slave.mass": "V s^2/rad",
+    "plant.master.damping": "V s/rad", "plant.slave.damping": "V s/rad",
+    "plant.master.q0": "rad", "plant.slave.q0": "rad",
+    "plant.master.v0": "rad/s", "plant.slave.v0": "rad/s",
+    "operator.stiffness": "V/rad", "operator.damping": "V s/rad", "operator.release": "s",
+    "environment.wall.position": "rad", "environment.wall.stiffness": "V/rad",
+    "environment.wall.damping": "V s/rad",
+    "sensors.force.sensitivity": "V/N", "sensors.force.arm": "m",
+    "sensors.force.noise_std": "N", "channel.jitter": "s", "channel.timeout": "s",
+}
+# the modes' curves, apart from eq. 21's orange and Llewellyn's green
+MODE_COLORS = {"held-free": "tab:blue", "held-contact": "tab:red",
+               "released-free": "tab:purple", "released-contact": "tab:brown"}
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def axis_label(key: str, period_unit: str = "s") -> str:
+    """``KEY (unit)``; the period is ``T (s)`` (or ``T (ms)``)."""
+    if key == "period":
+        return f"T ({period_unit})"
+    unit = AXIS_UNITS.get(key)
+    return f"{key} ({unit})" if unit else key
+
+
+def _title(cfg, what: str, verdict: str | None) -> str:
+    from ..inspect.plots import caption
+
+    return f"{cfg.name}: {what}\n{caption(cfg, verdict)}"
+
+
+def scan_end(cfg: Config, key: str, value: float) -> float:
+    """The longest period the exact limit's scan covers at ``key = value`` (limits.find_limit's
+    default scan): where T_max is inf the loop is stable at least up to this."""
+    from .limits import SCAN_DECADES_ABOVE
+
+    c = _apply(cfg, key, value)
+    if c is None:
+        return math.nan
+    loop = stability.LinearLoop.from_config(c)
+    return min(max(c.period * 10 ** SCAN_DECADES_ABOVE, 1.0), loop.max_period())
+
+
+def _inside(v: float, lo: float, hi: float) -> bool:
+    return math.isfinite(v) and lo <= v <= hi
+
+
+def build_2d(cfg, ax, ay, rho, m21, mabs=None, m10=None, verdict=None):
+    """The 2-D map as a Figure: the worst spectral radius, the boundaries the grid crosses
+    (a boundary the map does not cross has no line and so no legend entry), the configured
+    point when it lies in the map."""
     from matplotlib.colors import TwoSlopeNorm
 
+    from ..inspect.plots import new_figure
+
     X, Y = np.meshgrid(ax.values, ay.values, indexing="ij")
-    fig, a = plt.subplots(figsize=(8, 6), constrained_layout=True)
+    fig = new_figure(8, 7)
+    a = fig.add_subplot()
     finite = rho[np.isfinite(rho)]
     lo = float(min(finite.min(), 0.99)) if finite.size else 0.9
     hi = float(min(max(finite.max(), 1.01), 2.0)) if finite.size else 1.1
     mesh = a.pcolormesh(X, Y, np.clip(rho, lo, hi), shading="nearest", cmap="RdBu_r",
                         norm=TwoSlopeNorm(vmin=lo, vcenter=1.0, vmax=hi))
-    fig.colorbar(mesh, ax=a, label="spectral radius (worst mode; clipped at 2)")
-    if np.nanmin(rho) < 1 < np.nanmax(rho):
-        a.contour(X, Y, rho, levels=[1.0], colors="k", linewidths=2)
-    if np.nanmin(m21) < 0 < np.nanmax(m21):
-        a.contour(X, Y, m21, levels=[0.0], colors="tab:orange", linewidths=2, linestyles="--")
-    if mabs is not None and np.nanmin(mabs) < 0 < np.nanmax(mabs):
-        a.contour(X, Y, mabs, levels=[0.0], colors="tab:green", linewidths=2,
-                  linestyles="-.")
-    if m10 is not None and np.nanmin(m10) < 0 < np.nanmax(m10):
-        a.contour(X, Y, m10, levels=[0.0], colors="tab:purple", linewidths=1.5,
-                  linestyles=":")
-    a.plot([], [], "k-", lw=2, label="exact boundary, configured terminations (rho = 1)")
-    a.plot([], [], color="tab:orange", ls="--", lw=2, label="eq. 21 boundary")
-    if mabs is not None:
-        a.plot([], [], color="tab:green", ls="-.", lw=2,
-               label="absolute (Llewellyn) boundary: every passive termination")
-    if m10 is not None:
-        a.plot([], [], color="tab:purple", ls=":", lw=1.5, label="eq. 10-11 boundary")
-    a.plot([getattr_path(cfg, ax.key)], [getattr_path(cfg, ay.key)], "k*", ms=12,
-           label=f"{cfg.name}")
-    a.set_xlabel(ax.key)
-    a.set_ylabel(ay.key)
-    a.set_title(f"{cfg.name}: stability map (grey: no valid config)")
+    fig.colorbar(mesh, ax=a, label="spectral radius, worst mode "
+                 "(dimensionless; clipped at 2)")
+    absent = []
+
+    def boundary(z, level, label, **kw):
+        if z is not None and np.nanmin(z) < level < np.nanmax(z):
+            a.contour(X, Y, z, levels=[level], **kw)
+            a.plot([], [], color=kw["colors"], ls=kw.get("linestyles", "-"),
+                   lw=kw["linewidths"], label=label)
+        elif z is not None:
+            absent.append(label.split(" boundary")[0])
+
+    boundary(rho, 1.0, "exact boundary, configured terminations (rho = 1)", colors="k",
+             linewidths=2)
+    boundary(m21, 0.0, "eq. 21 boundary", colors="tab:orange", linewidths=2,
+             linestyles="--")
+    boundary(mabs, 0.0, "absolute (Llewellyn) boundary: every passive termination",
+             colors="tab:green", linewidths=2, linestyles="-.")
+    boundary(m10, 0.0, "eq. 10-11 boundary", colors="tab:purple", linewidths=1.5,
+             linestyles=":")
+    x0, y0 = getattr_path(cfg, ax.key), getattr_path(cfg, ay.key)
+    if ax.key == "period":
+        x0 = cfg.period
+    if ay.key == "period":
+        y0 = cfg.period
+    if _inside(x0, ax.lo, ax.hi) and _inside(y0, ay.lo, ay.hi):
+        a.plot([x0], [y0], "k*", ms=12, label=f"{cfg.name} (configured)")
+    a.set_xlabel(axis_label(ax.key))
+    a.set_ylabel(axis_label(ay.key))
+    a.set_title(_title(cfg, "stability map (grey: no valid config)", verdict), fontsize=9)
     a.set_facecolor("0.8")
-    a.legend(loc="upper right", fontsize=8)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    handles, labels = a.get_legend_handles_labels()
+    if handles:
+        # below the figure: the colour bar has the right of the axes
+        fig.legend(handles, labels, loc="outside lower center", ncols=2, fontsize=8,
+                   title=("not crossed in this map: " + ", ".join(absent) if absent else None),
+                   title_fontsize=8)
+    return fig
 
 
-def plot_1d(path, cfg, ax, values, eq21, absolute=None):
-    import matplotlib
+def plot_2d(path, cfg, ax, ay, rho, m21, mabs=None, m10=None, verdict=None):
+    build_2d(cfg, ax, ay, rho, m21, mabs, m10, verdict).savefig(path, dpi=100)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, a = plt.subplots(figsize=(8, 5), constrained_layout=True)
+def build_1d(cfg, ax, values, eq21, absolute=None, verdict=None, scan_ends=None):
+    """The 1-D map as a Figure.  Over a config key: T_max per mode, and where the exact
+    scan found no limit (T_max inf) a marker at the scan's end, "stable to the end of the
+    scan" (``scan_ends``: the scan's end per point, default :func:`scan_end`)."""
+    from ..inspect.plots import legend_outside, new_figure
+
+    fig = new_figure(10, 5)
+    a = fig.add_subplot()
     x = ax.values
+    notes = []
     if ax.key == "period":
         for m, v in values.items():
-            a.plot(x * 1e3, v, label=m)
-        a.axhline(1.0, color="k", lw=1)
-        a.axvline(eq21[0] * 1e3 if np.isfinite(eq21[0]) else np.nan, color="tab:orange",
-                  ls="--", label="eq. 21 T_max")
+            a.plot(x * 1e3, v, color=MODE_COLORS.get(m), label=f"exact, {m}")
+        a.axhline(1.0, color="k", lw=1, label="rho = 1 (stability boundary)")
+        e = float(eq21[0]) if len(eq21) else math.nan
+        if _inside(e, ax.lo, ax.hi):
+            a.axvline(e * 1e3, color="tab:orange", ls="--", label="eq. 21 T_max")
+        elif not math.isnan(e):
+            notes.append("eq. 21 T_max " + (f"{e * 1e3:.4g} ms" if math.isfinite(e)
+                                            else "none") + ", outside the map")
         if absolute is not None and (absolute < 0).any() and (absolute >= 0).any():
             fails = x[np.flatnonzero(absolute < 0)[0]] * 1e3
             a.axvline(fails, color="tab:green", ls="-.", label="absolute (Llewellyn) fails")
-        a.set_xlabel("period (ms)")
-        a.set_ylabel("spectral radius")
+        a.set_xlabel(axis_label("period", "ms"))
+        a.set_ylabel("spectral radius (dimensionless)")
     else:
+        ends = (np.array([scan_end(cfg, ax.key, xi) for xi in x]) if scan_ends is None
+                else np.asarray(scan_ends, dtype=float))
         for m, v in values.items():
-            a.plot(x, np.where(np.isfinite(v), v, np.nan) * 1e3, label=f"exact T_max, {m}")
-        a.plot(x, eq21 * 1e3, color="tab:orange", ls="--", label="eq. 21 T_max")
+            v = np.asarray(v, dtype=float)
+            if np.isfinite(v).any():
+                a.plot(x, np.where(np.isfinite(v), v, np.nan) * 1e3, color=MODE_COLORS.get(m),
+                       label=f"exact T_max, {m}")
+        # the loop's limit is its modes' smallest: where no mode crosses within the scan,
+        # the loop is stable at least to the scan's end, which is drawn there
+        worst = (np.min(np.array([np.asarray(v, dtype=float) for v in values.values()]), axis=0)
+                 if values else np.full(len(x), math.nan))
+        beyond = np.isposinf(worst) & np.isfinite(ends)
+        beyond_any = bool(beyond.any())
+        if beyond_any:
+            span = sorted({float(f"{e * 1e3:.4g}") for e in ends[beyond]})
+            at = (f"{span[0]:g} ms" if len(span) == 1 else f"{span[0]:g}-{span[-1]:g} ms")
+            a.plot(x, np.where(beyond, ends, np.nan) * 1e3, color="k", ls=":", marker="^",
+                   ms=8, mfc="white", gid="beyond-scan",
+                   label=f"exact: stable to the end of the scan (no T_max up to {at})")
+        e21 = np.where(np.isfinite(eq21), eq21, np.nan)
+        if np.isfinite(e21).any():
+            a.plot(x, e21 * 1e3, color="tab:orange", ls="--", label="eq. 21 T_max")
         if absolute is not None and np.isfinite(absolute).any():
             a.plot(x, absolute * 1e3, color="tab:green", ls="-.",
                    label="T_max_absolute (Llewellyn)")
         a.axhline(cfg.period * 1e3, color="k", lw=1, ls=":", label="configured period")
-        a.set_xlabel(ax.key)
+        a.set_xlabel(axis_label(ax.key))
         a.set_ylabel("T_max (ms)")
-    a.set_title(f"{cfg.name}: {ax.key}")
+        shown = np.concatenate([np.asarray(ln.get_ydata(), dtype=float)
+                                for ln in a.get_lines()])
+        shown = shown[np.isfinite(shown) & (shown > 0)]
+        if beyond_any and shown.size and shown.max() > 50 * shown.min():
+            a.set_yscale("log")     # a 1 s scan end and a few ms of T_max both readable
+    what = f"T_max over {ax.key}" if ax.key != "period" else "spectral radius over T"
+    a.set_title(_title(cfg, what + ("; " + "; ".join(notes) if notes else ""), verdict),
+                fontsize=9)
     a.grid(alpha=0.3)
-    a.legend(fontsize=8)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    legend_outside(a)
+    return fig
+
+
+def plot_1d(path, cfg, ax, values, eq21, absolute=None, verdict=None):
+    build_1d(cfg, ax, values, eq21, absolute, verdict).savefig(path, dpi=100)
 
 
 def getattr_path(cfg, key):

@@ -134,16 +134,15 @@ def report(cfg: Config) -> dict:
     return out
 
 
-def plot(path, cfg: Config, rep: dict) -> None:
-    import matplotlib
+def build_figure(cfg: Config, rep: dict, verdict: str | None = None):
+    """The Bode plot of :func:`report`'s ``rep`` as a Figure (None when it covers nothing)."""
+    from ..inspect.plots import caption, legend_outside, new_figure
 
     if rep.get("covered") is False:
-        return      # nothing to draw (report says why)
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+        return None     # nothing to draw (the report says why)
     f = np.array(rep["frequency_hz"])
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    fig = new_figure(9, 6)
+    a1, a2 = fig.subplots(2, 1, sharex=True)
     a1.loglog(f, rep["free"]["magnitude"], label="|Z_t|, free space")
     if rep["wall"]:
         a1.loglog(f, rep["wall"]["magnitude"], label="|Z_t|, against the wall")
@@ -156,15 +155,19 @@ def plot(path, cfg: Config, rep: dict) -> None:
         a2.set_ylabel("|Z_t / Z_e| (dB)")
     else:
         a2.semilogx(f, rep["free"]["phase_deg"], label="phase of Z_t, free space")
-        a2.set_ylabel("phase (deg)")
+        a2.set_ylabel("phase of Z_t (deg)")
     a1.set_ylabel("|Z_t| (V s/rad)")
+    a1.set_xlabel("frequency (Hz)")
+    a1.tick_params(labelbottom=True)
     a2.set_xlabel("frequency (Hz)")
-    c = cfg.controller
-    a1.set_title(f"{cfg.name}: transmitted impedance, T = {cfg.period * 1e3:g} ms, "
-                 f"Kp {c.kp:g}, Kv {c.kv:g}, Kd {c.kd:g}, Pe {c.pe:g}, "
-                 f"delays {c.delay.forward}/{c.delay.backward}", fontsize=9)
+    fig.suptitle(f"{cfg.name}: transmitted impedance\n{caption(cfg, verdict)}", fontsize=9)
     for a in (a1, a2):
         a.grid(alpha=0.3, which="both")
-        a.legend(fontsize=8, loc="best")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        legend_outside(a)
+    return fig
+
+
+def plot(path, cfg: Config, rep: dict, verdict: str | None = None) -> None:
+    fig = build_figure(cfg, rep, verdict)
+    if fig is not None:
+        fig.savefig(path, dpi=100)

@@ -57,14 +57,15 @@ def cmd_analyze(args) -> int:
     if args.suggest:
         report["suggest"] = stability_map.suggest(cfg, args.margin)
     if axes:
-        report["map"] = _run_maps(cfg, axes, args.plot or "map.png", quiet=args.json)
+        report["map"] = _run_maps(cfg, axes, args.plot or "map.png", quiet=args.json,
+                                  verdict=_verdict(report))
     if args.transparency:
         from ..analysis import transparency
 
         report["transparency"] = transparency.report(cfg)
         if args.plot and report["transparency"].get("covered") is not False:
             path = args.plot if not axes else _beside(args.plot, "-transparency")
-            transparency.plot(path, cfg, report["transparency"])
+            transparency.plot(path, cfg, report["transparency"], verdict=_verdict(report))
             report["transparency"]["plot"] = str(path)
     if args.json:
         print(json.dumps(jsonable(report), indent=2))
@@ -73,7 +74,12 @@ def cmd_analyze(args) -> int:
     return EXIT_OK if report["stable"] else EXIT_REFUSED
 
 
-def _run_maps(cfg, axes, plot_path, quiet=False) -> dict:
+def _verdict(report: dict) -> str:
+    """The analysis' verdict as the plots' titles give it."""
+    return "stable" if report["stable"] else "unstable"
+
+
+def _run_maps(cfg, axes, plot_path, quiet=False, verdict=None) -> dict:
     import numpy as np
 
     from ..analysis import maps as sm
@@ -83,7 +89,7 @@ def _run_maps(cfg, axes, plot_path, quiet=False) -> dict:
     if len(axes) == 2:
         rho, m21, mabs, m10 = sm.map_2d(cfg, axes[0], axes[1], bar.update)
         bar.close()
-        sm.plot_2d(plot_path, cfg, axes[0], axes[1], rho, m21, mabs, m10)
+        sm.plot_2d(plot_path, cfg, axes[0], axes[1], rho, m21, mabs, m10, verdict=verdict)
         stable = np.isfinite(rho) & (rho < 1)
         absolute = np.isfinite(mabs) & (mabs >= 0)
         return {"axes": [a.key for a in axes], "points": total, "plot": str(plot_path),
@@ -91,7 +97,7 @@ def _run_maps(cfg, axes, plot_path, quiet=False) -> dict:
                 "absolutely_stable_fraction": float(absolute.mean())}
     values, eq21, absolute_1d = sm.map_1d(cfg, axes[0], bar.update)
     bar.close()
-    sm.plot_1d(plot_path, cfg, axes[0], values, eq21, absolute_1d)
+    sm.plot_1d(plot_path, cfg, axes[0], values, eq21, absolute_1d, verdict=verdict)
     return {"axes": [axes[0].key], "points": total, "plot": str(plot_path),
             "x": axes[0].values.tolist(),
             ("spectral_radius" if axes[0].key == "period" else "T_max"):

@@ -213,12 +213,13 @@ def _inspect(args, path, other, staged, insp, plots):
         try:
             w, h = plots.paper_figure(
                 sinks[0].series(), staged["plot"],
-                title=(f"{run['config_name']} {run['config_hash']} ({Path(path).name})"
-                       + (f", joint {j} of {run['joints']}" if run["joints"] > 1 else "")),
-                wall=wall, measured=not acc.truth,
-                faults=[(f["t"], f"fault: {f['names']}") for f in report["faults"]],
-                latency_us=report["timing"]["latency_histogram_us"] if rt else {},
-                latency_note="lock-step run on a virtual clock: no wake latency")
+                title=(f"{run['config_name']} {run['config_hash']} ({Path(path).name}, "
+                       f"{run['mode']})"
+                       + (f", joint {j} of {run['joints']}" if run["joints"] > 1 else "")
+                       + "\n" + plots.caption(acc.ctx.cfg, report["verdict"]["verdict"])),
+                wall=wall, measured=not acc.truth, faults=report["faults"],
+                # a lock-step run on a virtual clock has no wake latency: no latency panel
+                latency_us=report["timing"]["latency_histogram_us"] if rt else None)
         except (ValueError, OverflowError, ArithmeticError) as e:
             raise BilateralError(f"--plot: the figure could not be drawn: {e}") from e
         lines.append(f"  plot      {args.plot} ({w}x{h} px)")

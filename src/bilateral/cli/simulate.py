@@ -127,8 +127,12 @@ def cmd_simulate(args) -> int:
 
     if envelope:
         wall = cfg.environment.wall
-        plots.paper_figure(envelope.series(), args.plot, title=cfg.name,
-                           wall=wall.position if wall else None)
+        # a lock-step run on a virtual clock has no wake latency: no latency panel
+        plots.paper_figure(envelope.series(), args.plot,
+                           title=(f"{cfg.name} {cfg.hash()} (simulate, lock-step)\n"
+                                  + plots.caption(cfg, result["verdict"])),
+                           wall=wall.position if wall else None,
+                           faults=result.get("faults", []))
     _print_summary(cfg, result, final, args.plot, gate, drive_note)
     if link_stats and cfg.link is not None:
         print(f"  link      {cfg.link.role} {cfg.link.local} -> {cfg.link.remote}: "
