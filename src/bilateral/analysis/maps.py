@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import textwrap
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 
@@ -284,7 +285,7 @@ def build_2d(cfg, ax, ay, rho, m21, mabs=None, m10=None, verdict=None):
             a.plot([], [], color=kw["colors"], ls=kw.get("linestyles", "-"),
                    lw=kw["linewidths"], label=label)
         elif z is not None:
-            absent.append(label.split(" boundary")[0])
+            absent.append(label.split(",")[0].split(":")[0])
 
     boundary(rho, 1.0, "exact boundary, configured terminations (rho = 1)", colors="k",
              linewidths=2)
@@ -301,15 +302,18 @@ def build_2d(cfg, ax, ay, rho, m21, mabs=None, m10=None, verdict=None):
         y0 = cfg.period
     if _inside(x0, ax.lo, ax.hi) and _inside(y0, ay.lo, ay.hi):
         a.plot([x0], [y0], "k*", ms=12, label=f"{cfg.name} (configured)")
+    else:
+        absent.append(f"{cfg.name}'s configured point (outside the map)")
     a.set_xlabel(axis_label(ax.key))
     a.set_ylabel(axis_label(ay.key))
     a.set_title(_title(cfg, "stability map (grey: no valid config)", verdict), fontsize=9)
     a.set_facecolor("0.8")
     handles, labels = a.get_legend_handles_labels()
-    if handles:
+    if handles or absent:
         # below the figure: the colour bar has the right of the axes
         fig.legend(handles, labels, loc="outside lower center", ncols=2, fontsize=8,
-                   title=("not crossed in this map: " + ", ".join(absent) if absent else None),
+                   title=(textwrap.fill("not in this map: " + ", ".join(absent), 80)
+                          if absent else None),
                    title_fontsize=8)
     return fig
 
