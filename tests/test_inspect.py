@@ -281,7 +281,7 @@ def test_plots_are_pngs_of_the_expected_size(tmp_path, sim_trace):
 
     sim_png = tmp_path / "sim.png"
     run_cli("inspect", sim_trace, "--plot", sim_png, check_rc=0)
-    assert png_size(sim_png) == plots.figure_size_px(4)
+    assert png_size(sim_png) == plots.figure_size_px(3)   # lock-step: no latency panel
     sim_img = (mpimg.imread(sim_png)[:, :, :3] * 255).astype(np.uint8).reshape(-1, 3)
     assert (np.abs(sim_img.astype(int) - purple).sum(axis=1) < 30).sum() == 0  # no faults
 
