@@ -103,6 +103,60 @@ def test_bin_size_keeps_to_the_rate():
         assert 2 / (n * T) <= rate * (1 + 1e-9) and (n == 2 or 2 / ((n - 1) * T) > rate)
 
 
+# ---- the server alone ---------------------------------------------------------------------------
+
+def test_the_sdk_takes_the_protocol_by_its_current_name_and_refuses_the_old_one_alone():
+    """foxglove-sdk speaks foxglove.sdk.v1, the new name of foxglove.websocket.v1: a client
+    offering both gets it; one offering only the old name is refused in the handshake (if a
+    later SDK accepts it again, this says so)."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from bilateral.live.server import LiveStream
+
+    cfg = config.load("paper-experiment", [])
+    live = LiveStream(cfg, LOOPBACK, 0, name="t")
+    try:
+        with FoxgloveClient(live.url) as c:
+            assert c.subprotocol == "foxglove.sdk.v1"
+            assert c.pump(lambda: len(c.channels) == 4, 10)
+        with pytest.raises(InvalidStatus) as e, \
+                connect(live.url, subprotocols=["foxglove.websocket.v1"], open_timeout=10):
+            pass
+        assert e.value.response.status_code == 400
+    finally:
+        live.close()
+
+
+def test_events_and_rows_reach_a_client_as_the_trace_encodes_them():
+    """The server alone, fed by hand: an event's JSON is the trace's foxglove.Log, and rows go
+    out only to subscribers (nothing is encoded for no one)."""
+    from bilateral.live.server import LiveStream
+    from bilateral.trace.encoding import log_payload
+
+    cfg = config.load("paper-experiment", ["live.rate=1000"])
+    live = LiveStream(cfg, LOOPBACK, 0, name="t")
+    try:
+        rows = np.zeros((5, record.stride(1)))
+        rows[:, record.index("k")] = np.arange(5)
+        rows[:, record.index("t")] = np.arange(5) * cfg.period
+        live.rows(rows)                       # no client yet: nothing is published
+        assert live.published == 0
+        with FoxgloveClient(live.url) as c:
+            subs = c.subscribe()
+            time.sleep(0.3)                   # the subscription reaches the server
+            live.event(1.5, "warning", "e-stop engaged")
+            live.rows(rows)
+            assert c.pump(lambda: len(c.messages) >= 1 + 3 * 5, 10)
+        assert live.published == 5
+        ev = [m for m in c.messages if m.subscription == subs["/events"]]
+        assert len(ev) == 1 and ev[0].log_time == 1_500_000_000
+        assert ev[0].payload == log_payload(1_500_000_000, "warning", "e-stop engaged")
+        assert json.loads(ev[0].payload)["level"] == 3      # foxglove.LogLevel WARNING
+    finally:
+        live.close()
+
+
 # ---- a run with the live view -----------------------------------------------------------------
 
 def live_run(tmp_path, hook, sets=(), duration=3.0, live: LiveOptions | None = None):
