@@ -124,6 +124,14 @@ def _resonances(loop: LinearLoop, mode: str, lo: float, hi: float) -> list[float
     return out
 
 
+def default_scan(loop: LinearLoop, period: float) -> tuple[float, float]:
+    """The periods the exact limit's scan covers by default (find_limit): from
+    min(T/100, 10 us) to max(100 T, 1 s), or to the filter's Nyquist limit."""
+    lo = min(period * 10 ** -SCAN_DECADES_BELOW, 1e-5)
+    hi = min(max(period * 10 ** SCAN_DECADES_ABOVE, 1.0), loop.max_period())
+    return lo, hi
+
+
 def find_limit(loop: LinearLoop, mode: str, period: float, scan=None) -> Limit:
     """T_max and the re-stabilising windows above it, by a scan plus bisection.
 
@@ -131,10 +139,7 @@ def find_limit(loop: LinearLoop, mode: str, period: float, scan=None) -> Limit:
     min(T/100, 10 us) to max(100 T, 1 s), or to the filter's Nyquist limit), on a geometric
     grid with the plant's aliasing periods added, refined where the spectral radius comes
     within 2% of 1."""
-    lo = min(period * 10 ** -SCAN_DECADES_BELOW, 1e-5)
-    hi = min(max(period * 10 ** SCAN_DECADES_ABOVE, 1.0), loop.max_period())
-    if scan:
-        lo, hi = scan
+    lo, hi = scan if scan else default_scan(loop, period)
     n = max(8, int(SCAN_POINTS_PER_DECADE * math.log10(hi / lo)) + 1)
     grid = sorted(set([float(T) for T in np.geomspace(lo, hi, n)]
                       + _resonances(loop, mode, lo, hi)))

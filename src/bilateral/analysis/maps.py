@@ -246,13 +246,12 @@ def _title(cfg, what: str, verdict: str | None) -> str:
 def scan_end(cfg: Config, key: str, value: float) -> float:
     """The longest period the exact limit's scan covers at ``key = value`` (limits.find_limit's
     default scan): where T_max is inf the loop is stable at least up to this."""
-    from .limits import SCAN_DECADES_ABOVE
+    from .limits import default_scan
 
     c = _apply(cfg, key, value)
     if c is None:
         return math.nan
-    loop = stability.LinearLoop.from_config(c)
-    return min(max(c.period * 10 ** SCAN_DECADES_ABOVE, 1.0), loop.max_period())
+    return default_scan(stability.LinearLoop.from_config(c), c.period)[1]
 
 
 def _inside(v: float, lo: float, hi: float) -> bool:
