@@ -140,6 +140,10 @@ static int Ecat_init(EcatSlavesObject *self, PyObject *args, PyObject *kw)
             free(r);
             return PyErr_NoMemory(), -1;
         }
+        /* every page touched here, not on the frame thread's first laps (the emulator does
+         * not mlockall; calloc's pages are mapped on first write).  Any byte pattern does:
+         * samples() copies only records the thread wrote. */
+        memset(r->buf, 0xff, r->capacity * r->stride * sizeof(double));
         self->emu->samples = r;
     }
     return 0;
@@ -151,9 +155,10 @@ static PyObject *Ecat_samples(EcatSlavesObject *self, PyObject *args)
 {
     Py_buffer buf;
     uint64_t n = 0, max;
-    bl_ring *r = self->emu->samples;
-    if (!PyArg_ParseTuple(args, "w*", &buf))
+    bl_ring *r;
+    if (bl_py_ecat_ready(self) || !PyArg_ParseTuple(args, "w*", &buf))
         return NULL;
+    r = self->emu->samples;
     if (r) {
         max = (uint64_t)buf.len / (r->stride * sizeof(double));
         n = bl_ring_pop(r, (double *)buf.buf, max);

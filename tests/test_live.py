@@ -25,7 +25,7 @@ from mcap_ros1.decoder import DecoderFactory
 
 from bilateral import _rt, config, record
 from bilateral.live import LiveOptions
-from bilateral.live.control import ESTOP_SERVICE, TOKEN_PARAMETER
+from bilateral.live.control import ESTOP_SERVICE, STATUS_BURST, STATUS_RATE, TOKEN_PARAMETER
 from bilateral.live.decimate import Decimator, bin_periods
 from bilateral.rt import control_client
 from bilateral.rt.supervisor import RunOptions, Supervisor
@@ -94,6 +94,38 @@ def test_decimation_is_the_envelope_of_each_bin_whatever_the_batches(n):
     assert faulted.sum() == 2     # both rows of the one bin that held it
 
 
+def test_a_session_restart_or_a_gap_never_merges_bins():
+    """The drive emulator's next session starts again at k = 0: the old session's partial bin
+    goes out alone, then binning starts afresh; a gap in k (ring drops) only delays a bin."""
+    n = 5
+    old = np.zeros((4, record.stride(1)))
+    old[:, record.index("k")] = np.arange(4)
+    old[:, record.index("q", "master")] = 100.0
+    new = np.zeros((10, record.stride(1)))
+    new[:, record.index("k")] = np.arange(10)
+    d = Decimator(n)
+    out = np.concatenate([d.push(old), d.push(new)])
+    k, q = out[:, record.index("k")], out[:, record.index("q", "master")]
+    assert k.tolist() == [0, 3, 0, 4, 5, 9]
+    assert q.tolist() == [100, 100, 0, 0, 0, 0]
+    gap = np.zeros((6, record.stride(1)))
+    gap[:, record.index("k")] = [10, 11, 12, 16, 17, 19]      # 13-15 and 18 never came
+    d = Decimator(n)
+    out = d.push(gap)
+    assert out[:, record.index("k")].tolist() == [10, 12, 16, 19]
+
+
+def test_only_loopback_counts_as_this_machine():
+    from bilateral.live.address import is_loopback, parse
+
+    assert all(map(is_loopback, ("127.0.0.1", "127.3.4.5", "::1", "localhost")))
+    assert not any(map(is_loopback, ("0.0.0.0", "::", "192.168.1.2", "rig.local",
+                                     "::ffff:10.0.0.1")))
+    assert parse("8765") == ("127.0.0.1", 8765)
+    assert parse("[::1]:9000") == ("::1", 9000)
+    assert parse("0.0.0.0:0") == ("0.0.0.0", 0)
+
+
 def test_bin_size_keeps_to_the_rate():
     assert bin_periods(1e-3, 200) == 10        # 2 rows / 10 ms = 200 /s
     assert bin_periods(3e-3, 200) == 4         # 2 / 12 ms = 167 /s (3 would be 222 /s)
@@ -144,7 +176,10 @@ def test_events_and_rows_reach_a_client_as_the_trace_encodes_them():
         assert live.published == 0
         with FoxgloveClient(live.url) as c:
             subs = c.subscribe()
-            time.sleep(0.3)                   # the subscription reaches the server
+            deadline = time.monotonic() + 10     # until the subscriptions reach the server
+            while not all(ch.has_sinks() for ch in live.channels.values()):
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
             live.event(1.5, "warning", "e-stop engaged")
             live.rows(rows)
             assert c.pump(lambda: len(c.messages) >= 1 + 3 * 5, 10)
@@ -315,7 +350,8 @@ def test_gains_go_through_the_gate_and_the_estop_service_stops_the_rig(tmp_path)
                 seen["estop_active"] = bool(sup.status()["fault_active"] & _rt.FAULT_ESTOP)
                 c.pump(lambda: 7 in c.responses, 10)
                 seen["response"] = json.loads(c.responses[7])
-                c.pump(lambda: any("e-stop" in json.loads(m.payload)["message"]
+                # the loop's fault event and the e-stop's own come in either order
+                c.pump(lambda: any("e-stop engaged" in json.loads(m.payload)["message"]
                                    for m in c.messages), 10)
                 seen["events"] = [json.loads(m.payload)["message"] for m in c.messages]
                 flood_stop.set()
@@ -377,17 +413,50 @@ def test_with_a_token_only_the_connection_that_gave_it_changes_gains(tmp_path):
                 a.pump(lambda: len(a.ops("status")) >= 4, 10)
                 seen["a_again"] = [s["message"] for s in a.ops("status")]
                 seen["kp_after"] = sup.cfg.controller.kp
+                # a flood from a: one request over the size limit, then 300 with a wrong token
+                # and unknown names; b stays connected and hears a bounded number of statuses
+                n_before = len(b.ops("status"))
+                t0 = time.monotonic()
+                a.set_parameters({f"p{i}": 1.0 for i in range(1000)})
+                for i in range(300):
+                    a.set_parameters({TOKEN_PARAMETER: f"guess-{i:020d}",
+                                      **{f"x{j}": 1.0 for j in range(7)}})
+                a.pump(timeout=1.0)
+                b.pump(timeout=1.0)
+                seen["flood_statuses"] = len(b.ops("status")) - n_before
+                seen["flood_s"] = time.monotonic() - t0
+                seen["b_open"] = not b.closed
+                # engaging the e-stop takes no token; releasing does
+                a.call_service(ESTOP_SERVICE, b'{"engage": true}', 1)
+                a.call_service(ESTOP_SERVICE, b'{"engage": false}', 2)
+                a.pump(lambda: 1 in a.responses and a.ops("serviceCallFailure"), 10)
+                seen["a_engage"] = json.loads(a.responses[1])
+                seen["a_release"] = a.ops("serviceCallFailure")[0]
+                seen["active_after_a"] = bool(sup.status()["fault_active"] & _rt.FAULT_ESTOP)
+                b.call_service(ESTOP_SERVICE, b'{"engage": false}', 3)
+                b.pump(lambda: 3 in b.responses, 10)
+                seen["b_release"] = json.loads(b.responses[3])
         finally:
             sup.request_stop()
 
-    _sup, code, _t, _cfg, _ = live_run(
+    _sup, code, t, _cfg, _ = live_run(
         tmp_path, hook, duration=0, live=LiveOptions(LOOPBACK, 0, control=True, token=token))
     assert "has not given the live control token" in seen["no_token"]
     assert seen["wrong"] == "refused: auth.token: wrong token"
     assert seen["kp"] == seen["want"]
     assert any("has not given the live control token" in m for m in seen["a_again"][2:])
     assert seen["kp_after"] == seen["want"]
-    assert code == 0
+    assert seen["b_open"]
+    # the rate limit: its burst plus its rate over the flood's own (measured) length
+    assert seen["flood_statuses"] <= STATUS_BURST + STATUS_RATE * seen["flood_s"] + 2, seen
+    wrong = [e for e in t.events if "wrong control token" in e["message"]]
+    assert len(wrong) == 1         # once for the connection, not once a guess
+    assert seen["a_engage"] == {"ok": True, "engaged": True, "latched": False}
+    assert seen["a_release"]["callId"] == 2
+    assert "takes the live control token" in seen["a_release"]["message"]
+    assert seen["active_after_a"]
+    assert seen["b_release"]["engaged"] is False
+    assert code == 1    # the e-stop's fault stays latched after the release
 
 
 @pytest.mark.realtime
@@ -444,7 +513,8 @@ def test_control_off_loopback_needs_a_token_and_nothing_is_opened(tmp_path):
     (["--live", "nine"], "expected [HOST:]PORT"),
     (["--live", "70000"], "expected [HOST:]PORT"),
     (["--live", "::1:8765"], "expected [HOST:]PORT"),
-    (["--live", "0", "--live-control", "--live-control-token", "short"], "16 to 1024"),
+    (["--live", "0", "--live-control", "--live-control-token", "short"],
+     "16 printable characters to 1024 bytes"),
     (["--live", "0", "--live-control-token", "0123456789abcdef0"], "is for --live-control"),
 ])
 def test_bad_live_options_are_one_line_and_exit_2(tmp_path, args, says):
@@ -474,3 +544,14 @@ def test_a_live_port_in_use_refuses_the_run_before_the_bus(tmp_path):
                     check_rc=4, check_one_line=True)
     assert "in use" in p.stderr
     assert not out.exists()
+
+
+def test_events_from_other_threads_are_bounded_and_the_drops_counted():
+    from bilateral.rt import drain
+
+    ev = drain.Events()
+    for i in range(drain.MAX_QUEUED_EVENTS + 7):
+        ev.put("warning", f"e{i}")
+    assert ev.q.qsize() == drain.MAX_QUEUED_EVENTS
+    assert ev.dropped == 7
+    assert ev.q.get_nowait() == ("warning", "e0")      # the oldest are kept, in order

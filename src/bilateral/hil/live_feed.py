@@ -64,7 +64,10 @@ class LiveFeed:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(5)
-        self.stream.close()
+        if self._thread.is_alive():
+            self.stream.server.stop()   # the feed is stuck in the SDK: no flush beside it
+        else:
+            self.stream.close()
 
 
 def can_source(cfg: Config, plant: Any):

@@ -4,8 +4,14 @@ an e-stop service.
 The protocol has no authentication and a gain change moves motors, so this is off unless
 asked for, and on an address other machines can reach only with a token
 (``--live-control-token``): a client sets the parameter ``auth.token`` to it first, and only
-that connection may then change gains.  The e-stop service needs no token: stopping is the
-safe direction, and a stop must never wait for a login.
+that connection may then change gains or release the e-stop.  Engaging the e-stop needs no
+token: stopping is the safe direction, and a stop must never wait for a login.
+
+A hostile client must not be able to flood the others off: every status message goes to every
+client (the protocol has no other kind), and the SDK disconnects a client whose queue fills.
+So a request carries at most :data:`MAX_PARAMETERS` parameters and gets one status, statuses
+are rate-limited (:data:`STATUS_RATE` a second, the rest counted and said once), and a wrong
+token is written to the trace once per connection.
 
 A gain goes exactly where `bilateral ctl set` sends it (``rt.commands``, the out-of-process
 gate worker, the stability gate's refusal), on a thread of its own: the SDK's callback returns
@@ -22,6 +28,7 @@ import hmac
 import json
 import math
 import threading
+import time
 from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +44,10 @@ TOKEN_PARAMETER = "auth.token"
 MIN_TOKEN_CHARS = 16          # guessing one over the wire must stay hopeless
 MAX_REQUEST_BYTES = 4096      # an e-stop request is {"engage": true}; anything longer is abuse
 SET_TIMEOUT_S = 120.0         # the gate worker's own bound is tighter; this only ends the wait
+MAX_PARAMETERS = 8            # per setParameters: the four gains and the token, with room
+STATUS_RATE = 10.0            # statuses a second to all clients, in bursts of STATUS_BURST
+STATUS_BURST = 20
+MAX_TOKEN_BYTES = 1024
 
 ESTOP_REQUEST_SCHEMA = {
     "title": "bilateral/EstopRequest",
@@ -63,7 +74,12 @@ class LiveControl:
         self.server: Any = None
         self._lock = threading.Lock()
         self._authorized: set[int] = set()     # client ids that gave the token; under _lock
+        self._wrong: set[int] = set()          # ids that gave a wrong one (said once); _lock
         self._setting = False                   # a set is in progress; under _lock
+        # the status rate limit (a token bucket), under _lock
+        self._bucket = float(STATUS_BURST)
+        self._bucket_t = time.monotonic()
+        self.statuses_dropped = 0
 
     # -- wiring (LiveStream)
 
@@ -99,6 +115,10 @@ class LiveControl:
                 self.sup.commands.handle({"cmd": "estop", "engage": True})
                 raise ValueError('expected {"engage": true|false}; the e-stop was engaged')
             engage = body.get("engage", True)
+        if not engage and self.token is not None and not self._is_authorized(req.client_id):
+            # releasing is not the safe direction: it takes the token, as a gain does
+            raise PermissionError("releasing the e-stop takes the live control token (set the "
+                                  f"parameter {TOKEN_PARAMETER} first)")
         r = self.sup.commands.handle({"cmd": "estop", "engage": engage})
         assert isinstance(r, dict)   # an e-stop is answered at once
         if not r.get("ok"):
@@ -114,28 +134,33 @@ class LiveControl:
 
     def on_set_parameters(self, client: Any, parameters: list,
                           request_id: str | None = None) -> list:
+        if len(parameters) > MAX_PARAMETERS:
+            self._status(f"refused: {len(parameters)} parameters in one request; at most "
+                         f"{MAX_PARAMETERS}", error=True)
+            return self._values([])
         todo: list[tuple[str, str]] = []
+        problems: list[str] = []
         for p in parameters:
             name = str(p.name)[:80]
             value = p.get_value()
             if name == TOKEN_PARAMETER:
-                self._login(client.id, value)
+                problems += self._login(client.id, value)
                 continue
             if name not in LIVE_KEYS:
-                self._status(f"set {name}: only {', '.join(LIVE_KEYS)} can change while "
-                             "running", error=True)
+                problems.append(f"set {name}: only {', '.join(LIVE_KEYS)} can change while "
+                                "running")
                 continue
             if self.token is not None and not self._is_authorized(client.id):
-                self._status(f"refused: set {name}: this connection has not given the live "
-                             f"control token (set the parameter {TOKEN_PARAMETER} first)",
-                             error=True)
+                problems.append(f"refused: set {name}: this connection has not given the live "
+                                f"control token (set the parameter {TOKEN_PARAMETER} first)")
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
-                self._status(f"set {name}: expected a finite number, got {value!r:.40}",
-                             error=True)
+                problems.append(f"set {name}: expected a finite number, got {value!r:.40}")
                 continue
             todo.append((name, repr(float(value))))
+        if problems:
+            self._status("; ".join(problems), error=True)
         if todo:
             self._start_set(todo)
         return self._values([])
@@ -169,19 +194,25 @@ class LiveControl:
 
     # -- helpers
 
-    def _login(self, client_id: int, value: Any) -> None:
-        ok = (self.token is not None and isinstance(value, str)
-              and hmac.compare_digest(value.encode()[:1024], self.token))
+    def _login(self, client_id: int, value: Any) -> list[str]:
+        """The token check; what to say about it (nothing when it is right)."""
+        raw = value.encode() if isinstance(value, str) else b""
+        ok = (self.token is not None and len(raw) <= MAX_TOKEN_BYTES
+              and hmac.compare_digest(raw, self.token))
         with self._lock:
+            first_wrong = not ok and client_id not in self._wrong
             if ok:
                 self._authorized.add(client_id)
             else:
                 self._authorized.discard(client_id)
+                self._wrong.add(client_id)
         if self.token is None:
-            self._status("auth.token: this run takes no token (it listens on loopback only)")
-        elif not ok:
+            return ["auth.token: this run takes no token (it listens on loopback only)"]
+        if ok:
+            return []
+        if first_wrong:
             self.sup.events.put("warning", f"live client {client_id}: wrong control token")
-            self._status("refused: auth.token: wrong token", error=True)
+        return ["refused: auth.token: wrong token"]
 
     def _is_authorized(self, client_id: int) -> bool:
         with self._lock:
@@ -206,11 +237,13 @@ class LiveControl:
                 r = self.sup.commands.handle({"cmd": "set", "key": key, "value": value})
                 if isinstance(r, Future):
                     r = r.result(SET_TIMEOUT_S)
+                # a gate check's outcome is never held back: one a check, and checks run one
+                # at a time
                 if r.get("ok"):
-                    self._status(f"set {key}={value}: {r.get('gate', '')}")
+                    self._status(f"set {key}={value}: {r.get('gate', '')}", always=True)
                 else:
                     self.sup.events.put("warning", f"live set {key}={value}: {r.get('error')}")
-                    self._status(str(r.get("error")), error=True)
+                    self._status(str(r.get("error")), error=True, always=True)
         except Exception as e:  # noqa: BLE001 - a bug: said to the client, the run goes on
             self._status(f"set: internal error: {type(e).__name__}: {e}", error=True)
         finally:
@@ -231,9 +264,23 @@ class LiveControl:
         if self.server is not None:
             self.server.publish_parameter_values(self._values([]))
 
-    def _status(self, message: str, error: bool = False) -> None:
+    def _status(self, message: str, error: bool = False, always: bool = False) -> None:
+        """A status to every client, within the rate limit (``always``: past it); what the
+        limit held back is counted and said with the next one that goes out."""
         from foxglove import StatusLevel
 
-        if self.server is not None:
-            self.server.publish_status(message[:1000],
-                                       StatusLevel.Error if error else StatusLevel.Info)
+        if self.server is None:
+            return
+        with self._lock:
+            now = time.monotonic()
+            self._bucket = min(STATUS_BURST, self._bucket + (now - self._bucket_t) * STATUS_RATE)
+            self._bucket_t = now
+            if self._bucket < 1.0 and not always:
+                self.statuses_dropped += 1
+                return
+            self._bucket = max(0.0, self._bucket - 1.0)
+            held, self.statuses_dropped = self.statuses_dropped, 0
+        if held:
+            message += f" ({held} earlier status messages held back: too many requests)"
+        self.server.publish_status(message[:1000],
+                                   StatusLevel.Error if error else StatusLevel.Info)

@@ -4,10 +4,13 @@ spike.
 Rows are binned by their period index: bin b holds k in [b N, (b + 1) N).  Each full bin becomes
 two rows, its column-wise minimum (stamped with the bin's first k and t) and its column-wise
 maximum (its last k and t): a plot of them draws the bin's envelope, which holds every sample
-of the bin.  ``k``, ``t`` and ``overruns`` never decrease, so their minimum and maximum are the
-first and last sample's.  The bit words (``fault``, ``lost``) are OR-ed over the bin into both
-rows, so a fault of one period shows whichever row a client looks at.  NaN (the true plant
-state on hardware) is skipped unless the whole bin is NaN.
+of the bin.  Within a run ``k``, ``t`` and ``overruns`` never decrease, so their minimum and
+maximum are the first and last sample's.  A k that goes back (the drive emulator's next
+session starts again at 0) ends the stream before it: its last bin goes out as it is, and
+binning starts afresh, so two sessions never share a bin.  The bit words (``fault``,
+``lost``) are OR-ed over the bin into both rows, so a fault of one period shows whichever row
+a client looks at.  NaN (the true plant state on hardware) is skipped unless the whole bin is
+NaN.
 
 Bins are fixed by k, not by how the drain happens to batch the ring, so the same run gives the
 same live rows; a partial bin is held until its last period arrives (or :meth:`flush`).
@@ -56,25 +59,33 @@ class Decimator:
         if self._held is not None:
             rows = np.concatenate([self._held, rows])
             self._held = None
-        b = rows[:, self._k].astype(np.int64) // self.n_bin
+        k = rows[:, self._k]
+        back = np.flatnonzero(k[1:] < k[:-1]) + 1     # where a new session begins
+        out = []
+        for part in np.split(rows, back)[:-1]:
+            out.append(self._envelope(part))           # the old session, ended: all of it
+        last = rows[back[-1]:] if len(back) else rows
+        b = last[:, self._k].astype(np.int64) // self.n_bin
         # the last bin may be incomplete: hold it unless its last period is here
-        last_full = (int(rows[-1, self._k]) + 1) % self.n_bin == 0
-        cut = len(rows) if last_full else int(np.searchsorted(b, b[-1]))
-        if cut < len(rows):
-            self._held = rows[cut:].copy()
-        return self._envelope(rows[:cut], b[:cut])
+        last_full = (int(last[-1, self._k]) + 1) % self.n_bin == 0
+        cut = len(last) if last_full else int(np.searchsorted(b, b[-1]))
+        if cut < len(last):
+            self._held = last[cut:].copy()
+        out.append(self._envelope(last[:cut]))
+        return np.concatenate(out) if len(out) > 1 else out[0]
 
     def flush(self) -> np.ndarray:
         """The envelope of the bin held back (at the end of a run)."""
         held, self._held = self._held, None
         if held is None:
             return np.empty((0, 0))
-        b = held[:, self._k].astype(np.int64) // self.n_bin
-        return self._envelope(held, b)
+        return self._envelope(held)
 
-    def _envelope(self, rows: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def _envelope(self, rows: np.ndarray) -> np.ndarray:
+        """Two rows a bin of ``rows`` (non-decreasing k)."""
         if not len(rows):
             return rows
+        b = rows[:, self._k].astype(np.int64) // self.n_bin
         starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
         lo = np.fmin.reduceat(rows, starts, axis=0)
         hi = np.fmax.reduceat(rows, starts, axis=0)

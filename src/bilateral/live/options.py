@@ -10,7 +10,7 @@ import stat
 from ..errors import ConfigError
 from . import LiveOptions
 from .address import DEFAULT_HOST, DEFAULT_PORT, is_loopback, parse
-from .control import MIN_TOKEN_CHARS
+from .control import MAX_TOKEN_BYTES, MIN_TOKEN_CHARS
 
 MAX_TOKEN_FILE = 4096
 
@@ -82,8 +82,10 @@ def _token(text: str) -> str:
         except UnicodeDecodeError:
             raise ConfigError(where, 1, "live-control-token",
                               f"{path} is not UTF-8 text") from None
-    if len(text) < MIN_TOKEN_CHARS or not text.isprintable() or len(text) > 1024:
+    if len(text) < MIN_TOKEN_CHARS or not text.isprintable() \
+            or len(text.encode()) > MAX_TOKEN_BYTES:
         raise ConfigError(where, 1, "live-control-token",
-                          f"must be {MIN_TOKEN_CHARS} to 1024 printable characters "
-                          f"(got {len(text)}); e.g. `openssl rand -hex 16`")
+                          f"must be {MIN_TOKEN_CHARS} printable characters to "
+                          f"{MAX_TOKEN_BYTES} bytes (got {len(text)} characters); e.g. "
+                          "`openssl rand -hex 16`")
     return text

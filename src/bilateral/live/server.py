@@ -8,11 +8,19 @@ real-time thread.  The SDK queues each message for each client (``live.backlog``
 drops a client's oldest data message when its queue is full, so a client that stops reading
 loses its own messages and never makes the feeder wait.  Nothing is encoded while no client
 subscribes.
+
+The SDK's ``log`` holds the GIL for about 1.4 us per subscribed client and message, so many
+clients would take the feeder's time (the drain also writes the trace and beats the loop's
+heartbeat).  The view therefore has a budget: past :data:`BUDGET` of the feeder's time in a
+second, the rest of that second's samples are not sent (counted in ``skipped``), and the view
+says so once on ``/events``.  Each client costs the server at most ``live.backlog`` queued
+messages (about 200 bytes each for one joint).
 """
 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -35,6 +43,7 @@ from .decimate import Decimator, bin_periods
 __all__ = ["LiveStream"]
 
 ALL_TOPICS = ("master", "slave", "timing", "events")
+BUDGET = 0.2          # s of the feeder's time a second the view may take
 
 
 class LiveStream:
@@ -89,6 +98,10 @@ class LiveStream:
         self.encoder = RowEncoder(n)
         self.decimator = Decimator(bin_periods(cfg.period, cfg.live.rate))
         self.published = 0        # sample messages handed to the SDK (per topic)
+        self.skipped = 0          # sample rows not sent: the budget was spent
+        self._window = time.monotonic()
+        self._spent = 0.0
+        self._said_skip = False
 
     @property
     def url(self) -> str:
@@ -109,6 +122,17 @@ class LiveStream:
         live = [ch for ch in self._samples if ch is not None and ch.has_sinks()]
         if not len(rows) or not live:
             return
+        t0 = time.monotonic()
+        if t0 - self._window >= 1.0:
+            self._window, self._spent = t0, 0.0
+        if self._spent > BUDGET:
+            self.skipped += len(rows)
+            if not self._said_skip:
+                self._said_skip = True
+                self.event(float(rows[-1, 1]), "warning",
+                           f"live view: over its budget of {BUDGET:g} s a second (too many "
+                           "clients?): samples are being skipped")
+            return
         payloads = self.encoder.payloads(rows)
         ns = np.rint(rows[:, 1] * 1e9).astype(np.int64).tolist()
         for ch, data in zip(self._samples, payloads, strict=True):
@@ -117,6 +141,7 @@ class LiveStream:
             for i, t_ns in enumerate(ns):
                 ch.log(data[i].tobytes(), log_time=t_ns)
         self.published += len(rows)
+        self._spent += time.monotonic() - t0
 
     def close(self) -> None:
         """Publish the bin held back, then stop the server (its clients are disconnected)."""

@@ -27,16 +27,29 @@ if TYPE_CHECKING:
     from .supervisor import Supervisor
 
 DRAIN_INTERVAL_S = 0.01
+# Events from other threads are bounded: a client that makes the run say something (a wrong
+# token, a refused set) must not grow memory without end, nor keep the drain writing events
+# for longer than the loop's heartbeat timeout.  The drain writes at most EVENTS_PER_PASS a
+# pass and beats the heartbeat between passes.
+MAX_QUEUED_EVENTS = 10_000
+EVENTS_PER_PASS = 500
 
 
 @dataclass
 class Events:
-    """Events raised outside the drain thread, written by it in order."""
+    """Events raised outside the drain thread, written by it in order; beyond
+    :data:`MAX_QUEUED_EVENTS` waiting they are dropped and counted (``dropped``)."""
 
-    q: queue.Queue[tuple[str, str]] = field(default_factory=queue.Queue)
+    q: queue.Queue[tuple[str, str]] = field(
+        default_factory=lambda: queue.Queue(MAX_QUEUED_EVENTS))
+    dropped: int = 0          # bumped by the thread that drops (a count, racy by one at worst)
+    reported: int = 0         # the drops the drain has said; the drain's
 
     def put(self, level: str, message: str) -> None:
-        self.q.put((level, message))
+        try:
+            self.q.put_nowait((level, message))
+        except queue.Full:
+            self.dropped += 1
 
 
 def run(sup: Supervisor) -> None:
@@ -84,9 +97,17 @@ def run(sup: Supervisor) -> None:
             sup.last_row = rows[-1]
             to_live(sup, "rows", rows)
         t_now = float(sup.last_row[i_t]) if sup.last_row is not None else 0.0
-        while not sup.events.q.empty():
-            level, msg = sup.events.q.get()
+        for _ in range(EVENTS_PER_PASS):
+            try:
+                level, msg = sup.events.q.get_nowait()
+            except queue.Empty:
+                break
             event(sup, t_now, level, msg)
+        ev = sup.events
+        if ev.dropped != ev.reported:
+            n_new, ev.reported = ev.dropped - ev.reported, ev.dropped
+            event(sup, t_now, "warning", f"{n_new} events dropped: more than "
+                  f"{MAX_QUEUED_EVENTS} were waiting to be written")
         if not n:
             if finishing:
                 return  # the loop has ended and the ring is empty

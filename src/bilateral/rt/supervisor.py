@@ -301,11 +301,11 @@ class Supervisor:
     def _close_live(self) -> None:
         live, self.live = self.live, None
         if live is not None:
-            self.live_published = live.published
             try:
                 live.close()
             except Exception as e:  # noqa: BLE001 - the view's end never costs the run
                 self.log(f"bilateral run: closing the live view: {type(e).__name__}: {e}")
+            self.live_published = live.published
 
     def _close_socket(self) -> None:
         s, self._sock = self._sock, None
