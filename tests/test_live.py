@@ -296,6 +296,20 @@ def test_the_live_stream_is_the_trace_at_the_same_k_within_the_decimation(tmp_pa
             checked += 1
     assert checked >= 450
 
+    # the shipped layout's every message path resolves to a number in a live message
+    from test_foxglove_layout import is_number, parse_path, resolve
+
+    from bilateral.foxglove import load_layout, message_paths
+
+    paths = message_paths(load_layout())
+    assert len([p for p in paths if p != "/events"]) >= 10
+    for path in paths:
+        topic, steps = parse_path(path)
+        if topic == "/events":
+            continue      # the Log panel takes the topic whole; no event may have come yet
+        value = resolve(by_topic[topic][0][1], steps)
+        assert is_number(value), (path, value)
+
 
 @pytest.mark.realtime
 @pytest.mark.slow
