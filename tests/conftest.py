@@ -45,3 +45,19 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.realtime)
         if "bilateral hil" in body or "bilateral.bus.can.hub" in body:
             item.add_marker(pytest.mark.bus)
+
+
+@pytest.fixture
+def veth():
+    """A veth pair (ours, theirs), both up, deleted afterwards; a test that takes it is marked
+    with test_ethercat's ``needs_veth``, which skips it, saying why, where one cannot be made."""
+    import subprocess
+    import uuid
+
+    name = f"ec{uuid.uuid4().hex[:6]}"
+    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
+                   check=True)
+    for n in (name, name + "s"):
+        subprocess.run(["ip", "link", "set", n, "up"], check=True)
+    yield name, name + "s"
+    subprocess.run(["ip", "link", "del", name], capture_output=True)

@@ -177,17 +177,6 @@ if VETH_WHY is not None:
     print(f"test_ethercat: veth tests skipped: {VETH_WHY}")
 
 
-@pytest.fixture
-def veth():
-    name = f"ec{uuid.uuid4().hex[:6]}"
-    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
-                   check=True)
-    for n in (name, name + "s"):
-        subprocess.run(["ip", "link", "set", n, "up"], check=True)
-    yield name, name + "s"
-    subprocess.run(["ip", "link", "del", name], capture_output=True)
-
-
 class FakeSegment(threading.Thread):
     """n slaves behind ifname: the process image at LOGICAL_BASE, AL status, DC time."""
 

@@ -17,6 +17,7 @@ from foxglove_client import FoxgloveClient
 from hil_process import RIG, bilateral_bus_unavailable
 from mcap.records import Schema
 from mcap_ros1.decoder import DecoderFactory
+from test_ethercat import needs_veth
 
 from bilateral import _rt, config, record, sim
 from bilateral.live import LiveOptions
@@ -107,22 +108,10 @@ def test_hil_live_over_can_shows_what_the_drives_saw():
     assert total >= 2 * 2 * (len(rows) // 10 - 2), total
 
 
-def _veth_or_skip():
-    from test_ethercat import VETH_WHY
-
-    if VETH_WHY is not None:
-        pytest.skip(f"veth tests skipped: {VETH_WHY}")
-    name = f"lv{uuid.uuid4().hex[:6]}"
-    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
-                   check=True)
-    for x in (name, name + "s"):
-        subprocess.run(["ip", "link", "set", x, "up"], check=True)
-    return name, name + "s"
-
-
+@needs_veth
 @pytest.mark.bus
 @pytest.mark.slow
-def test_hil_live_over_ethercat_is_the_frame_threads_plant_sample_by_sample():
+def test_hil_live_over_ethercat_is_the_frame_threads_plant_sample_by_sample(veth):
     """Lock-step over a veth pair, every cycle live (live.rate above the loop's rate): the C
     frame thread's samples, through the live view, against the controller's run."""
     if not hasattr(_rt, "EcatSlaves"):
@@ -130,25 +119,22 @@ def test_hil_live_over_ethercat_is_the_frame_threads_plant_sample_by_sample():
     from bilateral.hil.ecat_emulator import SAMPLE_RING, EcatEmulator
     from bilateral.hil.live_feed import LiveFeed, ecat_source
 
-    ours, theirs = _veth_or_skip()
+    ours, theirs = veth
+    cfg = config.load(RIG.replace("rig.yaml", "rig-ecat.yaml"),
+                      ["duration=3", f"ethercat.interface={ours}", "live.rate=2000",
+                       "live.backlog=65536"])
+    emu = EcatEmulator(cfg, theirs, lockstep=True, sample_ring=SAMPLE_RING).start()
+    feed = LiveFeed(cfg, LiveOptions(LOOPBACK, 0), ecat_source(cfg, emu.seg),
+                    name="test").start()
     try:
-        cfg = config.load(RIG.replace("rig.yaml", "rig-ecat.yaml"),
-                          ["duration=3", f"ethercat.interface={ours}", "live.rate=2000",
-                           "live.backlog=65536"])
-        emu = EcatEmulator(cfg, theirs, lockstep=True, sample_ring=SAMPLE_RING).start()
-        feed = LiveFeed(cfg, LiveOptions(LOOPBACK, 0), ecat_source(cfg, emu.seg),
-                        name="test").start()
-        try:
-            with FoxgloveClient(feed.url) as c:
-                c.subscribe()
-                rows = sim.run(cfg, "c")
-                c.pump(lambda: len(c.messages) >= 2 * len(rows), 20)
-        finally:
-            feed.close()
-            emu.stop()
-            emu.close()
+        with FoxgloveClient(feed.url) as c:
+            c.subscribe()
+            rows = sim.run(cfg, "c")
+            c.pump(lambda: len(c.messages) >= 2 * len(rows), 20)
     finally:
-        subprocess.run(["ip", "link", "del", ours], capture_output=True)
+        feed.close()
+        emu.stop()
+        emu.close()
     assert bin_periods(cfg.period, cfg.live.rate) == 1
     total = 0
     for topic, side in (("/master", "master"), ("/slave", "slave")):
