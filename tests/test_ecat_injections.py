@@ -38,12 +38,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from test_ethercat import (  # noqa: F401
+from test_ethercat import (
     RIG,
     VETH_WHY,
     _setup_or_skip,
     needs_veth,
-    veth,
     wait_for_carrier,
     wait_for_no_carrier,
 )
@@ -537,7 +536,7 @@ def test_reset_powers_the_drives_up_disabled_which_faults_and_the_reset_walks_ba
 
 
 @pytest.mark.slow
-def test_injections_through_the_control_socket_of_a_hil_subprocess(veth, tmp_path):  # noqa: F811
+def test_injections_through_the_control_socket_of_a_hil_subprocess(veth, tmp_path):
     from cli_runner import PY
 
     from bilateral.rt.control_client import request
