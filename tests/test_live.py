@@ -446,6 +446,11 @@ def test_with_a_token_only_the_connection_that_gave_it_changes_gains(tmp_path):
                 a.pump(lambda: 1 in a.responses and a.ops("serviceCallFailure"), 10)
                 seen["a_engage"] = json.loads(a.responses[1])
                 seen["a_release"] = a.ops("serviceCallFailure")[0]
+                # the loop takes its mailbox once a period: wait for it (the ctl tests' bound)
+                deadline = time.monotonic() + 2.0
+                while time.monotonic() < deadline and \
+                        not sup.status()["fault_active"] & _rt.FAULT_ESTOP:
+                    time.sleep(0.003)
                 seen["active_after_a"] = bool(sup.status()["fault_active"] & _rt.FAULT_ESTOP)
                 b.call_service(ESTOP_SERVICE, b'{"engage": false}', 3)
                 b.pump(lambda: 3 in b.responses, 10)

@@ -20,7 +20,6 @@ from mcap_ros1.decoder import DecoderFactory
 from test_ethercat import needs_veth
 
 from bilateral import _rt, config, record, sim
-from bilateral.live import LiveOptions
 from bilateral.live.decimate import bin_periods
 
 LOOPBACK = "127.0.0.1"
@@ -78,16 +77,7 @@ def test_hil_live_over_can_shows_what_the_drives_saw():
                                  "--set", "live.backlog=65536"],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 30
-        client = None
-        while client is None:
-            assert emu.poll() is None, emu.stderr.read()
-            assert time.monotonic() < deadline, "the emulator's live view did not come up"
-            try:
-                client = FoxgloveClient(f"ws://{LOOPBACK}:{port}")
-            except OSError:
-                time.sleep(0.1)
-        with client:
+        with connect_when_up(emu, port) as client:
             subs = client.subscribe()
             assert set(subs) == {"/master", "/slave"}     # no loop timing on the drive side
             cfg = config.load(RIG, ["can.interface=bilateral", f"can.channel={channel}",
@@ -108,33 +98,46 @@ def test_hil_live_over_can_shows_what_the_drives_saw():
     assert total >= 2 * 2 * (len(rows) // 10 - 2), total
 
 
+def connect_when_up(proc: subprocess.Popen, port: int) -> FoxgloveClient:
+    """A client of the emulator's live view, once its port answers."""
+    deadline = time.monotonic() + 30
+    while True:
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        assert time.monotonic() < deadline, "the emulator's live view did not come up"
+        try:
+            return FoxgloveClient(f"ws://{LOOPBACK}:{port}")
+        except OSError:
+            time.sleep(0.1)
+
+
 @needs_veth
 @pytest.mark.bus
 @pytest.mark.slow
 def test_hil_live_over_ethercat_is_the_frame_threads_plant_sample_by_sample(veth):
-    """Lock-step over a veth pair, every cycle live (live.rate above the loop's rate): the C
-    frame thread's samples, through the live view, against the controller's run."""
+    """`bilateral hil --bus ethercat --live` in its own process on a veth pair, lock-step, every
+    cycle live (live.rate above the loop's rate): the C frame thread's samples, through the
+    live view, against the controller's run in this process."""
     if not hasattr(_rt, "EcatSlaves"):
         pytest.skip("the EtherCAT emulator (_rt.EcatSlaves) is not built in this tree")
-    from bilateral.hil.ecat_emulator import SAMPLE_RING, EcatEmulator
-    from bilateral.hil.live_feed import LiveFeed, ecat_source
-
     ours, theirs = veth
-    cfg = config.load(RIG.replace("rig.yaml", "rig-ecat.yaml"),
-                      ["duration=3", f"ethercat.interface={ours}", "live.rate=2000",
-                       "live.backlog=65536"])
-    emu = EcatEmulator(cfg, theirs, lockstep=True, sample_ring=SAMPLE_RING).start()
-    feed = LiveFeed(cfg, LiveOptions(LOOPBACK, 0), ecat_source(cfg, emu.seg),
-                    name="test").start()
+    rig = RIG.replace("rig.yaml", "rig-ecat.yaml")
+    port = free_port()
+    emu = subprocess.Popen(PY + ["hil", "--bus", "ethercat", rig, "--interface", theirs,
+                                 "--lockstep", "--live", str(port), "--set", "live.rate=2000",
+                                 "--set", "live.backlog=65536"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        with FoxgloveClient(feed.url) as c:
-            c.subscribe()
+        with connect_when_up(emu, port) as c:
+            assert set(c.subscribe()) == {"/master", "/slave"}
+            cfg = config.load(rig, ["duration=3", f"ethercat.interface={ours}",
+                                    "live.rate=2000"])
             rows = sim.run(cfg, "c")
             c.pump(lambda: len(c.messages) >= 2 * len(rows), 20)
     finally:
-        feed.close()
-        emu.stop()
-        emu.close()
+        emu.terminate()
+        err = emu.communicate(timeout=10)[1]
+    assert "Traceback" not in err, err
+    assert f"live ws://{LOOPBACK}:{port}" in err
     assert bin_periods(cfg.period, cfg.live.rate) == 1
     total = 0
     for topic, side in (("/master", "master"), ("/slave", "slave")):
