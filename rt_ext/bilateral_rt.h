@@ -302,9 +302,19 @@ typedef struct {
 
 typedef struct {
     uint64_t state;
-    int has_spare; /* Box-Muller's second normal, kept for the next draw */
-    double spare;
 } bl_rng;
+
+/* The normal generator's ziggurat (plant.c): BL_ZIG_LAYERS layers, the base layer's corner
+ * at BL_ZIG_R and every layer of area BL_ZIG_V (Marsaglia and Tsang 2000, with Doornik's
+ * 2005 constants for 256 layers).  bl_zig_x[i] is layer i's width, decreasing from
+ * bl_zig_x[0] = V / f(R) to bl_zig_x[256] = 0; bl_zig_f[i] = exp(-x_i^2 / 2).  Computed once
+ * when the code is loaded (a constructor), read-only after; the twin takes the very same
+ * tables through _rt (ZIG_X, ZIG_F), so its draws are the C's bit for bit. */
+#define BL_ZIG_LAYERS 256
+#define BL_ZIG_R 3.6541528853610088
+#define BL_ZIG_V 0.00492867323399
+#define BL_ZIG_MAX_TRIES 64 /* rejections before a draw gives up (at odds below 1e-100) */
+extern double bl_zig_x[BL_ZIG_LAYERS + 1], bl_zig_f[BL_ZIG_LAYERS + 1];
 
 /* One joint of one side: the simulated plant and its sensors (the drive's half). */
 typedef struct {
@@ -532,7 +542,8 @@ typedef struct {
  * Each says whether it is real-time safe: RT-safe ones do bounded work with no allocation, no
  * blocking system call, no logging and no Python, and may run inside a period. */
 
-/* The noise stream (plant.c): splitmix64 and Box-Muller.  RT-safe, all three. */
+/* The noise stream (plant.c): splitmix64 and the ziggurat.  RT-safe, all three (a normal
+ * draw retries at most BL_ZIG_MAX_TRIES times). */
 void bl_rng_seed(bl_rng *r, uint64_t seed, uint64_t stream);
 uint64_t bl_rng_next(bl_rng *r);
 double bl_rng_gauss(bl_rng *r);

@@ -7,6 +7,7 @@
 #include <sched.h>
 
 #include "module.h"
+#include "trace_encode.h"
 
 /* filter_run(a, x, y, y0): the controller's velocity smoother over a buffer. */
 static PyObject *mod_filter_run(PyObject *m, PyObject *args)
@@ -104,6 +105,22 @@ static PyMethodDef mod_methods[] = {
 static struct PyModuleDef rt_module = {PyModuleDef_HEAD_INIT, "_rt",
                                        "bilateral's real-time core (C).", -1, mod_methods};
 
+/* The ziggurat's table as a tuple of floats, for the twin (Not RT-safe; module init). */
+static PyObject *zig_table(const double *t)
+{
+    PyObject *out = PyTuple_New(BL_ZIG_LAYERS + 1);
+    int i;
+    for (i = 0; out && i <= BL_ZIG_LAYERS; i++) {
+        PyObject *v = PyFloat_FromDouble(t[i]);
+        if (!v) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, i, v);
+    }
+    return out;
+}
+
 PyMODINIT_FUNC PyInit__rt(void)
 {
     /* Field names in the order of the enums in bilateral_rt.h; record.py must agree. */
@@ -115,7 +132,8 @@ PyMODINIT_FUNC PyInit__rt(void)
         "applied", "f_ext", "f_meas", "f_star", "energy",  "damping"};
     PyObject *m;
     if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0 ||
-        PyType_Ready(&PlantType) < 0 || PyType_Ready(&EcatSlavesType) < 0)
+        PyType_Ready(&PlantType) < 0 || PyType_Ready(&EcatSlavesType) < 0 ||
+        PyType_Ready(&TraceEncoderType) < 0)
         return NULL;
     m = PyModule_Create(&rt_module);
     if (!m)
@@ -124,10 +142,12 @@ PyMODINIT_FUNC PyInit__rt(void)
     Py_INCREF(&RealTimeType);
     Py_INCREF(&PlantType);
     Py_INCREF(&EcatSlavesType);
+    Py_INCREF(&TraceEncoderType);
     if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0 ||
         PyModule_AddObject(m, "RealTime", (PyObject *)&RealTimeType) < 0 ||
         PyModule_AddObject(m, "Plant", (PyObject *)&PlantType) < 0 ||
         PyModule_AddObject(m, "EcatSlaves", (PyObject *)&EcatSlavesType) < 0 ||
+        PyModule_AddObject(m, "TraceEncoder", (PyObject *)&TraceEncoderType) < 0 ||
         PyModule_AddObject(m, "CIA402_STATES", bl_py_cia402_states()) < 0 ||
         PyModule_AddIntConstant(m, "HIST_BINS", BL_HIST_BINS) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_OVERRUN", BL_FAULT_OVERRUN) < 0 ||
@@ -194,6 +214,15 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddObject(m, "WIRE_FORCE_MAX_STEPS", PyFloat_FromDouble(BL_WIRE_FORCE_MAX_STEPS)) <
             0 ||
         PyModule_AddObject(m, "TINY", PyFloat_FromDouble(BL_TINY)) < 0 ||
+        PyModule_AddObject(m, "ZIG_X", zig_table(bl_zig_x)) < 0 ||
+        PyModule_AddObject(m, "ZIG_F", zig_table(bl_zig_f)) < 0 ||
+        PyModule_AddObject(m, "ZIG_R", PyFloat_FromDouble(BL_ZIG_R)) < 0 ||
+        PyModule_AddIntConstant(m, "ZIG_MAX_TRIES", BL_ZIG_MAX_TRIES) < 0 ||
+        PyModule_AddIntConstant(m, "TRACE_F64", BL_TRACE_F64) < 0 ||
+        PyModule_AddIntConstant(m, "TRACE_U64", BL_TRACE_U64) < 0 ||
+        PyModule_AddIntConstant(m, "TRACE_I64", BL_TRACE_I64) < 0 ||
+        PyModule_AddIntConstant(m, "TRACE_U32", BL_TRACE_U32) < 0 ||
+        PyModule_AddIntConstant(m, "TRACE_U8", BL_TRACE_U8) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_POSITION_POSITION", BL_ARCH_POSITION_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FORCE_POSITION", BL_ARCH_FORCE_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FOUR_CHANNEL", BL_ARCH_FOUR_CHANNEL) < 0 ||

@@ -24,8 +24,6 @@ void bl_rng_seed(bl_rng *r, uint64_t seed, uint64_t stream)
     /* Streams are separated by hashing, so joint i's noise does not shift when joint j's
      * sensor is switched off. */
     r->state = splitmix64_mix(seed ^ splitmix64_mix(stream + 1));
-    r->has_spare = 0;
-    r->spare = 0.0;
 }
 
 uint64_t bl_rng_next(bl_rng *r)
@@ -34,21 +32,58 @@ uint64_t bl_rng_next(bl_rng *r)
     return splitmix64_mix(r->state);
 }
 
-/* Box-Muller: each pair of uniforms gives two normals, the cosine one now and the sine
- * one at the next call, which halves the cost of the transcendental functions.  RT-safe. */
+double bl_zig_x[BL_ZIG_LAYERS + 1], bl_zig_f[BL_ZIG_LAYERS + 1];
+
+/* Not RT-safe (libm, once): run when the code is loaded, before any loop can exist. */
+__attribute__((constructor)) static void zig_init(void)
+{
+    int i;
+    bl_zig_x[0] = BL_ZIG_V / exp(-0.5 * BL_ZIG_R * BL_ZIG_R);
+    bl_zig_x[1] = BL_ZIG_R;
+    for (i = 2; i < BL_ZIG_LAYERS; i++)
+        bl_zig_x[i] = sqrt(
+            -2.0 * log(BL_ZIG_V / bl_zig_x[i - 1] + exp(-0.5 * bl_zig_x[i - 1] * bl_zig_x[i - 1])));
+    bl_zig_x[BL_ZIG_LAYERS] = 0.0;
+    for (i = 0; i <= BL_ZIG_LAYERS; i++)
+        bl_zig_f[i] = exp(-0.5 * bl_zig_x[i] * bl_zig_x[i]);
+}
+
+static inline double unit_open(bl_rng *r) /* (0, 1]: its log is finite */
+{
+    return (double)((bl_rng_next(r) >> 11) + 1) * 0x1.0p-53;
+}
+
+/* A standard normal.  One 64-bit draw gives the layer (bits 0-7), the sign (bit 8) and the
+ * abscissa (bits 11-63); 98.8% of draws end at the first comparison, with no libm call, where
+ * Box-Muller took a log, a sqrt, a sin and a cos for every two.  The rare rest: the tail
+ * beyond R (Marsaglia's exponential method) or the wedge under the curve.  RT-safe: at most
+ * BL_ZIG_MAX_TRIES draws, then 0 (at odds far below 1e-100). */
 double bl_rng_gauss(bl_rng *r)
 {
-    double u1, u2, rad;
-    if (r->has_spare) {
-        r->has_spare = 0;
-        return r->spare;
+    int tries;
+    for (tries = 0; tries < BL_ZIG_MAX_TRIES; tries++) {
+        uint64_t b = bl_rng_next(r);
+        int i = (int)(b & 0xFFu);
+        double sign = (b & 0x100u) ? -1.0 : 1.0;
+        double x = (double)(b >> 11) * 0x1.0p-53 * bl_zig_x[i];
+        if (x < bl_zig_x[i + 1])
+            return sign * x;
+        if (i == 0) {
+            /* the tail is drawn until accepted (a rejection here must not pick a new
+             * layer, which would thin the tail), within the same bound */
+            double a, c;
+            do {
+                a = -log(unit_open(r)) * (1.0 / BL_ZIG_R);
+                c = -log(unit_open(r));
+            } while (c + c < a * a && ++tries < BL_ZIG_MAX_TRIES);
+            return sign * (BL_ZIG_R + a);
+        }
+        if (bl_zig_f[i] +
+                (double)(bl_rng_next(r) >> 11) * 0x1.0p-53 * (bl_zig_f[i + 1] - bl_zig_f[i]) <
+            exp(-0.5 * x * x))
+            return sign * x;
     }
-    u1 = (double)((bl_rng_next(r) >> 11) + 1) * 0x1.0p-53; /* (0, 1]: log is finite */
-    u2 = (double)(bl_rng_next(r) >> 11) * 0x1.0p-53;
-    rad = sqrt(-2.0 * log(u1));
-    r->spare = rad * sin(6.283185307179586 * u2);
-    r->has_spare = 1;
-    return rad * cos(6.283185307179586 * u2);
+    return 0.0;
 }
 
 /* ---- exogenous force profile ------------------------------------------------------------ */

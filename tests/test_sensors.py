@@ -154,14 +154,26 @@ def test_filter_corner_is_at_the_configured_cutoff(run_filter, cutoff, period):
 
 
 def test_noise_streams_match_between_c_and_twin_and_are_standard_normal():
-    out = np.empty(100_000)
+    """The ziggurat against scipy's normal: a KS test on a million draws, the tail beyond the
+    base layer's corner R and the wedges' share, and the twin bit for bit over enough draws
+    to take the tail and the wedge paths."""
+    from scipy import stats
+
+    out = np.empty(1_000_000)
     _rt.gauss(1234, 5, out)
     r = reference.Rng(1234, 5)
-    np.testing.assert_array_equal(out[:2000], [r.gauss() for _ in range(2000)])
-    assert abs(out.mean()) < 0.02 and abs(out.std() - 1) < 0.02
+    twin = [r.gauss() for _ in range(60_000)]
+    np.testing.assert_array_equal(out[:60_000], twin)
+    assert (np.abs(out[:60_000]) > _rt.ZIG_R).sum() >= 3          # the tail path ran
+    assert stats.kstest(out, "norm").pvalue > 1e-3
+    n = len(out)
+    for z in (1.0, 2.0, 3.0, _rt.ZIG_R, 4.0):
+        p = 2 * stats.norm.sf(z)
+        assert abs((np.abs(out) > z).sum() - n * p) < 5 * math.sqrt(n * p * (1 - p)) + 1, z
+    assert abs(out.mean()) < 5 / math.sqrt(n) and abs(out.var() - 1) < 5 * math.sqrt(2 / n)
     other = np.empty(100_000)
     _rt.gauss(1234, 6, other)
-    assert abs(np.corrcoef(out, other)[0, 1]) < 0.02  # streams are independent
+    assert abs(np.corrcoef(out[:100_000], other)[0, 1]) < 0.02  # streams are independent
 
 
 def test_force_sensor_scaling_and_noise(impl):

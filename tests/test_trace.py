@@ -317,6 +317,49 @@ def test_exception_inside_with_leaves_readable_file(tmp_path):
         assert len(list(make_reader(f, validate_crcs=True).iter_messages())) == 3 * 2500 + 1
 
 
+@settings(max_examples=20, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), n_joints=st.integers(1, 16), n_rows=st.integers(1, 900),
+       batch=st.integers(1, 500), jitter=st.booleans(),
+       chunk_seconds=st.sampled_from([0.0005, 0.01, 0.25]),
+       compression=st.sampled_from(["zstd", "none"]))
+def test_the_c_encoder_writes_the_python_references_bytes(tmp_path, seed, n_joints, n_rows,
+                                                          batch, jitter, chunk_seconds,
+                                                          compression):
+    """rt_ext/trace_encode.c against the numpy reference: the same file, byte for byte, for
+    rows over every field's whole range (k past 2^32, NaN, negative latencies, 1-16 joints)."""
+    rows = make_rows(n_joints, n_rows, seed, jitter=jitter, k0=seed % 2**33)
+    kw = dict(chunk_seconds=chunk_seconds, compression=compression, batch=batch,
+              events=[(0.0, "info", "start")])
+    a = write_trace(tmp_path / f"c{seed}.mcap", rows, n_joints, encoder="c", **kw)
+    b = write_trace(tmp_path / f"p{seed}.mcap", rows, n_joints, encoder="python", **kw)
+    assert a.read_bytes() == b.read_bytes()
+
+
+@pytest.mark.parametrize("field,side,value,says", [
+    ("enc_reg", "slave", 0.5, "slave.enc_reg must hold integers representable as uint32"),
+    ("enc_reg", "master", 2.0**32, "master.enc_reg must hold integers representable as uint32"),
+    ("state", None, 256, "state must hold integers representable as uint8"),
+    ("fault", None, np.nan, "fault must hold integers representable as uint32"),
+    ("wake_latency_ns", None, 2.0**63, "wake_latency_ns must hold integers representable as int64"),
+    ("overruns", None, -1, "overruns must hold integers representable as uint64"),
+    ("t", None, np.inf, "row times t must be finite and >= 0"),
+    ("t", None, -1e-9, "row times t must be finite and >= 0"),
+    ("t", None, 1e10, "row times t are too large for a nanosecond log_time"),
+])
+@pytest.mark.parametrize("encoder", ["c", "python"])
+def test_both_encoders_refuse_what_the_wire_cannot_carry_alike(tmp_path, encoder, field, side,
+                                                                value, says):
+    rows = make_rows(1, 20)
+    rows[7, record.index(field, side)] = value
+    with TraceWriter(tmp_path / "x.mcap", n_joints=1, encoder=encoder, **CONFIG) as w:
+        with pytest.raises(ValueError) as e:
+            w.write(rows)
+        assert str(e.value) == says
+        w.write(rows[:7])
+    assert len(read_trace(tmp_path / "x.mcap").rows) == 7
+
+
 def test_rejected_batch_leaves_writer_usable(tmp_path):
     rows = make_rows(1, 100)
     bad = rows.copy()

@@ -102,6 +102,11 @@ STATE_STOPPED: int
 STATE_STOPPING: int
 SYNC_COUNTER_MAX: int
 TINY: float
+# the normal generator's ziggurat (rt_ext/plant.c): layer widths and their densities
+ZIG_X: tuple[float, ...]
+ZIG_F: tuple[float, ...]
+ZIG_R: float
+ZIG_MAX_TRIES: int
 VEL_DIFFERENCE: int
 VEL_EXACT: int
 VEL_FILTERED: int

@@ -38,6 +38,7 @@ PASSIVITY_TDPA = _rt.PASSIVITY_TDPA
 CHAN_DELAY_UNIFORM, CHAN_DELAY_TRACE = _rt.CHAN_DELAY_UNIFORM, _rt.CHAN_DELAY_TRACE
 CHAN_LOSS_BERNOULLI, CHAN_LOSS_GILBERT = _rt.CHAN_LOSS_BERNOULLI, _rt.CHAN_LOSS_GILBERT
 TINY = _rt.TINY
+ZIG_X, ZIG_F, ZIG_R, ZIG_MAX_TRIES = _rt.ZIG_X, _rt.ZIG_F, _rt.ZIG_R, _rt.ZIG_MAX_TRIES
 
 
 def flush(x: float, on) -> float:
@@ -54,7 +55,7 @@ def engage_profile(x: float) -> float:
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 
 
-# ---- noise: splitmix64 + Box-Muller (rt_ext/plant.c) ---------------------------------------
+# ---- noise: splitmix64 + the ziggurat (rt_ext/plant.c) -------------------------------------
 
 def _mix(z: int) -> int:
     z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
@@ -65,22 +66,38 @@ def _mix(z: int) -> int:
 class Rng:
     def __init__(self, seed: int, stream: int):
         self.state = _mix(seed ^ _mix((stream + 1) & MASK64))
-        self.spare: float | None = None   # the second normal of the last pair
 
     def next(self) -> int:
         self.state = (self.state + 0x9E3779B97F4A7C15) & MASK64
         return _mix(self.state)
 
     def gauss(self) -> float:
-        """Box-Muller; the sine normal of each pair is returned by the next call."""
-        if self.spare is not None:
-            z, self.spare = self.spare, None
-            return z
-        u1 = float((self.next() >> 11) + 1) * 2.0**-53
-        u2 = float(self.next() >> 11) * 2.0**-53
-        rad = math.sqrt(-2.0 * math.log(u1))
-        self.spare = rad * math.sin(6.283185307179586 * u2)
-        return rad * math.cos(6.283185307179586 * u2)
+        """A standard normal: the ziggurat of rt_ext/plant.c, on its own tables (_rt.ZIG_X,
+        _rt.ZIG_F), operation for operation."""
+        x_tab, f_tab = ZIG_X, ZIG_F
+        tries = 0
+        while tries < ZIG_MAX_TRIES:
+            b = self.next()
+            i = b & 0xFF
+            sign = -1.0 if b & 0x100 else 1.0
+            x = float(b >> 11) * 2.0**-53 * x_tab[i]
+            if x < x_tab[i + 1]:
+                return sign * x
+            if i == 0:
+                while True:
+                    a = -math.log(float((self.next() >> 11) + 1) * 2.0**-53) * (1.0 / ZIG_R)
+                    c = -math.log(float((self.next() >> 11) + 1) * 2.0**-53)
+                    if not (c + c < a * a):
+                        break
+                    tries += 1
+                    if tries >= ZIG_MAX_TRIES:
+                        break
+                return sign * (ZIG_R + a)
+            if f_tab[i] + float(self.next() >> 11) * 2.0**-53 * (f_tab[i + 1] - f_tab[i]) \
+                    < math.exp(-0.5 * x * x):
+                return sign * x
+            tries += 1
+        return 0.0
 
 
 # ---- operator force profile ------------------------------------------------------------------

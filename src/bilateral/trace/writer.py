@@ -26,6 +26,8 @@ from ..errors import BilateralError
 from .container import McapContainer, compressor
 from .encoding import RowEncoder, log_payload
 from .format import (
+    HEADER_FIELDS,
+    JOINT_FIELDS,
     JOINT_SCHEMA_NAME,
     LIBRARY,
     LOG_SCHEMA,
@@ -82,7 +84,9 @@ class _Guarded:
 class TraceWriter(McapContainer):
     """Writes one run to an MCAP file.
 
-    ``write`` takes numpy row batches as record.py lays them out; ``log`` adds an event;
+    ``write`` takes numpy row batches as record.py lays them out, encoded by the C encoder
+    (``encoder="c"``, rt_ext/trace_encode.c, GIL released) or the numpy reference
+    (``encoder="python"``), which give the same bytes; ``log`` adds an event;
     ``close`` (or leaving the ``with`` block) writes the summary metadata and the MCAP summary
     section.  Nothing here reads a clock: the same calls give the same bytes.
     """
@@ -99,6 +103,7 @@ class TraceWriter(McapContainer):
         chunk_seconds: float = 0.25,
         compression: str = "zstd",
         chunk_bytes: int = 1024 * 1024,
+        encoder: Literal["c", "python"] = "c",
     ):
         if int(n_joints) != n_joints or n_joints < 1:
             raise ValueError(f"n_joints must be a positive integer, got {n_joints!r}")
@@ -106,6 +111,8 @@ class TraceWriter(McapContainer):
             raise ValueError(f"chunk_seconds must be > 0, got {chunk_seconds!r}")
         if chunk_bytes < 1:
             raise ValueError(f"chunk_bytes must be >= 1, got {chunk_bytes!r}")
+        if encoder not in ("c", "python"):
+            raise ValueError(f"encoder must be 'c' or 'python', got {encoder!r}")
         compression = "" if compression in ("none", None) else compression
         compress = compressor(compression)
         metadata = dict(metadata or {})
@@ -147,6 +154,7 @@ class TraceWriter(McapContainer):
             self._ch_slave = self._add_channel(TOPICS["slave"], "ros1", joint)
             self._ch_timing = self._add_channel(TOPICS["timing"], "ros1", timing)
             self._ch_events = self._add_channel(TOPICS["events"], "json", log)
+            self._c_encoder = self._make_c_encoder(n) if encoder == "c" else None
             self._add_metadata(
                 "config", {"name": config_name, "hash": config_hash, "yaml": config_yaml})
             for name, values in metadata.items():
@@ -172,6 +180,49 @@ class TraceWriter(McapContainer):
                             "t": 2 * self._joint_rec.itemsize}
         self._t_col = record.index("t")
 
+    def _make_c_encoder(self, n: int):
+        """The C encoder (rt_ext/trace_encode.c) of these rows, its program built from the
+        same tables (trace.format) the Python encoder reads; and what each field is called in
+        the error that refuses a value."""
+        from .. import _rt
+
+        types = {"float64": _rt.TRACE_F64, "uint64": _rt.TRACE_U64, "int64": _rt.TRACE_I64,
+                 "uint32": _rt.TRACE_U32, "uint8": _rt.TRACE_U8}
+        messages, self._c_names = [], []
+        for side, cid in (("master", self._ch_master), ("slave", self._ch_slave)):
+            fields = [(record.index("k"), types["uint64"])]
+            names = [("k", "uint64")]
+            for f in record.JOINT:
+                _, typ, _ = JOINT_FIELDS[f]
+                for j in range(n):
+                    fields.append((record.index(f, side, j, n), types[typ]))
+                    names.append((f"{side}.{f}", typ))
+            messages.append((cid, fields))
+            self._c_names.append(names)
+        fields, names = [], []
+        for f in record.HEADER:
+            _, typ, _ = HEADER_FIELDS[f]
+            fields.append((record.index(f), types[typ]))
+            names.append((f, typ))
+        messages.append((self._ch_timing, fields))
+        self._c_names.append(names)
+        enc = _rt.TraceEncoder(record.index("k"), record.index("t"), messages)
+        if enc.row_bytes != self._row_bytes:
+            raise RuntimeError("the C trace encoder's row is not the trace's layout")
+        return enc
+
+    def _c_refusal(self, e: ValueError) -> ValueError:
+        """The C encoder's (row, message, field) as the Python encoder words it."""
+        if not (e.args and isinstance(e.args[0], tuple)):
+            return e
+        _row, m, f = e.args[0]
+        if m < 0:
+            return ValueError({-1: "row times t must be finite and >= 0",
+                               -2: "row times t are too large for a nanosecond log_time",
+                               -3: "k must hold integers representable as uint64"}[f])
+        what, typ = self._c_names[m][f]
+        return ValueError(f"{what} must hold integers representable as {typ}")
+
     # -- public
 
     def write(self, rows: np.ndarray) -> None:
@@ -191,22 +242,16 @@ class TraceWriter(McapContainer):
 
         # Validate everything before touching writer state, so a rejected batch leaves a file
         # that still closes cleanly.
-        t = rows[:, self._t_col]
-        if not np.all(np.isfinite(t)) or np.any(t < 0):
-            raise ValueError("row times t must be finite and >= 0")
-        t_ns = np.rint(t * 1e9)
-        if np.any(t_ns >= 2.0**63):
-            raise ValueError("row times t are too large for a nanosecond log_time")
-        t_ns = t_ns.astype(np.int64)
-
-        buf = np.empty(n, self._triple)
-        self._encoder.fill(rows, buf["m"]["data"], buf["s"]["data"], buf["t"]["data"])
-        k = buf["t"]["data"]["k"]
-        seq = (k & np.uint64(0xFFFFFFFF)).astype(np.uint32)
-        for key, cid in (("m", self._ch_master), ("s", self._ch_slave)):
-            self._fill_header(buf[key], cid, self._joint_rec.itemsize, seq, t_ns)
-        self._fill_header(buf["t"], self._ch_timing, self._timing_rec.itemsize, seq, t_ns)
-        blob = memoryview(buf.tobytes())
+        if self._c_encoder is not None:
+            rows = np.ascontiguousarray(rows)
+            try:
+                blob = memoryview(self._c_encoder.encode(rows))
+            except ValueError as e:
+                raise self._c_refusal(e) from None
+            # the C checked t; these are the same times it wrote
+            t_ns = np.rint(rows[:, self._t_col] * 1e9).astype(np.int64)
+        else:
+            blob, t_ns = self._encode_python(rows)
 
         rb = self._row_bytes
         cids = ((self._ch_master, "m"), (self._ch_slave, "s"), (self._ch_timing, "t"))
@@ -246,6 +291,25 @@ class TraceWriter(McapContainer):
                 self._finish_chunk()
         self.samples_written += n
         self._last_sample_ns = int(t_ns[-1])
+
+    def _encode_python(self, rows: np.ndarray) -> tuple[memoryview, np.ndarray]:
+        """The reference encoder, numpy throughout: the message records of ``rows`` and their
+        times in ns (what the C encoder gives, byte for byte; tests/test_trace.py)."""
+        t = rows[:, self._t_col]
+        if not np.all(np.isfinite(t)) or np.any(t < 0):
+            raise ValueError("row times t must be finite and >= 0")
+        t_ns = np.rint(t * 1e9)
+        if np.any(t_ns >= 2.0**63):
+            raise ValueError("row times t are too large for a nanosecond log_time")
+        t_ns = t_ns.astype(np.int64)
+        buf = np.empty(len(rows), self._triple)
+        self._encoder.fill(rows, buf["m"]["data"], buf["s"]["data"], buf["t"]["data"])
+        k = buf["t"]["data"]["k"]
+        seq = (k & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+        for key, cid in (("m", self._ch_master), ("s", self._ch_slave)):
+            self._fill_header(buf[key], cid, self._joint_rec.itemsize, seq, t_ns)
+        self._fill_header(buf["t"], self._ch_timing, self._timing_rec.itemsize, seq, t_ns)
+        return memoryview(buf.tobytes()), t_ns
 
     @staticmethod
     def _fill_header(rec: np.ndarray, cid: int, size: int, seq: np.ndarray,
