@@ -66,7 +66,7 @@ def test_lockstep_over_the_bus_matches_the_in_process_sim(tmp_path, channel, int
 def _batches_with(cfg, injections):
     """Lock-step run over the bus, calling injections[k]() before the batch that starts at k."""
     rows = []
-    for b in sim.batches(cfg, "c", batch=100):
+    for b in sim.batches(cfg, "c", batch=100, lookahead=0):   # the injection lands at its k
         rows.append(b)
         k = int(b[-1, record.index("k")]) + 1
         if k in injections:

@@ -326,14 +326,17 @@ def test_exception_inside_with_leaves_readable_file(tmp_path):
 def test_the_c_encoder_writes_the_python_references_bytes(tmp_path, seed, n_joints, n_rows,
                                                           batch, jitter, chunk_seconds,
                                                           compression):
-    """rt_ext/trace_encode.c against the numpy reference: the same file, byte for byte, for
-    rows over every field's whole range (k past 2^32, NaN, negative latencies, 1-16 joints)."""
+    """rt_ext/trace_encode.c against the numpy reference, and chunks compressed on worker
+    threads against in line: the same file, byte for byte, for rows over every field's whole
+    range (k past 2^32, NaN, negative latencies, 1-16 joints)."""
     rows = make_rows(n_joints, n_rows, seed, jitter=jitter, k0=seed % 2**33)
     kw = dict(chunk_seconds=chunk_seconds, compression=compression, batch=batch,
               events=[(0.0, "info", "start")])
     a = write_trace(tmp_path / f"c{seed}.mcap", rows, n_joints, encoder="c", **kw)
     b = write_trace(tmp_path / f"p{seed}.mcap", rows, n_joints, encoder="python", **kw)
-    assert a.read_bytes() == b.read_bytes()
+    c = write_trace(tmp_path / f"t{seed}.mcap", rows, n_joints, encoder="c",
+                    compress_threads=2, **kw)
+    assert a.read_bytes() == b.read_bytes() == c.read_bytes()
 
 
 @pytest.mark.parametrize("field,side,value,says", [

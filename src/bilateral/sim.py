@@ -2,12 +2,16 @@
 
 Batches keep memory flat however long the run, and let the caller stream every batch to a
 trace and a summary as it comes.  The loop itself never sees Python between periods of a
-batch: ``Loop.run`` releases the GIL and runs the whole batch in C.
+batch: ``Loop.run`` releases the GIL and runs the whole batch in C, on a thread of its own,
+so the next batch is computed while the caller summarises and writes this one (at most
+:data:`PIPELINE_DEPTH` batches ahead; the order and the numbers are the same as in line).
 """
 
 from __future__ import annotations
 
 import math
+import queue
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -17,6 +21,7 @@ from .config import Config
 from .errors import BilateralError, Busy
 
 BATCH = 4096
+PIPELINE_DEPTH = 2      # batches the loop's thread may be ahead of the caller
 LINK_RCVBUF = 4 << 20   # bytes of the link socket's receive buffer (where the kernel allows)
 
 
@@ -82,11 +87,15 @@ def link_handshake(cfg: Config, loop) -> None:
 
 
 def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
-            batch: int = BATCH, link_stats: dict | None = None) -> Iterator[np.ndarray]:
+            batch: int = BATCH, link_stats: dict | None = None,
+            lookahead: int = PIPELINE_DEPTH) -> Iterator[np.ndarray]:
     """Yield the run's record rows, ``batch`` periods at a time.
 
     Each yielded array is fresh (the caller may keep it).  With a link, ``link_stats`` (if
-    given) receives the link's counters at the end."""
+    given) receives the link's counters at the end.  ``lookahead``: batches the loop may
+    compute ahead of the caller on its own thread; 0 runs each batch only when the caller
+    asks for it (a caller that acts on the rig between batches, e.g. a test's injection,
+    needs that)."""
     loop = make_loop(cfg, impl)
     total = cfg.n_periods if n_periods is None else n_periods
     stride = record.stride(cfg.joints)
@@ -97,20 +106,65 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
         raise ValueError("a link runs in the C loop only")
     drives = drv.attach(cfg, loop, lockstep=True)
     attach_link(cfg, loop, lockstep=True)
+    if lookahead <= 0:
+        try:
+            done = 0
+            while done < total:
+                n = min(batch, total - done)
+                out = np.empty((n, stride))
+                loop.run(out, n)
+                done += n
+                yield out
+        finally:
+            _finish(cfg, loop, drives, link_stats)
+        return
+    q: queue.Queue = queue.Queue(lookahead)
+    stop = threading.Event()
+
+    def put(item) -> None:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def produce() -> None:
+        # the only thread that touches the loop until it is joined
+        try:
+            done = 0
+            while done < total and not stop.is_set():
+                n = min(batch, total - done)
+                out = np.empty((n, stride))
+                loop.run(out, n)
+                done += n
+                put(out)
+            put(None)
+        except BaseException as e:  # noqa: BLE001 - handed to the caller, raised there
+            put(e)
+
+    worker = threading.Thread(target=produce, name="bilateral-sim-loop", daemon=True)
     try:
-        done = 0
-        while done < total:
-            n = min(batch, total - done)
-            out = np.empty((n, stride))
-            loop.run(out, n)
-            done += n
-            yield out
+        worker.start()
+        while True:
+            item = q.get()
+            if item is None:
+                break
+            if isinstance(item, BaseException):
+                raise item
+            yield item
     finally:
-        if link_stats is not None and cfg.link is not None:
-            link_stats.update(loop._link_stats() or {})
-        if drives is not None:
-            drives.release()
-            drives.close()
+        stop.set()
+        worker.join()
+        _finish(cfg, loop, drives, link_stats)
+
+
+def _finish(cfg: Config, loop, drives, link_stats: dict | None) -> None:
+    if link_stats is not None and cfg.link is not None:
+        link_stats.update(loop._link_stats() or {})
+    if drives is not None:
+        drives.release()
+        drives.close()
 
 
 def run(cfg: Config, impl: str = "c", n_periods: int | None = None) -> np.ndarray:

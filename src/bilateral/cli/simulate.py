@@ -9,6 +9,12 @@ from .. import __version__
 from ..errors import EXIT_FAILED, EXIT_OK, ConfigError
 from .common import Progress, check_model, config_args, say, writable
 
+# Nothing runs against the clock here, so a chunk is bounded by its bytes (1 MB, about 3 s at
+# 1 kHz) and these seconds rather than by a crash's loss (run: RUN_CHUNK_SECONDS); chunks are
+# compressed on worker threads while the loop computes the next batch.
+SIMULATE_CHUNK_SECONDS = 5.0
+COMPRESS_THREADS = 2
+
 
 def add_parser(sub) -> None:
     s = sub.add_parser("simulate", help="run the loop lock-step on a virtual clock")
@@ -74,7 +80,8 @@ def cmd_simulate(args) -> int:
         if staged is not None:
             writer = TraceWriter(staged.file, n_joints=cfg.joints, config_name=cfg.name,
                                  config_hash=cfg.hash(), config_yaml=cfg.to_yaml(),
-                                 metadata=meta)
+                                 metadata=meta, chunk_seconds=SIMULATE_CHUNK_SECONDS,
+                                 compress_threads=COMPRESS_THREADS)
             writer.log(0.0, "info", f"simulation of {cfg.name} ({cfg.hash()}) started: "
                        f"{n_total} periods of {cfg.period * 1e3:g} ms")
             writer.log(0.0, "info" if gate.ok else "warning",

@@ -107,7 +107,7 @@ class RunSummary:
         bad = ~np.isfinite(rows[:, cols]).all(axis=1)
         if self.nonfinite_t is None and bad.any():
             self.nonfinite_t = float(t[np.argmax(bad)])
-        ok = rows[~bad]
+        ok = rows[~bad] if bad.any() else rows   # a copy only where there is something to drop
         for s, side in enumerate(record.SIDES):
             for j in range(self.n_joints):
                 q = ok[:, c(self.qf, side, j)]

@@ -11,9 +11,12 @@ library's; a chunk's message indexes, thousands of entries, are built as numpy a
 
 from __future__ import annotations
 
+import collections
 import struct
+import threading
 import zlib
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol
 
 import numpy as np
@@ -50,9 +53,19 @@ def compressor(compression: str) -> Callable[[bytes], bytes]:
     if compression == "zstd":
         import zstandard
 
-        # Level 3 is what mcap's own writer uses; one compressor object avoids
-        # re-creating its context for every chunk.
-        return zstandard.ZstdCompressor(level=3).compress
+        # Level 1: on these records 1.5-1.8x level 3's speed (mcap's own writer's level) for a
+        # file 3% larger (bench/bench_trace.py).  One object a writer keeps its context;
+        # zstandard's compressor objects are not to be shared between threads, so each
+        # worker thread gets its own.
+        local = threading.local()
+
+        def compress(data: bytes) -> bytes:
+            c = getattr(local, "c", None)
+            if c is None:
+                c = local.c = zstandard.ZstdCompressor(level=1)
+            return c.compress(data)
+
+        return compress
     if compression == "lz4":
         import lz4.frame
 
@@ -71,8 +84,15 @@ class McapContainer:
     """
 
     def __init__(self, file: Output, compression: str, compress: Callable[[bytes], bytes],
-                 limit_ns: int, chunk_bytes: int) -> None:
+                 limit_ns: int, chunk_bytes: int, compress_threads: int = 0) -> None:
         self._file = file
+        # Chunks compressed on worker threads (zstandard and zlib release the GIL), written
+        # in order as they finish, at most 2 a worker in flight; 0: in the caller's thread.
+        # The bytes are the same either way.
+        self._pool = (ThreadPoolExecutor(compress_threads, thread_name_prefix="trace-zstd")
+                      if compress_threads > 0 else None)
+        self._in_flight: collections.deque = collections.deque()
+        self._max_in_flight = 2 * max(1, compress_threads)
         self._compression = compression
         self._compress = compress
         self._limit_ns = limit_ns
@@ -110,6 +130,7 @@ class McapContainer:
         return c.id
 
     def _add_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._land_chunks()   # a top-level record goes after every chunk before it
         data = record_bytes(Metadata(name=name, metadata=values))
         self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(data), name=name))
         self._emit(data)
@@ -139,10 +160,39 @@ class McapContainer:
         if not self._parts:
             return
         data = b"".join(self._parts)
-        comp = self._compress(data)
+        job = (data, self._p_lo, self._p_hi, self._p_index)
+        self._reset_pending()
+        if self._pool is None:
+            self._write_chunk(job, self._pack(data))
+            return
+        self._in_flight.append((job, self._pool.submit(self._pack, data)))
+        while self._in_flight and (len(self._in_flight) > self._max_in_flight
+                                   or self._in_flight[0][1].done()):
+            done_job, fut = self._in_flight.popleft()
+            self._write_chunk(done_job, fut.result())
+
+    def _land_chunks(self) -> None:
+        """Write every chunk still being compressed, in order."""
+        while self._in_flight:
+            job, fut = self._in_flight.popleft()
+            self._write_chunk(job, fut.result())
+
+    def _close_pool(self) -> None:
+        self._land_chunks()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def _pack(self, data: bytes) -> tuple[bytes, int]:
+        """The compressed chunk and the uncompressed data's CRC (on a worker, or here)."""
+        return self._compress(data), zlib.crc32(data)
+
+    def _write_chunk(self, job, packed: tuple[bytes, int]) -> None:
+        data, p_lo, p_hi, p_index = job
+        comp, crc = packed
         chunk = Chunk(compression=self._compression, data=comp,
-                      message_start_time=self._p_lo, message_end_time=self._p_hi,
-                      uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
+                      message_start_time=p_lo, message_end_time=p_hi,
+                      uncompressed_crc=crc, uncompressed_size=len(data))
         chunk_start = self._pos
         chunk_rec = record_bytes(chunk)
         self._emit(chunk_rec)
@@ -151,8 +201,8 @@ class McapContainer:
         offsets: dict[int, int] = {}
         parts = []
         length = 0
-        for cid in sorted(self._p_index):
-            pieces = self._p_index[cid]
+        for cid in sorted(p_index):
+            pieces = p_index[cid]
             times = np.concatenate([p[0] for p in pieces])
             offs = np.concatenate([p[1] for p in pieces])
             if len(times) > 1 and np.any(times[1:] < times[:-1]):
@@ -169,12 +219,11 @@ class McapContainer:
         self._emit(b"".join(parts))
 
         self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._p_lo, message_end_time=self._p_hi,
+            message_start_time=p_lo, message_end_time=p_hi,
             chunk_start_offset=chunk_start, chunk_length=len(chunk_rec),
             message_index_offsets=offsets, message_index_length=length,
             compression=self._compression, compressed_size=len(comp),
             uncompressed_size=len(data)))
-        self._reset_pending()
         # Hand the chunk to the OS now: a crash of this process then loses only what is pending.
         self._file.flush()
 
@@ -185,6 +234,7 @@ class McapContainer:
 
 
     def _write_summary(self) -> None:
+        self._close_pool()
         self._emit(record_bytes(DataEnd(data_section_crc=self._data_crc)))
         start = self._pos
         b = RecordBuilder()

@@ -84,6 +84,10 @@ class _Guarded:
 class TraceWriter(McapContainer):
     """Writes one run to an MCAP file.
 
+    ``compress_threads`` > 0 compresses the chunks on that many worker threads, for a caller
+    that is not real time (``simulate``): the bytes are the same, but a chunk reaches the file
+    later, so the run keeps 0 (its crash bound is the chunk in progress).
+
     ``write`` takes numpy row batches as record.py lays them out, encoded by the C encoder
     (``encoder="c"``, rt_ext/trace_encode.c, GIL released) or the numpy reference
     (``encoder="python"``), which give the same bytes; ``log`` adds an event;
@@ -104,6 +108,7 @@ class TraceWriter(McapContainer):
         compression: str = "zstd",
         chunk_bytes: int = 1024 * 1024,
         encoder: Literal["c", "python"] = "c",
+        compress_threads: int = 0,
     ):
         if int(n_joints) != n_joints or n_joints < 1:
             raise ValueError(f"n_joints must be a positive integer, got {n_joints!r}")
@@ -139,7 +144,7 @@ class TraceWriter(McapContainer):
             self._owns_file = True
         # Truncating keeps the bound <= chunk_seconds even where the product is not exact.
         super().__init__(file, compression, compress, limit_ns=int(chunk_seconds * 1e9),
-                         chunk_bytes=int(chunk_bytes))
+                         chunk_bytes=int(chunk_bytes), compress_threads=int(compress_threads))
         self._last_sample_ns = 0
         self._events = 0
 
@@ -365,6 +370,7 @@ class TraceWriter(McapContainer):
         """End the chunk in progress and hand it to the OS (e.g. when the loop goes idle)."""
         if not self._closed:
             self._finish_chunk()
+            self._land_chunks()
 
     def close(self, summary: dict | None = None) -> None:
         """Finish the file: pending chunk, ``summary`` metadata, MCAP summary section, footer.
@@ -383,6 +389,9 @@ class TraceWriter(McapContainer):
             self._file.flush()
         finally:
             self._closed = True
+            if self._pool is not None:   # closing failed: the chunks in flight are dropped
+                self._pool.shutdown(cancel_futures=True)
+                self._pool = None
             if self._owns_file:
                 self._file.close()
 
