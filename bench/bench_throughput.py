@@ -1,0 +1,149 @@
+"""Throughput around the loop (issue 16): `simulate` end to end against the loop alone, the
+trace writer against the Python reference and against zstd on the same bytes, and the noise.
+
+    python bench/bench_throughput.py [--repeats 3] [--seconds 3000]
+
+- loop: Loop.run alone, paper-experiment at 1 kHz over the very periods the simulate figure
+  counts (from 10 s to --seconds: the run's rate changes along it), and paper-simulation.
+- simulate: `bilateral simulate paper-experiment --set period=0.001` as a user runs it (a new
+  process), with and without its trace; the fixed costs (imports, the gate, start-up) are
+  removed by timing a run of --seconds and one of 10 s: (N_long - N_short) / (t_long -
+  t_short).  Against the loop alone, in the same run.
+- trace writing: 600 000 rows of that run through TraceWriter with the C encoder (chunks
+  compressed in line, and on 2 worker threads as `simulate` does), with the numpy reference,
+  and zstd level 1 (the writer's) compressing the very message bytes alone, one thread: the
+  physical limit of a trace written with one core.
+- noise: normal draws a second, the ziggurat (_rt.gauss) against numpy's Generator; and the
+  loop's cost of its noise (paper-experiment at its 3 ms with and without
+  sensors.force.noise_std).
+Medians of REPEATS, interleaved.  Not a test: the machine is shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import zstandard
+
+from bilateral import _rt, config, record, sim
+from bilateral.trace import TraceWriter
+
+PY = [sys.executable, "-m", "bilateral.cli"]
+
+
+def loop_rate(cfg, n: int = 500_000, skip: int = 1000) -> float:
+    """Loop.run's periods a second over periods [skip, skip + n) of cfg's run."""
+    loop = sim.make_loop(cfg)
+    chunk = min(n, 500_000)
+    out = np.empty((chunk, record.stride(cfg.joints)))
+    done = 0
+    while done < skip:
+        m = min(chunk, skip - done)
+        loop.run(out[:m], m)
+        done += m
+    t = time.perf_counter()
+    done = 0
+    while done < n:
+        m = min(chunk, n - done)
+        loop.run(out[:m], m)
+        done += m
+    return n / (time.perf_counter() - t)
+
+
+def simulate_time(seconds: float, trace: bool, d: str) -> float:
+    args = PY + ["simulate", "paper-experiment", "--set", "period=0.001", "--set",
+                 f"duration={seconds:g}", "-q"]
+    args += ["--out", f"{d}/t.mcap"] if trace else ["--no-trace"]
+    t = time.perf_counter()
+    subprocess.run(args, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t
+
+
+def write_rate(rows, **kw) -> float:
+    t = time.perf_counter()
+    with TraceWriter(io.BytesIO(), n_joints=1, config_name="b", config_hash="b",
+                     config_yaml="", chunk_seconds=5.0, **kw) as w:
+        for i in range(0, len(rows), sim.BATCH):
+            w.write(rows[i:i + sim.BATCH])
+    return len(rows) / (time.perf_counter() - t)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=3000.0)
+    a = ap.parse_args()
+    exp = config.load("paper-experiment", ["period=0.001", f"duration={a.seconds:g}"])
+    # the noise's cost at the preset's own period: at 1 kHz the noisy force also makes the
+    # wall contact chatter, which costs the plant's sub-steps, not the generator
+    noisy = config.load("paper-experiment", ["duration=3000"])
+    quiet = config.with_overrides(noisy, ["sensors.force.noise_std=0"])
+    simu = config.load("paper-simulation", ["duration=1000"])
+    rows = sim.run(config.with_overrides(exp, ["duration=600"]), n_periods=600_000)
+    enc = TraceWriter(io.BytesIO(), n_joints=1, config_name="b", config_hash="b",
+                      config_yaml="")._c_encoder
+    blob = enc.encode(rows)
+    z = zstandard.ZstdCompressor(level=1)
+    r: dict[str, list[float]] = {k: [] for k in (
+        "loop_exp", "loop_sim", "loop_noisy", "loop_quiet", "sim_trace", "sim_notrace", "w_c",
+        "w_c2", "w_py", "zstd", "zig", "numpy")}
+    normals = np.empty(2_000_000)
+    gen = np.random.default_rng(1)
+    with tempfile.TemporaryDirectory() as d:
+        for rep in range(a.repeats):
+            # the same periods the long simulate adds to the short one
+            r["loop_exp"].append(loop_rate(exp, round(a.seconds * 1000) - 10_000, 10_000))
+            r["loop_noisy"].append(loop_rate(noisy))
+            r["loop_quiet"].append(loop_rate(quiet))
+            r["loop_sim"].append(loop_rate(simu))
+            n_long, n_short = round(a.seconds * 1000), 10_000
+            for key, trace in (("sim_trace", True), ("sim_notrace", False)):
+                t_short = simulate_time(10, trace, d)
+                t_long = simulate_time(a.seconds, trace, d)
+                r[key].append((n_long - n_short) / (t_long - t_short))
+            r["w_c"].append(write_rate(rows))
+            r["w_c2"].append(write_rate(rows, compress_threads=2))
+            r["w_py"].append(write_rate(rows, encoder="python"))
+            t = time.perf_counter()
+            for i in range(0, len(blob), 1 << 20):
+                z.compress(blob[i:i + (1 << 20)])
+            r["zstd"].append(len(rows) / (time.perf_counter() - t))
+            t = time.perf_counter()
+            _rt.gauss(1, 2, normals)
+            r["zig"].append(len(normals) / (time.perf_counter() - t))
+            t = time.perf_counter()
+            gen.standard_normal(out=normals)
+            r["numpy"].append(len(normals) / (time.perf_counter() - t))
+            print(f"repeat {rep + 1}: " + ", ".join(f"{k} {v[-1] / 1e6:.2f}" for k, v in r.items())
+                  + " (M/s)", flush=True)
+    m = {k: statistics.median(v) for k, v in r.items()}
+    print()
+    print(f"loop alone, paper-experiment 1 kHz, periods 10 s to {a.seconds:g} s: "
+          f"{m['loop_exp'] / 1e6:.2f} M periods/s ({1e9 / m['loop_exp']:.0f} ns)")
+    print(f"paper-experiment at its 3 ms: {m['loop_noisy'] / 1e6:.2f} M periods/s, without its "
+          f"noise {m['loop_quiet'] / 1e6:.2f} M/s: the noise costs "
+          f"{1e9 / m['loop_noisy'] - 1e9 / m['loop_quiet']:.0f} ns a period (two draws)")
+    print(f"loop alone, paper-simulation: {m['loop_sim'] / 1e6:.2f} M periods/s "
+          f"({1e9 / m['loop_sim']:.0f} ns); goal 25 M/s")
+    print(f"simulate end to end with its trace: {m['sim_trace'] / 1e6:.2f} M periods/s, "
+          f"{m['sim_trace'] / m['loop_exp']:.2f}x the loop (goal 0.25x, 2 M/s)")
+    print(f"simulate end to end without a trace: {m['sim_notrace'] / 1e6:.2f} M periods/s, "
+          f"{m['sim_notrace'] / m['loop_exp']:.2f}x the loop (goal 0.5x)")
+    print(f"trace writing, C encoder: {m['w_c'] / 1e6:.2f} M rows/s in line, "
+          f"{m['w_c2'] / 1e6:.2f} M rows/s with 2 compression threads; Python reference "
+          f"{m['w_py'] / 1e6:.2f} M rows/s (C in line / Python {m['w_c'] / m['w_py']:.2f}x); "
+          f"zstd level 1 alone on the same bytes {m['zstd'] / 1e6:.2f} M rows/s (C in line / "
+          f"zstd {m['w_c'] / m['zstd']:.2f}x, {len(blob) / len(rows):.0f} bytes a row)")
+    print(f"normals: ziggurat {m['zig'] / 1e6:.0f} M/s, numpy Generator {m['numpy'] / 1e6:.0f} "
+          f"M/s ({m['zig'] / m['numpy']:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()
