@@ -107,6 +107,26 @@ ZIG_X: tuple[float, ...]
 ZIG_F: tuple[float, ...]
 ZIG_R: float
 ZIG_MAX_TRIES: int
+# the trace encoder's wire types (rt_ext/trace_encode.h)
+TRACE_F64: int
+TRACE_U64: int
+TRACE_I64: int
+TRACE_U32: int
+TRACE_U8: int
+
+
+class TraceEncoder:
+    """Sample records to MCAP message records (rt_ext/trace_encode.c): TraceEncoder(k_col,
+    t_col, messages), messages a sequence of (channel id, [(record column, TRACE_* type),
+    ...]) that trace/writer.py builds from trace/format.py."""
+
+    row_bytes: int
+    def __init__(self, k_col: int, t_col: int,
+                 messages: Sequence[tuple[int, Sequence[tuple[int, int]]]]) -> None: ...
+    def encode(self, rows: Any, /) -> bytes:
+        """The message records of each row of the C-contiguous float64 (n, stride) rows, in
+        order, with the GIL released.  ValueError((row, message, field)) for the first value
+        the wire cannot carry exactly (message -1: the row's t or k)."""
 VEL_DIFFERENCE: int
 VEL_EXACT: int
 VEL_FILTERED: int

@@ -58,7 +58,9 @@ class IndexRead:
 
 
 def rows_digest(rows: np.ndarray) -> bytes:
-    return hashlib.blake2b(np.ascontiguousarray(rows).tobytes(), digest_size=16).digest()
+    # SHA-256 (with the CPU's SHA extensions here 2.6x blake2b's speed), first 16 bytes: the
+    # two reads are compared on what they recovered, not guarded against a forger
+    return hashlib.sha256(np.ascontiguousarray(rows).data).digest()[:16]
 
 
 def crc_of(f, start: int, stop: int) -> int:
@@ -186,9 +188,19 @@ def _read_indexed_chunks(f, size: int, summary, out: IndexRead) -> None:
         res = ChunkRead(ci.chunk_start_offset, ci.chunk_length)
         out.chunks.append(res)
         try:
-            messages = _indexed_chunk_messages(f, size, ci)
+            chunk = _indexed_chunk(f, size, ci)
+            tiled = _tiled_by_its_index(f, size, ci, chunk)
         except Exception as e:  # noqa: BLE001 - decompressors and mcap raise their own types
             res.what = str(e) if isinstance(e, _IndexMismatch) else f"{type(e).__name__}: {e}"
+            continue
+        if tiled is not None:
+            _take_tiled(tiled, kinds, summary, res, out, loose, n_joints)
+            continue
+        try:
+            messages = [r for r in breakup_chunk(chunk, validate_crc=True)
+                        if isinstance(r, Message)]
+        except Exception as e:  # noqa: BLE001 - decompressors and mcap raise their own types
+            res.what = f"{type(e).__name__}: {e}"
             continue
         per_channel: dict[int, list[Message]] = {}
         for msg in messages:
@@ -240,7 +252,8 @@ class _IndexMismatch(Exception):
     pass
 
 
-def _indexed_chunk_messages(f, size: int, ci) -> list[Message]:
+def _indexed_chunk(f, size: int, ci) -> Chunk:
+    """The Chunk record the chunk index points at, checked against it."""
     off = ci.chunk_start_offset
     if off + ci.chunk_length > size:
         raise _IndexMismatch(f"the chunk index says the chunk ends at byte "
@@ -256,8 +269,115 @@ def _indexed_chunk_messages(f, size: int, ci) -> list[Message]:
     if (chunk.compression, len(chunk.data), chunk.uncompressed_size) != (
             ci.compression, ci.compressed_size, ci.uncompressed_size):
         raise _IndexMismatch("the Chunk header disagrees with its chunk index")
-    records = breakup_chunk(chunk, validate_crc=True)
-    return [r for r in records if isinstance(r, Message)]
+    return chunk
+
+
+_ENTRY = np.dtype([("t", "<u8"), ("o", "<u8")])
+
+
+def _gather(buf: np.ndarray, at: np.ndarray, width: int, dtype) -> np.ndarray:
+    """The ``width``-byte little-endian values (or records of ``dtype``) at byte offsets
+    ``at`` of ``buf``: a strided view where the offsets step evenly (one channel's messages of
+    one size), else an index gather."""
+    n = len(at)
+    if n > 1:
+        step = int(at[1] - at[0])
+        if step >= width and int(at[-1]) + width <= len(buf) and (np.diff(at) == step).all():
+            view = np.lib.stride_tricks.as_strided(buf[int(at[0]):], shape=(n, width),
+                                                   strides=(step, 1), writeable=False)
+            return np.ascontiguousarray(view).view(dtype).ravel()
+    return np.ascontiguousarray(buf[at[:, None] + np.arange(width)]).view(dtype).ravel()
+
+
+def _tiled_by_its_index(f, size: int, ci, chunk: Chunk):
+    """The chunk read through its message indexes, or None to walk it record by record.
+
+    The index is taken only when it proves itself: the decompressed data has the size and CRC
+    the Chunk states, and the records the entries point at are message records of the entry's
+    channel and log time that tile the data exactly, first byte to last (so no record, indexed
+    or not, is left out).  Then ``(data, {channel: (times, offsets, lengths)})``; anything else
+    (a compression this read does not know, a damaged index, a record between messages) is
+    left to mcap's ``breakup_chunk``, which says what is wrong."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(
+            chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        return None
+    if len(data) != chunk.uncompressed_size or (
+            chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc):
+        return None
+    per: dict[int, np.ndarray] = {}
+    for cid, at in ci.message_index_offsets.items():
+        if not 0 <= at <= size - 15:
+            return None
+        f.seek(at)
+        op, length, got_cid, n = struct.unpack("<BQHI", f.read(15))
+        if (op != Opcode.MESSAGE_INDEX or got_cid != cid or n + 6 != length or n % 16
+                or at + 9 + length > size):
+            return None
+        per[cid] = np.frombuffer(f.read(n), _ENTRY)
+    if not per or not sum(len(e) for e in per.values()):
+        return None
+    buf = np.frombuffer(data, np.uint8)
+    offs_all, ends_all = [], []
+    out = {}
+    for cid, e in per.items():
+        offs = e["o"].astype(np.int64)
+        if len(offs) and (offs.min() < 0 or offs.max() > len(data) - 31):
+            return None
+        lens = _gather(buf, offs + 1, 8, "<u8").astype(np.int64)
+        if not ((_gather(buf, offs, 1, "u1") == Opcode.MESSAGE).all() and (lens >= 22).all()
+                and (_gather(buf, offs + 9, 2, "<u2") == cid).all()
+                and (_gather(buf, offs + 15, 8, "<u8") == e["t"]).all()):
+            return None
+        offs_all.append(offs)
+        ends_all.append(offs + 9 + lens)
+        out[cid] = (e["t"], offs, lens)
+    offs = np.concatenate(offs_all)
+    order = np.argsort(offs, kind="stable")
+    offs, ends = offs[order], np.concatenate(ends_all)[order]
+    if offs[0] != 0 or not (ends[:-1] == offs[1:]).all() or ends[-1] != len(data):
+        return None
+    return data, out
+
+
+def _take_tiled(tiled, kinds, summary, res, out, loose, n_joints) -> None:
+    """What a chunk read through its index holds: its rows' digest, or its loose periods."""
+    data, per = tiled
+    buf = np.frombuffer(data, np.uint8)
+    payloads = {}
+    for cid, (_times, offs, lens) in per.items():
+        kind, msg_dt = kinds.get(cid, ("other", None))
+        if msg_dt is None:
+            continue
+        if (lens - 22 != msg_dt.itemsize).any():
+            res.what = (f"a message on {summary.channels[cid].topic} does not match its "
+                        "schema")
+            return
+        payloads[kind] = _gather(buf, offs + 31, msg_dt.itemsize, msg_dt)
+    m, s, t = (payloads.get(k) for k in ("master", "slave", "timing"))
+    split = False
+    if (n_joints is not None and m is not None and s is not None and t is not None
+            and np.array_equal(m["k"], t["k"]) and np.array_equal(s["k"], t["k"])):
+        try:
+            res.digest = rows_digest(assemble_rows(n_joints, m, s, t))
+        except ValueError as e:
+            res.what = f"its messages do not assemble into rows: {e}"
+            return
+    elif payloads:
+        split = True
+    res.ok = True
+    if split:
+        for kind, p in payloads.items():
+            loose[kind].append(p)
+    for cid, (times, _o, _l) in per.items():
+        ch = summary.channels.get(cid)
+        topic = ch.topic if ch else f"<channel {cid}>"
+        out.messages[topic] = out.messages.get(topic, 0) + len(times)
 
 
 def _message_index_mismatch(f, size: int, ci, per_channel: dict[int, list[Message]]) -> str:
