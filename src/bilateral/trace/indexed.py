@@ -221,25 +221,8 @@ def _read_indexed_chunks(f, size: int, summary, out: IndexRead) -> None:
         except _IndexMismatch as e:
             res.what = str(e)
             continue
-        m, s, t = (payloads.get(k) for k in ("master", "slave", "timing"))
-        split = False
-        if (n_joints is not None and m is not None and s is not None and t is not None
-                and np.array_equal(m["k"], t["k"]) and np.array_equal(s["k"], t["k"])):
-            try:
-                res.digest = rows_digest(assemble_rows(n_joints, m, s, t))
-            except ValueError as e:
-                res.what = f"its messages do not assemble into rows: {e}"
-                continue
-        elif payloads:
-            split = True
-        res.ok = True
-        if split:
-            for kind, p in payloads.items():
-                loose[kind].append(p)
-        for cid, msgs in per_channel.items():
-            ch = summary.channels.get(cid)
-            topic = ch.topic if ch else f"<channel {cid}>"
-            out.messages[topic] = out.messages.get(topic, 0) + len(msgs)
+        _settle(res, payloads, n_joints, loose, out, summary,
+                {cid: len(msgs) for cid, msgs in per_channel.items()})
     if all(loose.values()) and n_joints is not None:
         try:
             out.loose_digest = rows_digest(join_periods(
@@ -359,6 +342,13 @@ def _take_tiled(tiled, kinds, summary, res, out, loose, n_joints) -> None:
                         "schema")
             return
         payloads[kind] = _gather(buf, offs + 31, msg_dt.itemsize, msg_dt)
+    _settle(res, payloads, n_joints, loose, out, summary,
+            {cid: len(times) for cid, (times, _o, _l) in per.items()})
+
+
+def _settle(res, payloads, n_joints, loose, out, summary, counts: dict[int, int]) -> None:
+    """A readable chunk's account: the digest of its rows, or its periods left loose for the
+    join across chunks; and its messages a topic."""
     m, s, t = (payloads.get(k) for k in ("master", "slave", "timing"))
     split = False
     if (n_joints is not None and m is not None and s is not None and t is not None
@@ -374,10 +364,10 @@ def _take_tiled(tiled, kinds, summary, res, out, loose, n_joints) -> None:
     if split:
         for kind, p in payloads.items():
             loose[kind].append(p)
-    for cid, (times, _o, _l) in per.items():
+    for cid, n in counts.items():
         ch = summary.channels.get(cid)
         topic = ch.topic if ch else f"<channel {cid}>"
-        out.messages[topic] = out.messages.get(topic, 0) + len(times)
+        out.messages[topic] = out.messages.get(topic, 0) + n
 
 
 def _message_index_mismatch(f, size: int, ci, per_channel: dict[int, list[Message]]) -> str:
