@@ -47,17 +47,25 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.bus)
 
 
+def make_veth(prefix: str = "ec") -> tuple[str, str]:
+    """A new veth pair (ours, theirs), both up; the caller deletes ``ours`` (`ip link del`)."""
+    import subprocess
+    import uuid
+
+    name = f"{prefix}{uuid.uuid4().hex[:6]}"
+    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
+                   check=True)
+    for n in (name, name + "s"):
+        subprocess.run(["ip", "link", "set", n, "up"], check=True)
+    return name, name + "s"
+
+
 @pytest.fixture
 def veth():
     """A veth pair (ours, theirs), both up, deleted afterwards; a test that takes it is marked
     with test_ethercat's ``needs_veth``, which skips it, saying why, where one cannot be made."""
     import subprocess
-    import uuid
 
-    name = f"ec{uuid.uuid4().hex[:6]}"
-    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
-                   check=True)
-    for n in (name, name + "s"):
-        subprocess.run(["ip", "link", "set", n, "up"], check=True)
-    yield name, name + "s"
-    subprocess.run(["ip", "link", "del", name], capture_output=True)
+    pair = make_veth()
+    yield pair
+    subprocess.run(["ip", "link", "del", pair[0]], capture_output=True)

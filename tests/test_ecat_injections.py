@@ -33,11 +33,11 @@ import signal
 import subprocess
 import threading
 import time
-import uuid
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import make_veth
 from test_ethercat import (
     RIG,
     VETH_WHY,
@@ -60,15 +60,6 @@ AL_STATUS_CODE_SYNC_ERROR = 0x001A
 
 TABLE: list[tuple[str, str, str, str]] = []   # injection, bound, measured, cause
 WALKS: list[tuple[str, int]] = []              # a loop reset: periods until the fault cleared
-
-
-def _make_veth() -> tuple[str, str]:
-    name = f"ei{uuid.uuid4().hex[:6]}"
-    subprocess.run(["ip", "link", "add", name, "type", "veth", "peer", "name", name + "s"],
-                   check=True)
-    for n in (name, name + "s"):
-        subprocess.run(["ip", "link", "set", n, "up"], check=True)
-    return name, name + "s"
 
 
 def _cfg(ours: str):
@@ -227,7 +218,7 @@ class Bench:
 def bench():
     if VETH_WHY is not None:
         pytest.skip(VETH_WHY)
-    ours, theirs = _make_veth()
+    ours, theirs = make_veth("ei")
     b = None
     try:
         b = Bench(_cfg(ours), ours, theirs)

@@ -145,3 +145,19 @@ def test_hil_live_over_ethercat_is_the_frame_threads_plant_sample_by_sample(veth
         assert [int(m.k) for m in msgs][:len(rows)] == list(range(len(rows)))
         total += check_against_trace(msgs, rows, side, 1)
     assert total >= 2 * (len(rows) - 5)
+
+
+def test_hil_live_on_a_port_in_use_is_refused_before_the_bus():
+    """A port in use: exit 4 (busy) and one line, no traceback.  (That the port is bound before
+    the bus is opened is the order in can_cli.main; this does not observe the bus.)"""
+    channel = f"l{uuid.uuid4().hex[:8]}"
+    with socket.socket() as s:
+        s.bind((LOOPBACK, 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = subprocess.run(PY + ["hil", RIG, "--interface", "bilateral", "--channel", channel,
+                                 "--live", str(port)], capture_output=True, text=True,
+                           timeout=60)
+    assert p.returncode == 4, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "in use" in lines[0] and "Traceback" not in p.stderr

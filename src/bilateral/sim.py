@@ -106,15 +106,18 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
         raise ValueError("a link runs in the C loop only")
     drives = drv.attach(cfg, loop, lockstep=True)
     attach_link(cfg, loop, lockstep=True)
+    def periods(stop: threading.Event | None = None) -> Iterator[np.ndarray]:
+        done = 0
+        while done < total and not (stop is not None and stop.is_set()):
+            n = min(batch, total - done)
+            out = np.empty((n, stride))
+            loop.run(out, n)
+            done += n
+            yield out
+
     if lookahead <= 0:
         try:
-            done = 0
-            while done < total:
-                n = min(batch, total - done)
-                out = np.empty((n, stride))
-                loop.run(out, n)
-                done += n
-                yield out
+            yield from periods()
         finally:
             _finish(cfg, loop, drives, link_stats)
         return
@@ -132,12 +135,7 @@ def batches(cfg: Config, impl: str = "c", n_periods: int | None = None,
     def produce() -> None:
         # the only thread that touches the loop until it is joined
         try:
-            done = 0
-            while done < total and not stop.is_set():
-                n = min(batch, total - done)
-                out = np.empty((n, stride))
-                loop.run(out, n)
-                done += n
+            for out in periods(stop):
                 put(out)
             put(None)
         except BaseException as e:  # noqa: BLE001 - handed to the caller, raised there

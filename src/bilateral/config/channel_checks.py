@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import stat
 from typing import Any
 
 from .messages import _got
@@ -43,6 +42,7 @@ from .schema import (
     jitter_substeps,
 )
 from .validators import _Check
+from .yaml_source import read_bounded
 
 _UNIT_S = {"s": 1.0, "ms": 1e-3}
 # a plain decimal number: no '1_000', no 'inf', no other script's digits
@@ -150,24 +150,8 @@ def _read_trace(c: _Check, path: Key, v: Any, unit: str, period: float,
     name = c.text(path, v, limit=4096)
     base = os.path.dirname(source) if os.path.isfile(source) else os.getcwd()
     file = name if os.path.isabs(name) else os.path.join(base, name)
-    try:
-        # non-blocking, and a regular file only: a FIFO or a device would hang or never end
-        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK)
-    except OSError as e:
-        c.fail(path, f"cannot read {file}: {e.strerror or e}")
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            c.fail(path, f"{file} is not a regular file")
-        with os.fdopen(fd, "rb") as f:
-            fd = -1
-            raw = f.read(MAX_CHANNEL_TRACE_BYTES + 1)
-    except OSError as e:
-        c.fail(path, f"cannot read {file}: {e.strerror or e}")
-    finally:
-        if fd >= 0:
-            os.close(fd)
-    if len(raw) > MAX_CHANNEL_TRACE_BYTES:
-        c.fail(path, f"{file} is over {MAX_CHANNEL_TRACE_BYTES} bytes")
+    raw = read_bounded(file, MAX_CHANNEL_TRACE_BYTES, "a CSV file of delays",
+                       lambda problem: c.fail(path, f"{file}: {problem}"))
     try:
         text = raw.decode("utf-8-sig")      # a byte-order mark is not part of the first line
     except UnicodeDecodeError:

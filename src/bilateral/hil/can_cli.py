@@ -118,20 +118,29 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"counter); use at most {P.ENCODER_WIRE_BITS}, got {enc.register_bits}",
               file=sys.stderr)
         return 2
+    feed = None
+    if live is not None:
+        # the port first: one in use refuses the emulator before it joins the bus
+        from .live_feed import LiveFeed, can_source
+
+        try:
+            feed = LiveFeed(cfg, live, name=f"bilateral hil {cfg.name}")
+        except BilateralError as e:
+            print(f"bilateral hil: {e}", file=sys.stderr)
+            return e.exit_code
     try:
         bus = can.Bus(interface=interface, channel=channel)
     except (can.CanError, OSError, ImportError, ValueError) as e:
         print(f"bilateral hil: cannot open {interface}:{channel}: {e}", file=sys.stderr)
+        if feed is not None:
+            feed.close()
         return 1
-    server = feed = None
+    server = None
     try:
         emu = DriveEmulator(cfg, bus, m, s, lockstep=args.lockstep,
                             watchdog_ms=watchdog_ms, heartbeat_ms=heartbeat_ms)
-        if live is not None:
-            from .live_feed import LiveFeed, can_source
-
-            feed = LiveFeed(cfg, live, can_source(cfg, emu.plant),
-                            name=f"bilateral hil {cfg.name}").start()
+        if feed is not None:
+            feed.start(can_source(cfg, emu.plant))
         try:
             bus.set_filters(emu.can_filters())
         except (can.CanError, NotImplementedError):

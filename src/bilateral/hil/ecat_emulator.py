@@ -385,8 +385,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if live is not None:
             from .live_feed import LiveFeed, ecat_source
 
-            feed = LiveFeed(cfg, live, ecat_source(cfg, emu.seg),
-                            name=f"bilateral hil {cfg.name}")
+            feed = LiveFeed(cfg, live, name=f"bilateral hil {cfg.name}")
+            source = ecat_source(cfg, emu.seg)
     except (BilateralError, ValueError) as e:
         print(f"bilateral hil: {e}", file=sys.stderr)
         return getattr(e, "exit_code", 2)
@@ -398,7 +398,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             feed.close()
         return 1
     if feed is not None:
-        feed.start()
+        feed.start(source)
     try:
         if args.control:
             server = ControlServer(emu, args.control)

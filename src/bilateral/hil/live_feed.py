@@ -35,13 +35,15 @@ SAMPLE_QUEUE = 8192   # plant cycles held for the feed: 8 s at 1 kHz
 
 
 class LiveFeed:
-    """The live view of an emulator: ``source`` is a callable returning the record rows that
-    arrived since it was last called (see :func:`can_source`, :func:`ecat_source`)."""
+    """The live view of an emulator.  ``start(source)``: ``source`` is a callable returning
+    the record rows that arrived since it was last called (:func:`can_source`,
+    :func:`ecat_source`)."""
 
-    def __init__(self, cfg: Config, opts: LiveOptions, source, name: str):
+    def __init__(self, cfg: Config, opts: LiveOptions, name: str):
+        # binds the port now (Busy / BadInput), before the caller opens its bus
         self.stream = LiveStream(cfg, opts.host, opts.port, name=name,
                                  topics=("master", "slave"))
-        self._source = source
+        self._source: Any = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bilateral-hil-live",
                                         daemon=True)
@@ -50,7 +52,8 @@ class LiveFeed:
     def url(self) -> str:
         return self.stream.url
 
-    def start(self) -> LiveFeed:
+    def start(self, source) -> LiveFeed:
+        self._source = source
         self._thread.start()
         return self
 

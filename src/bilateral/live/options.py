@@ -6,7 +6,9 @@ from __future__ import annotations
 import argparse
 import os
 import stat
+from typing import NoReturn
 
+from ..config.yaml_source import read_bounded
 from ..errors import ConfigError
 from . import LiveOptions
 from .address import DEFAULT_HOST, DEFAULT_PORT, is_loopback, parse
@@ -58,30 +60,21 @@ def _token(text: str) -> str:
     where = "--live-control-token"
     if text.startswith("@"):
         path = text[1:]
+
+        def fail(problem: str) -> NoReturn:
+            raise ConfigError(where, 1, "live-control-token", f"{path}: {problem}")
+
         try:
-            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
+            mode = os.stat(path).st_mode
         except OSError as e:
-            raise ConfigError(where, 1, "live-control-token",
-                              f"cannot read {path}: {e.strerror}") from None
-        try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
-                raise ConfigError(where, 1, "live-control-token", f"{path} is not a regular file")
-            if st.st_mode & 0o077:
-                raise ConfigError(where, 1, "live-control-token",
-                                  f"{path} is readable by others (mode {st.st_mode & 0o777:o}); "
-                                  "chmod 600 it")
-            data = os.read(fd, MAX_TOKEN_FILE + 1)
-        finally:
-            os.close(fd)
-        if len(data) > MAX_TOKEN_FILE:
-            raise ConfigError(where, 1, "live-control-token", f"{path} is over {MAX_TOKEN_FILE} "
-                              "bytes: not a token")
+            fail(f"cannot read: {e.strerror}")
+        if stat.S_ISREG(mode) and mode & 0o077:
+            fail(f"readable by others (mode {mode & 0o777:o}); chmod 600 it")
+        data = read_bounded(path, MAX_TOKEN_FILE, "a file holding the token", fail)
         try:
             text = data.decode().strip()
         except UnicodeDecodeError:
-            raise ConfigError(where, 1, "live-control-token",
-                              f"{path} is not UTF-8 text") from None
+            fail("not UTF-8 text")
     if len(text) < MIN_TOKEN_CHARS or not text.isprintable() \
             or len(text.encode()) > MAX_TOKEN_BYTES:
         raise ConfigError(where, 1, "live-control-token",
