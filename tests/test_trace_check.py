@@ -687,3 +687,34 @@ def test_bytes_appended_after_the_end_are_not_called_a_truncation(source, tmp_pa
     assert any(p.what == f"100 bytes follow the closing magic at byte {size}"
                for p in rep.problems)
     np.testing.assert_array_equal(bits(read_trace(bad).rows), bits(rows))
+
+
+def _damage(path, how):
+    data = bytearray(path.read_bytes())
+    (ci, _, _), chunks = middle_chunk(path)
+    if how == "chunk data":
+        mid = ci.chunk_start_offset + 9 + 8 * 3 + 4 + 4 + len("zstd") + 8 + ci.compressed_size // 2
+        data[mid:mid + 4] = bytes(b ^ 0x5A for b in data[mid:mid + 4])
+    elif how == "record opcode":
+        data[ci.chunk_start_offset] = 0x42
+    elif how == "truncated":
+        late = [c for c in chunks if len(c[1])][-3][0]
+        del data[late.chunk_start_offset + late.chunk_length // 2:]
+    elif how == "summary":
+        s = summary_start_of(path)
+        data[s + 20] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["none", "chunk data", "record opcode", "truncated", "summary"])
+def test_inspect_check_in_one_pass_reports_what_check_does(source, how):
+    """`inspect --check` takes its sequential read from the summary's pass over the file (and
+    runs the indexed read beside it); its report must be the one a check of its own makes."""
+    path, _rows = source
+    _damage(path, how)
+    alone = check(path).to_dict()
+    p = subprocess.run([*PY, "inspect", str(path), "--check", "--json"], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == (1 if alone["damaged"] else 0), p.stderr
+    assert json.loads(p.stdout)["check"] == alone
+    assert alone["damaged"] == (how != "none")

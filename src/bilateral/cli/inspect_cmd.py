@@ -132,9 +132,18 @@ def _inspect(args, path, other, staged, insp, plots):
     if args.csv:
         makers.append(lambda n, measured: insp.CsvExport(staged["csv"], n))
     checking = bool(args.check or args.recover)
+    checker = None
+    if args.check and not args.recover:
+        from ..trace import check as trace_check
+
+        # the indexed read runs beside the summary's pass, which is the sequential read too
+        checker = trace_check.Check(path)
     try:
-        report, acc, sinks = insp.inspect_trace(path, makers)
+        report, acc, sinks = insp.inspect_trace(
+            path, makers, observe=checker.feed if checker else None)
+        fed = True
     except ValueError as e:
+        fed = False
         why = str(e).removeprefix(f"{path}: ")
         if not checking:
             raise ConfigError(path, 0, "trace", why) from None
@@ -163,7 +172,8 @@ def _inspect(args, path, other, staged, insp, plots):
                         staged["recover"].unlink()
                     rep = trace_check.check(path)
             else:
-                rep = trace_check.check(path)
+                # the summary's pass was the sequential read, unless it stopped part-way
+                rep = checker.report(fed)[0] if checker else trace_check.check(path)
         except ValueError as e:
             raise ConfigError(path, 0, "trace", str(e).removeprefix(f"{path}: ")) from None
         if args.recover and failed is None and report is None:

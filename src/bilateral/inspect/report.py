@@ -38,21 +38,32 @@ def batched(blocks: Iterable[np.ndarray], rows: int = BATCH_ROWS) -> Iterator[np
         yield parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
-def inspect_trace(path, makers: Iterable[Callable] = ()) -> tuple[dict, TraceSummary, list]:
+def _tapped(scan: trace.TraceScan, observe: Callable) -> Iterator[np.ndarray]:
+    for block in scan.blocks():
+        observe(scan, block)
+        yield block
+
+
+def inspect_trace(path, makers: Iterable[Callable] = (),
+                  observe: Callable[[trace.TraceScan, np.ndarray], None] | None = None,
+                  ) -> tuple[dict, TraceSummary, list]:
     """Summarise the trace at ``path`` in one pass.
 
     Returns the report dict, the accumulator (the plots want its histogram) and the sinks:
     each of ``makers`` is called as ``maker(n_joints, measured)`` at the first batch, and what
     it returns (``update(rows)``, optionally ``close()``: the plot envelope, the CSV export)
-    sees the same batches, so every output costs one read of the file.
+    sees the same batches, so every output costs one read of the file.  ``observe(scan,
+    block)``, if given, sees every block as the scan yields it, before the batching
+    (``inspect --check``'s sequential read: ``trace.check.Check.feed``).
     """
     path = str(path)
     scan = trace.TraceScan(path)
     acc: TraceSummary | None = None
     ctx: Context | None = None
     sinks: list = []
+    blocks = scan.blocks() if observe is None else _tapped(scan, observe)
     try:
-        for rows in batched(scan.blocks(), BATCH_ROWS):
+        for rows in batched(blocks, BATCH_ROWS):
             if acc is None:
                 # metadata and channels precede the first chunk in every TraceWriter file
                 ctx = context(scan, path)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,10 +24,10 @@ import numpy as np
 from .. import record
 from .decode import Problem
 from .format import TOPICS
-from .indexed import crc_of, indexed_read, rows_digest
+from .indexed import IndexRead, crc_of, indexed_read, rows_digest
 from .scan import TraceScan
 
-__all__ = ["check", "CheckReport", "BadChunk"]
+__all__ = ["BadChunk", "Check", "CheckReport", "SequentialRead", "check"]
 
 _T = record.index("t")
 _K = record.index("k")
@@ -194,34 +195,87 @@ class _Runs:
         return [(a, b) for a, b in out]
 
 
-def _sequential_read(path: str):
-    sc = TraceScan(path)
-    runs = _Runs()
-    digests: dict[int | None, bytes] = {}
-    periods = 0
-    t_span = [np.inf, -np.inf]
-    for rows in sc:
+class SequentialRead:
+    """What the sequential read keeps of each block a ``TraceScan`` yields: a digest per
+    chunk, the runs of k, the period count and the time span.  Fed by the check's own scan,
+    or by the scan of a caller that reads the file anyway (``inspect``'s summary pass), so
+    that ``inspect --check`` scans the file once."""
+
+    def __init__(self) -> None:
+        self.runs = _Runs()
+        self.digests: dict[int | None, bytes] = {}
+        self.periods = 0
+        self._t = [np.inf, -np.inf]
+
+    def add(self, sc: TraceScan, rows: np.ndarray) -> None:
+        """One block, as ``sc`` has just yielded it (``sc.last_chunk`` is its chunk)."""
         key = sc.last_chunk.offset if sc.last_chunk is not None else None
-        digests[key] = rows_digest(rows)
-        periods += len(rows)
-        runs.add(rows[:, _K])
+        self.digests[key] = rows_digest(rows)
+        self.periods += len(rows)
+        self.runs.add(rows[:, _K])
         if len(rows):
-            t_span = [min(t_span[0], float(rows[:, _T].min())),
-                      max(t_span[1], float(rows[:, _T].max()))]
-    return sc, runs, digests, periods, (t_span if periods else None)
+            t = rows[:, _T]
+            self._t = [min(self._t[0], float(t.min())), max(self._t[1], float(t.max()))]
+
+    @property
+    def t_span(self) -> list[float] | None:
+        return self._t if self.periods else None
+
+
+def _sequential_read(path: str) -> tuple[TraceScan, SequentialRead]:
+    sc = TraceScan(path)
+    seq = SequentialRead()
+    for rows in sc:
+        seq.add(sc, rows)
+    return sc, seq
 
 
 # ------------------------------------------------------------------------------- check
 
 
+class Check:
+    """The check of one file, its indexed read already under way on a thread of its own
+    (its decompression, CRCs and digests release the GIL, so on two cores it costs little
+    more than the sequential read beside it).
+
+    ``feed`` takes the blocks of a scan the caller runs over the whole file; ``report(True)``
+    then uses that scan as the sequential read.  ``report()`` runs a scan of its own."""
+
+    def __init__(self, path) -> None:
+        self.path = os.fspath(path)
+        self.size = os.path.getsize(self.path)
+        self.fed = SequentialRead()
+        self._scan: TraceScan | None = None
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="check-indexed")
+        self._indexed = self._pool.submit(indexed_read, self.path, self.size)
+
+    def feed(self, sc: TraceScan, rows: np.ndarray) -> None:
+        self._scan = sc
+        self.fed.add(sc, rows)
+
+    def report(self, fed: bool = False) -> tuple[CheckReport, TraceScan]:
+        """The report, and the sequential scan it rests on: with ``fed``, the scan whose every
+        block went to ``feed`` (iterated to its end: the caller says so), else a new one."""
+        try:
+            if fed and self._scan is not None:
+                sc, seq = self._scan, self.fed
+            else:
+                sc, seq = _sequential_read(self.path)
+            ix = self._indexed.result()
+        finally:
+            self._pool.shutdown(wait=True)
+        return _report(self.path, self.size, sc, seq, ix), sc
+
+
 def check_with_scan(path) -> tuple[CheckReport, TraceScan]:
     """The report, and the sequential scan it rests on (``recover`` takes metadata from it)."""
-    path = os.fspath(path)
-    size = os.path.getsize(path)
-    rep = CheckReport(path=path, size=size)
-    sc, runs, digests, periods, t_span = _sequential_read(path)
-    ix = indexed_read(path, size)
+    return Check(path).report()
 
+
+def _report(path: str, size: int, sc: TraceScan, seq: SequentialRead,
+            ix: IndexRead) -> CheckReport:
+    rep = CheckReport(path=path, size=size)
+    runs, digests, periods, t_span = seq.runs, seq.digests, seq.periods, seq.t_span
     rep.header_ok = ix.header_ok
     rep.footer_ok = ix.footer_ok
     rep.summary_ok = ix.summary_ok
@@ -334,7 +388,7 @@ def check_with_scan(path) -> tuple[CheckReport, TraceScan]:
         rep.problems or rep.bad_chunks or not rep.header_ok or not rep.data_end
         or rep.data_crc_ok is False or not rep.footer_ok or not rep.summary_ok
         or rep.agree is not True or rep.truncated_at is not None or rep.duplicate_periods)
-    return rep, sc
+    return rep
 
 
 def k_ranges(gaps, limit: int = 8) -> tuple[str, int]:
