@@ -312,19 +312,19 @@ def _report(path: str, size: int, sc: TraceScan, seq: SequentialRead,
         if not c.ok:
             bad[c.offset] = BadChunk(c.offset, c.length, [f"sequential read: {c.what}"])
     index_chunks = {c.offset: c for c in ix.chunks}
-    for c in ix.chunks:
-        if not c.ok:
-            seen = scan_chunks.get(c.offset)
+    for ic in ix.chunks:
+        if not ic.ok:
+            seen = scan_chunks.get(ic.offset)
             if seen is not None and seen.ok:
                 # the chunk itself reads; what is damaged is the index's account of it, and
                 # no period is lost for that
-                problems.append(Problem(c.offset, c.length, f"the summary's index of this "
-                                                            f"chunk is wrong: {c.what}"))
+                problems.append(Problem(ic.offset, ic.length, f"the summary's index of this "
+                                                            f"chunk is wrong: {ic.what}"))
                 continue
-            b = bad.setdefault(c.offset, BadChunk(c.offset, c.length))
-            b.length = b.length or c.length
-            b.reasons.append(f"indexed read: {c.what}")
-            if c.offset not in scan_chunks:
+            b = bad.setdefault(ic.offset, BadChunk(ic.offset, ic.length))
+            b.length = b.length or ic.length
+            b.reasons.append(f"indexed read: {ic.what}")
+            if ic.offset not in scan_chunks:
                 b.reasons.append("sequential read: no chunk starts there (skipped as damage)")
     rep.bad_chunks = sorted(bad.values(), key=lambda b: b.offset)
     rep.chunks_total = len(set(scan_chunks) | set(index_chunks))
