@@ -2,8 +2,8 @@
  *
  * TraceEncoder(k_col, t_col, messages), messages a sequence of (channel, fields), fields a
  * sequence of (record column, wire type) built by trace/writer.py from trace/format.py.
- * encode(rows) turns a C-contiguous (n, stride) float64 array into the bytes of its message
- * records, with the GIL released while it runs.  Not RT-safe (Python objects), but nothing
+ * encode(rows[, out]) turns a C-contiguous (n, stride) float64 array into the bytes of its
+ * message records (a new bytes, or written into out), with the GIL released while it runs.  Not RT-safe (Python objects), but nothing
  * here runs on the loop's thread.
  */
 #include "module.h"
@@ -82,19 +82,23 @@ fail:
     return -1;
 }
 
-/* encode(rows) -> bytes; ValueError(row, message, field) for a value the wire cannot carry */
+/* encode(rows[, out]) -> bytes, or with out (a writable buffer of at least len(rows) *
+ * row_bytes bytes, reused by the writer so no fresh pages are faulted in per batch) the
+ * number of bytes written at its start; ValueError(row, message, field) for a value the
+ * wire cannot carry (out then holds no promise). */
 static PyObject *TraceEncoder_encode(TraceEncoderObject *self, PyObject *args)
 {
-    Py_buffer in;
-    PyObject *out, *obj;
-    size_t n, stride;
+    Py_buffer in, dst;
+    PyObject *out = NULL, *obj, *into = Py_None;
+    size_t n, stride, need;
+    uint8_t *to;
     bl_trace_error err;
     int rc;
     if (!self->ready) {
         PyErr_SetString(PyExc_RuntimeError, "TraceEncoder is not initialised");
         return NULL;
     }
-    if (!PyArg_ParseTuple(args, "O", &obj) ||
+    if (!PyArg_ParseTuple(args, "O|O", &obj, &into) ||
         PyObject_GetBuffer(obj, &in, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return NULL;
     if (in.ndim != 2 || in.itemsize != 8 || !PyBuffer_IsContiguous(&in, 'C') ||
@@ -110,26 +114,43 @@ static PyObject *TraceEncoder_encode(TraceEncoderObject *self, PyObject *args)
         PyBuffer_Release(&in);
         return PyErr_NoMemory();
     }
-    out = PyBytes_FromStringAndSize(NULL, (Py_ssize_t)(n * self->row_bytes));
-    if (!out) {
-        PyBuffer_Release(&in);
-        return NULL;
+    need = n * self->row_bytes;
+    if (into != Py_None) {
+        if (PyObject_GetBuffer(into, &dst, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0) {
+            PyBuffer_Release(&in);
+            return NULL;
+        }
+        if ((size_t)dst.len < need) {
+            PyBuffer_Release(&dst);
+            PyBuffer_Release(&in);
+            PyErr_Format(PyExc_ValueError, "out: %zu bytes needed, it has %zd", need, dst.len);
+            return NULL;
+        }
+        to = (uint8_t *)dst.buf;
+    } else {
+        out = PyBytes_FromStringAndSize(NULL, (Py_ssize_t)need);
+        if (!out) {
+            PyBuffer_Release(&in);
+            return NULL;
+        }
+        to = (uint8_t *)PyBytes_AS_STRING(out);
     }
     Py_BEGIN_ALLOW_THREADS
-    rc = bl_trace_encode(&self->pg, (const double *)in.buf, n, stride,
-                         (uint8_t *)PyBytes_AS_STRING(out), &err);
+    rc = bl_trace_encode(&self->pg, (const double *)in.buf, n, stride, to, &err);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&in);
+    if (into != Py_None)
+        PyBuffer_Release(&dst);
     if (rc) {
         PyObject *where = Py_BuildValue("((nii))", (Py_ssize_t)err.row, err.message, err.field);
-        Py_DECREF(out);
+        Py_XDECREF(out);
         if (where) {
             PyErr_SetObject(PyExc_ValueError, where);
             Py_DECREF(where);
         }
         return NULL;
     }
-    return out;
+    return out ? out : PyLong_FromSize_t(need);
 }
 
 static PyObject *TraceEncoder_row_bytes(TraceEncoderObject *self, void *unused)
@@ -140,7 +161,8 @@ static PyObject *TraceEncoder_row_bytes(TraceEncoderObject *self, void *unused)
 
 static PyMethodDef TraceEncoder_methods[] = {
     {"encode", (PyCFunction)TraceEncoder_encode, METH_VARARGS,
-     "encode(rows) -> bytes: the message records of each row, in order (GIL released)"},
+     "encode(rows[, out]) -> bytes, or the bytes written into out: the message records of "
+     "each row, in order (GIL released)"},
     {NULL, NULL, 0, NULL}};
 
 static PyGetSetDef TraceEncoder_getset[] = {

@@ -43,6 +43,28 @@ def test_simulate_writes_a_trace_the_mcap_reader_reads(tmp_path):
     assert any("verdict" in e["message"] for e in t.events)
 
 
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_simulate_compression_choice_reads_back_through_mcap(tmp_path, compression):
+    """`--compression`: every chunk says what it is, mcap's own reader (its lz4 and zstd
+    decompressors) gives back the rows the loop computed, and the check finds it clean."""
+    out = tmp_path / "t.mcap"
+    r = run_cli("simulate", "paper-experiment", "-q", "--periods", "4000", "--out", str(out),
+                "--compression", compression)
+    assert r.returncode == 0, r.stderr
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert {ci.compression for ci in summary.chunk_indexes} == {
+            "" if compression == "none" else compression}
+        ks = [struct.unpack_from("<Q", m.data)[0]
+              for _, ch, m in reader.iter_messages(topics=["/loop/timing"])]
+    assert ks == list(range(4000))
+    cfg = config.load("paper-experiment")
+    np.testing.assert_array_equal(read_trace(out).rows, sim.run(cfg, n_periods=4000))
+    c = run_cli("inspect", str(out), "--check")
+    assert c.returncode == 0 and "clean" in c.stdout, c.stdout + c.stderr
+
+
 def test_same_config_same_bytes(tmp_path):
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     for p in (a, b):

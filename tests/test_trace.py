@@ -322,7 +322,7 @@ def test_exception_inside_with_leaves_readable_file(tmp_path):
 @given(seed=st.integers(0, 2**32 - 1), n_joints=st.integers(1, 16), n_rows=st.integers(1, 900),
        batch=st.integers(1, 500), jitter=st.booleans(),
        chunk_seconds=st.sampled_from([0.0005, 0.01, 0.25]),
-       compression=st.sampled_from(["zstd", "none"]))
+       compression=st.sampled_from(["zstd", "lz4", "none"]))
 def test_the_c_encoder_writes_the_python_references_bytes(tmp_path, seed, n_joints, n_rows,
                                                           batch, jitter, chunk_seconds,
                                                           compression):

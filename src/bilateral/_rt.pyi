@@ -2,7 +2,7 @@
 Python side (rt_ext/bilateral_rt.h; tests/test_contract.py compares the two)."""
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, overload
 
 Buffer = Any  # a writable float64 buffer (numpy array); collections.abc.Buffer is 3.12+
 
@@ -123,10 +123,14 @@ class TraceEncoder:
     row_bytes: int
     def __init__(self, k_col: int, t_col: int,
                  messages: Sequence[tuple[int, Sequence[tuple[int, int]]]]) -> None: ...
+    @overload
     def encode(self, rows: Any, /) -> bytes:
         """The message records of each row of the C-contiguous float64 (n, stride) rows, in
-        order, with the GIL released.  ValueError((row, message, field)) for the first value
-        the wire cannot carry exactly (message -1: the row's t or k)."""
+        order, with the GIL released: a new bytes, or written at the start of the writable
+        buffer ``out`` (then the number of bytes written).  ValueError((row, message, field))
+        for the first value the wire cannot carry exactly (message -1: the row's t or k)."""
+    @overload
+    def encode(self, rows: Any, out: Any, /) -> int: ...
 VEL_DIFFERENCE: int
 VEL_EXACT: int
 VEL_FILTERED: int

@@ -14,6 +14,10 @@ from .common import Progress, check_model, config_args, say, writable
 # compressed on worker threads while the loop computes the next batch.
 SIMULATE_CHUNK_SECONDS = 5.0
 COMPRESS_THREADS = 2
+# lz4 by default: on these records it compresses 1.7-2x as fast as zstd level 1 for a
+# file about 1.35x larger, and `simulate` is where a trace's writing speed is felt (parameter
+# studies, CI); `run`, which writes at the rig's rate, keeps zstd (docs/traces.md)
+COMPRESSIONS = ("lz4", "zstd", "none")
 
 
 def add_parser(sub) -> None:
@@ -21,6 +25,9 @@ def add_parser(sub) -> None:
     config_args(s)
     s.add_argument("--out", help="trace file (default: NAME.mcap in the current directory)")
     s.add_argument("--no-trace", action="store_true", help="do not write a trace")
+    s.add_argument("--compression", choices=COMPRESSIONS, default=COMPRESSIONS[0],
+                   help="the trace's chunk compression (default lz4: fastest; zstd: about "
+                        "three quarters the size)")
     s.add_argument("--plot", metavar="PNG", help="write the paper-style figures")
     s.add_argument("--impl", choices=("c", "python"), default="c",
                    help="the C core (default) or its pure-Python twin")
@@ -81,7 +88,8 @@ def cmd_simulate(args) -> int:
             writer = TraceWriter(staged.file, n_joints=cfg.joints, config_name=cfg.name,
                                  config_hash=cfg.hash(), config_yaml=cfg.to_yaml(),
                                  metadata=meta, chunk_seconds=SIMULATE_CHUNK_SECONDS,
-                                 compress_threads=COMPRESS_THREADS)
+                                 compress_threads=COMPRESS_THREADS,
+                                 compression=args.compression)
             writer.log(0.0, "info", f"simulation of {cfg.name} ({cfg.hash()}) started: "
                        f"{n_total} periods of {cfg.period * 1e3:g} ms")
             writer.log(0.0, "info" if gate.ok else "warning",

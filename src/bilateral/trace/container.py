@@ -14,7 +14,6 @@ from __future__ import annotations
 import collections
 import struct
 import threading
-import zlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol
@@ -24,7 +23,6 @@ from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -34,6 +32,7 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
+from zlib_ng.zlib_ng import crc32  # zlib's CRC-32, 4x as fast here (bench/bench_trace.py)
 
 from .format import INDEX_ENTRY, MAGIC, record_bytes
 
@@ -48,7 +47,7 @@ class Output(Protocol):
     def close(self) -> None: ...
 
 
-def compressor(compression: str) -> Callable[[bytes], bytes]:
+def compressor(compression: str) -> Callable[[bytes | memoryview], bytes]:
     """The chunk compressor for ``zstd``, ``lz4`` or ``""`` (none)."""
     if compression == "zstd":
         import zstandard
@@ -59,7 +58,7 @@ def compressor(compression: str) -> Callable[[bytes], bytes]:
         # worker thread gets its own.
         local = threading.local()
 
-        def compress(data: bytes) -> bytes:
+        def compress(data: bytes | memoryview) -> bytes:
             c = getattr(local, "c", None)
             if c is None:
                 c = local.c = zstandard.ZstdCompressor(level=1)
@@ -79,18 +78,24 @@ class McapContainer:
     """An MCAP file being written: data-section records, chunks, summary section, footer.
 
     Chunks end when the subclass says so (``_finish_chunk``); it decides the bounds from
-    ``_limit_ns`` and ``_chunk_bytes`` against the pending chunk's ``_p_lo``, ``_p_hi`` and
-    ``_p_size``.
+    ``_limit_ns`` and ``_chunk_bytes`` against the pending chunk's ``_p_lo``, ``_p_hi``,
+    ``_p_size`` and ``_p_count`` (records pending).
     """
 
-    def __init__(self, file: Output, compression: str, compress: Callable[[bytes], bytes],
-                 limit_ns: int, chunk_bytes: int, compress_threads: int = 0) -> None:
+    def __init__(self, file: Output, compression: str,
+                 compress: Callable[[bytes | memoryview], bytes], limit_ns: int,
+                 chunk_bytes: int, compress_threads: int = 0) -> None:
         self._file = file
-        # Chunks compressed on worker threads (zstandard and zlib release the GIL), written
-        # in order as they finish, at most 2 a worker in flight; 0: in the caller's thread.
-        # The bytes are the same either way.
+        # Chunks compressed on worker threads (zstandard, lz4 and zlib release the GIL) and
+        # written by one more, in order, at most 2 a worker in flight; 0: all in the
+        # caller's thread.  The bytes are the same either way.  While chunks are in flight the
+        # writing thread alone touches the file and the position, CRC and chunk index; the
+        # caller lands them all (_land_chunks) before it writes any record itself.
         self._pool = (ThreadPoolExecutor(compress_threads, thread_name_prefix="trace-zstd")
                       if compress_threads > 0 else None)
+        self._lander = (ThreadPoolExecutor(1, thread_name_prefix="trace-write")
+                        if compress_threads > 0 else None)
+        self._land_failed = False
         self._in_flight: collections.deque = collections.deque()
         self._max_in_flight = 2 * max(1, compress_threads)
         self._compression = compression
@@ -107,13 +112,15 @@ class McapContainer:
         self._message_counts: dict[int, int] = {}
         self._t_min: int | None = None
         self._t_max: int | None = None
+        # buffers of chunks on disk, for the next ones (append/pop: safe across threads)
+        self._spare_bufs: collections.deque[bytearray] = collections.deque()
         self._reset_pending()
 
     # -- low-level output
 
     def _emit(self, data) -> None:
         self._file.write(data)
-        self._data_crc = zlib.crc32(data, self._data_crc)
+        self._data_crc = crc32(data, self._data_crc)
         self._pos += len(data)
 
     def _add_schema(self, name: str, encoding: str, text: str) -> int:
@@ -138,7 +145,11 @@ class McapContainer:
     # -- chunking
 
     def _reset_pending(self) -> None:
-        self._parts: list = []
+        # The pending chunk's bytes, copied in as they come: one buffer a chunk, taken back
+        # once the chunk is on disk, so a long run faults in no fresh pages per chunk.
+        spare = self._spare_bufs
+        self._buf = spare.pop() if spare else bytearray(self._chunk_bytes)
+        self._p_count = 0
         self._p_size = 0
         self._p_lo = 0
         self._p_hi = 0
@@ -146,56 +157,81 @@ class McapContainer:
 
     def _pending_add(self, data, channel_times: dict[int, np.ndarray],
                      channel_offsets: dict[int, np.ndarray], lo: int, hi: int) -> None:
-        if not self._parts:
+        if not self._p_count:
             self._p_lo, self._p_hi = lo, hi
         else:
             self._p_lo, self._p_hi = min(self._p_lo, lo), max(self._p_hi, hi)
         base = self._p_size
         for cid, times in channel_times.items():
             self._p_index.setdefault(cid, []).append((times, channel_offsets[cid] + base))
-        self._parts.append(data)
-        self._p_size += len(data)
+        end = base + len(data)
+        if end > len(self._buf):   # a record larger than the chunk bound: the buffer grows
+            self._buf.extend(bytes(end - len(self._buf)))
+        self._buf[base:end] = data
+        self._p_count += 1
+        self._p_size = end
 
     def _finish_chunk(self) -> None:
-        if not self._parts:
+        if not self._p_count:
             return
-        data = b"".join(self._parts)
-        job = (data, self._p_lo, self._p_hi, self._p_index)
+        buf = self._buf
+        data = memoryview(buf)[:self._p_size]
+        job = (data, self._p_lo, self._p_hi, self._p_index, buf)
         self._reset_pending()
-        if self._pool is None:
+        if self._pool is None or self._lander is None:
             self._write_chunk(job, self._pack(data))
             return
-        self._in_flight.append((job, self._pool.submit(self._pack, data)))
+        packed = self._pool.submit(self._pack, data)
+        self._in_flight.append(self._lander.submit(self._land_one, job, packed))
         while self._in_flight and (len(self._in_flight) > self._max_in_flight
-                                   or self._in_flight[0][1].done()):
-            done_job, fut = self._in_flight.popleft()
-            self._write_chunk(done_job, fut.result())
+                                   or self._in_flight[0].done()):
+            self._in_flight.popleft().result()   # a failed write raises here
+
+    def _land_one(self, job, packed) -> None:
+        """On the writing thread: one chunk, once compressed; none after a failed one, so a
+        full disk leaves the file ending at a whole chunk."""
+        if self._land_failed:
+            raise RuntimeError("an earlier chunk of this trace failed to write")
+        try:
+            self._write_chunk(job, packed.result())
+        except BaseException:
+            self._land_failed = True
+            raise
 
     def _land_chunks(self) -> None:
         """Write every chunk still being compressed, in order."""
         while self._in_flight:
-            job, fut = self._in_flight.popleft()
-            self._write_chunk(job, fut.result())
+            self._in_flight.popleft().result()
 
-    def _close_pool(self) -> None:
-        self._land_chunks()
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+    def _close_pool(self, cancel: bool = False) -> None:
+        """Land what is in flight (or with ``cancel``, drop it) and stop the threads."""
+        try:
+            if not cancel:
+                self._land_chunks()
+        finally:
+            for ex in (self._pool, self._lander):
+                if ex is not None:
+                    ex.shutdown(cancel_futures=cancel)
+            self._pool = self._lander = None
+            self._in_flight.clear()
 
-    def _pack(self, data: bytes) -> tuple[bytes, int]:
+    def _pack(self, data: bytes | memoryview) -> tuple[bytes, int]:
         """The compressed chunk and the uncompressed data's CRC (on a worker, or here)."""
-        return self._compress(data), zlib.crc32(data)
+        return self._compress(data), crc32(data)
 
     def _write_chunk(self, job, packed: tuple[bytes, int]) -> None:
-        data, p_lo, p_hi, p_index = job
+        data, p_lo, p_hi, p_index, buf = job
         comp, crc = packed
-        chunk = Chunk(compression=self._compression, data=comp,
-                      message_start_time=p_lo, message_end_time=p_hi,
-                      uncompressed_crc=crc, uncompressed_size=len(data))
+        # mcap's Chunk.write, written out so the compressed bytes go to the file without the
+        # two copies its record builder makes (tests/test_trace.py reads it with mcap)
+        name = self._compression.encode()
+        head = struct.pack(f"<BQQQQII{len(name)}sQ", Opcode.CHUNK,
+                           8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(comp), p_lo, p_hi,
+                           len(data), crc, len(name), name, len(comp))
         chunk_start = self._pos
-        chunk_rec = record_bytes(chunk)
-        self._emit(chunk_rec)
+        self._emit(head)
+        self._emit(comp)
+        chunk_length = len(head) + len(comp)
 
         index_start = self._pos
         offsets: dict[int, int] = {}
@@ -220,12 +256,14 @@ class McapContainer:
 
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=p_lo, message_end_time=p_hi,
-            chunk_start_offset=chunk_start, chunk_length=len(chunk_rec),
+            chunk_start_offset=chunk_start, chunk_length=chunk_length,
             message_index_offsets=offsets, message_index_length=length,
             compression=self._compression, compressed_size=len(comp),
             uncompressed_size=len(data)))
         # Hand the chunk to the OS now: a crash of this process then loses only what is pending.
         self._file.flush()
+        data.release()
+        self._spare_bufs.append(buf)
 
     def _count(self, cid: int, n: int, lo: int, hi: int) -> None:
         self._message_counts[cid] = self._message_counts.get(cid, 0) + n
@@ -265,8 +303,8 @@ class McapContainer:
         for o in offsets:
             o.write(b)
         data = b.end()
-        crc = zlib.crc32(data)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, start, offset_start), crc)
+        crc = crc32(data)
+        crc = crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, start, offset_start), crc)
         self._file.write(data)
         self._file.write(record_bytes(
             Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)))

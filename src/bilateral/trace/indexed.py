@@ -286,6 +286,14 @@ def _tiled_by_its_index(f, size: int, ci, chunk: Chunk):
 
         data = zstandard.ZstdDecompressor().decompress(
             chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        # bounded by the stated size: mcap's breakup_chunk would decompress without a bound
+        lz = lz4.frame.LZ4FrameDecompressor()
+        data = lz.decompress(chunk.data, max_length=chunk.uncompressed_size)
+        if not lz.eof:
+            raise ValueError("the lz4 frame does not end within the chunk's stated size")
     elif chunk.compression == "":
         data = bytes(chunk.data)
     else:

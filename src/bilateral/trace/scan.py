@@ -372,7 +372,11 @@ class TraceScan(ChunkDecoder):
             elif compression == "lz4":
                 import lz4.frame
 
-                data = lz4.frame.decompress(raw)
+                # bounded by the stated size, as zstd's: a damaged frame cannot balloon
+                lz = lz4.frame.LZ4FrameDecompressor()
+                data = lz.decompress(raw, max_length=usize)
+                if not lz.eof:
+                    raise ValueError("the frame does not end within the chunk's stated size")
             elif compression == "":
                 data = raw
             else:

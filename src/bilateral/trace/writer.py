@@ -184,6 +184,9 @@ class TraceWriter(McapContainer):
         self._rec_offset = {"m": 0, "s": self._joint_rec.itemsize,
                             "t": 2 * self._joint_rec.itemsize}
         self._t_col = record.index("t")
+        # the C encoder's output, reused batch after batch (its rows are copied into the
+        # chunk buffer before write() returns)
+        self._scratch = bytearray(0)
 
     def _make_c_encoder(self, n: int):
         """The C encoder (rt_ext/trace_encode.c) of these rows, its program built from the
@@ -249,8 +252,11 @@ class TraceWriter(McapContainer):
         # that still closes cleanly.
         if self._c_encoder is not None:
             rows = np.ascontiguousarray(rows)
+            need = n * self._row_bytes
+            if len(self._scratch) < need:
+                self._scratch = bytearray(need)
             try:
-                blob = memoryview(self._c_encoder.encode(rows))
+                blob = memoryview(self._scratch)[:self._c_encoder.encode(rows, self._scratch)]
             except ValueError as e:
                 raise self._c_refusal(e) from None
             # the C checked t; these are the same times it wrote
@@ -262,7 +268,7 @@ class TraceWriter(McapContainer):
         cids = ((self._ch_master, "m"), (self._ch_slave, "s"), (self._ch_timing, "t"))
         i = 0
         while i < n:
-            if self._parts:
+            if self._p_count:
                 room = (self._chunk_bytes - self._p_size) // rb
                 if room < 1:
                     self._finish_chunk()
@@ -335,7 +341,7 @@ class TraceWriter(McapContainer):
         seq = self._events & 0xFFFFFFFF
         rec = struct.pack("<BQHIQQ", Opcode.MESSAGE, 22 + len(payload), self._ch_events,
                           seq, ns, ns) + payload
-        if self._parts and (
+        if self._p_count and (
             max(self._p_hi, ns) - min(self._p_lo, ns) > self._limit_ns
             or self._p_size + len(rec) > self._chunk_bytes
         ):
@@ -390,8 +396,7 @@ class TraceWriter(McapContainer):
         finally:
             self._closed = True
             if self._pool is not None:   # closing failed: the chunks in flight are dropped
-                self._pool.shutdown(cancel_futures=True)
-                self._pool = None
+                self._close_pool(cancel=True)
             if self._owns_file:
                 self._file.close()
 
