@@ -15,12 +15,12 @@ import contextlib
 import io
 import os
 import struct
-import zlib
 from collections.abc import Iterator
 
 import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import Schema
+from zlib_ng.zlib_ng import crc32  # SIMD; the indexed read checks the same CRCs with zlib's
 
 from .decode import RECORD_HEAD, ChunkDecoder, ChunkInfo, Problem, op_name, parse_exact
 from .format import FOOTER_TAIL, INDEX_ENTRY, LEN_BYTES, MAGIC
@@ -388,9 +388,9 @@ class TraceScan(ChunkDecoder):
         if len(data) != usize:
             self._bad(info, f"chunk decompresses to {len(data)} bytes, its header says {usize}")
             return None, None
-        if crc and zlib.crc32(data) != crc:
+        if crc and crc32(data) != crc:
             self._bad(info, f"chunk fails its CRC check (stored 0x{crc:08x}, "
-                            f"data 0x{zlib.crc32(data):08x})")
+                            f"data 0x{crc32(data):08x})")
             return None, None
         return None, (info, data, {})
 
