@@ -6,13 +6,14 @@ trace writer against the Python reference and against zstd on the same bytes, an
 - loop: Loop.run alone, paper-experiment at 1 kHz over the very periods the simulate figure
   counts (from 10 s to --seconds: the run's rate changes along it), and paper-simulation.
 - simulate: `bilateral simulate paper-experiment --set period=0.001` as a user runs it (a new
-  process), with and without its trace; the fixed costs (imports, the gate, start-up) are
-  removed by timing a run of --seconds and one of 10 s: (N_long - N_short) / (t_long -
-  t_short).  Against the loop alone, in the same run.
+  process), with its trace (lz4, the default, and zstd) and without; the fixed costs
+  (imports, the gate, start-up) are removed by timing a run of --seconds and one of 10 s:
+  (N_long - N_short) / (t_long - t_short).  Against the loop alone, in the same run.  Also
+  the CPU time of every thread a period (the child's rusage): what the machine's cores share.
 - trace writing: 600 000 rows of that run through TraceWriter with the C encoder (chunks
-  compressed in line, and on 2 worker threads as `simulate` does), with the numpy reference,
-  and zstd level 1 (the writer's) compressing the very message bytes alone, one thread: the
-  physical limit of a trace written with one core.
+  compressed in line, and on 2 worker threads as `simulate` does, zstd and lz4), with the
+  numpy reference, and zstd level 1 (the writer's) and lz4 compressing the very message
+  bytes alone, one thread: the physical limit of a trace written with one core.
 - noise: normal draws a second, the ziggurat (_rt.gauss) against numpy's Generator; and the
   loop's cost of its noise (paper-experiment at its 3 ms with and without
   sensors.force.noise_std).
@@ -23,12 +24,14 @@ from __future__ import annotations
 
 import argparse
 import io
+import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
+import lz4.frame
 import numpy as np
 import zstandard
 
@@ -57,13 +60,17 @@ def loop_rate(cfg, n: int = 500_000, skip: int = 1000) -> float:
     return n / (time.perf_counter() - t)
 
 
-def simulate_time(seconds: float, trace: bool, d: str) -> float:
+def simulate_time(seconds: float, trace: str | None, d: str) -> tuple[float, float]:
+    """Wall and CPU seconds (all threads) of one `simulate`; trace: its compression."""
     args = PY + ["simulate", "paper-experiment", "--set", "period=0.001", "--set",
                  f"duration={seconds:g}", "-q"]
-    args += ["--out", f"{d}/t.mcap"] if trace else ["--no-trace"]
+    args += ["--out", f"{d}/t.mcap", "--compression", trace] if trace else ["--no-trace"]
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     subprocess.run(args, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t
+    wall = time.perf_counter() - t
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def write_rate(rows, **kw) -> float:
@@ -92,8 +99,9 @@ def main() -> None:
     blob = enc.encode(rows)
     z = zstandard.ZstdCompressor(level=1)
     r: dict[str, list[float]] = {k: [] for k in (
-        "loop_exp", "loop_sim", "loop_noisy", "loop_quiet", "sim_trace", "sim_notrace", "w_c",
-        "w_c2", "w_py", "zstd", "zig", "numpy")}
+        "loop_exp", "loop_sim", "loop_noisy", "loop_quiet", "sim_lz4", "sim_zstd",
+        "sim_notrace", "cpu_lz4", "cpu_zstd", "cpu_notrace", "w_c", "w_c2", "w_lz4", "w_py",
+        "zstd", "lz4", "zig", "numpy")}
     normals = np.empty(2_000_000)
     gen = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as d:
@@ -104,17 +112,21 @@ def main() -> None:
             r["loop_quiet"].append(loop_rate(quiet))
             r["loop_sim"].append(loop_rate(simu))
             n_long, n_short = round(a.seconds * 1000), 10_000
-            for key, trace in (("sim_trace", True), ("sim_notrace", False)):
-                t_short = simulate_time(10, trace, d)
-                t_long = simulate_time(a.seconds, trace, d)
-                r[key].append((n_long - n_short) / (t_long - t_short))
+            for key, trace in (("lz4", "lz4"), ("zstd", "zstd"), ("notrace", None)):
+                w_short, c_short = simulate_time(10, trace, d)
+                w_long, c_long = simulate_time(a.seconds, trace, d)
+                r["sim_" + key].append((n_long - n_short) / (w_long - w_short))
+                # CPU-seconds (every thread) a period: what two cores must share
+                r["cpu_" + key].append((c_long - c_short) / (n_long - n_short) * 1e9)
             r["w_c"].append(write_rate(rows))
             r["w_c2"].append(write_rate(rows, compress_threads=2))
+            r["w_lz4"].append(write_rate(rows, compress_threads=2, compression="lz4"))
             r["w_py"].append(write_rate(rows, encoder="python"))
-            t = time.perf_counter()
-            for i in range(0, len(blob), 1 << 20):
-                z.compress(blob[i:i + (1 << 20)])
-            r["zstd"].append(len(rows) / (time.perf_counter() - t))
+            for key, fn in (("zstd", z.compress), ("lz4", lz4.frame.compress)):
+                t = time.perf_counter()
+                for i in range(0, len(blob), 1 << 20):
+                    fn(blob[i:i + (1 << 20)])
+                r[key].append(len(rows) / (time.perf_counter() - t))
             t = time.perf_counter()
             _rt.gauss(1, 2, normals)
             r["zig"].append(len(normals) / (time.perf_counter() - t))
@@ -132,15 +144,20 @@ def main() -> None:
           f"{1e9 / m['loop_noisy'] - 1e9 / m['loop_quiet']:.0f} ns a period (two draws)")
     print(f"loop alone, paper-simulation: {m['loop_sim'] / 1e6:.2f} M periods/s "
           f"({1e9 / m['loop_sim']:.0f} ns); goal 25 M/s")
-    print(f"simulate end to end with its trace: {m['sim_trace'] / 1e6:.2f} M periods/s, "
-          f"{m['sim_trace'] / m['loop_exp']:.2f}x the loop (goal 0.25x, 2 M/s)")
+    for key in ("lz4", "zstd"):
+        print(f"simulate end to end with its trace ({key}): {m['sim_' + key] / 1e6:.2f} M "
+              f"periods/s, {m['sim_' + key] / m['loop_exp']:.2f}x the loop (goal 0.25x, 2 M/s); "
+              f"{m['cpu_' + key]:.0f} CPU-ns a period over all threads")
     print(f"simulate end to end without a trace: {m['sim_notrace'] / 1e6:.2f} M periods/s, "
-          f"{m['sim_notrace'] / m['loop_exp']:.2f}x the loop (goal 0.5x)")
-    print(f"trace writing, C encoder: {m['w_c'] / 1e6:.2f} M rows/s in line, "
-          f"{m['w_c2'] / 1e6:.2f} M rows/s with 2 compression threads; Python reference "
-          f"{m['w_py'] / 1e6:.2f} M rows/s (C in line / Python {m['w_c'] / m['w_py']:.2f}x); "
-          f"zstd level 1 alone on the same bytes {m['zstd'] / 1e6:.2f} M rows/s (C in line / "
-          f"zstd {m['w_c'] / m['zstd']:.2f}x, {len(blob) / len(rows):.0f} bytes a row)")
+          f"{m['sim_notrace'] / m['loop_exp']:.2f}x the loop (goal 0.5x); "
+          f"{m['cpu_notrace']:.0f} CPU-ns a period")
+    print(f"trace writing, C encoder: {m['w_c'] / 1e6:.2f} M rows/s in line (zstd), "
+          f"{m['w_c2'] / 1e6:.2f} M rows/s with 2 compression threads (zstd), "
+          f"{m['w_lz4'] / 1e6:.2f} (lz4); Python reference {m['w_py'] / 1e6:.2f} M rows/s "
+          f"(C in line / Python {m['w_c'] / m['w_py']:.2f}x)")
+    print(f"compression alone on the same bytes, one thread ({len(blob) / len(rows):.0f} bytes "
+          f"a row): zstd level 1 {m['zstd'] / 1e6:.2f} M rows/s (C writer in line / zstd "
+          f"{m['w_c'] / m['zstd']:.2f}x), lz4 {m['lz4'] / 1e6:.2f} M rows/s")
     print(f"normals: ziggurat {m['zig'] / 1e6:.0f} M/s, numpy Generator {m['numpy'] / 1e6:.0f} "
           f"M/s ({m['zig'] / m['numpy']:.2f}x)")
 
