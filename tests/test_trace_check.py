@@ -718,3 +718,18 @@ def test_inspect_check_in_one_pass_reports_what_check_does(source, how):
     assert p.returncode == (1 if alone["damaged"] else 0), p.stderr
     assert json.loads(p.stdout)["check"] == alone
     assert alone["damaged"] == (how != "none")
+
+
+def test_a_stopped_indexed_read_ends_at_the_next_chunk(source):
+    """`Check.close` (an interrupted `inspect --check`) stops the indexed read on its thread
+    rather than leaving the process to wait for it; a set stop ends it before any chunk."""
+    import threading
+
+    from bilateral.trace.indexed import Cancelled, indexed_read
+
+    path, _rows = source
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(Cancelled):
+        indexed_read(str(path), path.stat().st_size, stop)
+    assert indexed_read(str(path), path.stat().st_size, threading.Event()).chunks

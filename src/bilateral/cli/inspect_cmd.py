@@ -151,6 +151,10 @@ def _inspect(args, path, other, staged, insp, plots):
         # summarise (a run killed within its first chunk, a destroyed start)
         report = None
         lines = [f"{path}: no summary: {why}"]
+    except BaseException:
+        if checker is not None:
+            checker.close()   # an interrupt or an error: no report wants the indexed read
+        raise
     code = EXIT_OK
     doc = {"error": lines[0]} if report is None else dict(report)
     if report is not None:

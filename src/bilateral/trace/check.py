@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -246,8 +247,15 @@ class Check:
         self.size = os.path.getsize(self.path)
         self.fed = SequentialRead()
         self._scan: TraceScan | None = None
+        self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="check-indexed")
-        self._indexed = self._pool.submit(indexed_read, self.path, self.size)
+        self._indexed = self._pool.submit(indexed_read, self.path, self.size, self._stop)
+
+    def close(self) -> None:
+        """Stop the indexed read if no report wants it (an interrupted or failed command
+        then exits at once, not after the read).  Idempotent."""
+        self._stop.set()
+        self._pool.shutdown(wait=True)
 
     def feed(self, sc: TraceScan, rows: np.ndarray) -> None:
         self._scan = sc

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import io
 import struct
+import threading
 import zlib
 from dataclasses import dataclass, field
 
@@ -86,7 +87,13 @@ def _read_footer(f, size: int) -> Footer | None:
     return Footer.read(ReadDataStream(io.BytesIO(tail[9:29])))
 
 
-def indexed_read(path: str, size: int) -> IndexRead:
+class Cancelled(Exception):
+    """The caller no longer wants the read (``indexed_read``'s ``stop`` was set)."""
+
+
+def indexed_read(path: str, size: int, stop: threading.Event | None = None) -> IndexRead:
+    """The read through the index; ``stop``, when set, ends it at the next chunk
+    (``Cancelled``)."""
     out = IndexRead()
     with open(path, "rb") as f:
         try:
@@ -135,7 +142,7 @@ def indexed_read(path: str, size: int) -> IndexRead:
             return out
         out.summary_ok = out.summary_crc_ok is not False
         out.usable = True
-        _read_indexed_chunks(f, size, summary, out)
+        _read_indexed_chunks(f, size, summary, out, stop)
         _read_indexed_metadata(f, size, summary, out)
         st = summary.statistics
         if st is None:
@@ -158,7 +165,8 @@ def indexed_read(path: str, size: int) -> IndexRead:
     return out
 
 
-def _read_indexed_chunks(f, size: int, summary, out: IndexRead) -> None:
+def _read_indexed_chunks(f, size: int, summary, out: IndexRead,
+                         stop: threading.Event | None = None) -> None:
     kinds: dict[int, tuple[str, np.dtype | None]] = {}
     n_joints: int | None = None
     for cid, ch in summary.channels.items():
@@ -185,6 +193,8 @@ def _read_indexed_chunks(f, size: int, summary, out: IndexRead) -> None:
             kinds[cid] = ("other", None)
     loose: dict[str, list[np.ndarray]] = {"master": [], "slave": [], "timing": []}
     for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if stop is not None and stop.is_set():
+            raise Cancelled
         res = ChunkRead(ci.chunk_start_offset, ci.chunk_length)
         out.chunks.append(res)
         try:
