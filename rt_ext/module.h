@@ -56,6 +56,8 @@ extern PyTypeObject LoopType, RealTimeType, PlantType;
 extern PyTypeObject EcatSlavesType;
 /* _rt.TraceEncoder: sample records to MCAP message records (module_trace.c) */
 extern PyTypeObject TraceEncoderType;
+/* _rt.VcanHub: the virtual CAN hub's forwarding core (vcan_hub_py.c) */
+extern PyTypeObject VcanHubType;
 /* _rt.cia402_next, cia402_statusword and CIA402_STATES (module_ecat.c) */
 PyObject *bl_py_cia402_next(PyObject *m, PyObject *args);
 PyObject *bl_py_cia402_statusword(PyObject *m, PyObject *args);

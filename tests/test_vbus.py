@@ -370,6 +370,69 @@ def test_error_injection_reaches_all_and_sets_state(open_bus):
         a.inject_error("on-fire")
 
 
+def _python_can_accepts(filters, frame) -> bool:
+    """python-can's own rule (BusABC._matches_filters) on the id its socketcan parser gives,
+    written out here rather than taken from hub_protocol, as the independent side."""
+    can_id = FRAME.unpack(frame)[0]
+    if not filters or can_id & ERR:
+        return True
+    ext = bool(can_id & EFF)
+    arb = can_id & (0x1FFFFFFF if ext else 0x7FF)
+    for f in filters:
+        if "extended" in f and f["extended"] != ext:
+            continue
+        if (arb ^ f["can_id"]) & f["can_mask"] == 0:
+            return True
+    return False
+
+
+def test_filters_decide_as_python_can_does_for_random_filters_and_ids(open_bus):
+    """The hub's C core against python-can's rule: random filter sets (masks with bits above
+    bit 28, ids outside the mask, with and without "extended") over random standard,
+    extended and RTR ids.  An error frame, which passes every filter and follows the sender's
+    earlier frames, closes each burst."""
+    import random
+
+    rnd = random.Random(16)
+    ch = unique_channel()
+    tx, rx = open_bus(ch), open_bus(ch)
+    fd = rx.fileno()
+    for _ in range(25):
+        filters = []
+        for _ in range(rnd.randint(1, 4)):
+            f = {"can_id": rnd.choice([rnd.getrandbits(11), rnd.getrandbits(29),
+                                       rnd.getrandbits(32)]),
+                 "can_mask": rnd.choice([0x7FF, 0x700, 0x1FFFFFFF, 0x1FFF0000, 0xFFFFFFFF,
+                                         rnd.getrandbits(32), 0])}
+            if rnd.random() < 0.6:
+                f["extended"] = rnd.random() < 0.5
+            filters.append(f)
+        rx.set_filters(filters)
+        frames = []
+        for _ in range(40):
+            kind = rnd.randrange(3)
+            if kind == 0:
+                frames.append(pack(rnd.getrandbits(11), b"s"))
+            elif kind == 1:
+                frames.append(pack(EFF | rnd.getrandbits(29), b"e"))
+            else:
+                frames.append(pack(RTR | rnd.getrandbits(11), dlc=2))
+            # ids that meet some filter exactly, so the accepting branch is exercised too
+            f = rnd.choice(filters)
+            want = f.get("extended", rnd.random() < 0.5)
+            arb = f["can_id"] & f["can_mask"] & (0x1FFFFFFF if want else 0x7FF)
+            frames.append(pack((EFF if want else 0) | arb, b"m"))
+        for f in frames:
+            os.write(tx.fileno(), f)
+        tx.inject_error("error-active")
+        got = []
+        while (g := read_raw(fd, 2)) is not None and not FRAME.unpack(g)[0] & ERR:
+            got.append(g)
+        assert g is not None, "the closing error frame never came"
+        assert got == [f for f in frames if _python_can_accepts(filters, f)], filters
+    assert rx.stats()["dropped"] == 0
+
+
 def test_python_can_logger_listens_across_processes(open_bus):
     ch = unique_channel()
     tx = open_bus(ch)

@@ -11,7 +11,11 @@ if it asked for its own messages), and all nodes see frames in the one order the
 them, hence each sender's order.  Error frames (CAN_ERR_FLAG) bypass the id filters, as on a
 SocketCAN socket whose error mask is all ones (python-can's default).
 
-The hub is one thread and never blocks: every send is non-blocking.  A node whose queue is full
+The frames never pass through Python: the data connections are the C core's
+(``_rt.VcanHub``, rt_ext/vcan_hub.h), which waits in one epoll and forwards with the GIL
+released, and returns to ``Hub`` only when a listener, handshake or control descriptor is
+ready or a node has gone.  Python keeps the handshake, the control requests and the nodes'
+bookkeeping.  The hub is one thread and never blocks: every send is non-blocking.  A node whose queue is full
 loses that frame, and the loss is counted in its ``dropped``; a node that has gone away is
 removed.  A slow or dead node therefore never delays anyone else.  The queue is the hub-side
 socket's send buffer (``SNDBUF_BYTES``, a few hundred frames), like a CAN_RAW socket's receive
@@ -31,7 +35,6 @@ import errno
 import json
 import os
 import secrets
-import select
 import socket
 import struct
 import sys
@@ -39,15 +42,13 @@ import time
 from typing import Any
 
 from .hub_protocol import (
-    CAN_MAX_DLEN,
+    CAN_EFF_MASK,
     CTL_MAX,
     ERROR_FRAMES,
     EXIT_IN_USE,
     EXIT_LISTENING,
-    FRAME_SIZE,
     PROTOCOL_VERSION,
     Filters,
-    accepts,
     address,
     compile_filters,
 )
@@ -58,27 +59,20 @@ from .hub_protocol import (
 SNDBUF_BYTES = 106496
 IDLE_EXIT_S = 2.0          # linger after the last node leaves, so back-to-back opens reuse us
 HANDSHAKE_TIMEOUT_S = 5.0  # a connection that never says hello/attach is dropped
-BATCH = 256                # frames taken from one node before looking at the others
-_DATA_RECV = 128           # > 16, so an oversized message (a canfd_frame, say) shows as such
 
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 
 
 class _Client:
-    __slots__ = ("id", "pid", "ctl", "data", "token", "own", "filters", "wire_filters",
-                 "sent", "received", "dropped", "invalid")
+    __slots__ = ("id", "pid", "ctl", "data", "slot", "token", "own", "filters", "wire_filters")
 
     def __init__(self, cid: int, pid: int, ctl: socket.socket, token: str):
         self.id, self.pid, self.ctl, self.token = cid, pid, ctl, token
         self.data: socket.socket | None = None   # the data connection, once attached
+        self.slot = -1                            # its slot in the C core, once attached
         self.own = False
         self.filters: Filters = None
         self.wire_filters: list | None = None     # as the node sent them, for `hub`
-        self.sent = self.received = self.dropped = self.invalid = 0
-
-    def counters(self) -> dict[str, int]:
-        return {"sent": self.sent, "received": self.received, "dropped": self.dropped,
-                "invalid": self.invalid}
 
 
 def _peer_pid(sock: socket.socket) -> int:
@@ -89,19 +83,42 @@ def _peer_pid(sock: socket.socket) -> int:
         return 0
 
 
+def core_filters(filters: Filters) -> list[tuple[int, int, int]] | None:
+    """Compiled filters (``hub_protocol.compile_filters``) as the C core takes them: (value,
+    mask, want) with 32-bit value and mask, want -1 any format, 0 standard, 1 extended, 2 a
+    filter no frame can pass.  The same decisions as ``accepts``: the arbitration id has 29
+    bits at most, so only those bits of the mask matter, and a value with other bits never
+    matches."""
+    if filters is None:
+        return None
+    out = []
+    for value, mask, want in filters:
+        w = -1 if want is None else (1 if want else 0)
+        if value & ~CAN_EFF_MASK:
+            w = 2
+        out.append((value & CAN_EFF_MASK, mask & CAN_EFF_MASK, w))
+    return out
+
+
 class Hub:
+    """The hub's bookkeeping: handshakes, control requests, nodes joining and leaving.  The
+    frames themselves never pass through Python: the data connections are the C core's
+    (``_rt.VcanHub``, rt_ext/vcan_hub.h), which forwards them with the GIL released and hands
+    back only the listener, handshake and control descriptors that are ready."""
+
     def __init__(self, channel: str, listener: socket.socket, idle_exit_s: float = IDLE_EXIT_S):
+        from ... import _rt
+
         self.channel = channel
         self.listener = listener
         self.idle_exit_s = idle_exit_s
-        self.ep = select.epoll()
+        self.core = _rt.VcanHub()
         # fd -> (kind, object): the socket for "listen" and "pending", the _Client for "ctl"
-        # and "data"
         self.handlers: dict[int, tuple[str, Any]] = {}
         self.pending: dict[int, tuple[socket.socket, float]] = {}   # fd -> (socket, accepted at)
         self.clients: dict[int, _Client] = {}     # id -> _Client
         self.by_token: dict[str, _Client] = {}    # token -> _Client awaiting its data connection
-        self.receivers: list[_Client] = []        # attached clients, in attach order
+        self.by_slot: dict[int, _Client] = {}     # core slot -> attached _Client
         self.next_id = 1
         self.started = time.time()
         self.idle_since = time.monotonic()
@@ -111,71 +128,44 @@ class Hub:
     # ---- bookkeeping ---------------------------------------------------------------------
     def _watch(self, sock: socket.socket, kind: str, obj: Any) -> None:
         self.handlers[sock.fileno()] = (kind, obj)
-        self.ep.register(sock.fileno(), select.EPOLLIN)
+        self.core.watch(sock.fileno())
 
     def _unwatch(self, sock: socket.socket) -> None:
         fd = sock.fileno()
         if fd >= 0 and self.handlers.pop(fd, None) is not None:
-            self.ep.unregister(fd)
+            self.core.unwatch(fd)
         sock.close()
 
     def _remove(self, c: _Client) -> None:
         if self.clients.pop(c.id, None) is None:
             return
         self.by_token.pop(c.token, None)
-        if c in self.receivers:
-            self.receivers.remove(c)
         self._unwatch(c.ctl)
         if c.data is not None:
-            self._unwatch(c.data)
+            if c.slot >= 0:
+                self.core.remove(c.slot)
+                self.by_slot.pop(c.slot, None)
+                c.slot = -1
+            c.data.close()
         if not self.clients:
             self.idle_since = time.monotonic()
 
-    # ---- frames --------------------------------------------------------------------------
-    def broadcast(self, frame: bytes, sender: _Client | None = None) -> None:
-        word = int.from_bytes(frame[:4], "little")
-        dead: list[_Client] | None = None
-        for c in self.receivers:
-            assert c.data is not None   # receivers are the attached clients
-            if c is sender and not c.own:
-                continue
-            if c.filters is not None and not accepts(c.filters, word):
-                continue
-            try:
-                c.data.send(frame, _SEND_FLAGS)
-            except BlockingIOError:
-                c.dropped += 1
-                continue
-            except OSError:
-                (dead := dead or []).append(c)
-                continue
-            c.received += 1
-        if dead:
-            for c in dead:
+    def _gone(self, slots: list[int]) -> None:
+        for slot in slots:
+            c = self.by_slot.get(slot)
+            if c is not None:
                 self._remove(c)
 
-    def _pump(self, c: _Client, limit: int) -> None:
-        """Forward up to ``limit`` frames that ``c`` has written, stopping when none are left."""
-        data = c.data
-        assert data is not None   # pumped only once attached
-        for _ in range(limit):
-            try:
-                frame = data.recv(_DATA_RECV, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                return
-            except OSError:
-                self._remove(c)
-                return
-            if not frame:            # EOF: the node closed its fd or died
-                self._remove(c)
-                return
-            if len(frame) != FRAME_SIZE or frame[4] > CAN_MAX_DLEN:
-                c.invalid += 1       # the writer cannot be told (no EINVAL here); count it
-                continue
-            c.sent += 1
-            self.broadcast(frame, c)
-            if c.data is None or c.id not in self.clients:
-                return
+    def counters(self, c: _Client) -> dict[str, int]:
+        if c.slot < 0:
+            return {"sent": 0, "received": 0, "dropped": 0, "invalid": 0}
+        sent, received, dropped, invalid = self.core.counters(c.slot)
+        return {"sent": sent, "received": received, "dropped": dropped, "invalid": invalid}
+
+    # ---- frames --------------------------------------------------------------------------
+    def broadcast(self, frame: bytes) -> None:
+        """A bus-level frame to every attached node whose filters pass it."""
+        self._gone(self.core.broadcast(frame))
 
     # ---- connections ---------------------------------------------------------------------
     def _accept(self):
@@ -251,12 +241,19 @@ class Hub:
                 return
             c = found
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF_BYTES)
+            # the data connection leaves Python's watch: from now on the core reads it
+            self.handlers.pop(fd, None)
+            self.core.unwatch(fd)
             c.data = sock
-            self.handlers[fd] = ("data", c)
             # After this reply the connection carries frames only; joining the receivers
             # here, in the hub's single order, is what makes "constructed, then on the bus".
             if self._reply(sock, {"ok": True, "id": c.id}):
-                self.receivers.append(c)
+                try:
+                    c.slot = self.core.add(fd, c.own, core_filters(c.filters))
+                except OSError:
+                    self._remove(c)
+                    return
+                self.by_slot[c.slot] = c
             else:
                 self._remove(c)
         else:
@@ -274,8 +271,9 @@ class Hub:
         if not raw:
             self._remove(c)
             return
-        if c.data is not None:
-            self._pump(c, 1 << 20)
+        if c.slot >= 0:
+            # the request is ordered after the node's earlier frames
+            self._gone(self.core.pump(c.slot))
             if c.id not in self.clients:
                 return
         try:
@@ -293,24 +291,28 @@ class Hub:
             if "filters" in req:
                 filters = compile_filters(req["filters"])
                 c.filters, c.wire_filters = filters, req["filters"] or None
+                if c.slot >= 0:
+                    self.core.set(c.slot, filters=core_filters(filters))
             if "receive_own_messages" in req:
                 c.own = bool(req["receive_own_messages"])
+                if c.slot >= 0:
+                    self.core.set(c.slot, own=int(c.own))
             return {"ok": True}
         if op == "stats":
-            return {"ok": True, "id": c.id, **c.counters()}
+            return {"ok": True, "id": c.id, **self.counters(c)}
         if op == "hub":
             return {"ok": True, "channel": self.channel, "hub_pid": os.getpid(),
                     "uptime_s": time.time() - self.started,
                     "clients": [{"id": x.id, "pid": x.pid, "attached": x.data is not None,
                                  "receive_own_messages": x.own, "filters": x.wire_filters,
-                                 **x.counters()} for x in self.clients.values()]}
+                                 **self.counters(x)} for x in self.clients.values()]}
         if op == "inject_error":
             frame = ERROR_FRAMES.get(req["kind"])
             if frame is None:
                 raise ValueError(f"unknown error kind {req['kind']!r}; "
                                  f"one of {sorted(ERROR_FRAMES)}")
             # A bus-level event: every node sees it, the injecting one included.
-            self.broadcast(frame, None)
+            self.broadcast(frame)
             return {"ok": True}
         raise ValueError(f"unknown op {op!r}")
 
@@ -339,19 +341,15 @@ class Hub:
                     self.listener.close()
                     return
                 continue
-            try:
-                events = self.ep.poll(self._timeout(now))
-            except InterruptedError:
-                continue
-            for fd, _ in events:
+            # the frames are forwarded in here, with the GIL released
+            ready, dead = self.core.run(self._timeout(now))
+            self._gone(dead)
+            for fd in ready:
                 h = self.handlers.get(fd)
                 if h is None:
                     continue
                 kind, obj = h
-                if kind == "data":
-                    if obj.id in self.clients:
-                        self._pump(obj, BATCH)
-                elif kind == "ctl":
+                if kind == "ctl":
                     if obj.id in self.clients:
                         self._control(obj)
                 elif kind == "pending":
