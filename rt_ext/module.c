@@ -133,7 +133,8 @@ PyMODINIT_FUNC PyInit__rt(void)
     PyObject *m;
     if (PyType_Ready(&LoopType) < 0 || PyType_Ready(&RealTimeType) < 0 ||
         PyType_Ready(&PlantType) < 0 || PyType_Ready(&EcatSlavesType) < 0 ||
-        PyType_Ready(&TraceEncoderType) < 0 || PyType_Ready(&VcanHubType) < 0)
+        PyType_Ready(&TraceEncoderType) < 0 || PyType_Ready(&VcanHubType) < 0 ||
+        PyType_Ready(&CanEmuType) < 0)
         return NULL;
     m = PyModule_Create(&rt_module);
     if (!m)
@@ -144,12 +145,14 @@ PyMODINIT_FUNC PyInit__rt(void)
     Py_INCREF(&EcatSlavesType);
     Py_INCREF(&TraceEncoderType);
     Py_INCREF(&VcanHubType);
+    Py_INCREF(&CanEmuType);
     if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0 ||
         PyModule_AddObject(m, "RealTime", (PyObject *)&RealTimeType) < 0 ||
         PyModule_AddObject(m, "Plant", (PyObject *)&PlantType) < 0 ||
         PyModule_AddObject(m, "EcatSlaves", (PyObject *)&EcatSlavesType) < 0 ||
         PyModule_AddObject(m, "TraceEncoder", (PyObject *)&TraceEncoderType) < 0 ||
         PyModule_AddObject(m, "VcanHub", (PyObject *)&VcanHubType) < 0 ||
+        PyModule_AddObject(m, "CanEmu", (PyObject *)&CanEmuType) < 0 ||
         PyModule_AddObject(m, "CIA402_STATES", bl_py_cia402_states()) < 0 ||
         PyModule_AddIntConstant(m, "HIST_BINS", BL_HIST_BINS) < 0 ||
         PyModule_AddIntConstant(m, "FAULT_OVERRUN", BL_FAULT_OVERRUN) < 0 ||

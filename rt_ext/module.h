@@ -58,6 +58,8 @@ extern PyTypeObject EcatSlavesType;
 extern PyTypeObject TraceEncoderType;
 /* _rt.VcanHub: the virtual CAN hub's forwarding core (vcan_hub_py.c) */
 extern PyTypeObject VcanHubType;
+/* _rt.CanEmu: the CAN drive emulator's per-frame path (can_emu_py.c) */
+extern PyTypeObject CanEmuType;
 /* _rt.cia402_next, cia402_statusword and CIA402_STATES (module_ecat.c) */
 PyObject *bl_py_cia402_next(PyObject *m, PyObject *args);
 PyObject *bl_py_cia402_statusword(PyObject *m, PyObject *args);

@@ -682,3 +682,111 @@ def test_c_loop_over_the_bus_is_the_in_process_run(tmp_path):
             assert (over_can[:, i] == in_process[:, i]).all(), (f, side)
     assert abs(in_process[:, record.index("q_meas", "slave")]).max() > 0.1
     assert f"{n} SYNCs".encode() in err
+
+
+# ---- the C path (rt_ext/can_emu.c) against this module's Python path ------------------------
+
+def _scripted_run(c_path: bool) -> tuple[list, dict, dict, list]:
+    """One lock-step session over the bilateral bus, driven frame by frame: enable, commands
+    (some past the saturation), a short RPDO, a wrong RPDO counter, the watchdog running out,
+    a fault reset, SDO reads in the middle, NMT stop and a SYNC after it.  Every frame the
+    drives send is collected in order; an SDO upload answered by the Python path, which follows
+    every earlier frame, closes each step, so the collection is complete and deterministic."""
+    channel = f"cp{uuid.uuid4().hex[:8]}"
+    ebus = can.Bus(interface="bilateral", channel=channel)
+    cbus = can.Bus(interface="bilateral", channel=channel)
+    emu = DriveEmulator(CFG, ebus, M, S, lockstep=True, watchdog_ms=9, heartbeat_ms=0,
+                        c_path=c_path)
+    got: list[tuple[int, bytes]] = []
+    k = 0
+
+    def send(can_id, data):
+        cbus.send(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False))
+
+    def barrier(node=M):
+        send(P.SDO_RX_BASE + node, (0x40, 0x41, 0x60, 0, 0, 0, 0, 0))   # upload 0x6041
+        while True:
+            m = cbus.recv(5.0)
+            assert m is not None, "the emulator stopped answering"
+            got.append((m.arbitration_id, bytes(m.data)))
+            if m.arbitration_id == P.SDO_TX_BASE + node:
+                return
+
+    def sync():
+        nonlocal k
+        send(P.SYNC, (P.sync_counter(k),))
+        k += 1
+
+    def rpdo(node, cw, u, counter=None):
+        c = P.sync_counter(k - 1) if counter is None else counter
+        send(P.RPDO1_BASE + node, P.RPDO1.pack(cw, P.quantize_command(u), c))
+
+    try:
+        emu.start()
+        barrier()
+        send(P.NMT, (P.NMT_START, 0))
+        for cw, _ in P.ENABLE_SEQUENCE:
+            for n in (M, S):
+                rpdo(n, cw, 0.0)
+            sync()
+        barrier()
+        for i in range(60):
+            rpdo(M, P.CW_ENABLE_OPERATION, 7.0 * ((i % 13) / 6.0 - 1.0))
+            rpdo(S, P.CW_ENABLE_OPERATION, -0.37 * i + 3.0,
+                 counter=0 if i == 20 else None)          # one wrong counter
+            if i == 30:
+                send(P.RPDO1_BASE + S, b"\x0f\x00\x01")    # short: EMCY 0x8210
+            sync()
+            if i % 20 == 0:
+                barrier(S)
+        barrier()
+        for _ in range(8):                                 # the slave's RPDOs stop
+            rpdo(M, P.CW_ENABLE_OPERATION, 1.5)
+            sync()
+        barrier()
+        for cw in (P.CW_FAULT_RESET, *[c for c, _ in P.ENABLE_SEQUENCE]):
+            rpdo(M, P.CW_ENABLE_OPERATION, 0.5)
+            rpdo(S, cw, 0.0)
+            sync()
+        barrier()
+        for _ in range(5):
+            rpdo(M, P.CW_ENABLE_OPERATION, -2.0)
+            rpdo(S, P.CW_ENABLE_OPERATION, 2.0)
+            sync()
+        send(P.NMT, (P.NMT_STOP, M))                        # a stopped node answers no SDO
+        sync()
+        barrier(S)
+        # the emulator takes the C path back up right after answering the SDO
+        end = time.monotonic() + 10.0
+        while not (engaged := emu._fast is not None and emu._fast.engaged()) and c_path \
+                and time.monotonic() < end:
+            time.sleep(0.01)
+        counters, totals = emu.counters(), emu.totals()
+        states = [emu.node_state(n) for n in (M, S)]
+    finally:
+        emu.stop()
+        cbus.shutdown()
+        ebus.shutdown()
+    assert engaged == c_path
+    for key in ("sync_work_us_mean", "sync_work_us_max"):
+        totals.pop(key)
+    return got, counters, totals, states
+
+
+@pytest.mark.skipif(bool(bilateral_bus_unavailable()), reason=bilateral_bus_unavailable())
+def test_c_path_sends_what_the_python_path_sends_frame_for_frame():
+    """The C path (SYNC, RPDO, the drive model, the plant) against DriveEmulator's own Python
+    path, the reference: the same frames in the same order (TPDOs with the plant's encoder and
+    force bits, EMCYs, SDO answers), the same counters and drive states."""
+    ref = _scripted_run(c_path=False)
+    fast = _scripted_run(c_path=True)
+    frames = ref[0]
+    tpdos = [f for f in frames if P.TPDO1_BASE < f[0] < P.TPDO1_BASE + 0x80]
+    emcys = [P.EMCY.unpack(f[1])[0] for f in frames if f[0] == P.EMCY_BASE + S]
+    # the scenario did what it says, on the reference path
+    assert len(tpdos) == 2 * (3 + 60 + 8 + 4 + 5) + 1
+    assert emcys == [0x8210, P.EMCY_RPDO_TIMEOUT, P.EMCY_NO_ERROR]
+    assert len({f[1][2:5] for f in tpdos}) > 50             # the plant moved
+    assert ref[1][S]["rpdo_counter_errors"] == 1 and ref[1][S]["watchdog_trips"] == 1
+    assert fast[0] == frames
+    assert fast[1:] == ref[1:]

@@ -300,3 +300,47 @@ class EcatSlaves:
         corrupted, cyclic, sent, send_errors, recv_errors, commands, sessions,
         work_ns_total, work_ns_max, plant_cycles, complete_access, lockstep, watchdog_off,
         priority_ok, wkc (per slave, its working-counter contributions)."""
+
+class VcanHub:
+    """The forwarding core of a virtual CAN hub (rt_ext/vcan_hub.h), for bus/can/hub.py: the
+    data connections' frames fanned out in C; the hub's one thread calls every method."""
+
+    def __init__(self) -> None: ...
+    def watch(self, fd: int, /) -> None:
+        """Report fd from run() when readable (listener, handshake, control connection)."""
+    def unwatch(self, fd: int, /) -> None: ...
+    def add(self, fd: int, own: bool, filters: list[tuple[int, int, int]] | None = None,
+            /) -> int:
+        """A data connection as the last receiver: its slot.  filters: (value, mask, want),
+        want -1 any format, 0 standard, 1 extended, 2 never; None accepts all."""
+    def remove(self, slot: int, /) -> None:
+        """Out of the receivers; the fd stays open (the caller's socket)."""
+    def set(self, slot: int, *, own: int = -1,
+            filters: list[tuple[int, int, int]] | None = ...) -> None: ...
+    def pump(self, slot: int, limit: int = ..., /) -> list[int]:
+        """Forward what the node has written; the slots found dead."""
+    def broadcast(self, frame: bytes, /) -> list[int]:
+        """A bus-level frame (16 bytes) to every node; the slots found dead."""
+    def counters(self, slot: int, /) -> tuple[int, int, int, int]:
+        """(sent, received, dropped, invalid)."""
+    def run(self, timeout: float, /) -> tuple[list[int], list[int]]:
+        """Forward with the GIL released until a watched fd is ready, a node has died or
+        timeout s (< 0: none) ran out: (ready watched fds, dead slots)."""
+
+class CanEmu:
+    """The CAN drive emulator's per-frame path (rt_ext/can_emu.h), for hil/can_emulator.py:
+    SYNC -> plant -> TPDO and RPDO -> command on a thread that reads the bus fd while
+    engaged; the state moves as dicts of can_emu_py.c's field names."""
+
+    def __init__(self, plant: Plant, fd: int, nodes: list[tuple[int, int]], n_joints: int,
+                 lockstep: bool, period: float, h: float, saturation: float | None) -> None: ...
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def engage(self, emu: dict[str, Any], drives: list[dict[str, Any]], /) -> None: ...
+    def disengage(self) -> tuple[dict[str, Any], list[dict[str, Any]], bytes | None, bool]:
+        """(emu state, drive states, the frame handed off or None, the bus failed)."""
+    def snapshot(self) -> tuple[dict[str, Any], list[dict[str, Any]]]: ...
+    def engaged(self) -> bool: ...
+    def wait(self, timeout: float, /) -> bool:
+        """A frame was handed off (or notify() called) within timeout s; GIL released."""
+    def notify(self) -> None: ...

@@ -41,6 +41,7 @@ The command line (``bilateral hil``, :func:`main`) is ``can_cli``; the control s
 
 from __future__ import annotations
 
+import array
 import heapq
 import math
 import os
@@ -52,12 +53,14 @@ from typing import Any
 import can
 import canopen
 
+from .. import _rt
 from ..bus.can import protocol as P
+from ..bus.can.vbus import frame_to_message
 from ..config import Config
 from .can_cli import build_parser, main
 from .can_drive import EDS_PATH, NODE_COUNTERS, CanDrive, SdoOnlyNode
 from .can_faults import FAULT_COMMANDS, QUERY_COMMANDS, inject_fault
-from .cia402 import next_state
+from .cia402 import STATE_NAMES, next_state
 from .control import ControlServer
 from .plant_drive import READINGS_PER_DRIVE, DrivenPlant
 
@@ -75,12 +78,15 @@ class DriveEmulator:
     SYNC (deterministic; the watchdog counts SYNC periods) or by the real time between SYNCs.
     ``faults``: injections (dicts as for :meth:`inject`) in force from power-on.
     ``history``: keep this many per-SYNC plant readings (``(k, t, readings)``, readings as
-    ``_rt.Plant.sense`` gives them) in :attr:`history` for tests; 0 keeps none."""
+    ``_rt.Plant.sense`` gives them) in :attr:`history` for tests; 0 keeps none.
+    ``c_path``: on a bus with a frame fd (the bilateral virtual bus, SocketCAN), SYNC and the
+    RPDOs are handled by the C path (``_rt.CanEmu``, rt_ext/can_emu.h) whenever no injection,
+    history or live feed needs this module's; False keeps every frame here (the reference)."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, master_nodes: int | Sequence[int],
                  slave_nodes: int | Sequence[int], lockstep: bool = True, watchdog_ms: int = 50,
                  heartbeat_ms: int = 100, faults: Iterable[dict] | None = None,
-                 history: int = 0, eds: str | os.PathLike = EDS_PATH):
+                 history: int = 0, eds: str | os.PathLike = EDS_PATH, c_path: bool = True):
         n = cfg.joints
         masters, slaves = _node_ids(master_nodes, n), _node_ids(slave_nodes, n)
         ids = masters + slaves
@@ -123,6 +129,9 @@ class DriveEmulator:
             self.network[d.node_id] = self._nodes[d.node_id] = node
         self._work_ns_total = 0
         self._work_ns_max = 0
+        self._want_c = bool(c_path)
+        self._fast: Any = None            # the _rt.CanEmu while run() runs on a frame fd
+        self._c_failed = False            # the bus failed under the C path: Python's from now
         for f in faults or ():
             self.inject(f)
 
@@ -135,18 +144,39 @@ class DriveEmulator:
             now = time.monotonic()
             for d in self.drives:
                 d.boot(now)
+            fast = self._fast = self._make_fast()
         recv, monotonic = self.bus.recv, time.monotonic
-        while not self._stop.is_set():
-            now = monotonic()
-            due = self._next_due()
-            if due <= now:
+        try:
+            if fast is not None:
+                fast.start()
                 with self._lock:
-                    self._service(monotonic())
-                continue
-            msg = recv(min(due - now, IDLE_POLL_S))
-            if msg is not None:
+                    self._try_engage()
+            while not self._stop.is_set():
+                if fast is not None and fast.engaged():
+                    # the C thread reads the bus; it wakes us for a frame that is ours
+                    if fast.wait(IDLE_POLL_S):
+                        with self._lock:
+                            self._disengage()
+                            self._try_engage()
+                    continue
+                now = monotonic()
+                due = self._next_due()
+                if due <= now:
+                    with self._lock:
+                        self._service(monotonic())
+                        self._try_engage()
+                    continue
+                msg = recv(min(due - now, IDLE_POLL_S))
+                if msg is not None:
+                    with self._lock:
+                        self._dispatch(msg)
+                        self._try_engage()
+        finally:
+            if fast is not None:
                 with self._lock:
-                    self._dispatch(msg)
+                    self._disengage()
+                    self._fast = None
+                fast.stop()
 
     def start(self) -> DriveEmulator:
         """Run in a daemon thread (for tests and embedding)."""
@@ -173,12 +203,14 @@ class DriveEmulator:
         """Per node: SYNCs it saw, TPDOs sent, RPDOs received, watchdog trips, ...
         ``{node_id: {name: count}}``."""
         with self._lock:
+            self._pull()
             return {d.node_id: dict(d.counts) for d in self.drives}
 
     def totals(self) -> dict:
         """The emulator's own counters (SYNCs counted and ignored, bad SYNC counters, frames
         ignored, send errors, per-SYNC work in us) and the node counters summed."""
         with self._lock:
+            self._pull()
             out: dict[str, Any] = dict(self.counts)
             for name in NODE_COUNTERS:
                 if name != "syncs":
@@ -190,6 +222,7 @@ class DriveEmulator:
 
     def node_state(self, node: int) -> dict:
         with self._lock:
+            self._pull()
             d = self.drive(node)
             return {"node": d.node_id, "side": ("master", "slave")[d.side],
                     "joint": d.joint, "nmt": d.nmt, "state": d.state,
@@ -209,12 +242,14 @@ class DriveEmulator:
     def applied(self) -> list[float]:
         """The outputs the plant integrates with now (master joints first)."""
         with self._lock:
+            self._pull()
             return list(self.plant.applied)
 
     @property
     def sync_index(self) -> int:
         """Index k the next SYNC will get."""
         with self._lock:
+            self._pull()
             return self.plant.k
 
     def drive(self, node: Any) -> CanDrive:
@@ -236,6 +271,7 @@ class DriveEmulator:
                 return {"ok": True, "counters": self.counters(), "totals": self.totals()}
             if cmd == "state":
                 with self._lock:    # k and t of the same cycle
+                    self._pull()
                     k, t = self.plant.k, self.plant.t_now()
                 return {"ok": True, "nodes": {d.node_id: self.node_state(d.node_id)
                                               for d in self.drives}, "k": k, "t": t}
@@ -246,7 +282,10 @@ class DriveEmulator:
                 return {"ok": False, "error": f"unknown cmd {cmd!r} (one of "
                                               f"{', '.join(FAULT_COMMANDS + QUERY_COMMANDS)})"}
             with self._lock:
+                # the C path hands the state back, the injection then keeps the Python path
+                self._disengage()
                 inject_fault(self.drives, self.drive, cmd, req, time.monotonic())
+                self._wake()
             return {"ok": True}
         except (KeyError, ValueError, TypeError) as e:
             return {"ok": False, "error": str(e).strip("'\"")}
@@ -273,6 +312,87 @@ class DriveEmulator:
     def _check(reply: dict) -> None:
         if not reply["ok"]:
             raise ValueError(reply["error"])
+
+    # ---- the C path ----------------------------------------------------------------------
+
+    def _make_fast(self) -> Any:
+        """The C path over this bus's frame fd, or None (a bus without one, or c_path off)."""
+        if not self._want_c:
+            return None
+        from can.interfaces.socketcan import SocketcanBus
+
+        from ..bus.can.vbus import BilateralVirtualBus
+        if not isinstance(self.bus, (BilateralVirtualBus, SocketcanBus)):
+            return None
+        try:
+            fd = self.bus.fileno()
+        except (NotImplementedError, OSError, ValueError):
+            return None
+        if fd < 0:
+            return None
+        nodes = [(d.node_id, d.index) for d in self.drives]
+        return _rt.CanEmu(self.plant.c_plant, fd, nodes, self.cfg.joints, self.lockstep,
+                          self.period, self.plant.substep, self.saturation)
+
+    def _c_path_ok(self) -> bool:
+        """No injection, history or live feed needs the Python path."""
+        p = self.plant
+        if self._c_failed or p.keeps_history or p.live is not None or self._delayed:
+            return False
+        return not any(d.drop or d.delay_s > 0.0 or d.malformed or d.silent or d.deaf
+                       for d in self.drives)
+
+    def _try_engage(self) -> None:
+        """Hand the state to the C path if it may run (run()'s thread, the lock held)."""
+        fast = self._fast
+        if fast is None or fast.engaged() or not self._c_path_ok():
+            return
+        fast.engage(self._emu_state(), [_drive_state(d) for d in self.drives])
+
+    def _disengage(self) -> None:
+        """Take the state back from the C path (the lock held); a frame it handed off is
+        handled now, in its place in the bus's order."""
+        fast = self._fast
+        if fast is None or not fast.engaged():
+            return
+        emu, drives, frame, failed = fast.disengage()
+        self._set_state(emu, drives)
+        if failed:
+            # the bus failed under the C path: run()'s own receive reports it from now on
+            self._c_failed = True
+        if frame is not None:
+            self._dispatch(frame_to_message(frame, time.time(), self.bus.channel_info))
+
+    def _pull(self) -> None:
+        """The C path's state into the Python objects, for a query (the lock held)."""
+        fast = self._fast
+        if fast is not None and fast.engaged():
+            self._set_state(*fast.snapshot())
+
+    def _wake(self) -> None:
+        fast = self._fast
+        if fast is not None:
+            fast.notify()
+
+    def _emu_state(self) -> dict:
+        p = self.plant
+        st: dict[str, Any] = {name: self.counts[name] for name in _C_EMU_COUNTS}
+        st.update(started=int(p.started), k=p.k, sub=p.clock_state()[0],
+                  wall_ref=p.clock_state()[1], applied=list(p.applied),
+                  work_ns_total=self._work_ns_total, work_ns_max=self._work_ns_max)
+        return st
+
+    def _set_state(self, emu: dict, drives: list[dict]) -> None:
+        p = self.plant
+        for name in _C_EMU_COUNTS:
+            self.counts[name] = emu[name]
+        p.started = bool(emu["started"])
+        p.k = emu["k"]
+        p.set_clock_state(emu["sub"], emu["wall_ref"])
+        p.applied[:] = array.array("d", emu["applied"])
+        self._work_ns_total, self._work_ns_max = emu["work_ns_total"], emu["work_ns_max"]
+        for d, st in zip(self.drives, drives, strict=True):
+            _set_drive_state(d, st)
 
     # ---- the receive side --------------------------------------------------------------
 
@@ -399,6 +519,40 @@ class DriveEmulator:
         ``good``)."""
         self._seq += 1
         heapq.heappush(self._delayed, (due, self._seq, d, can_id, data, good))
+
+
+_C_EMU_COUNTS = ("syncs", "syncs_ignored", "sync_counter_errors", "frames_ignored",
+                 "send_errors")
+_C_DRIVE_COUNTS = ("syncs", "tpdos_sent", "rpdos_received", "rpdos_ignored",
+                   "rpdo_length_errors", "rpdo_counter_errors", "watchdog_trips", "emcys_sent",
+                   "heartbeats_sent", "fault_resets", "fault_resets_refused")
+_C_DRIVE_PLAIN = ("nmt", "cw", "answered", "error_code", "error_register", "command_uv",
+                  "output", "pd_k", "pd_wall", "wd_s", "wd_periods", "wd_due", "wd_ms",
+                  "hb_ms", "hb_due", "last_enc", "last_force_mv", "last_echo")
+
+
+def _drive_state(d: CanDrive) -> dict:
+    """A drive's state as _rt.CanEmu takes it (can_emu_py.c's field names)."""
+    st: dict[str, Any] = {name: getattr(d, name) for name in _C_DRIVE_PLAIN}
+    st.update({name: d.counts[name] for name in _C_DRIVE_COUNTS})
+    pend = d.pending
+    st.update(state=STATE_NAMES.index(d.state), cause_active=int(d.cause_active),
+              armed=int(d.armed), pending=int(pend is not None),
+              pend_cw=pend[0] if pend else 0, pend_cmd=pend[1] if pend else 0,
+              pend_tag=pend[2] if pend else 0,
+              last_sw=-1 if d.last_sw is None else d.last_sw)
+    return st
+
+
+def _set_drive_state(d: CanDrive, st: dict) -> None:
+    for name in _C_DRIVE_PLAIN:
+        setattr(d, name, st[name])
+    for name in _C_DRIVE_COUNTS:
+        d.counts[name] = st[name]
+    d.state = STATE_NAMES[st["state"]]
+    d.cause_active, d.armed = bool(st["cause_active"]), bool(st["armed"])
+    d.pending = (st["pend_cw"], st["pend_cmd"], st["pend_tag"]) if st["pending"] else None
+    d.last_sw = None if st["last_sw"] < 0 else st["last_sw"]
 
 
 def _node_ids(spec: int | Sequence[int], n: int) -> list[int]:

@@ -39,7 +39,8 @@ from .. import _rt
 from ..bus.can import protocol as P
 from .plant_drive import DrivenPlant
 
-__all__ = ["DRIVE_COUNTERS", "FAULT", "OE", "QSA", "RTSO", "SO", "SOD", "Drive402", "next_state"]
+__all__ = ["DRIVE_COUNTERS", "FAULT", "OE", "QSA", "RTSO", "SO", "SOD", "STATE_NAMES", "Drive402",
+           "next_state"]
 
 SOD, RTSO, SO, OE, QSA, FAULT = ("switch on disabled", "ready to switch on", "switched on",
                                  "operation enabled", "quick stop active", "fault")
@@ -52,6 +53,7 @@ DRIVE_COUNTERS = ("watchdog_trips", "fault_resets", "fault_resets_refused")
 
 
 _STATE_NAMES = _rt.CIA402_STATES
+STATE_NAMES: tuple[str, ...] = tuple(_STATE_NAMES)   # index: the C state (rt_ext/cia402.h)
 
 
 def next_state(state: str, cw: int) -> str:

@@ -53,6 +53,28 @@ class DrivenPlant:
         self.live: deque | None = None
         self.reset_clock()
 
+    @property
+    def c_plant(self) -> _rt.Plant:
+        """The ``_rt.Plant`` itself, for the C path (``_rt.CanEmu``), which integrates it
+        while it owns the state."""
+        return self._plant
+
+    @property
+    def substep(self) -> float:
+        """h = T / substeps, the wall clock's step."""
+        return self._h
+
+    @property
+    def keeps_history(self) -> bool:
+        return self._keep_history
+
+    def clock_state(self) -> tuple[int, float]:
+        """(sub-steps integrated, wall time integrated up to): the wall clock's state."""
+        return self._sub, self._wall_ref
+
+    def set_clock_state(self, sub: int, wall_ref: float) -> None:
+        self._sub, self._wall_ref = int(sub), float(wall_ref)
+
     def reset_clock(self) -> None:
         self.started = False             # a session is on: cycles move the plant
         self.k = 0                       # index of the next cycle

@@ -15,11 +15,11 @@ The frames never pass through Python: the data connections are the C core's
 (``_rt.VcanHub``, rt_ext/vcan_hub.h), which waits in one epoll and forwards with the GIL
 released, and returns to ``Hub`` only when a listener, handshake or control descriptor is
 ready or a node has gone.  Python keeps the handshake, the control requests and the nodes'
-bookkeeping.  The hub is one thread and never blocks: every send is non-blocking.  A node whose queue is full
-loses that frame, and the loss is counted in its ``dropped``; a node that has gone away is
-removed.  A slow or dead node therefore never delays anyone else.  The queue is the hub-side
-socket's send buffer (``SNDBUF_BYTES``, a few hundred frames), like a CAN_RAW socket's receive
-buffer.
+bookkeeping.  The hub is one thread and never blocks: every send is non-blocking.  A node
+whose queue is full loses that frame, and the loss is counted in its ``dropped``; a node that
+has gone away is removed.  A slow or dead node therefore never delays anyone else.  The queue
+is the hub-side socket's send buffer (``SNDBUF_BYTES``, a few hundred frames), like a CAN_RAW
+socket's receive buffer.
 
 This module must stay quick to import (the stdlib, ``hub_protocol`` and the wire layout of
 ``protocol``, which loads ``_rt``): it is started from a node's constructor.  It holds both

@@ -1,0 +1,123 @@
+/* can_emu.h - the CAN drive emulator's per-frame path in C (hil/can_emulator.py): SYNC ->
+ * plant -> TPDO and RPDO -> command, on a thread that owns the bus fd (the virtual bus's data
+ * socket or a SocketCAN socket: both carry struct can_frame).  _rt.CanEmu (can_emu_py.c) is
+ * its Python face.
+ *
+ * The C twin of DriveEmulator._on_sync, CanDrive.on_rpdo, Drive402 (hil/cia402.py: cycle,
+ * controlword, the watchdog, faults) and DrivenPlant (hil/plant_drive.py), operation for
+ * operation, so a lock-step run integrates to the bit what the Python path and `bilateral
+ * simulate` integrate.  The state machine is cia402.c's and the plant plant_only.c's, the
+ * ones the EtherCAT emulator's drives (ecat_emu_drive.c) use.
+ *
+ * Hand-off: the state below is owned by one side at a time.  Python *engages* the path (it
+ * writes the drives' and the plant's state here, then the thread reads the bus) when no fault
+ * injection, history or live feed needs the Python path; every frame that is not a SYNC or a
+ * drive's RPDO (NMT, SDO, anything else) stops the thread's reading: the frame waits in
+ * `handoff`, Python is told on notify_fd, *disengages* (it takes the state back) and handles
+ * the frame, then engages again.  So frames are handled in the bus's order, by one side.
+ *
+ * Ownership: [init] before the thread starts; [own] by the side that owns the state: the thread
+ * while `engaged` (always under the process lock `busy`), Python while not (it reads a
+ * snapshot under the lock meanwhile); [sup] only by Python; [rt] only by the thread.
+ */
+#ifndef BILATERAL_CAN_EMU_H
+#define BILATERAL_CAN_EMU_H
+
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdint.h>
+
+#include "bilateral_rt.h"
+
+#define BL_CANEMU_MAX_DRIVES (2 * BL_MAX_JOINTS)
+#define BL_CANEMU_BATCH 64 /* frames read per lock hold */
+
+/* the per-node counters the C path keeps, in the order of can_emu_py.c's names */
+enum {
+    BL_CANEMU_C_SYNCS = 0,
+    BL_CANEMU_C_TPDOS_SENT,
+    BL_CANEMU_C_RPDOS_RECEIVED,
+    BL_CANEMU_C_RPDOS_IGNORED,
+    BL_CANEMU_C_RPDO_LENGTH_ERRORS,
+    BL_CANEMU_C_RPDO_COUNTER_ERRORS,
+    BL_CANEMU_C_WATCHDOG_TRIPS,
+    BL_CANEMU_C_EMCYS_SENT,
+    BL_CANEMU_C_HEARTBEATS_SENT,
+    BL_CANEMU_C_FAULT_RESETS,
+    BL_CANEMU_C_FAULT_RESETS_REFUSED,
+    BL_CANEMU_NC
+};
+/* the emulator's own counters */
+enum {
+    BL_CANEMU_E_SYNCS = 0,
+    BL_CANEMU_E_SYNCS_IGNORED,
+    BL_CANEMU_E_SYNC_COUNTER_ERRORS,
+    BL_CANEMU_E_FRAMES_IGNORED,
+    BL_CANEMU_E_SEND_ERRORS,
+    BL_CANEMU_NE
+};
+
+/* One drive node: CanDrive's state, Drive402's included. */
+typedef struct {
+    /* [init] */
+    int node_id, index;
+    uint32_t tpdo_id, rpdo_id, emcy_id, hb_id;
+    /* [own] */
+    int nmt;   /* NMT state (heartbeat byte): only Python changes it */
+    int state; /* bl_cia402_state */
+    int cw, answered, error_code, error_register, cause_active;
+    int32_t command_uv;
+    double output;
+    int pending, pend_cw, pend_tag; /* process data for the next cycle */
+    int32_t pend_cmd;
+    int armed;
+    int64_t pd_k;
+    double pd_wall, wd_s, wd_periods, wd_due; /* seconds of CLOCK_MONOTONIC; inf: none */
+    int wd_ms, hb_ms;
+    double hb_due;
+    int64_t last_enc, last_force_mv, last_echo, last_sw; /* last_sw -1: no TPDO yet */
+    uint64_t counts[BL_CANEMU_NC];
+} bl_can_emu_drive;
+
+typedef struct {
+    /* [init] */
+    int n_drives, n_joints, lockstep, fd;
+    double period, h;     /* s; h = period / substeps */
+    double saturation;    /* NAN: none */
+    bl_plant_only *plant; /* the emulator's _rt.Plant: [own] like the rest */
+    int wake_fd;          /* eventfd [sup] -> [rt]: engaged, or stop */
+    int notify_fd;        /* eventfd [rt] -> [sup]: a frame is handed off */
+    /* [own] */
+    bl_can_emu_drive drive[BL_CANEMU_MAX_DRIVES];
+    double applied[BL_CANEMU_MAX_DRIVES];
+    int started;
+    int64_t k, sub;
+    double wall_ref;
+    uint64_t counts[BL_CANEMU_NE];
+    int64_t work_ns_total, work_ns_max;
+    /* written under the lock: `engaged` by [sup], `handoff` set by [rt] and cleared by [sup] */
+    int engaged, handoff; /* handoff 1: a frame waits in handoff_frame, 2: the bus failed */
+    uint8_t handoff_frame[16];
+    _Atomic int busy; /* the process lock */
+    _Atomic int stop; /* [sup] */
+    pthread_t thread; /* [sup] starts and joins it */
+    int thread_started;
+} bl_can_emu;
+
+/* Not RT-safe: eventfds; 0 or -errno.  The caller fills the [init] fields first. */
+int bl_can_emu_init(bl_can_emu *E);
+void bl_can_emu_close(bl_can_emu *E); /* Not RT-safe; the thread must be stopped. */
+int bl_can_emu_start(bl_can_emu *E);  /* Not RT-safe: the thread; 0 or errno */
+void bl_can_emu_stop(bl_can_emu *E);  /* Not RT-safe: joins it */
+/* The process lock: RT-safe, spins (its holders hold it for one batch of frames). */
+void bl_can_emu_lock(bl_can_emu *E);
+void bl_can_emu_unlock(bl_can_emu *E);
+void bl_can_emu_wake(bl_can_emu *E); /* one write to wake_fd.  RT-safe. */
+/* One frame (the lock held, engaged): 1 handled, 0 handed off (Python's).  RT-safe. */
+int bl_can_emu_frame(bl_can_emu *E, const uint8_t *frame, double now);
+/* The heartbeat and wall-clock watchdog timers due by now (the lock held).  RT-safe. */
+void bl_can_emu_timers(bl_can_emu *E, double now);
+double bl_can_emu_next_due(const bl_can_emu *E); /* the earliest timer, inf: none.  RT-safe. */
+double bl_can_emu_now(void); /* CLOCK_MONOTONIC, s, as Python's time.monotonic().  RT-safe. */
+
+#endif
