@@ -451,11 +451,27 @@ void bl_can_emu_close(bl_can_emu *E)
 
 int bl_can_emu_start(bl_can_emu *E)
 {
+    pthread_attr_t attr;
     int rc;
     if (E->thread_started)
         return 0;
     atomic_store(&E->stop, 0);
-    rc = pthread_create(&E->thread, NULL, thread_main, E);
+    E->priority_ok = 0;
+    pthread_attr_init(&attr);
+    if (E->priority > 0) {
+        struct sched_param sp;
+        memset(&sp, 0, sizeof sp);
+        sp.sched_priority = E->priority;
+        pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
+        pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
+        pthread_attr_setschedparam(&attr, &sp);
+    }
+    rc = pthread_create(&E->thread, &attr, thread_main, E);
+    pthread_attr_destroy(&attr);
+    if (rc == EPERM && E->priority > 0) /* no SCHED_FIFO here: run at normal priority */
+        rc = pthread_create(&E->thread, NULL, thread_main, E);
+    else if (rc == 0 && E->priority > 0)
+        E->priority_ok = 1;
     if (!rc)
         E->thread_started = 1;
     return rc;

@@ -82,6 +82,7 @@ typedef struct {
 typedef struct {
     /* [init] */
     int n_drives, n_joints, lockstep, fd;
+    int priority;         /* SCHED_FIFO priority of the thread, 0: normal scheduling */
     double period, h;     /* s; h = period / substeps */
     double saturation;    /* NAN: none */
     bl_plant_only *plant; /* the emulator's _rt.Plant: [own] like the rest */
@@ -102,13 +103,16 @@ typedef struct {
     _Atomic int stop; /* [sup] */
     pthread_t thread; /* [sup] starts and joins it */
     int thread_started;
+    int priority_ok; /* [sup]: the thread runs at `priority` */
 } bl_can_emu;
 
 /* Not RT-safe: eventfds; 0 or -errno.  The caller fills the [init] fields first. */
 int bl_can_emu_init(bl_can_emu *E);
 void bl_can_emu_close(bl_can_emu *E); /* Not RT-safe; the thread must be stopped. */
-int bl_can_emu_start(bl_can_emu *E);  /* Not RT-safe: the thread; 0 or errno */
-void bl_can_emu_stop(bl_can_emu *E);  /* Not RT-safe: joins it */
+/* Not RT-safe: the thread, at SCHED_FIFO `priority` where permitted (else normal scheduling,
+ * priority_ok 0); 0 or errno. */
+int bl_can_emu_start(bl_can_emu *E);
+void bl_can_emu_stop(bl_can_emu *E); /* Not RT-safe: joins it */
 /* The process lock: RT-safe, spins (its holders hold it for one batch of frames). */
 void bl_can_emu_lock(bl_can_emu *E);
 void bl_can_emu_unlock(bl_can_emu *E);

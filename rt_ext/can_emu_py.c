@@ -198,9 +198,9 @@ fail:
 static int CanEmu_init(CanEmuObject *self, PyObject *args, PyObject *kw)
 {
     static char *kwlist[] = {"plant",  "fd", "nodes",      "n_joints", "lockstep",
-                             "period", "h",  "saturation", NULL};
+                             "period", "h",  "saturation", "priority", NULL};
     PyObject *plant, *nodes, *sat;
-    int fd, n_joints, lockstep, rc;
+    int fd, n_joints, lockstep, rc, priority = 0;
     double period, h;
     Py_ssize_t n, i;
     bl_can_emu *E;
@@ -208,8 +208,8 @@ static int CanEmu_init(CanEmuObject *self, PyObject *args, PyObject *kw)
         PyErr_SetString(PyExc_RuntimeError, "CanEmu is initialised already");
         return -1;
     }
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "O!iOipddO", kwlist, &PlantType, &plant, &fd, &nodes,
-                                     &n_joints, &lockstep, &period, &h, &sat))
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "O!iOipddO|i", kwlist, &PlantType, &plant, &fd,
+                                     &nodes, &n_joints, &lockstep, &period, &h, &sat, &priority))
         return -1;
     if (!((PlantObject *)plant)->ready) {
         PyErr_SetString(PyExc_ValueError, "CanEmu: the Plant is not initialised");
@@ -231,6 +231,7 @@ static int CanEmu_init(CanEmuObject *self, PyObject *args, PyObject *kw)
     E->n_joints = n_joints;
     E->lockstep = lockstep;
     E->fd = fd;
+    E->priority = priority < 0 ? 0 : (priority > 99 ? 99 : priority);
     E->period = period;
     E->h = h;
     E->saturation = sat == Py_None ? NAN : PyFloat_AsDouble(sat);
@@ -295,7 +296,7 @@ static PyObject *CanEmu_start(CanEmuObject *self, PyObject *unused)
         errno = rc;
         return PyErr_SetFromErrno(PyExc_OSError);
     }
-    Py_RETURN_NONE;
+    return PyBool_FromLong(self->emu->priority_ok);
 }
 
 static PyObject *CanEmu_stop(CanEmuObject *self, PyObject *unused)
@@ -476,7 +477,8 @@ static PyObject *CanEmu_notify(CanEmuObject *self, PyObject *unused)
 }
 
 static PyMethodDef CanEmu_methods[] = {
-    {"start", (PyCFunction)CanEmu_start, METH_NOARGS, "start the thread (disengaged)"},
+    {"start", (PyCFunction)CanEmu_start, METH_NOARGS,
+     "start the thread (disengaged) -> it runs at SCHED_FIFO `priority`"},
     {"stop", (PyCFunction)CanEmu_stop, METH_NOARGS, "stop and join the thread"},
     {"engage", (PyCFunction)CanEmu_engage, METH_VARARGS,
      "engage(emu, drives): the state into C; the thread reads the bus"},

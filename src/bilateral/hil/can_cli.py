@@ -24,6 +24,7 @@ from .control import ControlServer
 __all__ = ["build_parser", "main"]
 
 BUSES = ("can", "ethercat")
+DEFAULT_PRIORITY = 80   # the C path thread's SCHED_FIFO priority (ecat_emulator's default too)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-ms", type=int, metavar="MS",
                    help="heartbeat producer time at power-on (object 0x1017; 0 = off; default: "
                         "can.heartbeat_ms, 100)")
+    p.add_argument("--priority", type=int, default=DEFAULT_PRIORITY, metavar="N",
+                   help="SCHED_FIFO priority of the thread that answers SYNC and RPDOs, 0 for "
+                        f"normal scheduling (default {DEFAULT_PRIORITY}, as the EtherCAT "
+                        "emulator's frame thread: below the loop's 90; normal scheduling where "
+                        "SCHED_FIFO is not permitted)")
     p.add_argument("--control", metavar="PATH",
                    help="Unix socket taking fault-injection JSON lines")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -138,7 +144,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     server = None
     try:
         emu = DriveEmulator(cfg, bus, m, s, lockstep=args.lockstep,
-                            watchdog_ms=watchdog_ms, heartbeat_ms=heartbeat_ms)
+                            watchdog_ms=watchdog_ms, heartbeat_ms=heartbeat_ms,
+                            priority=args.priority)
         if feed is not None:
             feed.start(can_source(cfg, emu.plant))
         try:

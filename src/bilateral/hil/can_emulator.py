@@ -81,12 +81,15 @@ class DriveEmulator:
     ``_rt.Plant.sense`` gives them) in :attr:`history` for tests; 0 keeps none.
     ``c_path``: on a bus with a frame fd (the bilateral virtual bus, SocketCAN), SYNC and the
     RPDOs are handled by the C path (``_rt.CanEmu``, rt_ext/can_emu.h) whenever no injection,
-    history or live feed needs this module's; False keeps every frame here (the reference)."""
+    history or live feed needs this module's; False keeps every frame here (the reference).
+    ``priority``: the C path thread's SCHED_FIFO priority (0: normal scheduling, also where
+    SCHED_FIFO is not permitted)."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, master_nodes: int | Sequence[int],
                  slave_nodes: int | Sequence[int], lockstep: bool = True, watchdog_ms: int = 50,
                  heartbeat_ms: int = 100, faults: Iterable[dict] | None = None,
-                 history: int = 0, eds: str | os.PathLike = EDS_PATH, c_path: bool = True):
+                 history: int = 0, eds: str | os.PathLike = EDS_PATH, c_path: bool = True,
+                 priority: int = 0):
         n = cfg.joints
         masters, slaves = _node_ids(master_nodes, n), _node_ids(slave_nodes, n)
         ids = masters + slaves
@@ -130,6 +133,8 @@ class DriveEmulator:
         self._work_ns_total = 0
         self._work_ns_max = 0
         self._want_c = bool(c_path)
+        self.priority = int(priority)
+        self.priority_ok = False          # the C path thread got its SCHED_FIFO priority
         self._fast: Any = None            # the _rt.CanEmu while run() runs on a frame fd
         self._c_failed = False            # the bus failed under the C path: Python's from now
         for f in faults or ():
@@ -148,7 +153,7 @@ class DriveEmulator:
         recv, monotonic = self.bus.recv, time.monotonic
         try:
             if fast is not None:
-                fast.start()
+                self.priority_ok = fast.start()
                 with self._lock:
                     self._try_engage()
             while not self._stop.is_set():
@@ -332,7 +337,7 @@ class DriveEmulator:
             return None
         nodes = [(d.node_id, d.index) for d in self.drives]
         return _rt.CanEmu(self.plant.c_plant, fd, nodes, self.cfg.joints, self.lockstep,
-                          self.period, self.plant.substep, self.saturation)
+                          self.period, self.plant.substep, self.saturation, self.priority)
 
     def _c_path_ok(self) -> bool:
         """No injection, history or live feed needs the Python path."""
