@@ -589,3 +589,40 @@ def test_eds_has_modes_of_operation_display_and_the_emulator_answers_it(channel,
         assert node.sdo[0x6061].raw == -1 == node.sdo[0x6060].raw
     finally:
         net.disconnect()
+
+
+def _wait_engaged(emu, want: bool) -> bool:
+    """The emulator's C path engaged (or not) once it has caught up with the bus."""
+    end = time.monotonic() + 10.0
+    while emu._fast is not None and emu._fast.engaged() != want and time.monotonic() < end:
+        time.sleep(0.01)
+    return emu._fast is not None and emu._fast.engaged()
+
+
+def test_an_injection_hands_the_drives_to_the_python_path_and_back_once_it_is_over(
+        channel, drives, controller):
+    """C path -> Python path (an injection is in force) -> C path (it has run out): every SYNC
+    is counted once and answered on the path that had the state, and the drops land on the
+    very TPDOs after the injection."""
+    cfg = rig(channel, "can.tpdo_missing_limit=50")
+    d = drives(cfg)
+    c = controller(cfg)
+    c.run(200)
+    assert _wait_engaged(d.emu, True)
+    syncs0, sent0 = d.emu.totals()["syncs"], d.emu.counters()[S]["tpdos_sent"]
+    rx0 = c.loop.can_stats()["frames_rx"]
+    d.emu.drop_tpdos(S, 3)
+    assert not d.emu._fast.engaged()          # at once: the injection is in force
+    c.run(100)
+    assert _wait_engaged(d.emu, True)         # the three drops are over: back in C
+    t1, n1 = d.emu.totals(), d.emu.counters()[S]
+    rx1 = c.loop.can_stats()["frames_rx"]
+    assert t1["syncs"] - syncs0 == 100
+    assert n1["tpdos_dropped"] == 3 and n1["tpdos_sent"] - sent0 == 97
+    assert rx1 - rx0 == 2 * 100 - 3            # what the controller received says the same
+    c.run(100)
+    t2, n2 = d.emu.totals(), d.emu.counters()[S]
+    assert t2["syncs"] - t1["syncs"] == 100
+    assert n2["tpdos_sent"] - n1["tpdos_sent"] == 100 and n2["tpdos_dropped"] == 3
+    assert c.loop.can_stats()["frames_rx"] - rx1 == 2 * 100
+    assert t2["sync_counter_errors"] == 0 and n2["rpdo_counter_errors"] == 0
