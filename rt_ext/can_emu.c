@@ -14,6 +14,7 @@
 #include <unistd.h>
 
 #include "can_emu.h"
+#include "can_emu_drive.h"
 #include "cia402.h"
 
 /* protocol.py's values */
@@ -26,8 +27,6 @@
 #define ENC_MASK 0xFFFFFFu
 #define EMCY_PDO_LENGTH 0x8210
 #define EMCY_RPDO_TIMEOUT 0x8250
-#define ERR_REG_GENERIC 0x01
-#define ERR_REG_COMMUNICATION 0x10
 #define WALL_CHUNK 10000000
 
 double bl_can_emu_now(void)
@@ -123,53 +122,24 @@ static void emergency(bl_can_emu *E, bl_can_emu_drive *d, int code)
         return; /* never silent here: a silenced drive keeps the Python path */
     memset(data, 0, sizeof data);
     put16(data, (uint32_t)code);
-    data[2] = (uint8_t)d->error_register;
+    data[2] = d->error_register;
     send_frame(E, d->emcy_id, data, 8);
     d->counts[BL_CANEMU_C_EMCYS_SENT]++;
 }
 
-/* `between`: the change happens between cycles at now, and the plant is told. */
+/* The output (the shared model's); `between`: the change happens between cycles at now, and
+ * the plant is told. */
 static void update_output(bl_can_emu *E, bl_can_emu_drive *d, int between, double now)
 {
-    double u = 0.0;
-    if (d->state == BL_402_OE) {
-        double s = E->saturation;
-        u = (double)d->command_uv / BL_WIRE_COMMAND_STEPS_PER_V;
-        if (!isnan(s))
-            u = u > s ? s : (u < -s ? -s : u);
-    }
-    d->output = u;
+    double u = bl_402_update_output(&d->core, E->saturation);
     if (between)
         output_changed(E, d->index, u, now);
 }
 
-static void fault(bl_can_emu *E, bl_can_emu_drive *d, int code, int bits, int between, double now)
-{
-    d->state = BL_402_FAULT;
-    d->error_code = code;
-    d->error_register |= ERR_REG_GENERIC | bits;
-    d->command_uv = 0;
-    update_output(E, d, between, now);
-    emergency(E, d, code);
-}
-
 static void controlword(bl_can_emu *E, bl_can_emu_drive *d, int cw, double now, int at_sync)
 {
-    int rising = (cw & BL_402_CW_FAULT_RESET) && !(d->cw & BL_402_CW_FAULT_RESET);
-    d->cw = cw;
-    if (d->state == BL_402_FAULT) {
-        if (rising && d->cause_active) {
-            d->counts[BL_CANEMU_C_FAULT_RESETS_REFUSED]++;
-        } else if (rising) {
-            d->counts[BL_CANEMU_C_FAULT_RESETS]++;
-            d->state = BL_402_SOD;
-            d->error_code = 0;
-            d->error_register = 0;
-            emergency(E, d, 0x0000);
-        }
-    } else {
-        d->state = bl_cia402_next(d->state, (uint16_t)cw);
-    }
+    if (bl_402_controlword(&d->core, (uint16_t)cw))
+        emergency(E, d, 0x0000);
     if (!at_sync)
         update_output(E, d, 1, now);
 }
@@ -183,10 +153,11 @@ static void disarm(bl_can_emu_drive *d)
 static void watchdog_trip(bl_can_emu *E, bl_can_emu_drive *d, double now)
 {
     disarm(d);
-    if (d->state != BL_402_OE)
-        return; /* its output is zero already: the next process data re-arms it */
-    d->counts[BL_CANEMU_C_WATCHDOG_TRIPS]++;
-    fault(E, d, EMCY_RPDO_TIMEOUT, ERR_REG_COMMUNICATION, !E->lockstep, now);
+    /* not in operation enabled: its output is zero already, the next process data re-arms */
+    if (bl_402_watchdog_trip(&d->core, EMCY_RPDO_TIMEOUT)) {
+        update_output(E, d, !E->lockstep, now);
+        emergency(E, d, EMCY_RPDO_TIMEOUT);
+    }
 }
 
 static void drive_cycle(bl_can_emu *E, bl_can_emu_drive *d, int64_t k, double now)

@@ -6,8 +6,9 @@
  * The C twin of DriveEmulator._on_sync, CanDrive.on_rpdo, Drive402 (hil/cia402.py: cycle,
  * controlword, the watchdog, faults) and DrivenPlant (hil/plant_drive.py), operation for
  * operation, so a lock-step run integrates to the bit what the Python path and `bilateral
- * simulate` integrate.  The state machine is cia402.c's and the plant plant_only.c's, the
- * ones the EtherCAT emulator's drives (ecat_emu_drive.c) use.
+ * simulate` integrate.  The drive model proper is can_emu_drive.c's, the state machine
+ * cia402.c's and the plant plant_only.c's: the ones the EtherCAT emulator's drives
+ * (ecat_emu_drive.c) use.
  *
  * Hand-off: the state below is owned by one side at a time.  Python *engages* the path (it
  * writes the drives' and the plant's state here, then the thread reads the bus) when no fault
@@ -28,6 +29,7 @@
 #include <stdint.h>
 
 #include "bilateral_rt.h"
+#include "can_emu_drive.h"
 
 #define BL_CANEMU_MAX_DRIVES (2 * BL_MAX_JOINTS)
 #define BL_CANEMU_BATCH 64 /* frames read per lock hold */
@@ -40,12 +42,9 @@ enum {
     BL_CANEMU_C_RPDOS_IGNORED,
     BL_CANEMU_C_RPDO_LENGTH_ERRORS,
     BL_CANEMU_C_RPDO_COUNTER_ERRORS,
-    BL_CANEMU_C_WATCHDOG_TRIPS,
     BL_CANEMU_C_EMCYS_SENT,
     BL_CANEMU_C_HEARTBEATS_SENT,
-    BL_CANEMU_C_FAULT_RESETS,
-    BL_CANEMU_C_FAULT_RESETS_REFUSED,
-    BL_CANEMU_NC
+    BL_CANEMU_NC /* watchdog_trips, fault_resets, fault_resets_refused: the shared model's */
 };
 /* the emulator's own counters */
 enum {
@@ -57,17 +56,20 @@ enum {
     BL_CANEMU_NE
 };
 
-/* One drive node: CanDrive's state, Drive402's included. */
+/* One drive node: CanDrive's state, Drive402's included ([init] and [own]). */
 typedef struct {
     /* [init] */
     int node_id, index;
     uint32_t tpdo_id, rpdo_id, emcy_id, hb_id;
     /* [own] */
-    int nmt;   /* NMT state (heartbeat byte): only Python changes it */
-    int state; /* bl_cia402_state */
-    int cw, answered, error_code, error_register, cause_active;
-    int32_t command_uv;
-    double output;
+    int nmt; /* NMT state (heartbeat byte): only Python changes it */
+    union {  /* the drive model the EtherCAT emulator's drives share (can_emu_drive.h) */
+        struct {
+            BL_402_DRIVE_FIELDS
+        };
+        bl_402_drive core;
+    };
+    int answered;
     int pending, pend_cw, pend_tag; /* process data for the next cycle */
     int32_t pend_cmd;
     int armed;

@@ -25,7 +25,7 @@ typedef struct {
     PyObject *plant; /* the _rt.Plant it integrates */
 } CanEmuObject;
 
-enum { F_INT, F_I32, F_I64, F_DBL };
+enum { F_INT, F_I32, F_I64, F_DBL, F_U8, F_U16, F_U64 };
 typedef struct {
     const char *name;
     size_t off;
@@ -36,16 +36,36 @@ typedef struct {
     {                                                                                              \
 #n, offsetof(bl_can_emu_drive, n), k                                                       \
     }
-static const field drive_fields[] = {
-    DF(nmt, F_INT),          DF(state, F_INT),      DF(cw, F_INT),
-    DF(answered, F_INT),     DF(error_code, F_INT), DF(error_register, F_INT),
-    DF(cause_active, F_INT), DF(command_uv, F_I32), DF(output, F_DBL),
-    DF(pending, F_INT),      DF(pend_cw, F_INT),    DF(pend_tag, F_INT),
-    DF(pend_cmd, F_I32),     DF(armed, F_INT),      DF(pd_k, F_I64),
-    DF(pd_wall, F_DBL),      DF(wd_s, F_DBL),       DF(wd_periods, F_DBL),
-    DF(wd_due, F_DBL),       DF(wd_ms, F_INT),      DF(hb_ms, F_INT),
-    DF(hb_due, F_DBL),       DF(last_enc, F_I64),   DF(last_force_mv, F_I64),
-    DF(last_echo, F_I64),    DF(last_sw, F_I64),    {NULL, 0, 0}};
+static const field drive_fields[] = {DF(nmt, F_INT),
+                                     DF(state, F_INT),
+                                     DF(cw, F_U16),
+                                     DF(answered, F_INT),
+                                     DF(error_code, F_U16),
+                                     DF(error_register, F_U8),
+                                     DF(cause_active, F_INT),
+                                     DF(command_uv, F_I32),
+                                     DF(output, F_DBL),
+                                     DF(pending, F_INT),
+                                     DF(pend_cw, F_INT),
+                                     DF(pend_tag, F_INT),
+                                     DF(pend_cmd, F_I32),
+                                     DF(armed, F_INT),
+                                     DF(pd_k, F_I64),
+                                     DF(pd_wall, F_DBL),
+                                     DF(wd_s, F_DBL),
+                                     DF(wd_periods, F_DBL),
+                                     DF(wd_due, F_DBL),
+                                     DF(wd_ms, F_INT),
+                                     DF(hb_ms, F_INT),
+                                     DF(hb_due, F_DBL),
+                                     DF(last_enc, F_I64),
+                                     DF(last_force_mv, F_I64),
+                                     DF(last_echo, F_I64),
+                                     DF(last_sw, F_I64),
+                                     DF(watchdog_trips, F_U64),
+                                     DF(fault_resets, F_U64),
+                                     DF(fault_resets_refused, F_U64),
+                                     {NULL, 0, 0}};
 #define EF(n, k)                                                                                   \
     {                                                                                              \
 #n, offsetof(bl_can_emu, n), k                                                             \
@@ -55,10 +75,9 @@ static const field emu_fields[] = {
     EF(work_ns_total, F_I64), EF(work_ns_max, F_I64), {NULL, 0, 0}};
 /* the counters' names, in the order of can_emu.h's enums (the Python counters' names) */
 static const char *const drive_counts[BL_CANEMU_NC] = {
-    "syncs",          "tpdos_sent",          "rpdos_received",
-    "rpdos_ignored",  "rpdo_length_errors",  "rpdo_counter_errors",
-    "watchdog_trips", "emcys_sent",          "heartbeats_sent",
-    "fault_resets",   "fault_resets_refused"};
+    "syncs",         "tpdos_sent",         "rpdos_received",
+    "rpdos_ignored", "rpdo_length_errors", "rpdo_counter_errors",
+    "emcys_sent",    "heartbeats_sent"};
 static const char *const emu_counts[BL_CANEMU_NE] = {
     "syncs", "syncs_ignored", "sync_counter_errors", "frames_ignored", "send_errors"};
 
@@ -84,6 +103,12 @@ static int put_fields(PyObject *d, const void *base, const field *fs)
             v = PyLong_FromLong(*(const int32_t *)p);
         else if (fs->kind == F_I64)
             v = PyLong_FromLongLong(*(const int64_t *)p);
+        else if (fs->kind == F_U8)
+            v = PyLong_FromLong(*(const uint8_t *)p);
+        else if (fs->kind == F_U16)
+            v = PyLong_FromLong(*(const uint16_t *)p);
+        else if (fs->kind == F_U64)
+            v = PyLong_FromUnsignedLongLong(*(const uint64_t *)p);
         else
             v = PyFloat_FromDouble(*(const double *)p);
         if (!v || PyDict_SetItemString(d, fs->name, v) < 0) {
@@ -129,11 +154,25 @@ static int get_fields(PyObject *d, void *base, const field *fs)
             if (x == -1.0 && PyErr_Occurred())
                 return -1;
             *(double *)p = x;
+        } else if (fs->kind == F_U64) {
+            unsigned long long x = PyLong_AsUnsignedLongLong(v);
+            if (x == (unsigned long long)-1 && PyErr_Occurred())
+                return -1;
+            *(uint64_t *)p = x;
         } else {
             long long x = PyLong_AsLongLong(v);
             if (x == -1 && PyErr_Occurred())
                 return -1;
-            if (fs->kind == F_I64)
+            if ((fs->kind == F_U8 && (x < 0 || x > 0xFF)) ||
+                (fs->kind == F_U16 && (x < 0 || x > 0xFFFF))) {
+                PyErr_Format(PyExc_OverflowError, "CanEmu state: %s out of range", fs->name);
+                return -1;
+            }
+            if (fs->kind == F_U8)
+                *(uint8_t *)p = (uint8_t)x;
+            else if (fs->kind == F_U16)
+                *(uint16_t *)p = (uint16_t)x;
+            else if (fs->kind == F_I64)
                 *(int64_t *)p = x;
             else if (fs->kind == F_I32)
                 *(int32_t *)p = (int32_t)x;

@@ -27,6 +27,7 @@
 #include <stdint.h>
 
 #include "bilateral_rt.h"
+#include "can_emu_drive.h"
 #include "ecat_esc.h"
 #include "rt.h"
 
@@ -62,14 +63,16 @@ typedef struct {
     uint8_t data[8];
 } bl_emu_cmd;
 
-/* One drive's CiA 402 model ([rt]); the C twin of hil/cia402.py's Drive402. */
+/* One drive's CiA 402 model ([rt]); the C twin of hil/cia402.py's Drive402.  The model
+ * proper (state, controlword, command, output, error, the fault counters) is the one the CAN
+ * emulator's C drives share (can_emu_drive.h); the rest is EtherCAT's timing. */
 typedef struct {
-    int state;
-    uint16_t cw;
-    int32_t command_uv;
-    double output;
-    uint16_t error_code;
-    uint8_t error_register;
+    union {
+        struct {
+            BL_402_DRIVE_FIELDS
+        };
+        bl_402_drive core;
+    };
     int pending; /* an RxPDO for the next cycle */
     uint16_t pend_cw;
     int32_t pend_cmd;
@@ -78,10 +81,9 @@ typedef struct {
     int64_t pd_ns; /* ... and its time */
     int wd_ms, power_on_wd_ms;
     double wd_periods;
-    int cause_active; /* a fault whose cause persists: a fault reset is refused */
-    uint32_t enc;     /* the last sensed readings, in the TxPDO */
+    uint32_t enc; /* the last sensed readings, in the TxPDO */
     int16_t force_mv;
-    uint64_t watchdog_trips, fault_resets, fault_resets_refused, cycles;
+    uint64_t cycles;
 } bl_emu_drive;
 
 /* What Python reads of one slave: a seqlock snapshot, as rt.h's mailbox ([pub]). */

@@ -1,7 +1,8 @@
 /* ecat_emu_drive.c - the drives of an emulated EtherCAT segment and the plant behind them:
  * the C twin of hil/cia402.py (Drive402) and hil/plant_drive.py (DrivenPlant), operation for
  * operation, so a lock-step run over EtherCAT integrates what one over CAN and `bilateral
- * simulate` integrate.  The state machine is cia402.c's, the one the CAN emulator shares.
+ * simulate` integrate.  The drive model proper is can_emu_drive.c's and the state machine
+ * cia402.c's, the ones the CAN emulator's C path (can_emu.c) uses.
  * [rt], RT-safe, all of it (the plant's wall-clock catch-up is proportional to the time that
  * passed, as DrivenPlant's).
  */
@@ -12,9 +13,6 @@
 #include "ecat_emu.h"
 #include "ecat_pdo.h"
 
-#define ERR_REG_GENERIC 0x01
-#define ERR_REG_CURRENT 0x02
-#define ERR_REG_COMMUNICATION 0x10
 #define WALL_CHUNK 10000000 /* sub-steps per C call when the wall clock has run far ahead */
 
 static void update_output(bl_ecat_emu *E, int i, int64_t now_ns, int between);
@@ -99,64 +97,39 @@ static void emergency(bl_ecat_emu *E, int i, uint16_t code)
     bl_ecat_emu_notify(E);
 }
 
-/* The output from the state and the command; `between`: the change happens between cycles
- * and the plant is told. */
+/* The output from the state and the command (the shared model's); `between`: the change
+ * happens between cycles and the plant is told. */
 static void update_output(bl_ecat_emu *E, int i, int64_t now_ns, int between)
 {
-    bl_emu_drive *d = &E->drive[i];
-    double u = 0.0;
-    if (d->state == BL_402_OE) {
-        double s = E->plant.p.ctl.u_max;
-        u = d->command_uv / BL_WIRE_COMMAND_STEPS_PER_V;
-        if (s > 0)
-            u = u > s ? s : (u < -s ? -s : u);
-    }
-    d->output = u;
+    double s = E->plant.p.ctl.u_max;
+    double u = bl_402_update_output(&E->drive[i].core, s > 0 ? s : NAN);
     if (between)
         output_changed(E, i, u, now_ns);
 }
 
 static void fault(bl_ecat_emu *E, int i, uint16_t code, uint8_t bits, int64_t now_ns, int between)
 {
-    bl_emu_drive *d = &E->drive[i];
-    d->state = BL_402_FAULT;
-    d->error_code = code;
-    d->error_register |= (uint8_t)(ERR_REG_GENERIC | bits);
-    d->command_uv = 0;
+    bl_402_fault(&E->drive[i].core, code, bits);
     update_output(E, i, now_ns, between);
     emergency(E, i, code);
 }
 
 static void controlword(bl_ecat_emu *E, int i, uint16_t cw, int64_t now_ns, int at_sync)
 {
-    bl_emu_drive *d = &E->drive[i];
-    int rising = (cw & BL_402_CW_FAULT_RESET) && !(d->cw & BL_402_CW_FAULT_RESET);
-    d->cw = cw;
-    if (d->state == BL_402_FAULT) {
-        if (rising && d->cause_active) {
-            d->fault_resets_refused++;
-        } else if (rising) {
-            d->fault_resets++;
-            d->state = BL_402_SOD;
-            d->error_code = 0;
-            d->error_register = 0;
-            emergency(E, i, 0x0000);
-        }
-    } else {
-        d->state = bl_cia402_next(d->state, cw);
-    }
+    if (bl_402_controlword(&E->drive[i].core, cw))
+        emergency(E, i, 0x0000);
     if (!at_sync)
         update_output(E, i, now_ns, 1);
 }
 
 static void watchdog_trip(bl_ecat_emu *E, int i, int64_t now_ns)
 {
-    bl_emu_drive *d = &E->drive[i];
-    d->armed = 0;
-    if (d->state != BL_402_OE)
-        return; /* its output is zero already: the next process data re-arms it */
-    d->watchdog_trips++;
-    fault(E, i, BL_EMU_WATCHDOG_ERROR, ERR_REG_COMMUNICATION, now_ns, !E->lockstep);
+    E->drive[i].armed = 0;
+    /* not in operation enabled: its output is zero already, the next process data re-arms */
+    if (bl_402_watchdog_trip(&E->drive[i].core, BL_EMU_WATCHDOG_ERROR)) {
+        update_output(E, i, now_ns, !E->lockstep);
+        emergency(E, i, BL_EMU_WATCHDOG_ERROR);
+    }
 }
 
 void bl_emu_drive_receive(bl_ecat_emu *E, int i, uint16_t cw, int32_t cmd, int64_t now_ns)
@@ -207,7 +180,7 @@ void bl_emu_drive_set(bl_ecat_emu *E, int i, int key, int64_t value, int64_t now
     case BL_EMU_KEY_OVERCURRENT:
         if (value) {
             d->cause_active = value == 2;
-            fault(E, i, BL_EMU_OVERCURRENT_ERROR, ERR_REG_CURRENT, now_ns, 1);
+            fault(E, i, BL_EMU_OVERCURRENT_ERROR, BL_402_ERR_REG_CURRENT, now_ns, 1);
         } else {
             d->cause_active = 0;
         }
