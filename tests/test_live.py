@@ -486,9 +486,10 @@ def test_a_stuck_client_loses_its_own_messages_and_nothing_else(tmp_path):
     and never lose the heartbeat (a drain held by the client would); the stuck client got
     fewer messages than were published.  The overruns of both are printed (bench/bench_live.py
     measures them against their noise): timing never decides a test here."""
-    # three joints: 7 MB of messages in the 10 s, more than the server's socket buffer (4 MB
-    # here) can hold for a client that reads nothing
-    sets = ["period=0.001", "joints=3", "live.rate=1000", "live.backlog=64"]
+    # six joints: about 14 MB of messages in the 10 s at full rate, so even the fraction a
+    # loaded machine's budget lets out (the view skips what it has no time for) is more than
+    # the server's socket buffer (4 MB here) can hold for a client that reads nothing
+    sets = ["period=0.001", "joints=6", "live.rate=1000", "live.backlog=64"]
     (tmp_path / "a").mkdir()
     base = live_run(tmp_path / "a", lambda s: None, sets=sets, duration=10.0)
     seen: dict = {}
@@ -511,7 +512,6 @@ def test_a_stuck_client_loses_its_own_messages_and_nothing_else(tmp_path):
         np.testing.assert_array_equal(col(t.rows, "k"), np.arange(len(t.rows)))
     assert len(base[2].rows) == len(stuck[2].rows)
     published = stuck[0].live_published     # per topic
-    assert published >= 9_000
     assert got < published, (got, published)
     print(f"overruns without a client {base[2].summary['loop']['overruns']}, with a stuck one "
           f"{stuck[2].summary['loop']['overruns']}; the stuck client got {got} of {published}")

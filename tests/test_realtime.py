@@ -330,7 +330,7 @@ def test_ctl_status_set_and_refusal(tmp_path):
         assert r.returncode != 0 and "can change while running" in r.stderr
     finally:
         p.send_signal(signal.SIGINT)
-        assert p.wait(timeout=20) == 0
+        assert p.wait(timeout=20) == 0, p.stderr.read()
     t = read_trace(out)
     kp_events = [e for e in t.events if "set controller.kp=6" in e["message"]]
     assert kp_events

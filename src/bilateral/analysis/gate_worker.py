@@ -5,9 +5,9 @@ The value of `ctl set KEY=VALUE` comes from any local client of the control sock
 it (YAML) and gating the result (eigenvalue scans) cost time and memory that depend on it, and
 the daemon's memory is mlocked and its drain thread beats the loop's heartbeat.  So the daemon
 runs neither: `check` starts ``python -m bilateral.analysis.gate_worker``, which limits its
-own address space (RLIMIT_AS) and priority before it reads anything, and kills it at the
-timeout.  A value
-that blows the budget costs the worker, never the run.
+own address space (RLIMIT_AS), CPU time (RLIMIT_CPU) and priority before it reads anything;
+`check` kills it at a wall-clock backstop.  A value that blows the budget costs the worker,
+never the run.
 
 Protocol: one JSON object on stdin, ``{"config": Config.to_dict(), "source": str,
 "key": str, "value": str}``; one JSON object on stdout: ``{"ok": true, "controller": {kp, kv,
@@ -20,11 +20,17 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 
 MEMORY_LIMIT = 1 << 30     # bytes of address space for the worker (numpy and scipy take ~250 MB)
+# The budget is CPU time (RLIMIT_CPU, set by the worker itself): a value that costs too much
+# is refused for what it costs, not for how loaded the machine is.  The worker runs at nice
+# 10, so on a busy machine its wall time can be many times its CPU time; the wall-clock
+# limit only backstops a worker that is stuck without spending CPU.
 TIME_LIMIT_S = 10.0
+WALL_LIMIT_S = 120.0
 MAX_INPUT = 4 << 20
 MAX_OUTPUT = 1 << 20
 LIVE = ("kp", "kv", "kd", "pe")
@@ -37,7 +43,7 @@ def _key(key: str) -> str:
 
 
 def check(cfg, key: str, value: str, timeout: float = TIME_LIMIT_S,
-          memory: int = MEMORY_LIMIT) -> dict:
+          memory: int = MEMORY_LIMIT, wall: float = WALL_LIMIT_S) -> dict:
     """Gate ``cfg`` with ``key=value`` in a worker; the reply as described above."""
     payload = json.dumps({"config": cfg.to_dict(), "source": cfg.source, "key": key,
                           "value": value}, allow_nan=True).encode()
@@ -54,20 +60,24 @@ def check(cfg, key: str, value: str, timeout: float = TIME_LIMIT_S,
         # no preexec_fn: subprocess can then vfork, which does not copy the daemon's (mlocked)
         # page tables; the worker sets its own limits first thing
         proc = subprocess.Popen([sys.executable, "-m", "bilateral.analysis.gate_worker",
-                                 "--memory", str(int(memory))],
+                                 "--memory", str(int(memory)), "--cpu", repr(float(timeout))],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, env=env, close_fds=True)
     except OSError as e:
         return {"ok": False, "reason": "failed",
                 "error": f"{LABEL}: cannot start the gate worker: {e.strerror or e}"}
     try:
-        out, err = proc.communicate(payload, timeout=timeout)
+        out, err = proc.communicate(payload, timeout=wall)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.communicate()
         return {"ok": False, "reason": "failed",
-                "error": f"{LABEL}: {_key(key)}: checking the value took over {timeout:g} s; "
+                "error": f"{LABEL}: {_key(key)}: checking the value took over {wall:g} s; "
                          "not applied"}
+    if proc.returncode in (-signal.SIGXCPU, -signal.SIGKILL):
+        return {"ok": False, "reason": "failed",
+                "error": f"{LABEL}: {_key(key)}: checking the value took over {timeout:g} s "
+                         "of CPU; not applied"}
     if proc.returncode == 0 and len(out) <= MAX_OUTPUT:
         try:
             reply = json.loads(out.decode())
@@ -129,9 +139,13 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m bilateral.analysis.gate_worker")
     p.add_argument("--memory", type=int, default=MEMORY_LIMIT)
+    p.add_argument("--cpu", type=float, default=TIME_LIMIT_S)
     args = p.parse_args(argv)
-    # limits before reading the request: everything after is within the budget
+    # limits before reading the request: everything after is within the budget (the CPU
+    # limit counts the start-up too; SIGXCPU at the soft limit, SIGKILL a second later)
     resource.setrlimit(resource.RLIMIT_AS, (args.memory, args.memory))
+    cpu = max(1, math.ceil(args.cpu))
+    resource.setrlimit(resource.RLIMIT_CPU, (cpu, cpu + 1))
     try:
         os.nice(10)      # below the daemon's drain thread, which beats the heartbeat
     except OSError:

@@ -40,7 +40,7 @@ def cmd_ctl(args) -> int:
         return EXIT_BAD_INPUT
     timeout = args.timeout
     if timeout is None:   # a set waits for the gate worker, which has a budget of its own
-        timeout = ctl_client.DEFAULT_TIMEOUT_S + (gate_worker.TIME_LIMIT_S + 5.0
+        timeout = ctl_client.DEFAULT_TIMEOUT_S + (gate_worker.WALL_LIMIT_S + 5.0
                                                   if args.action == "set" else 0.0)
     if not (timeout > 0 and timeout < 1e6):
         say("ctl", f"--timeout must be > 0 s, got {timeout:g}")
