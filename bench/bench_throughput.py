@@ -13,7 +13,8 @@ trace writer against the Python reference and against zstd on the same bytes, an
 - trace writing: 600 000 rows of that run through TraceWriter with the C encoder (chunks
   compressed in line, and on 2 worker threads as `simulate` does, zstd and lz4), with the
   numpy reference, and zstd level 1 (the writer's) and lz4 compressing the very message
-  bytes alone, one thread: the physical limit of a trace written with one core.
+  bytes alone, one thread: the physical limit of a trace written with one core; CRC-32 of
+  them with zlib and zlib-ng.
 - noise: normal draws a second, the ziggurat (_rt.gauss) against numpy's Generator; and the
   loop's cost of its noise (paper-experiment at its 3 ms with and without
   sensors.force.noise_std).
@@ -30,10 +31,12 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 
 import lz4.frame
 import numpy as np
 import zstandard
+from zlib_ng import zlib_ng
 
 from bilateral import _rt, config, record, sim
 from bilateral.trace import TraceWriter
@@ -101,7 +104,7 @@ def main() -> None:
     r: dict[str, list[float]] = {k: [] for k in (
         "loop_exp", "loop_sim", "loop_noisy", "loop_quiet", "sim_lz4", "sim_zstd",
         "sim_notrace", "cpu_lz4", "cpu_zstd", "cpu_notrace", "w_c", "w_c2", "w_lz4", "w_py",
-        "zstd", "lz4", "zig", "numpy")}
+        "zstd", "lz4", "crc_zlib", "crc_ng", "zig", "numpy")}
     normals = np.empty(2_000_000)
     gen = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as d:
@@ -127,6 +130,10 @@ def main() -> None:
                 for i in range(0, len(blob), 1 << 20):
                     fn(blob[i:i + (1 << 20)])
                 r[key].append(len(rows) / (time.perf_counter() - t))
+            for key, crc in (("crc_zlib", zlib.crc32), ("crc_ng", zlib_ng.crc32)):
+                t = time.perf_counter()
+                crc(blob)
+                r[key].append(len(blob) / (time.perf_counter() - t) / 1e3)   # GB/s, as M/s
             t = time.perf_counter()
             _rt.gauss(1, 2, normals)
             r["zig"].append(len(normals) / (time.perf_counter() - t))
@@ -158,6 +165,8 @@ def main() -> None:
     print(f"compression alone on the same bytes, one thread ({len(blob) / len(rows):.0f} bytes "
           f"a row): zstd level 1 {m['zstd'] / 1e6:.2f} M rows/s (C writer in line / zstd "
           f"{m['w_c'] / m['zstd']:.2f}x), lz4 {m['lz4'] / 1e6:.2f} M rows/s")
+    print(f"CRC-32 of those bytes: zlib {m['crc_zlib']:.1f} GB/s, zlib-ng (the writer's and "
+          f"the sequential read's) {m['crc_ng']:.1f} GB/s ({m['crc_ng'] / m['crc_zlib']:.1f}x)")
     print(f"normals: ziggurat {m['zig'] / 1e6:.0f} M/s, numpy Generator {m['numpy'] / 1e6:.0f} "
           f"M/s ({m['zig'] / m['numpy']:.2f}x)")
 
