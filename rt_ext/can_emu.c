@@ -19,6 +19,10 @@
 
 /* protocol.py's values */
 #define ID_SYNC 0x080u
+#define ID_NMT 0x000u
+#define SDO_RX_BASE 0x600u
+#define CAN_MTU 16
+#define CANFD_MTU 72
 #define FLAGS_MASK 0xE0000000u /* EFF | RTR | ERR */
 #define SFF_MASK 0x7FFu
 #define NMT_OPERATIONAL 0x05
@@ -47,6 +51,11 @@ void bl_can_emu_lock(bl_can_emu *E)
 {
     while (atomic_exchange_explicit(&E->busy, 1, memory_order_acquire))
         sched_yield();
+}
+
+int bl_can_emu_trylock(bl_can_emu *E)
+{
+    return !atomic_exchange_explicit(&E->busy, 1, memory_order_acquire);
 }
 
 void bl_can_emu_unlock(bl_can_emu *E)
@@ -210,14 +219,14 @@ static void on_rpdo(bl_can_emu *E, bl_can_emu_drive *d, const uint8_t *f, double
 
 /* ---- SYNC (DriveEmulator._on_sync) ------------------------------------------------------ */
 
-static void on_sync(bl_can_emu *E, const uint8_t *f, double now)
+static int on_sync(bl_can_emu *E, const uint8_t *f, double now)
 {
     int64_t t0, k, dt;
     int echo, i, n = E->n_joints;
     double t;
     if (!E->started) {
         E->counts[BL_CANEMU_E_SYNCS_IGNORED]++;
-        return;
+        return 0;
     }
     t0 = now_ns();
     k = E->k;
@@ -246,10 +255,16 @@ static void on_sync(bl_can_emu *E, const uint8_t *f, double now)
         bl_can_emu_drive *d = &E->drive[i];
         const bl_measurement *m = &E->plant->meas[d->index / n][d->index % n];
         double mv = nearbyint(m->force_v * BL_WIRE_FORCE_STEPS_PER_N);
+        d->last_enc = (int64_t)(m->enc_reg & ENC_MASK);
+        if (!isfinite(mv)) {
+            /* Python's quantize_force raises here (round() of a NaN or an infinity): this
+             * SYNC stops at this drive, as there, and Python raises the same error */
+            E->bad_force = m->force_v;
+            return -1;
+        }
         mv = mv > BL_WIRE_FORCE_MAX_STEPS    ? BL_WIRE_FORCE_MAX_STEPS
              : mv < -BL_WIRE_FORCE_MAX_STEPS ? -BL_WIRE_FORCE_MAX_STEPS
                                              : mv;
-        d->last_enc = (int64_t)(m->enc_reg & ENC_MASK);
         d->last_force_mv = (int64_t)mv;
         if (d->nmt == NMT_OPERATIONAL) {
             uint8_t data[8];
@@ -267,6 +282,7 @@ static void on_sync(bl_can_emu *E, const uint8_t *f, double now)
     E->work_ns_total += dt;
     if (dt > E->work_ns_max)
         E->work_ns_max = dt;
+    return 0;
 }
 
 int bl_can_emu_frame(bl_can_emu *E, const uint8_t *frame, double now)
@@ -279,16 +295,19 @@ int bl_can_emu_frame(bl_can_emu *E, const uint8_t *frame, double now)
         return 1;
     }
     id &= SFF_MASK;
-    if (id == ID_SYNC) {
-        on_sync(E, frame, now);
-        return 1;
-    }
+    if (id == ID_SYNC)
+        return on_sync(E, frame, now) ? -1 : 1;
     for (i = 0; i < E->n_drives; i++)
         if (E->drive[i].rpdo_id == id) {
             on_rpdo(E, &E->drive[i], frame, now);
             return 1;
         }
-    return 0;
+    if (id == ID_NMT)
+        return 0;
+    for (i = 0; i < E->n_drives; i++)
+        if (SDO_RX_BASE + (uint32_t)E->drive[i].node_id == id)
+            return 0;
+    return 1; /* DriveEmulator._dispatch does nothing with it, and counts nothing */
 }
 
 /* ---- timers (CanDrive.heartbeat_timer, Drive402.watchdog_timer) ------------------------- */
@@ -332,19 +351,78 @@ double bl_can_emu_next_due(const bl_can_emu *E)
 
 /* ---- the thread ------------------------------------------------------------------------- */
 
+static void hand_off(bl_can_emu *E, int why)
+{
+    E->handoff = why;
+    event(E->notify_fd);
+}
+
+/* Read up to a batch of frames (the lock held, engaged, nothing handed off). */
+static void read_batch(bl_can_emu *E, short revents)
+{
+    int i;
+    if (revents & POLLNVAL) { /* the fd is not open: nothing will ever come */
+        hand_off(E, BL_CANEMU_H_FAILED);
+        return;
+    }
+    for (i = 0; i < BL_CANEMU_BATCH && (revents & (POLLIN | POLLHUP | POLLERR)); i++) {
+        uint8_t f[CANFD_MTU];
+        double now;
+        int r;
+        ssize_t n = recv(E->fd, f, sizeof f, MSG_DONTWAIT);
+        if (n == 0 || (n < 0 && errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR)) {
+            /* EOF or a broken bus: Python's own receive reports it */
+            hand_off(E, BL_CANEMU_H_FAILED);
+            return;
+        }
+        if (n < 0) {
+            /* nothing more; a hang-up or an error with nothing to read is the bus failing */
+            if (i == 0 && (revents & (POLLHUP | POLLERR)) && errno != EINTR)
+                hand_off(E, BL_CANEMU_H_FAILED);
+            return;
+        }
+        if (n == CANFD_MTU) { /* a CAN FD frame: python-can's to unpack, the Python path's */
+            memcpy(E->handoff_frame, f, CANFD_MTU);
+            E->handoff_len = CANFD_MTU;
+            hand_off(E, BL_CANEMU_H_FRAME);
+            return;
+        }
+        if (n != CAN_MTU) {
+            E->counts[BL_CANEMU_E_FRAMES_IGNORED]++;
+            continue;
+        }
+        now = bl_can_emu_now();
+        r = bl_can_emu_frame(E, f, now);
+        if (r == 0) {
+            memcpy(E->handoff_frame, f, CAN_MTU);
+            E->handoff_len = CAN_MTU;
+            hand_off(E, BL_CANEMU_H_FRAME);
+            return;
+        }
+        if (r < 0) {
+            hand_off(E, BL_CANEMU_H_NONFINITE);
+            return;
+        }
+    }
+}
+
 static void *thread_main(void *arg)
 {
     bl_can_emu *E = (bl_can_emu *)arg;
+    int contended = 0;
     while (!atomic_load_explicit(&E->stop, memory_order_acquire)) {
         struct pollfd pfd[2];
-        int nfd = 1, timeout = -1, reading, i;
-        double due;
-        bl_can_emu_lock(E);
-        reading = E->engaged && !E->handoff;
-        due = reading ? bl_can_emu_next_due(E) : INFINITY;
-        bl_can_emu_unlock(E);
+        int nfd = 1, timeout = -1, reading = 0;
+        double due = INFINITY;
+        if (bl_can_emu_trylock(E)) {
+            reading = E->engaged && !E->handoff;
+            due = reading ? bl_can_emu_next_due(E) : INFINITY;
+            bl_can_emu_unlock(E);
+            contended = 0;
+        }
         pfd[0].fd = E->wake_fd;
         pfd[0].events = POLLIN;
+        pfd[0].revents = pfd[1].revents = 0;
         if (reading) {
             pfd[1].fd = E->fd;
             pfd[1].events = POLLIN;
@@ -354,6 +432,9 @@ static void *thread_main(void *arg)
                 timeout = left <= 0 ? 0 : (left > 1e6 ? 1000000 : (int)ceil(left));
             }
         }
+        /* Python holds the lock (for a copy): give it the CPU, do not spin at RT priority */
+        if (contended && (timeout < 0 || timeout > BL_CANEMU_CONTEND_MS))
+            timeout = BL_CANEMU_CONTEND_MS;
         if (poll(pfd, (nfds_t)nfd, timeout) < 0 && errno != EINTR)
             break;
         if (pfd[0].revents & POLLIN) {
@@ -361,39 +442,27 @@ static void *thread_main(void *arg)
             ssize_t r = read(E->wake_fd, &v, sizeof v);
             (void)r;
         }
-        bl_can_emu_lock(E);
+        if (!reading)
+            continue;
+        if (!bl_can_emu_trylock(E)) {
+            contended = 1; /* the frames wait in the socket */
+            continue;
+        }
         if (E->engaged && !E->handoff) {
-            double now = bl_can_emu_now();
-            bl_can_emu_timers(E, now);
-            for (i = 0;
-                 i < BL_CANEMU_BATCH && nfd == 2 && (pfd[1].revents & (POLLIN | POLLHUP | POLLERR));
-                 i++) {
-                uint8_t f[72];
-                ssize_t n = recv(E->fd, f, sizeof f, MSG_DONTWAIT);
-                if (n == 0 ||
-                    (n < 0 && errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR)) {
-                    /* EOF or a broken bus: Python's own receive reports it */
-                    E->handoff = 2;
-                    event(E->notify_fd);
-                    break;
-                }
-                if (n < 0)
-                    break; /* nothing more */
-                if (n != 16) {
-                    E->counts[BL_CANEMU_E_FRAMES_IGNORED]++;
-                    continue;
-                }
-                now = bl_can_emu_now();
-                if (!bl_can_emu_frame(E, f, now)) {
-                    memcpy(E->handoff_frame, f, 16);
-                    E->handoff = 1;
-                    event(E->notify_fd);
-                    break;
-                }
-            }
+            bl_can_emu_timers(E, bl_can_emu_now());
+            read_batch(E, pfd[1].revents);
         }
         bl_can_emu_unlock(E);
     }
+    /* exiting (stopped, or its poll failed): a state it still holds is Python's to take back,
+     * and Python is told; engage() refuses from now on */
+    while (!bl_can_emu_trylock(E))
+        poll(NULL, 0, BL_CANEMU_CONTEND_MS);
+    if (E->engaged && !E->handoff)
+        E->handoff = BL_CANEMU_H_FAILED;
+    atomic_store_explicit(&E->alive, 0, memory_order_release);
+    bl_can_emu_unlock(E);
+    event(E->notify_fd);
     return NULL;
 }
 
@@ -408,6 +477,8 @@ int bl_can_emu_init(bl_can_emu *E)
     }
     atomic_store(&E->busy, 0);
     atomic_store(&E->stop, 0);
+    atomic_store(&E->alive, 0);
+    atomic_store(&E->engaged, 0);
     return 0;
 }
 
@@ -417,7 +488,9 @@ void bl_can_emu_close(bl_can_emu *E)
         close(E->wake_fd);
     if (E->notify_fd >= 0)
         close(E->notify_fd);
-    E->wake_fd = E->notify_fd = -1;
+    if (E->fd >= 0)
+        close(E->fd);
+    E->wake_fd = E->notify_fd = E->fd = -1;
 }
 
 int bl_can_emu_start(bl_can_emu *E)
@@ -426,7 +499,10 @@ int bl_can_emu_start(bl_can_emu *E)
     int rc;
     if (E->thread_started)
         return 0;
+    if (E->fd < 0)
+        return EBADF;
     atomic_store(&E->stop, 0);
+    atomic_store(&E->alive, 1);
     E->priority_ok = 0;
     pthread_attr_init(&attr);
     if (E->priority > 0) {
@@ -445,15 +521,20 @@ int bl_can_emu_start(bl_can_emu *E)
         E->priority_ok = 1;
     if (!rc)
         E->thread_started = 1;
+    else
+        atomic_store(&E->alive, 0);
     return rc;
 }
 
 void bl_can_emu_stop(bl_can_emu *E)
 {
-    if (!E->thread_started)
-        return;
-    atomic_store_explicit(&E->stop, 1, memory_order_release);
-    bl_can_emu_wake(E);
-    pthread_join(E->thread, NULL);
-    E->thread_started = 0;
+    if (E->thread_started) {
+        atomic_store_explicit(&E->stop, 1, memory_order_release);
+        bl_can_emu_wake(E);
+        pthread_join(E->thread, NULL);
+        E->thread_started = 0;
+    }
+    if (E->fd >= 0) /* only now: the thread never reads or sends on a closed (reused) fd */
+        close(E->fd);
+    E->fd = -1;
 }

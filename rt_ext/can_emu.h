@@ -12,14 +12,24 @@
  *
  * Hand-off: the state below is owned by one side at a time.  Python *engages* the path (it
  * writes the drives' and the plant's state here, then the thread reads the bus) when no fault
- * injection, history or live feed needs the Python path; every frame that is not a SYNC or a
- * drive's RPDO (NMT, SDO, anything else) stops the thread's reading: the frame waits in
- * `handoff`, Python is told on notify_fd, *disengages* (it takes the state back) and handles
- * the frame, then engages again.  So frames are handled in the bus's order, by one side.
+ * injection, history or live feed needs the Python path.  A frame Python has work for (NMT,
+ * an SDO request to one of these nodes, a CAN FD frame) stops the thread's reading: the frame
+ * waits in `handoff`, Python is told on notify_fd, *disengages* (it takes the state back) and
+ * handles the frame, then engages again.  So frames are handled in the bus's order, by one
+ * side.  The C path itself counts as frames_ignored, as Python does, the frames Python counts
+ * so (EFF, RTR, error frames, a read that is not one struct can_frame nor one canfd_frame),
+ * and drops uncounted, as Python does, any other standard id (no node's SDO, not NMT).
+ *
+ * Sending: the thread never blocks on the bus (MSG_DONTWAIT): a frame the bus cannot take at
+ * once (a full socket buffer, a closed hub) is dropped and counted in the send_errors counter
+ * (DriveEmulator.totals()), where the Python path's vbus send waits for room first.
  *
  * Ownership: [init] before the thread starts; [own] by the side that owns the state: the thread
- * while `engaged` (always under the process lock `busy`), Python while not (it reads a
- * snapshot under the lock meanwhile); [sup] only by Python; [rt] only by the thread.
+ * while `engaged`, always under the process lock `busy`; Python while not.  Python holds the
+ * lock only to copy the state in or out (memcpy; no Python object is built under it, so it
+ * never gives up the GIL there); the thread only try-locks it and, when Python holds it, goes
+ * back to its poll with a short timeout instead of spinning at its SCHED_FIFO priority.  [sup]
+ * only by Python; [rt] only by the thread.
  */
 #ifndef BILATERAL_CAN_EMU_H
 #define BILATERAL_CAN_EMU_H
@@ -32,7 +42,17 @@
 #include "can_emu_drive.h"
 
 #define BL_CANEMU_MAX_DRIVES (2 * BL_MAX_JOINTS)
-#define BL_CANEMU_BATCH 64 /* frames read per lock hold */
+#define BL_CANEMU_BATCH 64     /* frames read per lock hold */
+#define BL_CANEMU_CONTEND_MS 1 /* the thread's poll timeout while Python holds the lock */
+#define BL_CANEMU_FRAME_MAX 72 /* a struct canfd_frame: the largest frame handed off */
+
+/* `handoff`: why the thread stopped reading */
+enum {
+    BL_CANEMU_H_NONE = 0,
+    BL_CANEMU_H_FRAME,    /* a frame waits in handoff_frame (handoff_len bytes) */
+    BL_CANEMU_H_FAILED,   /* the bus failed (EOF, an error, a closed fd) or the thread exited */
+    BL_CANEMU_H_NONFINITE /* a force reading was not finite: bad_force, mid-SYNC (as Python) */
+};
 
 /* the per-node counters the C path keeps, in the order of can_emu_py.c's names */
 enum {
@@ -83,7 +103,8 @@ typedef struct {
 
 typedef struct {
     /* [init] */
-    int n_drives, n_joints, lockstep, fd;
+    int n_drives, n_joints, lockstep;
+    int fd; /* the emulator's own dup of the bus fd: closed by [sup] once the thread is joined */
     int priority;         /* SCHED_FIFO priority of the thread, 0: normal scheduling */
     double period, h;     /* s; h = period / substeps */
     double saturation;    /* NAN: none */
@@ -98,28 +119,38 @@ typedef struct {
     double wall_ref;
     uint64_t counts[BL_CANEMU_NE];
     int64_t work_ns_total, work_ns_max;
-    /* written under the lock: `engaged` by [sup], `handoff` set by [rt] and cleared by [sup] */
-    int engaged, handoff; /* handoff 1: a frame waits in handoff_frame, 2: the bus failed */
-    uint8_t handoff_frame[16];
-    _Atomic int busy; /* the process lock */
-    _Atomic int stop; /* [sup] */
-    pthread_t thread; /* [sup] starts and joins it */
-    int thread_started;
-    int priority_ok; /* [sup]: the thread runs at `priority` */
+    /* `engaged`: written by [sup] under the lock, read by anyone without it (atomic) */
+    _Atomic int engaged;
+    /* under the lock: `handoff` (BL_CANEMU_H_*) and what goes with it set by [rt], cleared by
+     * [sup] once it has taken the state back */
+    int handoff, handoff_len;
+    uint8_t handoff_frame[BL_CANEMU_FRAME_MAX];
+    double bad_force;   /* H_NONFINITE: the reading */
+    _Atomic int busy;   /* the process lock */
+    _Atomic int stop;   /* [sup] */
+    _Atomic int alive;  /* set by [sup] as it starts the thread, cleared by [rt] as it exits */
+    pthread_t thread;   /* [sup] starts and joins it */
+    int thread_started; /* [sup] */
+    int priority_ok;    /* [sup]: the thread runs at `priority` */
 } bl_can_emu;
 
 /* Not RT-safe: eventfds; 0 or -errno.  The caller fills the [init] fields first. */
 int bl_can_emu_init(bl_can_emu *E);
-void bl_can_emu_close(bl_can_emu *E); /* Not RT-safe; the thread must be stopped. */
+/* Not RT-safe: closes the eventfds and fd; the thread must be stopped. */
+void bl_can_emu_close(bl_can_emu *E);
 /* Not RT-safe: the thread, at SCHED_FIFO `priority` where permitted (else normal scheduling,
- * priority_ok 0); 0 or errno. */
+ * priority_ok 0); 0 or errno (EBADF once stopped: fd is closed then). */
 int bl_can_emu_start(bl_can_emu *E);
-void bl_can_emu_stop(bl_can_emu *E); /* Not RT-safe: joins it */
-/* The process lock: RT-safe, spins (its holders hold it for one batch of frames). */
+/* Not RT-safe: joins the thread, then closes fd (the thread never outlives it). */
+void bl_can_emu_stop(bl_can_emu *E);
+/* The process lock, [sup]'s side: spins with sched_yield until the thread's batch is done.
+ * Not RT-safe (the thread uses bl_can_emu_trylock). */
 void bl_can_emu_lock(bl_can_emu *E);
-void bl_can_emu_unlock(bl_can_emu *E);
-void bl_can_emu_wake(bl_can_emu *E); /* one write to wake_fd.  RT-safe. */
-/* One frame (the lock held, engaged): 1 handled, 0 handed off (Python's).  RT-safe. */
+int bl_can_emu_trylock(bl_can_emu *E); /* 1: taken.  RT-safe, never waits. */
+void bl_can_emu_unlock(bl_can_emu *E); /* RT-safe */
+void bl_can_emu_wake(bl_can_emu *E);   /* one write to wake_fd.  RT-safe. */
+/* One struct can_frame (the lock held, engaged): 1 handled, 0 Python's (hand it off), -1 a
+ * force reading was not finite (bad_force; the SYNC stopped where Python's raises).  RT-safe. */
 int bl_can_emu_frame(bl_can_emu *E, const uint8_t *frame, double now);
 /* The heartbeat and wall-clock watchdog timers due by now (the lock held).  RT-safe. */
 void bl_can_emu_timers(bl_can_emu *E, double now);

@@ -1,16 +1,20 @@
 /* can_emu_py.c - _rt.CanEmu, the Python face of can_emu.c for hil/can_emulator.py.
  *
  * CanEmu(plant, fd, nodes, n_joints, lockstep, period, h, saturation): the C path over the
- * emulator's _rt.Plant (kept alive, and touched by the thread only while engaged) and the bus
- * fd (Python's, kept open by the caller until stop()).  The state moves as dicts of the field
- * names below, which hil/can_emulator.py maps to its drives' attributes.  Every method takes
- * the process lock for what it reads or writes; wait() releases the GIL.  Not RT-safe, all of
- * it (the thread it starts is).
+ * emulator's _rt.Plant (referenced and held: Plant.__init__ refuses to re-initialise it until
+ * stop(); the thread touches it only while engaged) and its own dup of the bus fd (closed by
+ * stop() once the thread is joined, so the caller may close the bus any time).  The state
+ * moves as dicts of the field names below, which hil/can_emulator.py maps to its drives'
+ * attributes.  A method holds the process lock only to copy the state in or out: every Python
+ * object is built outside it (a GC run there could switch threads while the lock is held).
+ * engaged() and alive() are atomic reads; wait() releases the GIL.  Not RT-safe, all of it
+ * (the thread it starts is).
  *
  * Compiled only with Python's headers (the extension's build); tests/c/run.sh builds the core
  * without them, and this file is empty there.
  */
 #if __has_include(<Python.h>)
+#include <fcntl.h>
 #include <math.h>
 #include <poll.h>
 #include <stddef.h>
@@ -22,8 +26,13 @@
 typedef struct {
     PyObject_HEAD
     bl_can_emu *emu; /* NULL until initialised */
-    PyObject *plant; /* the _rt.Plant it integrates */
+    PyObject *plant; /* the _rt.Plant it integrates (held, see module_plant.c, until stop()) */
+    int holds;       /* it holds the Plant */
 } CanEmuObject;
+
+/* module_plant.c's hold on a Plant a CanEmu's thread integrates (the GIL held): while held,
+ * Plant.__init__ refuses (it would free the plant under the thread).  Not RT-safe. */
+int bl_plant_hold(PyObject *plant, int delta);
 
 enum { F_INT, F_I32, F_I64, F_DBL, F_U8, F_U16, F_U64 };
 typedef struct {
@@ -199,8 +208,8 @@ static int get_counts(PyObject *d, uint64_t *c, const char *const *names, int n)
     return 0;
 }
 
-/* (emu dict, [drive dicts]) of the state as it is (the lock held by the caller). */
-static PyObject *state_tuple(bl_can_emu *E)
+/* (emu dict, [drive dicts]) of a copy of the state (taken under the lock, built outside it). */
+static PyObject *state_tuple(const bl_can_emu *E)
 {
     PyObject *emu = PyDict_New(), *drives = PyList_New(E->n_drives), *applied;
     int i;
@@ -211,8 +220,14 @@ static PyObject *state_tuple(bl_can_emu *E)
     applied = PyList_New(E->n_drives);
     if (!applied)
         goto fail;
-    for (i = 0; i < E->n_drives; i++)
-        PyList_SET_ITEM(applied, i, PyFloat_FromDouble(E->applied[i]));
+    for (i = 0; i < E->n_drives; i++) {
+        PyObject *x = PyFloat_FromDouble(E->applied[i]);
+        if (!x) {
+            Py_DECREF(applied);
+            goto fail;
+        }
+        PyList_SET_ITEM(applied, i, x);
+    }
     if (PyDict_SetItemString(emu, "applied", applied) < 0) {
         Py_DECREF(applied);
         goto fail;
@@ -254,6 +269,16 @@ static int CanEmu_init(CanEmuObject *self, PyObject *args, PyObject *kw)
         PyErr_SetString(PyExc_ValueError, "CanEmu: the Plant is not initialised");
         return -1;
     }
+    if (n_joints != ((PlantObject *)plant)->plant.p.n_joints) {
+        PyErr_Format(PyExc_ValueError, "CanEmu: n_joints %d, but the Plant has %d joints", n_joints,
+                     ((PlantObject *)plant)->plant.p.n_joints);
+        return -1;
+    }
+    if (sat != Py_None) {
+        double x = PyFloat_AsDouble(sat);
+        if (x == -1.0 && PyErr_Occurred())
+            return -1;
+    }
     n = PySequence_Size(nodes);
     if (n < 0)
         return -1;
@@ -269,7 +294,7 @@ static int CanEmu_init(CanEmuObject *self, PyObject *args, PyObject *kw)
     E->n_drives = (int)n;
     E->n_joints = n_joints;
     E->lockstep = lockstep;
-    E->fd = fd;
+    E->fd = -1; /* its own dup, below, once everything else is checked */
     E->priority = priority < 0 ? 0 : (priority > 99 ? 99 : priority);
     E->period = period;
     E->h = h;
@@ -305,18 +330,39 @@ static int CanEmu_init(CanEmuObject *self, PyObject *args, PyObject *kw)
         PyMem_Free(E);
         return -1;
     }
+    E->fd = dup(fd);
+    if (E->fd >= 0)
+        (void)fcntl(E->fd, F_SETFD, FD_CLOEXEC);
+    if (E->fd < 0 || bl_plant_hold(plant, 1) < 0) {
+        if (E->fd < 0)
+            PyErr_SetFromErrno(PyExc_OSError);
+        bl_can_emu_close(E);
+        PyMem_Free(E);
+        return -1;
+    }
     Py_INCREF(plant);
     self->plant = plant;
+    self->holds = 1;
     self->emu = E;
     return 0;
+}
+
+/* The thread joined, the fd closed, the Plant's hold released: what stop() and dealloc do. */
+static void finish(CanEmuObject *self)
+{
+    Py_BEGIN_ALLOW_THREADS
+    bl_can_emu_stop(self->emu);
+    Py_END_ALLOW_THREADS
+    if (self->holds) {
+        bl_plant_hold(self->plant, -1);
+        self->holds = 0;
+    }
 }
 
 static void CanEmu_dealloc(CanEmuObject *self)
 {
     if (self->emu) {
-        Py_BEGIN_ALLOW_THREADS
-        bl_can_emu_stop(self->emu);
-        Py_END_ALLOW_THREADS
+        finish(self);
         bl_can_emu_close(self->emu);
         PyMem_Free(self->emu);
     }
@@ -331,6 +377,10 @@ static PyObject *CanEmu_start(CanEmuObject *self, PyObject *unused)
     if (ready(self))
         return NULL;
     rc = bl_can_emu_start(self->emu);
+    if (rc == EBADF) {
+        PyErr_SetString(PyExc_RuntimeError, "CanEmu: stopped (its fd is closed)");
+        return NULL;
+    }
     if (rc) {
         errno = rc;
         return PyErr_SetFromErrno(PyExc_OSError);
@@ -343,9 +393,7 @@ static PyObject *CanEmu_stop(CanEmuObject *self, PyObject *unused)
     (void)unused;
     if (ready(self))
         return NULL;
-    Py_BEGIN_ALLOW_THREADS
-    bl_can_emu_stop(self->emu);
-    Py_END_ALLOW_THREADS
+    finish(self);
     Py_RETURN_NONE;
 }
 
@@ -361,6 +409,15 @@ static PyObject *CanEmu_engage(CanEmuObject *self, PyObject *args)
     if (ready(self) || !PyArg_ParseTuple(args, "O!O!", &PyDict_Type, &emu, &PyList_Type, &drives))
         return NULL;
     E = self->emu;
+    /* only [sup] (this thread, the GIL held) sets it: no race between this check and the copy */
+    if (atomic_load(&E->engaged)) {
+        PyErr_SetString(PyExc_RuntimeError, "engage: the C path is engaged already");
+        return NULL;
+    }
+    if (!atomic_load(&E->alive)) {
+        PyErr_SetString(PyExc_RuntimeError, "engage: the C path's thread is not running");
+        return NULL;
+    }
     if (PyList_GET_SIZE(drives) != E->n_drives) {
         PyErr_SetString(PyExc_ValueError, "engage: one dict per drive");
         return NULL;
@@ -403,75 +460,97 @@ static PyObject *CanEmu_engage(CanEmuObject *self, PyObject *args)
     memcpy(E->counts, tmp_counts.counts, sizeof E->counts);
     memcpy(E->applied, ap, sizeof ap);
     memcpy(E->drive, tmp, (size_t)E->n_drives * sizeof tmp[0]);
-    E->handoff = 0;
-    E->engaged = 1;
+    E->handoff = BL_CANEMU_H_NONE;
+    atomic_store(&E->engaged, 1);
     bl_can_emu_unlock(E);
     bl_can_emu_wake(E);
     Py_RETURN_NONE;
 }
 
-/* disengage() -> (emu, drives, frame or None, bus failed): the state back to Python; the
- * frame the thread handed off, if one waits. */
+/* disengage() -> (emu, drives, frame or None, why): the state back to Python, with why the
+ * thread stopped reading (BL_CANEMU_H_*: 0 it did not, 1 the frame it handed off, 2 the bus
+ * failed or the thread exited, 3 a non-finite force reading: emu["bad_force"]).  None when not
+ * engaged.  On an error nothing changes (the C path stays engaged, the frame waits). */
 static PyObject *CanEmu_disengage(CanEmuObject *self, PyObject *unused)
 {
-    bl_can_emu *E;
-    PyObject *st, *frame;
-    int handoff, was;
-    uint8_t f[16];
+    bl_can_emu *E, *copy;
+    PyObject *st = NULL, *frame = NULL, *out = NULL;
     (void)unused;
     if (ready(self))
         return NULL;
     E = self->emu;
+    if (!atomic_load(&E->engaged))
+        Py_RETURN_NONE;
+    copy = (bl_can_emu *)PyMem_Malloc(sizeof *copy);
+    if (!copy)
+        return PyErr_NoMemory();
     bl_can_emu_lock(E);
-    was = E->engaged;
-    E->engaged = 0;
-    handoff = was ? E->handoff : 0;
-    E->handoff = 0;
-    memcpy(f, E->handoff_frame, 16);
-    st = state_tuple(E);
+    atomic_store(&E->engaged, 0); /* the thread stops touching the state */
+    memcpy(copy, E, sizeof *copy);
     bl_can_emu_unlock(E);
-    if (!st)
-        return NULL;
-    if (handoff == 1) {
-        frame = PyBytes_FromStringAndSize((const char *)f, 16);
-    } else {
+    st = state_tuple(copy);
+    if (st && copy->handoff == BL_CANEMU_H_FRAME)
+        frame = PyBytes_FromStringAndSize((const char *)copy->handoff_frame, copy->handoff_len);
+    else if (st) {
         frame = Py_None;
         Py_INCREF(frame);
     }
-    if (!frame) {
-        Py_DECREF(st);
-        return NULL;
+    if (frame && copy->handoff == BL_CANEMU_H_NONFINITE) {
+        PyObject *x = PyFloat_FromDouble(copy->bad_force);
+        if (!x || PyDict_SetItemString(PyTuple_GET_ITEM(st, 0), "bad_force", x) < 0)
+            Py_CLEAR(frame);
+        Py_XDECREF(x);
     }
-    {
-        PyObject *out = Py_BuildValue("(OONO)", PyTuple_GET_ITEM(st, 0), PyTuple_GET_ITEM(st, 1),
-                                      frame, handoff == 2 ? Py_True : Py_False);
-        Py_DECREF(st);
-        return out;
+    if (frame)
+        out = Py_BuildValue("(OONi)", PyTuple_GET_ITEM(st, 0), PyTuple_GET_ITEM(st, 1), frame,
+                            copy->handoff);
+    Py_XDECREF(st);
+    if (!out) { /* as it was: the thread owns the state again, the frame still waits */
+        bl_can_emu_lock(E);
+        atomic_store(&E->engaged, 1);
+        bl_can_emu_unlock(E);
+        bl_can_emu_wake(E);
+    } else {
+        bl_can_emu_lock(E);
+        E->handoff = BL_CANEMU_H_NONE;
+        bl_can_emu_unlock(E);
     }
+    PyMem_Free(copy);
+    return out;
 }
 
 static PyObject *CanEmu_snapshot(CanEmuObject *self, PyObject *unused)
 {
+    bl_can_emu *copy;
     PyObject *st;
     (void)unused;
     if (ready(self))
         return NULL;
+    copy = (bl_can_emu *)PyMem_Malloc(sizeof *copy);
+    if (!copy)
+        return PyErr_NoMemory();
     bl_can_emu_lock(self->emu);
-    st = state_tuple(self->emu);
+    memcpy(copy, self->emu, sizeof *copy);
     bl_can_emu_unlock(self->emu);
+    st = state_tuple(copy);
+    PyMem_Free(copy);
     return st;
 }
 
 static PyObject *CanEmu_engaged(CanEmuObject *self, PyObject *unused)
 {
-    int e;
     (void)unused;
     if (ready(self))
         return NULL;
-    bl_can_emu_lock(self->emu);
-    e = self->emu->engaged;
-    bl_can_emu_unlock(self->emu);
-    return PyBool_FromLong(e);
+    return PyBool_FromLong(atomic_load(&self->emu->engaged));
+}
+
+static PyObject *CanEmu_alive(CanEmuObject *self, PyObject *unused)
+{
+    (void)unused;
+    if (ready(self))
+        return NULL;
+    return PyBool_FromLong(atomic_load(&self->emu->alive));
 }
 
 /* wait(timeout_s) -> bool: the thread handed a frame off (or notify() was called) within the
@@ -522,10 +601,12 @@ static PyMethodDef CanEmu_methods[] = {
     {"engage", (PyCFunction)CanEmu_engage, METH_VARARGS,
      "engage(emu, drives): the state into C; the thread reads the bus"},
     {"disengage", (PyCFunction)CanEmu_disengage, METH_NOARGS,
-     "disengage() -> (emu, drives, handed-off frame or None, bus failed)"},
+     "disengage() -> (emu, drives, handed-off frame or None, why) or None: not engaged"},
     {"snapshot", (PyCFunction)CanEmu_snapshot, METH_NOARGS,
      "snapshot() -> (emu, drives): the state as it is, without taking it back"},
     {"engaged", (PyCFunction)CanEmu_engaged, METH_NOARGS, "engaged() -> bool"},
+    {"alive", (PyCFunction)CanEmu_alive, METH_NOARGS,
+     "alive() -> bool: the thread runs (it has not exited, nor been stopped)"},
     {"wait", (PyCFunction)CanEmu_wait, METH_VARARGS,
      "wait(timeout_s) -> bool: a frame was handed off or notify() called"},
     {"notify", (PyCFunction)CanEmu_notify, METH_NOARGS, "wake wait()"},

@@ -2,10 +2,58 @@
  *
  * Plant(spec) takes the loop spec bilateral.model.loop_spec() builds, and reads of it only
  * what the plant needs (the controller's keys are parsed and ignored).  Every method runs
- * with the GIL held, so one Python thread at a time touches the plant.  Not RT-safe, all of
- * it (the C it calls is, but Python is not).
+ * with the GIL held, so one Python thread at a time touches the plant through it; the one other
+ * thread that may is a _rt.CanEmu's C thread (can_emu.h), which integrates the plant while the
+ * emulator's C path is engaged, without the GIL.  Such a CanEmu holds the Plant
+ * (bl_plant_hold): Plant.__init__, the one method that frees the plant, refuses meanwhile;
+ * the others the CAN emulator calls only while it is not engaged.  Not RT-safe, all of it (the
+ * C it calls is, but Python is not).
  */
 #include "module.h"
+
+/* The Plants held by a CanEmu, with their counts (the GIL held).  A table here rather than a
+ * field of PlantObject because module.h is not this change's to edit. */
+#define MAX_HELD 256
+static struct {
+    PyObject *plant;
+    int count;
+} held[MAX_HELD];
+
+static int held_count(PyObject *plant)
+{
+    int i;
+    for (i = 0; i < MAX_HELD; i++)
+        if (held[i].plant == plant)
+            return held[i].count;
+    return 0;
+}
+
+/* delta +1: hold (-1 with RuntimeError when the table is full), -1: release.  Not RT-safe
+ * (the GIL held).  Declared where it is used (can_emu_py.c). */
+int bl_plant_hold(PyObject *plant, int delta);
+int bl_plant_hold(PyObject *plant, int delta)
+{
+    int i, free_slot = -1;
+    for (i = 0; i < MAX_HELD; i++) {
+        if (held[i].plant == plant) {
+            held[i].count += delta;
+            if (held[i].count <= 0)
+                held[i].plant = NULL;
+            return 0;
+        }
+        if (!held[i].plant && free_slot < 0)
+            free_slot = i;
+    }
+    if (delta <= 0)
+        return 0;
+    if (free_slot < 0) {
+        PyErr_SetString(PyExc_RuntimeError, "too many Plants held by CanEmus");
+        return -1;
+    }
+    held[free_slot].plant = plant;
+    held[free_slot].count = delta;
+    return 0;
+}
 
 static int Plant_init(PlantObject *self, PyObject *args, PyObject *kw)
 {
@@ -17,6 +65,12 @@ static int Plant_init(PlantObject *self, PyObject *args, PyObject *kw)
 
     if (!PyArg_ParseTupleAndKeywords(args, kw, "O!", kwlist, &PyDict_Type, &spec))
         return -1;
+    if (held_count((PyObject *)self)) {
+        PyErr_SetString(PyExc_RuntimeError,
+                        "Plant: a CanEmu integrates it (re-initialising would free it under its "
+                        "thread): stop the CanEmu first");
+        return -1;
+    }
     if (bl_spec_parse(spec, &p, &tbuf, &fbuf))
         return -1;
     if (self->ready) {

@@ -16,11 +16,13 @@ timing into pass/fail: bounds are counts of periods or generous.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
 import time
 import uuid
+from collections import deque
 
 import can
 import canopen
@@ -626,3 +628,44 @@ def test_an_injection_hands_the_drives_to_the_python_path_and_back_once_it_is_ov
     assert n2["tpdos_sent"] - n1["tpdos_sent"] == 100 and n2["tpdos_dropped"] == 3
     assert c.loop.can_stats()["frames_rx"] - rx1 == 2 * 100
     assert t2["sync_counter_errors"] == 0 and n2["rpdo_counter_errors"] == 0
+
+
+def test_attaching_a_live_feed_takes_the_drives_back_from_the_c_path(channel, drives, controller):
+    """The C path has no live feed: attaching one (as ``hil --live`` does) takes the state
+    back at once, so the feed gets every cycle from the next SYNC on."""
+    cfg = rig(channel, "can.tpdo_missing_limit=50")
+    d = drives(cfg)
+    c = controller(cfg)
+    c.run(50)
+    assert _wait_engaged(d.emu, True)
+    q: deque = deque()
+    d.emu.plant.live = q
+    assert not d.emu._fast.engaged()          # at once
+    c.run(20)
+    assert [k for k, *_ in q] == list(range(50, 70))
+    assert not d.emu._fast.engaged()
+
+
+def test_the_c_path_thread_exiting_hands_the_drives_to_the_python_path(
+        channel, drives, controller, caplog):
+    """The C thread gone under an engaged emulator (here stopped; a failed poll exits the
+    same way): Python is told, takes the state back, says so once, and answers every SYNC."""
+    cfg = rig(channel, "can.tpdo_missing_limit=50")
+    d = drives(cfg)
+    c = controller(cfg)
+    c.run(50)
+    assert _wait_engaged(d.emu, True)
+    syncs0 = d.emu.totals()["syncs"]
+    rx0 = c.loop.can_stats()["frames_rx"]
+    with caplog.at_level(logging.WARNING, logger="bilateral.hil.can_emulator"):
+        d.emu._fast.stop()
+        end = time.monotonic() + 10.0
+        while d.emu._fast.engaged() and time.monotonic() < end:
+            time.sleep(0.01)
+        assert not d.emu._fast.engaged() and not d.emu._fast.alive()
+        c.run(50)
+        c.run(50)
+    assert d.emu.totals()["syncs"] - syncs0 == 100
+    assert c.loop.can_stats()["frames_rx"] - rx0 == 2 * 100
+    assert d.emu._c_failed
+    assert sum("the C path stopped" in r.getMessage() for r in caplog.records) == 1

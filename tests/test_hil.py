@@ -10,9 +10,11 @@ from __future__ import annotations
 import array
 import itertools
 import json
+import math
 import os
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import textwrap
@@ -790,3 +792,166 @@ def test_c_path_sends_what_the_python_path_sends_frame_for_frame():
     assert ref[1][S]["rpdo_counter_errors"] == 1 and ref[1][S]["watchdog_trips"] == 1
     assert fast[0] == frames
     assert fast[1:] == ref[1:]
+
+
+# ---- _rt.CanEmu on its own, over a socket pair ------------------------------------------------
+
+class _Bare:
+    """A DriveEmulator's state (both drives operational, a session started) handed to a bare
+    _rt.CanEmu on one end of a SOCK_SEQPACKET pair (struct can_frame datagrams, as the vbus's
+    data socket); the test is the bus on the other end."""
+
+    def __init__(self, plant: _rt.Plant | None = None):
+        from bilateral.hil.can_emulator import _drive_state
+        self.bus = can.Bus(interface="virtual", channel=f"bare{uuid.uuid4().hex[:8]}")
+        self.emu = DriveEmulator(CFG, self.bus, M, S, lockstep=True, watchdog_ms=0,
+                                 heartbeat_ms=0, c_path=False)
+        if plant is not None:
+            self.emu.plant._plant = plant
+        self.emu.plant.started = True
+        for d in self.emu.drives:
+            d.nmt = P.HB_OPERATIONAL
+        self.ours, self.peer = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self.peer.settimeout(5.0)
+        self.fast = _rt.CanEmu(self.emu.plant.c_plant, self.ours.fileno(),
+                               [(d.node_id, d.index) for d in self.emu.drives], CFG.joints,
+                               True, T, self.emu.plant.substep, self.emu.saturation, 0)
+        self.fast.start()
+        self.fast.engage(self.emu._emu_state(), [_drive_state(d) for d in self.emu.drives])
+
+    def send(self, can_id: int, data: bytes = b"") -> None:
+        self.peer.send(P.CAN_FRAME.pack(can_id, len(data), data))
+
+    def recv(self) -> tuple[int, bytes]:
+        can_id, dlc, data = P.CAN_FRAME.unpack(self.peer.recv(72))
+        return can_id, data[:dlc]
+
+    def close(self) -> None:
+        self.fast.stop()
+        self.ours.close()
+        self.peer.close()
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def bare():
+    made: list[_Bare] = []
+
+    def make(**kw) -> _Bare:
+        made.append(_Bare(**kw))
+        return made[-1]
+    yield make
+    for b in made:
+        b.close()
+
+
+def _tpdo_ids() -> set[int]:
+    return {P.TPDO1_BASE + M, P.TPDO1_BASE + S}
+
+
+def test_c_path_keeps_its_own_fd(bare):
+    """The C thread reads and sends on its own dup of the bus fd: the caller's fd closed (and
+    its number taken by another socket) does not reach the thread."""
+    b = bare()
+    b.ours.close()                                     # the bus's owner shuts it down
+    other, other_peer = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        b.send(P.SYNC, bytes([P.sync_counter(0)]))
+        assert {b.recv()[0] for _ in range(2)} == _tpdo_ids()
+        other_peer.setblocking(False)
+        with pytest.raises(BlockingIOError):            # nothing went to the new socket
+            other_peer.recv(72)
+        assert b.fast.engaged()
+    finally:
+        other.close()
+        other_peer.close()
+
+
+def test_c_path_drops_frames_python_ignores_and_hands_off_the_rest(bare):
+    """A standard id nobody here handles is dropped in C, uncounted, as _dispatch drops it; NMT,
+    this emulator's SDO requests and CAN FD frames are handed off to Python."""
+    b = bare()
+    b.send(0x123, b"\x01\x02")                          # nobody's
+    b.send(P.SDO_RX_BASE + 77, bytes(8))                # another node's SDO
+    b.send(P.SYNC, bytes([P.sync_counter(0)]))
+    assert {b.recv()[0] for _ in range(2)} == _tpdo_ids()  # read past both, not stopped
+    assert b.fast.engaged()
+    emu, _, frame, why = b.fast.disengage()
+    assert (frame, why) == (None, 0)
+    assert emu["frames_ignored"] == 0 and emu["syncs"] == 1
+    for frame in (P.CAN_FRAME.pack(P.NMT, 2, bytes([P.NMT_STOP, 0]) + bytes(6)),
+                  P.CAN_FRAME.pack(P.SDO_RX_BASE + S, 8, bytes(8)),
+                  struct.pack("<IBBxx64s", P.RPDO1_BASE + M, 12, 0, bytes(range(12)))):
+        b.fast.engage(emu, b.fast.snapshot()[1])
+        b.peer.send(frame)
+        assert b.fast.wait(5.0)
+        emu, _, got, why = b.fast.disengage()
+        assert (got, why) == (frame, 1)
+
+
+def test_c_path_engage_refuses_an_engaged_emulator_and_a_stopped_thread(bare):
+    b = bare()
+    emu, drives = b.fast.snapshot()
+    with pytest.raises(RuntimeError, match="engaged already"):
+        b.fast.engage(emu, drives)
+    b.send(P.NMT, bytes([P.NMT_START, 0]))               # handed off: it waits
+    assert b.fast.wait(5.0)
+    with pytest.raises(RuntimeError, match="engaged already"):
+        b.fast.engage(emu, drives)
+    _, _, frame, why = b.fast.disengage()               # the frame was not lost
+    assert why == 1 and P.CAN_FRAME.unpack(frame)[0] == P.NMT
+    assert b.fast.disengage() is None                   # not engaged: nothing to take back
+    b.fast.engage(emu, drives)
+    b.fast.stop()                                        # the thread exits with the state
+    assert not b.fast.alive()
+    emu2, _, frame, why = b.fast.disengage()
+    assert (frame, why) == (None, 2) and emu2["k"] == emu["k"]
+    with pytest.raises(RuntimeError, match="not running"):
+        b.fast.engage(emu, drives)
+    with pytest.raises(RuntimeError, match="stopped"):
+        b.fast.start()
+
+
+def test_c_path_holds_its_plant():
+    """Plant.__init__ (which frees the plant) is refused while a CanEmu integrates it."""
+    spec = model.loop_spec(CFG)
+    plant = _rt.Plant(spec)
+    a, c = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        with pytest.raises(ValueError, match="n_joints"):
+            _rt.CanEmu(plant, a.fileno(), [(1, 0), (2, 1), (3, 2), (4, 3)], 2, True, T, T / 10,
+                       None)
+        with pytest.raises(TypeError):
+            _rt.CanEmu(plant, a.fileno(), [(1, 0), (2, 1)], 1, True, T, T / 10, "5")
+        fast = _rt.CanEmu(plant, a.fileno(), [(1, 0), (2, 1)], 1, True, T, T / 10, None)
+        fast.start()
+        with pytest.raises(RuntimeError, match="CanEmu integrates it"):
+            plant.__init__(spec)
+        fast.stop()
+        plant.__init__(spec)                            # released
+    finally:
+        a.close()
+        c.close()
+
+
+def _nan_plant() -> _rt.Plant:
+    spec = model.loop_spec(CFG)
+    spec["profile_f"] = [math.nan] * len(spec["profile_f"])   # the master's force sensor: NaN
+    return _rt.Plant(spec)
+
+
+def test_c_path_stops_a_sync_with_a_non_finite_force_where_python_raises(bare):
+    b = bare(plant=_nan_plant())
+    b.send(P.SYNC, bytes([P.sync_counter(0)]))
+    assert b.fast.wait(5.0)
+    emu, drives, frame, why = b.fast.disengage()
+    assert why == 3 and frame is None and math.isnan(emu["bad_force"])
+    assert emu["syncs"] == 1 and [d["tpdos_sent"] for d in drives] == [0, 0]
+    with pytest.raises(ValueError) as c_err:
+        P.quantize_force(emu["bad_force"])
+    # the Python path on the same plant
+    b.emu.plant._plant = _nan_plant()
+    with pytest.raises(ValueError) as py_err:
+        b.emu._on_sync(bytes([P.sync_counter(0)]), time.monotonic())
+    assert str(c_err.value) == str(py_err.value)
+    assert b.emu.counts["syncs"] == 1 and [d.counts["tpdos_sent"] for d in b.emu.drives] == [0, 0]

@@ -330,19 +330,28 @@ class VcanHub:
 class CanEmu:
     """The CAN drive emulator's per-frame path (rt_ext/can_emu.h), for hil/can_emulator.py:
     SYNC -> plant -> TPDO and RPDO -> command on a thread that reads the bus fd while
-    engaged; the state moves as dicts of can_emu_py.c's field names."""
+    engaged; the state moves as dicts of can_emu_py.c's field names.  It reads and sends on
+    its own dup of ``fd`` (closed by stop()) and holds ``plant`` (Plant.__init__ refuses to
+    re-initialise it) until stop()."""
 
     def __init__(self, plant: Plant, fd: int, nodes: list[tuple[int, int]], n_joints: int,
                  lockstep: bool, period: float, h: float, saturation: float | None,
                  priority: int = 0) -> None: ...
     def start(self) -> bool:
-        """Start the thread (disengaged); True when it runs at SCHED_FIFO ``priority``."""
-    def stop(self) -> None: ...
-    def engage(self, emu: dict[str, Any], drives: list[dict[str, Any]], /) -> None: ...
-    def disengage(self) -> tuple[dict[str, Any], list[dict[str, Any]], bytes | None, bool]:
-        """(emu state, drive states, the frame handed off or None, the bus failed)."""
+        """Start the thread (disengaged); True when it runs at SCHED_FIFO ``priority``.
+        RuntimeError once stopped."""
+    def stop(self) -> None:
+        """Join the thread, close the fd, release the plant (final)."""
+    def engage(self, emu: dict[str, Any], drives: list[dict[str, Any]], /) -> None:
+        """RuntimeError when engaged already or the thread is not running."""
+    def disengage(self) -> tuple[dict[str, Any], list[dict[str, Any]], bytes | None, int] | None:
+        """(emu state, drive states, the frame handed off (16 or 72 bytes) or None, why the
+        thread stopped reading: 0 it did not, 1 a frame, 2 the bus failed or the thread
+        exited, 3 a non-finite force reading, emu["bad_force"]); None when not engaged."""
     def snapshot(self) -> tuple[dict[str, Any], list[dict[str, Any]]]: ...
     def engaged(self) -> bool: ...
+    def alive(self) -> bool:
+        """The thread runs (started, not exited)."""
     def wait(self, timeout: float, /) -> bool:
         """A frame was handed off (or notify() called) within timeout s; GIL released."""
     def notify(self) -> None: ...

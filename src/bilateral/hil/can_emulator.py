@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import array
 import heapq
+import logging
 import math
 import os
 import threading
@@ -68,6 +69,11 @@ __all__ = ["EDS_PATH", "FAULT_COMMANDS", "ControlServer", "DriveEmulator", "buil
            "next_state"]
 
 IDLE_POLL_S = 0.05                # how soon run() notices stop() with a silent bus
+# why _rt.CanEmu.disengage() says the C thread stopped reading (can_emu.h's BL_CANEMU_H_*)
+_H_FRAME, _H_FAILED, _H_NONFINITE = 1, 2, 3
+CANFD_MTU = 72                    # a struct canfd_frame, as the C path hands it off
+
+log = logging.getLogger(__name__)
 
 
 class DriveEmulator:
@@ -137,6 +143,7 @@ class DriveEmulator:
         self.priority_ok = False          # the C path thread got its SCHED_FIFO priority
         self._fast: Any = None            # the _rt.CanEmu while run() runs on a frame fd
         self._c_failed = False            # the bus failed under the C path: Python's from now
+        self.plant.on_feed_change = self._feed_changed
         for f in faults or ():
             self.inject(f)
 
@@ -352,7 +359,24 @@ class DriveEmulator:
         fast = self._fast
         if fast is None or fast.engaged() or not self._c_path_ok():
             return
+        if not fast.alive():
+            self._c_path_lost("its thread has exited")
+            return
         fast.engage(self._emu_state(), [_drive_state(d) for d in self.drives])
+
+    def _c_path_lost(self, why: str) -> None:
+        """The C path is gone for good: the Python path serves the bus from now on."""
+        if not self._c_failed:
+            self._c_failed = True
+            log.warning("CAN drive emulator: the C path stopped (%s); the Python path "
+                        "serves the bus from now on", why)
+
+    def _feed_changed(self) -> None:
+        """A live feed was attached (or removed): the C path has none, so the state comes
+        back to this module's path now (it stays there while the feed is attached)."""
+        with self._lock:
+            self._disengage()
+            self._wake()
 
     def _disengage(self) -> None:
         """Take the state back from the C path (the lock held); a frame it handed off is
@@ -360,13 +384,21 @@ class DriveEmulator:
         fast = self._fast
         if fast is None or not fast.engaged():
             return
-        emu, drives, frame, failed = fast.disengage()
+        got = fast.disengage()
+        if got is None:
+            return
+        emu, drives, frame, why = got
         self._set_state(emu, drives)
-        if failed:
-            # the bus failed under the C path: run()'s own receive reports it from now on
-            self._c_failed = True
+        if why == _H_FAILED:
+            # the bus failed under the C path (or its thread exited): run()'s own receive
+            # reports a failed bus from now on
+            self._c_path_lost("the bus failed under it, or its thread exited")
+        elif why == _H_NONFINITE:
+            # the SYNC stopped where the Python path's quantize_force raises: raise the same
+            P.quantize_force(emu["bad_force"])
+            raise ValueError(f"force reading {emu['bad_force']!r} is not finite")
         if frame is not None:
-            self._dispatch(frame_to_message(frame, time.time(), self.bus.channel_info))
+            self._dispatch(_handoff_message(frame, self.bus))
 
     def _pull(self) -> None:
         """The C path's state into the Python objects, for a query (the lock held)."""
@@ -558,6 +590,21 @@ def _set_drive_state(d: CanDrive, st: dict) -> None:
     d.cause_active, d.armed = bool(st["cause_active"]), bool(st["armed"])
     d.pending = (st["pend_cw"], st["pend_cmd"], st["pend_tag"]) if st["pending"] else None
     d.last_sw = None if st["last_sw"] < 0 else st["last_sw"]
+
+
+def _handoff_message(frame: bytes, bus: can.BusABC) -> can.Message:
+    """The frame the C path handed off as python-can's receive would have given it."""
+    if len(frame) == CANFD_MTU:
+        can_id, length, flags = int.from_bytes(frame[:4], "little"), frame[4], frame[5]
+        ext = bool(can_id & 0x80000000)
+        return can.Message(timestamp=time.time(), channel=bus.channel_info,
+                           arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+                           is_extended_id=ext, is_remote_frame=bool(can_id & 0x40000000),
+                           is_error_frame=bool(can_id & 0x20000000), is_rx=True, is_fd=True,
+                           bitrate_switch=bool(flags & 0x01),
+                           error_state_indicator=bool(flags & 0x02),
+                           dlc=length, data=frame[8:8 + length])
+    return frame_to_message(frame, time.time(), bus.channel_info)
 
 
 def _node_ids(spec: int | Sequence[int], n: int) -> list[int]:

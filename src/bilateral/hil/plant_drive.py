@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import array
 from collections import deque
+from collections.abc import Callable
 
 from .. import _rt, model
 from ..config import Config
@@ -49,9 +50,22 @@ class DrivenPlant:
             deque(maxlen=max(0, int(history)))
         self._keep_history = bool(history)
         # `hil --live` (live_feed.can_source): each cycle's (k, t, readings, outputs); a
-        # bounded deque its feed thread empties
-        self.live: deque | None = None
+        # bounded deque its feed thread empties (see the `live` property)
+        self._live: deque | None = None
+        # called when `live` is set: the emulator takes the state back from its C path, which
+        # has no live feed, so the feed gets every cycle from then on
+        self.on_feed_change: Callable[[], None] | None = None
         self.reset_clock()
+
+    @property
+    def live(self) -> deque | None:
+        return self._live
+
+    @live.setter
+    def live(self, q: deque | None) -> None:
+        self._live = q
+        if self.on_feed_change is not None:
+            self.on_feed_change()
 
     @property
     def c_plant(self) -> _rt.Plant:
