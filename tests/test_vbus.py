@@ -7,6 +7,7 @@ in vbus cannot cancel itself out.  Nodes in other processes are this file run as
 
 from __future__ import annotations
 
+import errno
 import itertools
 import json
 import os
@@ -19,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 
 import can
 import pytest
@@ -536,3 +538,51 @@ def _main(argv):
 
 if __name__ == "__main__":
     sys.exit(_main(sys.argv[1:]))
+
+
+class _FailingCore:
+    """A VcanHub whose add() fails as the real one does at its node cap (EMFILE) or out of
+    memory; everything else is the real core's."""
+
+    def __init__(self, core, exc):
+        self._core, self.exc = core, exc
+
+    def add(self, *a, **kw):
+        if self.exc is not None:
+            raise self.exc
+        return self._core.add(*a, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._core, name)
+
+
+@pytest.mark.parametrize("exc, says", [(OSError(errno.EMFILE, "full"), "1024 nodes"),
+                                       (MemoryError(), "attach failed")])
+def test_a_refused_attach_is_an_error_reply_and_the_hub_serves_on(exc, says):
+    """The hub says "ok" to an attach only once the node is a receiver: the core's refusal (its
+    node cap, no memory) is an error reply to that node, and the hub serves the next one."""
+    from bilateral.bus.can import hub as hub_mod
+    channel = f"cap{uuid.uuid4().hex[:8]}"
+    listener = hub_mod.bind(channel)
+    assert listener is not None
+    h = hub_mod.Hub(channel, listener, idle_exit_s=2.0)
+    h.core = _FailingCore(h.core, exc)
+    t = threading.Thread(target=h.serve, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(can.CanInitializationError, match=says):
+            can.Bus(interface="bilateral", channel=channel)
+        h.core.exc = None
+        a = can.Bus(interface="bilateral", channel=channel)
+        b = can.Bus(interface="bilateral", channel=channel)
+        try:
+            assert a.hub_pid == os.getpid()             # the in-process hub, still serving
+            a.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+            m = b.recv(5.0)
+            assert m is not None and m.arbitration_id == 0x123
+        finally:
+            a.shutdown()
+            b.shutdown()
+    finally:
+        t.join(10.0)
+    assert not t.is_alive()

@@ -47,6 +47,7 @@ from .hub_protocol import (
     ERROR_FRAMES,
     EXIT_IN_USE,
     EXIT_LISTENING,
+    MAX_NODES,
     PROTOCOL_VERSION,
     Filters,
     address,
@@ -245,16 +246,20 @@ class Hub:
             self.handlers.pop(fd, None)
             self.core.unwatch(fd)
             c.data = sock
-            # After this reply the connection carries frames only; joining the receivers
-            # here, in the hub's single order, is what makes "constructed, then on the bus".
-            if self._reply(sock, {"ok": True, "id": c.id}):
-                try:
-                    c.slot = self.core.add(fd, c.own, core_filters(c.filters))
-                except OSError:
-                    self._remove(c)
-                    return
-                self.by_slot[c.slot] = c
-            else:
+            # After the reply the connection carries frames only; joining the receivers here,
+            # in the hub's single order, is what makes "constructed, then on the bus".  It is
+            # joined first and answered after: this thread alone forwards (core.run), so no
+            # frame can reach it before the reply, and "ok" is said only of a receiver.
+            try:
+                c.slot = self.core.add(fd, c.own, core_filters(c.filters))
+            except (OSError, MemoryError) as exc:
+                full = isinstance(exc, OSError) and exc.errno == errno.EMFILE
+                self._reply(sock, {"ok": False, "error": f"the hub has {MAX_NODES} nodes "
+                                   "attached, its limit" if full else f"attach failed: {exc}"})
+                self._remove(c)
+                return
+            self.by_slot[c.slot] = c
+            if not self._reply(sock, {"ok": True, "id": c.id}):
                 self._remove(c)
         else:
             self._reply(sock, {"ok": False, "error": f"first message must be hello or attach, "
@@ -279,7 +284,9 @@ class Hub:
         try:
             req = json.loads(raw)
             reply = self._handle(c, req)
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, MemoryError) as exc:
+            # MemoryError: the core could not store a node's filters; that node's request
+            # fails, the hub serves the others on
             reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
         # The node waits for this reply, so its queue has room; if not, it is broken.
         if not self._reply(c.ctl, reply):

@@ -13,9 +13,12 @@ Wire protocol (one SOCK_SEQPACKET message each; JSON objects are UTF-8):
   ``{"op": "hello", "v": 1, "receive_own_messages": bool, "filters": [[can_id, can_mask,
   extended], ...] | null}`` and gets ``{"ok": true, "id": N, "token": HEX, "hub_pid": P}``.
 * The *data* connection's first message is ``{"op": "attach", "v": 1, "token": HEX}``; the hub
-  answers on it with ``{"ok": true, "id": N}``.  From then on every message in either direction
-  is exactly one 16-byte Linux ``struct can_frame`` (``<IB3x8s``), nothing else, so C code can
-  read()/write() the socket as it would a CAN_RAW socket.
+  answers on it with ``{"ok": true, "id": N}`` once the node is a receiver, or with ``{"ok":
+  false, "error": TEXT}`` (and closes both connections) when it cannot be: at most
+  ``MAX_NODES`` (1024, rt_ext/vcan_hub.h's BL_VCAN_MAX_NODES) nodes are attached at a time.
+  From then on every message in either direction is exactly one 16-byte Linux ``struct
+  can_frame`` (``<IB3x8s``), nothing else, so C code can read()/write() the socket as it would
+  a CAN_RAW socket.
 * Later control requests, each answered by one reply ``{"ok": true, ...}`` or
   ``{"ok": false, "error": TEXT}``: ``set`` (``receive_own_messages`` and/or ``filters``),
   ``stats`` (this node's ``sent``/``received``/``dropped``/``invalid``), ``hub`` (all nodes), and
@@ -71,6 +74,7 @@ ERROR_FRAMES = {
 }
 
 CTL_MAX = 1 << 16          # bytes in one control message
+MAX_NODES = 1024           # attached nodes at a time (rt_ext/vcan_hub.h: BL_VCAN_MAX_NODES)
 
 # the exit status of ``python -m bilateral.bus.can.hub --detach``
 EXIT_LISTENING = 0
