@@ -161,13 +161,14 @@ void bl_vcan_hub_broadcast(bl_vcan_hub *H, const uint8_t *frame, int sender)
             continue;
         if (!bl_vcan_accepts(c->filters, c->nfilters, word))
             continue;
-        if (send(c->fd, frame, BL_VCAN_FRAME, MSG_DONTWAIT | MSG_NOSIGNAL) < 0) {
-            if (errno == EAGAIN || errno == EWOULDBLOCK)
-                c->dropped++;
-            else if (errno != EINTR)
-                mark_dead(H, slot);
+        ssize_t r = send(c->fd, frame, BL_VCAN_FRAME, MSG_DONTWAIT | MSG_NOSIGNAL);
+        if (r < 0 && errno == EINTR) /* a signal, not the receiver: once more */
+            r = send(c->fd, frame, BL_VCAN_FRAME, MSG_DONTWAIT | MSG_NOSIGNAL);
+        if (r < 0) {
+            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR)
+                c->dropped++; /* its queue is full (or signals keep coming): this frame only */
             else
-                c->dropped++;
+                mark_dead(H, slot);
             continue;
         }
         c->received++;
@@ -218,13 +219,11 @@ int bl_vcan_hub_run(bl_vcan_hub *H, int timeout_ms, int *ready, int max, int *de
     for (;;) {
         int wait = -1, n;
         if (H->n_dead || n_ready)
-            wait = 0;
-        else if (deadline >= 0) {
+            break;
+        if (deadline >= 0) {
             int64_t left = deadline - now_ms();
             wait = left > 0 ? (int)left : 0;
         }
-        if (H->n_dead || n_ready)
-            break;
         n = epoll_wait(H->ep, ev, EVENTS, wait);
         if (n < 0) {
             if (errno == EINTR)

@@ -194,18 +194,24 @@ static PyObject *dead_list(bl_vcan_hub *H, int *dead, int n)
     (void)H;
     if (!out)
         return NULL;
-    for (i = 0; i < n; i++)
-        PyList_SET_ITEM(out, i, PyLong_FromLong(dead[i]));
+    for (i = 0; i < n; i++) {
+        PyObject *x = PyLong_FromLong(dead[i]);
+        if (!x) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, i, x);
+    }
     return out;
 }
 
 /* The dead slots the last call found (EOF, a failed send), each reported once. */
 static PyObject *take_dead(VcanHubObject *self)
 {
-    int dead[BL_VCAN_MAX_NODES], n = self->hub->n_dead;
-    memcpy(dead, self->hub->dead, (size_t)n * sizeof dead[0]);
-    self->hub->n_dead = 0;
-    return dead_list(self->hub, dead, n);
+    PyObject *out = dead_list(self->hub, self->hub->dead, self->hub->n_dead);
+    if (out) /* reported: else they wait for the next call */
+        self->hub->n_dead = 0;
+    return out;
 }
 
 static PyObject *VcanHub_pump(VcanHubObject *self, PyObject *args)
@@ -252,7 +258,7 @@ static PyObject *VcanHub_run(VcanHubObject *self, PyObject *args)
 {
     double timeout;
     int ready_fds[BL_VCAN_MAX_READY], dead[BL_VCAN_MAX_READY], n_dead = 0, n, i, ms;
-    PyObject *fds, *out;
+    PyObject *fds, *dl, *out;
     if (ready(self) || !PyArg_ParseTuple(args, "d", &timeout))
         return NULL;
     ms = timeout < 0 ? -1 : (timeout > 86400.0 ? 86400000 : (int)(timeout * 1000.0 + 0.999));
@@ -268,9 +274,20 @@ static PyObject *VcanHub_run(VcanHubObject *self, PyObject *args)
     fds = PyList_New(n);
     if (!fds)
         return NULL;
-    for (i = 0; i < n; i++)
-        PyList_SET_ITEM(fds, i, PyLong_FromLong(ready_fds[i]));
-    out = Py_BuildValue("(NN)", fds, dead_list(self->hub, dead, n_dead));
+    for (i = 0; i < n; i++) {
+        PyObject *x = PyLong_FromLong(ready_fds[i]);
+        if (!x) {
+            Py_DECREF(fds);
+            return NULL;
+        }
+        PyList_SET_ITEM(fds, i, x);
+    }
+    dl = dead_list(self->hub, dead, n_dead);
+    if (!dl) {
+        Py_DECREF(fds);
+        return NULL;
+    }
+    out = Py_BuildValue("(NN)", fds, dl);
     return out;
 }
 
