@@ -688,7 +688,7 @@ def test_c_loop_over_the_bus_is_the_in_process_run(tmp_path):
 
 # ---- the C path (rt_ext/can_emu.c) against this module's Python path ------------------------
 
-def _scripted_run(c_path: bool) -> tuple[list, dict, dict, list]:
+def _scripted_run(c_path: bool, heartbeat_ms: int = 0) -> tuple[list, dict, dict, list]:
     """One lock-step session over the bilateral bus, driven frame by frame: enable, commands
     (some past the saturation), a short RPDO, a wrong RPDO counter, the watchdog running out,
     a fault reset, SDO reads in the middle, NMT stop and a SYNC after it.  Every frame the
@@ -697,8 +697,8 @@ def _scripted_run(c_path: bool) -> tuple[list, dict, dict, list]:
     channel = f"cp{uuid.uuid4().hex[:8]}"
     ebus = can.Bus(interface="bilateral", channel=channel)
     cbus = can.Bus(interface="bilateral", channel=channel)
-    emu = DriveEmulator(CFG, ebus, M, S, lockstep=True, watchdog_ms=9, heartbeat_ms=0,
-                        c_path=c_path)
+    emu = DriveEmulator(CFG, ebus, M, S, lockstep=True, watchdog_ms=9,
+                        heartbeat_ms=heartbeat_ms, c_path=c_path)
     got: list[tuple[int, bytes]] = []
     k = 0
 
@@ -792,6 +792,40 @@ def test_c_path_sends_what_the_python_path_sends_frame_for_frame():
     assert ref[1][S]["rpdo_counter_errors"] == 1 and ref[1][S]["watchdog_trips"] == 1
     assert fast[0] == frames
     assert fast[1:] == ref[1:]
+
+
+_HB_ORDER = {P.HB_BOOTUP: 0, P.HB_PRE_OPERATIONAL: 1, P.HB_OPERATIONAL: 2, P.HB_STOPPED: 3}
+
+
+def _split_heartbeats(frames: list) -> tuple[list, dict]:
+    hb = {n: [f[1][0] for f in frames if f[0] == P.HEARTBEAT_BASE + n] for n in (M, S)}
+    return [f for f in frames if not P.HEARTBEAT_BASE < f[0] < P.HEARTBEAT_BASE + 0x80], hb
+
+
+@pytest.mark.skipif(bool(bilateral_bus_unavailable()), reason=bilateral_bus_unavailable())
+def test_c_path_sends_what_the_python_path_sends_with_heartbeats_on():
+    """The same session with 1 ms heartbeats (wall-clock timers, on whichever path has the
+    state at the time): every other frame the same, in the same order, as without them, the
+    counters and states the same but for the number of heartbeats, and each node's heartbeats
+    on both paths saying the NMT states it went through, in order (none after the last).
+    When a heartbeat falls relative to the other frames is the wall clock's: not compared."""
+    ref = _scripted_run(c_path=False, heartbeat_ms=1)
+    fast = _scripted_run(c_path=True, heartbeat_ms=1)
+    ref_frames, ref_hb = _split_heartbeats(ref[0])
+    fast_frames, fast_hb = _split_heartbeats(fast[0])
+    assert fast_frames == ref_frames
+    assert ref_frames == _split_heartbeats(_scripted_run(c_path=False)[0])[0]
+    for run in (ref, fast):
+        for node in (M, S):
+            assert run[1][node].pop("heartbeats_sent") > 0
+        run[2].pop("heartbeats_sent")
+    assert fast[1:] == ref[1:]
+    for hb in (ref_hb, fast_hb):
+        for node, last in ((M, P.HB_STOPPED), (S, P.HB_OPERATIONAL)):
+            ranks = [_HB_ORDER[b] for b in hb[node]]
+            assert ranks == sorted(ranks), (node, hb[node])
+            # the last one may precede the NMT stop's effect by up to a period
+            assert P.HB_OPERATIONAL in hb[node] and ranks[-1] <= _HB_ORDER[last], (node, hb[node])
 
 
 # ---- _rt.CanEmu on its own, over a socket pair ------------------------------------------------
