@@ -110,7 +110,8 @@ typedef struct {
     double saturation;    /* NAN: none */
     bl_plant_only *plant; /* the emulator's _rt.Plant: [own] like the rest */
     int wake_fd;          /* eventfd [sup] -> [rt]: engaged, or stop */
-    int notify_fd;        /* eventfd [rt] -> [sup]: a frame is handed off */
+    /* eventfd [rt] -> [sup]: handed off, or exiting; CanEmu.notify() writes it too */
+    int notify_fd;
     /* [own] */
     bl_can_emu_drive drive[BL_CANEMU_MAX_DRIVES];
     double applied[BL_CANEMU_MAX_DRIVES];

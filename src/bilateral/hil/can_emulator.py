@@ -362,7 +362,12 @@ class DriveEmulator:
         if not fast.alive():
             self._c_path_lost("its thread has exited")
             return
-        fast.engage(self._emu_state(), [_drive_state(d) for d in self.drives])
+        try:
+            fast.engage(self._emu_state(), [_drive_state(d) for d in self.drives])
+        except RuntimeError:
+            if fast.alive():
+                raise
+            self._c_path_lost("its thread has exited")   # just now: the state stayed here
 
     def _c_path_lost(self, why: str) -> None:
         """The C path is gone for good: the Python path serves the bus from now on."""
