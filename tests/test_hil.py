@@ -18,6 +18,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import uuid
 
@@ -989,3 +990,61 @@ def test_c_path_stops_a_sync_with_a_non_finite_force_where_python_raises(bare):
         b.emu._on_sync(bytes([P.sync_counter(0)]), time.monotonic())
     assert str(c_err.value) == str(py_err.value)
     assert b.emu.counts["syncs"] == 1 and [d.counts["tpdos_sent"] for d in b.emu.drives] == [0, 0]
+
+
+def _nan_session(c_path: bool) -> tuple[BaseException | None, list, bool]:
+    """NMT start, then one SYNC on a plant whose master force reading is NaN: what run()
+    raises, the frames the drives sent, whether the C path had the SYNC."""
+    channel = f"nan{uuid.uuid4().hex[:8]}"
+    ebus = can.Bus(interface="bilateral", channel=channel)
+    cbus = can.Bus(interface="bilateral", channel=channel)
+    emu = DriveEmulator(CFG, ebus, M, S, lockstep=True, watchdog_ms=0, heartbeat_ms=0,
+                        c_path=c_path)
+    emu.plant._plant = _nan_plant()
+    raised: list[BaseException] = []
+    got: list[tuple[int, bytes]] = []
+
+    def run():
+        try:
+            emu.run()
+        except Exception as e:  # noqa: BLE001 (the outcome under test)
+            raised.append(e)
+
+    def send(can_id, data):
+        cbus.send(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False))
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    try:
+        send(P.NMT, (P.NMT_START, 0))
+        send(P.SDO_RX_BASE + M, (0x40, 0x41, 0x60, 0, 0, 0, 0, 0))    # after the NMT
+        while (m := cbus.recv(5.0)) is not None:
+            got.append((m.arbitration_id, bytes(m.data)))
+            if m.arbitration_id == P.SDO_TX_BASE + M:
+                break
+        end = time.monotonic() + 10.0
+        while c_path and not (emu._fast is not None and emu._fast.engaged()) \
+                and time.monotonic() < end:
+            time.sleep(0.01)
+        in_c = emu._fast is not None and emu._fast.engaged()
+        send(P.SYNC, (P.sync_counter(0),))
+        t.join(10.0)
+        assert not t.is_alive()
+        while (m := cbus.recv(0.2)) is not None:
+            got.append((m.arbitration_id, bytes(m.data)))
+    finally:
+        emu.stop()
+        cbus.shutdown()
+        ebus.shutdown()
+    return (raised[0] if raised else None), got, in_c
+
+
+@pytest.mark.skipif(bool(bilateral_bus_unavailable()), reason=bilateral_bus_unavailable())
+def test_a_non_finite_force_ends_the_run_alike_on_both_paths():
+    ref_err, ref_frames, ref_c = _nan_session(c_path=False)
+    err, frames, in_c = _nan_session(c_path=True)
+    assert not ref_c and in_c
+    assert isinstance(ref_err, ValueError) and type(err) is type(ref_err)
+    assert str(err) == str(ref_err)
+    assert frames == ref_frames
+    assert not [f for f in frames if P.TPDO1_BASE < f[0] < P.TPDO1_BASE + 0x80]
