@@ -1048,3 +1048,31 @@ def test_a_non_finite_force_ends_the_run_alike_on_both_paths():
     assert str(err) == str(ref_err)
     assert frames == ref_frames
     assert not [f for f in frames if P.TPDO1_BASE < f[0] < P.TPDO1_BASE + 0x80]
+
+
+def test_c_path_counts_what_a_full_bus_could_not_take(bare):
+    """The thread never waits for room on the bus: a TPDO the socket cannot take is dropped and
+    counted in send_errors, which reaches the emulator's counters; every TPDO is either on the
+    bus or counted there."""
+    b = bare()
+    b.ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    n = 400
+    for k in range(n):
+        b.send(P.SYNC, bytes([P.sync_counter(k)]))
+    end = time.monotonic() + 20.0
+    while b.fast.snapshot()[0]["syncs"] < n and time.monotonic() < end:
+        time.sleep(0.01)
+    emu, drives, _, _ = b.fast.disengage()
+    assert emu["syncs"] == n
+    b.peer.setblocking(False)
+    on_bus = 0
+    while True:
+        try:
+            b.peer.recv(72)
+        except BlockingIOError:
+            break
+        on_bus += 1
+    assert emu["send_errors"] > 0
+    assert on_bus + emu["send_errors"] == 2 * n == sum(d["tpdos_sent"] for d in drives)
+    b.emu._set_state(emu, drives)
+    assert b.emu.totals()["send_errors"] == emu["send_errors"]
