@@ -30,10 +30,6 @@ typedef struct {
     int holds;       /* it holds the Plant */
 } CanEmuObject;
 
-/* module_plant.c's hold on a Plant a CanEmu's thread integrates (the GIL held): while held,
- * Plant.__init__ refuses (it would free the plant under the thread).  Not RT-safe. */
-int bl_plant_hold(PyObject *plant, int delta);
-
 enum { F_INT, F_I32, F_I64, F_DBL, F_U8, F_U16, F_U64 };
 typedef struct {
     const char *name;

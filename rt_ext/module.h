@@ -37,13 +37,20 @@ typedef struct {
     bl_command cmd; /* the supervisor's copy of what it last wrote */
 } RealTimeObject;
 
-/* _rt.Plant: the plant alone, for the drive emulators (module_plant.c).  Touched only with
- * the GIL held. */
+/* _rt.Plant: the plant alone, for the drive emulators (module_plant.c).  Its fields are
+ * touched only with the GIL held; the plant itself also by a CanEmu's thread while that
+ * CanEmu holds it (holders > 0, see module_plant.c). */
 typedef struct {
     PyObject_HEAD
     bl_plant_only plant;
     int ready;
+    int holders; /* CanEmus whose thread may integrate the plant (the GIL held) */
 } PlantObject;
+
+/* A CanEmu's hold on a Plant its thread integrates: delta +1 holds, -1 releases; while held,
+ * Plant.__init__ refuses (it would free the plant under the thread).  0, or -1 with TypeError
+ * when plant is not a Plant.  Not RT-safe (the GIL held). */
+int bl_plant_hold(PyObject *plant, int delta);
 
 /* _rt.EcatSlaves: an emulated EtherCAT segment (module_ecat.c over ecat_emu.h). */
 struct bl_ecat_emu_s;

@@ -11,47 +11,13 @@
  */
 #include "module.h"
 
-/* The Plants held by a CanEmu, with their counts (the GIL held).  A table here rather than a
- * field of PlantObject because module.h is not this change's to edit. */
-#define MAX_HELD 256
-static struct {
-    PyObject *plant;
-    int count;
-} held[MAX_HELD];
-
-static int held_count(PyObject *plant)
-{
-    int i;
-    for (i = 0; i < MAX_HELD; i++)
-        if (held[i].plant == plant)
-            return held[i].count;
-    return 0;
-}
-
-/* delta +1: hold (-1 with RuntimeError when the table is full), -1: release.  Not RT-safe
- * (the GIL held).  Declared where it is used (can_emu_py.c). */
-int bl_plant_hold(PyObject *plant, int delta);
 int bl_plant_hold(PyObject *plant, int delta)
 {
-    int i, free_slot = -1;
-    for (i = 0; i < MAX_HELD; i++) {
-        if (held[i].plant == plant) {
-            held[i].count += delta;
-            if (held[i].count <= 0)
-                held[i].plant = NULL;
-            return 0;
-        }
-        if (!held[i].plant && free_slot < 0)
-            free_slot = i;
-    }
-    if (delta <= 0)
-        return 0;
-    if (free_slot < 0) {
-        PyErr_SetString(PyExc_RuntimeError, "too many Plants held by CanEmus");
+    if (!PyObject_TypeCheck(plant, &PlantType)) {
+        PyErr_SetString(PyExc_TypeError, "a CanEmu integrates a _rt.Plant");
         return -1;
     }
-    held[free_slot].plant = plant;
-    held[free_slot].count = delta;
+    ((PlantObject *)plant)->holders += delta;
     return 0;
 }
 
@@ -65,7 +31,7 @@ static int Plant_init(PlantObject *self, PyObject *args, PyObject *kw)
 
     if (!PyArg_ParseTupleAndKeywords(args, kw, "O!", kwlist, &PyDict_Type, &spec))
         return -1;
-    if (held_count((PyObject *)self)) {
+    if (self->holders > 0) {
         PyErr_SetString(PyExc_RuntimeError,
                         "Plant: a CanEmu integrates it (re-initialising would free it under its "
                         "thread): stop the CanEmu first");
