@@ -13,9 +13,11 @@
 #include <time.h>
 #include <unistd.h>
 
+#include "byte_order.h"
 #include "can_emu.h"
 #include "can_emu_drive.h"
 #include "cia402.h"
+#include "rt.h"
 
 /* protocol.py's values */
 #define ID_SYNC 0x080u
@@ -86,18 +88,6 @@ static void send_frame(bl_can_emu *E, uint32_t id, const uint8_t *data, int len)
         E->counts[BL_CANEMU_E_SEND_ERRORS]++; /* a full or closed bus must not stop the others */
 }
 
-static void put16(uint8_t *p, uint32_t v)
-{
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-}
-
-static void put32(uint8_t *p, uint32_t v)
-{
-    put16(p, v);
-    put16(p + 2, v >> 16);
-}
-
 /* ---- the plant's clock (DrivenPlant) ---------------------------------------------------- */
 
 static void advance_wall(bl_can_emu *E, double now)
@@ -130,7 +120,7 @@ static void emergency(bl_can_emu *E, bl_can_emu_drive *d, int code)
     if (d->nmt != NMT_OPERATIONAL && d->nmt != NMT_PRE_OPERATIONAL)
         return; /* never silent here: a silenced drive keeps the Python path */
     memset(data, 0, sizeof data);
-    put16(data, (uint32_t)code);
+    bl_put16(data, (uint32_t)code);
     data[2] = d->error_register;
     send_frame(E, d->emcy_id, data, 8);
     d->counts[BL_CANEMU_C_EMCYS_SENT]++;
@@ -271,9 +261,9 @@ static int on_sync(bl_can_emu *E, const uint8_t *f, double now)
             uint16_t sw = bl_cia402_statusword(d->state);
             d->last_echo = echo;
             d->last_sw = sw;
-            put16(data, sw);
-            put32(data + 2, (uint32_t)d->last_enc | (uint32_t)echo << 24);
-            put16(data + 6, (uint16_t)(int16_t)d->last_force_mv);
+            bl_put16(data, sw);
+            bl_put32(data + 2, (uint32_t)d->last_enc | (uint32_t)echo << 24);
+            bl_put16(data + 6, (uint16_t)(int16_t)d->last_force_mv);
             d->counts[BL_CANEMU_C_TPDOS_SENT]++;
             send_frame(E, d->tpdo_id, data, 8);
         }
@@ -495,7 +485,6 @@ void bl_can_emu_close(bl_can_emu *E)
 
 int bl_can_emu_start(bl_can_emu *E)
 {
-    pthread_attr_t attr;
     int rc;
     if (E->thread_started)
         return 0;
@@ -503,22 +492,7 @@ int bl_can_emu_start(bl_can_emu *E)
         return EBADF;
     atomic_store(&E->stop, 0);
     atomic_store(&E->alive, 1);
-    E->priority_ok = 0;
-    pthread_attr_init(&attr);
-    if (E->priority > 0) {
-        struct sched_param sp;
-        memset(&sp, 0, sizeof sp);
-        sp.sched_priority = E->priority;
-        pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
-        pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
-        pthread_attr_setschedparam(&attr, &sp);
-    }
-    rc = pthread_create(&E->thread, &attr, thread_main, E);
-    pthread_attr_destroy(&attr);
-    if (rc == EPERM && E->priority > 0) /* no SCHED_FIFO here: run at normal priority */
-        rc = pthread_create(&E->thread, NULL, thread_main, E);
-    else if (rc == 0 && E->priority > 0)
-        E->priority_ok = 1;
+    rc = bl_thread_start(&E->thread, E->priority, thread_main, E, &E->priority_ok);
     if (!rc)
         E->thread_started = 1;
     else

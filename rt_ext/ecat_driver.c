@@ -41,6 +41,7 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include "byte_order.h"
 #include "can_driver.h" /* BL_BUMP */
 #include "ecat_driver.h"
 #include "cia402.h"
@@ -58,25 +59,6 @@
 #define DRAIN_MAX 64  /* frames discarded per period at most: a flood cannot hold the loop */
 /* the source MAC: locally administered, "BLC", then the frame's tag */
 static const uint8_t SRC_PREFIX[4] = {0x02, 0x42, 0x4C, 0x43};
-
-static void put16(uint8_t *p, uint32_t v)
-{
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-}
-static void put32(uint8_t *p, uint32_t v)
-{
-    put16(p, v);
-    put16(p + 2, v >> 16);
-}
-static uint16_t get16(const uint8_t *p)
-{
-    return (uint16_t)(p[0] | p[1] << 8);
-}
-static uint32_t get32(const uint8_t *p)
-{
-    return (uint32_t)get16(p) | (uint32_t)get16(p + 2) << 16;
-}
 
 /* Record a cause for this period.  The first is kept, except that a slave out of OP replaces
  * a working-counter cause (it is why the counter fell short).  RT-safe. */
@@ -98,9 +80,9 @@ static void put_header(uint8_t *p, uint8_t cmd, uint32_t address, int len)
 {
     p[0] = cmd;
     p[1] = BL_ECAT_CYCLIC_INDEX;
-    put32(p + 2, address);
-    put16(p + 6, (uint32_t)len);
-    put16(p + 8, 0);
+    bl_put32(p + 2, address);
+    bl_put16(p + 6, (uint32_t)len);
+    bl_put16(p + 8, 0);
 }
 
 /* Lay out one more datagram at off, flagging the one before it as followed by another.
@@ -108,7 +90,7 @@ static void put_header(uint8_t *p, uint8_t cmd, uint32_t address, int len)
 static int append(uint8_t *f, int *last, int off, uint8_t cmd, uint32_t address, int len)
 {
     if (*last)
-        put16(f + *last + 6, get16(f + *last + 6) | DG_MORE);
+        bl_put16(f + *last + 6, bl_get16(f + *last + 6) | DG_MORE);
     put_header(f + off, cmd, address, len);
     *last = off;
     return off + DG_HDR + len + DG_WKC;
@@ -149,14 +131,14 @@ static void build_frame(bl_ecat_driver *c)
                      (uint32_t)c->ref_station | (uint32_t)BL_ECAT_REG_DC_SYSTIME << 16, DC_BYTES);
     }
     /* EtherCAT header: datagrams' length, type 1 (EtherCAT commands) */
-    put16(f + ETH_HDR, (uint32_t)(off - ETH_HDR - ECAT_HDR) | 1u << 12);
+    bl_put16(f + ETH_HDR, (uint32_t)(off - ETH_HDR - ECAT_HDR) | 1u << 12);
     c->tx_len = off < MIN_FRAME ? MIN_FRAME : off;
     c->expected_wkc = (uint16_t)(3 * c->n_slaves);
     /* every drive's RxPDO: enable operation with zero command until write() says otherwise
      * (the set-up hands over drives it has enabled; the first frame must not disable them) */
     for (p = 0; p < c->n_slaves; p++)
-        put16(f + c->off_lrw + DG_HDR + p * BL_ECAT_RX_BYTES + BL_ECAT_RX_CONTROLWORD,
-              BL_402_CMD_ENABLE_OPERATION);
+        bl_put16(f + c->off_lrw + DG_HDR + p * BL_ECAT_RX_BYTES + BL_ECAT_RX_CONTROLWORD,
+                 BL_402_CMD_ENABLE_OPERATION);
 }
 
 int bl_ecat_open(bl_ecat_driver *c, const char *ifname)
@@ -234,19 +216,19 @@ static int classify(bl_ecat_driver *c, int n)
     const uint8_t *f = c->rx;
     int dgs = c->tx_len; /* the datagrams must be all there: at least our frame's length */
     if (n < ETH_HDR + ECAT_HDR + DG_HDR || f[12] != (uint8_t)(BL_ECAT_ETHERTYPE >> 8) ||
-        f[13] != (uint8_t)BL_ECAT_ETHERTYPE || (get16(f + ETH_HDR) >> 12) != 1 ||
+        f[13] != (uint8_t)BL_ECAT_ETHERTYPE || (bl_get16(f + ETH_HDR) >> 12) != 1 ||
         f[c->off_lrw + 1] != BL_ECAT_CYCLIC_INDEX ||
         memcmp(f + 7, SRC_PREFIX + 1, sizeof SRC_PREFIX - 1) != 0) {
         BL_BUMP(c->foreign); /* SOEM's acyclic frames, another master's, anything else */
         return RX_NONE;
     }
     if (n < dgs || f[c->off_lrw] != BL_ECAT_CMD_LRW ||
-        get32(f + c->off_lrw + 2) != BL_ECAT_LOGICAL_BASE ||
-        (get16(f + c->off_lrw + 6) & 0x07FFu) != (uint32_t)c->img_len ||
-        f[c->off_al] != BL_ECAT_CMD_FPRD || (get16(f + c->off_al + 6) & 0x07FFu) != AL_BYTES ||
+        bl_get32(f + c->off_lrw + 2) != BL_ECAT_LOGICAL_BASE ||
+        (bl_get16(f + c->off_lrw + 6) & 0x07FFu) != (uint32_t)c->img_len ||
+        f[c->off_al] != BL_ECAT_CMD_FPRD || (bl_get16(f + c->off_al + 6) & 0x07FFu) != AL_BYTES ||
         (c->off_dc && f[c->off_dc] != BL_ECAT_CMD_FRMW) ||
         (c->off_peek && (f[c->off_peek] != c->tx[c->off_peek] ||
-                         (get16(f + c->off_peek + 6) & 0x07FFu) != BL_ECAT_MBX_PEEK ||
+                         (bl_get16(f + c->off_peek + 6) & 0x07FFu) != BL_ECAT_MBX_PEEK ||
                          f[c->off_release] != c->tx[c->off_release]))) {
         BL_BUMP(c->malformed); /* counted and ignored: never trusted, never a crash */
         return RX_NONE;
@@ -288,11 +270,11 @@ static void address_watch(bl_ecat_driver *c)
     uint8_t *peek = c->tx + c->off_peek, *rel = c->tx + c->off_release;
     int p = c->al_next, r = c->release_slave;
     peek[0] = c->mbx_len[p] ? BL_ECAT_CMD_FPRD : BL_ECAT_CMD_NOP;
-    put16(peek + 2, c->station[p]);
-    put16(peek + 4, c->mbx_start[p]);
+    bl_put16(peek + 2, c->station[p]);
+    bl_put16(peek + 4, c->mbx_start[p]);
     rel[0] = r >= 0 ? BL_ECAT_CMD_FPRD : BL_ECAT_CMD_NOP;
-    put16(rel + 2, r >= 0 ? c->station[r] : 0);
-    put16(rel + 4, r >= 0 ? (uint32_t)(c->mbx_start[r] + c->mbx_len[r] - 1u) : 0);
+    bl_put16(rel + 2, r >= 0 ? c->station[r] : 0);
+    bl_put16(rel + 4, r >= 0 ? (uint32_t)(c->mbx_start[r] + c->mbx_len[r] - 1u) : 0);
 }
 
 /* What the returned frame's mailbox watch found: an EMCY in the al_next slave's mailbox is
@@ -303,11 +285,11 @@ static void take_watch(bl_ecat_driver *c, int in_loop)
     const uint8_t *peek = c->rx + c->off_peek, *d = peek + DG_HDR;
     if (c->rx[c->off_release] == BL_ECAT_CMD_FPRD)
         c->release_slave = -1; /* taken (or gone already: read once, never twice) */
-    if (peek[0] != BL_ECAT_CMD_FPRD || get16(d + BL_ECAT_MBX_PEEK) != 1)
+    if (peek[0] != BL_ECAT_CMD_FPRD || bl_get16(d + BL_ECAT_MBX_PEEK) != 1)
         return; /* not read, or empty */
-    if (get16(d) >= EMCY_BYTES && (d[5] & 0x0F) == BL_ECAT_MBX_TYPE_COE &&
-        get16(d + 6) >> 12 == BL_ECAT_COE_EMERGENCY) {
-        uint16_t code = get16(d + 8);
+    if (bl_get16(d) >= EMCY_BYTES && (d[5] & 0x0F) == BL_ECAT_MBX_TYPE_COE &&
+        bl_get16(d + 6) >> 12 == BL_ECAT_COE_EMERGENCY) {
+        uint16_t code = bl_get16(d + 8);
         BL_BUMP(c->emcy);
         atomic_store_explicit(
             &c->emcy_last, (uint64_t)(c->al_next + 1) | (uint64_t)code << 8 | (uint64_t)d[10] << 24,
@@ -327,7 +309,7 @@ static int cycle(bl_ecat_driver *c, int64_t wait_ns, int *err)
     c->seq = (uint16_t)(c->seq + 1u);
     c->tx[10] = (uint8_t)(c->seq >> 8);
     c->tx[11] = (uint8_t)c->seq;
-    put16(c->tx + c->off_al + 2, c->station[c->al_next]);
+    bl_put16(c->tx + c->off_al + 2, c->station[c->al_next]);
     if (c->off_peek)
         address_watch(c);
     sent = bl_now_ns();
@@ -364,19 +346,20 @@ static int take_inputs(bl_ecat_driver *c, int in_loop)
 {
     const uint8_t *f = c->rx;
     const uint8_t *in = f + c->off_lrw + DG_HDR + c->n_slaves * BL_ECAT_RX_BYTES;
-    int wkc = get16(f + c->off_lrw + DG_HDR + c->img_len), s, j;
+    int wkc = bl_get16(f + c->off_lrw + DG_HDR + c->img_len), s, j;
     c->last_wkc_rt = (uint16_t)wkc;
     atomic_store_explicit(&c->last_wkc, (uint64_t)wkc, memory_order_relaxed);
-    if (get16(f + c->off_al + DG_HDR + AL_BYTES) == 1) {
+    if (bl_get16(f + c->off_al + DG_HDR + AL_BYTES) == 1) {
         const uint8_t *a = f + c->off_al + DG_HDR;
-        atomic_store_explicit(&c->al[c->al_next], (uint32_t)get16(a) | (uint32_t)get16(a + 4) << 16,
+        atomic_store_explicit(&c->al[c->al_next],
+                              (uint32_t)bl_get16(a) | (uint32_t)bl_get16(a + 4) << 16,
                               memory_order_relaxed);
     }
     if (c->off_peek)
         take_watch(c, in_loop);
     if (c->off_dc) {
         const uint8_t *d = f + c->off_dc + DG_HDR;
-        atomic_store_explicit(&c->dc_time, (uint64_t)get32(d) | (uint64_t)get32(d + 4) << 32,
+        atomic_store_explicit(&c->dc_time, (uint64_t)bl_get32(d) | (uint64_t)bl_get32(d + 4) << 32,
                               memory_order_relaxed);
     }
     if (wkc != c->expected_wkc)
@@ -384,10 +367,10 @@ static int take_inputs(bl_ecat_driver *c, int in_loop)
     for (s = 0; s < 2; s++)
         for (j = 0; j < c->n_joints; j++) {
             const uint8_t *t = in + (s * c->n_joints + j) * BL_ECAT_TX_BYTES;
-            c->statusword[s][j] = get16(t + BL_ECAT_TX_STATUSWORD);
-            c->reg[s][j] = get32(t + BL_ECAT_TX_POSITION) & c->reg_mask;
-            c->force_raw[s][j] = (int16_t)get16(t + BL_ECAT_TX_FORCE);
-            c->error_code[s][j] = get16(t + BL_ECAT_TX_ERROR);
+            c->statusword[s][j] = bl_get16(t + BL_ECAT_TX_STATUSWORD);
+            c->reg[s][j] = bl_get32(t + BL_ECAT_TX_POSITION) & c->reg_mask;
+            c->force_raw[s][j] = (int16_t)bl_get16(t + BL_ECAT_TX_FORCE);
+            c->error_code[s][j] = bl_get16(t + BL_ECAT_TX_ERROR);
             c->have[s][j] = 1;
         }
     return wkc;
@@ -511,8 +494,8 @@ static void put_output(bl_ecat_driver *c, int pos, uint16_t cw, double u)
     int32_t cmd = (int32_t)(uv > BL_WIRE_COMMAND_MAX_STEPS    ? BL_WIRE_COMMAND_MAX_STEPS
                             : uv < -BL_WIRE_COMMAND_MAX_STEPS ? -BL_WIRE_COMMAND_MAX_STEPS
                                                               : uv);
-    put16(o + BL_ECAT_RX_CONTROLWORD, cw);
-    put32(o + BL_ECAT_RX_COMMAND, (uint32_t)cmd);
+    bl_put16(o + BL_ECAT_RX_CONTROLWORD, cw);
+    bl_put32(o + BL_ECAT_RX_COMMAND, (uint32_t)cmd);
 }
 
 int bl_ecat_write(bl_driver *d, bl_loop *L, double t)

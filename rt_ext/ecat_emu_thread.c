@@ -136,29 +136,14 @@ static void *emu_thread(void *arg)
 
 int bl_ecat_emu_start(bl_ecat_emu *E)
 {
-    pthread_attr_t attr;
-    int rc;
+    int rc, fifo;
     if (E->thread_started)
         return EBUSY;
     if (E->fd < 0)
         return EBADF;
     atomic_store(&E->stop, 0);
-    atomic_store(&E->priority_ok, 0);
-    pthread_attr_init(&attr);
-    if (E->priority > 0) {
-        struct sched_param sp;
-        memset(&sp, 0, sizeof sp);
-        sp.sched_priority = E->priority;
-        pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
-        pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
-        pthread_attr_setschedparam(&attr, &sp);
-    }
-    rc = pthread_create(&E->thread, &attr, emu_thread, E);
-    pthread_attr_destroy(&attr);
-    if (rc == EPERM && E->priority > 0) /* no SCHED_FIFO here: run at normal priority */
-        rc = pthread_create(&E->thread, NULL, emu_thread, E);
-    else if (rc == 0 && E->priority > 0)
-        atomic_store(&E->priority_ok, 1);
+    rc = bl_thread_start(&E->thread, E->priority, emu_thread, E, &fifo);
+    atomic_store(&E->priority_ok, fifo);
     if (rc == 0)
         E->thread_started = 1;
     return rc;

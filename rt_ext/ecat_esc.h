@@ -18,6 +18,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "byte_order.h"
+
 #define BL_ESC_MEM 0x2000 /* registers 0x0000-0x0FFF, process RAM 0x1000-0x1FFF */
 #define BL_ESC_RAM_START 0x1000
 #define BL_ESC_N_FMMU 8
@@ -166,34 +168,6 @@ void bl_esc_al_error(bl_esc *e, uint8_t state, uint16_t code);
 int bl_esc_watchdog(bl_esc *e, int64_t now_ns);
 /* Watchdog time in ns from 0x0400/0x0420 (0: off). */
 int64_t bl_esc_watchdog_ns(const bl_esc *e);
-
-static inline uint16_t bl_get16(const uint8_t *p)
-{
-    return (uint16_t)(p[0] | p[1] << 8);
-}
-static inline uint32_t bl_get32(const uint8_t *p)
-{
-    return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
-}
-static inline void bl_put16(uint8_t *p, uint16_t v)
-{
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-}
-static inline void bl_put32(uint8_t *p, uint32_t v)
-{
-    bl_put16(p, (uint16_t)v);
-    bl_put16(p + 2, (uint16_t)(v >> 16));
-}
-static inline uint64_t bl_get64(const uint8_t *p)
-{
-    return (uint64_t)bl_get32(p) | (uint64_t)bl_get32(p + 4) << 32;
-}
-static inline void bl_put64(uint8_t *p, uint64_t v)
-{
-    bl_put32(p, (uint32_t)v);
-    bl_put32(p + 4, (uint32_t)(v >> 32));
-}
 
 /* ---- shared by ecat_esc.c and ecat_esc_app.c (RT-safe) ------------------------------------ */
 static inline uint8_t *bl_esc_smreg(bl_esc *e, int n)

@@ -345,3 +345,26 @@ void bl_rt_free(bl_rt *R)
     free(R->rec);
     R->rec = NULL;
 }
+
+int bl_thread_start(pthread_t *t, int priority, void *(*fn)(void *), void *arg, int *fifo)
+{
+    *fifo = 0;
+    if (priority > 0) {
+        pthread_attr_t attr;
+        struct sched_param sp;
+        int rc;
+        pthread_attr_init(&attr);
+        memset(&sp, 0, sizeof sp);
+        sp.sched_priority = priority;
+        pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
+        pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
+        pthread_attr_setschedparam(&attr, &sp);
+        rc = pthread_create(t, &attr, fn, arg);
+        pthread_attr_destroy(&attr);
+        if (rc != EPERM) {
+            *fifo = rc == 0;
+            return rc;
+        }
+    }
+    return pthread_create(t, NULL, fn, arg);
+}

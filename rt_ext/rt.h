@@ -111,5 +111,9 @@ int bl_rt_start(bl_rt *R);
 int bl_rt_join(bl_rt *R, int64_t timeout_ns); /* Not RT-safe: waits for the thread. */
 void bl_rt_free(bl_rt *R);                    /* Not RT-safe. */
 int64_t bl_now_ns(void);                      /* RT-safe: clock_gettime(CLOCK_MONOTONIC). */
+/* fn(arg) on a new thread at SCHED_FIFO `priority` (> 0), or on the normal scheduler when
+ * priority is 0 or FIFO is refused (EPERM: no CAP_SYS_NICE or RLIMIT_RTPRIO); *fifo says
+ * which it got.  0 or an errno.  The drive emulators' threads.  Not RT-safe. */
+int bl_thread_start(pthread_t *t, int priority, void *(*fn)(void *), void *arg, int *fifo);
 
 #endif
