@@ -14,7 +14,7 @@ from .common import Progress, check_model, config_args, say, writable
 # compressed on worker threads while the loop computes the next batch.
 SIMULATE_CHUNK_SECONDS = 5.0
 COMPRESS_THREADS = 2
-# lz4 by default: on these records it compresses 1.7-2x as fast as zstd level 1 for a
+# lz4 by default: on these records it compresses 1.5-2x as fast as zstd level 1 for a
 # file about 1.35x larger, and `simulate` is where a trace's writing speed is felt (parameter
 # studies, CI); `run`, which writes at the rig's rate, keeps zstd (docs/traces.md)
 COMPRESSIONS = ("lz4", "zstd", "none")
