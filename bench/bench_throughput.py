@@ -140,8 +140,9 @@ def main() -> None:
             t = time.perf_counter()
             gen.standard_normal(out=normals)
             r["numpy"].append(len(normals) / (time.perf_counter() - t))
-            print(f"repeat {rep + 1}: " + ", ".join(f"{k} {v[-1] / 1e6:.2f}" for k, v in r.items())
-                  + " (M/s)", flush=True)
+            print(f"repeat {rep + 1}: " + ", ".join(
+                f"{k} {v[-1]:.0f} ns" if k.startswith("cpu_") else f"{k} {v[-1] / 1e6:.2f}"
+                for k, v in r.items()) + " (M/s; crc GB/s)", flush=True)
     m = {k: statistics.median(v) for k, v in r.items()}
     print()
     print(f"loop alone, paper-experiment 1 kHz, periods 10 s to {a.seconds:g} s: "
@@ -165,8 +166,9 @@ def main() -> None:
     print(f"compression alone on the same bytes, one thread ({len(blob) / len(rows):.0f} bytes "
           f"a row): zstd level 1 {m['zstd'] / 1e6:.2f} M rows/s (C writer in line / zstd "
           f"{m['w_c'] / m['zstd']:.2f}x), lz4 {m['lz4'] / 1e6:.2f} M rows/s")
-    print(f"CRC-32 of those bytes: zlib {m['crc_zlib']:.1f} GB/s, zlib-ng (the writer's and "
-          f"the sequential read's) {m['crc_ng']:.1f} GB/s ({m['crc_ng'] / m['crc_zlib']:.1f}x)")
+    print(f"CRC-32 of those bytes: zlib {m['crc_zlib'] / 1e6:.1f} GB/s, zlib-ng (the writer's "
+          f"and the sequential read's) {m['crc_ng'] / 1e6:.1f} GB/s "
+          f"({m['crc_ng'] / m['crc_zlib']:.1f}x)")
     print(f"normals: ziggurat {m['zig'] / 1e6:.0f} M/s, numpy Generator {m['numpy'] / 1e6:.0f} "
           f"M/s ({m['zig'] / m['numpy']:.2f}x)")
 
