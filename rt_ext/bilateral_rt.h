@@ -118,7 +118,10 @@ enum bl_mode { BL_MODE_FREE = 0, BL_MODE_CONTACT = 1 };
 enum bl_architecture {
     BL_ARCH_POSITION_POSITION = 0, /* eq. 18 */
     BL_ARCH_FORCE_POSITION = 1,    /* the slave tracks the master; the master feels c2 a f_s */
-    BL_ARCH_FOUR_CHANNEL = 2       /* eq. 18 plus Lawrence's force channels c2, c3, c5, c6 */
+    BL_ARCH_FOUR_CHANNEL = 2,      /* eq. 18 plus Lawrence's force channels c2, c3, c5, c6 */
+    /* `bilateral identify`: no coupling; one drive (ident_side, ident_joint) gets the
+     * excitation voltage plus a slow centring loop, every other drive zero (controller.c) */
+    BL_ARCH_IDENTIFY = 3
 };
 
 /* controller.passivity (controller.c; model.py PASSIVITY_CODES names them) */
@@ -171,7 +174,9 @@ typedef struct {
     bl_zoh sub_rel[2];
 } bl_plant_params;
 
-/* Piecewise-linear exogenous force table; constant outside [t_0, t_last].
+/* Piecewise-linear exogenous table; constant outside [t_0, t_last]: the operator's force
+ * F*(t) on the master, or under controller.architecture identify the excitation voltage
+ * (the operator is then off the handle: model.py gives no plant the table).
  * Equal consecutive times make a jump.  Storage is owned by the loop. */
 typedef struct {
     int n;
@@ -208,6 +213,10 @@ typedef struct {
      * only, 2 TDPA (observers and the passivity controller's damping, at most max_damping) */
     int passivity;
     double max_damping;
+    /* controller.architecture identify: the driven drive and the centring loop's gain (V/rad
+     * of measured position away from where the run started) */
+    int ident_side, ident_joint;
+    double ident_kc;
 } bl_controller_params;
 
 /* The engagement blend: o = o_start (1 - s(x)), x = c / (periods of the blend), c the blend
@@ -511,6 +520,11 @@ typedef struct bl_loop {
     int engaging;                         /* an offset is nonzero and being removed */
     int state;                            /* enum bl_state */
     int inject_nan;                       /* fault injection: the next force reading is NaN */
+    /* architecture identify: the excitation table's cursor, and the driven joint's measured
+     * position at k = 0, which the centring loop holds it near.  Written by the loop's thread
+     * only. */
+    int excite_cursor;
+    double ident_centre;
     bl_ctl_joint ctl[2][BL_MAX_JOINTS];
     bl_delay_line line[2];    /* [BL_MASTER] carries master data to the slave, and vice versa */
     bl_channel_state chan[2]; /* with p.has_channel: what of each line has arrived */
@@ -571,6 +585,8 @@ void bl_controller_output(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS]
                           bl_delay_line line[2], const int age[2], const double q[2][BL_MAX_JOINTS],
                           const double v[2][BL_MAX_JOINTS], const double applied[2][BL_MAX_JOINTS],
                           const double *offset, double command[2][BL_MAX_JOINTS], double *rec);
+void bl_controller_identify(const bl_params *p, const double q[2][BL_MAX_JOINTS], double excite,
+                            double centre, double command[2][BL_MAX_JOINTS], double *rec);
 
 /* channel.c: the network, one direction.  RT-safe, both (reset is bounded by the window). */
 void bl_channel_reset(const bl_channel_params *c, bl_channel_state *s, uint64_t seed, int dir);

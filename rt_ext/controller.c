@@ -282,3 +282,27 @@ void bl_controller_output(const bl_params *p, bl_ctl_joint ctl[2][BL_MAX_JOINTS]
         rec[BL_JCOL(BL_SLAVE, j, n, BL_J_COMMAND)] = command[BL_SLAVE][j];
     }
 }
+
+/* Architecture identify: the excitation e plus the centring loop -kc (q - centre) on the
+ * driven joint, saturated; zero on every other.  The centring loop acts on the measured
+ * position, so what the fit needs (the applied voltage and the measured position) is all in
+ * the record whatever it does.  RT-safe. */
+void bl_controller_identify(const bl_params *p, const double q[2][BL_MAX_JOINTS], double excite,
+                            double centre, double command[2][BL_MAX_JOINTS], double *rec)
+{
+    const bl_controller_params *g = &p->ctl;
+    const int n = p->n_joints;
+    int side, j;
+    for (side = 0; side < 2; side++) {
+        for (j = 0; j < n; j++) {
+            double tau = 0.0;
+            if (side == g->ident_side && j == g->ident_joint)
+                tau = excite - g->ident_kc * (q[side][j] - centre);
+            command[side][j] = saturate(tau, g->u_max);
+            rec[BL_JCOL(side, j, n, BL_J_TAU)] = tau;
+            rec[BL_JCOL(side, j, n, BL_J_COMMAND)] = command[side][j];
+            rec[BL_JCOL(side, j, n, BL_J_ENERGY)] = 0.0;
+            rec[BL_JCOL(side, j, n, BL_J_DAMPING)] = 0.0;
+        }
+    }
+}

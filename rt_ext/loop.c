@@ -151,6 +151,8 @@ void bl_loop_reset(bl_loop *L)
     memset(L->offset_start, 0, sizeof L->offset_start);
     memset(L->offset_periods, 0, sizeof L->offset_periods);
     L->engage_count = 0;
+    L->excite_cursor = 0;
+    L->ident_centre = 0.0;
     L->state = BL_STATE_RUNNING;
     memset(L->ctl, 0, sizeof L->ctl);
     memset(L->applied, 0, sizeof L->applied);
@@ -344,9 +346,18 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
             L->engaging = left;
         }
     }
-    bl_controller_output(p, L->ctl, L->line, L->age, (const double(*)[BL_MAX_JOINTS])q,
-                         (const double(*)[BL_MAX_JOINTS])v,
-                         (const double(*)[BL_MAX_JOINTS])L->applied, L->offset, L->command, rec);
+    if (p->ctl.architecture == BL_ARCH_IDENTIFY) {
+        double e = bl_profile_eval(&p->profile, &L->excite_cursor, t);
+        if (L->k == 0)
+            L->ident_centre = q[p->ctl.ident_side][p->ctl.ident_joint];
+        bl_controller_identify(p, (const double(*)[BL_MAX_JOINTS])q, e, L->ident_centre,
+                               L->command, rec);
+    } else {
+        bl_controller_output(p, L->ctl, L->line, L->age, (const double(*)[BL_MAX_JOINTS])q,
+                             (const double(*)[BL_MAX_JOINTS])v,
+                             (const double(*)[BL_MAX_JOINTS])L->applied, L->offset, L->command,
+                             rec);
+    }
 
     active = L->fault_external | drv | chan |
              (lk ? link_safety(L, rec, held) : bl_safety_check(L, rec, held));

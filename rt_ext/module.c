@@ -231,6 +231,7 @@ PyMODINIT_FUNC PyInit__rt(void)
         PyModule_AddIntConstant(m, "ARCH_POSITION_POSITION", BL_ARCH_POSITION_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FORCE_POSITION", BL_ARCH_FORCE_POSITION) < 0 ||
         PyModule_AddIntConstant(m, "ARCH_FOUR_CHANNEL", BL_ARCH_FOUR_CHANNEL) < 0 ||
+        PyModule_AddIntConstant(m, "ARCH_IDENTIFY", BL_ARCH_IDENTIFY) < 0 ||
         PyModule_AddIntConstant(m, "PASSIVITY_NONE", BL_PASSIVITY_NONE) < 0 ||
         PyModule_AddIntConstant(m, "PASSIVITY_OBSERVER", BL_PASSIVITY_OBSERVER) < 0 ||
         PyModule_AddIntConstant(m, "PASSIVITY_TDPA", BL_PASSIVITY_TDPA) < 0 ||

@@ -139,13 +139,16 @@ static const spec_field fields[] = {
     SPEC_D("filter_a", ctl.filter_a, -ANY, ANY),
     SPEC_I("actuation", ctl.actuation, BL_ACT_IMMEDIATE, BL_ACT_NEXT_SAMPLE),
     SPEC_D("u_max", ctl.u_max, -ANY, ANY),
-    SPEC_I("architecture", ctl.architecture, BL_ARCH_POSITION_POSITION, BL_ARCH_FOUR_CHANNEL),
+    SPEC_I("architecture", ctl.architecture, BL_ARCH_POSITION_POSITION, BL_ARCH_IDENTIFY),
     SPEC_D("c2", ctl.c2, -ANY, ANY),
     SPEC_D("c3", ctl.c3, -ANY, ANY),
     SPEC_D("c5", ctl.c5, -ANY, ANY),
     SPEC_D("c6", ctl.c6, -ANY, ANY),
     SPEC_I("passivity", ctl.passivity, BL_PASSIVITY_NONE, BL_PASSIVITY_TDPA),
     SPEC_D("max_damping", ctl.max_damping, 0, ANY),
+    SPEC_I("ident_side", ctl.ident_side, BL_MASTER, BL_SLAVE),
+    SPEC_I("ident_joint", ctl.ident_joint, 0, BL_MAX_JOINTS - 1),
+    SPEC_D("ident_kc", ctl.ident_kc, 0, ANY),
     SPEC_I("has_encoder", sensor.has_encoder, 0, 1),
     SPEC_D("rad_per_count", sensor.rad_per_count, -ANY, ANY),
     SPEC_I("register_bits", sensor.register_bits, BL_MIN_REGISTER_BITS, BL_MAX_REGISTER_BITS),
@@ -269,6 +272,11 @@ int bl_spec_parse(PyObject *spec, bl_params *p, double **t, double **f)
     if (bl_py_get_int(spec, "seed_lo", &seed_lo) || bl_py_get_int(spec, "seed_hi", &seed_hi))
         return -1;
     p->seed = ((uint64_t)seed_hi << 32) | (uint64_t)(uint32_t)seed_lo;
+    if (p->ctl.ident_joint >= p->n_joints) {
+        PyErr_Format(PyExc_ValueError, "loop spec: 'ident_joint' = %d is not a joint (n_joints %d)",
+                     p->ctl.ident_joint, p->n_joints);
+        return -1;
+    }
     {
         double home[2];
         if (get_doubles(spec, "enc_home", home, 2))

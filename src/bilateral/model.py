@@ -122,7 +122,7 @@ def loop_spec(cfg: Config) -> dict:
         raise ModelError("velocity 'filtered' needs controller.filter_cutoff")
     enc = cfg.sensors.encoder
     fs = cfg.sensors.force
-    return {
+    spec = {
         "n_joints": cfg.joints,
         "period": T,
         "substeps": cfg.environment.substeps,
@@ -151,6 +151,10 @@ def loop_spec(cfg: Config) -> dict:
         # controller.passivity (controller.c, the passivity layer)
         "passivity": PASSIVITY_CODES[c.passivity],
         "max_damping": max_damping(cfg),
+        # architecture identify's driven drive and centring gain (controller.c)
+        "ident_side": 0,
+        "ident_joint": 0,
+        "ident_kc": 0.0,
         "has_encoder": int(enc is not None),
         "rad_per_count": 2.0 * math.pi / enc.counts_per_rev if enc else 0.0,
         "register_bits": enc.register_bits if enc else 32,
@@ -188,6 +192,23 @@ def loop_spec(cfg: Config) -> dict:
         **channel_spec(cfg),
         **link_spec(cfg),
     }
+    if cfg.identify is not None:
+        # one drive excited alone: the operator off the handle (no grip, no force), the
+        # table the excitation, no coupling to engage or track (docs/identify.md)
+        from .identify import excitation, plan
+
+        ident = cfg.identify
+        spec["architecture"] = _rt.ARCH_IDENTIFY
+        spec["ident_side"] = 0 if ident.side == "master" else 1
+        spec["ident_joint"] = ident.joint
+        spec["ident_kc"] = plan.centring_gain(cfg)
+        spec["profile_t"], spec["profile_f"] = excitation.table(
+            ident.excitation, T, cfg.n_periods, cfg.seed)
+        spec["plant"][0] = side(cfg.plant.master, 0.0, 0.0, None, False,
+                                name="plant.master")
+        spec["limit_tracking"] = 0.0
+        spec["engage_periods"] = 0.0
+    return spec
 
 
 def max_damping(cfg: Config) -> float:

@@ -428,6 +428,7 @@ def eq18(s: dict, qm, vm, qs, vs, qm_d, vm_d, qs_d, vs_d, o: float = 0.0) -> tup
 
 
 ARCH_POSITION_POSITION, ARCH_FORCE_POSITION, ARCH_FOUR_CHANNEL = 0, 1, 2  # bl_architecture
+ARCH_IDENTIFY = 3
 
 
 def control_law(s: dict, qm, vm, qs, vs, qm_d, vm_d, qs_d, vs_d, o: float,
@@ -481,6 +482,10 @@ class Loop:
         self.jitter_rng = Rng(seed, _rt.STREAM_JITTER)     # plant.c bl_sim_reset
         self.applied = [[0.0] * n for _ in range(2)]   # what the drives applied last period
         self.profile = Profile(s["profile_t"], s["profile_f"])
+        # architecture identify: the loop's own reading of the table (the excitation), and
+        # the driven joint's first measured position (rt_ext/loop.c)
+        self.excite = Profile(s["profile_t"], s["profile_f"])
+        self.ident_centre = 0.0
         self.fault_latched = self.fault_active = 0
         self.fault_external = 0  # the runner's causes (Loop.command's e-stop in lock-step)
         self.tracking_count = 0
@@ -580,7 +585,17 @@ class Loop:
         tau = [[0.0] * n for _ in range(2)]
         energy = [[0.0] * n for _ in range(2)]
         damping = [[0.0] * n for _ in range(2)]
-        for j in range(n):
+        identify = s["architecture"] == ARCH_IDENTIFY
+        if identify:   # controller.c bl_controller_identify
+            e = self.excite(t)
+            side, joint = s["ident_side"], s["ident_joint"]
+            if self.k == 0:
+                self.ident_centre = q[side][joint]
+            tau[side][joint] = e - s["ident_kc"] * (q[side][joint] - self.ident_centre)
+            for i in range(2):
+                for j in range(n):
+                    command[i][j] = saturate(tau[i][j], s["u_max"])
+        for j in range(n if not identify else 0):
             qm_d, vm_d = self.lines[0].delayed(j, self.age[0])
             qs_d, vs_d = self.lines[1].delayed(j, self.age[1])
             tau[0][j], tau[1][j] = control_law(

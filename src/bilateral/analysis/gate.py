@@ -29,6 +29,8 @@ class GateResult:
 
 def gate(cfg: Config, lims: dict[str, Limit] | None = None) -> GateResult:
     """Refuse a period at or above the exact T_max of any mode."""
+    if cfg.identify is not None:
+        return identify_gate(cfg)
     lims = lims or limits(cfg)
     worst = min(lims.values(), key=lambda lim: lim.T_max)
     T = cfg.period
@@ -52,6 +54,31 @@ def gate(cfg: Config, lims: dict[str, Limit] | None = None) -> GateResult:
     channel_text, channel_ok = channel_note(cfg)
     text += f"; {channel_text}" if channel_text else ""
     return GateResult(ok and damper_ok and channel_ok, worst.mode, worst.T_max, margin, text)
+
+
+def identify_gate(cfg: Config) -> GateResult:
+    """An identification run (identify section): no coupling runs, so the verdict is the
+    centring loop's, on the config's model, and the predicted run's against the limits
+    (identify/plan.py)."""
+    from ..identify import plan
+
+    assert cfg.identify is not None
+    ident = cfg.identify
+    pr = plan.predict(cfg)
+    rho = pr.spectral_radius
+    T_max = plan.centring_t_max(cfg, pr.kc)
+    margin = 1.0 - cfg.period / T_max if math.isfinite(T_max) else 1.0
+    what = (f"identification of {ident.side} joint {ident.joint}: {ident.excitation.type} of "
+            f"{ident.excitation.amplitude:g} V over {ident.excitation.f_lo:g}-"
+            f"{ident.excitation.f_hi:g} Hz, centring {pr.kc:.4g} V/rad")
+    if pr.trip is not None:
+        return GateResult(False, "centring", T_max, margin, f"{what}: refused: {pr.trip}")
+    loop = (f"the centring loop is stable (spectral radius {rho:.6f}"
+            + (f", T_max {T_max * 1e3:.4g} ms, margin {100 * margin:+.1f}%)"
+               if math.isfinite(T_max) else ")"))
+    return GateResult(True, "centring", T_max, margin,
+                      f"{what}; {loop}; predicted peaks |q - q0| {pr.peak_excursion:.3g} rad, "
+                      f"|v| {pr.peak_velocity:.3g} rad/s, |u| {pr.peak_command:.3g} V")
 
 
 MAX_GATE_PAIRS = 1024   # constant delay pairs the gate checks (each: every mode's eigenvalues)

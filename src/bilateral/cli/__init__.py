@@ -7,6 +7,7 @@ The package:
 * ``simulate``    the loop lock-step on a virtual clock, its trace and summary
 * ``analyze``     the stability report, maps and suggestions
 * ``run``         the loop in real time (the daemon)
+* ``identify``    excite one drive and fit its motor model, or fit one from a trace
 * ``inspect_cmd`` explain, plot, export, compare, check or recover a trace (named so that it
   does not read as the standard library's ``inspect``)
 * ``layout``      the Foxglove layout
@@ -29,13 +30,13 @@ import sys
 
 from .. import __version__
 from ..errors import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, BilateralError, ConfigError
-from . import analyze, ctl, hil, inspect_cmd, layout, run, simulate
+from . import analyze, ctl, hil, identify, inspect_cmd, layout, run, simulate
 from .common import DEFAULT_PRESET, say
 
 __all__ = ["DEFAULT_PRESET", "build_parser", "main"]
 
 # in the order `bilateral --help` lists them
-COMMANDS = (simulate, analyze, run, inspect_cmd, layout, hil, ctl)
+COMMANDS = (simulate, analyze, run, identify, inspect_cmd, layout, hil, ctl)
 
 
 class _Parser(argparse.ArgumentParser):

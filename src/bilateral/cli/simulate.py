@@ -44,12 +44,7 @@ def cmd_simulate(args) -> int:
 
     # the config first: a bad one is refused before numpy and scipy are even imported
     cfg = config_mod.load(args.config, args.overrides)
-    from .. import record, sim
-    from ..inspect import plots, summary
-    from ..rt.locks import Claims, run_locks
-    from ..trace import TraceWriter
-    from ..trace.staging import StagedOutput
-    from ..trace.writer import TraceWriteError
+    from ..inspect import plots
 
     out = writable(args.out or f"{cfg.name}.mcap", "--out")
     if args.plot:
@@ -65,17 +60,56 @@ def cmd_simulate(args) -> int:
         say("simulate", drive_note)
     n_total = cfg.n_periods if args.n_periods is None else args.n_periods
 
+    envelope = plots.Envelope(cfg.joints) if args.plot else None
+    result, final, last_fault, link_stats = run_lockstep(
+        cfg, None if args.no_trace else out, n_total, impl=args.impl,
+        compression=args.compression, quiet=args.quiet, gate=gate, drive_note=drive_note,
+        envelope=envelope)
+    if envelope:
+        wall = cfg.environment.wall
+        # a lock-step run on a virtual clock has no wake latency: no latency panel
+        plots.paper_figure(envelope.series(), args.plot,
+                           title=(f"{cfg.name} {cfg.hash()} (simulate, lock-step)\n"
+                                  + plots.caption(cfg, result["verdict"])),
+                           wall=wall.position if wall else None,
+                           faults=result.get("faults", []))
+    _print_summary(cfg, result, final, args.plot, gate, drive_note)
+    if link_stats and cfg.link is not None:
+        print(f"  link      {cfg.link.role} {cfg.link.local} -> {cfg.link.remote}: "
+              + ", ".join(f"{k} {v}" for k, v in link_stats.items()))
+    if last_fault:
+        from ..rt import faults
+
+        say("simulate", f"the loop ended in fault ({faults.describe(last_fault)}): zero "
+            "command from the fault on" + (f"; the trace is {final}" if final else ""))
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def run_lockstep(cfg, out, n_total: int, *, impl: str = "c", compression: str = "lz4",
+                 quiet: bool = False, gate=None, drive_note: str = "", envelope=None,
+                 command: str = "simulate"):
+    """The loop lock-step for n_total periods, its trace staged to ``out`` (None: none) and
+    its summary: (summary, trace path or None, the last fault word, link counters).  The
+    bus and the output are claimed first; a run that ends in fault never replaces an
+    existing file."""
+    from .. import record, sim
+    from ..inspect import summary
+    from ..rt.locks import Claims, run_locks
+    from ..trace import TraceWriter
+    from ..trace.staging import StagedOutput
+    from ..trace.writer import TraceWriteError
+
     # a lock-step run against `bilateral hil` drives that bus: it is claimed before anything
     # opens it, and the output before anything is written
     claims = Claims(*run_locks(cfg)).acquire()
-    staged = None if args.no_trace else StagedOutput(out).open()
+    staged = None if out is None else StagedOutput(out).open()
     if staged is not None and staged.kept_aside:
-        say("simulate", f"kept {staged.kept_aside}, the staging file of a run that did not "
+        say(command, f"kept {staged.kept_aside}, the staging file of a run that did not "
             "finish (`bilateral inspect` reads it, --recover repairs it)")
     acc = summary.for_config(cfg)
-    envelope = plots.Envelope(cfg.joints) if args.plot else None
-    progress = Progress(n_total, "simulate", enabled=not args.quiet)
-    meta = {"run": {"mode": "lock-step", "driver": cfg.driver, "impl": args.impl,
+    progress = Progress(n_total, command, enabled=not quiet)
+    meta = {"run": {"mode": "lock-step", "driver": cfg.driver, "impl": impl,
                     "scheduler": "none (virtual clock)", "bilateral": __version__}}
     if cfg.link is not None:
         # one side of a two-process run: the far side's columns are what came over the link
@@ -89,7 +123,7 @@ def cmd_simulate(args) -> int:
                                  config_hash=cfg.hash(), config_yaml=cfg.to_yaml(),
                                  metadata=meta, chunk_seconds=SIMULATE_CHUNK_SECONDS,
                                  compress_threads=COMPRESS_THREADS,
-                                 compression=args.compression)
+                                 compression=compression)
             writer.log(0.0, "info", f"simulation of {cfg.name} ({cfg.hash()}) started: "
                        f"{n_total} periods of {cfg.period * 1e3:g} ms")
             writer.log(0.0, "info" if gate.ok else "warning",
@@ -100,7 +134,7 @@ def cmd_simulate(args) -> int:
         done = 0
         last_fault = 0
         link_stats: dict = {}
-        for rows in sim.batches(cfg, args.impl, n_total, link_stats=link_stats):
+        for rows in sim.batches(cfg, impl, n_total, link_stats=link_stats):
             last_fault = int(rows[-1, record.index("fault")]) if len(rows) else last_fault
             acc.update(rows)
             if writer:
@@ -131,7 +165,7 @@ def cmd_simulate(args) -> int:
         if staged is not None:
             where = _kept(staged, writer)
             if where:
-                say("simulate", f"stopped{where}")
+                say(command, f"stopped{where}")
         raise
     finally:
         final = None
@@ -140,25 +174,7 @@ def cmd_simulate(args) -> int:
             final = staged.commit(success=last_fault == 0)
         claims.release()
 
-    if envelope:
-        wall = cfg.environment.wall
-        # a lock-step run on a virtual clock has no wake latency: no latency panel
-        plots.paper_figure(envelope.series(), args.plot,
-                           title=(f"{cfg.name} {cfg.hash()} (simulate, lock-step)\n"
-                                  + plots.caption(cfg, result["verdict"])),
-                           wall=wall.position if wall else None,
-                           faults=result.get("faults", []))
-    _print_summary(cfg, result, final, args.plot, gate, drive_note)
-    if link_stats and cfg.link is not None:
-        print(f"  link      {cfg.link.role} {cfg.link.local} -> {cfg.link.remote}: "
-              + ", ".join(f"{k} {v}" for k, v in link_stats.items()))
-    if last_fault:
-        from ..rt import faults
-
-        say("simulate", f"the loop ended in fault ({faults.describe(last_fault)}): zero "
-            "command from the fault on" + (f"; the trace is {final}" if final else ""))
-        return EXIT_FAILED
-    return EXIT_OK
+    return result, final, last_fault, link_stats
 
 
 def _kept(staged, writer) -> str:

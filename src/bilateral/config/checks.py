@@ -16,6 +16,7 @@ import math
 from typing import Any
 
 from .channel_checks import _channel, _check_jitter
+from .identify_checks import _identify
 from .link_checks import _link
 from .messages import _got
 from .origins import Key
@@ -83,7 +84,7 @@ from .validators import _Check
 def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     top = c.mapping((), data, ("name", "period", "duration", "joints", "seed", "controller",
                                "plant", "operator", "environment", "sensors", "limits", "rt",
-                               "driver", "can", "ethercat", "live", "channel", "link"),
+                               "driver", "can", "ethercat", "live", "channel", "link", "identify"),
                     ("period", "duration", "controller", "plant", "operator"))
     name = c.name(("name",), top.get("name", default_name))
     period = c.number(("period",), top["period"], gt=0, lo=MIN_PERIOD, hi=MAX_PERIOD, unit=" s")
@@ -121,6 +122,8 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     _check_jitter(c, cfg)
     if top.get("link") is not None:
         cfg = _link(c, ("link",), top["link"], cfg)
+    if top.get("identify") is not None:
+        cfg = _identify(c, ("identify",), top["identify"], cfg)
     if cfg.driver == "can":
         _check_can(c, cfg)
     elif cfg.driver == "ethercat":

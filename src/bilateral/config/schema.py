@@ -500,6 +500,40 @@ class Live:
     backlog: int = 1024
 
 
+# identify: `bilateral identify`'s excitation of one drive (docs/identify.md)
+EXCITATIONS = ("prbs", "chirp")
+IDENTIFY_SIDES = ("master", "slave")
+MAX_IDENTIFY_PERIODS = 1_000_000      # an excitation table has at most 2 points a period
+EXCITATION_BAND_RANGE = (1e-4, 1e5)   # Hz
+CENTRING_RANGE = (0.0, 1e6)           # V/rad
+
+
+@dataclass(frozen=True)
+class Excitation:
+    """The voltage put on the driven drive: a PRBS (a maximum-length sequence of +-amplitude,
+    its clock and length set by the band) or a logarithmic chirp of that amplitude sweeping
+    f_lo to f_hi over the run."""
+
+    type: str = "prbs"
+    amplitude: float = 1.0    # V
+    f_lo: float = 0.2         # Hz
+    f_hi: float = 20.0        # Hz
+    seed: int | None = None   # the PRBS's start state (None: the config's seed)
+
+
+@dataclass(frozen=True)
+class Identify:
+    """controller.architecture becomes identify: no coupling; ``side``'s ``joint`` gets the
+    excitation plus -centring (q_meas - q_meas[0]), every other drive zero.  Nobody holds the
+    handle: the operator section is ignored."""
+
+    side: str = "master"
+    joint: int = 0
+    # V/rad; None: chosen from the config's model (docs/identify.md), stated by the command
+    centring: float | None = None
+    excitation: Excitation = field(default_factory=Excitation)
+
+
 # channel: the network between the sides (docs/network.md).  Ages are held in the delay lines,
 # so the longest a channel may wait (timeout / period) is capped like a delay: memory is
 # 3 x 8 bytes x joints per sample of it, each way.
@@ -636,6 +670,7 @@ class Config:
     live: Live = field(default_factory=Live)
     channel: Channel | None = None    # None: the constant delays of controller.delay
     link: Link | None = None          # None: both sides in this process
+    identify: Identify | None = None  # None: the coupled loop; else one drive excited alone
     # Where it came from, not what it is: two equal configurations from different files compare
     # equal and hash the same.
     source: str = field(default="<dict>", compare=False)
@@ -657,7 +692,8 @@ class Config:
                 if f.name != "source" and not (f.name == "ethercat" and default_ecat)
                 and not (f.name == "live" and default_live)
                 and not (f.name == "channel" and self.channel is None)
-                and not (f.name == "link" and self.link is None)}
+                and not (f.name == "link" and self.link is None)
+                and not (f.name == "identify" and self.identify is None)}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)

@@ -1,0 +1,175 @@
+"""`bilateral identify`: excite one drive and fit its motor model, or fit one from a trace.
+
+    bilateral identify RIG --side master [--excitation prbs|chirp --amplitude V --duration S
+                                          --band LO HI --centring K]
+    bilateral identify TRACE.mcap [--side master --joint 0]
+
+The run is an ordinary run of RIG with an ``identify`` section (docs/identify.md): the same
+loop, driver, limits, gate and trace.  A simulated rig runs lock-step on a virtual clock; any
+other driver runs in real time, as `bilateral run` does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from ..errors import EXIT_FAILED, EXIT_OK, ConfigError
+from .common import check_model, config_args, jsonable, say, writable
+
+DEFAULT_DURATION = 10.0   # s of excitation
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("identify", help="measure the motor model m q'' + b q' = u of one drive")
+    config_args(p)
+    p.add_argument("--side", choices=("master", "slave"), default=None,
+                   help="the drive to identify (default: master, or the trace's)")
+    p.add_argument("--joint", type=int, default=None, help="its joint (default 0)")
+    g = p.add_argument_group("the run (RIG is a config)")
+    g.add_argument("--excitation", choices=("prbs", "chirp"), default=None,
+                   help="the voltage put on the drive (default prbs)")
+    g.add_argument("--amplitude", type=float, default=None, help="V (default 1)")
+    g.add_argument("--duration", type=float, default=None,
+                   help=f"s of excitation (default {DEFAULT_DURATION:g})")
+    g.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                   help="Hz the excitation covers (default 0.2 20)")
+    g.add_argument("--centring", type=float, default=None,
+                   help="V/rad of the slow position loop (default: chosen from the model)")
+    g.add_argument("--seed", type=int, default=None, help="the PRBS's start state")
+    g.add_argument("--out", help="trace file (default: NAME-identify-SIDE.mcap)")
+    g.add_argument("--allow-soft-rt", action="store_true",
+                   help="drive a real bus even without real-time scheduling")
+    f = p.add_argument_group("the fit")
+    f.add_argument("--friction", action="store_true", help="fit Coulomb friction too")
+    f.add_argument("--delay", type=int, nargs="?", const=10, default=None, metavar="MAX",
+                   help="fit a pure input delay of 0..MAX samples (default MAX 10)")
+    f.add_argument("--confidence", type=float, default=0.95,
+                   help="level of the confidence intervals (default 0.95)")
+    f.add_argument("--json", action="store_true", help="the result as JSON on stdout")
+    f.add_argument("--plot", metavar="PNG", help="measured against predicted, and the "
+                                                  "residual spectrum")
+    f.add_argument("--write-config", metavar="YAML",
+                   help="put the identified plant into this config (only its plant block "
+                        "changes; a new file gets the whole config)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_identify)
+
+
+def _run_overrides(args) -> list[str]:
+    out = [f"identify.side={args.side or 'master'}", f"identify.joint={args.joint or 0}",
+           f"duration={args.duration if args.duration is not None else DEFAULT_DURATION!r}"]
+    for key, value in (("excitation.type", args.excitation),
+                       ("excitation.amplitude", args.amplitude),
+                       ("excitation.seed", args.seed), ("centring", args.centring)):
+        if value is not None:
+            out.append(f"identify.{key}={value!r}" if not isinstance(value, str)
+                       else f"identify.{key}={value}")
+    if args.band is not None:
+        out += [f"identify.excitation.f_lo={args.band[0]!r}",
+                f"identify.excitation.f_hi={args.band[1]!r}"]
+    return out
+
+
+def _check_args(args) -> None:
+    if not 0.5 <= args.confidence < 1.0 or args.confidence != args.confidence:
+        raise ConfigError("--confidence", 1, "confidence", f"must be in [0.5, 1), got "
+                          f"{args.confidence:g}")
+    if args.delay is not None and not 0 <= args.delay <= 50:
+        raise ConfigError("--delay", 1, "delay", f"must be 0..50 samples, got {args.delay}")
+    if args.joint is not None and args.joint < 0:
+        raise ConfigError("--joint", 1, "joint", f"must be >= 0, got {args.joint}")
+    for opt in ("plot", "write_config"):
+        if getattr(args, opt):
+            writable(getattr(args, opt), "--" + opt.replace("_", "-"))
+
+
+def cmd_identify(args) -> int:
+    _check_args(args)
+    from_trace = str(args.config).endswith((".mcap", ".partial"))
+    if from_trace:
+        for opt in ("excitation", "amplitude", "duration", "band", "centring", "seed", "out"):
+            if getattr(args, opt) is not None:
+                raise ConfigError("--" + opt, 1, opt, "sets up a run; a trace is fitted as "
+                                  "it is")
+        if args.overrides:
+            raise ConfigError("--set", 1, "set", "a trace is fitted with its embedded config")
+        return _fit_and_report(args, None, str(args.config))
+    from .. import config as config_mod
+
+    cfg = config_mod.load(args.config, list(args.overrides) + _run_overrides(args))
+    assert cfg.identify is not None
+    out = writable(args.out or f"{cfg.name}-identify-{cfg.identify.side}.mcap", "--out")
+    check_model(cfg)
+    from ..analysis.gate import gate_or_refuse
+
+    gate = gate_or_refuse(cfg, allow_unstable=False)
+    if not args.json:
+        print(f"identify  {gate.message}")
+    if cfg.driver == "sim":
+        from .simulate import run_lockstep
+
+        _, final, last_fault, _ = run_lockstep(cfg, out, cfg.n_periods, quiet=args.quiet,
+                                               gate=gate, command="identify")
+    else:
+        from ..rt.supervisor import RunOptions, Supervisor
+
+        sup = Supervisor(cfg, RunOptions(out=out, duration=None, allow_unstable=False,
+                                         allow_soft_rt=args.allow_soft_rt, socket_path=None,
+                                         status=not args.quiet))
+        sup.run()
+        final = sup.trace_path
+        last_fault = sup.result["loop"]["fault"]
+        if sup.write_error:
+            say("identify", f"{sup.write_error}; the loop was stopped safely (zero command)")
+            return EXIT_FAILED
+    if final is None:
+        say("identify", "no trace was written")
+        return EXIT_FAILED
+    if last_fault:
+        from ..rt import faults
+
+        say("identify", f"the run stopped safely at a limit: {faults.describe(last_fault)}; "
+            f"every drive is at zero command; the trace is {final} (`bilateral identify "
+            f"{final}` fits the data before the fault); lower --amplitude or raise the "
+            "centring")
+        return EXIT_FAILED
+    return _fit_and_report(args, cfg, str(final))
+
+
+def _fit_and_report(args, run_cfg, trace_path: str) -> int:
+    from ..identify import config_edit, data, fit, report
+
+    samples, cfg = data.from_trace(trace_path, args.side, args.joint)
+    result = fit.fit(samples.u, samples.y, samples.period, quantum=samples.quantum,
+                     friction=args.friction,
+                     delay=False if args.delay is None else args.delay,
+                     confidence=args.confidence)
+    gate_text, gate_numbers = report.gate_line(cfg, samples.side, result)
+    wrote = None
+    if args.write_config:
+        wrote = config_edit.write_plant(args.write_config,
+                                        report.identified_config(cfg, samples.side, result),
+                                        samples.side)
+    if args.plot:
+        report.plot(result, samples, args.plot,
+                    f"{cfg.name}: {samples.side} joint {samples.joint}, M(s) = "
+                    f"{result.gain:.4g}/({result.time_constant:.4g} s + 1)")
+    if args.json:
+        doc = {"side": samples.side, "joint": samples.joint, "trace": trace_path,
+               **result.to_dict(), "plant": report.plant_block(result), "gate": gate_numbers,
+               "stopped": samples.stopped, "with_force": samples.with_force,
+               "wrote_config": wrote, "plot": args.plot}
+        print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
+        return EXIT_OK
+    for line in report.text(result, samples, cfg, trace_path, gate_text):
+        print(line)
+    print(f"  plant     {samples.side}: {json.dumps(report.plant_block(result))}".replace(
+        '"', ""))
+    if wrote:
+        print(f"  config    wrote {wrote}")
+    if args.plot:
+        print(f"  plot      {args.plot}")
+    if not math.isfinite(result.fit_percent):
+        return EXIT_FAILED
+    return EXIT_OK

@@ -1,0 +1,249 @@
+"""The fit: m q'' + b q' = u (+ Coulomb friction, + a pure input delay), from the applied
+voltage and the measured position, by least squares on the simulated position (scipy's
+``least_squares``).
+
+The model is the exact zero-order hold of the continuous one.  With K = 1/b (the gain), tau =
+m/b (the time constant) and p = exp(-T/tau), one period takes (q, v) to
+
+    v+ = p v + K (1 - p) u,        q+ = q + c v + K (T - c) u,    c = tau (1 - p),
+
+which from rest is the transfer function (b1 z^-1 + b0 z^-2) / (1 - (1 + p) z^-1 + p z^-2)
+with b1 = K (T - c), b0 = c K (1 - p) - p b1; an initial (q0, v0) adds q0 + c v0 (1 - p^k) /
+(1 - p).  The fit is output error: it simulates the position from the inputs alone and
+compares it with the measured one, so the quantisation of the encoder is noise on the output,
+not on a regressor (an equation-error fit on differenced positions is biased by it).  The
+velocity never comes from the drive: where the friction's sign needs one, it is estimated
+from the measured positions.
+
+The confidence intervals are from the Jacobian at the optimum with a Newey-West (Bartlett)
+estimate of the residuals' covariance: quantisation error is not white when the motor moves
+slowly, and the plain s^2 (J^T J)^-1 is then too narrow.  They are computed on log K and
+log tau, so they stay positive.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import lfilter
+from scipy.stats import norm
+
+from ..errors import BadInput
+
+MIN_SAMPLES = 50
+MAX_DELAY = 50                # samples, for --delay
+MAX_RELATIVE_CI = 0.25        # a half-width over this of K or tau: too little excitation
+LOG_BOUND = 40.0              # |log K|, |log tau| the search may reach
+FRICTION_WINDOW = 5           # samples each side of the central difference for the sign
+
+
+class NotIdentifiable(BadInput):
+    """The data cannot give the model: too little excitation, or too few samples."""
+
+
+@dataclass
+class Fit:
+    gain: float               # K = 1/b, (rad/s)/V
+    time_constant: float      # tau = m/b, s
+    mass: float               # m, V s^2/rad
+    damping: float            # b, V s/rad
+    ci: dict[str, tuple[float, float]]   # each of the above (and friction) at `confidence`
+    confidence: float
+    friction: float | None    # Coulomb friction, V (None: not fitted)
+    delay: int                # samples of pure input delay
+    fit_percent: float        # 100 (1 - |q - q_hat| / |q - mean q|)
+    velocity_fit_percent: float   # the same of the per-period position changes
+    residual_rms: float       # rad
+    quantum: float | None     # rad a count (None: no encoder)
+    n: int
+    period: float
+    delay_ssr: dict[int, float] = field(default_factory=dict)   # per tried delay
+    predicted: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    measured: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+
+    def to_dict(self) -> dict:
+        return {
+            "gain": self.gain, "time_constant": self.time_constant, "mass": self.mass,
+            "damping": self.damping, "friction": self.friction, "delay_samples": self.delay,
+            "confidence": self.confidence,
+            "ci": {k: list(v) for k, v in self.ci.items()},
+            "fit_percent": self.fit_percent, "velocity_fit_percent": self.velocity_fit_percent,
+            "residual_rms_rad": self.residual_rms,
+            "residual_rms_counts": (self.residual_rms / self.quantum if self.quantum else None),
+            "samples": self.n, "period": self.period,
+        }
+
+
+def coefficients(gain: float, tau: float, T: float) -> tuple[float, float, float, float]:
+    """(p, c, b1, b0) of the module docstring."""
+    p = math.exp(-T / tau)
+    c = -tau * math.expm1(-T / tau)          # tau (1 - p), without cancellation
+    b1 = gain * (T - c)
+    b0 = c * gain * (1.0 - p) - p * b1
+    return p, c, b1, b0
+
+
+def simulate(gain: float, tau: float, T: float, u: np.ndarray, q0: float = 0.0,
+             v0: float = 0.0) -> np.ndarray:
+    """Positions q[0..n-1] of the model from (q0, v0) under u (u[k] acts over period k)."""
+    p, c, b1, b0 = coefficients(gain, tau, T)
+    forced = lfilter([0.0, b1, b0], [1.0, -(1.0 + p), p], u)
+    k = np.arange(u.size, dtype=np.float64)
+    if p <= 0.0:
+        steps = np.minimum(k, 1.0)                 # the velocity is gone after one period
+    elif p < 1.0:
+        steps = -np.expm1(k * math.log(p)) / (1.0 - p)
+    else:
+        steps = k
+    free = q0 + c * v0 * steps
+    return forced + free
+
+
+def velocity_sign(y: np.ndarray, T: float, quantum: float | None,
+                  w: int = FRICTION_WINDOW) -> np.ndarray:
+    """sign(v) from the measured positions: the difference across 2w samples, zero where it
+    is within one count of standing still."""
+    n = y.size
+    s = np.zeros(n)
+    if n <= 2 * w:
+        return s
+    dq = np.empty(n)
+    dq[w:n - w] = y[2 * w:] - y[:n - 2 * w]
+    dq[:w] = dq[w]
+    dq[n - w:] = dq[n - w - 1]
+    dead = quantum if quantum else 0.0
+    s[dq > dead] = 1.0
+    s[dq < -dead] = -1.0
+    return s
+
+
+def _shift(u: np.ndarray, d: int) -> np.ndarray:
+    if d == 0:
+        return u
+    out = np.zeros_like(u)
+    out[d:] = u[:-d]
+    return out
+
+
+def _initial(u: np.ndarray, y: np.ndarray, T: float) -> tuple[float, float]:
+    """(K, tau) from an equation-error fit of the differenced positions: biased by the
+    quantisation, but a start the output-error fit converges from."""
+    dq = np.diff(y)
+    if dq.size < 3:
+        return 1.0, 1.0
+    a = np.column_stack([dq[:-1], u[1:-1], u[:-2]])
+    try:
+        (p, b1, b0), *_ = np.linalg.lstsq(a, dq[1:], rcond=None)
+    except np.linalg.LinAlgError:
+        return 1.0, 1.0
+    p = min(max(p, 1e-6), 1.0 - 1e-9)
+    gain = (b1 + b0) / ((1.0 - p) * T)
+    tau = -T / math.log(p)
+    if not (math.isfinite(gain) and gain > 0 and math.isfinite(tau) and tau > 0):
+        return 1.0, 1.0
+    return gain, tau
+
+
+def _hac_cov(jac: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Newey-West covariance of least-squares parameters (Bartlett weights)."""
+    n, _ = jac.shape
+    lags = max(1, math.ceil(4.0 * (n / 100.0) ** (2.0 / 9.0)))
+    g = jac * r[:, None]
+    s = g.T @ g
+    for lag in range(1, lags + 1):
+        w = 1.0 - lag / (lags + 1.0)
+        gamma = g[lag:].T @ g[:-lag]
+        s += w * (gamma + gamma.T)
+    bread = np.linalg.pinv(jac.T @ jac)
+    return bread @ s @ bread
+
+
+def _fit_one(u: np.ndarray, y: np.ndarray, T: float, sgn: np.ndarray | None,
+             start: tuple[float, float]):
+    """least_squares over x = (log K, log tau, q0, v0[, friction])."""
+    v0_guess = (y[min(5, y.size - 1)] - y[0]) / (min(5, y.size - 1) * T)
+    x0 = [math.log(start[0]), math.log(start[1]), float(y[0]), float(v0_guess)]
+    if sgn is not None:
+        x0.append(0.0)
+
+    def resid(x):
+        ue = u if sgn is None else u - x[4] * sgn
+        return simulate(math.exp(x[0]), math.exp(x[1]), T, ue, x[2], x[3]) - y
+
+    # log K and log tau bounded where exp() stays finite and the ZOH stays computable
+    lo = [-LOG_BOUND, -LOG_BOUND, -np.inf, -np.inf] + ([-np.inf] if sgn is not None else [])
+    hi = [LOG_BOUND, LOG_BOUND, np.inf, np.inf] + ([np.inf] if sgn is not None else [])
+    start_x = np.clip(x0, np.array(lo) + 1e-9, np.array(hi) - 1e-9)
+    sol = least_squares(resid, start_x, method="trf", x_scale="jac", bounds=(lo, hi), max_nfev=2000)
+    return sol
+
+
+def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = None,
+        friction: bool = False, delay: int | bool = False, confidence: float = 0.95) -> Fit:
+    """The model from u (V over each period) and y (measured position, rad).  ``delay``:
+    False none, True search 0..MAX_DELAY samples, an int search 0..delay."""
+    u = np.asarray(u, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    n = y.size
+    if n < MIN_SAMPLES:
+        raise NotIdentifiable(f"{n} samples; a fit needs at least {MIN_SAMPLES}")
+    if not (np.isfinite(u).all() and np.isfinite(y).all()):
+        raise NotIdentifiable("the command or the position has non-finite samples")
+    if np.ptp(u) <= 1e-12:
+        raise NotIdentifiable(f"the applied command is constant ({u[0]:.4g} V) over all {n} "
+                              "samples: nothing excites the motor")
+    moved = np.ptp(y) / quantum if quantum else np.inf
+    if quantum and moved < 10:
+        raise NotIdentifiable(f"the position moved {np.ptp(y) / quantum:.0f} counts over the "
+                              "run; a fit needs at least 10")
+    sgn = velocity_sign(y, period, quantum) if friction else None
+    max_d = 0 if delay is False else (MAX_DELAY if delay is True else int(delay))
+    max_d = min(max_d, n // 4)
+    best = None
+    ssr: dict[int, float] = {}
+    for d in range(max_d + 1):
+        ud = _shift(u, d)
+        sol = _fit_one(ud, y, period, sgn, _initial(ud, y, period))
+        ssr[d] = float(2.0 * sol.cost)
+        if best is None or ssr[d] < ssr[best[0]]:
+            best = (d, sol, ud)
+    assert best is not None
+    d, sol, ud = best
+    x = sol.x
+    r = sol.fun
+    cov = _hac_cov(sol.jac, r)
+    z = float(norm.ppf(0.5 + confidence / 2.0))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    lk, lt = x[0], x[1]
+    gain, tau = math.exp(lk), math.exp(lt)
+    # log m = log tau - log K, log b = -log K
+    sd_lm = math.sqrt(max(cov[0, 0] + cov[1, 1] - 2.0 * cov[0, 1], 0.0))
+    ci = {
+        "gain": (math.exp(lk - z * sd[0]), math.exp(lk + z * sd[0])),
+        "time_constant": (math.exp(lt - z * sd[1]), math.exp(lt + z * sd[1])),
+        "mass": (math.exp(lt - lk - z * sd_lm), math.exp(lt - lk + z * sd_lm)),
+        "damping": (math.exp(-lk - z * sd[0]), math.exp(-lk + z * sd[0])),
+    }
+    fc = None
+    if friction:
+        fc = float(x[4])
+        ci["friction"] = (fc - z * sd[4], fc + z * sd[4])
+    for name, value in (("gain", gain), ("time_constant", tau)):
+        lo, hi = ci[name]
+        if not (math.isfinite(lo) and math.isfinite(hi)) or (hi - lo) / 2 > MAX_RELATIVE_CI * value:
+            raise NotIdentifiable(
+                f"too little excitation: the {name.replace('_', ' ')} is {value:.4g} but known "
+                f"only to {lo:.3g}..{hi:.3g} ({100 * confidence:g}% interval, over "
+                f"+-{100 * MAX_RELATIVE_CI:g}%); excite longer, harder, or over a wider band")
+    pred = y + r
+    fitp = 100.0 * (1.0 - np.linalg.norm(r) / max(np.linalg.norm(y - y.mean()), 1e-300))
+    dy, dp = np.diff(y), np.diff(pred)
+    vfit = 100.0 * (1.0 - np.linalg.norm(dp - dy) / max(np.linalg.norm(dy - dy.mean()), 1e-300))
+    return Fit(gain=gain, time_constant=tau, mass=tau / gain, damping=1.0 / gain, ci=ci,
+               confidence=confidence, friction=fc, delay=d, fit_percent=float(fitp),
+               velocity_fit_percent=float(vfit), residual_rms=float(np.sqrt(np.mean(r * r))),
+               quantum=quantum, n=n, period=period, delay_ssr=ssr, predicted=pred,
+               measured=y)
