@@ -127,12 +127,12 @@ def cmd_identify(args) -> int:
         say("identify", "no trace was written")
         return EXIT_FAILED
     if last_fault:
-        from ..rt import faults
+        from ..identify import data
 
-        say("identify", f"the run stopped safely at a limit: {faults.describe(last_fault)}; "
-            f"every drive is at zero command; the trace is {final} (`bilateral identify "
-            f"{final}` fits the data before the fault); lower --amplitude or raise the "
-            "centring")
+        stopped = data.from_trace(final, cfg.identify.side, cfg.identify.joint)[0].stopped
+        say("identify", f"the run stopped safely: {stopped}; every drive is at zero command "
+            f"from then on; the trace is {final} (`bilateral identify {final}` fits the data "
+            "before the fault); lower --amplitude or raise --centring")
         return EXIT_FAILED
     return _fit_and_report(args, cfg, str(final))
 
@@ -144,7 +144,7 @@ def _fit_and_report(args, run_cfg, trace_path: str) -> int:
     result = fit.fit(samples.u, samples.y, samples.period, quantum=samples.quantum,
                      friction=args.friction,
                      delay=False if args.delay is None else args.delay,
-                     confidence=args.confidence)
+                     confidence=args.confidence, command=samples.applied)
     gate_text, gate_numbers = report.gate_line(cfg, samples.side, result)
     wrote = None
     if args.write_config:

@@ -17,6 +17,7 @@ from ..errors import BadInput
 @dataclass
 class Samples:
     u: np.ndarray             # V over each period (the applied column), + the measured force
+    applied: np.ndarray       # the applied column alone
     y: np.ndarray             # rad, measured (unwrapped encoder) position
     period: float
     quantum: float | None     # rad a count; None: no encoder
@@ -58,12 +59,11 @@ def from_rows(rows: np.ndarray, cfg: Config, side: str, joint: int,
                    f"{faults.describe(int(fault[k]))}")
     if with_force is None:
         with_force = cfg.identify is None and cfg.sensors.force is not None
-    u = col("applied")[:end].copy()
-    if with_force:
-        u += col("f_meas")[:end]
-    return Samples(u=u, y=col("q_meas")[:end].copy(), period=cfg.period, quantum=quantum(cfg),
-                   side=side, joint=joint, with_force=with_force, stopped=stopped,
-                   total=rows.shape[0])
+    applied = col("applied")[:end].copy()
+    u = applied + col("f_meas")[:end] if with_force else applied
+    return Samples(u=u, applied=applied, y=col("q_meas")[:end].copy(), period=cfg.period,
+                   quantum=quantum(cfg), side=side, joint=joint, with_force=with_force,
+                   stopped=stopped, total=rows.shape[0])
 
 
 def from_trace(path, side: str | None, joint: int | None,

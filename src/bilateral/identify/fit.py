@@ -37,7 +37,7 @@ MIN_SAMPLES = 50
 MAX_DELAY = 50                # samples, for --delay
 MAX_RELATIVE_CI = 0.25        # a half-width over this of K or tau: too little excitation
 LOG_BOUND = 40.0              # |log K|, |log tau| the search may reach
-FRICTION_WINDOW = 5           # samples each side of the central difference for the sign
+FRICTION_WINDOW = 2           # samples each side of the central difference for the sign
 
 
 class NotIdentifiable(BadInput):
@@ -102,10 +102,10 @@ def simulate(gain: float, tau: float, T: float, u: np.ndarray, q0: float = 0.0,
     return forced + free
 
 
-def velocity_sign(y: np.ndarray, T: float, quantum: float | None,
-                  w: int = FRICTION_WINDOW) -> np.ndarray:
-    """sign(v) from the measured positions: the difference across 2w samples, zero where it
-    is within one count of standing still."""
+def velocity_sign(y: np.ndarray, w: int = FRICTION_WINDOW) -> np.ndarray:
+    """sign(v) from the measured positions: the difference across 2w samples, zero where no
+    count changed.  A wider window, or a dead band of a count, lags the reversals and biased
+    the fit (K 12% and tau 15% off on tests/test_identify.py's ODE, against 0.2% here)."""
     n = y.size
     s = np.zeros(n)
     if n <= 2 * w:
@@ -114,9 +114,8 @@ def velocity_sign(y: np.ndarray, T: float, quantum: float | None,
     dq[w:n - w] = y[2 * w:] - y[:n - 2 * w]
     dq[:w] = dq[w]
     dq[n - w:] = dq[n - w - 1]
-    dead = quantum if quantum else 0.0
-    s[dq > dead] = 1.0
-    s[dq < -dead] = -1.0
+    s[dq > 0.0] = 1.0
+    s[dq < 0.0] = -1.0
     return s
 
 
@@ -182,9 +181,12 @@ def _fit_one(u: np.ndarray, y: np.ndarray, T: float, sgn: np.ndarray | None,
 
 
 def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = None,
-        friction: bool = False, delay: int | bool = False, confidence: float = 0.95) -> Fit:
+        friction: bool = False, delay: int | bool = False, confidence: float = 0.95,
+        command: np.ndarray | None = None) -> Fit:
     """The model from u (V over each period) and y (measured position, rad).  ``delay``:
-    False none, True search 0..MAX_DELAY samples, an int search 0..delay."""
+    False none, True search 0..MAX_DELAY samples, an int search 0..delay.  ``command``: the
+    drive's own part of u, when u also holds a measured force (it alone can excite on
+    purpose; the force of a still hand is noise)."""
     u = np.asarray(u, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     n = y.size
@@ -192,14 +194,15 @@ def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = 
         raise NotIdentifiable(f"{n} samples; a fit needs at least {MIN_SAMPLES}")
     if not (np.isfinite(u).all() and np.isfinite(y).all()):
         raise NotIdentifiable("the command or the position has non-finite samples")
-    if np.ptp(u) <= 1e-12:
-        raise NotIdentifiable(f"the applied command is constant ({u[0]:.4g} V) over all {n} "
-                              "samples: nothing excites the motor")
+    drive = u if command is None else np.asarray(command, dtype=np.float64)
+    if np.ptp(drive) <= 1e-12:
+        raise NotIdentifiable(f"the applied command is constant ({drive[0]:.4g} V) over all "
+                              f"{n} samples: nothing excites the motor")
     moved = np.ptp(y) / quantum if quantum else np.inf
     if quantum and moved < 10:
         raise NotIdentifiable(f"the position moved {np.ptp(y) / quantum:.0f} counts over the "
                               "run; a fit needs at least 10")
-    sgn = velocity_sign(y, period, quantum) if friction else None
+    sgn = velocity_sign(y) if friction else None
     max_d = 0 if delay is False else (MAX_DELAY if delay is True else int(delay))
     max_d = min(max_d, n // 4)
     best = None

@@ -111,6 +111,13 @@ def predict(cfg: Config, kc: float | None = None) -> Prediction:
                     f"t = {k * cfg.period:.3f} s, over {PREDICTION_MARGIN:.0%} of limits."
                     f"{name} ({limit:g} {unit})")
             break
+    wall = cfg.environment.wall
+    if trip is None and cfg.identify.side == "slave" and wall is not None:
+        reach = np.flatnonzero(q0 + dq >= wall.position)
+        if reach.size:
+            trip = (f"the config's model predicts the slave reaches environment.wall "
+                    f"({wall.position:g} rad) at t = {reach[0] * cfg.period:.3f} s; the fit "
+                    "needs a free motor: lower the amplitude or raise the centring")
     return Prediction(kc, float(np.max(np.abs(dq))), float(np.max(np.abs(q0 + dq))),
                       float(np.max(np.abs(v))), float(np.max(np.abs(u))), trip, rho)
 
