@@ -350,8 +350,8 @@ __attribute__((flatten)) void bl_loop_period(bl_loop *L, double *rec)
         double e = bl_profile_eval(&p->profile, &L->excite_cursor, t);
         if (L->k == 0)
             L->ident_centre = q[p->ctl.ident_side][p->ctl.ident_joint];
-        bl_controller_identify(p, (const double(*)[BL_MAX_JOINTS])q, e, L->ident_centre,
-                               L->command, rec);
+        bl_controller_identify(p, (const double(*)[BL_MAX_JOINTS])q, e, L->ident_centre, L->command,
+                               rec);
     } else {
         bl_controller_output(p, L->ctl, L->line, L->age, (const double(*)[BL_MAX_JOINTS])q,
                              (const double(*)[BL_MAX_JOINTS])v,

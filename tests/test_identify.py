@@ -69,9 +69,18 @@ def test_the_driven_drive_gets_excitation_plus_centring_and_the_other_zero(kind,
 
 
 def test_the_twin_runs_an_identification_bit_for_bit():
-    for extra in ((), ("identify.excitation.type=chirp", "controller.actuation=next_sample")):
+    for extra in ((), ("identify.excitation.type=chirp", "controller.actuation=next_sample"),
+                  ("joints=2", "identify.side=slave", "identify.joint=1")):
         cfg = ident_cfg("identify.excitation.f_lo=1", *extra, duration=2.0)
-        np.testing.assert_array_equal(sim.run(cfg, "c"), sim.run(cfg, "python"))
+        rows = sim.run(cfg, "c")
+        np.testing.assert_array_equal(rows, sim.run(cfg, "python"))
+        ident = cfg.identify
+        driven = rows[:, record.index("applied", ident.side, ident.joint, cfg.joints)]
+        assert np.ptp(driven) > 0
+        for side in record.SIDES:
+            for j in range(cfg.joints):
+                if (side, j) != (ident.side, ident.joint):
+                    assert not rows[:, record.index("applied", side, j, cfg.joints)].any()
 
 
 def test_prbs_is_flat_over_its_band_and_its_lines_are_as_fine_as_f_lo():
@@ -122,10 +131,22 @@ def test_recovers_motors_over_the_range(mass, tau):
     K = tau / mass
     amp = min(4.0, 60.0 / K)
     f, _ = fit_run(ident_cfg(f"identify.excitation.amplitude={amp}", gain=K, tau=tau, seed=2))
-    # the tolerance the docs' table quotes (docs/identify.md)
+    # the tolerance docs/identify.md states for this range (its table has the measured errors)
     assert f.gain == pytest.approx(K, rel=0.03)
     assert f.time_constant == pytest.approx(tau, rel=0.03)
     assert f.mass == pytest.approx(mass, rel=0.05)
+
+
+def test_a_saturated_drive_is_fitted_on_what_it_applied():
+    # 4.8 V of PRBS plus a stiff centring loop: the command often passes the +-5 V the drive
+    # applies; the fit reads the applied voltage, so the clipping costs it nothing
+    cfg = ident_cfg("identify.excitation.amplitude=4.8", "identify.centring=2.0", seed=3)
+    f, rows = fit_run(cfg)
+    tau = col(rows, "tau")
+    assert (np.abs(tau) > 5.0).mean() > 0.05
+    assert np.abs(col(rows, "applied")).max() == pytest.approx(5.0)
+    assert f.gain == pytest.approx(PAPER[0], rel=1e-3)
+    assert f.time_constant == pytest.approx(PAPER[1], rel=1e-3)
 
 
 def test_a_motor_the_encoder_cannot_see_move_is_refused_not_fitted():
@@ -251,6 +272,10 @@ def test_a_run_that_hits_a_limit_stops_at_zero_command_and_says_why(tmp_path):
     assert f"k {k})" in p.stderr
     for side in record.SIDES:
         assert not col(rows, "command", side)[k:].any()
+    # the trace fits, up to the fault
+    doc = json.loads(run_cli("identify", tmp_path / "lim.mcap", "--json", check_rc=0).stdout)
+    assert doc["samples"] == k and "velocity limit" in doc["stopped"]
+    assert doc["gain"] == pytest.approx(PAPER[0], rel=1e-3)
 
 
 def test_a_trace_without_excitation_is_refused(tmp_path):
@@ -282,6 +307,27 @@ def test_write_config_changes_only_the_plant_values(tmp_path):
     assert got.time_constant == pytest.approx(doc["time_constant"], rel=1e-5)
 
 
+def test_write_config_in_mass_and_damping_terms_keeps_them(tmp_path):
+    rig = tmp_path / "rig.yaml"
+    text = PRESET.read_text().replace(
+        "  slave: {gain: 19.34, time_constant: 1.217}",
+        "  slave:\n    mass: 0.05      # kg m^2, from the datasheet\n"
+        "    damping: 0.04   # a guess\n    q0: 0.0")
+    rig.write_text(text)
+    trace = tmp_path / "id.mcap"
+    run_cli("identify", "paper-experiment", "--side", "slave", "--out", trace, cwd=tmp_path,
+            check_rc=0)
+    doc = json.loads(run_cli("identify", trace, "--write-config", rig, "--json",
+                             check_rc=0).stdout)
+    new = rig.read_text()
+    assert "# kg m^2, from the datasheet" in new and "# a guess" in new
+    assert sum(a != b for a, b in zip(text.splitlines(), new.splitlines(), strict=True)) == 2
+    got = config.load(str(rig)).plant.slave
+    assert got.gain is None      # still given as mass and damping
+    assert got.mass == pytest.approx(doc["mass"], rel=1e-5)
+    assert got.damping == pytest.approx(doc["damping"], rel=1e-5)
+
+
 def test_write_config_that_cannot_be_done_leaves_the_file_as_it_was(tmp_path):
     rig = tmp_path / "rig.yaml"
     shutil.copy(PRESET, rig)
@@ -299,8 +345,36 @@ def test_write_config_that_cannot_be_done_leaves_the_file_as_it_was(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["id.mcap", "rig.yaml"]
 
 
+def test_write_config_keeps_crlf_and_refuses_what_is_not_utf8(tmp_path):
+    rig = tmp_path / "rig.yaml"
+    crlf = PRESET.read_bytes().replace(b"\n", b"\r\n")
+    rig.write_bytes(crlf)
+    trace = tmp_path / "id.mcap"
+    run_cli("identify", "paper-experiment", "--out", trace, cwd=tmp_path, check_rc=0)
+    run_cli("identify", trace, "--write-config", rig, check_rc=0)
+    new = rig.read_bytes()
+    assert new.count(b"\r\n") == crlf.count(b"\r\n") and b"\n" not in new.replace(b"\r\n", b"")
+    latin = tmp_path / "latin.yaml"
+    latin.write_bytes(PRESET.read_bytes().replace(b"# Section V", b"# Secci\xf3n V"))
+    before = latin.read_bytes()
+    p = run_cli("identify", trace, "--write-config", latin, check_rc=2, check_one_line=True)
+    assert "UTF-8" in p.stderr and latin.read_bytes() == before
+
+
+def test_run_and_simulate_refuse_an_identify_config(tmp_path):
+    for cmd in ("simulate", "run"):
+        p = run_cli(cmd, "paper-experiment", "--set", "identify.side=master", cwd=tmp_path,
+                    check_rc=2, check_one_line=True)
+        assert "bilateral identify" in p.stderr
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("args,expected", [
     (["--set", "joints=1", "--joint", "1"], "identify.joint"),
+    (["--set", "period=0.001", "--band", "1", "450"], "0.4/period"),
+    (["--plot", "f.jpg"], "PNG"),
+    (["--set", "driver=can", "--set", "controller.actuation=next_sample", "--set",
+      "limits.position=null"], "limits.position"),
     (["--band", "0.2", "600"], "Nyquist"),
     (["--band", "5", "1"], "identify.excitation.f_hi"),
     (["--set", "channel.timeout=0.1"], "channel and link"),
@@ -311,6 +385,34 @@ def test_bad_identify_input_is_one_line_exit_2(tmp_path, args, expected):
                 check_one_line=True)
     assert expected in p.stderr
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("actuation", ["immediate", "next_sample"])
+def test_the_prediction_is_the_loop_on_a_fine_encoder(actuation):
+    # the plan's closed loop (a state space by hand) against the loop itself, with an encoder
+    # fine enough that its quantisation is out of the comparison
+    cfg = ident_cfg(f"controller.actuation={actuation}", "identify.centring=0.3",
+                    "sensors.encoder.counts_per_rev=16777216", "sensors.encoder.register_bits=32")
+    pr = plan.predict(cfg)
+    rows = sim.run(cfg)
+    q = col(rows, "q")
+    assert np.abs(q - q[0]).max() == pytest.approx(pr.peak_excursion, rel=1e-3)
+    assert np.abs(col(rows, "v")).max() == pytest.approx(pr.peak_velocity, rel=1e-3)
+
+
+def test_samples_end_at_a_gap_and_a_period_that_is_not_the_configs_is_refused():
+    from bilateral.errors import BadInput
+    from bilateral.identify import data
+
+    cfg = ident_cfg()
+    rows = sim.run(cfg)
+    holed = np.delete(rows, 4000, axis=0)
+    s = data.from_rows(holed, cfg, "master", 0)
+    assert s.y.size == 4000 and "contiguous" in s.stopped
+    with pytest.raises(BadInput, match="apart"):
+        data.from_rows(rows, config.with_overrides(cfg, ["period=0.002",
+                                                         "identify.excitation.f_hi=10"]),
+                       "master", 0)
 
 
 def test_the_chosen_centring_keeps_the_excursion_in_the_room_it_aims_at():

@@ -183,6 +183,9 @@ def gate_or_refuse(cfg: Config, allow_unstable: bool) -> GateResult:
     """The gate's verdict on cfg; raises Refused (exit 3) for an unstable period unless
     allow_unstable."""
     g = gate(cfg)
+    if not g.ok and cfg.identify is not None:
+        # an identification's refusal is a predicted limit trip: nothing overrides it
+        raise Refused(f"refused: {g.message}")
     if not g.ok and not allow_unstable:
         raise Refused(f"refused: {g.message}; see `bilateral analyze`, or pass "
                       "--allow-unstable to run it anyway")

@@ -57,6 +57,17 @@ def file_kind(mode: int) -> str:
     return "not a regular file"
 
 
+def not_an_identification(cfg, command: str) -> None:
+    """`simulate` and `run` teleoperate: a config with an identify section excites one drive
+    instead, and only `bilateral identify` runs it (and fits what it measured)."""
+    if cfg.identify is not None:
+        from ..errors import BadInput
+
+        raise BadInput(f"{cfg.source}: has an identify section, which excites one drive "
+                       f"instead of teleoperating: run it with `bilateral identify`, not "
+                       f"`bilateral {command}`")
+
+
 def check_model(cfg) -> None:
     """Build the discrete model once: extreme values fail here with a clear message."""
     from .. import model

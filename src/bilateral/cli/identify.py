@@ -5,14 +5,16 @@
     bilateral identify TRACE.mcap [--side master --joint 0]
 
 The run is an ordinary run of RIG with an ``identify`` section (docs/identify.md): the same
-loop, driver, limits, gate and trace.  A simulated rig runs lock-step on a virtual clock; any
-other driver runs in real time, as `bilateral run` does.
+loop, driver, limits, gate and trace.  A simulated rig runs lock-step on a virtual clock, and so
+does a bus with --lockstep (against `bilateral hil --lockstep`); any other run is in real time,
+as `bilateral run`'s.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 from ..errors import EXIT_FAILED, EXIT_OK, ConfigError
 from .common import check_model, config_args, jsonable, say, writable
@@ -38,6 +40,9 @@ def add_parser(sub) -> None:
                    help="V/rad of the slow position loop (default: chosen from the model)")
     g.add_argument("--seed", type=int, default=None, help="the PRBS's start state")
     g.add_argument("--out", help="trace file (default: NAME-identify-SIDE.mcap)")
+    g.add_argument("--lockstep", action="store_true",
+                   help="run on the virtual clock over the config's bus too, against "
+                        "`bilateral hil --lockstep` (a simulated rig always does)")
     g.add_argument("--allow-soft-rt", action="store_true",
                    help="drive a real bus even without real-time scheduling")
     f = p.add_argument_group("the fit")
@@ -56,9 +61,19 @@ def add_parser(sub) -> None:
     p.set_defaults(func=cmd_identify)
 
 
-def _run_overrides(args) -> list[str]:
-    out = [f"identify.side={args.side or 'master'}", f"identify.joint={args.joint or 0}",
-           f"duration={args.duration if args.duration is not None else DEFAULT_DURATION!r}"]
+def _run_overrides(args, base) -> list[str]:
+    """The flags as --set overrides on top of the user's.  Without a flag, the config's own
+    identify section holds (a file may carry one); without that, the defaults, and
+    DEFAULT_DURATION unless the config's duration was set on the command line."""
+    ident = base.identify
+    joint = args.joint if args.joint is not None else (ident.joint if ident else 0)
+    out = [f"identify.side={args.side or (ident.side if ident else 'master')}",
+           f"identify.joint={joint}"]
+    given = any(o.partition("=")[0].strip() == "duration" for o in args.overrides)
+    if args.duration is not None:
+        out.append(f"duration={args.duration!r}")
+    elif ident is None and not given:
+        out.append(f"duration={DEFAULT_DURATION!r}")
     for key, value in (("excitation.type", args.excitation),
                        ("excitation.amplitude", args.amplitude),
                        ("excitation.seed", args.seed), ("centring", args.centring)):
@@ -82,14 +97,18 @@ def _check_args(args) -> None:
     for opt in ("plot", "write_config"):
         if getattr(args, opt):
             writable(getattr(args, opt), "--" + opt.replace("_", "-"))
+    if args.plot and not str(args.plot).lower().endswith(".png"):
+        raise ConfigError("--plot", 1, "plot", f"the figure is a PNG: name it NAME.png, got "
+                          f"{args.plot}")
 
 
 def cmd_identify(args) -> int:
     _check_args(args)
     from_trace = str(args.config).endswith((".mcap", ".partial"))
     if from_trace:
-        for opt in ("excitation", "amplitude", "duration", "band", "centring", "seed", "out"):
-            if getattr(args, opt) is not None:
+        for opt in ("excitation", "amplitude", "duration", "band", "centring", "seed", "out",
+                    "lockstep"):
+            if getattr(args, opt) not in (None, False):
                 raise ConfigError("--" + opt, 1, opt, "sets up a run; a trace is fitted as "
                                   "it is")
         if args.overrides:
@@ -97,7 +116,8 @@ def cmd_identify(args) -> int:
         return _fit_and_report(args, None, str(args.config))
     from .. import config as config_mod
 
-    cfg = config_mod.load(args.config, list(args.overrides) + _run_overrides(args))
+    base = config_mod.load(args.config, args.overrides)
+    cfg = config_mod.load(args.config, list(args.overrides) + _run_overrides(args, base))
     assert cfg.identify is not None
     out = writable(args.out or f"{cfg.name}-identify-{cfg.identify.side}.mcap", "--out")
     check_model(cfg)
@@ -106,7 +126,7 @@ def cmd_identify(args) -> int:
     gate = gate_or_refuse(cfg, allow_unstable=False)
     if not args.json:
         print(f"identify  {gate.message}")
-    if cfg.driver == "sim":
+    if cfg.driver == "sim" or args.lockstep:
         from .simulate import run_lockstep
 
         _, final, last_fault, _ = run_lockstep(cfg, out, cfg.n_periods, quiet=args.quiet,
@@ -127,12 +147,14 @@ def cmd_identify(args) -> int:
         say("identify", "no trace was written")
         return EXIT_FAILED
     if last_fault:
+        from .. import _rt
         from ..identify import data
 
         stopped = data.from_trace(final, cfg.identify.side, cfg.identify.joint)[0].stopped
+        limit = last_fault & (_rt.FAULT_POSITION | _rt.FAULT_VELOCITY | _rt.FAULT_COMMAND)
         say("identify", f"the run stopped safely: {stopped}; every drive is at zero command "
             f"from then on; the trace is {final} (`bilateral identify {final}` fits the data "
-            "before the fault); lower --amplitude or raise --centring")
+            "before the fault)" + ("; lower --amplitude or raise --centring" if limit else ""))
         return EXIT_FAILED
     return _fit_and_report(args, cfg, str(final))
 
@@ -146,19 +168,30 @@ def _fit_and_report(args, run_cfg, trace_path: str) -> int:
                      delay=False if args.delay is None else args.delay,
                      confidence=args.confidence, command=samples.applied)
     gate_text, gate_numbers = report.gate_line(cfg, samples.side, result)
+    if args.plot:
+        # first, staged: a plot that fails leaves no config written and no file changed
+        from ..trace.staging import StagedOutput
+
+        staged = StagedOutput(Path(args.plot)).open()
+        try:
+            report.plot(result, samples, staged.file,
+                        f"{cfg.name}: {samples.side} joint {samples.joint}, M(s) = "
+                        f"{result.gain:.4g}/({result.time_constant:.4g} s + 1)")
+        except BaseException:
+            staged.discard()
+            raise
+        staged.commit(success=True)
     wrote = None
     if args.write_config:
         wrote = config_edit.write_plant(args.write_config,
                                         report.identified_config(cfg, samples.side, result),
                                         samples.side)
-    if args.plot:
-        report.plot(result, samples, args.plot,
-                    f"{cfg.name}: {samples.side} joint {samples.joint}, M(s) = "
-                    f"{result.gain:.4g}/({result.time_constant:.4g} s + 1)")
     if args.json:
         doc = {"side": samples.side, "joint": samples.joint, "trace": trace_path,
                **result.to_dict(), "plant": report.plant_block(result), "gate": gate_numbers,
                "stopped": samples.stopped, "with_force": samples.with_force,
+               "truncated": samples.truncated, "damage": samples.damage,
+               "off_period": samples.off_period,
                "wrote_config": wrote, "plot": args.plot}
         print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
         return EXIT_OK

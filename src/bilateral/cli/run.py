@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..live import options as live_options
-from .common import check_model, config_args, say, writable
+from .common import check_model, config_args, not_an_identification, say, writable
 
 
 def add_parser(sub) -> None:
@@ -37,6 +37,7 @@ def cmd_run(args) -> int:
 
     if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
         raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
+    not_an_identification(cfg, "run")
     out = writable(args.out or f"{cfg.name}.mcap", "--out")
     live = live_options.from_args(args)
     check_model(cfg)

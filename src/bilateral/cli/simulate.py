@@ -7,7 +7,7 @@ import itertools
 
 from .. import __version__
 from ..errors import EXIT_FAILED, EXIT_OK, ConfigError
-from .common import Progress, check_model, config_args, say, writable
+from .common import Progress, check_model, config_args, not_an_identification, say, writable
 
 # Nothing runs against the clock here, so a chunk is bounded by its bytes (1 MB, about 3 s at
 # 1 kHz) and these seconds rather than by a crash's loss (run: RUN_CHUNK_SECONDS); chunks are
@@ -46,6 +46,7 @@ def cmd_simulate(args) -> int:
     cfg = config_mod.load(args.config, args.overrides)
     from ..inspect import plots
 
+    not_an_identification(cfg, "simulate")
     out = writable(args.out or f"{cfg.name}.mcap", "--out")
     if args.plot:
         writable(args.plot, "--plot")
@@ -146,7 +147,7 @@ def run_lockstep(cfg, out, n_total: int, *, impl: str = "c", compression: str = 
         progress.close()
         result = acc.result()
         if writer:
-            level = "info" if result["verdict"] == "stable" else "warning"
+            level = "info" if result["verdict"] == "stable" or cfg.identify else "warning"
             writer.log(done * cfg.period, level,
                        f"verdict: {result['verdict']}: {result['reason']}")
             writer.close(summary=result)

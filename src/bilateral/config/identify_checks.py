@@ -28,6 +28,7 @@ from .schema import (
     EXCITATIONS,
     IDENTIFY_SIDES,
     MAX_IDENTIFY_PERIODS,
+    PRBS_MAX_F_HI,
     SEED_RANGE,
     Config,
     Excitation,
@@ -55,6 +56,10 @@ def _identify(c: _Check, path: Key, v: Any, cfg: Config) -> Config:
     if cfg.controller.passivity != "none":
         c.fail(where, "identification runs without the passivity layer: set "
                "controller.passivity to none")
+    if cfg.driver != "sim" and (cfg.limits.position is None or (
+            cfg.controller.saturation is None and cfg.limits.command is None)):
+        c.fail(where, f"an identification over a real bus ({cfg.driver}) needs limits.position "
+               "and controller.saturation or limits.command: nothing else bounds the motion")
     if cfg.n_periods > MAX_IDENTIFY_PERIODS:
         c.fail(("duration",), f"an identification run is at most {MAX_IDENTIFY_PERIODS:.0e} "
                f"periods, got {cfg.n_periods}")
@@ -74,6 +79,10 @@ def _excitation(c: _Check, path: Key, v: Any, cfg: Config) -> Excitation:
     if not f_hi < nyquist:
         c.fail(path + ("f_hi",), f"must be below the Nyquist rate 1/(2*period) = {nyquist:g} "
                f"Hz, got {f_hi:g}")
+    if kind == "prbs" and f_hi > PRBS_MAX_F_HI / cfg.period:
+        c.fail(path + ("f_hi",), f"a PRBS clocked at the loop's rate is flat to 2.4 dB only up "
+               f"to {PRBS_MAX_F_HI:g}/period = {PRBS_MAX_F_HI / cfg.period:g} Hz, got "
+               f"{f_hi:g} (a chirp reaches Nyquist)")
     if f_lo * cfg.duration < 1:
         c.fail(path + ("f_lo",), f"a run of {cfg.duration:g} s holds no whole cycle of "
                f"{f_lo:g} Hz: raise f_lo to at least {1 / cfg.duration:.3g} Hz or run longer")

@@ -506,6 +506,9 @@ IDENTIFY_SIDES = ("master", "slave")
 MAX_IDENTIFY_PERIODS = 1_000_000      # an excitation table has at most 2 points a period
 EXCITATION_BAND_RANGE = (1e-4, 1e5)   # Hz
 CENTRING_RANGE = (0.0, 1e6)           # V/rad
+# f_hi x period a PRBS may reach: its clock is at most the loop's rate, and its sinc^2 is
+# 2.4 dB down at 0.4 of the clock (identify/excitation.py)
+PRBS_MAX_F_HI = 0.4
 
 
 @dataclass(frozen=True)

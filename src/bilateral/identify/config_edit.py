@@ -69,7 +69,11 @@ def write_plant(path, cfg_identified: Config, side: str) -> str:
     if path.exists():
         if path.stat().st_size > MAX_BYTES:
             raise BadInput(f"{path}: larger than {MAX_BYTES // 1024} KiB")
-        old = path.read_text(encoding="utf-8")
+        try:
+            # bytes, not read_text: a CRLF file keeps its line ends
+            old = path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise BadInput(f"{path}: not UTF-8 text (byte {e.start}); left as it was") from None
         new = edit_text(old, side, values, str(path))
         done = f"plant.{side} in {path} (the rest of the file as it was)"
     else:
@@ -89,10 +93,14 @@ def write_plant(path, cfg_identified: Config, side: str) -> str:
         staged.file.flush()
         os.fsync(staged.file.fileno())
         staged.file.close()
+        if old is not None:
+            os.chmod(staged.path, path.stat().st_mode & 0o7777)
     except BaseException:
         staged.discard()
         raise
-    if old is not None:
-        os.chmod(staged.path, path.stat().st_mode & 0o7777)
-    staged.commit(success=True)
+    final = staged.commit(success=True)
+    if final != path:
+        done = f"{final} ({path} changed while this ran, and was left as it was)"
+    if staged.kept_aside:
+        done += f"; kept {staged.kept_aside}, the staging file of an earlier write"
     return done

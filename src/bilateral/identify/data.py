@@ -1,6 +1,12 @@
 """The samples a fit reads: the applied voltage and the measured position of one drive, from
-a run's records or a trace's, up to the first fault (after it the loop holds zero command,
-which says nothing of the motor)."""
+a run's records or a trace's.
+
+The fit takes the samples as contiguous and T apart, so they end at the first fault (after it
+the loop holds zero command, which says nothing of the motor) and at the first gap in k (a
+damaged chunk the trace reader stepped over); a trace whose sample times contradict its
+config's period is refused, and periods whose sample time is off by more than half a period
+(real-time wake-ups late on a loaded host) are counted and said.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +17,12 @@ import numpy as np
 
 from .. import record
 from ..config import Config
+from ..config.schema import MAX_IDENTIFY_PERIODS
 from ..errors import BadInput
+
+MAX_FIT_PERIODS = MAX_IDENTIFY_PERIODS   # of a trace: the longest identification run
+PERIOD_TOLERANCE = 0.01                  # of the period: the sample times' median step
+FIELDS = ("q_meas", "applied", "f_meas")
 
 
 @dataclass
@@ -24,8 +35,11 @@ class Samples:
     side: str
     joint: int
     with_force: bool          # the measured external force is part of u
-    stopped: str | None       # the fault that ended the usable data, and when
+    stopped: str | None       # what ended the usable data, and when
     total: int                # rows before truncation
+    truncated: str | None = None  # what of a longer trace was read
+    off_period: int = 0       # periods whose sample time is over half a period off k T
+    damage: str | None = None     # what the trace reader stepped over
 
 
 def quantum(cfg: Config) -> float | None:
@@ -33,55 +47,112 @@ def quantum(cfg: Config) -> float | None:
     return 2.0 * math.pi / enc.counts_per_rev if enc is not None else None
 
 
-def from_rows(rows: np.ndarray, cfg: Config, side: str, joint: int,
-              with_force: bool | None = None) -> Samples:
-    """``with_force`` None: add the measured force where a force sensor exists and the run
-    was not an identification (in one nothing but noise touches the handle)."""
-    from ..rt import faults
-
+def _check_target(cfg: Config, side: str, joint: int) -> None:
     if side not in record.SIDES:
         raise BadInput(f"--side must be master or slave, got {side!r}")
     if not 0 <= joint < cfg.joints:
         raise BadInput(f"--joint {joint}: the config has {cfg.joints} joint(s)")
+
+
+def from_rows(rows: np.ndarray, cfg: Config, side: str, joint: int,
+              with_force: bool | None = None) -> Samples:
+    """Samples of a run's rows (record.py's layout)."""
+    _check_target(cfg, side, joint)
     n = cfg.joints
+    cols = {f: rows[:, record.index(f)] for f in ("k", "t", "fault")}
+    cols.update({f: rows[:, record.index(f, side, joint, n)] for f in FIELDS})
+    return from_columns(cols, cfg, side, joint, with_force)
 
-    def col(name: str) -> np.ndarray:
-        return rows[:, record.index(name, side, joint, n)]
 
-    fault = rows[:, record.index("fault")]
-    bad = np.flatnonzero(fault != 0)
-    stopped = None
-    end = rows.shape[0]
+def from_columns(cols: dict[str, np.ndarray], cfg: Config, side: str, joint: int,
+                 with_force: bool | None = None) -> Samples:
+    """``with_force`` None: add the measured force where a force sensor exists and the run
+    was not an identification (in one nothing but noise touches the handle)."""
+    from ..rt import faults
+
+    k, t, fault = cols["k"], cols["t"], cols["fault"]
+    total = k.size
+    end, stopped = total, None
+    bad = np.flatnonzero(~np.isfinite(fault) | (fault != 0))
     if bad.size:
         end = int(bad[0])
-        k = end
-        stopped = (f"the loop faulted at t = {rows[k, record.index('t')]:.3f} s (k {k}): "
-                   f"{faults.describe(int(fault[k]))}")
+        word = fault[end]
+        what = (faults.describe(int(word)) if math.isfinite(word) and 0 < word < 2**32
+                else f"a fault word that is no fault word ({word!r})")
+        stopped = f"the loop faulted at t = {t[end]:.3f} s (k {int(k[end])}): {what}"
+    gap = np.flatnonzero(np.diff(k[:end]) != 1)
+    if gap.size:
+        end = int(gap[0]) + 1
+        stopped = (f"the samples stop being contiguous after k {int(k[end - 1])} (next k "
+                   f"{k[end]:.0f}): a stretch the trace lost")
+    dt = np.diff(t[:end])
+    if dt.size:
+        step = float(np.median(dt))
+        if not abs(step - cfg.period) <= PERIOD_TOLERANCE * cfg.period:
+            raise BadInput(f"the samples are {step:.6g} s apart, the config's period "
+                           f"{cfg.period:g} s: they are not this config's")
+    off = int(np.count_nonzero(np.abs(dt - cfg.period) > 0.5 * cfg.period))
     if with_force is None:
         with_force = cfg.identify is None and cfg.sensors.force is not None
-    applied = col("applied")[:end].copy()
-    u = applied + col("f_meas")[:end] if with_force else applied
-    return Samples(u=u, applied=applied, y=col("q_meas")[:end].copy(), period=cfg.period,
-                   quantum=quantum(cfg), side=side, joint=joint, with_force=with_force,
-                   stopped=stopped, total=rows.shape[0])
+    applied = np.array(cols["applied"][:end], dtype=np.float64)
+    u = applied + cols["f_meas"][:end] if with_force else applied
+    return Samples(u=u, applied=applied, y=np.array(cols["q_meas"][:end], dtype=np.float64),
+                   period=cfg.period, quantum=quantum(cfg), side=side, joint=joint,
+                   with_force=with_force, stopped=stopped, total=total, off_period=off)
 
 
 def from_trace(path, side: str | None, joint: int | None,
                with_force: bool | None = None) -> tuple[Samples, Config]:
     """A trace's samples and its embedded config.  The side and joint default to the
-    trace's identify section, and to the master's joint 0 without one."""
+    trace's identify section, and to the master's joint 0 without one.  The rows stream
+    past (trace.TraceScan) and only the six columns a fit reads of the first
+    MAX_FIT_PERIODS periods are kept (48 MB at most)."""
     from .. import config as config_mod
-    from ..trace import read_trace
+    from ..trace.scan import TraceScan
 
+    sc = TraceScan(path)
+    cfg: Config | None = None
+    kept: list[np.ndarray] = []
+    n_rows = 0
+    more = False
+    idx: list[int] = []
     try:
-        tr = read_trace(path)
+        for block in sc.blocks():
+            if cfg is None:
+                text = sc.config.get("yaml", "")
+                if not text:
+                    raise BadInput(f"{path}: no config before the samples (the trace embeds "
+                                   "none), so its period and encoder are unknown")
+                cfg = config_mod.load_text(text, f"{path} (embedded config)")
+                if cfg.joints != sc.n_joints:
+                    raise BadInput(f"{path}: the embedded config has {cfg.joints} joint(s), "
+                                   f"the samples {sc.n_joints}")
+                ident = cfg.identify
+                side = side or (ident.side if ident else "master")
+                joint = joint if joint is not None else (ident.joint if ident else 0)
+                _check_target(cfg, side, joint)
+                idx = [record.index(f) for f in ("k", "t", "fault")]
+                idx += [record.index(f, side, joint, cfg.joints) for f in FIELDS]
+            if n_rows >= MAX_FIT_PERIODS:
+                more = True
+                break
+            take = block[:MAX_FIT_PERIODS - n_rows, idx]
+            kept.append(take)
+            n_rows += take.shape[0]
+            more = more or take.shape[0] < block.shape[0]
     except (OSError, ValueError) as e:
         raise BadInput(f"{path}: cannot read the trace: {e}") from None
-    if not tr.config_yaml:
-        raise BadInput(f"{path}: the trace embeds no config, so its period and encoder are "
-                       "unknown")
-    cfg = config_mod.load_text(tr.config_yaml, f"{path} (embedded config)")
-    ident = cfg.identify
-    side = side or (ident.side if ident else "master")
-    joint = joint if joint is not None else (ident.joint if ident else 0)
-    return from_rows(tr.rows, cfg, side, joint, with_force), cfg
+    if cfg is None or side is None or joint is None:
+        raise BadInput(f"{path}: no bilateral samples in this file")
+    cols6 = np.concatenate(kept) if kept else np.empty((0, 6))
+    order = np.argsort(cols6[:, 0], kind="stable")   # k order (a foreign writer's splits)
+    cols6 = cols6[order]
+    names = ("k", "t", "fault", *FIELDS)
+    out = from_columns({n: cols6[:, i] for i, n in enumerate(names)}, cfg, side, joint,
+                       with_force)
+    if more:
+        out.truncated = f"the first {MAX_FIT_PERIODS:.0e} periods of a longer trace"
+    if sc.problems:
+        out.damage = (f"the trace reader stepped over {len(sc.problems)} damaged stretch(es): "
+                      f"{sc.problems[0].what}")
+    return out, cfg

@@ -1,11 +1,13 @@
 """The excitation voltage of `bilateral identify`: a PRBS or a logarithmic chirp, as the
 piecewise-linear table the loop reads (rt_ext/loop.c reads it at each sample instant k T).
 
-A PRBS is a maximum-length sequence (scipy's ``max_len_seq``) of +-amplitude.  Its clock is
-the slowest that keeps the band flat to within 2.4 dB (sinc^2 at f_hi = clock / 2.5), and its
-length the shortest whose line spacing, clock / length, is at or below f_lo; it repeats over
-the run.  Level changes fall half a period before a sample, so no sample instant sits on a
-jump.  A chirp sweeps f_lo to f_hi over the run, one table point at each sample instant.
+A PRBS is a maximum-length sequence (scipy's ``max_len_seq``) of +-amplitude, each level held
+a whole number of periods.  Its clock is the slowest such clock of at least 2.5 f_hi, which
+keeps the band flat to within 2.4 dB (sinc^2 at f_hi = clock / 2.5; the config refuses an f_hi
+over 0.4/period, where even one period a level could not), and its length the shortest whose
+line spacing, clock / length, is at or below f_lo; it repeats over the run.  Level changes
+fall half a period before a sample, so no sample instant sits on a jump.  A chirp sweeps f_lo
+to f_hi over the run, one table point at each sample instant.
 """
 
 from __future__ import annotations

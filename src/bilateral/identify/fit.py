@@ -34,6 +34,10 @@ from scipy.stats import norm
 from ..errors import BadInput
 
 MIN_SAMPLES = 50
+# counts the position must span: below it the quantisation biases the fit, and no window of
+# the covariance makes up for it (m = 1, tau = 0.01 s over 10 counts: the gain 0.2-0.9%
+# high and its 95% interval covering in 7 seeds of 20; at 49 counts and more, 19 of 20)
+MIN_COUNTS = 40
 MAX_DELAY = 50                # samples, for --delay
 MAX_RELATIVE_CI = 0.25        # a half-width over this of K or tau: too little excitation
 LOG_BOUND = 40.0              # |log K|, |log tau| the search may reach
@@ -78,11 +82,19 @@ class Fit:
 
 
 def coefficients(gain: float, tau: float, T: float) -> tuple[float, float, float, float]:
-    """(p, c, b1, b0) of the module docstring."""
-    p = math.exp(-T / tau)
-    c = -tau * math.expm1(-T / tau)          # tau (1 - p), without cancellation
-    b1 = gain * (T - c)
-    b0 = c * gain * (1.0 - p) - p * b1
+    """(p, c, b1, b0) of the module docstring, without cancellation: with x = T/tau,
+    1 - p = -expm1(-x) and T - c = tau (x + expm1(-x)), the latter by its series where x is
+    small (a motor that hardly damps itself, tau >> T, whose b1 is otherwise lost)."""
+    x = T / tau
+    one_minus_p = -math.expm1(-x)
+    p = 1.0 - one_minus_p if x < 0.5 else math.exp(-x)
+    c = tau * one_minus_p
+    if x < 1e-2:
+        rest = x * x * (0.5 + x * (-1.0 / 6 + x * (1.0 / 24 + x * (-1.0 / 120 + x / 720))))
+    else:
+        rest = x + math.expm1(-x)
+    b1 = gain * tau * rest
+    b0 = c * gain * one_minus_p - p * b1
     return p, c, b1, b0
 
 
@@ -146,10 +158,26 @@ def _initial(u: np.ndarray, y: np.ndarray, T: float) -> tuple[float, float]:
     return gain, tau
 
 
+def hac_lags(r: np.ndarray) -> int:
+    """The Newey-West window: the usual 4 (n/100)^(2/9), or longer where the residuals stay
+    correlated longer: twice the lag at which their autocorrelation first falls below 0.1
+    (quantisation error follows the position when the motor moves a few counts a period or
+    less, and then stays correlated for hundreds of samples).  At most n/10."""
+    n = r.size
+    rule = max(1, math.ceil(4.0 * (n / 100.0) ** (2.0 / 9.0)))
+    x = r - r.mean()
+    spec = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(spec * np.conj(spec))[:n]
+    if acf[0] <= 0:
+        return rule
+    below = np.flatnonzero(acf / acf[0] < 0.1)
+    corr = int(below[0]) if below.size else n
+    return int(min(max(rule, 2 * corr), max(1, n // 10)))
+
+
 def _hac_cov(jac: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Newey-West covariance of least-squares parameters (Bartlett weights)."""
-    n, _ = jac.shape
-    lags = max(1, math.ceil(4.0 * (n / 100.0) ** (2.0 / 9.0)))
+    lags = hac_lags(r)
     g = jac * r[:, None]
     s = g.T @ g
     for lag in range(1, lags + 1):
@@ -199,9 +227,10 @@ def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = 
         raise NotIdentifiable(f"the applied command is constant ({drive[0]:.4g} V) over all "
                               f"{n} samples: nothing excites the motor")
     moved = np.ptp(y) / quantum if quantum else np.inf
-    if quantum and moved < 10:
+    if quantum and moved < MIN_COUNTS:
         raise NotIdentifiable(f"the position moved {np.ptp(y) / quantum:.0f} counts over the "
-                              "run; a fit needs at least 10")
+                              f"run; a fit needs at least {MIN_COUNTS} (fewer bias it): "
+                              "excite harder or longer")
     sgn = velocity_sign(y) if friction else None
     max_d = 0 if delay is False else (MAX_DELAY if delay is True else int(delay))
     max_d = min(max_d, n // 4)
@@ -216,6 +245,10 @@ def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = 
     assert best is not None
     d, sol, ud = best
     x = sol.x
+    if not sol.success or max(abs(x[0]), abs(x[1])) > LOG_BOUND - 1.0:
+        raise NotIdentifiable(f"the fit did not converge ({sol.message.rstrip('.')}; gain "
+                              f"{math.exp(x[0]):.3g}, time constant {math.exp(x[1]):.3g} s): "
+                              "the data do not look like m q'' + b q' = u")
     r = sol.fun
     cov = _hac_cov(sol.jac, r)
     z = float(norm.ppf(0.5 + confidence / 2.0))

@@ -11,7 +11,7 @@ import numpy as np
 from ..config import Config
 from ..config.schema import Plant
 from .data import Samples
-from .fit import Fit
+from .fit import MAX_RELATIVE_CI, Fit
 
 
 def identified_config(cfg: Config, side: str, f: Fit) -> Config:
@@ -55,6 +55,18 @@ def text(f: Fit, s: Samples, cfg: Config, source: str, gate: str) -> list[str]:
     lines = [f"identify {s.side} joint {s.joint} from {source}: {f.n} samples at "
              f"{s.period * 1e3:g} ms ({f.n * s.period:g} s)"
              + (", input the applied command plus the measured force" if s.with_force else "")]
+    span = float(np.ptp(s.y[:f.n])) if f.n else 0.0
+    counts = f" ({span / s.quantum:.0f} counts)" if s.quantum else ""
+    lines.append(f"  data      applied command RMS {float(np.sqrt(np.mean(s.applied ** 2))):.3g} V,"
+                 f" position span {span:.3g} rad{counts}: enough excitation (the gain's and "
+                 f"the time constant's intervals within +-{100 * MAX_RELATIVE_CI:g}%)")
+    if s.truncated:
+        lines.append(f"  read      {s.truncated}")
+    if s.damage:
+        lines.append(f"  damage    {s.damage}")
+    if s.off_period:
+        lines.append(f"  timing    {s.off_period} of {f.n} sample times more than half a period "
+                     "off: the fit takes every period as T")
     if s.stopped:
         lines.append(f"  stopped   {s.stopped}; fitted the {f.n} samples before it")
     lines.append(f"  model     M(s) = {f.gain:.5g}/({f.time_constant:.5g} s + 1): "
@@ -80,7 +92,8 @@ def text(f: Fit, s: Samples, cfg: Config, source: str, gate: str) -> list[str]:
     return lines
 
 
-def plot(f: Fit, s: Samples, path, title: str) -> None:
+def plot(f: Fit, s: Samples, out, title: str) -> None:
+    """The figure as PNG into ``out`` (a path or a binary file)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,5 +121,5 @@ def plot(f: Fit, s: Samples, path, title: str) -> None:
         ax[2].legend(loc="upper right")
     ax[2].set_xlabel("Hz")
     ax[2].set_ylabel(f"residual PSD, {unit}^2/Hz")
-    fig.savefig(path, dpi=100)
+    fig.savefig(out, dpi=100, format="png")
     plt.close(fig)

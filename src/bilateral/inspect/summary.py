@@ -77,6 +77,9 @@ class RunSummary:
     # the linearised loop's slowest time constant per mode (linear_loop.MODES; inf: unstable)
     decay_time: dict[str, float] | None = None
     release_t: float | None = None   # when the operator lets go (the held -> released mode)
+    # an identification run (the identify section): one drive excited alone, nothing coupled
+    # whose motion could settle or grow, so no verdict on it
+    identification: str | None = None
     rows_seen: int = 0
     last: np.ndarray | None = None
     peak_q: list[float] = field(default_factory=lambda: [-math.inf, -math.inf])
@@ -227,6 +230,10 @@ class RunSummary:
         if self.max_abs_q > POSITION_BOUND:
             return "unstable", (f"a position reached {self.max_abs_q:.3g} rad, beyond the "
                                 f"{POSITION_BOUND:g} rad bound"), detail
+        if self.identification is not None:
+            return "inconclusive", (f"an identification run ({self.identification}): nothing "
+                                    "is coupled, so there is no stability to judge; "
+                                    "`bilateral identify TRACE` fits it"), detail
         full = [w for w in self.windows if w.n > 0]
         if len(full) > 1 and full[-1].n < self.win_len // 2:
             # a few trailing samples are too few to judge: fold them into the window before
@@ -421,7 +428,9 @@ def for_config(cfg, measured: bool | None = None) -> RunSummary:
         encoder_step=(2 * math.pi / enc.counts_per_rev) if enc else None,
         measured=cfg.driver != "sim" if measured is None else measured,
         damping=(cfg.plant.master.damping, cfg.plant.slave.damping),
-        decay_time=_decay_times(cfg), release_t=cfg.operator.release)
+        decay_time=_decay_times(cfg), release_t=cfg.operator.release,
+        identification=(None if cfg.identify is None else
+                        f"{cfg.identify.side} joint {cfg.identify.joint} excited alone"))
 
 
 def _decay_times(cfg) -> dict[str, float] | None:
