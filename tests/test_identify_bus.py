@@ -70,6 +70,8 @@ def test_real_time_over_can_recovers_the_emulated_motor(tmp_path):
                             cwd=tmp_path)
     finally:
         emu.close()
+    print(f"identify over CAN in real time: gain {doc['gain']:.5g}, time constant "
+          f"{doc['time_constant']:.5g} s, {doc['off_period']} periods off T")
     assert doc["gain"] == pytest.approx(PAPER[0], rel=0.05)
     assert doc["time_constant"] == pytest.approx(PAPER[1], rel=0.05)
 
@@ -120,5 +122,7 @@ def test_real_time_over_ethercat_recovers_the_emulated_motor(veth, tmp_path):
     finally:
         emu.terminate()
         emu.communicate(timeout=30)
+    print(f"identify over EtherCAT in real time: gain {doc['gain']:.5g}, time constant "
+          f"{doc['time_constant']:.5g} s, {doc['off_period']} periods off T")
     assert doc["gain"] == pytest.approx(PAPER[0], rel=0.05)
     assert doc["time_constant"] == pytest.approx(PAPER[1], rel=0.05)
