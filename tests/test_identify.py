@@ -111,6 +111,66 @@ def test_the_model_matches_scipys_own_discretisation():
     np.testing.assert_allclose(fit.simulate(K, tau, T, u, 0.4, -1.5), y[:, 0], atol=1e-9)
 
 
+@pytest.mark.parametrize("K,tau,T", [(3.0, 0.2, 0.002), (19.34, 10.0, 0.001),
+                                      (0.5, 1e4, 0.001)])
+def test_the_model_matches_scipy_where_the_time_constant_dwarfs_the_period(K, tau, T):
+    # T/tau of 1e-4 and 1e-7 take coefficients()' series branch, 0.01 the direct one
+    sysd = cont2discrete((np.array([[0, 1], [0, -1 / tau]]), np.array([[0], [K / tau]]),
+                          np.array([[1, 0]]), np.array([[0]])), T, method="zoh")
+    u = np.random.default_rng(5).normal(size=2000)
+    _, y, _ = dlsim(sysd[:4] + (T,), u, x0=[0.1, 0.7])
+    got = fit.simulate(K, tau, T, u, 0.1, 0.7)
+    np.testing.assert_allclose(got, y[:, 0], rtol=1e-9, atol=1e-12)
+
+
+def test_a_late_period_starts_a_stretch_of_its_own():
+    # the model's own motion, except that twice the drive held its command for 20 periods
+    # where the record shows one (a host pause in real time); scipy carries the state over
+    K, tau, T = 19.34, 1.217, 0.001
+    cfg = ident_cfg()
+    u = excitation.samples(cfg.identify.excitation, T, 10_000, 1)
+    a = np.array([[0, 1], [0, -1 / tau]])
+    b = np.array([[0], [K / tau]])
+    c, d = np.array([[1, 0]]), np.array([[0]])
+    one = cont2discrete((a, b, c, d), T, method="zoh")
+    pause = cont2discrete((a, b, c, d), 20 * T, method="zoh")
+    x = np.zeros(2)
+    y = np.empty(u.size)
+    for k in range(u.size):
+        y[k] = x[0]
+        step = pause if k in (3000, 7000) else one
+        x = step[0] @ x + step[1][:, 0] * u[k]
+    y = np.round(y / QUANTUM) * QUANTUM
+    f = fit.fit(u, y, T, quantum=QUANTUM, breaks=[3001, 7001])
+    assert f.segments == 3
+    assert f.gain == pytest.approx(K, rel=1e-3) and f.time_constant == pytest.approx(tau, rel=1e-3)
+    # without the breaks the pauses' motion is the model's to explain: it cannot
+    try:
+        blind = fit.fit(u, y, T, quantum=QUANTUM)
+    except NotIdentifiable:
+        return
+    assert abs(blind.gain / K - 1) > 10 * abs(f.gain / K - 1)
+
+
+def test_correlated_residuals_widen_the_covariance_window():
+    rng = np.random.default_rng(2)
+    white = rng.normal(size=20_000)
+    red = np.empty_like(white)
+    red[0] = white[0]
+    for i in range(1, red.size):
+        red[i] = 0.995 * red[i - 1] + white[i]
+    assert fit.hac_lags(white) <= 30
+    assert fit.hac_lags(red) > 200
+
+
+def test_a_position_the_command_does_not_explain_is_refused():
+    rng = np.random.default_rng(4)
+    u = np.sign(rng.normal(size=5000))
+    y = np.round(np.cumsum(rng.normal(size=5000)) * 0.01 / QUANTUM) * QUANTUM
+    with pytest.raises(NotIdentifiable, match=r"too little excitation|did not converge"):
+        fit.fit(u, y, 0.001, quantum=QUANTUM)
+
+
 def test_recovers_the_paper_motor_on_both_sides():
     for side in ("master", "slave"):
         f, _ = fit_run(ident_cfg(side=side, seed=5), side)
@@ -413,6 +473,35 @@ def test_samples_end_at_a_gap_and_a_period_that_is_not_the_configs_is_refused():
         data.from_rows(rows, config.with_overrides(cfg, ["period=0.002",
                                                          "identify.excitation.f_hi=10"]),
                        "master", 0)
+
+
+def test_a_fault_word_that_is_not_one_still_ends_the_samples():
+    from bilateral.identify import data
+
+    cfg = ident_cfg()
+    rows = sim.run(cfg)
+    rows[5000, record.index("fault")] = np.nan
+    s = data.from_rows(rows, cfg, "master", 0)
+    assert s.y.size == 5000 and "no fault word" in s.stopped
+
+
+def test_a_long_trace_is_read_to_the_fits_bound(tmp_path, monkeypatch):
+    from bilateral.identify import data
+
+    trace = tmp_path / "id.mcap"
+    run_cli("identify", "paper-experiment", "--out", trace, cwd=tmp_path, check_rc=0)
+    monkeypatch.setattr(data, "MAX_FIT_PERIODS", 1000)
+    s, cfg = data.from_trace(trace, None, None)
+    assert s.y.size == 1000 and "1,000 periods" in s.truncated
+    assert cfg.identify is not None and s.side == "master"
+
+
+def test_an_identification_traces_verdict_is_inconclusive_not_unstable(tmp_path):
+    trace = tmp_path / "id.mcap"
+    run_cli("identify", "paper-experiment", "--out", trace, cwd=tmp_path, check_rc=0)
+    doc = json.loads(run_cli("inspect", trace, "--json", check_rc=0).stdout)
+    assert doc["verdict"]["verdict"] == "inconclusive"
+    assert "identification run" in doc["verdict"]["reason"]
 
 
 def test_the_chosen_centring_keeps_the_excursion_in_the_room_it_aims_at():

@@ -72,7 +72,7 @@ def identify_gate(cfg: Config) -> GateResult:
             f"{ident.excitation.amplitude:g} V over {ident.excitation.f_lo:g}-"
             f"{ident.excitation.f_hi:g} Hz, centring {pr.kc:.4g} V/rad")
     if pr.trip is not None:
-        return GateResult(False, "centring", T_max, margin, f"{what}: refused: {pr.trip}")
+        return GateResult(False, "centring", T_max, margin, f"{what}: {pr.trip}")
     loop = (f"the centring loop is stable (spectral radius {rho:.6f}"
             + (f", T_max {T_max * 1e3:.4g} ms, margin {100 * margin:+.1f}%)"
                if math.isfinite(T_max) else ")"))

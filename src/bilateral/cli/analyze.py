@@ -4,7 +4,7 @@ the nonlinear check), stability maps and design suggestions.  Exit 3 when unstab
 from __future__ import annotations
 
 from ..errors import EXIT_OK, EXIT_REFUSED, ConfigError
-from .common import Progress, check_model, config_args, jsonable, writable
+from .common import Progress, check_model, config_args, jsonable, say, writable
 
 
 def add_parser(sub) -> None:
@@ -35,6 +35,14 @@ def cmd_analyze(args) -> int:
     from .. import config as config_mod
 
     cfg = config_mod.load(args.config, args.overrides)
+    if cfg.identify is not None:
+        # the coupled loop is what an analysis is of; an identification's own gate is
+        # `bilateral identify`'s
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, identify=None)
+        say("analyze", "the config's identify section is left out: this is the analysis of "
+            "the coupled loop (`bilateral identify` checks the identification itself)")
     from ..analysis import maps as stability_map
     from ..analysis import stability
 

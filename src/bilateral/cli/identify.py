@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 from ..errors import EXIT_FAILED, EXIT_OK, ConfigError
@@ -147,16 +148,41 @@ def cmd_identify(args) -> int:
         say("identify", "no trace was written")
         return EXIT_FAILED
     if last_fault:
-        from .. import _rt
-        from ..identify import data
+        from ..rt import faults
 
-        stopped = data.from_trace(final, cfg.identify.side, cfg.identify.joint)[0].stopped
-        limit = last_fault & (_rt.FAULT_POSITION | _rt.FAULT_VELOCITY | _rt.FAULT_COMMAND)
-        say("identify", f"the run stopped safely: {stopped}; every drive is at zero command "
-            f"from then on; the trace is {final} (`bilateral identify {final}` fits the data "
-            "before the fault)" + ("; lower --amplitude or raise --centring" if limit else ""))
+        say("identify", f"the run stopped safely in fault ({faults.describe(last_fault)})"
+            f"{_where_it_stopped(final, cfg)}; every drive is at zero command from then on; "
+            f"the trace is {final} (`bilateral identify {final}` fits the data before the "
+            f"fault){_advice(last_fault)}")
         return EXIT_FAILED
     return _fit_and_report(args, cfg, str(final))
+
+
+def _where_it_stopped(trace, cfg) -> str:
+    """", at t = ... (k ...)": where the trace's samples stop, or "" when it cannot say."""
+    from ..errors import BilateralError
+    from ..identify import data
+
+    try:
+        s = data.from_trace(trace, cfg.identify.side, cfg.identify.joint)[0]
+    except (BilateralError, OSError, ValueError):
+        return ""
+    return f"; the usable samples end where {s.stopped}" if s.stopped else ""
+
+
+def _advice(word: int) -> str:
+    """What to change for a limit's trip.  The command is e - centring (q - q0): more
+    centring holds the position in but adds to the command."""
+    from .. import _rt
+
+    tips = []
+    if word & _rt.FAULT_POSITION:
+        tips.append("position: raise --centring or lower --amplitude")
+    if word & _rt.FAULT_VELOCITY:
+        tips.append("velocity: lower --amplitude or --band's HI")
+    if word & _rt.FAULT_COMMAND:
+        tips.append("command: lower --amplitude or --centring")
+    return ("; " + "; ".join(tips)) if tips else ""
 
 
 def _fit_and_report(args, run_cfg, trace_path: str) -> int:
@@ -166,7 +192,8 @@ def _fit_and_report(args, run_cfg, trace_path: str) -> int:
     result = fit.fit(samples.u, samples.y, samples.period, quantum=samples.quantum,
                      friction=args.friction,
                      delay=False if args.delay is None else args.delay,
-                     confidence=args.confidence, command=samples.applied)
+                     confidence=args.confidence, command=samples.applied,
+                     breaks=samples.breaks)
     gate_text, gate_numbers = report.gate_line(cfg, samples.side, result)
     if args.plot:
         # first, staged: a plot that fails leaves no config written and no file changed
@@ -174,13 +201,21 @@ def _fit_and_report(args, run_cfg, trace_path: str) -> int:
 
         staged = StagedOutput(Path(args.plot)).open()
         try:
+            assert staged.file is not None
             report.plot(result, samples, staged.file,
                         f"{cfg.name}: {samples.side} joint {samples.joint}, M(s) = "
                         f"{result.gain:.4g}/({result.time_constant:.4g} s + 1)")
+            staged.file.flush()
+            os.fsync(staged.file.fileno())     # a full disk fails here, not in commit
+            staged.file.close()
         except BaseException:
             staged.discard()
             raise
-        staged.commit(success=True)
+        plot_path = str(staged.commit(success=True))
+        if staged.kept_aside:
+            say("identify", f"kept {staged.kept_aside}, the staging file of an earlier plot")
+    else:
+        plot_path = None
     wrote = None
     if args.write_config:
         wrote = config_edit.write_plant(args.write_config,
@@ -192,7 +227,7 @@ def _fit_and_report(args, run_cfg, trace_path: str) -> int:
                "stopped": samples.stopped, "with_force": samples.with_force,
                "truncated": samples.truncated, "damage": samples.damage,
                "off_period": samples.off_period,
-               "wrote_config": wrote, "plot": args.plot}
+               "wrote_config": wrote, "plot": plot_path}
         print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
         return EXIT_OK
     for line in report.text(result, samples, cfg, trace_path, gate_text):
@@ -201,8 +236,8 @@ def _fit_and_report(args, run_cfg, trace_path: str) -> int:
         '"', ""))
     if wrote:
         print(f"  config    wrote {wrote}")
-    if args.plot:
-        print(f"  plot      {args.plot}")
+    if plot_path:
+        print(f"  plot      {plot_path}")
     if not math.isfinite(result.fit_percent):
         return EXIT_FAILED
     return EXIT_OK

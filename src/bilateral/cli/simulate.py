@@ -147,7 +147,9 @@ def run_lockstep(cfg, out, n_total: int, *, impl: str = "c", compression: str = 
         progress.close()
         result = acc.result()
         if writer:
-            level = "info" if result["verdict"] == "stable" or cfg.identify else "warning"
+            # an identification has no coupling to judge: its "inconclusive" is no warning
+            level = ("info" if result["verdict"] == "stable"
+                     or (cfg.identify and result["verdict"] == "inconclusive") else "warning")
             writer.log(done * cfg.period, level,
                        f"verdict: {result['verdict']}: {result['reason']}")
             writer.close(summary=result)

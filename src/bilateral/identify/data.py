@@ -1,17 +1,20 @@
 """The samples a fit reads: the applied voltage and the measured position of one drive, from
 a run's records or a trace's.
 
-The fit takes the samples as contiguous and T apart, so they end at the first fault (after it
-the loop holds zero command, which says nothing of the motor) and at the first gap in k (a
-damaged chunk the trace reader stepped over); a trace whose sample times contradict its
-config's period is refused, and periods whose sample time is off by more than half a period
-(real-time wake-ups late on a loaded host) are counted and said.
+The fit takes the samples as contiguous, so they end at the first fault (after it the loop
+holds zero command, which says nothing of the motor) and at the first gap in k (a damaged
+chunk the trace reader stepped over).  A sample's instant is its scheduled time t plus how
+late the loop woke for it (wake_latency_ns; both 0 and k T in lock-step).  Where the step
+between two instants is off the period by half a period or more (a real-time wake-up late on
+a loaded host, a skipped deadline), the drive held its command for longer than the model
+assumes: the later sample starts a new stretch (``breaks``), which the fit gives a start
+state of its own.  A trace whose instants step by other than its config's period is refused.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,7 +24,8 @@ from ..config.schema import MAX_IDENTIFY_PERIODS
 from ..errors import BadInput
 
 MAX_FIT_PERIODS = MAX_IDENTIFY_PERIODS   # of a trace: the longest identification run
-PERIOD_TOLERANCE = 0.01                  # of the period: the sample times' median step
+PERIOD_TOLERANCE = 0.01                  # of the period: the sample instants' median step
+HEADER_FIELDS = ("k", "t", "fault", "wake_latency_ns")
 FIELDS = ("q_meas", "applied", "f_meas")
 
 
@@ -38,8 +42,13 @@ class Samples:
     stopped: str | None       # what ended the usable data, and when
     total: int                # rows before truncation
     truncated: str | None = None  # what of a longer trace was read
-    off_period: int = 0       # periods whose sample time is over half a period off k T
+    breaks: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
     damage: str | None = None     # what the trace reader stepped over
+
+    @property
+    def off_period(self) -> int:
+        """Late periods: samples whose step from the one before is half a period off."""
+        return int(self.breaks.size)
 
 
 def quantum(cfg: Config) -> float | None:
@@ -59,7 +68,7 @@ def from_rows(rows: np.ndarray, cfg: Config, side: str, joint: int,
     """Samples of a run's rows (record.py's layout)."""
     _check_target(cfg, side, joint)
     n = cfg.joints
-    cols = {f: rows[:, record.index(f)] for f in ("k", "t", "fault")}
+    cols = {f: rows[:, record.index(f)] for f in HEADER_FIELDS}
     cols.update({f: rows[:, record.index(f, side, joint, n)] for f in FIELDS})
     return from_columns(cols, cfg, side, joint, with_force)
 
@@ -85,30 +94,38 @@ def from_columns(cols: dict[str, np.ndarray], cfg: Config, side: str, joint: int
         end = int(gap[0]) + 1
         stopped = (f"the samples stop being contiguous after k {int(k[end - 1])} (next k "
                    f"{k[end]:.0f}): a stretch the trace lost")
-    dt = np.diff(t[:end])
+    instant = t[:end] + 1e-9 * np.nan_to_num(cols["wake_latency_ns"][:end])
+    dt = np.diff(instant)
     if dt.size:
         step = float(np.median(dt))
         if not abs(step - cfg.period) <= PERIOD_TOLERANCE * cfg.period:
             raise BadInput(f"the samples are {step:.6g} s apart, the config's period "
                            f"{cfg.period:g} s: they are not this config's")
-    off = int(np.count_nonzero(np.abs(dt - cfg.period) > 0.5 * cfg.period))
+    breaks = np.flatnonzero(~(np.abs(dt - cfg.period) < 0.5 * cfg.period)) + 1
     if with_force is None:
         with_force = cfg.identify is None and cfg.sensors.force is not None
     applied = np.array(cols["applied"][:end], dtype=np.float64)
     u = applied + cols["f_meas"][:end] if with_force else applied
     return Samples(u=u, applied=applied, y=np.array(cols["q_meas"][:end], dtype=np.float64),
                    period=cfg.period, quantum=quantum(cfg), side=side, joint=joint,
-                   with_force=with_force, stopped=stopped, total=total, off_period=off)
+                   with_force=with_force, stopped=stopped, total=total, breaks=breaks)
 
 
 def from_trace(path, side: str | None, joint: int | None,
                with_force: bool | None = None) -> tuple[Samples, Config]:
     """A trace's samples and its embedded config.  The side and joint default to the
     trace's identify section, and to the master's joint 0 without one.  The rows stream
-    past (trace.TraceScan) and only the six columns a fit reads of the first
-    MAX_FIT_PERIODS periods are kept (48 MB at most)."""
+    past (trace.TraceScan) and only the seven columns a fit reads of the first
+    MAX_FIT_PERIODS periods are kept (56 MB, and a copy while they are put together)."""
     from .. import config as config_mod
     from ..trace.scan import TraceScan
+
+    def embedded(sc) -> Config:
+        text = sc.config.get("yaml", "")
+        if not text:
+            raise BadInput(f"{path}: the trace embeds no config, so its period and encoder "
+                           "are unknown")
+        return config_mod.load_text(text, f"{path} (embedded config)")
 
     sc = TraceScan(path)
     cfg: Config | None = None
@@ -117,13 +134,15 @@ def from_trace(path, side: str | None, joint: int | None,
     more = False
     idx: list[int] = []
     try:
+        if not _config_before_samples(path):
+            # another writer's file with the config after the samples: a first pass finds it
+            first = TraceScan(path)
+            for _ in first.blocks():
+                pass
+            cfg = embedded(first)
         for block in sc.blocks():
-            if cfg is None:
-                text = sc.config.get("yaml", "")
-                if not text:
-                    raise BadInput(f"{path}: no config before the samples (the trace embeds "
-                                   "none), so its period and encoder are unknown")
-                cfg = config_mod.load_text(text, f"{path} (embedded config)")
+            if not idx:
+                cfg = cfg or embedded(sc)
                 if cfg.joints != sc.n_joints:
                     raise BadInput(f"{path}: the embedded config has {cfg.joints} joint(s), "
                                    f"the samples {sc.n_joints}")
@@ -131,7 +150,7 @@ def from_trace(path, side: str | None, joint: int | None,
                 side = side or (ident.side if ident else "master")
                 joint = joint if joint is not None else (ident.joint if ident else 0)
                 _check_target(cfg, side, joint)
-                idx = [record.index(f) for f in ("k", "t", "fault")]
+                idx = [record.index(f) for f in HEADER_FIELDS]
                 idx += [record.index(f, side, joint, cfg.joints) for f in FIELDS]
             if n_rows >= MAX_FIT_PERIODS:
                 more = True
@@ -144,15 +163,33 @@ def from_trace(path, side: str | None, joint: int | None,
         raise BadInput(f"{path}: cannot read the trace: {e}") from None
     if cfg is None or side is None or joint is None:
         raise BadInput(f"{path}: no bilateral samples in this file")
-    cols6 = np.concatenate(kept) if kept else np.empty((0, 6))
-    order = np.argsort(cols6[:, 0], kind="stable")   # k order (a foreign writer's splits)
-    cols6 = cols6[order]
-    names = ("k", "t", "fault", *FIELDS)
-    out = from_columns({n: cols6[:, i] for i, n in enumerate(names)}, cfg, side, joint,
+    names = (*HEADER_FIELDS, *FIELDS)
+    cols = np.concatenate(kept) if kept else np.empty((0, len(names)))
+    del kept
+    k = cols[:, 0]
+    if k.size > 1 and np.any(k[1:] < k[:-1]):     # a foreign writer's split periods
+        cols = cols[np.argsort(k, kind="stable")]
+    out = from_columns({n: cols[:, i] for i, n in enumerate(names)}, cfg, side, joint,
                        with_force)
     if more:
-        out.truncated = f"the first {MAX_FIT_PERIODS:.0e} periods of a longer trace"
+        out.truncated = f"the first {MAX_FIT_PERIODS:,} periods of a longer trace"
     if sc.problems:
         out.damage = (f"the trace reader stepped over {len(sc.problems)} damaged stretch(es): "
                       f"{sc.problems[0].what}")
     return out, cfg
+
+
+
+def _config_before_samples(path) -> bool:
+    """Whether the scan has the config by the time the first samples come (this project's
+    writer puts it first); a scan that meets none at all also answers True, and from_trace
+    then says so."""
+    from ..trace.scan import TraceScan
+
+    sc = TraceScan(path)
+    try:
+        for _ in sc.blocks():
+            return bool(sc.config.get("yaml"))
+    except (OSError, ValueError):
+        return True        # the scan proper says what is wrong
+    return True

@@ -23,6 +23,7 @@ log tau, so they stay positive.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -34,9 +35,12 @@ from scipy.stats import norm
 from ..errors import BadInput
 
 MIN_SAMPLES = 50
+MIN_SEGMENT = 20              # samples of a stretch between breaks worth its own start state
+MAX_SEGMENTS = 200            # stretches a fit takes (two parameters each)
 # counts the position must span: below it the quantisation biases the fit, and no window of
 # the covariance makes up for it (m = 1, tau = 0.01 s over 10 counts: the gain 0.2-0.9%
-# high and its 95% interval covering in 7 seeds of 20; at 49 counts and more, 19 of 20)
+# high and its 95% interval covering in 7 seeds of 20; m = 10, tau = 1 s over 40-45 counts:
+# 9 and 10 of 10; over 49 counts and more, 19 of 20)
 MIN_COUNTS = 40
 MAX_DELAY = 50                # samples, for --delay
 MAX_RELATIVE_CI = 0.25        # a half-width over this of K or tau: too little excitation
@@ -64,6 +68,8 @@ class Fit:
     quantum: float | None     # rad a count (None: no encoder)
     n: int
     period: float
+    segments: int = 1         # stretches between late periods, each with its start state
+    used: int = 0             # samples in them
     delay_ssr: dict[int, float] = field(default_factory=dict)   # per tried delay
     predicted: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     measured: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
@@ -77,7 +83,8 @@ class Fit:
             "fit_percent": self.fit_percent, "velocity_fit_percent": self.velocity_fit_percent,
             "residual_rms_rad": self.residual_rms,
             "residual_rms_counts": (self.residual_rms / self.quantum if self.quantum else None),
-            "samples": self.n, "period": self.period,
+            "samples": self.n, "samples_fitted": self.used, "stretches": self.segments,
+            "period": self.period,
         }
 
 
@@ -176,45 +183,63 @@ def hac_lags(r: np.ndarray) -> int:
 
 
 def _hac_cov(jac: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Newey-West covariance of least-squares parameters (Bartlett weights)."""
+    """Newey-West covariance of least-squares parameters (Bartlett weights over L lags),
+    computed as the sum of outer products of the scores' sums over every window of L + 1
+    samples, divided by L + 1: the Bartlett-weighted sum of their autocovariances but for
+    the ends, in one matrix product however long the window (a loop over lags took minutes
+    at 10^6 samples and a long window)."""
     lags = hac_lags(r)
     g = jac * r[:, None]
-    s = g.T @ g
-    for lag in range(1, lags + 1):
-        w = 1.0 - lag / (lags + 1.0)
-        gamma = g[lag:].T @ g[:-lag]
-        s += w * (gamma + gamma.T)
+    c = np.vstack([np.zeros((1, g.shape[1])), np.cumsum(g, axis=0)])
+    w = lags + 1
+    blocks = c[w:] - c[:-w]
+    s = blocks.T @ blocks / w
     bread = np.linalg.pinv(jac.T @ jac)
     return bread @ s @ bread
 
 
 def _fit_one(u: np.ndarray, y: np.ndarray, T: float, sgn: np.ndarray | None,
-             start: tuple[float, float]):
-    """least_squares over x = (log K, log tau, q0, v0[, friction])."""
-    v0_guess = (y[min(5, y.size - 1)] - y[0]) / (min(5, y.size - 1) * T)
-    x0 = [math.log(start[0]), math.log(start[1]), float(y[0]), float(v0_guess)]
-    if sgn is not None:
-        x0.append(0.0)
+             start: tuple[float, float], segments: list[tuple[int, int]]):
+    """least_squares over x = (log K, log tau[, friction], then q0, v0 of each segment):
+    each stretch of contiguous samples starts from a state of its own."""
+    nf = 3 if sgn is not None else 2
+    x0 = [math.log(start[0]), math.log(start[1])] + ([0.0] if sgn is not None else [])
+    for a, b in segments:
+        m = min(5, b - a - 1)
+        x0 += [float(y[a]), float((y[a + m] - y[a]) / (m * T))]
 
     def resid(x):
-        ue = u if sgn is None else u - x[4] * sgn
-        return simulate(math.exp(x[0]), math.exp(x[1]), T, ue, x[2], x[3]) - y
+        gain, tau = math.exp(x[0]), math.exp(x[1])
+        ue = u if sgn is None else u - x[2] * sgn
+        out = [simulate(gain, tau, T, ue[a:b], x[nf + 2 * i], x[nf + 2 * i + 1]) - y[a:b]
+               for i, (a, b) in enumerate(segments)]
+        return out[0] if len(out) == 1 else np.concatenate(out)
 
     # log K and log tau bounded where exp() stays finite and the ZOH stays computable
-    lo = [-LOG_BOUND, -LOG_BOUND, -np.inf, -np.inf] + ([-np.inf] if sgn is not None else [])
-    hi = [LOG_BOUND, LOG_BOUND, np.inf, np.inf] + ([np.inf] if sgn is not None else [])
+    lo = [-LOG_BOUND, -LOG_BOUND] + [-np.inf] * (len(x0) - 2)
+    hi = [LOG_BOUND, LOG_BOUND] + [np.inf] * (len(x0) - 2)
     start_x = np.clip(x0, np.array(lo) + 1e-9, np.array(hi) - 1e-9)
-    sol = least_squares(resid, start_x, method="trf", x_scale="jac", bounds=(lo, hi), max_nfev=2000)
-    return sol
+    return least_squares(resid, start_x, method="trf", x_scale="jac", bounds=(lo, hi),
+                         max_nfev=2000)
+
+
+def segments_of(n: int, breaks) -> list[tuple[int, int]]:
+    """[a, b) stretches of samples between the breaks (each break starts a new one), those
+    shorter than MIN_SEGMENT left out."""
+    edges = [0, *sorted(int(b) for b in breaks if 0 < b < n), n]
+    return [(a, b) for a, b in itertools.pairwise(edges) if b - a >= MIN_SEGMENT]
 
 
 def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = None,
         friction: bool = False, delay: int | bool = False, confidence: float = 0.95,
-        command: np.ndarray | None = None) -> Fit:
+        command: np.ndarray | None = None, breaks=()) -> Fit:
     """The model from u (V over each period) and y (measured position, rad).  ``delay``:
     False none, True search 0..MAX_DELAY samples, an int search 0..delay.  ``command``: the
     drive's own part of u, when u also holds a measured force (it alone can excite on
-    purpose; the force of a still hand is noise)."""
+    purpose; the force of a still hand is noise).  ``breaks``: samples that start a new
+    stretch, because the time since the one before was not a period (a real-time wake-up
+    late by half a period or more): the motion across a break is not modelled, each stretch
+    gets its own start state, and samples in stretches under MIN_SEGMENT are left out."""
     u = np.asarray(u, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     n = y.size
@@ -231,14 +256,22 @@ def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = 
         raise NotIdentifiable(f"the position moved {np.ptp(y) / quantum:.0f} counts over the "
                               f"run; a fit needs at least {MIN_COUNTS} (fewer bias it): "
                               "excite harder or longer")
+    segments = segments_of(n, breaks)
+    if len(segments) > MAX_SEGMENTS:
+        raise NotIdentifiable(f"the samples break into {len(segments)} stretches at late "
+                              f"periods; a fit takes at most {MAX_SEGMENTS}: a quieter run")
+    if sum(b - a for a, b in segments) < MIN_SAMPLES:
+        raise NotIdentifiable(f"{n} samples, but fewer than {MIN_SAMPLES} in stretches of "
+                              f"{MIN_SEGMENT} or more between late periods")
     sgn = velocity_sign(y) if friction else None
     max_d = 0 if delay is False else (MAX_DELAY if delay is True else int(delay))
     max_d = min(max_d, n // 4)
     best = None
     ssr: dict[int, float] = {}
+    a0, b0 = max(segments, key=lambda s: s[1] - s[0])
     for d in range(max_d + 1):
         ud = _shift(u, d)
-        sol = _fit_one(ud, y, period, sgn, _initial(ud, y, period))
+        sol = _fit_one(ud, y, period, sgn, _initial(ud[a0:b0], y[a0:b0], period), segments)
         ssr[d] = float(2.0 * sol.cost)
         if best is None or ssr[d] < ssr[best[0]]:
             best = (d, sol, ud)
@@ -265,8 +298,8 @@ def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = 
     }
     fc = None
     if friction:
-        fc = float(x[4])
-        ci["friction"] = (fc - z * sd[4], fc + z * sd[4])
+        fc = float(x[2])
+        ci["friction"] = (fc - z * sd[2], fc + z * sd[2])
     for name, value in (("gain", gain), ("time_constant", tau)):
         lo, hi = ci[name]
         if not (math.isfinite(lo) and math.isfinite(hi)) or (hi - lo) / 2 > MAX_RELATIVE_CI * value:
@@ -274,12 +307,15 @@ def fit(u: np.ndarray, y: np.ndarray, period: float, *, quantum: float | None = 
                 f"too little excitation: the {name.replace('_', ' ')} is {value:.4g} but known "
                 f"only to {lo:.3g}..{hi:.3g} ({100 * confidence:g}% interval, over "
                 f"+-{100 * MAX_RELATIVE_CI:g}%); excite longer, harder, or over a wider band")
-    pred = y + r
-    fitp = 100.0 * (1.0 - np.linalg.norm(r) / max(np.linalg.norm(y - y.mean()), 1e-300))
-    dy, dp = np.diff(y), np.diff(pred)
+    used = np.concatenate([y[a:b] for a, b in segments])
+    pred = np.full(n, np.nan)
+    pred[np.concatenate([np.arange(a, b) for a, b in segments])] = used + r
+    fitp = 100.0 * (1.0 - np.linalg.norm(r) / max(np.linalg.norm(used - used.mean()), 1e-300))
+    dy = np.concatenate([np.diff(y[a:b]) for a, b in segments])
+    dp = np.concatenate([np.diff(pred[a:b]) for a, b in segments])
     vfit = 100.0 * (1.0 - np.linalg.norm(dp - dy) / max(np.linalg.norm(dy - dy.mean()), 1e-300))
     return Fit(gain=gain, time_constant=tau, mass=tau / gain, damping=1.0 / gain, ci=ci,
                confidence=confidence, friction=fc, delay=d, fit_percent=float(fitp),
                velocity_fit_percent=float(vfit), residual_rms=float(np.sqrt(np.mean(r * r))),
                quantum=quantum, n=n, period=period, delay_ssr=ssr, predicted=pred,
-               measured=y)
+               measured=y, segments=len(segments), used=int(used.size))

@@ -86,6 +86,9 @@ def text(f: Fit, s: Samples, cfg: Config, source: str, gate: str) -> list[str]:
            f"{1 / math.sqrt(12):.3g})" if f.quantum else f"{f.residual_rms:.3g} rad")
     lines.append(f"  fit       {f.fit_percent:.2f}% of the position, "
                  f"{f.velocity_fit_percent:.1f}% of its per-period motion; residual RMS {rms}")
+    if f.segments > 1:
+        lines.append(f"  stretches {f.segments}, split at late periods, each from its own start "
+                     f"state: {f.used} of {f.n} samples fitted")
     if len(f.delay_ssr) > 1:
         lines.append(f"  delay     {f.delay} samples (searched 0..{max(f.delay_ssr)})")
     lines.append(f"  gate      {gate}")
@@ -107,12 +110,13 @@ def plot(f: Fit, s: Samples, out, title: str) -> None:
     ax[0].set_ylabel("rad")
     ax[0].legend(loc="upper right")
     ax[0].set_title(title)
-    r = f.measured - f.predicted
+    r = f.measured - f.predicted        # NaN where a stretch too short was left out
     scale, unit = (1.0 / f.quantum, "counts") if f.quantum else (1.0, "rad")
     ax[1].plot(t, r * scale, lw=0.6)
     ax[1].set_ylabel(f"residual, {unit}")
     ax[1].set_xlabel("t, s")
-    fr, pxx = welch(r * scale, fs=1.0 / s.period, nperseg=min(4096, f.n))
+    fitted = r[np.isfinite(r)] * scale
+    fr, pxx = welch(fitted, fs=1.0 / s.period, nperseg=min(4096, fitted.size))
     ax[2].loglog(fr[1:], pxx[1:])
     if f.quantum:
         # white quantisation noise of one count: 1/12 count^2 spread over 0..fs/2
