@@ -32,6 +32,15 @@ HERE = os.path.dirname(__file__)
 RIG = os.path.join(HERE, "..", "hil", "rig.yaml")
 RIG_ECAT = os.path.join(HERE, "..", "hil", "rig-ecat.yaml")
 HAND_OFF = ("--set", "identify.side=master")
+# This VM's host pauses it for 1-30 ms about once a second: in real time the loop's own
+# timing limits (10 overruns, 10 periods without a TPDO or a frame at 1 kHz) would fault a
+# 6 s run now and then, as they should on a rig. Here they are raised past the longest pause,
+# and the drives' watchdogs with them; the fit splits at the late periods (identify/data.py).
+PAUSES = ("--set", "rt.overrun_limit=1000")
+CAN_PAUSES = (*PAUSES, "--set", "can.tpdo_missing_limit=100", "--set",
+              "can.drive_watchdog_ms=200")
+ECAT_PAUSES = (*PAUSES, "--set", "ethercat.wkc_missing_limit=100", "--set",
+               "ethercat.sm_watchdog_ms=200", "--set", "ethercat.drive_watchdog_ms=200")
 PAPER = (19.34, 1.217)
 
 
@@ -62,12 +71,9 @@ def test_real_time_over_can_recovers_the_emulated_motor(tmp_path):
     channel = f"t{uuid.uuid4().hex[:8]}"
     emu = HilProcess(tmp_path, channel, False, *HAND_OFF)
     try:
-        # the missing-TPDO limit at the drives' watchdog, as test_can's real-time run: this
-        # VM's host pauses hold the Python side's TPDOs back up to 30 ms
         doc = identify_json(RIG, "--duration", "6", "--set", "can.interface=bilateral",
-                            "--set", f"can.channel={channel}", "--set",
-                            "can.tpdo_missing_limit=50", "--out", tmp_path / "rt.mcap",
-                            cwd=tmp_path)
+                            "--set", f"can.channel={channel}", *CAN_PAUSES,
+                            "--out", tmp_path / "rt.mcap", cwd=tmp_path)
     finally:
         emu.close()
     print(f"identify over CAN in real time: gain {doc['gain']:.5g}, time constant "
@@ -118,7 +124,7 @@ def test_real_time_over_ethercat_recovers_the_emulated_motor(veth, tmp_path):
         ready.join(60)
         assert emu.poll() is None, emu.communicate()
         doc = identify_json(RIG_ECAT, "--duration", "6", "--set", f"ethercat.interface={ours}",
-                            "--out", tmp_path / "ecat.mcap", cwd=tmp_path)
+                            *ECAT_PAUSES, "--out", tmp_path / "ecat.mcap", cwd=tmp_path)
     finally:
         emu.terminate()
         emu.communicate(timeout=30)
