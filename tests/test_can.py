@@ -137,9 +137,12 @@ def test_realtime_run_through_the_emulator(tmp_path, channel):
     emu = HilProcess(tmp_path, channel, False)
     out = tmp_path / "rt.mcap"
     try:
+        # and the overrun limit past a stall of the host: it once stalled this VM for 1.7 s
+        # (1 312 overruns) and the loop faulted at its 10 consecutive ones, as it should on
+        # a rig; this test is of the protocol, not of the host
         r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
                                  f"can.channel={channel}", "--set", "can.tpdo_missing_limit=50",
-                                 "-q", "--out",
+                                 "--set", "rt.overrun_limit=100000", "-q", "--out",
                                  str(out), "--socket", str(tmp_path / "c.sock")],
                            capture_output=True, text=True, timeout=120)
         syncs = emu.ask(cmd="counters")["totals"]["syncs"]

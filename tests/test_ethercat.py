@@ -664,7 +664,7 @@ def test_ctl_reset_brings_the_rig_back_after_a_fault_over_the_wire(veth, tmp_pat
     # this VM's host pauses (1-30 ms) lose frames for longer than the rig's 10 periods now and
     # then, a fault of its own after the reset (it failed so once at the run's last period)
     cfg = rig(f"ethercat.interface={ours}", "rt.lock_memory=false",
-              "ethercat.wkc_missing_limit=100", "rt.overrun_limit=1000")
+              "ethercat.wkc_missing_limit=100", "rt.overrun_limit=100000")
     got: dict = {}
 
     def hook(sup):

@@ -36,7 +36,7 @@ HAND_OFF = ("--set", "identify.side=master")
 # timing limits (10 overruns, 10 periods without a TPDO or a frame at 1 kHz) would fault a
 # 6 s run now and then, as they should on a rig. Here they are raised past the longest pause,
 # and the drives' watchdogs with them; the fit splits at the late periods (identify/data.py).
-PAUSES = ("--set", "rt.overrun_limit=1000")
+PAUSES = ("--set", "rt.overrun_limit=100000")
 CAN_PAUSES = (*PAUSES, "--set", "can.tpdo_missing_limit=100", "--set",
               "can.drive_watchdog_ms=200")
 ECAT_PAUSES = (*PAUSES, "--set", "ethercat.wkc_missing_limit=100", "--set",
