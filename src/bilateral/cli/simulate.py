@@ -14,12 +14,12 @@ from .common import Progress, check_model, config_args, not_an_identification, s
 # compressed on worker threads while the loop computes the next batch.
 SIMULATE_CHUNK_SECONDS = 5.0
 COMPRESS_THREADS = 2
-# Rows the loop hands over at a time.  The summary and the writer cost a fixed amount of
-# Python per batch (about 80 NumPy reductions, the encoder's call, the chunk's bookkeeping),
-# which at sim.BATCH's 4096 rows was a third of a period's cost with a trace; 32768 rows (9 MB
-# at one joint a side, PIPELINE_DEPTH + 2 of them alive) make it a twentieth of it.  A faulted
-# run still stops within the batch (the loop holds zero command to its end).
-SIMULATE_BATCH = 32768
+# Bytes of rows the loop hands over at a time.  The summary and the writer cost a fixed amount
+# of Python per batch (about 80 NumPy reductions, the encoder's call, the chunk's
+# bookkeeping): at sim.BATCH's 4096 rows the summary cost 129 ns a row, at 32768 rows 87.  By
+# bytes, not rows, so that PIPELINE_DEPTH + 2 batches alive stay about 40 MB however many
+# joints (32768 rows at one joint a side, 2769 at sixteen).
+SIMULATE_BATCH_BYTES = 32768 * 36 * 8
 # lz4 by default: on these records it compresses 1.5-2x as fast as zstd level 1 for a
 # file about 1.35x larger, and `simulate` is where a trace's writing speed is felt (parameter
 # studies, CI); `run`, which writes at the rig's rate, keeps zstd (docs/traces.md)
@@ -141,7 +141,8 @@ def run_lockstep(cfg, out, n_total: int, *, impl: str = "c", compression: str = 
         done = 0
         last_fault = 0
         link_stats: dict = {}
-        for rows in sim.batches(cfg, impl, n_total, batch=SIMULATE_BATCH, link_stats=link_stats):
+        batch = max(1, SIMULATE_BATCH_BYTES // (8 * record.stride(cfg.joints)))
+        for rows in sim.batches(cfg, impl, n_total, batch=batch, link_stats=link_stats):
             last_fault = int(rows[-1, record.index("fault")]) if len(rows) else last_fault
             acc.update(rows)
             if writer:
