@@ -502,6 +502,20 @@ def test_an_identification_traces_verdict_is_inconclusive_not_unstable(tmp_path)
     doc = json.loads(run_cli("inspect", trace, "--json", check_rc=0).stdout)
     assert doc["verdict"]["verdict"] == "inconclusive"
     assert "identification run" in doc["verdict"]["reason"]
+    assert doc["identification"] == {"side": "master", "joint": 0, "excitation": "prbs",
+                                     "amplitude": 1.0, "f_lo": 0.2, "f_hi": 20.0}
+    # the text report says what was excited instead of tracking, force and impedance, which
+    # mean nothing with one drive excited alone; an ordinary trace keeps them
+    text = run_cli("inspect", trace, check_rc=0).stdout
+    assert "identify  master joint 0 excited alone: prbs of 1 V over 0.2-20 Hz" in text
+    assert not any(w in text for w in ("  tracking", "  force", "  impedance"))
+    plain = tmp_path / "plain.mcap"
+    run_cli("simulate", "paper-experiment", "--set", "duration=2", "--out", plain, "-q",
+            cwd=tmp_path, check_rc=0)
+    text = run_cli("inspect", plain, check_rc=0).stdout
+    assert "  tracking" in text and "  force" in text and "  identify" not in text
+    assert json.loads(run_cli("inspect", plain, "--json", check_rc=0).stdout)[
+        "identification"] is None
 
 
 def test_the_chosen_centring_keeps_the_excursion_in_the_room_it_aims_at():

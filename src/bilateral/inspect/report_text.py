@@ -69,9 +69,18 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
         if len(ev) > max_events:
             p(f"            ... {len(ev) - max_events} more (--json lists all)")
     a, d1, d2 = tr["alpha"], tr["forward_delay"], tr["backward_delay"]
+    ident = r.get("identification")
+    if ident:
+        # one drive excited, nothing coupled: tracking, force and impedance have no meaning
+        p(f"  identify  {ident['side']} joint {ident['joint']} excited alone: "
+          f"{ident['excitation']} of {ident['amplitude']:g} V over {ident['f_lo']:g}-"
+          f"{ident['f_hi']:g} Hz; nothing is coupled, so no tracking, force or impedance; "
+          f"`bilateral identify TRACE` fits the plant")
     for j, (ps, pm_, fo, fc) in enumerate(zip(tr["position_slave"], tr["position_master"],
                                               tr["force"], tr["force_in_contact"],
                                               strict=True)):
+        if ident:
+            break
         jn = f" joint {j}" if len(tr["position_slave"]) > 1 else ""
         p(f"  tracking{jn}  slave  {a:g} q_m[k-{d1}] - q_s[k]: RMS {_num(ps['rms'])} rad, "
           f"max {_num(ps['max'])} rad at {_t(ps['max_t'])}")
@@ -80,7 +89,7 @@ def format_report(r: dict, max_events: int = 30) -> list[str]:
         p(f"  force{jn}     f_h[k] + f_e[k-{d2}]/{a:g}: RMS {_num(fo['rms'])}, max "
           f"{_num(fo['max'])} at {_t(fo['max_t'])}; in contact RMS {_num(fc['rms'])}, max "
           f"{_num(fc['max'])}")
-    if tr.get("impedance") is not None:
+    if tr.get("impedance") is not None and not ident:
         out.extend(format_impedance(tr["impedance"]))
     for j, c in enumerate(r["contacts"]):
         jn = f" joint {j}" if len(r["contacts"]) > 1 else ""

@@ -258,6 +258,7 @@ class TraceSummary:
             "verdict": {"verdict": v["verdict"], "reason": v["reason"],
                         "detail": v["verdict_detail"]},
             "integrity": {"problems": [_problem_dict(p) for p in problems]},
+            "identification": _identification(ctx.cfg),
         }
         if ctx.cfg is None and not v["reason"].startswith(("the state became", "a position")):
             # without the config the settling and growth tests have no thresholds to trust
@@ -353,4 +354,11 @@ def context(scan, path: str) -> Context:
                    stored_summary=stored, complete=scan.complete, raw_config=raw)
 
 
-
+def _identification(cfg) -> dict | None:
+    """What an identification run excited (its config's identify section), None otherwise."""
+    ident = getattr(cfg, "identify", None) if cfg is not None else None
+    if ident is None:
+        return None
+    e = ident.excitation
+    return {"side": ident.side, "joint": ident.joint, "excitation": e.type,
+            "amplitude": e.amplitude, "f_lo": e.f_lo, "f_hi": e.f_hi}
