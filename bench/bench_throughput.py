@@ -47,7 +47,9 @@ PY = [sys.executable, "-m", "bilateral.cli"]
 def loop_rate(cfg, n: int = 500_000, skip: int = 1000) -> float:
     """Loop.run's periods a second over periods [skip, skip + n) of cfg's run."""
     loop = sim.make_loop(cfg)
-    chunk = min(n, 500_000)
+    # in batches that stay in cache, as bench_loop.py runs it: a 500 000-row buffer (144 MB)
+    # made the loop wait on memory and the baseline ran slower than `simulate` itself
+    chunk = min(n, sim.BATCH)
     out = np.empty((chunk, record.stride(cfg.joints)))
     done = 0
     while done < skip:
