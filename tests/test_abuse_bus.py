@@ -159,7 +159,12 @@ def test_second_run_on_a_live_bus_sends_no_frame_and_the_live_run_goes_on(tmp_pa
     try:
         time.sleep(1.0)
         first = subprocess.Popen(
+            # the live run must not fault by itself: its TPDO and overrun limits and the
+            # drives' watchdog go past this VM's host pauses (1-30 ms), which the rig's 10
+            # periods and 50 ms do not always cover
             [*PY, "run", RIG, "--set", f"can.channel={channel}",
+             "--set", "can.tpdo_missing_limit=50", "--set", "rt.overrun_limit=100000",
+             "--set", "can.drive_watchdog_ms=200",
              "--duration", "0", "--socket", sock1, "--out", str(tmp_path / "one.mcap"), "-q",
              "--allow-soft-rt"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             cwd=tmp_path)

@@ -271,8 +271,11 @@ def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, f
                                                             clear):
     """What `bilateral ctl reset` does, in a real-time run against wall-clock drives."""
     emu = HilProcess(tmp_path, channel, False)
+    # about the drives, not the gap check; and past this VM's host pauses (1-30 ms): 10
+    # consecutive overruns or a whole-VM pause past the drives' 50 ms watchdog would fault
+    # the run after the reset (200 ms is still well inside the deaf case's 5 s wait)
     cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50", PUSH,
-              "limits.engage_gap=100")   # about the drives, not the gap check
+              "limits.engage_gap=100", "rt.overrun_limit=100000", "can.drive_watchdog_ms=200")
     seen = {}
 
     def hook(sup):
@@ -403,7 +406,8 @@ def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
     echo gives them away, and the loop faults on the drive within the missing limit."""
     emu = HilProcess(tmp_path, channel, False)
     limit = 50   # high: this VM's pauses must not fault the loop before the injection does
-    cfg = rig(channel, "rt.lock_memory=false", f"can.tpdo_missing_limit={limit}")
+    cfg = rig(channel, "rt.lock_memory=false", f"can.tpdo_missing_limit={limit}",
+              "rt.overrun_limit=100000")
     injected = {}
 
     def hook(sup):
@@ -437,7 +441,9 @@ def test_orderly_stop_disables_the_drives_in_band(tmp_path, channel):
     answer to the last SYNC says ready to switch on, and the SDO confirm after the loop finds
     them there), and no drive watchdog ever trips, however long the gap before that SDO."""
     emu = HilProcess(tmp_path, channel, False)
-    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50")
+    # six runs that must each end clean: not faulted by 10 consecutive overruns in a host pause
+    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50",
+              "rt.overrun_limit=100000")
     at_last_sync, confirmed = [], []
     try:
         for _ in range(6):

@@ -410,18 +410,23 @@ def test_wall_clock_advances_by_real_time(rig):
     r = rig(lockstep=False, history=10)
     c = r.ctl
     c.nmt(P.NMT_START)
-    t_first = None
+    sent = []
     for _ in range(6):
+        sent.append(time.monotonic())
         c.sync()
-        t_first = t_first or time.monotonic()
         time.sleep(0.010)
-    elapsed = time.monotonic() - t_first
     ts = [t for _, t, _ in r.emu.history]
     h = T / CFG.environment.substeps
     assert ts[0] == 0.0
     assert all(abs(t / h - round(t / h)) < 1e-6 for t in ts)        # whole sub-steps
-    assert all(0.008 < b - a < 0.030 for a, b in itertools.pairwise(ts))    # ~10 ms, not T
-    assert abs(ts[-1] - elapsed) < 0.015
+    # the plant's clock follows the wall's between SYNCs (about 10 ms each, not T): each of its
+    # steps is the time between the SYNCs' sends, to the path's latency.  Against the sends,
+    # not a fixed 10 ms: a host pause (this VM's are 1-30 ms) stretches a gap on both clocks
+    plant = [b - a for a, b in itertools.pairwise(ts)]
+    wall = [b - a for a, b in itertools.pairwise(sent)]
+    assert all(p > 0.008 and abs(p - w) < 0.005 for p, w in zip(plant, wall, strict=True)), (
+        plant, wall)
+    assert abs(ts[-1] - (sent[-1] - sent[0])) < 0.005
 
 
 # ---- NMT and heartbeat -----------------------------------------------------------------------
