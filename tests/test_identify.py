@@ -504,6 +504,12 @@ def test_an_identification_traces_verdict_is_inconclusive_not_unstable(tmp_path)
     assert "identification run" in doc["verdict"]["reason"]
     assert doc["identification"] == {"side": "master", "joint": 0, "excitation": "prbs",
                                      "amplitude": 1.0, "f_lo": 0.2, "f_hi": 20.0}
+    from importlib import resources
+
+    import jsonschema
+    schema = json.loads(resources.files("bilateral").joinpath(
+        "schemas/inspect.schema.json").read_text())
+    jsonschema.validate(doc, schema, cls=jsonschema.Draft202012Validator)
     # the text report says what was excited instead of tracking, force and impedance, which
     # mean nothing with one drive excited alone; an ordinary trace keeps them
     text = run_cli("inspect", trace, check_rc=0).stdout
