@@ -15,6 +15,8 @@ trace writer against the Python reference and against zstd on the same bytes, an
   numpy reference, and zstd level 1 (the writer's) and lz4 compressing the very message
   bytes alone, one thread: the physical limit of a trace written with one core; CRC-32 of
   them with zlib and zlib-ng.
+- summary: the run summary (`RunSummary.update`) over those rows, fed in sim.BATCH's 4 096
+  rows and in simulate's own batch (SIMULATE_BATCH_BYTES): its fixed Python per batch.
 - noise: normal draws a second, the ziggurat (_rt.gauss) against numpy's Generator; and the
   loop's cost of its noise (paper-experiment at its 3 ms with and without
   sensors.force.noise_std).
@@ -39,6 +41,8 @@ import zstandard
 from zlib_ng import zlib_ng
 
 from bilateral import _rt, config, record, sim
+from bilateral.cli.simulate import SIMULATE_BATCH_BYTES
+from bilateral.inspect import summary
 from bilateral.trace import TraceWriter
 
 PY = [sys.executable, "-m", "bilateral.cli"]
@@ -87,6 +91,15 @@ def write_rate(rows, **kw) -> float:
     return len(rows) / (time.perf_counter() - t)
 
 
+def summary_rate(cfg, rows, batch: int) -> float:
+    """Rows a second through the run summary, fed `batch` rows at a time."""
+    acc = summary.for_config(cfg)
+    t = time.perf_counter()
+    for i in range(0, len(rows), batch):
+        acc.update(rows[i:i + batch])
+    return len(rows) / (time.perf_counter() - t)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
@@ -99,6 +112,7 @@ def main() -> None:
     quiet = config.with_overrides(noisy, ["sensors.force.noise_std=0"])
     simu = config.load("paper-simulation", ["duration=1000"])
     rows = sim.run(config.with_overrides(exp, ["duration=600"]), n_periods=600_000)
+    sim_batch = SIMULATE_BATCH_BYTES // (8 * record.stride(exp.joints))
     enc = TraceWriter(io.BytesIO(), n_joints=1, config_name="b", config_hash="b",
                       config_yaml="")._c_encoder
     blob = enc.encode(rows)
@@ -106,7 +120,7 @@ def main() -> None:
     r: dict[str, list[float]] = {k: [] for k in (
         "loop_exp", "loop_sim", "loop_noisy", "loop_quiet", "sim_lz4", "sim_zstd",
         "sim_notrace", "cpu_lz4", "cpu_zstd", "cpu_notrace", "w_c", "w_c2", "w_lz4", "w_py",
-        "zstd", "lz4", "crc_zlib", "crc_ng", "zig", "numpy")}
+        "zstd", "lz4", "crc_zlib", "crc_ng", "zig", "numpy", "sum_small", "sum_big")}
     normals = np.empty(2_000_000)
     gen = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as d:
@@ -127,6 +141,8 @@ def main() -> None:
             r["w_c2"].append(write_rate(rows, compress_threads=2))
             r["w_lz4"].append(write_rate(rows, compress_threads=2, compression="lz4"))
             r["w_py"].append(write_rate(rows, encoder="python"))
+            r["sum_small"].append(summary_rate(exp, rows, sim.BATCH))
+            r["sum_big"].append(summary_rate(exp, rows, sim_batch))
             for key, fn in (("zstd", z.compress), ("lz4", lz4.frame.compress)):
                 t = time.perf_counter()
                 for i in range(0, len(blob), 1 << 20):
@@ -171,6 +187,9 @@ def main() -> None:
     print(f"CRC-32 of those bytes: zlib {m['crc_zlib'] / 1e6:.1f} GB/s, zlib-ng (the writer's "
           f"and the sequential read's) {m['crc_ng'] / 1e6:.1f} GB/s "
           f"({m['crc_ng'] / m['crc_zlib']:.1f}x)")
+    print(f"run summary: {1e9 / m['sum_small']:.0f} ns a row in sim.BATCH's {sim.BATCH} rows, "
+          f"{1e9 / m['sum_big']:.0f} ns in simulate's {sim_batch} "
+          f"({m['sum_big'] / m['sum_small']:.2f}x)")
     print(f"normals: ziggurat {m['zig'] / 1e6:.0f} M/s, numpy Generator {m['numpy'] / 1e6:.0f} "
           f"M/s ({m['zig'] / m['numpy']:.2f}x)")
 
