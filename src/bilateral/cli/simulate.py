@@ -16,9 +16,10 @@ SIMULATE_CHUNK_SECONDS = 5.0
 COMPRESS_THREADS = 2
 # Bytes of rows the loop hands over at a time.  The summary and the writer cost a fixed amount
 # of Python per batch (about 80 NumPy reductions, the encoder's call, the chunk's
-# bookkeeping): at sim.BATCH's 4096 rows the summary cost 129 ns a row, at 32768 rows 87.  By
-# bytes, not rows, so that PIPELINE_DEPTH + 2 batches alive stay about 40 MB however many
-# joints (32768 rows at one joint a side, 2769 at sixteen).
+# bookkeeping): the summary costs about 120 ns a row in sim.BATCH's 4096 rows and 90-100 in
+# 32768 (bench/bench_throughput.py).  By bytes, not rows, so that PIPELINE_DEPTH + 2 batches
+# alive stay about 40 MB however many joints (32768 rows at one joint a side, 2769 at
+# sixteen).
 SIMULATE_BATCH_BYTES = 32768 * 36 * 8
 # lz4 by default: on these records it compresses 1.5-2x as fast as zstd level 1 for a
 # file about 1.35x larger, and `simulate` is where a trace's writing speed is felt (parameter
