@@ -17,6 +17,7 @@ import uuid
 from pathlib import Path
 
 import can
+import host_pauses
 import pytest
 from cli_runner import PY, run_cli
 from hil_process import bilateral_bus_unavailable
@@ -159,12 +160,9 @@ def test_second_run_on_a_live_bus_sends_no_frame_and_the_live_run_goes_on(tmp_pa
     try:
         time.sleep(1.0)
         first = subprocess.Popen(
-            # the live run must not fault by itself: its TPDO and overrun limits and the
-            # drives' watchdog go past this VM's host pauses (1-30 ms), which the rig's 10
-            # periods and 50 ms do not always cover
+            # the live run must not fault by itself in this VM's host pauses
             [*PY, "run", RIG, "--set", f"can.channel={channel}",
-             "--set", "can.tpdo_missing_limit=50", "--set", "rt.overrun_limit=100000",
-             "--set", "can.drive_watchdog_ms=200",
+             *host_pauses.cli(host_pauses.CAN),
              "--duration", "0", "--socket", sock1, "--out", str(tmp_path / "one.mcap"), "-q",
              "--allow-soft-rt"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             cwd=tmp_path)

@@ -26,6 +26,7 @@ from collections import deque
 
 import can
 import canopen
+import host_pauses
 import numpy as np
 import pytest
 from cli_runner import PY
@@ -271,11 +272,11 @@ def test_ctl_reset_in_a_real_time_run_re_enables_the_drives(tmp_path, channel, f
                                                             clear):
     """What `bilateral ctl reset` does, in a real-time run against wall-clock drives."""
     emu = HilProcess(tmp_path, channel, False)
-    # about the drives, not the gap check; and past this VM's host pauses (1-30 ms): 10
-    # consecutive overruns or a whole-VM pause past the drives' 50 ms watchdog would fault
-    # the run after the reset (200 ms is still well inside the deaf case's 5 s wait)
-    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50", PUSH,
-              "limits.engage_gap=100", "rt.overrun_limit=100000", "can.drive_watchdog_ms=200")
+    # about the drives, not the gap check; and past this VM's host pauses (host_pauses.py),
+    # which would fault the run after the reset (the 200 ms watchdog is still well inside
+    # the deaf case's 5 s wait)
+    cfg = rig(channel, "rt.lock_memory=false", PUSH, "limits.engage_gap=100",
+              *host_pauses.CAN)
     seen = {}
 
     def hook(sup):
@@ -407,7 +408,7 @@ def test_tpdos_answering_an_older_sync_are_stale(tmp_path, channel):
     emu = HilProcess(tmp_path, channel, False)
     limit = 50   # high: this VM's pauses must not fault the loop before the injection does
     cfg = rig(channel, "rt.lock_memory=false", f"can.tpdo_missing_limit={limit}",
-              "rt.overrun_limit=100000")
+              host_pauses.OVERRUNS)
     injected = {}
 
     def hook(sup):
@@ -441,9 +442,9 @@ def test_orderly_stop_disables_the_drives_in_band(tmp_path, channel):
     answer to the last SYNC says ready to switch on, and the SDO confirm after the loop finds
     them there), and no drive watchdog ever trips, however long the gap before that SDO."""
     emu = HilProcess(tmp_path, channel, False)
-    # six runs that must each end clean: not faulted by 10 consecutive overruns in a host pause
-    cfg = rig(channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50",
-              "rt.overrun_limit=100000")
+    # six runs that must each end clean, past this VM's host pauses; the watchdogs stay at
+    # their default, since none may trip
+    cfg = rig(channel, "rt.lock_memory=false", *host_pauses.CAN_LIMITS)
     at_last_sync, confirmed = [], []
     try:
         for _ in range(6):

@@ -7,6 +7,7 @@ import subprocess
 import time
 import uuid
 
+import host_pauses
 import numpy as np
 import pytest
 from cli_runner import PY
@@ -130,22 +131,14 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path, channel):
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_realtime_run_through_the_emulator(tmp_path, channel):
-    # the whole paper-experiment scenario (three pushes onto the wall, 30 s) at 1 kHz.  The
-    # missing-TPDO limit is raised to 50 periods and the drives' watchdog from 50 to 200 ms:
-    # this VM's host pauses (1-30 ms, at times longer) hold TPDOs back, and the emulator's
-    # wall-clock watchdog sees a whole-VM pause as RPDO silence, which the rig's SocketCAN
-    # and firmware drives do not
+    # the whole paper-experiment scenario (three pushes onto the wall, 30 s) at 1 kHz, past
+    # this VM's host pauses (host_pauses.py): a test of the protocol, not of the host
     emu = HilProcess(tmp_path, channel, False)
     out = tmp_path / "rt.mcap"
     try:
-        # and the overrun limit past a stall of the host: it once stalled this VM for 1.7 s
-        # (1 312 overruns) and the loop faulted at its 10 consecutive ones, as it should on
-        # a rig; this test is of the protocol, not of the host
         r = subprocess.run(PY + ["run", RIG, "--set", "can.interface=bilateral", "--set",
-                                 f"can.channel={channel}", "--set", "can.tpdo_missing_limit=50",
-                                 "--set", "can.drive_watchdog_ms=200",
-                                 "--set", "rt.overrun_limit=100000", "-q", "--out",
-                                 str(out), "--socket", str(tmp_path / "c.sock")],
+                                 f"can.channel={channel}", *host_pauses.cli(host_pauses.CAN),
+                                 "-q", "--out", str(out), "--socket", str(tmp_path / "c.sock")],
                            capture_output=True, text=True, timeout=120)
         syncs = emu.ask(cmd="counters")["totals"]["syncs"]
     finally:
@@ -221,10 +214,9 @@ def test_realtime_trace_names_the_drive_and_the_cause(tmp_path, channel):
     from bilateral.rt.supervisor import RunOptions, Supervisor
 
     emu = HilProcess(tmp_path, channel, False)
-    # the injected fault must come first: this VM's host pauses (1-30 ms) must not fault the
-    # loop before it, through the rig's 10-period TPDO limit or 10 consecutive overruns
-    cfg = rig("bilateral", channel, "rt.lock_memory=false", "can.tpdo_missing_limit=50",
-              "rt.overrun_limit=100000")
+    # the injected fault must come first: this VM's host pauses must not fault the loop
+    # before it (host_pauses.py)
+    cfg = rig("bilateral", channel, "rt.lock_memory=false", *host_pauses.CAN_LIMITS)
 
     def hook(sup):
         time.sleep(0.8)

@@ -21,6 +21,7 @@ import threading
 import time
 import uuid
 
+import host_pauses
 import numpy as np
 import pytest
 
@@ -596,12 +597,10 @@ def test_bilateral_run_in_real_time_over_the_wall_clock_emulator(veth, tmp_path)
         ready.join(60)
         assert emu.poll() is None, emu.communicate()
         # the watchdogs stay at their defaults (what the test is of); the frame and overrun
-        # limits go past this VM's host pauses (1-30 ms), which lose frames for longer than
-        # the rig's 10 periods now and then, as the ctl-reset tests below found
+        # limits go past this VM's host pauses (host_pauses.py)
         r = subprocess.run([*PY, "run", RIG, "--duration", "3", "--out", "run.mcap", "-q",
                             "--set", f"ethercat.interface={ours}",
-                            "--set", "ethercat.wkc_missing_limit=100",
-                            "--set", "rt.overrun_limit=100000"],
+                            *host_pauses.cli(host_pauses.ECAT_LIMITS)],
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
     finally:
         emu.terminate()
@@ -666,12 +665,9 @@ def test_ctl_reset_brings_the_rig_back_after_a_fault_over_the_wire(veth, tmp_pat
     ours, theirs = veth
     control = tmp_path / "emu.sock"
     emu = _emulator_process(theirs, control)
-    # this VM's host pauses (1-30 ms) lose frames for longer than the rig's 10 periods now and
-    # then, a fault of its own after the reset (it failed so once at the run's last period);
-    # and a whole-VM pause reads as silence to the emulator's wall-clock watchdogs (50, 100 ms)
-    cfg = rig(f"ethercat.interface={ours}", "rt.lock_memory=false",
-              "ethercat.wkc_missing_limit=100", "rt.overrun_limit=100000",
-              "ethercat.sm_watchdog_ms=200", "ethercat.drive_watchdog_ms=200")
+    # past this VM's host pauses (host_pauses.py): they faulted it once on its own after the
+    # reset, at the run's last period
+    cfg = rig(f"ethercat.interface={ours}", "rt.lock_memory=false", *host_pauses.ECAT)
     got: dict = {}
 
     def hook(sup):

@@ -19,6 +19,7 @@ import subprocess
 import threading
 import uuid
 
+import host_pauses
 import numpy as np
 import pytest
 from cli_runner import PY, run_cli
@@ -32,15 +33,10 @@ HERE = os.path.dirname(__file__)
 RIG = os.path.join(HERE, "..", "hil", "rig.yaml")
 RIG_ECAT = os.path.join(HERE, "..", "hil", "rig-ecat.yaml")
 HAND_OFF = ("--set", "identify.side=master")
-# This VM's host pauses it for 1-30 ms about once a second: in real time the loop's own
-# timing limits (10 overruns, 10 periods without a TPDO or a frame at 1 kHz) would fault a
-# 6 s run now and then, as they should on a rig. Here they are raised past the longest pause,
-# and the drives' watchdogs with them; the fit splits at the late periods (identify/data.py).
-PAUSES = ("--set", "rt.overrun_limit=100000")
-CAN_PAUSES = (*PAUSES, "--set", "can.tpdo_missing_limit=100", "--set",
-              "can.drive_watchdog_ms=200")
-ECAT_PAUSES = (*PAUSES, "--set", "ethercat.wkc_missing_limit=100", "--set",
-               "ethercat.sm_watchdog_ms=200", "--set", "ethercat.drive_watchdog_ms=200")
+# in real time past this VM's host pauses (host_pauses.py); the fit splits at the late
+# periods (identify/data.py)
+CAN_PAUSES = host_pauses.cli(host_pauses.CAN)
+ECAT_PAUSES = host_pauses.cli(host_pauses.ECAT)
 PAPER = (19.34, 1.217)
 
 
