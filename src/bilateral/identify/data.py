@@ -123,6 +123,13 @@ def from_trace(path, side: str | None, joint: int | None,
     def embedded(sc) -> Config:
         text = sc.config.get("yaml", "")
         if not text:
+            # another writer's file may put the config after the samples: a whole first
+            # pass finds it there
+            first = TraceScan(path)
+            for _ in first.blocks():
+                pass
+            text = first.config.get("yaml", "")
+        if not text:
             raise BadInput(f"{path}: the trace embeds no config, so its period and encoder "
                            "are unknown")
         return config_mod.load_text(text, f"{path} (embedded config)")
@@ -134,15 +141,9 @@ def from_trace(path, side: str | None, joint: int | None,
     more = False
     idx: list[int] = []
     try:
-        if not _config_before_samples(path):
-            # another writer's file with the config after the samples: a first pass finds it
-            first = TraceScan(path)
-            for _ in first.blocks():
-                pass
-            cfg = embedded(first)
         for block in sc.blocks():
             if not idx:
-                cfg = cfg or embedded(sc)
+                cfg = embedded(sc)
                 if cfg.joints != sc.n_joints:
                     raise BadInput(f"{path}: the embedded config has {cfg.joints} joint(s), "
                                    f"the samples {sc.n_joints}")
@@ -177,19 +178,3 @@ def from_trace(path, side: str | None, joint: int | None,
         out.damage = (f"the trace reader stepped over {len(sc.problems)} damaged stretch(es): "
                       f"{sc.problems[0].what}")
     return out, cfg
-
-
-
-def _config_before_samples(path) -> bool:
-    """Whether the scan has the config by the time the first samples come (this project's
-    writer puts it first); a scan that meets none at all also answers True, and from_trace
-    then says so."""
-    from ..trace.scan import TraceScan
-
-    sc = TraceScan(path)
-    try:
-        for _ in sc.blocks():
-            return bool(sc.config.get("yaml"))
-    except (OSError, ValueError):
-        return True        # the scan proper says what is wrong
-    return True
