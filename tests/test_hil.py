@@ -487,12 +487,15 @@ def test_each_fault_injection_is_observable_on_the_bus(rig):
     # drop the next 3 TPDOs of the master
     emu.drop_tpdos(M, 3)
     assert [set(c.sync(expect=(S,))) for _ in range(4)] == [{S}] * 3 + [{M, S}]
-    # delay
+    # delay: the master's TPDO 5 ms late on every SYNC, the slave's not.  A host pause only
+    # adds latency, so the master's is late in every try; the slave's and the undelayed
+    # master's are on time in at least one of three (a pause of the VM can make one late)
     emu.delay_tpdos(M, 5000)
-    got = c.sync()
-    assert got[M][3] >= 0.005 and got[S][3] < 0.005
+    tries = [c.sync() for _ in range(3)]
+    assert all(got[M][3] >= 0.005 for got in tries), tries
+    assert any(got[S][3] < 0.005 for got in tries), tries
     emu.delay_tpdos(M, 0)
-    assert c.sync()[M][3] < 0.005
+    assert any(c.sync()[M][3] < 0.005 for _ in range(3))
     # wrong DLC
     emu.malformed(M, "dlc", dlc=5)
     c.sync(expect=(S,))
@@ -528,7 +531,7 @@ def test_each_fault_injection_is_observable_on_the_bus(rig):
     assert set(c.sync()) == {M, S}
     assert any(m.arbitration_id == P.HEARTBEAT_BASE + M for m in c.collect(0.05))
     cnt = emu.counters()[M]
-    assert cnt["tpdos_dropped"] == 3 and cnt["tpdos_malformed"] == 2 and cnt["tpdos_delayed"] == 1
+    assert cnt["tpdos_dropped"] == 3 and cnt["tpdos_malformed"] == 2 and cnt["tpdos_delayed"] == 3
 
 
 @pytest.mark.bus
