@@ -573,3 +573,151 @@ def test_a_slow_handler_does_not_block_other_clients(tmp_path):
         slow.close()
     finally:
         server.close()
+
+
+# ---- clients that hold every connection (a review's findings, 2026-12-18) -----------------------
+
+def _stuff(path: str, line: bytes, n: int) -> socket.socket:
+    """A connection that sends ``n`` copies of ``line`` and never reads a reply."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.connect(path)
+    s.setblocking(False)
+    with contextlib.suppress(BlockingIOError):
+        s.sendall(line * n)
+    return s
+
+
+def _raw_request(path: str, req: dict) -> dict:
+    """One request on a connection of its own, no retries: the server's first answer."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(10)
+        s.connect(path)
+        s.sendall(json.dumps(req).encode() + b"\n")
+        return json.loads(s.makefile().readline())
+
+
+def test_clients_that_never_read_their_replies_hold_no_one_up(tmp_path):
+    """A full table of clients that send requests and never read the replies (the server
+    stops reading them once their replies back up): the longest quiet of them makes room,
+    and a new client's request is answered, not refused as busy."""
+    path = str(tmp_path / "r.sock")
+    server = JsonLineServer(path, lambda req: {"ok": True, "pad": "z" * 200}, max_connections=8)
+    stuck = []
+    try:
+        stuck = [_stuff(path, b'{"cmd": "status"}\n', 5000) for _ in range(8)]
+        # while the server still works through their requests, a newcomer is told it is
+        # busy; once their replies back up, one of them makes room (before, never)
+        deadline = time.monotonic() + 30
+        while not _raw_request(path, {"cmd": "status"})["ok"]:
+            assert time.monotonic() < deadline, "every new client refused as busy"
+            time.sleep(0.05)
+        for _ in range(5):
+            assert _raw_request(path, {"cmd": "status"})["ok"] is True
+        assert server.dropped >= 6 and server.connections <= 8
+    finally:
+        for s in stuck:
+            s.close()
+        server.close()
+
+
+def test_an_urgent_request_is_heard_when_every_connection_is_busy(tmp_path):
+    """Every connection waits on a heavy request that does not finish, so none can be
+    dropped: a new connection is still heard for an urgent request (the e-stop), and told
+    the server is busy for anything else; silent ones past the table do not block it."""
+    from concurrent.futures import Future
+
+    path = str(tmp_path / "u.sock")
+    never: list[Future] = []
+
+    def handler(req):
+        if req.get("cmd") == "slow":
+            never.append(Future())
+            return never[-1]
+        return {"ok": True, "did": req.get("cmd")}
+
+    server = JsonLineServer(path, handler, max_connections=8,
+                            urgent=lambda req: req.get("cmd") == "estop")
+    held = []
+    try:
+        held = [_stuff(path, b'{"cmd": "slow"}\n', 1) for _ in range(8)]
+        deadline = time.monotonic() + 20
+        while len(never) < 8:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        silent = []
+        for _ in range(40):      # more than PROBATION, and none of them sends a line
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect(path)
+            silent.append(s)
+        held += silent
+        for _ in range(5):
+            assert _raw_request(path, {"cmd": "estop"}) == {"ok": True, "did": "estop"}
+            assert _raw_request(path, {"cmd": "status"}) == {
+                "ok": False, "error": "busy: too many connections"}
+        assert server.connections == 8 and server.dropped == 0
+    finally:
+        for f in never:
+            f.set_result({"ok": True})
+        for s in held:
+            s.close()
+        server.close()
+
+
+def test_a_flood_of_slow_requests_lets_a_new_client_in_between(tmp_path):
+    """Sixteen clients each with eight requests queued that take 3 ms apiece: a new client's
+    request is served after a few of them, not after the round of every queued one (the
+    listening socket is looked at every ACCEPT_EVERY_S, and a turn is bounded)."""
+    path = str(tmp_path / "s.sock")
+    handled = []
+
+    def handler(req):
+        if req.get("cmd") == "flood":
+            time.sleep(0.003)
+        handled.append(req.get("cmd"))
+        return {"ok": True}
+
+    server = JsonLineServer(path, handler, urgent=lambda req: req.get("cmd") == "estop")
+    flood = []
+    try:
+        line = json.dumps({"cmd": "flood", "pad": "p" * 2000}).encode() + b"\n"
+        flood = [_stuff(path, line, 8) for _ in range(16)]
+        deadline = time.monotonic() + 20
+        while "flood" not in handled:      # the round has begun
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        before = len(handled)
+        assert _raw_request(path, {"cmd": "estop"}) == {"ok": True}
+        after = handled.index("estop")
+        assert after - before < 16 * 8 // 4, (before, after)
+    finally:
+        for s in flood:
+            s.close()
+        server.close()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_an_unreadable_engage_engages_and_repeats_are_not_all_logged(daemon):
+    """`engage` that is not true or false is refused and engages (it never releases); and a
+    client repeating the e-stop writes a bounded number of events, not one a request."""
+    s = ["--socket", daemon.sock]
+    assert ctl("estop", *s)[0] == 0 and estop_becomes(daemon, True)
+    for bad in (None, 0, "", [], {}, "false"):
+        r = ctl_client.request(daemon.sock, {"cmd": "estop", "engage": bad}, 5.0)
+        assert r["ok"] is False and r["reason"] == "bad_input", r
+        assert "engage" in r["error"] and "engaged" in r["error"]
+        assert estop_becomes(daemon, True)
+    assert ctl("estop", "--release", *s)[0] == 0 and estop_becomes(daemon, False)
+    for _ in range(500):
+        assert ctl_client.request(daemon.sock, {"cmd": "estop"}, 5.0) == {"ok": True}
+    assert estop_becomes(daemon, True)
+    daemon.stop()
+    from bilateral.trace import read_trace
+
+    events = [e["message"] for e in read_trace(daemon.out).events]
+    engaged = [m for m in events if m.startswith("e-stop engaged")]
+    # the changes of state always, repeats as the bucket allows (its burst, and its rate
+    # over the seconds the 500 took)
+    assert 3 <= len(engaged) <= 60, len(engaged)
+    assert any("e-stop released" in m for m in events)
+    assert any("not logged" in m for m in events) or len(engaged) < 20

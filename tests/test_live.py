@@ -160,6 +160,28 @@ def test_the_sdk_takes_the_protocol_by_its_current_name_and_refuses_the_old_one_
         live.close()
 
 
+def test_close_does_not_wait_on_a_connection_that_never_shakes_hands():
+    """A TCP connection to the live port that never sends its WebSocket handshake (a port
+    scan, `nc`) keeps the SDK's stop waiting: close gives up after its timeout and says so,
+    so `bilateral run` ends; with the connection gone the server stops at once."""
+    from urllib.parse import urlparse
+
+    from bilateral.live.server import LiveStream
+
+    cfg = config.load("paper-experiment", [])
+    live = LiveStream(cfg, LOOPBACK, 0, name="t")
+    u = urlparse(live.url)
+    idle = socket.create_connection((u.hostname, u.port))
+    try:
+        t0 = time.monotonic()
+        assert live.close(timeout=0.5) is False
+        assert time.monotonic() - t0 < 30   # it returns: before, it waited for the client
+    finally:
+        idle.close()
+    live = LiveStream(cfg, LOOPBACK, 0, name="t")
+    assert live.close() is True
+
+
 def test_events_and_rows_reach_a_client_as_the_trace_encodes_them():
     """The server alone, fed by hand: an event's JSON is the trace's foxglove.Log, and rows go
     out only to subscribers (nothing is encoded for no one)."""

@@ -20,6 +20,7 @@ messages (about 200 bytes each for one joint).
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Sequence
 
@@ -44,6 +45,7 @@ __all__ = ["LiveStream"]
 
 ALL_TOPICS = ("master", "slave", "timing", "events")
 BUDGET = 0.2          # s of the feeder's time a second the view may take
+STOP_TIMEOUT_S = 2.0  # how long close() waits for the server to stop
 
 
 class LiveStream:
@@ -143,11 +145,18 @@ class LiveStream:
         self.published += len(rows)
         self._spent += time.monotonic() - t0
 
-    def close(self) -> None:
-        """Publish the bin held back, then stop the server (its clients are disconnected)."""
+    def close(self, timeout: float = STOP_TIMEOUT_S) -> bool:
+        """Publish the bin held back, then stop the server (its clients are disconnected).
+        False if the server had not stopped after ``timeout`` s: the SDK's stop waits for a
+        TCP connection that never finished its handshake (a port scan, `nc`), so it goes on,
+        on a daemon thread, and this run ends anyway."""
         try:
             tail = self.decimator.flush()
             if tail.size:
                 self._send(tail)
         finally:
-            self.server.stop()
+            stopper = threading.Thread(target=self.server.stop, name="bilateral-live-stop",
+                                       daemon=True)
+            stopper.start()
+            stopper.join(timeout)
+        return not stopper.is_alive()

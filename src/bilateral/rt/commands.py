@@ -26,6 +26,11 @@ if TYPE_CHECKING:
     from .supervisor import Supervisor
 
 LIVE_KEYS = ("controller.kp", "controller.kv", "controller.kd", "controller.pe")
+# Events a client's requests write to the trace beyond changes of state (a repeated e-stop, a
+# reset refused or with nothing to clear): a token bucket, so that a client repeating them
+# cannot grow the trace faster than the rig's own samples do.
+CLIENT_EVENT_BURST = 20
+CLIENT_EVENT_RATE = 2.0   # a second
 
 
 class Commands:
@@ -35,6 +40,12 @@ class Commands:
         # the live view's (live.control), so under _busy_lock
         self._busy: set[str] = set()
         self._busy_lock = threading.Lock()
+        # the e-stop state the last request asked for (None: none yet), and the client-event
+        # bucket with what it held back: under _busy_lock, for the same two threads
+        self._estop_asked: bool | None = None
+        self._bucket = float(CLIENT_EVENT_BURST)
+        self._bucket_t = time.monotonic()
+        self._held_back = 0
 
     def handle(self, req: dict) -> dict | Future:
         """One control-socket request, on the socket's selector thread: e-stop, status and stop
@@ -42,16 +53,20 @@ class Commands:
         thread of their own, one of each at a time, and their reply follows when done."""
         sup = self.sup
         cmd = req.get("cmd")
+        engage = req.get("engage", True)
+        unreadable = cmd == "estop" and not isinstance(engage, bool)
+        if unreadable:
+            engage = True   # an e-stop request that cannot be read never releases
         if cmd == "estop" and sup.rt is None:
             with sup.arming:
                 if sup.rt is None:
                     # the drives may already be enabled during set-up: an e-stop must not
                     # wait for the loop; it is latched and holds from the loop's first period
-                    sup.early_estop = bool(req.get("engage", True))
-                    sup.events.put("warning", "e-stop " + (
-                        "engaged during start-up: the loop starts in fault" if sup.early_estop
+                    sup.early_estop = engage
+                    self._estop_event(engage, "e-stop " + (
+                        "engaged during start-up: the loop starts in fault" if engage
                         else "released during start-up"))
-                    return {"ok": True, "latched": True}
+                    return _unreadable_engage() if unreadable else {"ok": True, "latched": True}
         if sup.rt is None:
             # `ctl` retries this until its deadline: the drive set-up can take seconds
             return {"ok": False, "reason": "starting",
@@ -59,8 +74,8 @@ class Commands:
         if cmd == "status":
             return {"ok": True, "status": sup.status()}
         if cmd == "estop":
-            self.estop(bool(req.get("engage", True)))
-            return {"ok": True}
+            self.estop(engage)
+            return _unreadable_engage() if unreadable else {"ok": True}
         if cmd == "stop":
             sup.request_stop()
             return {"ok": True}
@@ -112,7 +127,31 @@ class Commands:
         rt = self.sup.rt
         assert rt is not None
         rt.command(estop=int(engage))
-        self.sup.events.put("warning", "e-stop " + ("engaged" if engage else "released"))
+        self._estop_event(engage, "e-stop " + ("engaged" if engage else "released"))
+
+    def _estop_event(self, engage: bool, message: str) -> None:
+        """A change of the asked-for e-stop state is always written; the same request again
+        only as the client-event bucket allows."""
+        with self._busy_lock:
+            changed, self._estop_asked = self._estop_asked != engage, engage
+        self._client_event("warning", message, always=changed)
+
+    def _client_event(self, level: str, message: str, always: bool = False) -> None:
+        """An event a client's request caused, through the bucket (see CLIENT_EVENT_BURST);
+        the next one written says how many were held back."""
+        now = time.monotonic()
+        with self._busy_lock:
+            self._bucket = min(float(CLIENT_EVENT_BURST),
+                               self._bucket + (now - self._bucket_t) * CLIENT_EVENT_RATE)
+            self._bucket_t = now
+            if self._bucket < 1.0 and not always:
+                self._held_back += 1
+                return
+            self._bucket = max(0.0, self._bucket - 1.0)
+            held, self._held_back = self._held_back, 0
+        if held:
+            message += f" ({held} repeated client request(s) before this one not logged)"
+        self.sup.events.put(level, message)
 
     def reset(self, wait: float = 2.0) -> dict:
         """Ask the loop to clear its latched fault and report what happened: the loop holds a
@@ -125,7 +164,7 @@ class Commands:
         if too_far:
             # dVRK aligns before it teleoperates: the coupling re-engages only near the far side
             msg = f"reset refused: {too_far}"
-            sup.events.put("warning", msg)
+            self._client_event("warning", msg)
             return {"fault": before, "cleared": False, "active": faults.describe(before),
                     "pending": False, "error": msg}
         bus_side = getattr(sup.drives, "before_reset", None)
@@ -154,9 +193,9 @@ class Commands:
                               if engage else "the coupling re-engages at once "
                                              "(rt.engage_time = 0)"))
         elif cleared:
-            sup.events.put("info", "reset: no fault to clear")
+            self._client_event("info", "reset: no fault to clear")
         else:
-            sup.events.put("warning", f"reset refused: still in fault: {active}")
+            self._client_event("warning", f"reset refused: still in fault: {active}")
         return {"fault": st["fault"], "cleared": cleared, "active": active,
                 "pending": bool(st["reset_pending"])}
 
@@ -203,3 +242,8 @@ class Commands:
         sup.cfg = new
         sup.events.put("info", f"set {key}={getattr(c, key.split('.')[-1]):g}: {r['gate']}")
         return {"ok": True, "gate": r["gate"]}
+
+
+def _unreadable_engage() -> dict:
+    return {"ok": False, "reason": "bad_input",
+            "error": 'estop: "engage" must be true or false; the e-stop was engaged'}

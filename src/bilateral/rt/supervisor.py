@@ -272,8 +272,10 @@ class Supervisor:
 
         path = self.opts.socket_path or default_socket_path()
         try:
+            # the e-stop and stop are heard even when every connection is busy
             self._sock = JsonLineServer(path, self.commands.handle, name="bilateral-ctl",
-                                        mode=0o600, log=self.log)
+                                        mode=0o600, log=self.log,
+                                        urgent=lambda req: req.get("cmd") in ("estop", "stop"))
         except SocketInUse as e:
             raise SocketInUse(f"refused: {e} (another bilateral run? --socket PATH for a "
                               "second one)") from None
@@ -301,8 +303,13 @@ class Supervisor:
     def _close_live(self) -> None:
         live, self.live = self.live, None
         if live is not None:
+            from ..live.server import STOP_TIMEOUT_S
+
             try:
-                live.close()
+                if not live.close():
+                    self.log("bilateral run: the live view's server had not stopped after "
+                             f"{STOP_TIMEOUT_S:g} s (a client holds a connection open); the "
+                             "run ends without waiting for it")
             except Exception as e:  # noqa: BLE001 - the view's end never costs the run
                 self.log(f"bilateral run: closing the live view: {type(e).__name__}: {e}")
             self.live_published = live.published
