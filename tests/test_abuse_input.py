@@ -16,6 +16,7 @@ import copy
 import math
 import os
 import re
+import socket
 import subprocess
 import tempfile
 import threading
@@ -456,3 +457,78 @@ def test_any_mutated_preset_loads_and_builds_or_is_one_located_line(text):
         stability.spectral_radius(lin, cfg.period, mode)
     assert spec["d1"] + spec["d2"] <= config.MAX_TOTAL_DELAY
     assert config.with_overrides(cfg, []) == cfg
+
+
+# ---- a CLI review's findings (2026-12-18): each was a traceback, an exit other than 2, a
+# message naming the wrong option, or a run with no bound ------------------------------------
+
+LONG = "b" * 250 + ".mcap"
+REVIEW = [
+    # a huge or infinite --duration: a traceback after the drives were set up, on a bus
+    (("run", "{rig}", "-q", "--socket", "{tmp}/s.sock", "--out", "{tmp}/r.mcap",
+      "--duration", "1e300"), "--duration:1: duration: 1e+300 s is"),
+    (("run", "-q", "--socket", "{tmp}/s.sock", "--out", "{tmp}/r.mcap", "--duration", "inf"),
+     "--duration:1: duration: must be >= 0 s and finite"),
+    # duration / period overflowing to inf in the config's own check
+    (("analyze", "--set", "duration=1e308"), "--set:1: duration: 1e+308 s is inf periods"),
+    (("simulate", "-q", "--no-trace", "--set", "period=0.00001", "--set", "duration=1e304"),
+     "--set:2: duration:"),
+    # --periods without an upper bound filled the disk
+    (("simulate", "-q", "--periods", "1000000000000", "--out", "{tmp}/big.mcap"),
+     "--periods:1: periods: must be between 1 and 1e+09"),
+    # maps: hours of analyses, the same key twice, periods outside the config's range
+    (("analyze", "--no-validate", "--no-absolute", "--map", "controller.kp=0:10:1000",
+      "--map", "controller.kd=0:1:1000", "--plot", "{tmp}/m.png"),
+     "--map:2: controller.kd: 1000 x 1000 = 1000000 points; at most 40000"),
+    (("analyze", "--map", "controller.kp=0:10:5", "--map", "controller.kp=0:1:5", "--plot",
+      "{tmp}/m.png"), "--map:2: controller.kp: the same key as the first --map axis"),
+    (("analyze", "--map", "period=5e-324:1e-323:2", "--plot", "{tmp}/m.png"),
+     "--map:1: period: periods must be between 1e-05 and 1 s"),
+    # an output name the staging suffix makes too long: exit 1 after the gate, naming .partial
+    (("simulate", "-q", "--periods", "10", "--out", "{tmp}/" + LONG),
+     "--out:1: out: the file name is 255 bytes; at most"),
+    # identify's own flags were reported as a --set the user never typed
+    (("identify", "-q", "--duration", "nan", "--out", "{tmp}/i.mcap"),
+     "--duration:1: duration: expected a number"),
+    (("identify", "-q", "--band", "20", "0.2", "--out", "{tmp}/i.mcap"),
+     "--band:1: identify.excitation.f_hi: must be > 20"),
+    # empty paths silently meant the defaults
+    (("simulate", "-q", "--periods", "10", "--out", ""), "--out:1: out: an empty path"),
+    (("run", "-q", "--socket", "", "--duration", "0.1"), "--socket:1: socket: an empty path"),
+    (("ctl", "status", "--socket", ""), "bilateral ctl: --socket: an empty path"),
+    (("ctl", "status", "--socket", "{tmp}/x", "--timeout", "1e6"),
+     "--timeout must be > 0 and < 1e6 s"),
+    # YAML 1.1's base 60: 1:30 read as 90
+    (("analyze", "--set", "controller.kp=1:30"), "'1:30' is a base-60 number in YAML 1.1 (90)"),
+    # the CAN emulator checked its node ids after joining the bus, and never its priority
+    (("hil", "--channel", "rv{uid}", "--nodes", "0,2"), "bilateral hil: --nodes: node ids"),
+    (("hil", "--channel", "rv{uid}", "--watchdog-ms", "70000"),
+     "bilateral hil: --watchdog-ms: 70000 is not in 0..65535"),
+    (("hil", "--channel", "rv{uid}", "--priority", "1000"),
+     "bilateral hil: --priority: 1000 is not in 0..99"),
+]
+
+
+@pytest.mark.parametrize("argv, said", REVIEW, ids=[" ".join(a[:3]) for a, _ in REVIEW])
+def test_review_cases_are_bad_input_in_one_line_and_touch_nothing(tmp_path, argv, said):
+    import uuid
+
+    from bilateral.bus.can import hub_protocol
+
+    uid = uuid.uuid4().hex[:8]
+    rig = Path(__file__).resolve().parent.parent / "hil" / "rig.yaml"
+    args = [a.format(tmp=tmp_path, rig=rig, uid=uid) for a in argv]
+    (tmp_path / "r.mcap").write_bytes(b"precious")
+    r = cli_runner.run_cli(*args, cwd=tmp_path, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+    assert said in cli_runner.one_line(r.stderr)
+    assert (tmp_path / "r.mcap").read_bytes() == b"precious"
+    # nothing written beside it, and no bus opened: the rig's channel and the emulator's have
+    # no hub
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.mcap"]
+    cfg = config.load(str(rig))
+    for channel in (cfg.can.channel, f"rv{uid}"):
+        # no hub listens on that channel
+        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as s, \
+                pytest.raises(ConnectionRefusedError):
+            s.connect(hub_protocol.address(channel))

@@ -18,7 +18,11 @@ import numpy as np
 
 from .. import config as config_mod
 from ..config import Config, ConfigError
+from ..config.schema import MAX_PERIOD, MIN_PERIOD
 from . import stability, two_port
+
+# a 200 x 200 map: about 90 s on a 2-core machine (60 x 60 takes 7.9 s, docs/performance.md)
+MAX_MAP_POINTS = 40_000
 
 
 @dataclass(frozen=True)
@@ -55,11 +59,29 @@ class Axis:
         return cls(key, lo, hi, n)
 
 
+def check_axes(cfg: Config, axes: list[Axis]) -> None:
+    """At most two axes, on different keys, each checked by ``check_axis``, and at most
+    MAX_MAP_POINTS points between them."""
+    if len(axes) > 2:
+        raise ConfigError("--map", 3, axes[2].key, "at most two --map axes")
+    for i, ax in enumerate(axes):
+        check_axis(cfg, ax, i + 1)
+    if len(axes) == 2 and axes[0].key == axes[1].key:
+        raise ConfigError("--map", 2, axes[1].key, "the same key as the first --map axis")
+    points = math.prod(ax.n for ax in axes)
+    if points > MAX_MAP_POINTS:
+        raise ConfigError("--map", len(axes), axes[-1].key,
+                          f"{' x '.join(str(ax.n) for ax in axes)} = {points} points; at most "
+                          f"{MAX_MAP_POINTS} (each point is an exact analysis of the closed loop)")
+
+
 def check_axis(cfg: Config, ax: Axis, index: int) -> None:
     """The axis must be the period or a numeric key of the config."""
     if ax.key == "period":
-        if ax.lo <= 0:
-            raise ConfigError("--map", index, ax.key, f"periods must be > 0, got LO = {ax.lo:g}")
+        if not (MIN_PERIOD <= ax.lo and ax.hi <= MAX_PERIOD):
+            raise ConfigError("--map", index, ax.key,
+                              f"periods must be between {MIN_PERIOD:g} and {MAX_PERIOD:g} s, got "
+                              f"{ax.lo:g}:{ax.hi:g}")
         return
     v = _lookup(cfg, ax.key)
     if isinstance(v, bool) or not isinstance(v, (int, float)):

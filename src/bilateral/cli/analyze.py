@@ -55,10 +55,7 @@ def cmd_analyze(args) -> int:
     if not 0 < args.margin <= 1:
         raise ConfigError("--margin", 1, "margin", f"must be in (0, 1], got {args.margin:g}")
     axes = [stability_map.Axis.parse(m, i + 1) for i, m in enumerate(args.maps)]
-    if len(axes) > 2:
-        raise ConfigError("--map", 3, axes[2].key, "at most two --map axes")
-    for i, ax in enumerate(axes):
-        stability_map.check_axis(cfg, ax, i + 1)
+    stability_map.check_axes(cfg, axes)
 
     report = stability.analyze(cfg, validate=not args.no_validate,
                                absolute=not args.no_absolute)

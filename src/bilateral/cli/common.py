@@ -30,6 +30,8 @@ def config_args(p: argparse.ArgumentParser) -> None:
 
 def writable(path, option: str) -> Path:
     """Check an output path before anything runs, so a typo costs nothing."""
+    if not str(path):
+        raise ConfigError(option, 1, option.lstrip("-"), "an empty path")
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
@@ -44,6 +46,17 @@ def writable(path, option: str) -> Path:
         raise ConfigError(option, 1, option.lstrip("-"), f"no such directory {parent}")
     if not os.access(parent, os.W_OK):
         raise ConfigError(option, 1, option.lstrip("-"), f"cannot write in {parent}")
+    from ..trace.staging import NAME_HEADROOM
+
+    try:
+        name_max = os.pathconf(parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    size = len(os.fsencode(p.name))
+    if size + NAME_HEADROOM > name_max:
+        raise ConfigError(option, 1, option.lstrip("-"),
+                          f"the file name is {size} bytes; at most {name_max - NAME_HEADROOM} "
+                          f"here (its staging and kept-aside names add {NAME_HEADROOM})")
     return p
 
 

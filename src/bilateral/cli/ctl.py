@@ -33,7 +33,10 @@ def cmd_ctl(args) -> int:
     from ..rt import control_client as ctl_client
     from ..rt.host import default_socket_path
 
-    path = args.socket or default_socket_path()
+    if args.socket == "":
+        say("ctl", "--socket: an empty path")
+        return EXIT_BAD_INPUT
+    path = default_socket_path() if args.socket is None else args.socket
     if len(os.fsencode(path)) > 107:   # sun_path holds 108 bytes with its terminating NUL
         say("ctl", f"--socket: the path is {len(os.fsencode(path))} bytes; a Unix socket path "
             "has at most 107")
@@ -43,7 +46,7 @@ def cmd_ctl(args) -> int:
         timeout = ctl_client.DEFAULT_TIMEOUT_S + (gate_worker.WALL_LIMIT_S + 5.0
                                                   if args.action == "set" else 0.0)
     if not (timeout > 0 and timeout < 1e6):
-        say("ctl", f"--timeout must be > 0 s, got {timeout:g}")
+        say("ctl", f"--timeout must be > 0 and < 1e6 s, got {timeout:g}")
         return EXIT_BAD_INPUT
     req: dict = {"cmd": args.action}
     if args.action == "estop":
@@ -72,10 +75,15 @@ def cmd_ctl(args) -> int:
         print(json.dumps(reply, indent=2))
     elif args.action == "status" and reply.get("ok") and isinstance(reply.get("status"), dict):
         st = reply["status"]
+        lat = [st.get(k, 0) for k in ("last_latency_ns", "max_latency_ns")]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lat):
+            say("ctl", f"{path}: a status reply with latencies that are not numbers: not a "
+                "bilateral run?")
+            return EXIT_FAILED
         print(f"state {st.get('state_name')}  periods {st.get('periods')}  overruns "
               f"{st.get('overruns')}  missed {st.get('missed')}  drops {st.get('drops')}  "
-              f"latency last {st.get('last_latency_ns', 0) / 1e3:.0f} us max "
-              f"{st.get('max_latency_ns', 0) / 1e3:.0f} us  fault {st.get('fault_names')}")
+              f"latency last {lat[0] / 1e3:.0f} us max {lat[1] / 1e3:.0f} us  fault "
+              f"{st.get('fault_names')}")
     elif reply.get("ok"):
         print("ok" + (f": {reply['gate']}" if "gate" in reply else ""))
     if reply.get("ok"):

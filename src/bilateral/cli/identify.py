@@ -62,28 +62,29 @@ def add_parser(sub) -> None:
     p.set_defaults(func=cmd_identify)
 
 
-def _run_overrides(args, base) -> list[str]:
-    """The flags as --set overrides on top of the user's.  Without a flag, the config's own
-    identify section holds (a file may carry one); without that, the defaults, and
-    DEFAULT_DURATION unless the config's duration was set on the command line."""
+def _run_overrides(args, base) -> list[tuple[str, str]]:
+    """The flags as (flag, --set override) pairs on top of the user's overrides.  Without a
+    flag, the config's own identify section holds (a file may carry one); without that, the
+    defaults, and DEFAULT_DURATION unless the config's duration was set on the command line."""
     ident = base.identify
     joint = args.joint if args.joint is not None else (ident.joint if ident else 0)
-    out = [f"identify.side={args.side or (ident.side if ident else 'master')}",
-           f"identify.joint={joint}"]
+    out = [("--side", f"identify.side={args.side or (ident.side if ident else 'master')}"),
+           ("--joint", f"identify.joint={joint}")]
     given = any(o.partition("=")[0].strip() == "duration" for o in args.overrides)
     if args.duration is not None:
-        out.append(f"duration={args.duration!r}")
+        out.append(("--duration", f"duration={args.duration!r}"))
     elif ident is None and not given:
-        out.append(f"duration={DEFAULT_DURATION!r}")
-    for key, value in (("excitation.type", args.excitation),
-                       ("excitation.amplitude", args.amplitude),
-                       ("excitation.seed", args.seed), ("centring", args.centring)):
+        out.append(("--duration", f"duration={DEFAULT_DURATION!r}"))
+    for flag, key, value in (("--excitation", "excitation.type", args.excitation),
+                             ("--amplitude", "excitation.amplitude", args.amplitude),
+                             ("--seed", "excitation.seed", args.seed),
+                             ("--centring", "centring", args.centring)):
         if value is not None:
-            out.append(f"identify.{key}={value!r}" if not isinstance(value, str)
-                       else f"identify.{key}={value}")
+            out.append((flag, f"identify.{key}={value!r}" if not isinstance(value, str)
+                        else f"identify.{key}={value}"))
     if args.band is not None:
-        out += [f"identify.excitation.f_lo={args.band[0]!r}",
-                f"identify.excitation.f_hi={args.band[1]!r}"]
+        out += [("--band", f"identify.excitation.f_lo={args.band[0]!r}"),
+                ("--band", f"identify.excitation.f_hi={args.band[1]!r}")]
     return out
 
 
@@ -118,9 +119,18 @@ def cmd_identify(args) -> int:
     from .. import config as config_mod
 
     base = config_mod.load(args.config, args.overrides)
-    cfg = config_mod.load(args.config, list(args.overrides) + _run_overrides(args, base))
+    flags = _run_overrides(args, base)
+    try:
+        cfg = config_mod.load(args.config, list(args.overrides) + [o for _, o in flags])
+    except ConfigError as e:
+        # a flag's value refused as the override it became: say the flag, not a --set
+        i = e.line - len(args.overrides) - 1
+        if e.file != "--set" or not 0 <= i < len(flags):
+            raise
+        raise ConfigError(flags[i][0], 1, e.key, e.problem) from None
     assert cfg.identify is not None
-    out = writable(args.out or f"{cfg.name}-identify-{cfg.identify.side}.mcap", "--out")
+    out = writable(f"{cfg.name}-identify-{cfg.identify.side}.mcap" if args.out is None
+                   else args.out, "--out")
     check_model(cfg)
     from ..analysis.gate import gate_or_refuse
 

@@ -20,7 +20,8 @@ def add_parser(sub) -> None:
                    "(schema: bilateral/schemas/inspect.schema.json)")
     i.add_argument("--plot", metavar="PNG", help="write the paper-style figures, the latency "
                    "histogram and the fault markers")
-    i.add_argument("--joint", type=int, default=0, help="with --plot: which joint (default 0)")
+    i.add_argument("--joint", type=int, default=None,
+                   help="with --plot: which joint (default 0)")
     i.add_argument("--csv", metavar="CSV", help="write one row per period with every field")
     i.add_argument("--against", metavar="OTHER", help="compare with another trace, period by "
                    "period (exit 1 when they differ)")
@@ -85,6 +86,10 @@ def cmd_inspect(args) -> int:
     if not (args.tolerance >= 0 and math.isfinite(args.tolerance)):
         raise ConfigError("--tolerance", 1, "tolerance",
                           f"must be finite and >= 0, got {args.tolerance:g}")
+    if args.joint is not None and not args.plot:
+        raise ConfigError("--joint", 1, "joint", "only with --plot")
+    if args.joint is None:
+        args.joint = 0
     if args.joint < 0:
         raise ConfigError("--joint", 1, "joint", f"must be >= 0, got {args.joint}")
     if args.fields is not None and not args.against:

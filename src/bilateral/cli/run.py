@@ -33,12 +33,14 @@ def cmd_run(args) -> int:
 
     # the config first: a bad one is refused before the daemon's imports (numpy, scipy)
     cfg = config_mod.load(args.config, args.overrides)
-    from ..rt.supervisor import RunOptions, Supervisor
+    from ..rt.supervisor import RunOptions, Supervisor, check_run_duration
 
-    if args.duration is not None and (args.duration < 0 or args.duration != args.duration):
-        raise ConfigError("--duration", 1, "duration", f"must be >= 0 s, got {args.duration:g}")
+    if args.duration is not None:
+        check_run_duration(args.duration, cfg.period)
+    if args.socket == "":
+        raise ConfigError("--socket", 1, "socket", "an empty path")
     not_an_identification(cfg, "run")
-    out = writable(args.out or f"{cfg.name}.mcap", "--out")
+    out = writable(f"{cfg.name}.mcap" if args.out is None else args.out, "--out")
     live = live_options.from_args(args)
     check_model(cfg)
     if "{time}" in str(out):  # a daemon restarted by systemd keeps every run's trace

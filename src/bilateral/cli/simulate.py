@@ -54,11 +54,14 @@ def cmd_simulate(args) -> int:
     from ..inspect import plots
 
     not_an_identification(cfg, "simulate")
-    out = writable(args.out or f"{cfg.name}.mcap", "--out")
+    out = writable(f"{cfg.name}.mcap" if args.out is None else args.out, "--out")
     if args.plot:
         writable(args.plot, "--plot")
-    if args.n_periods is not None and args.n_periods < 1:
-        raise ConfigError("--periods", 1, "periods", "must be at least 1")
+    from ..config.schema import MAX_PERIODS
+
+    if args.n_periods is not None and not 1 <= args.n_periods <= MAX_PERIODS:
+        raise ConfigError("--periods", 1, "periods",
+                          f"must be between 1 and {MAX_PERIODS:.0e}, got {args.n_periods}")
     check_model(cfg)
     from ..analysis.gate import gate_or_refuse
 

@@ -90,11 +90,12 @@ def _config(c: _Check, data: dict, default_name: str, source: str) -> Config:
     period = c.number(("period",), top["period"], gt=0, lo=MIN_PERIOD, hi=MAX_PERIOD, unit=" s")
     duration = c.number(("duration",), top["duration"], gt=0)
     periods = duration / period
-    if round(periods) < 1:
-        c.fail(("duration",), f"must be at least one period ({period:g} s), got {duration:g}")
-    if periods > MAX_PERIODS:
+    # the bound first: a duration near the float maximum makes periods inf, which round() refuses
+    if not periods <= MAX_PERIODS:
         c.fail(("duration",), f"{duration:g} s is {periods:.3g} periods of {period:g} s; at most "
                f"{MAX_PERIODS:.0e}")
+    if round(periods) < 1:
+        c.fail(("duration",), f"must be at least one period ({period:g} s), got {duration:g}")
     controller = _controller(c, ("controller",), top["controller"], period)
     cfg = Config(
         name=name,

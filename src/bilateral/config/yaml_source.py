@@ -140,6 +140,23 @@ class _Loader(yaml.SafeLoader):
                 self._path.pop()
 
 
+def _no_base_60(construct):
+    """YAML 1.1 reads 1:30 as 90 (base 60): a time or a ratio silently becomes something
+    else, so a plain scalar with a colon that resolved to a number is refused."""
+    def checked(loader, node):
+        if isinstance(node.value, str) and ":" in node.value:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"{node.value!r} is a base-60 number in YAML 1.1 "
+                f"({construct(loader, node)!r}): write the number itself, or quote it",
+                node.start_mark)
+        return construct(loader, node)
+    return checked
+
+
+_Loader.add_constructor("tag:yaml.org,2002:int",
+                        _no_base_60(yaml.SafeLoader.construct_yaml_int))
+_Loader.add_constructor("tag:yaml.org,2002:float",
+                        _no_base_60(yaml.SafeLoader.construct_yaml_float))
 _Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),

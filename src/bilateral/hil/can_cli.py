@@ -116,6 +116,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bilateral hil: --nodes wants two node ids M,S, got {args.nodes!r}",
               file=sys.stderr)
         return 2
+    # bad input, said before the bus is opened (the emulator would refuse it only after)
+    node_ids = [b + j for b in (m, s) for j in range(cfg.joints)]
+    problems = [
+        (len(set(node_ids)) == len(node_ids) and all(1 <= i <= 127 for i in node_ids),
+         f"--nodes: node ids must be distinct and in 1..127, got {node_ids} (joint j of a side is "
+         "its base + j)"),
+        (0 <= watchdog_ms <= 0xFFFF, f"--watchdog-ms: {watchdog_ms} is not in 0..65535"),
+        (0 <= heartbeat_ms <= 0xFFFF, f"--heartbeat-ms: {heartbeat_ms} is not in 0..65535"),
+        (0 <= args.priority <= 99, f"--priority: {args.priority} is not in 0..99"),
+    ]
+    for ok, problem in problems:
+        if not ok:
+            print(f"bilateral hil: {problem}", file=sys.stderr)
+            return 2
     enc = cfg.sensors.encoder
     if enc is not None and enc.register_bits > P.ENCODER_WIRE_BITS:
         # bad input, said before the bus is opened

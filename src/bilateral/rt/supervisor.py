@@ -35,7 +35,8 @@ from .. import _rt, bus, model
 from ..analysis import two_port
 from ..analysis.gate import gate_or_refuse
 from ..config import Config
-from ..errors import EXIT_FAILED, EXIT_OK, Refused
+from ..config.schema import MAX_PERIODS
+from ..errors import EXIT_FAILED, EXIT_OK, ConfigError, Refused
 from ..inspect import summary
 from ..trace import TraceWriter
 from . import drain, faults
@@ -68,6 +69,18 @@ def max_stall(cfg: Config) -> float:
     if cfg.rt.max_stall is not None:
         return cfg.rt.max_stall
     return bus.driver(cfg).watchdog(cfg)
+
+
+def check_run_duration(duration: float, period: float) -> None:
+    """``--duration``: 0 (until stopped) or a whole number of periods the loop can count, refused
+    before anything is opened."""
+    if not (duration >= 0 and math.isfinite(duration)):
+        raise ConfigError("--duration", 1, "duration",
+                          f"must be >= 0 s and finite (0: until stopped), got {duration:g}")
+    if duration / period > MAX_PERIODS:
+        raise ConfigError("--duration", 1, "duration",
+                          f"{duration:g} s is {duration / period:.3g} periods of {period:g} s; at "
+                          f"most {MAX_PERIODS:.0e} (0: until stopped)")
 
 
 @dataclass
@@ -168,6 +181,7 @@ class Supervisor:
                               "preemption": kernel_preemption()}})
         T = cfg.period
         duration = cfg.duration if self.opts.duration is None else self.opts.duration
+        check_run_duration(duration, T)   # before the bus: a value the loop cannot count
         self.max_periods = 0 if duration == 0 else max(1, round(duration / T))
         tmax = self.gate.T_max if math.isfinite(self.gate.T_max) else 0.0
         self.loop = _rt.Loop(model.loop_spec(cfg))

@@ -28,6 +28,9 @@ from pathlib import Path
 from ..errors import Busy
 
 SUFFIX = ".partial"
+# what the staging and kept-aside names (_unique's NAME.YYYYmmddTHHMMSSZ.999.partial) add to
+# a file name at most: an output's own name must leave room for them
+NAME_HEADROOM = len(".20261218T161259Z.999") + len(SUFFIX)
 
 
 def staging_path(target: Path) -> Path:
