@@ -591,7 +591,7 @@ def test_main_rejects_bad_input(capsys):
     assert main(["--help"]) == 0
     assert main(["no-such-preset", "--interface", "virtual"]) == 2
     assert main(["--nodes", "1"]) == 2
-    assert main(["--nodes", "3,3", "--interface", "virtual", "--channel", "x"]) == 1
+    assert main(["--nodes", "3,3", "--interface", "virtual", "--channel", "x"]) == 2
     err = capsys.readouterr().err
     assert "unknown preset" in err and "--nodes" in err and "distinct" in err
 
