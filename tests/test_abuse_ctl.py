@@ -723,3 +723,20 @@ def test_an_unreadable_engage_engages_and_repeats_are_not_all_logged(daemon):
     assert 3 <= len(engaged) <= 60, len(engaged)
     assert any("e-stop released" in m for m in events)
     assert any("not logged" in m for m in events) or len(engaged) < 20
+
+
+def test_the_token_bucket_lets_a_burst_then_its_rate_through_and_counts_the_rest(monkeypatch):
+    """The rate limit on client-caused events and the live view's statuses, on a clock the
+    test moves: a burst of 3, then 2 a second; each refusal is counted and handed to the next
+    one let through; ``always`` goes through past the limit."""
+    from bilateral.rt import rate_limit
+
+    now = [100.0]
+    monkeypatch.setattr(rate_limit.time, "monotonic", lambda: now[0])
+    b = rate_limit.TokenBucket(3, 2.0)
+    assert [b.take() for _ in range(5)] == [0, 0, 0, None, None]
+    now[0] += 0.5                      # one token back
+    assert b.take() == 2 and b.take() is None
+    assert b.take(always=True) == 1    # past the limit, and it says what was held back
+    now[0] += 10.0                     # refilled to the burst, not beyond
+    assert [b.take() for _ in range(4)] == [0, 0, 0, None]

@@ -28,11 +28,11 @@ import hmac
 import json
 import math
 import threading
-import time
 from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any
 
 from ..rt.commands import LIVE_KEYS
+from ..rt.rate_limit import TokenBucket
 
 if TYPE_CHECKING:
     from ..rt.supervisor import Supervisor
@@ -76,10 +76,7 @@ class LiveControl:
         self._authorized: set[int] = set()     # client ids that gave the token; under _lock
         self._wrong: set[int] = set()          # ids that gave a wrong one (said once); _lock
         self._setting = False                   # a set is in progress; under _lock
-        # the status rate limit (a token bucket), under _lock
-        self._bucket = float(STATUS_BURST)
-        self._bucket_t = time.monotonic()
-        self.statuses_dropped = 0
+        self._statuses = TokenBucket(STATUS_BURST, STATUS_RATE)   # under _lock
 
     # -- wiring (LiveStream)
 
@@ -272,14 +269,9 @@ class LiveControl:
         if self.server is None:
             return
         with self._lock:
-            now = time.monotonic()
-            self._bucket = min(STATUS_BURST, self._bucket + (now - self._bucket_t) * STATUS_RATE)
-            self._bucket_t = now
-            if self._bucket < 1.0 and not always:
-                self.statuses_dropped += 1
-                return
-            self._bucket = max(0.0, self._bucket - 1.0)
-            held, self.statuses_dropped = self.statuses_dropped, 0
+            held = self._statuses.take(always)
+        if held is None:
+            return
         if held:
             message += f" ({held} earlier status messages held back: too many requests)"
         self.server.publish_status(message[:1000],

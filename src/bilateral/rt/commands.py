@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 from .. import record
 from . import faults
+from .rate_limit import TokenBucket
 
 if TYPE_CHECKING:
     from .supervisor import Supervisor
@@ -43,9 +44,7 @@ class Commands:
         # the e-stop state the last request asked for (None: none yet), and the client-event
         # bucket with what it held back: under _busy_lock, for the same two threads
         self._estop_asked: bool | None = None
-        self._bucket = float(CLIENT_EVENT_BURST)
-        self._bucket_t = time.monotonic()
-        self._held_back = 0
+        self._events = TokenBucket(CLIENT_EVENT_BURST, CLIENT_EVENT_RATE)
 
     def handle(self, req: dict) -> dict | Future:
         """One control-socket request, on the socket's selector thread: e-stop, status and stop
@@ -139,16 +138,10 @@ class Commands:
     def _client_event(self, level: str, message: str, always: bool = False) -> None:
         """An event a client's request caused, through the bucket (see CLIENT_EVENT_BURST);
         the next one written says how many were held back."""
-        now = time.monotonic()
         with self._busy_lock:
-            self._bucket = min(float(CLIENT_EVENT_BURST),
-                               self._bucket + (now - self._bucket_t) * CLIENT_EVENT_RATE)
-            self._bucket_t = now
-            if self._bucket < 1.0 and not always:
-                self._held_back += 1
-                return
-            self._bucket = max(0.0, self._bucket - 1.0)
-            held, self._held_back = self._held_back, 0
+            held = self._events.take(always)
+        if held is None:
+            return
         if held:
             message += f" ({held} repeated client request(s) before this one not logged)"
         self.sup.events.put(level, message)
