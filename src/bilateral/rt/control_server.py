@@ -13,8 +13,8 @@ The server exists so that an e-stop always gets through, whatever other local cl
   or failing that the least recently active one whose client does not read its replies;
 * when every one of them is busy, a new connection is still read: if its first request is
   an urgent one (``urgent``: the e-stop and stop), it is answered, and anything else is told
-  the server is busy (at most ``PROBATION`` such connections wait for their first line, for
-  at most ``PROBATION_S``);
+  the server is busy (at most ``PROBATION`` such connections wait for their first line; a
+  newcomer takes the place of the oldest, and of any that has waited ``PROBATION_S``);
 * the listening socket is served first in each round and again every ``ACCEPT_EVERY_S``
   while other clients' requests are parsed, and a connection's turn ends after ``_TURN``
   lines or ``READ_SIZE`` bytes of them, so a flood of long lines delays a new client by
@@ -55,7 +55,7 @@ MAX_REPLY_BUFFER = 1 << 20  # a client that sends and never reads is dropped pas
 READ_SIZE = 64 * 1024
 _TURN = 32                  # accepts, and requests per connection, before serving the others
 PROBATION = 32              # connections past the table waiting for an urgent first line
-PROBATION_S = 1.0           # how long such a connection may take to send it
+PROBATION_S = 1.0           # past this, such a connection makes way for any newcomer
 ACCEPT_EVERY_S = 0.005      # a round of other clients' requests yields to new ones this often
 BUSY = {"ok": False, "error": "busy: too many connections"}
 
