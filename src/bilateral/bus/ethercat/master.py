@@ -123,6 +123,10 @@ def _sides(n: int):
             yield side, j
 
 
+# tries of an SDO request that met a stray mailbox message, before the last one
+SDO_PACKET_RETRIES = 3
+
+
 class Master:
     """The rig's drives on one NIC.  :meth:`open`, :meth:`setup`, :meth:`hand_over`, then
     (after the loop) :meth:`release` and :meth:`close`."""
@@ -212,13 +216,16 @@ class Master:
         import pysoem
 
         try:
-            try:
-                return fn()
-            except pysoem.PacketError:
-                # SOEM's "unexpected frame returned": the mailbox held something else than the
-                # answer (an EMCY the drive posted on a state change, or a stale reply); the
-                # request is repeated once, a second failure is the drive's
-                return fn()
+            for _ in range(SDO_PACKET_RETRIES):
+                try:
+                    return fn()
+                except pysoem.PacketError:
+                    # SOEM's "unexpected frame returned": the mailbox held something else than
+                    # the answer (an EMCY the drive posted on a state change, or a stale
+                    # reply), and each try takes one such message out; a drive can post more
+                    # than one (seen twice in a row on a loaded machine)
+                    pass
+            return fn()   # the last try: its failure is the drive's
         except pysoem.SdoError as e:
             raise DriveError(f"ethercat: {self._who(pos)}: {what}: SDO abort "
                              f"0x{e.abort_code:08x} ({e.desc})") from None
