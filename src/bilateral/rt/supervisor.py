@@ -146,6 +146,9 @@ class Supervisor:
         """Everything that can refuse the run without touching anything: the stability gate
         and the real-time scheduling a real bus needs."""
         cfg = self.cfg
+        # a duration the loop cannot count is refused here, before the staging file and the bus
+        check_run_duration(cfg.duration if self.opts.duration is None else self.opts.duration,
+                           cfg.period)
         self.gate = gate_or_refuse(cfg, self.opts.allow_unstable)
         self.absolute = two_port.verdict_line(cfg)
         rt_errno = _rt.probe_rt(cfg.rt.priority)
@@ -181,7 +184,6 @@ class Supervisor:
                               "preemption": kernel_preemption()}})
         T = cfg.period
         duration = cfg.duration if self.opts.duration is None else self.opts.duration
-        check_run_duration(duration, T)   # before the bus: a value the loop cannot count
         self.max_periods = 0 if duration == 0 else max(1, round(duration / T))
         tmax = self.gate.T_max if math.isfinite(self.gate.T_max) else 0.0
         self.loop = _rt.Loop(model.loop_spec(cfg))
